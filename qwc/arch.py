@@ -1,0 +1,195 @@
+"""The architecture-plugin contract: what the core needs to know about a WAM, and nothing about any particular one.
+
+A plugin describes its model (configs, build, checkpoint loading), its execution modes (each one a method of the
+model that torch.fx can trace), its streams and their denoising steps, the candidate Linears, the coordinate-admissible
+groups (paper section 3.1), the co-training loss, the sampler and rollout-state snapshots.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any, Callable
+
+import torch
+from torch import nn
+
+from .errors import AdmissibilityError, PluginError
+
+
+@dataclass(frozen=True)
+class ModeSpec:
+    """An execution mode: one method of the model that is traced and quantized as a unit."""
+    name: str            # e.g. "video_prefill"
+    method: str          # name of the model method that runs it (fx-traceable)
+    stream: str          # the stream whose step schedule applies while it runs
+    calls_per_policy_step: int = 1  # deployment exposure: network calls of this mode per policy call
+
+
+@dataclass(frozen=True)
+class LinearSpec:
+    """A candidate Linear: a quantization target with the contexts it runs in."""
+    fqn: str
+    stream: str          # owning stream ("video", "action"; "shared" for a shared backbone)
+    in_features: int
+    out_features: int
+    modes: tuple[str, ...]
+    depth: int | None    # block index, None outside the block stack
+    role: str            # e.g. "self_attn.q", "ffn.0": the Linear's position inside a block
+
+
+@dataclass(frozen=True)
+class GroupDecl:
+    """A declared coordinate-admissible group of contexts (fqn, mode) whose quantizer inputs share one basis.
+
+    ``coupling`` names why the members share coordinates:
+      - "same_linear": the contexts are modes of one physical Linear (same input columns).
+      - "shared_value_pathway": different Linears reading the same attention-output coordinates (Fast-WAM paired o).
+      - "same_role_across_depth": one role (e.g. ffn.0) of one stream at every depth; needs exchangeable_depth.
+      - "single": one Linear on its own.
+    ``exchangeable_depth`` is the separate, explicit assumption that pools across depth; never implied.
+    """
+    id: str
+    members: tuple[tuple[str, str], ...]   # (fqn, mode)
+    coupling: str
+    exchangeable_depth: bool = False
+
+    @property
+    def fqns(self) -> tuple[str, ...]:
+        seen: dict[str, None] = {}
+        for fqn, _ in self.members:
+            seen.setdefault(fqn, None)
+        return tuple(seen)
+
+
+COUPLINGS = ("same_linear", "shared_value_pathway", "same_role_across_depth", "single")
+
+
+def validate_groups(groups: list[GroupDecl], linears: dict[str, LinearSpec],
+                    value_pathways: dict[str, str]) -> None:
+    """Strict admissibility check of group declarations (paper eq. shared-coordinate).
+
+    ``value_pathways`` maps an fqn to the name of the coordinate system its input lives in, as declared by the plugin
+    (e.g. the attention-output space of block 3). Members must agree on input dim and, for cross-Linear groups, on the
+    declared coordinate system; a context may belong to one group only.
+    """
+    owner: dict[tuple[str, str], str] = {}
+    for g in groups:
+        if g.coupling not in COUPLINGS:
+            raise AdmissibilityError(f"group {g.id!r}: unknown coupling {g.coupling!r} (known: {', '.join(COUPLINGS)})")
+        if not g.members:
+            raise AdmissibilityError(f"group {g.id!r} has no members")
+        for fqn, mode in g.members:
+            if fqn not in linears:
+                raise AdmissibilityError(f"group {g.id!r}: member {fqn!r} is not a candidate Linear")
+            if mode not in linears[fqn].modes:
+                raise AdmissibilityError(f"group {g.id!r}: {fqn!r} does not run in mode {mode!r} "
+                                         f"(it runs in {', '.join(linears[fqn].modes)})")
+            if (fqn, mode) in owner:
+                raise AdmissibilityError(f"context ({fqn}, {mode}) is in two groups: {owner[(fqn, mode)]!r} and {g.id!r}")
+            owner[(fqn, mode)] = g.id
+        dims = {linears[f].in_features for f in g.fqns}
+        if len(dims) != 1:
+            detail = ", ".join(f"{f} (in {linears[f].in_features})" for f in g.fqns)
+            raise AdmissibilityError(f"group {g.id!r} mixes input dims: {detail}")
+        if g.coupling == "same_linear" and len(g.fqns) != 1:
+            raise AdmissibilityError(f"group {g.id!r} is declared same_linear but has members {list(g.fqns)}")
+        if g.coupling == "single" and len(g.members) != 1:
+            raise AdmissibilityError(f"group {g.id!r} is declared single but has {len(g.members)} members")
+        if g.coupling == "same_role_across_depth":
+            roles = {(linears[f].stream, linears[f].role) for f in g.fqns}
+            if len(roles) != 1 or not g.exchangeable_depth:
+                raise AdmissibilityError(f"group {g.id!r} pools across depth over roles {sorted(roles)}; it needs one "
+                                         f"role of one stream and the explicit exchangeable_depth option")
+        if g.coupling == "shared_value_pathway":
+            spaces = {f: value_pathways.get(f) for f in g.fqns}
+            by_depth: dict = {}
+            for f, sp in spaces.items():  # with exchangeable_depth each depth's members must share one basis
+                by_depth.setdefault(linears[f].depth if g.exchangeable_depth else None, set()).add(sp)
+            if None in spaces.values() or any(len(v) != 1 for v in by_depth.values()):
+                detail = ", ".join(f"{f} -> {s}" for f, s in spaces.items())
+                raise AdmissibilityError(f"group {g.id!r}: members do not read one declared coordinate system "
+                                         f"({detail}); a non-coordinate-preserving op separates them")
+        depths = {linears[f].depth for f in g.fqns}
+        if len(depths) > 1 and not g.exchangeable_depth:
+            raise AdmissibilityError(f"group {g.id!r} pools across depths {sorted(map(str, depths))} without the "
+                                     f"explicit exchangeable_depth option: members {list(g.fqns)}")
+    missing = [(f, m) for f, spec in linears.items() for m in spec.modes if (f, m) not in owner]
+    if missing:
+        raise AdmissibilityError(f"{len(missing)} contexts belong to no group, e.g. {missing[:3]}")
+
+
+class ArchPlugin:
+    """Base class of architecture plugins. Subclasses set ``name`` and ``configs`` and implement the hooks."""
+
+    name: str = ""
+    configs: dict[str, Any] = {}
+    default_config: str = "tiny"
+
+    # --- model -------------------------------------------------------------------------------------------------
+    def get_config(self, config: str):
+        if config not in self.configs:
+            raise PluginError(f"arch {self.name!r} has no config {config!r} (known: {', '.join(sorted(self.configs))})")
+        return self.configs[config]
+
+    def build(self, config: str, device: str | torch.device = "cpu", seed: int = 0) -> nn.Module:
+        raise NotImplementedError
+
+    def load(self, path: str, config: str | None = None) -> nn.Module:
+        """Load a checkpoint in the released layout with strict key, shape and dtype checks."""
+        raise NotImplementedError
+
+    def save(self, model: nn.Module, path: str) -> None:
+        """Write a checkpoint in the released layout (used by tests and the training scripts)."""
+        raise NotImplementedError
+
+    # --- structure ---------------------------------------------------------------------------------------------
+    def modes(self, model: nn.Module) -> list[ModeSpec]:
+        raise NotImplementedError
+
+    def streams(self, model: nn.Module) -> dict[str, int]:
+        """Stream name -> number of denoising steps of its sampler."""
+        raise NotImplementedError
+
+    def example_inputs(self, model: nn.Module, mode: str, batch: int = 1, seed: int = 0) -> tuple:
+        """Inputs for one call of ``mode``'s method (used to trace and to check numerics)."""
+        raise NotImplementedError
+
+    def candidate_linears(self, model: nn.Module) -> list[LinearSpec]:
+        raise NotImplementedError
+
+    def groups(self, model: nn.Module, exchangeable_depth: bool = False) -> list[GroupDecl]:
+        raise NotImplementedError
+
+    def value_pathways(self, model: nn.Module) -> dict[str, str]:
+        """fqn -> declared input coordinate system, for cross-Linear groups (see validate_groups)."""
+        return {}
+
+    # --- behaviour ---------------------------------------------------------------------------------------------
+    def policy(self, model: nn.Module, obs: dict, seed: int = 42) -> torch.Tensor:
+        """One policy call: the full sampler, every network call inside a step context. Returns an action chunk."""
+        raise NotImplementedError
+
+    def loss(self, model: nn.Module, batch: dict, generator: torch.Generator | None = None) -> dict[str, torch.Tensor]:
+        """Co-training loss terms: {"video": l_v, "action": l_a, "total": lambda_v*l_v + lambda_a*l_a}."""
+        raise NotImplementedError
+
+    loss_weights: dict[str, float] = {"video": 1.0, "action": 1.0}
+
+    def calibration_set(self, model: nn.Module, n: int, seed: int) -> list[dict]:
+        """n calibration trajectories: observations that ``policy`` consumes (and ``loss`` batches, for saliency)."""
+        raise NotImplementedError
+
+    def snapshot(self, state: Any) -> Any:
+        """An immutable deep copy of rollout state (caches, RNG), so replayed branches never mutate it."""
+        import copy
+        return copy.deepcopy(state)
+
+    def restore(self, snap: Any) -> Any:
+        import copy
+        return copy.deepcopy(snap)
+
+
+def mode_method(model: nn.Module, mode: ModeSpec) -> Callable:
+    fn = getattr(model, mode.method, None)
+    if fn is None:
+        raise PluginError(f"model {type(model).__name__} has no method {mode.method!r} for mode {mode.name!r}")
+    return fn

@@ -1,0 +1,41 @@
+"""Strict state-dict matching shared by the arch plugins' loaders: every mismatch is collected and reported at once."""
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+from .errors import CheckpointError
+
+FLOAT_DTYPES = (torch.float32, torch.bfloat16, torch.float16)
+
+
+def check_state_dict(expected: dict[str, torch.Tensor], got: dict[str, torch.Tensor], where: str) -> None:
+    """Raise CheckpointError listing missing, unexpected, mis-shaped and wrong-dtype keys of ``got``."""
+    problems = []
+    missing = sorted(set(expected) - set(got))
+    unexpected = sorted(set(got) - set(expected))
+    if missing:
+        problems.append(f"missing keys ({len(missing)}): {', '.join(missing[:20])}{' ...' if len(missing) > 20 else ''}")
+    if unexpected:
+        problems.append(f"unexpected keys ({len(unexpected)}): {', '.join(unexpected[:20])}"
+                        f"{' ...' if len(unexpected) > 20 else ''}")
+    for k in sorted(set(expected) & set(got)):
+        e, g = expected[k], got[k]
+        if not isinstance(g, torch.Tensor):
+            problems.append(f"{k}: not a tensor ({type(g).__name__})")
+            continue
+        if tuple(e.shape) != tuple(g.shape):
+            problems.append(f"{k}: shape {tuple(g.shape)}, expected {tuple(e.shape)}")
+        if g.dtype not in FLOAT_DTYPES:
+            problems.append(f"{k}: dtype {g.dtype}, expected a floating dtype ({', '.join(map(str, FLOAT_DTYPES))})")
+    if problems:
+        raise CheckpointError(f"{where}: " + "; ".join(problems))
+
+
+def load_into(module: nn.Module, state: dict[str, torch.Tensor], where: str) -> None:
+    expected = module.state_dict()
+    check_state_dict(expected, state, where)
+    for k, v in state.items():
+        if not torch.isfinite(v.float()).all():
+            raise CheckpointError(f"{where}: tensor {k} holds NaN or Inf")
+    module.load_state_dict({k: v.to(expected[k].dtype) for k, v in state.items()}, strict=True)

@@ -1,0 +1,146 @@
+"""Plugin system: pluggy hookspecs, entry-point discovery (group "qwc") and the name registries.
+
+Built-in archs, passes, backends and recipes are registered through the same entry points as third-party ones
+(pyproject.toml). A duplicate name is an error naming both packages; a plugin that fails at import is recorded with
+its package and reported by `qwc plugins`, and the rest still load.
+"""
+from __future__ import annotations
+
+import importlib.metadata as md
+from dataclasses import dataclass, field
+from typing import Any
+
+import pluggy
+
+from .errors import PluginError
+
+GROUP = "qwc"
+hookspec = pluggy.HookspecMarker(GROUP)
+hookimpl = pluggy.HookimplMarker(GROUP)
+
+KINDS = ("arch", "pass", "backend", "recipe")
+
+
+class Hooks:
+    @hookspec
+    def qwc_archs(self) -> list:
+        """Return ArchPlugin instances."""
+
+    @hookspec
+    def qwc_passes(self) -> list:
+        """Return Pass classes (frozen dataclasses with a ``name``)."""
+
+    @hookspec
+    def qwc_backends(self) -> list:
+        """Return Backend instances."""
+
+    @hookspec
+    def qwc_recipes(self) -> list:
+        """Return Recipe instances."""
+
+
+_HOOK_OF_KIND = {"arch": "qwc_archs", "pass": "qwc_passes", "backend": "qwc_backends", "recipe": "qwc_recipes"}
+
+
+@dataclass
+class Entry:
+    kind: str
+    name: str
+    obj: Any
+    package: str
+    module: str
+
+
+@dataclass
+class Registry:
+    entries: dict[str, dict[str, Entry]] = field(default_factory=lambda: {k: {} for k in KINDS})
+    failures: list[dict] = field(default_factory=list)   # plugins that raised at import
+
+    def add(self, kind: str, obj: Any, package: str, module: str) -> None:
+        name = getattr(obj, "name", None)
+        if not isinstance(name, str) or not name:
+            raise PluginError(f"{kind} {obj!r} from package {package!r} ({module}) has no name")
+        table = self.entries[kind]
+        if name in table:
+            prev = table[name]
+            raise PluginError(f"duplicate {kind} name {name!r}: registered by package {prev.package!r} ({prev.module}) "
+                              f"and by package {package!r} ({module})")
+        table[name] = Entry(kind, name, obj, package, module)
+
+    def get(self, kind: str, name: str):
+        table = self.entries[kind]
+        if name not in table:
+            known = ", ".join(sorted(table)) or "none"
+            hint = ""
+            broken = [f["package"] for f in self.failures]
+            if broken:
+                hint = f"; plugins that failed to load: {', '.join(broken)}"
+            raise PluginError(f"unknown {kind} {name!r} (known: {known}){hint}")
+        return table[name].obj
+
+    def names(self, kind: str) -> list[str]:
+        return sorted(self.entries[kind])
+
+    def arch(self, name: str):
+        return self.get("arch", name)
+
+    def pass_(self, name: str):
+        return self.get("pass", name)
+
+    def backend(self, name: str):
+        return self.get("backend", name)
+
+    def recipe(self, name: str):
+        return self.get("recipe", name)
+
+    def as_json(self) -> dict:
+        out = {k + "s": [{"name": e.name, "package": e.package, "module": e.module}
+                         for _, e in sorted(self.entries[k].items())] for k in KINDS}
+        out["failures"] = list(self.failures)
+        return out
+
+
+def _collect(pm: pluggy.PluginManager, reg: Registry, plugin: Any, package: str, module: str) -> None:
+    for kind, hook in _HOOK_OF_KIND.items():
+        impl = getattr(plugin, hook, None)
+        if impl is None:
+            continue
+        for obj in impl() or []:
+            reg.add(kind, obj, package, module)
+
+
+def build_registry(extra_plugins: list[tuple[Any, str]] | None = None) -> Registry:
+    """Discover every entry point of group "qwc" and register what each provides.
+
+    ``extra_plugins``: (module-or-object, package name) pairs registered as if they were entry points (tests).
+    """
+    pm = pluggy.PluginManager(GROUP)
+    pm.add_hookspecs(Hooks)
+    reg = Registry()
+    eps = sorted(md.entry_points(group=GROUP), key=lambda e: (e.dist.name if e.dist else "", e.name))
+    loaded: list[tuple[Any, str, str]] = []
+    for ep in eps:
+        package = ep.dist.name if ep.dist else "?"
+        try:
+            plugin = ep.load()
+        except Exception as exc:  # a broken third-party plugin must not take the others down
+            reg.failures.append({"package": package, "entry_point": ep.name, "module": ep.value,
+                                 "error": f"{type(exc).__name__}: {exc}"})
+            continue
+        loaded.append((plugin, package, ep.value))
+    for plugin, package in extra_plugins or []:
+        loaded.append((plugin, package, getattr(plugin, "__name__", repr(plugin))))
+    for plugin, package, module in loaded:
+        pm.register(plugin, name=f"{package}:{module}")
+        _collect(pm, reg, plugin, package, module)
+    return reg
+
+
+_REGISTRY: Registry | None = None
+
+
+def registry(refresh: bool = False) -> Registry:
+    global _REGISTRY
+    if _REGISTRY is None or refresh:
+        _REGISTRY = build_registry()
+    return _REGISTRY

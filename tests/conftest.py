@@ -1,0 +1,15 @@
+"""Shared pytest configuration.
+
+Hypothesis profiles: "ci" (default; fast, deterministic) and "long" (thorough). Select with
+HYPOTHESIS_PROFILE=long or `pytest --hypothesis-profile=long`.
+"""
+
+import os
+
+from hypothesis import HealthCheck, settings
+
+settings.register_profile(
+    "ci", max_examples=60, deadline=None, derandomize=True, suppress_health_check=[HealthCheck.too_slow]
+)
+settings.register_profile("long", max_examples=2000, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "ci"))

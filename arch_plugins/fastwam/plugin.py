@@ -91,6 +91,9 @@ class FastWAMPlugin(ArchPlugin):
     def streams(self, model):
         return {"video": 1, "action": model.cfg.action_steps}
 
+    def stream_module(self, model, stream):
+        return model.mot.mixtures[stream]
+
     def candidate_linears(self, model):
         cfg, out = model.cfg, []
         for stream in ("video", "action"):

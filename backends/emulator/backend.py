@@ -1,0 +1,60 @@
+"""The CPU emulator backend: the executable specification of qwc's numerics."""
+from __future__ import annotations
+
+from torch import nn
+
+from qwc.backend import Backend, Capabilities
+from qwc.errors import ArtifactError
+from qwc.lowering import decode_layer
+from qwc.plan import QuantPlan
+from qwc.plugins import registry
+
+from .linear import EmulatedLinear
+
+FORMATS = ("fp32", "bf16", "nvfp4", "fp8_e4m3")
+
+
+def quantize_model(model: nn.Module, plan: QuantPlan, tensors: dict) -> nn.Module:
+    """Replace every planned Linear of ``model`` by its EmulatedLinear (in place); returns the model."""
+    for fqn, lp in plan.layers.items():
+        try:
+            old = model.get_submodule(fqn)
+        except AttributeError:
+            raise ArtifactError(f"plan layer {fqn} does not exist in the {plan.arch} model") from None
+        if not isinstance(old, nn.Linear) or (old.in_features, old.out_features) != (lp.in_features, lp.out_features):
+            raise ArtifactError(f"plan layer {fqn} ({lp.in_features}->{lp.out_features}) does not match the model's "
+                                f"{type(old).__name__}")
+        parent_name, _, child = fqn.rpartition(".")
+        parent = model.get_submodule(parent_name) if parent_name else model
+        setattr(parent, child, EmulatedLinear(lp, plan, decode_layer(lp, tensors)))
+    return model
+
+
+def build_fp_shell(plan: QuantPlan, tensors: dict) -> nn.Module:
+    """The arch's model with every non-quantized tensor loaded from the artifact (strictly)."""
+    arch = registry().arch(plan.arch)
+    model = arch.build(plan.config, device="cpu", seed=0)
+    state = model.state_dict()
+    quantized = set(plan.layers)
+    want = {k for k in state if k.rsplit(".", 1)[0] not in quantized}
+    missing = sorted(want - set(tensors))
+    if missing:
+        raise ArtifactError(f"weights.safetensors lacks model tensors: {missing[:10]}")
+    for k in want:
+        if tuple(tensors[k].shape) != tuple(state[k].shape):
+            raise ArtifactError(f"weights.safetensors: {k} has shape {tuple(tensors[k].shape)}, the model expects "
+                                f"{tuple(state[k].shape)}")
+        state[k].copy_(tensors[k])
+    return model
+
+
+class EmulatorBackend(Backend):
+    name = "emulator"
+    capabilities = Capabilities(w_formats=FORMATS, a_formats=FORMATS, devices=("cpu",),
+                                notes="fp32 matmuls on dequantized operands; defines the numerics")
+
+    def load(self, artifact, **kwargs):
+        self.check(artifact.plan)
+        tensors = artifact.tensors()
+        model = build_fp_shell(artifact.plan, tensors)
+        return quantize_model(model, artifact.plan, tensors).eval()

@@ -1,0 +1,83 @@
+"""EmulatedLinear: one quantized Linear executed on the CPU with the plan's exact numerics.
+
+Online, in this order: Hadamard rotation (x R), smoothing (/ s), channel permutation, split into the main part and
+the trailing outlier channels, per-token activation quantization of the main part in the format the schedule gives
+for the current (stream, step), fp32 matmul with the dequantized weight, plus the BF16 outlier product, plus bias.
+"""
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from qwc import hadamard, runtime
+from qwc.formats import activation, bf16
+from qwc.lowering import padded
+from qwc.plan import LayerPlan, QuantPlan
+
+
+class EmulatedLinear(nn.Module):
+    _qwc_leaf = True
+
+    def __init__(self, lp: LayerPlan, plan: QuantPlan, dec: dict):
+        super().__init__()
+        self.fqn, self.lp = lp.fqn, lp
+        self.in_features, self.out_features = lp.in_features, lp.out_features
+        self.k_out = lp.outlier_channels
+        self.k_main = lp.in_features - self.k_out
+        self.k_pad = padded(self.k_main) if dec["main"].shape[1] != self.k_main else self.k_main
+        self.register_buffer("weight_main", dec["main"].float().contiguous())
+        self.register_buffer("weight_outlier", None if dec["outlier"] is None else dec["outlier"].float().contiguous())
+        self.register_buffer("bias", None if dec["bias"] is None else dec["bias"].float())
+        self.register_buffer("smooth", None if dec["smooth"] is None else dec["smooth"].float())
+        self.register_buffer("perm", None if dec["perm"] is None else dec["perm"].long())
+        # the schedule lookup: (stream, step) -> activation format, resolved once per distinct key
+        self._formats = {}
+        self._fixed = None if plan.step_dependent(lp.fqn) else lp.a_format
+        self._plan = plan
+
+    def a_format(self) -> str:
+        if self._fixed is not None:
+            return self._fixed
+        ctx = runtime.require_current(f"quantized Linear {self.fqn}")
+        key = (ctx.stream, ctx.step)
+        if key not in self._formats:
+            self._formats[key] = self._plan.activation_format(self.fqn, ctx.stream, ctx.step)
+        return self._formats[key]
+
+    def describe(self) -> str:
+        lp = self.lp
+        a = lp.a_format + (f"|{lp.a_format_protected}@protected" if lp.a_format_protected else "")
+        extra = "".join([f" rot={lp.rotation}" if lp.rotation else "", " smooth" if lp.smoothing else "",
+                         f" outliers={lp.outlier_channels}" if lp.outlier_channels else "",
+                         f" {lp.weight_method}" if lp.weight_method != "rtn" else ""])
+        return f"EmulatedLinear {lp.in_features}->{lp.out_features} w={lp.w_format} a={a}{extra}"
+
+    def transform_input(self, x2: torch.Tensor) -> torch.Tensor:
+        """The quantizer-input coordinates: ((x R) / s)[:, perm]."""
+        if self.lp.rotation == "hadamard":
+            x2 = hadamard.apply_hadamard(x2, self.in_features)
+        if self.smooth is not None:
+            x2 = x2 / self.smooth
+        if self.perm is not None:
+            x2 = x2.index_select(-1, self.perm)
+        return x2
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        fmt = self.a_format()
+        lead = x.shape[:-1]
+        x2 = x.reshape(-1, self.in_features).float()
+        lp = self.lp
+        if fmt == "fp32" and lp.w_format == "fp32" and not (lp.rotation or self.smooth is not None
+                                                            or self.perm is not None or self.k_out):
+            return F.linear(x2, self.weight_main, self.bias).reshape(*lead, self.out_features).to(x.dtype)
+        x2 = self.transform_input(x2)
+        main = x2[:, :self.k_main]
+        if self.k_pad != self.k_main:
+            main = F.pad(main, (0, self.k_pad - self.k_main))
+        y = activation.fake_quant(main, fmt, name=self.fqn) @ self.weight_main.T
+        if self.k_out:
+            y = y + bf16.quantize_dequantize(x2[:, self.k_main:], name=self.fqn) @ self.weight_outlier.T
+        if self.bias is not None:
+            y = y + self.bias
+        return y.reshape(*lead, self.out_features).to(x.dtype)

@@ -1,0 +1,196 @@
+"""qwc.compile / qwc.load: checkpoint + calibration + recipe -> verified artifact directory -> runnable model."""
+from __future__ import annotations
+
+import hashlib
+import json
+from pathlib import Path
+
+import torch
+
+from .arch import validate_groups
+from .artifact import Artifact, read_artifact, sha256_file, weights_bytes, write_artifact
+from .errors import CalibrationError, QwcError
+from .graph import graph_text, trace_mode
+from .lowering import lower
+from .pipeline import CompileState, LayerWeights, PassManager, build_passes
+from .plan import GroupPlan, LayerPlan, QuantPlan, StreamSchedule
+from .plugins import registry
+
+DEFAULT_RECIPE = "rtn-w4a4"
+DEFAULT_CALIB_SIZE = 32
+
+
+def calibration_digest(calibration: list[dict]) -> str:
+    """sha256 over every calibration tensor (keys in order, dtype, shape, bytes): the set's identity."""
+    h = hashlib.sha256()
+    for traj in calibration:
+        for k in sorted(traj):
+            v = traj[k]
+            h.update(k.encode())
+            if isinstance(v, torch.Tensor):
+                t = v.detach().contiguous().cpu()
+                h.update(f"{t.dtype}{tuple(t.shape)}".encode())
+                h.update(t.view(torch.uint8).numpy().tobytes() if t.numel() else b"")
+            else:
+                h.update(json.dumps(v, sort_keys=True).encode())
+    return h.hexdigest()
+
+
+def check_calibration(calibration: list[dict]) -> None:
+    if not calibration:
+        raise CalibrationError("the calibration set is empty")
+    ids = [t.get("id") for t in calibration]
+    if len(set(ids)) != len(ids):
+        raise CalibrationError(f"calibration trajectory ids repeat: {sorted(i for i in set(ids) if ids.count(i) > 1)}")
+    for t in calibration:
+        for k, v in t.items():
+            if isinstance(v, torch.Tensor) and v.is_floating_point() and not torch.isfinite(v).all():
+                raise CalibrationError(f"calibration trajectory {t.get('id')}: input {k!r} holds NaN or Inf")
+
+
+def init_state(arch, model, recipe_name, pipeline, calibration, seed, progress, exchangeable_depth=False):
+    linears = {s.fqn: s for s in arch.candidate_linears(model)}
+    groups = arch.groups(model, exchangeable_depth=exchangeable_depth)
+    validate_groups(groups, linears, arch.value_pathways(model))
+    group_of = {}
+    for g in groups:
+        for fqn in g.fqns:
+            group_of.setdefault(fqn, g.id)
+    plan = QuantPlan(arch=arch.name, config=model.qwc_config, recipe=recipe_name, pipeline=pipeline, seed=seed)
+    for fqn, s in linears.items():
+        plan.layers[fqn] = LayerPlan(fqn=fqn, stream=s.stream, in_features=s.in_features, out_features=s.out_features,
+                                     modes=list(s.modes), group=group_of[fqn])
+    for g in groups:
+        plan.groups[g.id] = GroupPlan(id=g.id, members=[list(m) for m in g.members], coupling=g.coupling,
+                                      dim=linears[g.members[0][0]].in_features,
+                                      exchangeable_depth=g.exchangeable_depth)
+    plan.bypass = sorted(n for n, m in model.named_modules() if isinstance(m, torch.nn.Linear) and n not in linears)
+    for stream, steps in arch.streams(model).items():
+        plan.schedules[stream] = StreamSchedule(stream=stream, steps=steps)
+    weights = {}
+    for fqn in linears:
+        lin = model.get_submodule(fqn)
+        weights[fqn] = LayerWeights(lin.weight.detach().float().clone(),
+                                    None if lin.bias is None else lin.bias.detach().float().clone())
+    return CompileState(arch=arch, model=model, plan=plan, linears=linears, groups=groups, calibration=calibration,
+                        seed=seed, progress=progress, weights=weights)
+
+
+def descriptors(plan: QuantPlan) -> dict:
+    """Average bits as the paper counts them (by Linear count and by parameter count) and emulated weight memory."""
+    from .formats import get_format
+    layers = list(plan.layers.values())
+    n = len(layers)
+    params = sum(lp.in_features * lp.out_features for lp in layers)
+
+    def wbits(lp):
+        k = lp.outlier_channels
+        main = get_format(lp.w_format).bits
+        return (main * (lp.in_features - k) + 16 * k) / lp.in_features
+
+    weight_bytes = 0.0
+    for lp in layers:
+        b = get_format(lp.w_format).bits
+        km = lp.in_features - lp.outlier_channels
+        scale_bits = 8 / 16 if lp.w_format == "nvfp4" else (32 / km if lp.w_format == "fp8_e4m3" else 0)
+        weight_bytes += lp.out_features * (km * (b + scale_bits) + 16 * lp.outlier_channels) / 8
+    return {
+        "linears": n,
+        "avg_weight_bits_by_count": sum(get_format(lp.w_format).bits for lp in layers) / max(n, 1),
+        "avg_activation_bits_by_count": sum(get_format(lp.a_format).bits for lp in layers) / max(n, 1),
+        "avg_weight_bits_by_params_incl_outliers": sum(wbits(lp) * lp.in_features * lp.out_features
+                                                       for lp in layers) / max(params, 1),
+        "candidate_params": params,
+        "weight_bytes_quantized": int(round(weight_bytes)),
+        "weight_bytes_bf16": params * 2,
+    }
+
+
+def compile(arch: str = "fastwam", config: str | None = None, checkpoint: str | None = None,
+            recipe: str | None = None, calib: str | None = None, backend: str = "emulator",
+            out: str | Path = "qwc-out", seed: int = 0, force: bool = False, progress: bool = True,
+            calib_size: int = DEFAULT_CALIB_SIZE, pipeline: str | None = None) -> Artifact:
+    """Compile a WAM to an artifact directory and return it (the same object `qwc compile` writes)."""
+    reg = registry()
+    plugin = reg.arch(arch)
+    backend_obj = reg.backend(backend)
+    recipe_name = recipe or default_recipe(reg)
+    recipe_obj = reg.recipe(recipe_name)
+    passes = build_passes(reg, pipeline or recipe_obj.pipeline)   # unknown names/options fail before any work
+    out = Path(out)
+    if out.exists() and not force:
+        from .errors import ArtifactError
+        raise ArtifactError(f"output directory {out} exists (pass --force to replace it)")
+    if checkpoint:
+        model = plugin.load(checkpoint, config)
+        ckpt_id = {"path": str(checkpoint), "sha256": _checkpoint_sha(checkpoint)}
+    else:
+        config = config or getattr(plugin, "default_config", "tiny")
+        bundled = getattr(plugin, "bundled_checkpoint", lambda c: None)(config)
+        if bundled:
+            model = plugin.load(bundled, config)
+            ckpt_id = {"path": f"bundled:{Path(bundled).name}", "sha256": _checkpoint_sha(bundled)}
+        else:
+            model = plugin.build(config, seed=seed)
+            ckpt_id = {"path": None, "seeded_random_init": seed}
+    model.requires_grad_(False)
+    calibration = _load_calibration(calib) if calib else plugin.calibration_set(model, calib_size, seed)
+    check_calibration(calibration)
+    state = init_state(plugin, model, recipe_name, [p.spec() for p in passes], calibration, seed, progress)
+    PassManager(passes).run(state)
+    state.plan.descriptors = descriptors(state.plan)
+    backend_obj.check(state.plan)
+    tensors = lower(state)
+    files = {"plan.json": state.plan.to_json().encode(), "weights.safetensors": weights_bytes(tensors)}
+    files.update(lowered_graphs(plugin, state.plan, tensors))
+    manifest = {"arch": plugin.name, "config": model.qwc_config, "recipe": recipe_name,
+                "pipeline": state.plan.pipeline, "backend": backend_obj.name, "seed": seed, "checkpoint": ckpt_id,
+                "calibration": {"source": str(calib) if calib else f"{plugin.name}.calibration_set(n={calib_size}, "
+                                f"seed={seed})", "trajectories": len(calibration),
+                                "sha256": calibration_digest(calibration)}}
+    path = write_artifact(out, files, manifest, force=force)
+    return read_artifact(path)
+
+
+def lowered_graphs(plugin, plan: QuantPlan, tensors: dict) -> dict[str, bytes]:
+    """graphs/<mode>.txt: the fx graph of each mode of the lowered (emulated) model."""
+    from qwc.backends.emulator.backend import build_fp_shell, quantize_model
+    model = quantize_model(build_fp_shell(plan, tensors), plan, tensors)
+    return {f"graphs/{m.name}.txt": graph_text(trace_mode(model, m)).encode() for m in plugin.modes(model)}
+
+
+def default_recipe(reg) -> str:
+    for name in ("quantwams", DEFAULT_RECIPE):
+        if name in reg.names("recipe"):
+            return name
+    return DEFAULT_RECIPE
+
+
+def _checkpoint_sha(path) -> str:
+    p = Path(path)
+    if p.is_dir():
+        h = hashlib.sha256()
+        for f in sorted(q for q in p.rglob("*") if q.is_file()):
+            h.update(str(f.relative_to(p)).encode())
+            h.update(sha256_file(f).encode())
+        return h.hexdigest()
+    return sha256_file(p)
+
+
+def _load_calibration(path) -> list[dict]:
+    try:
+        data = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as exc:
+        raise CalibrationError(f"calibration set {path} cannot be read: {exc}") from None
+    if not isinstance(data, list) or not all(isinstance(t, dict) for t in data):
+        raise CalibrationError(f"calibration set {path}: expected a list of trajectory dicts")
+    return data
+
+
+def load(path, backend: str = "emulator", **kwargs):
+    """Load an artifact (a directory or an Artifact) with ``backend``; returns the quantized model."""
+    art = path if isinstance(path, Artifact) else read_artifact(path)
+    be = registry().backend(backend)
+    model = be.load(art, **kwargs)
+    model.qwc_artifact = art
+    return model

@@ -1,0 +1,46 @@
+"""Run-time activation quantizers (the numerics the emulator defines and every kernel must reproduce).
+
+Activations are quantized per token (per row of the [tokens, K] input): FP8 E4M3 with one scale per token, and NVFP4
+with its two-level scale where the FP32 second-level scale is also per token (amax_row / (448 * 6)), so that
+episodes batched together in a closed-loop evaluation never change each other's numerics.
+"""
+from __future__ import annotations
+
+import torch
+
+from ..errors import FormatError
+from . import bf16, e2m1, fp8, intq, nvfp4
+
+
+def nvfp4_row_scales(x2: torch.Tensor) -> torch.Tensor:
+    """Per-row second-level scale [T, 1]: amax/(448*6); 1.0 for an all-zero row; at least nvfp4.PTS_MIN."""
+    amax = x2.abs().amax(dim=-1, keepdim=True)
+    pts = (amax / (nvfp4.E4M3_MAX * nvfp4.E2M1_MAX)).clamp_min(nvfp4.PTS_MIN)
+    return torch.where(amax == 0, torch.full_like(pts, nvfp4.ZERO_TENSOR_PTS), pts)
+
+
+def nvfp4_rows(x2: torch.Tensor, name: str | None = None) -> torch.Tensor:
+    """Fake-quant of x2 [T, K] to NVFP4 with per-row second-level scales; equals, row by row,
+    nvfp4.quantize(row, per_tensor_scale=nvfp4_row_scales(row)).dequantize()."""
+    xf = nvfp4._prepare(x2, name, "activation")
+    pts = nvfp4_row_scales(xf)
+    s8, data = nvfp4._scale_and_data(xf, pts)
+    vals = e2m1.round_to_grid(data)
+    return (vals * (pts * s8.to(torch.float32)).unsqueeze(-1)).reshape(xf.shape)
+
+
+def fake_quant(x2: torch.Tensor, fmt: str, name: str | None = None) -> torch.Tensor:
+    """Quantize-dequantize activations x2 [T, K] (fp32) in ``fmt``; fp32 out."""
+    if fmt == "fp32":
+        return x2
+    if fmt == "bf16":
+        return bf16.quantize_dequantize(x2, name=name)
+    if fmt == "nvfp4":
+        return nvfp4_rows(x2, name)
+    if fmt == "fp8_e4m3":
+        return fp8.quantize_dequantize(x2, axis=-1, name=name)
+    if fmt == "int8":
+        return intq.quantize_dequantize(x2, bits=8, group_size=None, axis=-1)
+    if fmt == "int4_g128":
+        return intq.quantize_dequantize(x2, bits=4, group_size=128, axis=-1)
+    raise FormatError(f"unknown activation format {fmt!r} for {name or 'tensor'}")

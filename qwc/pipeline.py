@@ -1,0 +1,189 @@
+"""Passes, recipes and the pass manager.
+
+A pass is a frozen dataclass: its fields are its options, ``requires`` / ``provides`` name the facts it needs and
+establishes, and ``run(state)`` mutates the compile state (plan + transformed weights). Pipelines are written as
+``name{opt=val,opt2=val}`` strings separated by commas (xDSL style). Requirements are checked before anything runs;
+the plan is verified after every pass.
+"""
+from __future__ import annotations
+
+import dataclasses
+import re
+import typing
+from dataclasses import dataclass, field
+from typing import Any, ClassVar
+
+import torch
+from tqdm.auto import tqdm
+
+from .arch import ArchPlugin, GroupDecl, LinearSpec
+from .errors import PipelineError, QwcError
+from .plan import QuantPlan
+
+INITIAL_FACTS = frozenset({"model", "calibration"})
+
+
+@dataclass
+class LayerWeights:
+    """The transformed weight of one candidate Linear, in the coordinates its quantizer sees.
+
+    ``weight`` [N, K] equals W R diag(s) P: rotated (R), smoothed (s, per input channel) and permuted (P) exactly as
+    the activations will be online, so x W^T = (x R / s)[:, perm] weight^T.
+    """
+    weight: torch.Tensor
+    bias: torch.Tensor | None
+    smooth: torch.Tensor | None = None   # [K], in rotated coordinates, before the permutation
+    perm: torch.Tensor | None = None     # [K] int64; the outlier channels are the trailing ones
+    lowered: dict[str, torch.Tensor] | None = None  # weight tensors already quantized by a pass (e.g. GPTQ)
+
+
+@dataclass
+class CompileState:
+    arch: ArchPlugin
+    model: torch.nn.Module
+    plan: QuantPlan
+    linears: dict[str, LinearSpec]
+    groups: list[GroupDecl]
+    calibration: list[dict]
+    seed: int = 0
+    progress: bool = True
+    weights: dict[str, LayerWeights] = field(default_factory=dict)
+    facts: set[str] = field(default_factory=lambda: set(INITIAL_FACTS))
+    cache: dict[str, Any] = field(default_factory=dict)   # shared intermediate results (e.g. calibration stats)
+
+    def bar(self, iterable, **kw):
+        return tqdm(iterable, disable=not self.progress, leave=False, **kw)
+
+
+class Pass:
+    """Base of passes. Subclasses are frozen dataclasses and set ``name``, ``requires``, ``provides``."""
+    name: ClassVar[str] = ""
+    requires: ClassVar[tuple[str, ...]] = ()
+    provides: ClassVar[tuple[str, ...]] = ()
+
+    def run(self, state: CompileState) -> None:
+        raise NotImplementedError
+
+    def verify(self, state: CompileState) -> None:
+        """Invariants this pass guarantees (checked after it ran, in addition to plan validation)."""
+
+    def spec(self) -> str:
+        opts = ",".join(f"{f.name}={_fmt_value(getattr(self, f.name))}" for f in dataclasses.fields(self))
+        return f"{self.name}{{{opts}}}" if opts else self.name
+
+
+def _fmt_value(v: Any) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    return str(v)
+
+
+@dataclass(frozen=True)
+class Recipe:
+    name: str
+    pipeline: str
+    description: str = ""
+
+
+_ITEM = re.compile(r"\s*([A-Za-z_][\w\-]*)\s*(?:\{([^{}]*)\})?\s*(?:,|$)")
+
+
+def parse_pipeline(text: str) -> list[tuple[str, dict[str, str]]]:
+    """'a{x=1,y=b},c' -> [('a', {'x': '1', 'y': 'b'}), ('c', {})]."""
+    out, pos, text = [], 0, text.strip()
+    while pos < len(text):
+        m = _ITEM.match(text, pos)
+        if not m or m.end() == pos:
+            raise PipelineError(f"cannot parse pipeline at position {pos}: {text[pos:pos + 40]!r}")
+        opts = {}
+        for kv in filter(None, (s.strip() for s in (m.group(2) or "").split(","))):
+            if "=" not in kv:
+                raise PipelineError(f"pass {m.group(1)!r}: option {kv!r} is not key=value")
+            k, v = kv.split("=", 1)
+            if k.strip() in opts:
+                raise PipelineError(f"pass {m.group(1)!r}: option {k.strip()!r} given twice")
+            opts[k.strip()] = v.strip()
+        out.append((m.group(1), opts))
+        pos = m.end()
+    if not out:
+        raise PipelineError("empty pipeline")
+    return out
+
+
+def _convert(pass_name: str, fld: dataclasses.Field, raw: str, hint: Any) -> Any:
+    tp = hint
+    if typing.get_origin(tp) is typing.Union:
+        args = [a for a in typing.get_args(tp) if a is not type(None)]
+        if raw.lower() in ("none", "null"):
+            return None
+        tp = args[0]
+    try:
+        if tp is bool:
+            if raw.lower() in ("true", "1", "yes"):
+                return True
+            if raw.lower() in ("false", "0", "no"):
+                return False
+            raise ValueError(raw)
+        if tp is int:
+            return int(raw)
+        if tp is float:
+            return float(raw)
+        if tp is str:
+            return raw
+    except ValueError:
+        raise PipelineError(f"pass {pass_name!r}: option {fld.name}={raw!r} is not a valid "
+                            f"{getattr(tp, '__name__', tp)}") from None
+    raise PipelineError(f"pass {pass_name!r}: option {fld.name} has unsupported type {tp}")
+
+
+def instantiate(registry, name: str, opts: dict[str, str]) -> Pass:
+    cls = registry.pass_(name)
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    unknown = sorted(set(opts) - set(fields))
+    if unknown:
+        raise PipelineError(f"pass {name!r}: unknown option(s) {unknown} (options: {', '.join(fields) or 'none'})")
+    hints = typing.get_type_hints(cls)
+    kwargs = {k: _convert(name, fields[k], v, hints[k]) for k, v in opts.items()}
+    try:
+        return cls(**kwargs)
+    except QwcError:
+        raise
+    except (TypeError, ValueError) as exc:
+        raise PipelineError(f"pass {name!r}: {exc}") from None
+
+
+def build_passes(registry, pipeline: str) -> list[Pass]:
+    passes = [instantiate(registry, n, o) for n, o in parse_pipeline(pipeline)]
+    check_requirements(passes)
+    return passes
+
+
+def check_requirements(passes: list[Pass]) -> None:
+    facts = set(INITIAL_FACTS)
+    for i, p in enumerate(passes):
+        missing = [r for r in p.requires if r not in facts]
+        if missing:
+            providers = [q.name for q in passes[i + 1:] if set(missing) & set(q.provides)]
+            hint = f" (provided later by {providers}: reorder the pipeline)" if providers else ""
+            raise PipelineError(f"pass {p.name!r} (position {i}) requires {missing}, which no earlier pass "
+                                f"provides{hint}")
+        facts.update(p.provides)
+
+
+class PassManager:
+    def __init__(self, passes: list[Pass]):
+        check_requirements(passes)
+        self.passes = passes
+
+    def run(self, state: CompileState) -> CompileState:
+        bar = tqdm(self.passes, disable=not state.progress, desc="passes", leave=False)
+        for p in bar:
+            bar.set_postfix_str(p.name)
+            p.run(state)
+            state.facts.update(p.provides)
+            try:
+                state.plan.validate()
+                p.verify(state)
+            except QwcError as exc:
+                raise PipelineError(f"verification after pass {p.name!r} failed: {exc}") from exc
+        return state

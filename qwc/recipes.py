@@ -1,0 +1,17 @@
+"""Built-in recipes: named pipelines of passes. Baselines are recipes too."""
+from .pipeline import Recipe
+from .plugins import hookimpl
+
+RECIPES = [
+    Recipe("fp16", "assign_formats{w=fp32,a=fp32}",
+           "No quantization: every Linear keeps its full-precision weight and input (the FP reference)."),
+    Recipe("rtn-w4a4", "assign_formats{w=nvfp4,a=nvfp4}",
+           "NVFP4 weights and activations by round to nearest; no rotation, smoothing, outliers or schedule."),
+    Recipe("rtn-w8a8", "assign_formats{w=fp8_e4m3,a=fp8_e4m3}",
+           "FP8 E4M3 weights (per output channel) and activations (per token) by round to nearest."),
+]
+
+
+@hookimpl
+def qwc_recipes():
+    return list(RECIPES)

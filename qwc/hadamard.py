@@ -314,7 +314,7 @@ def _hadamard_cached(n: int, dtype: torch.dtype) -> torch.Tensor:
 def _hadamard_build(n: int, dtype: torch.dtype) -> torch.Tensor:
     m, p = _decompose(n)  # type: ignore[misc]
     # +-1 entries are exact in every float dtype; the scale is rounded once to dtype
-    base = torch.from_numpy(_base_matrix(m)).to(dtype)
+    base = torch.from_numpy(_base_matrix(m).copy()).to(dtype)
     syl = _sylvester_torch(p, dtype)
     H = torch.kron(base, syl)
     return H.mul_(1.0 / math.sqrt(n))

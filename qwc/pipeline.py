@@ -51,6 +51,39 @@ class CompileState:
     facts: set[str] = field(default_factory=lambda: set(INITIAL_FACTS))
     cache: dict[str, Any] = field(default_factory=dict)   # shared intermediate results (e.g. calibration stats)
 
+    def input_transform(self, fqn: str, permute: bool = False):
+        """The online transform of ``fqn``'s input the plan defines so far: x -> (x R) / s [-> [:, perm]]."""
+        from . import hadamard
+        lp, lw = self.plan.layers[fqn], self.weights[fqn]
+        rot = lp.rotation == "hadamard"
+        smooth = lw.smooth if lp.smoothing else None
+        perm = lw.perm if (permute and lp.permuted) else None
+        if not (rot or smooth is not None or perm is not None):
+            return None
+
+        def f(x):
+            if rot:
+                x = hadamard.apply_hadamard(x, lp.in_features)
+            if smooth is not None:
+                x = x / smooth
+            if perm is not None:
+                x = x.index_select(-1, perm)
+            return x
+        return f
+
+    def calibrate(self, hessian_for=None):
+        """Calibration statistics on the current transforms (cached until a pass changes the transforms)."""
+        from .calib import Calibrator
+        key = ("calib", self.cache.get("transform_version", 0), tuple(sorted(hessian_for or ())))
+        if key not in self.cache:
+            cal = Calibrator(self.model, list(self.linears), self.input_transform, set(hessian_for or ()),
+                             self.progress)
+            self.cache[key] = cal.run(self.arch, self.calibration)
+        return self.cache[key]
+
+    def transforms_changed(self) -> None:
+        self.cache["transform_version"] = self.cache.get("transform_version", 0) + 1
+
     def bar(self, iterable, **kw):
         return tqdm(iterable, disable=not self.progress, leave=False, **kw)
 

@@ -1,0 +1,117 @@
+"""Calibration statistics: run the D_cal trajectories through the model (every execution mode, every denoising
+step) and collect, per context (Linear x mode; depth is part of the FQN) and per trajectory, the statistics the
+passes need, on the quantizer-input coordinates the current plan defines ((x R) / s, before any permutation):
+
+- energy z_i^(n)(c): mean over tokens of the squared transformed input           [N_traj, K]  per (fqn, mode)
+- per-step energy (summed over trajectories) and token counts                     [steps, K]   per (fqn, mode)
+- channel absmax over everything                                                   [K]          per (fqn, mode)
+- the full input second moment E[x^T x] over all modes (for GPTQ; opt-in per layer) [K, K]       per fqn
+
+Streaming: only running sums are kept, so memory is bounded by the statistics, not by the data. NaN or Inf in an
+activation is a CalibrationError naming the context and the trajectory.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Callable
+
+import torch
+from tqdm.auto import tqdm
+
+from . import runtime
+from .errors import CalibrationError
+
+Transform = Callable[[torch.Tensor], torch.Tensor]
+
+
+@dataclass
+class CalibStats:
+    trajectories: list[int]
+    energy: dict[tuple[str, str], torch.Tensor] = field(default_factory=dict)        # [N, K]
+    tokens: dict[tuple[str, str], torch.Tensor] = field(default_factory=dict)        # [N]
+    step_energy: dict[tuple[str, str], dict[int, torch.Tensor]] = field(default_factory=dict)  # step -> [K] sum
+    step_tokens: dict[tuple[str, str], dict[int, int]] = field(default_factory=dict)
+    absmax: dict[tuple[str, str], torch.Tensor] = field(default_factory=dict)        # [K]
+    hessian: dict[str, torch.Tensor] = field(default_factory=dict)                   # [K, K] mean of x^T x
+    hessian_tokens: dict[str, int] = field(default_factory=dict)
+
+    def contexts(self, fqn: str) -> list[tuple[str, str]]:
+        return [c for c in self.energy if c[0] == fqn]
+
+    def absmax_over_modes(self, fqn: str) -> torch.Tensor:
+        return torch.stack([self.absmax[c] for c in self.contexts(fqn)]).amax(0)
+
+
+class Calibrator:
+    def __init__(self, model: torch.nn.Module, fqns: list[str], transform: Callable[[str], Transform | None],
+                 hessian_for: set[str] | None = None, progress: bool = True):
+        self.model, self.fqns, self.transform = model, fqns, transform
+        self.hessian_for = hessian_for or set()
+        self.progress = progress
+
+    def run(self, arch, calibration: list[dict]) -> CalibStats:
+        ids = [int(t["id"]) for t in calibration]
+        stats = CalibStats(trajectories=ids)
+        row = {tid: n for n, tid in enumerate(ids)}
+        n_traj = len(ids)
+        handles = []
+        transforms = {f: self.transform(f) for f in self.fqns}
+
+        def hook_for(fqn):
+            def hook(mod, inputs):
+                ctx = runtime.current()
+                if ctx is None:
+                    raise CalibrationError(f"Linear {fqn} ran outside a step context during calibration")
+                tid = runtime.current_trajectory()
+                x = inputs[0].detach().reshape(-1, inputs[0].shape[-1]).float()
+                if not torch.isfinite(x).all():
+                    raise CalibrationError(f"NaN or Inf in the input of {fqn} (mode {ctx.mode}, step {ctx.step}) on "
+                                           f"calibration trajectory {tid}")
+                t = transforms[fqn]
+                if t is not None:
+                    x = t(x)
+                key = (fqn, ctx.mode)
+                k = x.shape[1]
+                if key not in stats.energy:
+                    stats.energy[key] = torch.zeros(n_traj, k, dtype=torch.float64)
+                    stats.tokens[key] = torch.zeros(n_traj, dtype=torch.float64)
+                    stats.absmax[key] = torch.zeros(k)
+                    stats.step_energy[key], stats.step_tokens[key] = {}, {}
+                sq = x.double().pow(2).sum(0)
+                stats.energy[key][row[tid]] += sq
+                stats.tokens[key][row[tid]] += x.shape[0]
+                se = stats.step_energy[key]
+                se[ctx.step] = se.get(ctx.step, 0) + sq
+                stats.step_tokens[key][ctx.step] = stats.step_tokens[key].get(ctx.step, 0) + x.shape[0]
+                torch.maximum(stats.absmax[key], x.abs().amax(0), out=stats.absmax[key])
+                if fqn in self.hessian_for:
+                    xd = x.double()
+                    if fqn not in stats.hessian:
+                        stats.hessian[fqn] = torch.zeros(k, k, dtype=torch.float64)
+                        stats.hessian_tokens[fqn] = 0
+                    stats.hessian[fqn] += xd.T @ xd
+                    stats.hessian_tokens[fqn] += x.shape[0]
+            return hook
+
+        for fqn in self.fqns:
+            handles.append(self.model.get_submodule(fqn).register_forward_pre_hook(hook_for(fqn)))
+        try:
+            with torch.no_grad():
+                for traj in tqdm(calibration, desc="calibrate", disable=not self.progress, leave=False):
+                    with runtime.trajectory_context(int(traj["id"])):
+                        arch.policy(self.model, arch.trajectory_obs(traj))
+        finally:
+            for h in handles:
+                h.remove()
+        missing = [f for f in self.fqns if not stats.contexts(f)]
+        if missing:
+            raise CalibrationError(f"{len(missing)} candidate Linears never ran during calibration, e.g. {missing[:3]}")
+        for key in stats.energy:
+            tok = stats.tokens[key]
+            if (tok == 0).any():
+                bad = [ids[i] for i in torch.nonzero(tok == 0).flatten().tolist()]
+                raise CalibrationError(f"context {key} saw no tokens on trajectories {bad[:5]}")
+            stats.energy[key] = stats.energy[key] / tok[:, None]
+        for fqn in stats.hessian:
+            stats.hessian[fqn] /= stats.hessian_tokens[fqn]
+        return stats

@@ -2,8 +2,11 @@
 from qwc.plugins import hookimpl
 
 from .assign_formats import AssignFormats
+from .outliers import Outliers
+from .rotate import Rotate
+from .smooth import Smooth
 
 
 @hookimpl
 def qwc_passes():
-    return [AssignFormats]
+    return [AssignFormats, Rotate, Smooth, Outliers]

@@ -55,7 +55,7 @@ class CompileState:
         """The online transform of ``fqn``'s input the plan defines so far: x -> (x R) / s [-> [:, perm]]."""
         from . import hadamard
         lp, lw = self.plan.layers[fqn], self.weights[fqn]
-        rot = lp.rotation == "hadamard"
+        rot = lp.rotation
         smooth = lw.smooth if lp.smoothing else None
         perm = lw.perm if (permute and lp.permuted) else None
         if not (rot or smooth is not None or perm is not None):
@@ -63,7 +63,7 @@ class CompileState:
 
         def f(x):
             if rot:
-                x = hadamard.apply_hadamard(x, lp.in_features)
+                x = hadamard.apply_hadamard(x, lp.in_features, block_diagonal=rot == "hadamard_blockdiag")
             if smooth is not None:
                 x = x / smooth
             if perm is not None:

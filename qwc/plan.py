@@ -16,6 +16,7 @@ from .errors import PlanError
 from .formats import FORMATS
 
 SCHEMA_VERSION = 1
+ROTATIONS = ("hadamard", "hadamard_blockdiag")
 ACTIVATION_FORMATS = ("nvfp4", "fp8_e4m3", "int4_g128", "int8", "bf16", "fp32")
 
 
@@ -30,7 +31,7 @@ class LayerPlan:
     a_format: str = "fp32"            # activation format outside protected steps
     a_format_protected: Optional[str] = None  # activation format in the stream's protected steps (None: not a target)
     group: Optional[str] = None
-    rotation: Optional[str] = None    # "hadamard" (R = H_n, orthonormal), fused into the weight, applied online
+    rotation: Optional[str] = None    # "hadamard" (R = H_n) or "hadamard_blockdiag"; fused into W, applied online
     smoothing: bool = False           # per-input-channel divisor s stored in the weights file
     outlier_channels: int = 0         # trailing input channels (after the permutation) on the BF16 path
     permuted: bool = False            # a channel permutation is stored in the weights file
@@ -98,8 +99,8 @@ class QuantPlan:
             _check_format(lp.a_format, f"{where}.a_format", ACTIVATION_FORMATS)
             if lp.a_format_protected is not None:
                 _check_format(lp.a_format_protected, f"{where}.a_format_protected", ACTIVATION_FORMATS)
-            if lp.rotation not in (None, "hadamard"):
-                raise PlanError(f"{where}.rotation: unknown rotation {lp.rotation!r} (known: hadamard)")
+            if lp.rotation not in (None,) + ROTATIONS:
+                raise PlanError(f"{where}.rotation: unknown rotation {lp.rotation!r} (known: {', '.join(ROTATIONS)})")
             if lp.weight_method not in ("rtn", "gptq"):
                 raise PlanError(f"{where}.weight_method: unknown {lp.weight_method!r} (known: rtn, gptq)")
             if lp.in_features <= 0 or lp.out_features <= 0:

@@ -7,6 +7,10 @@ RECIPES = [
            "No quantization: every Linear keeps its full-precision weight and input (the FP reference)."),
     Recipe("rtn-w4a4", "assign_formats{w=nvfp4,a=nvfp4}",
            "NVFP4 weights and activations by round to nearest; no rotation, smoothing, outliers or schedule."),
+    Recipe("rotate-only", "assign_formats{w=fp32,a=fp32},rotate",
+           "Hadamard rotation only, no quantization: reproduces the FP model to float32 rounding (a check)."),
+    Recipe("sbc-w4a4", "assign_formats{w=nvfp4,a=nvfp4},rotate,smooth,outliers",
+           "The activation axis of QuantWAMs: rotation, smoothing and screened shared-basis outlier masks; RTN weights."),
     Recipe("rtn-w8a8", "assign_formats{w=fp8_e4m3,a=fp8_e4m3}",
            "FP8 E4M3 weights (per output channel) and activations (per token) by round to nearest."),
 ]

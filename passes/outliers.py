@@ -1,0 +1,179 @@
+"""outliers: K = floor(rho * d) input channels per Linear on the BF16 exception path (Atom's primitive), chosen by
+shared-basis outlier calibration (paper section 3.1).
+
+For a coordinate-admissible group g of contexts i with exposure weights pi_i, the mask is TopK of the pooled energy
+e_g = sum_i pi_i e_i. Whether to pool is screened per group: under the random-effects model
+z_i^(n)(c) = mu(c) + tau_c eta_i(c) + sigma_c xi_i^(n)(c), pooling beats per-context masks while N_cal < N*_g, with
+N*_g = median over the rank window H_g (half-width h around K) of sigma_c^2 / max(tau_c^2, eps); a trajectory-level
+bootstrap must also show pooled mask stability no worse than per-context. The chosen channels are moved to the end
+of the reduction dim by a permutation fused into the weight.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import torch
+
+from qwc.errors import CalibrationError, PipelineError
+from qwc.pipeline import CompileState, Pass
+
+GROUPINGS = ("screened", "per_context", "paired_o", "global")
+
+
+def random_effects(z: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """One-way random-effects (ANOVA) estimates per channel from z [members, trajectories, channels]:
+    sigma2 = mean within-member variance (unbiased), tau2 = max(var of member means - sigma2 / N, 0)."""
+    if z.dim() != 3 or z.shape[1] < 2:
+        raise CalibrationError(f"random_effects needs z of shape [members, trajectories >= 2, channels], got "
+                               f"{tuple(z.shape)}")
+    z = z.double()
+    n = z.shape[1]
+    sigma2 = z.var(dim=1, unbiased=True).mean(0)
+    if z.shape[0] < 2:
+        return sigma2, torch.zeros_like(sigma2)
+    means = z.mean(1)
+    tau2 = (means.var(dim=0, unbiased=True) - sigma2 / n).clamp_min(0)
+    return sigma2, tau2
+
+
+def rank_window(score: torch.Tensor, k: int, h: int) -> torch.Tensor:
+    """Channel indices ranked k-h .. k+h-1 (0-based) by descending score: the TopK boundary."""
+    order = torch.argsort(score, descending=True, stable=True)
+    lo, hi = max(k - h, 0), min(k + h, score.numel())
+    return order[lo:max(hi, lo + 1)]
+
+
+def crossover(z: torch.Tensor, k: int, h: int, eps: float = 1e-12, weights: torch.Tensor | None = None) -> float:
+    """N*_g: the median over the rank window H_g of sigma_c^2 / max(tau_c^2, eps)."""
+    sigma2, tau2 = random_effects(z)
+    pooled = _pooled_energy(z, weights)
+    win = rank_window(pooled, k, h)
+    ratio = sigma2[win] / tau2[win].clamp_min(eps)
+    return float(ratio.median())
+
+
+def _pooled_energy(z: torch.Tensor, weights: torch.Tensor | None) -> torch.Tensor:
+    w = torch.full((z.shape[0],), 1.0 / z.shape[0], dtype=torch.float64) if weights is None else weights.double()
+    return (z.double().mean(1) * w[:, None]).sum(0)
+
+
+def topk_mask(score: torch.Tensor, k: int) -> torch.Tensor:
+    """Indices of the k largest entries (ties broken by the lower index: deterministic)."""
+    return torch.argsort(score, descending=True, stable=True)[:k]
+
+
+def iou(a: torch.Tensor, b: torch.Tensor) -> float:
+    sa, sb = set(a.tolist()), set(b.tolist())
+    return len(sa & sb) / max(len(sa | sb), 1)
+
+
+def bootstrap_stability(z: torch.Tensor, k: int, weights: torch.Tensor, reps: int, seed: int) -> dict:
+    """Mean IoU of bootstrap masks (whole trajectories resampled, pairing across members kept) with the full-data
+    mask, for the pooled mask and (averaged over members) for per-context masks."""
+    g = torch.Generator().manual_seed(seed)
+    m, n, _ = z.shape
+    full_pooled = topk_mask(_pooled_energy(z, weights), k)
+    full_ctx = [topk_mask(z[i].mean(0), k) for i in range(m)]
+    pooled, ctx = [], []
+    for _ in range(reps):
+        idx = torch.randint(0, n, (n,), generator=g)
+        zb = z[:, idx]
+        pooled.append(iou(topk_mask(_pooled_energy(zb, weights), k), full_pooled))
+        ctx.append(sum(iou(topk_mask(zb[i].mean(0), k), full_ctx[i]) for i in range(m)) / m)
+    return {"pooled": sum(pooled) / reps, "per_context": sum(ctx) / reps}
+
+
+@dataclass(frozen=True)
+class Outliers(Pass):
+    name = "outliers"
+    requires = ("formats",)
+    provides = ("outliers",)
+    rho: float = 0.02
+    grouping: str = "screened"
+    h: int = 0                 # rank-window half-width; 0 means max(1, K // 2)
+    bootstrap: int = 64
+    eps: float = 1e-12
+
+    def __post_init__(self):
+        if not 0.0 < self.rho < 1.0:
+            raise PipelineError(f"outliers: rho={self.rho} must be in (0, 1)")
+        if self.grouping not in GROUPINGS:
+            raise PipelineError(f"outliers: unknown grouping {self.grouping!r} (known: {', '.join(GROUPINGS)})")
+        if self.h < 0 or self.bootstrap < 1:
+            raise PipelineError(f"outliers: h must be >= 0 and bootstrap >= 1 (got h={self.h}, "
+                                f"bootstrap={self.bootstrap})")
+
+    def run(self, state: CompileState) -> None:
+        stats = state.calibrate()
+        n_cal = len(stats.trajectories)
+        if n_cal < 2:
+            raise CalibrationError(f"outliers: screening needs at least 2 calibration trajectories, got {n_cal}")
+        exposure = {m.name: m.calls_per_policy_step for m in state.arch.modes(state.model)}
+        chosen: dict[str, torch.Tensor] = {}
+        for gid, g in state.plan.groups.items():
+            members = [tuple(m) for m in g.members]
+            k = math.floor(self.rho * g.dim)
+            if k == 0:
+                raise PipelineError(f"outliers: rho={self.rho} keeps no channel of group {gid!r} (dim {g.dim})")
+            z = torch.stack([stats.energy[c] for c in members])               # [M, N, K]
+            w = torch.tensor([float(exposure[mode]) for _, mode in members], dtype=torch.float64)
+            w = w / w.sum()
+            h = self.h or max(1, k // 2)
+            ev = {"k": k, "members": len(members), "n_cal": n_cal, "exposure": [round(float(x), 6) for x in w]}
+            fqns = list(dict.fromkeys(f for f, _ in members))
+            if len(members) == 1:
+                pool, ev["decision"] = True, "single context"
+            elif self.grouping == "per_context":
+                pool, ev["decision"] = False, "per-context masks (grouping=per_context)"
+            elif self.grouping == "global" or (self.grouping == "paired_o" and g.coupling == "shared_value_pathway"):
+                pool, ev["decision"] = True, f"pooled without screening (grouping={self.grouping})"
+            elif self.grouping == "paired_o":
+                pool, ev["decision"] = False, "per-context masks (grouping=paired_o, not a paired o group)"
+            else:
+                n_star = crossover(z, k, h, self.eps, w)
+                stab = bootstrap_stability(z, k, w, self.bootstrap, state.seed)
+                pool = n_cal < n_star and stab["pooled"] >= stab["per_context"]
+                ev.update({"n_star": n_star if math.isfinite(n_star) else 1e300, "h": h,
+                           "n_eff": n_cal / float((w ** 2).sum()), "stability": stab,
+                           "decision": ("pooled" if pool else "per-context") + f": N_cal={n_cal} "
+                           f"{'<' if n_cal < n_star else '>='} N*={n_star:.3g}, bootstrap IoU pooled "
+                           f"{stab['pooled']:.3f} vs per-context {stab['per_context']:.3f}"})
+            ctx_masks = {c: topk_mask(z[i].mean(0), k) for i, c in enumerate(members)}
+            if len(members) > 1:
+                ev["member_iou"] = [[round(iou(ctx_masks[a], ctx_masks[b]), 4) for b in members] for a in members]
+            if pool:
+                mask = topk_mask(_pooled_energy(z, w), k)
+                for f in fqns:
+                    chosen[f] = mask
+            else:
+                for f in fqns:
+                    own = [c for c in members if c[0] == f]
+                    if len(own) > 1:
+                        raise PipelineError(f"outliers: group {gid!r} keeps per-context masks, but {f} runs in "
+                                            f"{len(own)} modes with one weight; that needs one weight copy per mode, "
+                                            f"which no qwc backend executes yet (use grouping=screened or global)")
+                    chosen[f] = ctx_masks[own[0]]
+            g.pooled = bool(pool) if len(members) > 1 else None
+            g.evidence["outliers"] = ev
+        for fqn, lp in state.plan.layers.items():
+            if fqn not in chosen:
+                raise PipelineError(f"outliers: {fqn} belongs to no group with a mask decision")
+            if lp.permuted:
+                raise PipelineError(f"outliers: {fqn} is already permuted")
+            mask = chosen[fqn]
+            is_out = torch.zeros(lp.in_features, dtype=torch.bool)
+            is_out[mask] = True
+            perm = torch.cat([torch.nonzero(~is_out).flatten(), mask.sort().values])
+            lw = state.weights[fqn]
+            lw.weight = lw.weight.index_select(1, perm).contiguous()
+            lw.perm = perm
+            lp.permuted, lp.outlier_channels = True, int(mask.numel())
+            lp.evidence["outliers"] = {"channels": mask.sort().values.tolist()}
+        state.transforms_changed()
+
+    def verify(self, state: CompileState) -> None:
+        for fqn, lp in state.plan.layers.items():
+            want = math.floor(self.rho * lp.in_features)
+            if lp.outlier_channels != want:
+                raise PipelineError(f"outliers: {fqn} has {lp.outlier_channels} outlier channels, expected {want}")

@@ -1,0 +1,361 @@
+"""The LingBot-VA architecture plugin: configs, the diffusers checkpoint folder, modes, groups, sampler, rollout, loss.
+
+Streams and step indices (what ``step_context`` receives):
+  - stream "video", mode "video_denoise": steps 0 .. T-1 are the Euler steps, step T is the extra t = 0 call that
+    writes the predicted video K/V (update_cache=1);
+  - stream "action", mode "action_denoise": likewise 0 .. Ta-1, and Ta = the t = 0 call writing predicted action K/V;
+  - mode "commit" runs under stream "video" at step T (it is a t = 0 forward, like the video loop's last call).
+So ``streams()`` reports T + 1 and Ta + 1 step indices per stream (the sampler's ``video_steps`` / ``action_steps``
+config fields stay the Euler step counts: 20 / 50 on LIBERO).
+
+A chunk (released ``_infer`` + ``_compute_kv_cache``): video loop T + 1 calls, action loop Ta + 1 calls, then commit:
+clear the predicted entries and keep the K/V of the observed keyframes + executed actions (update_cache=2). With
+classifier-free guidance every call runs batch 2B (conditional context first, then the negative context) and the cache
+holds both halves, as in the released server.
+"""
+from __future__ import annotations
+
+import copy
+from dataclasses import dataclass, replace
+
+import torch
+
+from qwc.arch import ArchPlugin, GroupDecl, LinearSpec, ModeSpec
+from qwc.arch_plugins.fastwam.plugin import flow_sigmas
+from qwc.plugins import hookimpl
+from qwc.runtime import step_context
+
+from . import checkpoint as ckpt
+from .model import KVCache, LingBotVAConfig, WanTransformer3DModel
+
+FULL = LingBotVAConfig()
+CONFIGS = {
+    "full": FULL,
+    # RoboTwin post-train: same transformer; 2 latent frames / chunk, 16 actions / frame, 120 tokens / frame
+    # (T-shaped three-camera canvas 24 x 20 latents), attn_window 72, 16 used action channels, 25 / 50 steps.
+    "robotwin": replace(FULL, latent_h=24, latent_w=20, frame_chunk=2, action_per_frame=16,
+                        used_action_channels=tuple(range(16)), attn_window=72, video_steps=25, action_steps=50,
+                        action_shift=1.0),
+    # CPU-sized: same loop structure, fewer steps (steps are config fields)
+    "tiny": replace(FULL, num_heads=4, head_dim=32, num_layers=2, ffn_dim=256, text_dim=64, freq_dim=64, text_len=8,
+                    in_channels=48, out_channels=48, action_dim=30, latent_h=4, latent_w=4, frame_chunk=2,
+                    action_per_frame=2, used_action_channels=(0, 1, 2, 3), attn_window=6, video_steps=4,
+                    action_steps=6),
+}
+
+# (role, submodule path inside a block): roles use the same vocabulary as Fast-WAM so the core can compare archs
+BLOCK_LINEARS = (("self_attn.q", "attn1.to_q"), ("self_attn.k", "attn1.to_k"), ("self_attn.v", "attn1.to_v"),
+                 ("self_attn.o", "attn1.to_out.0"), ("cross_attn.q", "attn2.to_q"), ("cross_attn.k", "attn2.to_k"),
+                 ("cross_attn.v", "attn2.to_v"), ("cross_attn.o", "attn2.to_out.0"), ("ffn.0", "ffn.net.0.proj"),
+                 ("ffn.2", "ffn.net.2"))
+MODES = ("video_denoise", "action_denoise", "commit")
+COMMIT_STREAM = "video"   # commit runs at step index video_steps (t = 0) of the video stream
+
+
+def _cfg_batch(x: torch.Tensor, use_cfg: bool) -> torch.Tensor:
+    return torch.cat([x, x], dim=0) if use_cfg else x
+
+
+def _guide(pred: torch.Tensor, scale: float, use_cfg: bool) -> torch.Tensor:
+    if not use_cfg:
+        return pred
+    cond, uncond = pred.chunk(2, dim=0)
+    return uncond + scale * (cond - uncond) if scale > 1 else cond
+
+
+@dataclass
+class Rollout:
+    """Episode state of the closed loop: the persistent K/V cache, the chunk position and the sampler RNG state.
+
+    ``snapshot()`` / ``restore()`` deep-copy everything (tensors included), so a branch replayed from a snapshot never
+    mutates the recorded state.
+    """
+    cfg: LingBotVAConfig
+    cache: KVCache
+    context: torch.Tensor            # [B, Lt, text_dim]
+    neg_context: torch.Tensor        # [B, Lt, text_dim]
+    init_latent: torch.Tensor        # [B, C, 1, H, W]: the first observation (conditions chunk 0)
+    rng_state: torch.Tensor          # CPU generator state for the per-chunk noise
+    chunk: int = 0
+    frame: int = 0                   # latent frame index of the next chunk (frame_st_id)
+    last_latents: torch.Tensor | None = None
+    last_actions: torch.Tensor | None = None
+
+    @classmethod
+    def start(cls, model, obs: dict, seed: int = 42) -> "Rollout":
+        cfg = model.cfg
+        ctx = obs["context"]
+        b = ctx.shape[0]
+        neg = obs.get("neg_context")
+        neg = torch.zeros_like(ctx) if neg is None else neg
+        p = next(model.parameters())
+        g = torch.Generator().manual_seed(int(seed))
+        return cls(cfg, KVCache.empty(cfg, 2 * b if cfg.use_cfg else b, device=p.device, dtype=p.dtype),
+                   ctx, neg, obs["latent"], g.get_state())
+
+    @property
+    def batch(self) -> int:
+        return self.context.shape[0]
+
+    def snapshot(self) -> "Rollout":
+        return copy.deepcopy(self)
+
+    @staticmethod
+    def restore(snap: "Rollout") -> "Rollout":
+        return copy.deepcopy(snap)
+
+    def _ctx(self) -> torch.Tensor:
+        return torch.cat([self.context, self.neg_context], dim=0) if self.cfg.use_cfg else self.context
+
+    def _call(self, fn, mode: str, stream: str, step: int, update_cache: int, n_new: int, *args):
+        """One network call inside its step context; keeps the returned K/V according to update_cache."""
+        self.cache.make_room(n_new)
+        off = torch.tensor([float(self.frame)], device=self.cache.k.device)
+        with step_context(mode, stream, step):
+            out = fn(*args, self._ctx(), off, *self.cache.inputs())
+        *head, k_new, v_new = out
+        self.cache.write(k_new, v_new, update_cache)
+        return head[0] if head else None
+
+    @torch.no_grad()
+    def infer_chunk(self, model) -> tuple[torch.Tensor, torch.Tensor]:
+        """Video loop then action loop of the current chunk. Returns (actions [B, A, used channels], latents)."""
+        cfg, b = self.cfg, self.batch
+        dev = self.cache.k.device
+        use_cfg = cfg.use_cfg
+        g = torch.Generator().manual_seed(0)
+        g.set_state(self.rng_state)
+        latents = torch.randn(b, cfg.in_channels, cfg.frame_chunk, cfg.latent_h, cfg.latent_w, generator=g).to(dev)
+        actions = torch.randn(b, cfg.action_tokens, cfg.action_dim, generator=g).to(dev)
+        self.rng_state = g.get_state()
+        first = self.chunk == 0
+        amask = torch.zeros(cfg.action_dim, device=dev)
+        amask[list(cfg.used_action_channels)] = 1.0   # from the config: a quantized model need not carry buffers
+
+        sig = flow_sigmas(cfg.video_steps, cfg.video_shift)     # sig[T] = 0: the cache-writing call
+        for i in range(cfg.video_steps + 1):
+            last = i == cfg.video_steps
+            t = torch.full((b, cfg.frame_chunk), float(sig[i]) * 1000.0, device=dev)
+            if first:
+                latents[:, :, :1] = self.init_latent
+                t[:, 0] = 0.0
+            v = self._call(model.video_denoise, "video_denoise", "video", i, 1 if last else 0, cfg.video_tokens,
+                           _cfg_batch(latents, use_cfg), _cfg_batch(t, use_cfg))
+            if not last:
+                latents = latents + _guide(v, cfg.video_guidance, use_cfg) * float(sig[i + 1] - sig[i])
+        if first:
+            latents[:, :, :1] = self.init_latent
+
+        sig = flow_sigmas(cfg.action_steps, cfg.action_shift)
+        for i in range(cfg.action_steps + 1):
+            last = i == cfg.action_steps
+            t = torch.full((b, cfg.frame_chunk), float(sig[i]) * 1000.0, device=dev)
+            if first:  # chunk 0: the first latent frame's actions are the (zero) action condition at t = 0
+                actions[:, :cfg.action_per_frame] = 0.0
+                t[:, 0] = 0.0
+            actions = actions * amask
+            v = self._call(model.action_denoise, "action_denoise", "action", i, 1 if last else 0, cfg.action_tokens,
+                           _cfg_batch(actions, use_cfg), _cfg_batch(t, use_cfg))
+            if not last:
+                actions = actions + _guide(v, cfg.action_guidance, use_cfg) * float(sig[i + 1] - sig[i])
+        if first:
+            actions[:, :cfg.action_per_frame] = 0.0
+        actions = actions * amask
+        self.last_latents, self.last_actions = latents, actions
+        return actions[..., list(cfg.used_action_channels)], latents
+
+    @torch.no_grad()
+    def commit(self, model, keyframes: torch.Tensor, executed: torch.Tensor) -> None:
+        """compute_kv_cache: drop the predicted entries, keep the K/V of the observed keyframes [B, C, F, H, W] and the
+        executed actions [B, A, used channels] (update_cache=2), advance to the next chunk."""
+        cfg, b = self.cfg, self.batch
+        self.cache.clear_predicted()
+        acts = executed.new_zeros(b, cfg.action_tokens, cfg.action_dim)
+        acts[..., list(cfg.used_action_channels)] = executed
+        use_cfg = cfg.use_cfg
+        self._call(model.commit, "commit", COMMIT_STREAM, cfg.video_steps, 2, cfg.chunk_tokens,
+                   _cfg_batch(keyframes, use_cfg), _cfg_batch(acts, use_cfg))
+        self.chunk += 1
+        self.frame += cfg.frame_chunk
+
+
+class LingBotVAPlugin(ArchPlugin):
+    name = "lingbot_va"
+    configs = CONFIGS
+    loss_weights = {"video": 1.0, "action": 1.0}
+
+    # --- model ---------------------------------------------------------------------------------------------------
+    def build(self, config="tiny", device="cpu", seed=0):
+        cfg = self.get_config(config)
+        with torch.random.fork_rng(devices=[]):
+            torch.manual_seed(seed)
+            with torch.device(device):
+                model = WanTransformer3DModel(cfg)
+        model.qwc_config = config
+        return model.eval()
+
+    def save(self, model, path, max_shard_bytes=None):
+        ckpt.save(model, path, max_shard_bytes=max_shard_bytes)
+
+    def load(self, path, config=None, dtype=torch.float32, device="cpu"):
+        return ckpt.load(path, config=config, plugin=self, dtype=dtype, device=device)
+
+    # --- structure -----------------------------------------------------------------------------------------------
+    def modes(self, model):
+        cfg = model.cfg
+        return [ModeSpec("video_denoise", "video_denoise", "video", cfg.video_steps + 1),
+                ModeSpec("action_denoise", "action_denoise", "action", cfg.action_steps + 1),
+                ModeSpec("commit", "commit", COMMIT_STREAM, 1)]
+
+    def streams(self, model):
+        """Stream -> number of step indices (Euler steps + the t = 0 cache-writing call)."""
+        return {"video": model.cfg.video_steps + 1, "action": model.cfg.action_steps + 1}
+
+    def candidate_linears(self, model):
+        out = []
+        for i in range(model.cfg.num_layers):
+            for role, sub in BLOCK_LINEARS:
+                fqn = f"blocks.{i}.{sub}"
+                lin = model.get_submodule(fqn)
+                out.append(LinearSpec(fqn, "shared", lin.in_features, lin.out_features, MODES, i, role))
+        return out
+
+    def value_pathways(self, model):
+        out = {}
+        for i in range(model.cfg.num_layers):
+            out[f"blocks.{i}.attn1.to_out.0"] = f"attention_output.{i}"
+            out[f"blocks.{i}.attn2.to_out.0"] = f"cross_attention_output.{i}"
+        return out
+
+    def groups(self, model, exchangeable_depth=False):
+        """Each physical Linear's three modes share its input columns: one "same_linear" group per Linear
+        (cross-mode sharing); with exchangeable_depth, one role pooled over depth and modes."""
+        layers = range(model.cfg.num_layers)
+        if exchangeable_depth:
+            return [GroupDecl(role, tuple((f"blocks.{i}.{sub}", m) for i in layers for m in MODES),
+                              "same_role_across_depth", True) for role, sub in BLOCK_LINEARS]
+        return [GroupDecl(f"blocks.{i}.{sub}", tuple((f"blocks.{i}.{sub}", m) for m in MODES), "same_linear")
+                for i in layers for role, sub in BLOCK_LINEARS]
+
+    def example_inputs(self, model, mode, batch=1, seed=0):
+        """Inputs of one ``mode`` call against a cache that already holds one committed chunk."""
+        cfg = model.cfg
+        if mode not in MODES:
+            raise KeyError(mode)
+        g = torch.Generator().manual_seed(seed)
+        p = next(model.parameters())
+        latents = torch.randn(batch, cfg.in_channels, cfg.frame_chunk, cfg.latent_h, cfg.latent_w, generator=g)
+        actions = torch.randn(batch, cfg.action_tokens, cfg.action_dim, generator=g)
+        context = torch.randn(batch, cfg.text_len, cfg.text_dim, generator=g)
+        latents, actions, context = (x.to(p.device, p.dtype) for x in (latents, actions, context))
+        cache = KVCache.empty(cfg, batch, device=p.device, dtype=p.dtype)
+        off0 = torch.zeros(1, device=p.device)
+        with torch.no_grad(), step_context("commit", COMMIT_STREAM, cfg.video_steps):
+            k, v = model.commit(latents, actions, context, off0, *cache.inputs())
+        cache.write(k, v, 2)
+        off = torch.full((1,), float(cfg.frame_chunk), device=p.device)
+        t = torch.full((batch, cfg.frame_chunk), 500.0, device=p.device)
+        if mode == "video_denoise":
+            return (latents, t, context, off, *cache.inputs())
+        if mode == "action_denoise":
+            return (actions, t, context, off, *cache.inputs())
+        return (latents, actions, context, off, *cache.inputs())
+
+    # --- behaviour -----------------------------------------------------------------------------------------------
+    def start_rollout(self, model, obs, seed=42) -> Rollout:
+        """A fresh episode: obs["latent"] [B, C, 1, H, W] (first observed latent frame), obs["context"]
+        [B, Lt, text_dim], optional obs["neg_context"] (default zeros: the unconditional CFG context)."""
+        return Rollout.start(model, obs, seed)
+
+    @torch.no_grad()
+    def policy(self, model, obs, seed=42):
+        """One policy call: the action chunk [B, A, used channels] of the current chunk.
+
+        The persistent cache makes a chunk depend on the episode so far: optional obs["history_latents"]
+        [B, C, k*F, H, W] and obs["history_actions"] [B, k*A, used channels] hold k executed chunks (observed keyframes,
+        executed actions); each is replayed as infer + commit before the returned chunk is sampled. Without history
+        this is chunk 0 of a fresh episode.
+        """
+        cfg = model.cfg
+        r = self.start_rollout(model, obs, seed)
+        hl, ha = obs.get("history_latents"), obs.get("history_actions")
+        k = 0 if hl is None else hl.shape[2] // cfg.frame_chunk
+        for c in range(k):
+            r.infer_chunk(model)
+            r.commit(model, hl[:, :, c * cfg.frame_chunk:(c + 1) * cfg.frame_chunk],
+                     ha[:, c * cfg.action_tokens:(c + 1) * cfg.action_tokens])
+        actions, _ = r.infer_chunk(model)
+        return actions
+
+    def snapshot(self, state):
+        return state.snapshot() if isinstance(state, Rollout) else copy.deepcopy(state)
+
+    def restore(self, snap):
+        return Rollout.restore(snap) if isinstance(snap, Rollout) else copy.deepcopy(snap)
+
+    def loss(self, model, batch, generator=None):
+        """Teacher-forced co-training loss over n chunks: batch video [B, C, n*F, H, W], actions [B, n*A, used
+        channels], context [B, Lt, text_dim] (optional neg_context). One shifted sigma per chunk and stream; the clean
+        copies are the conditioning; flow-matching targets noise - x, action loss over the used channels only; the
+        context is replaced by the negative one with probability cfg_prob (per sample)."""
+        cfg = model.cfg
+        g = generator
+        video, used = batch["video"], batch["actions"]
+        b = video.shape[0]
+        n = video.shape[2] // cfg.frame_chunk
+        actions = used.new_zeros(b, used.shape[1], cfg.action_dim)
+        actions[..., list(cfg.used_action_channels)] = used
+        shift = lambda s, k: k * s / (1 + (k - 1) * s)
+        sv = shift(torch.rand(b, n, generator=g), cfg.video_shift)
+        sa = shift(torch.rand(b, n, generator=g), cfg.action_shift)
+        nv = torch.randn(video.shape, generator=g)
+        na = torch.randn(actions.shape, generator=g)
+        drop = torch.rand(b, generator=g) < cfg.cfg_prob
+        sv_f = sv.repeat_interleave(cfg.frame_chunk, dim=1)                     # [B, n*F]
+        sa_t = sa.repeat_interleave(cfg.action_tokens, dim=1)                   # [B, n*A]
+        xv = (1 - sv_f[:, None, :, None, None]) * video + sv_f[:, None, :, None, None] * nv
+        xa = (1 - sa_t[..., None]) * actions + sa_t[..., None] * na
+        ctx = batch["context"]
+        neg = batch.get("neg_context")
+        neg = torch.zeros_like(ctx) if neg is None else neg
+        ctx = torch.where(drop[:, None, None], neg, ctx)
+        pv, pa = model.forward_train(xv, video, sv_f * 1000, xa, actions, sa.repeat_interleave(cfg.frame_chunk, 1) * 1000,
+                                     ctx)
+        amask = model.action_channel_mask.to(pa.device)
+        lv = ((pv - (nv - video)) ** 2).mean()
+        la = (((pa - (na - actions)) ** 2) * amask).sum() / (amask.sum() * pa.shape[0] * pa.shape[1])
+        lw = self.loss_weights
+        return {"video": lv, "action": la, "total": lw["video"] * lv + lw["action"] * la}
+
+    def calibration_set(self, model, n, seed):
+        """n synthetic seeded trajectories of ``train_chunks`` chunks (2 observation points each): observed latent
+        keyframes (frame 0 = the first observation), executed actions, text and negative context."""
+        cfg = model.cfg
+        out = []
+        for i in range(n):
+            s = seed * 100003 + i
+            g = torch.Generator().manual_seed(s)
+            points, k = 2, cfg.train_chunks
+            out.append({
+                "id": i, "seed": s, "frame_chunk": cfg.frame_chunk, "action_tokens": cfg.action_tokens,
+                "video": torch.randn(points, cfg.in_channels, k * cfg.frame_chunk, cfg.latent_h, cfg.latent_w,
+                                     generator=g),
+                "actions": torch.randn(points, k * cfg.action_tokens, len(cfg.used_action_channels),
+                                       generator=g).clamp(-1, 1),
+                "context": torch.randn(points, cfg.text_len, cfg.text_dim, generator=g),
+                "neg_context": torch.randn(points, cfg.text_len, cfg.text_dim, generator=g) * 0.1,
+            })
+        return out
+
+    def trajectory_obs(self, traj):
+        """Policy inputs of a trajectory: all chunks but the last are history (infer + commit each), the policy then
+        samples the last chunk's actions."""
+        f, a = traj["frame_chunk"], traj["action_tokens"]
+        k = traj["video"].shape[2] // f - 1
+        return {"latent": traj["video"][:, :, :1], "context": traj["context"], "neg_context": traj["neg_context"],
+                "history_latents": traj["video"][:, :, :k * f], "history_actions": traj["actions"][:, :k * a]}
+
+
+@hookimpl
+def qwc_archs():
+    return [LingBotVAPlugin()]

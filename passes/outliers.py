@@ -134,9 +134,16 @@ class Outliers(Pass):
                 n_star = crossover(z, k, h, self.eps, w)
                 stab = bootstrap_stability(z, k, w, self.bootstrap, state.seed)
                 pool = n_cal < n_star and stab["pooled"] >= stab["per_context"]
+                ev["screen_verdict"] = "pooled" if pool else "per-context"
+                if not pool and len(fqns) == 1:
+                    # the members are modes of one physical Linear: per-context masks would need one weight copy
+                    # per mode, which no backend executes; the group pools and the plan says so
+                    pool = True
+                    ev["override"] = ("pooled: the contexts share one physical weight, per-context masks would need "
+                                      "a weight copy per mode")
                 ev.update({"n_star": n_star if math.isfinite(n_star) else 1e300, "h": h,
                            "n_eff": n_cal / float((w ** 2).sum()), "stability": stab,
-                           "decision": ("pooled" if pool else "per-context") + f": N_cal={n_cal} "
+                           "decision": ev["screen_verdict"] + f": N_cal={n_cal} "
                            f"{'<' if n_cal < n_star else '>='} N*={n_star:.3g}, bootstrap IoU pooled "
                            f"{stab['pooled']:.3f} vs per-context {stab['per_context']:.3f}"})
             ctx_masks = {c: topk_mask(z[i].mean(0), k) for i, c in enumerate(members)}

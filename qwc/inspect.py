@@ -58,8 +58,9 @@ def arch_summary(name: str, config: str) -> dict:
     groups = arch.groups(model)
     sd = model.state_dict()
     streams = {}
+    mode_stream = {m.name: m.stream for m in arch.modes(model)}
     for stream, steps in arch.streams(model).items():
-        mine = [l for l in linears if l.stream == stream]
+        mine = [l for l in linears if any(mode_stream[m] == stream for m in l.modes)]
         streams[stream] = {"steps": steps, "candidate_linears": len(mine),
                            "candidate_fqns": [l.fqn for l in mine]}
     # parameters per stream: by the owning expert module where the arch names one, else the whole model

@@ -1,0 +1,236 @@
+"""qwc's Triton kernels and their host-side launchers.
+
+Import order matters: without CUDA, the kernels must be created in Triton's CPU interpreter, which Triton reads from
+TRITON_INTERPRET when each @triton.jit is applied. So, if no CUDA device exists and the variable is unset, it is set to
+1 here, before the kernel modules are imported (CI runs every kernel on the CPU that way).
+"""
+from __future__ import annotations
+
+import os
+
+import torch
+
+if "TRITON_INTERPRET" not in os.environ and not torch.cuda.is_available():
+    os.environ["TRITON_INTERPRET"] = "1"
+
+INTERPRET = os.environ.get("TRITON_INTERPRET", "0") == "1"
+
+from dataclasses import dataclass, field  # noqa: E402
+from typing import Optional  # noqa: E402
+
+import triton  # noqa: E402
+
+from .act_quant import QAct, Rotation, act_quant  # noqa: E402,F401
+from .gemm_fp8 import _fp8_gemm_kernel  # noqa: E402
+from .gemm_nvfp4 import _qgemm_kernel  # noqa: E402
+from .native_blackwell import _nvfp4_dot_scaled_kernel, native_supported  # noqa: E402
+
+W_CODES = {"nvfp4": 0, "fp8_e4m3": 1, "bf16": 2}
+OUT_KINDS = {torch.float32: 0, torch.bfloat16: 1, torch.float16: 2}
+COUNTERS = 1 << 16
+
+
+@dataclass
+class QWeight:
+    """A quantized Linear weight on the device, packed as stored in the artifact (4-bit weights stay 4-bit).
+
+    fmt nvfp4:    data uint8 [N, KP/2] (E2M1 nibbles, first element low), scales uint8 [N, KP/16] (e4m3 bits),
+                  colscale fp32 [N] (the per-tensor scale, broadcast; a per-row vector lets weights be concatenated)
+    fmt fp8_e4m3: data uint8 [N, KM] (e4m3 bits), colscale fp32 [N] (per-channel scale)
+    fmt bf16:     data bf16 [N, KM], colscale ones
+    outlier: bf16 [N, k] or None; bias: fp32 [N] or None.
+    """
+    fmt: str
+    N: int
+    KM: int
+    KP: int
+    data: torch.Tensor
+    scales: Optional[torch.Tensor]
+    colscale: torch.Tensor
+    outlier: Optional[torch.Tensor] = None
+    bias: Optional[torch.Tensor] = None
+
+    @property
+    def k_out(self) -> int:
+        return 0 if self.outlier is None else self.outlier.shape[1]
+
+    def nbytes(self) -> int:
+        return sum(t.numel() * t.element_size() for t in (self.data, self.scales, self.colscale, self.outlier,
+                                                            self.bias) if t is not None)
+
+    @staticmethod
+    def from_artifact(fmt: str, parts: dict, km: int, device) -> "QWeight":
+        """parts: the layer's artifact tensors by suffix (weight_packed, weight_scale, weight_global_scale,
+        weight_fp8, weight, weight_outlier, bias); km = the main (quantized) input width K - k."""
+        dev = torch.device(device)
+        outl = parts.get("weight_outlier")
+        outl = None if outl is None else outl.to(dev, torch.bfloat16).contiguous()
+        bias = parts.get("bias")
+        bias = None if bias is None else bias.to(dev, torch.float32).contiguous()
+        if fmt == "nvfp4":
+            packed = parts["weight_packed"].to(dev).contiguous()
+            scales = parts["weight_scale"].to(dev).contiguous().view(torch.uint8)
+            N, KP = packed.shape[0], packed.shape[1] * 2
+            gs = parts["weight_global_scale"].to(dev, torch.float32).reshape(())
+            return QWeight("nvfp4", N, km, KP, packed, scales, gs.expand(N).contiguous(), outl, bias)
+        if fmt == "fp8_e4m3":
+            w8 = parts["weight_fp8"].to(dev).contiguous().view(torch.uint8)
+            N, KM = w8.shape
+            return QWeight("fp8_e4m3", N, KM, KM, w8, None,
+                           parts["weight_scale"].to(dev, torch.float32).reshape(N).contiguous(), outl, bias)
+        if fmt == "bf16":
+            w = parts["weight"].to(dev, torch.bfloat16).contiguous()
+            N, KM = w.shape
+            return QWeight("bf16", N, KM, KM, w, None, torch.ones(N, dtype=torch.float32, device=dev), outl, bias)
+        raise ValueError(f"QWeight: unsupported weight format {fmt!r}")
+
+
+@dataclass
+class GemmConfig:
+    BN: int
+    BT: int
+    BK: int
+    split_k: int = 1
+    num_warps: int = 4
+    num_stages: int = 3
+    use_grid: bool = False     # nvfp4 activations: read the fp16 grid values instead of decoding the packed codes
+
+    def key(self):
+        return (self.BN, self.BT, self.BK, self.split_k, self.num_warps, self.num_stages, self.use_grid)
+
+
+@dataclass
+class _Scratch:
+    ws: Optional[torch.Tensor] = None
+    cnt: Optional[torch.Tensor] = None
+
+
+_SCRATCH: dict = {}
+
+
+def _scratch(device, ws_elems: int) -> _Scratch:
+    """Split-K workspace and tile counters, shared per device. Kernels on one stream run in order, and each reducing
+    program resets its counter, so sharing is safe for single-stream use (what CUDA-graph replays are). Buffers grow
+    only outside graph capture: run a layer eagerly once (warm-up) before capturing it."""
+    key = str(device)
+    s = _SCRATCH.get(key)
+    if s is None:
+        s = _SCRATCH[key] = _Scratch()
+    need_ws = s.ws is None or s.ws.numel() < ws_elems
+    if need_ws or s.cnt is None:
+        if device.type == "cuda" and torch.cuda.is_current_stream_capturing():
+            raise RuntimeError("qwc triton: split-K workspace must grow during CUDA-graph capture; run the model "
+                               "eagerly once with the same shapes before capturing")
+        if need_ws:
+            s.ws = torch.empty(max(ws_elems, 1 << 16), dtype=torch.float32, device=device)
+        if s.cnt is None:
+            s.cnt = torch.zeros(COUNTERS, dtype=torch.int32, device=device)
+    return s
+
+
+def _fp8_mma_ok(device) -> bool:
+    if INTERPRET or device.type != "cuda":
+        return True
+    return torch.cuda.get_device_capability(device) >= (8, 9)
+
+
+def default_config(T: int, N: int, KQ: int, w_fmt: str, a_fmt: str, device=None) -> GemmConfig:
+    """Tile heuristic (tuned on H100 by benchmarks/bench_blocks.py; see docs/benchmarks.md)."""
+    if INTERPRET:
+        BT = min(64, max(16, triton.next_power_of_2(T)))
+        return GemmConfig(BN=32, BT=BT, BK=64, split_k=1, num_warps=4, num_stages=1)
+    BT = min(128, max(16, triton.next_power_of_2(T)))
+    fp8_native = w_fmt == "fp8_e4m3" and a_fmt == "fp8_e4m3"
+    if BT >= 128:
+        BN, BK, warps = (128, 128, 8) if fp8_native else (128, 64, 8)
+    else:
+        BN, BK, warps = (128, 128, 4)
+    sms = 132
+    if device is not None and device.type == "cuda":
+        sms = torch.cuda.get_device_properties(device).multi_processor_count
+    tiles = triton.cdiv(N, BN) * triton.cdiv(T, BT)
+    iters = triton.cdiv(KQ, BK)
+    split = 1
+    while tiles * split < sms and iters // (split * 2) >= 4:
+        split *= 2
+    native = w_fmt == a_fmt == "nvfp4" and device is not None and native_supported(device)
+    return GemmConfig(BN=BN, BT=BT, BK=BK, split_k=split, num_warps=warps, num_stages=3,
+                      use_grid=(a_fmt == "nvfp4" and BT >= 64 and not native))
+
+
+def qgemm(act: QAct, w: QWeight, out_dtype=torch.float32, config: Optional[GemmConfig] = None,
+          out: Optional[torch.Tensor] = None, native: Optional[bool] = None) -> torch.Tensor:
+    """y [T, N] = dequant(act) @ dequant(w).T (+ outliers + bias), computed by the kernel the formats and device call
+    for. No host synchronisation."""
+    T, N = act.T, w.N
+    if act.KM != w.KM:
+        raise ValueError(f"qgemm: activation main width {act.KM} != weight main width {w.KM}")
+    k_out = 0 if act.outliers is None else act.outliers.shape[1]
+    if k_out != w.k_out:
+        raise ValueError(f"qgemm: activation has {k_out} outlier columns, the weight {w.k_out}")
+    dev = w.data.device
+    y = out if out is not None else torch.empty(T, N, dtype=out_dtype, device=dev)
+    if T == 0:
+        return y
+    KW = w.KP if w.fmt == "nvfp4" else w.KM
+    KA = act.KP if act.fmt == "nvfp4" else act.KM
+    KQ = max(KW, KA)
+    cfg = config or default_config(T, N, KQ, w.fmt, act.fmt, dev)
+    BK = cfg.BK
+    split = max(1, min(cfg.split_k, triton.cdiv(KQ, BK)))
+    k_per_split = triton.cdiv(triton.cdiv(KQ, split), BK) * BK
+    split = triton.cdiv(KQ, k_per_split)
+    grid = (triton.cdiv(N, cfg.BN), triton.cdiv(T, cfg.BT), split)
+    sc = _scratch(dev, split * T * N if split > 1 else 0)
+    assert grid[0] * grid[1] <= COUNTERS
+    even_k = (KW == KA == KQ) and KQ % BK == 0 and k_per_split % BK == 0
+    outl = act.outliers
+    dummy = w.colscale
+    common = dict(num_warps=cfg.num_warps, num_stages=cfg.num_stages)
+    ok = OUT_KINDS[y.dtype]
+    use_native = native if native is not None else (w.fmt == act.fmt == "nvfp4" and native_supported(dev))
+    if use_native:
+        _nvfp4_dot_scaled_kernel[grid](
+            w.data, w.data.stride(0), w.scales, w.scales.stride(0), w.colscale,
+            act.data, act.data.stride(0), act.scales, act.scales.stride(0), act.rowscale,
+            outl if k_out else dummy, outl.stride(0) if k_out else 0,
+            w.outlier if k_out else dummy, w.outlier.stride(0) if k_out else 0,
+            w.bias if w.bias is not None else dummy, y, y.stride(0), sc.ws, sc.cnt,
+            T, N, KQ, k_out, k_per_split,
+            HAS_OUT=k_out > 0, HAS_BIAS=w.bias is not None, OUT_KIND=ok, SPLIT_K=split,
+            BN=cfg.BN, BT=cfg.BT, BK=BK, KO_BLOCK=32, DOT_F32=INTERPRET, **common)
+        return y
+    if w.fmt == act.fmt == "fp8_e4m3" and _fp8_mma_ok(dev):
+        _fp8_gemm_kernel[grid](
+            w.data, w.data.stride(0), w.colscale, act.data, act.data.stride(0), act.rowscale,
+            outl if k_out else dummy, outl.stride(0) if k_out else 0,
+            w.outlier if k_out else dummy, w.outlier.stride(0) if k_out else 0,
+            w.bias if w.bias is not None else dummy, y, y.stride(0), sc.ws, sc.cnt,
+            T, N, KQ, k_out, k_per_split,
+            HAS_OUT=k_out > 0, HAS_BIAS=w.bias is not None, OUT_KIND=ok, SPLIT_K=split, EVEN_K=even_k,
+            BN=cfg.BN, BT=cfg.BT, BK=BK, KO_BLOCK=32, DOT_F32=INTERPRET, IMPRECISE=32, **common)
+        return y
+    if act.fmt == "nvfp4":
+        use_grid = cfg.use_grid and act.grid is not None
+        if not use_grid and act.data is None:
+            use_grid = True
+        a_fmt = 3 if use_grid else 0
+        a_data = act.grid if use_grid else act.data
+        a_sc = act.scales if (not use_grid) else dummy
+    else:
+        a_fmt = W_CODES[act.fmt]
+        a_data, a_sc = act.data, dummy
+    mma_bf16 = w.fmt == "bf16" or act.fmt == "bf16"
+    _qgemm_kernel[grid](
+        w.data, w.data.stride(0), w.scales if w.scales is not None else dummy,
+        w.scales.stride(0) if w.scales is not None else 0, w.colscale,
+        a_data, a_data.stride(0), a_sc, a_sc.stride(0) if a_fmt == 0 else 0,
+        act.rowscale if act.rowscale is not None else dummy,
+        outl if k_out else dummy, outl.stride(0) if k_out else 0,
+        w.outlier if k_out else dummy, w.outlier.stride(0) if k_out else 0,
+        w.bias if w.bias is not None else dummy, y, y.stride(0), sc.ws, sc.cnt,
+        T, N, KW, KA, KQ, k_out, k_per_split,
+        W_FMT=W_CODES[w.fmt], A_FMT=a_fmt, MMA_BF16=mma_bf16, HAS_ROWSCALE=act.rowscale is not None,
+        HAS_OUT=k_out > 0, HAS_BIAS=w.bias is not None, OUT_KIND=ok, SPLIT_K=split, EVEN_K=even_k,
+        BN=cfg.BN, BT=cfg.BT, BK=BK, KO_BLOCK=32, DOT_F32=INTERPRET, **common)
+    return y

@@ -1,0 +1,316 @@
+"""Triton kernels vs the emulator's numerics (qwc.formats, backends/emulator/linear.py).
+
+Without CUDA every kernel runs in Triton's CPU interpreter (TRITON_INTERPRET=1, set by qwc.backends.triton.kernels):
+these tests run in CI on small shapes. With CUDA (and TRITON_INTERPRET unset) the same checks run compiled on the GPU,
+plus the real block shapes and CUDA-graph capture (marked ``needs_cuda``).
+
+What is asserted:
+* activation quantizers: BIT-IDENTICAL packed codes, e4m3 block scales, per-token fp32 scales, FP8 data / scales,
+  BF16 values and BF16 outlier columns (compared as bytes), the transformed quantizer input bitwise equal to the
+  emulator's (for Hadamard sizes with a base factor m > 1: within 1e-6, with the kernel's codes equal to qwc's
+  quantization of the kernel's own transformed input);
+* GEMMs (every weight x activation format pair, outliers, bias, split-K): fp32 output within a relative Frobenius error
+  of GEMM_RTOL = 1e-5 of the emulator's fp32 result (only the fp32 accumulation order differs; measured ~1e-7), bf16
+  output within one bf16 rounding of it; outputs are NaN-poisoned before each run so an unwritten element fails;
+  fresh random inputs for every check; split-K bitwise deterministic, its tile counters reset.
+"""
+import os
+
+import pytest
+import torch
+import torch.nn.functional as F
+
+from qwc.backends.triton import kernels as K
+from qwc.backends.triton.kernels import GemmConfig, QWeight, Rotation, act_quant, qgemm
+from qwc.formats import activation, bf16, e2m1, fp8, nvfp4
+from qwc import hadamard
+from qwc.lowering import padded, quantize_weight
+
+CUDA = torch.cuda.is_available() and not K.INTERPRET
+DEV = "cuda" if CUDA else "cpu"
+needs_cuda = pytest.mark.skipif(not CUDA, reason="needs a CUDA GPU (TRITON_INTERPRET unset)")
+needs_interp = pytest.mark.skipif(not K.INTERPRET, reason="CPU-interpreter test (TRITON_INTERPRET=1)")
+GEMM_RTOL = 1e-5
+
+_gen = torch.Generator().manual_seed(1234)
+
+
+def rnd(*shape, scale=1.0):
+    """Fresh random values (a new draw at every call), heavy-tailed per channel like real activations."""
+    x = torch.randn(*shape, generator=_gen)
+    if len(shape) == 2:
+        x = x * torch.exp(torch.randn(shape[1], generator=_gen))
+    return (x * scale).to(DEV)
+
+
+# ----------------------------------------------------------------------------- references (the emulator's code path)
+
+def ref_transform(x2, smooth, perm, rot):
+    """EmulatedLinear.transform_input on the CPU."""
+    x2 = x2.detach().cpu().float()
+    if rot:
+        x2 = hadamard.apply_hadamard(x2, x2.shape[1])
+    if smooth is not None:
+        x2 = x2 / smooth.cpu()
+    if perm is not None:
+        x2 = x2.index_select(-1, perm.cpu().long())
+    return x2
+
+
+def ref_nvfp4(main_padded):
+    """Per-token NVFP4 exactly as qwc.formats.activation.nvfp4_rows: (packed, scale bytes, pts, codes, s8)."""
+    pts = activation.nvfp4_row_scales(main_padded)
+    s8, data = nvfp4._scale_and_data(main_padded, pts)
+    codes = e2m1.encode(data.reshape(main_padded.shape))
+    return e2m1.pack(codes), s8.view(torch.uint8), pts.reshape(-1), codes, s8
+
+
+def check_nvfp4_act(q, main_padded):
+    packed, sb, pts, codes, s8 = ref_nvfp4(main_padded)
+    assert torch.equal(q.rowscale.cpu(), pts), "per-token scales differ"
+    if q.data is not None:
+        assert torch.equal(q.scales.cpu(), sb), f"block scales differ at {(q.scales.cpu() != sb).nonzero()[:5].tolist()}"
+        assert torch.equal(q.data.cpu(), packed), f"codes differ at {(q.data.cpu() != packed).nonzero()[:5].tolist()}"
+    if q.grid is not None:
+        T, KP = main_padded.shape
+        g = (e2m1.decode(codes).reshape(T, KP // 16, 16) * s8.float().unsqueeze(-1)).reshape(T, KP)
+        assert torch.equal(q.grid.cpu().float(), g)
+        # and the emulator's dequantized activation is grid * pts (up to the order of the two fp32 products)
+        fq = activation.fake_quant(main_padded, "nvfp4")
+        torch.testing.assert_close(g * pts[:, None], fq, rtol=2e-7, atol=0)
+
+
+def run_act(x, fmt, km, smooth=None, perm=None, rot=False, **kw):
+    R = Rotation.build(x.shape[1], DEV) if rot else None
+    return act_quant(x, fmt, km=km, smooth=smooth, perm=perm, rotation=R, debug=True, **kw)
+
+
+ACT_CASES = [
+    # T, K, k_out, rotation, smoothing, permutation
+    (5, 96, 0, False, False, False),
+    (7, 200, 8, False, True, True),     # K - k = 192; perm + smooth + outliers
+    (4, 136, 6, False, True, True),     # K - k = 130: main padded to 144 (last block partly zero)
+    (3, 256, 16, True, True, True),     # power-of-two Hadamard: bitwise the emulator's FWHT
+    (3, 192, 0, True, False, False),    # 192 = 12 * 16: dense base factor
+]
+
+
+@pytest.mark.parametrize("T,Kd,k,rot,sm,pm", ACT_CASES)
+def test_act_quant_bit_identical(T, Kd, k, rot, sm, pm):
+    x = rnd(T, Kd)
+    smooth = (torch.rand(Kd, generator=_gen) + 0.5).to(DEV) if sm else None
+    perm = torch.randperm(Kd, generator=_gen).to(torch.int32).to(DEV) if pm else None
+    km = Kd - k
+    xt = ref_transform(x, smooth, perm, rot)
+    main = F.pad(xt[:, :km], (0, padded(km) - km))
+    pow2 = (Kd & (Kd - 1)) == 0
+    q = run_act(x, "nvfp4", km, smooth, perm, rot, write_grid=True)
+    if rot and not pow2:
+        torch.testing.assert_close(q.debug.cpu(), main, rtol=1e-6, atol=1e-6)
+        main = q.debug.cpu()          # the quantizer must still be exact on the kernel's own rotated input
+    else:
+        assert torch.equal(q.debug.cpu(), main), "transformed quantizer input differs from the emulator's"
+    check_nvfp4_act(q, main)
+    if k:
+        assert torch.equal(q.outliers.cpu().view(torch.int16), xt[:, km:].to(torch.bfloat16).view(torch.int16))
+    # FP8 per token
+    q8 = run_act(x, "fp8_e4m3", km, smooth, perm, rot)
+    src = q8.debug.cpu()[:, :km] if (rot and not pow2) else xt[:, :km]
+    r8 = fp8.quantize(src, axis=-1)
+    assert torch.equal(q8.data.cpu(), r8.data.view(torch.uint8))
+    assert torch.equal(q8.rowscale.cpu(), r8.scale.reshape(-1))
+    # BF16
+    qb = run_act(x, "bf16", km, smooth, perm, rot)
+    assert torch.equal(qb.data.cpu().view(torch.int16), src.to(torch.bfloat16).view(torch.int16))
+
+
+def test_act_quant_edge_rows():
+    """All-zero rows (pts 1.0, scale byte 0x08), tiny rows (pts clamped at 2**-120), -0, exact E2M1 ties, saturation."""
+    Kd = 64
+    x = rnd(6, Kd)
+    x[0] = 0.0
+    x[1] = -0.0
+    x[2] = x[2] * 1e-38
+    # ties: values at midpoints of the e2m1 grid once scaled (amax 6 -> block scale exactly representable)
+    x[3] = torch.tensor([0.25, 0.75, 1.25, 1.75, 2.5, 3.5, 5.0, 6.0] * 8, device=DEV)
+    x[3, 1::3] *= -1
+    x[4, :16] = 0.0
+    x[4, 16] = -0.0
+    x[5] = x[5] * 3e4
+    main = x.cpu().float()
+    q = run_act(x, "nvfp4", Kd, write_grid=True)
+    check_nvfp4_act(q, main)
+    assert float(q.rowscale[0]) == 1.0 and int(q.scales[0, 0]) == 0x08
+    q8 = run_act(x, "fp8_e4m3", Kd)
+    r8 = fp8.quantize(main, axis=-1)
+    assert torch.equal(q8.data.cpu(), r8.data.view(torch.uint8)) and torch.equal(q8.rowscale.cpu(), r8.scale.reshape(-1))
+
+
+# ----------------------------------------------------------------------------- GEMMs
+
+def make_weight(fmt, N, Kd, k, bias=True):
+    W = torch.randn(N, Kd, generator=_gen) * 0.05
+    km = Kd - k
+    parts = quantize_weight(W[:, :km], fmt, "layer")
+    if k:
+        parts["weight_outlier"] = W[:, km:].to(torch.bfloat16)
+    if bias:
+        parts["bias"] = torch.randn(N, generator=_gen)
+    if fmt == "nvfp4":
+        main = nvfp4.dequantize(parts["weight_packed"], parts["weight_scale"], parts["weight_global_scale"])
+    elif fmt == "fp8_e4m3":
+        main = parts["weight_fp8"].float() * parts["weight_scale"]
+    else:
+        main = parts["weight"].float()
+    return QWeight.from_artifact(fmt, parts, km, DEV), main, parts
+
+
+def ref_gemm(x, w_fmt, a_fmt, main, parts, k):
+    """The emulator's forward (EmulatedLinear.forward without transforms): fp32."""
+    x = x.cpu().float()
+    km = x.shape[1] - k
+    m = x[:, :km]
+    if main.shape[1] != km:
+        m = F.pad(m, (0, main.shape[1] - km))
+    y = activation.fake_quant(m, a_fmt) @ main.T
+    if k:
+        y = y + bf16.quantize_dequantize(x[:, km:]) @ parts["weight_outlier"].float().T
+    if "bias" in parts:
+        y = y + parts["bias"]
+    return y
+
+
+def check_gemm(y, ref):
+    assert torch.isfinite(y).all(), "unwritten (NaN-poisoned) or non-finite outputs"
+    y = y.cpu()
+    if y.dtype == torch.float32:
+        err = ((y - ref).norm() / ref.norm()).item()
+        assert err <= GEMM_RTOL, f"relative error {err:.2e} > {GEMM_RTOL}"
+    else:
+        lim = ref.abs() * 2.0 ** -8 + 1e-30
+        bad = (y.float() - ref).abs() > lim
+        assert not bad.any(), f"bf16 output off by more than one rounding at {bad.nonzero()[:5].tolist()}"
+
+
+def poisoned(T, N, dtype):
+    return torch.full((T, N), float("nan"), dtype=dtype, device=DEV)
+
+
+GEMM_CASES = [
+    # w, a, T, N, K, k, config (None: the heuristic)
+    ("nvfp4", "nvfp4", 5, 64, 96, 0, None),
+    ("nvfp4", "nvfp4", 9, 70, 200, 8, GemmConfig(32, 16, 64, split_k=2)),
+    ("nvfp4", "nvfp4", 9, 70, 200, 8, GemmConfig(32, 16, 64, split_k=3, use_grid=True)),
+    ("fp8_e4m3", "fp8_e4m3", 6, 48, 160, 16, GemmConfig(16, 16, 32, split_k=3)),
+    ("nvfp4", "fp8_e4m3", 6, 48, 160, 16, None),
+    ("nvfp4", "bf16", 6, 48, 160, 16, None),
+    ("fp8_e4m3", "nvfp4", 6, 48, 170, 10, None),
+    ("bf16", "nvfp4", 6, 48, 160, 0, None),
+]
+
+
+@pytest.mark.parametrize("wf,af,T,N,Kd,k,cfg", GEMM_CASES)
+def test_gemm_matches_emulator(wf, af, T, N, Kd, k, cfg):
+    qw, main, parts = make_weight(wf, N, Kd, k)
+    for out_dtype in (torch.float32, torch.bfloat16):
+        x = rnd(T, Kd)                                      # fresh input for every check
+        q = act_quant(x, af, km=Kd - k, write_grid=bool(cfg and cfg.use_grid), write_packed=not (cfg and cfg.use_grid))
+        y = qgemm(q, qw, out_dtype=out_dtype, config=cfg, out=poisoned(T, N, out_dtype))
+        check_gemm(y, ref_gemm(x, wf, af, main, parts, k))
+
+
+def test_splitk_deterministic_and_counters_reset():
+    qw, main, parts = make_weight("nvfp4", 40, 256, 16)
+    x = rnd(7, 256)
+    q = act_quant(x, "nvfp4", km=240)
+    cfg = GemmConfig(16, 16, 32, split_k=4)
+    y1 = qgemm(q, qw, config=cfg, out=poisoned(7, 40, torch.float32))
+    y2 = qgemm(q, qw, config=cfg, out=poisoned(7, 40, torch.float32))
+    assert torch.equal(y1, y2)
+    assert int(K._scratch(y1.device, 0).cnt.abs().sum()) == 0
+    check_gemm(y1, ref_gemm(x, "nvfp4", "nvfp4", main, parts, 16))
+
+
+def test_interpreter_is_on_without_cuda():
+    if not torch.cuda.is_available():
+        assert K.INTERPRET and os.environ.get("TRITON_INTERPRET") == "1"
+
+
+def test_native_blackwell_selection():
+    """The tl.dot_scaled path is chosen only on sm_100 / sm_120 (never here: it is untested)."""
+    from qwc.backends.triton.kernels.native_blackwell import native_supported
+    assert not native_supported(torch.device("cpu"))
+    if CUDA:
+        major = torch.cuda.get_device_capability()[0]
+        assert native_supported(torch.device("cuda")) == (major in (10, 12))
+
+
+# ----------------------------------------------------------------------------- GPU only: real shapes, graphs
+
+BLOCK_SHAPES = [  # T, N, K (Fast-WAM video / action, LingBot-VA)
+    (98, 3072, 3072), (98, 14336, 3072), (98, 3072, 14336), (294, 3072, 3072), (32, 3072, 1024), (32, 1024, 4096),
+    (128, 3072, 3072),
+]
+
+
+@needs_cuda
+@pytest.mark.parametrize("T,N,Kd", BLOCK_SHAPES)
+@pytest.mark.parametrize("wf,af", [("nvfp4", "nvfp4"), ("fp8_e4m3", "fp8_e4m3")])
+def test_gpu_block_shapes(T, N, Kd, wf, af):
+    k = 32
+    qw, main, parts = make_weight(wf, N, Kd, k)
+    x = rnd(T, Kd).to(torch.bfloat16)
+    smooth = (torch.rand(Kd, generator=_gen) + 0.5).to(DEV)
+    perm = torch.randperm(Kd, generator=_gen).to(torch.int32).to(DEV)
+    km = Kd - k
+    xt = ref_transform(x, smooth, perm, False)
+    cfg = K.default_config(T, N, padded(km) if wf == "nvfp4" else km, wf, af, torch.device(DEV))
+    q = act_quant(x, af, km=km, smooth=smooth, perm=perm, write_grid=cfg.use_grid, write_packed=True, debug=True)
+    assert torch.equal(q.debug.cpu()[:, :km], xt[:, :km])
+    if af == "nvfp4":
+        check_nvfp4_act(q, F.pad(xt[:, :km], (0, padded(km) - km)))
+    else:
+        r8 = fp8.quantize(xt[:, :km], axis=-1)
+        assert torch.equal(q.data.cpu(), r8.data.view(torch.uint8))
+    for dt in (torch.float32, torch.bfloat16):
+        y = qgemm(q, qw, out_dtype=dt, config=cfg, out=poisoned(T, N, dt))
+        check_gemm(y, ref_gemm(xt, wf, af, main, parts, k))
+
+
+@needs_cuda
+@pytest.mark.parametrize("Kd", [1024, 4096, 3072, 14336])
+def test_gpu_hadamard_act_quant(Kd):
+    x = rnd(33, Kd).to(torch.bfloat16)
+    q = run_act(x, "nvfp4", Kd, rot=True, write_grid=True)
+    xt = ref_transform(x, None, None, True)
+    if (Kd & (Kd - 1)) == 0:
+        assert torch.equal(q.debug.cpu(), xt)
+        check_nvfp4_act(q, xt)
+    else:
+        torch.testing.assert_close(q.debug.cpu(), xt, rtol=1e-6, atol=1e-6)
+        check_nvfp4_act(q, q.debug.cpu())
+
+
+@needs_cuda
+def test_gpu_cuda_graph_capture():
+    T, N, Kd, k = 98, 3072, 3072, 32
+    qw, main, parts = make_weight("nvfp4", N, Kd, k)
+    cfg = K.default_config(T, N, padded(Kd - k), "nvfp4", "nvfp4", torch.device(DEV))
+    x = rnd(T, Kd).to(torch.bfloat16)
+
+    def f(inp):
+        q = act_quant(inp, "nvfp4", km=Kd - k, write_grid=cfg.use_grid, write_packed=not cfg.use_grid)
+        return qgemm(q, qw, out_dtype=torch.bfloat16, config=cfg)
+
+    f(x)
+    torch.cuda.synchronize()
+    g = torch.cuda.CUDAGraph()
+    with torch.cuda.graph(g):
+        y = f(x)
+    for _ in range(3):
+        x.copy_(rnd(T, Kd).to(torch.bfloat16))
+        y.fill_(float("nan"))
+        g.replay()
+        torch.cuda.synchronize()
+        assert torch.equal(y, f(x))
+        check_gemm(y, ref_gemm(x, "nvfp4", "nvfp4", main, parts, k))

@@ -78,7 +78,7 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--calib-size", type=int, default=32)
     c.add_argument("--backend", default="emulator")
     c.add_argument("--out", default="qwc-out")
-    c.add_argument("--seed", type=int, default=0)
+    c.add_argument("--seed", type=int, default=42, help="protocol seed: draws D_cal, seeds random init and bootstraps")
     c.add_argument("--force", action="store_true", help="replace an existing output directory")
     c.add_argument("--quiet", action="store_true", help="no progress bars")
     c.set_defaults(fn=_cmd_compile)

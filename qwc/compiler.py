@@ -108,7 +108,7 @@ def descriptors(plan: QuantPlan) -> dict:
 
 def compile(arch: str = "fastwam", config: str | None = None, checkpoint: str | None = None,
             recipe: str | None = None, calib: str | None = None, backend: str = "emulator",
-            out: str | Path = "qwc-out", seed: int = 0, force: bool = False, progress: bool = True,
+            out: str | Path = "qwc-out", seed: int = 42, force: bool = False, progress: bool = True,
             calib_size: int = DEFAULT_CALIB_SIZE, pipeline: str | None = None) -> Artifact:
     """Compile a WAM to an artifact directory and return it (the same object `qwc compile` writes)."""
     reg = registry()

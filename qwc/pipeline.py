@@ -81,6 +81,23 @@ class CompileState:
             self.cache[key] = cal.run(self.arch, self.calibration)
         return self.cache[key]
 
+    def emulated_model(self, protect=None):
+        """The emulator's model of the plan and weights so far; ``protect`` = (stream, steps, format, fqns) applies a
+        trial schedule on a copy of the plan (the state's own plan is untouched)."""
+        import copy
+        from qwc.backends.emulator.backend import quantize_model
+        from .lowering import lower
+        plan = self.plan
+        if protect is not None:
+            stream, steps, fmt, fqns = protect
+            plan = copy.deepcopy(plan)
+            plan.schedules[stream].protected_steps = list(steps)
+            plan.schedules[stream].protected_format = fmt
+            for f in fqns:
+                plan.layers[f].a_format_protected = fmt
+        model = copy.deepcopy(self.model)
+        return quantize_model(model, plan, lower(self)).eval()
+
     def transforms_changed(self) -> None:
         self.cache["transform_version"] = self.cache.get("transform_version", 0) + 1
 

@@ -182,8 +182,41 @@ class FastWAMPlugin(ArchPlugin):
         lw = self.loss_weights
         return {"video": lv, "action": la, "total": lw["video"] * lv + lw["action"] * la}
 
+    # --- the push2d benchmark (the tiny config's shapes are push2d's: 48 x 16 x 16 latents, 2-D actions) ----------
+    benchmark_configs = ("tiny",)
+
+    def bundled_checkpoint(self, config):
+        """The checkpoint trained on push2d by scripts/train_fastwam_push2d.py, shipped in the package."""
+        from pathlib import Path
+        if config in self.benchmark_configs:
+            import qwc
+            path = Path(qwc.__file__).resolve().parent / "data" / "fastwam_push2d.pt"
+            return str(path) if path.is_file() else None
+        return None
+
+    def _check_benchmark(self, model):
+        if model.qwc_config not in self.benchmark_configs:
+            from qwc.errors import PipelineError
+            raise PipelineError(f"fastwam config {model.qwc_config!r} has no closed-loop benchmark (push2d runs the "
+                                f"{', '.join(self.benchmark_configs)} config)")
+
+    def benchmark_roles(self, protocol_seed, **sizes):
+        from qwc.bench.push2d import data_roles
+        return data_roles(protocol_seed, **sizes)
+
+    def closed_loop(self, model, seeds, task=None):
+        """Run push2d episodes from the given initial-state seeds; returns the per-episode success (bool array)."""
+        self._check_benchmark(model)
+        from qwc.bench.push2d import rollout
+        from qwc.bench.wam_adapter import make_policy_fn
+        return rollout(make_policy_fn(self, model), task or "push_long", list(seeds), progress=False)["success"]
+
     def calibration_set(self, model, n, seed):
-        """Synthetic calibration trajectories (seeded Gaussian latents) for a model with no bundled data set."""
+        """D_cal: push2d expert trajectories of the D_cal seeds of protocol seed ``seed`` for the benchmark configs;
+        seeded Gaussian latents for the others (which have no benchmark)."""
+        if model.qwc_config in self.benchmark_configs:
+            from qwc.bench.wam_adapter import calibration_set
+            return calibration_set(self, model, n, protocol_seed=seed)
         cfg = model.cfg
         out = []
         for i in range(n):

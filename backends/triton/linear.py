@@ -113,13 +113,15 @@ class TritonLinear(nn.Module):
 
     # ------------------------------------------------------------------ plumbing
     def _apply(self, fn, recurse=True):
-        """Keep every buffer's dtype across model.to(dtype) / .half() (packed bits, fp32 scales, int32 perm)."""
-        dtypes = {k: b.dtype for k, b in self._buffers.items() if b is not None}
-        super()._apply(fn, recurse)
-        for k, dt in dtypes.items():
-            b = self._buffers[k]
-            if b is not None and b.dtype != dt:
-                self._buffers[k] = b.to(dt)
+        """Device moves apply; dtype casts (model.to(bfloat16), .half()) do not touch these buffers (packed bits,
+        fp32 scales / smoothing / bias, int32 permutation), which keep their values exactly."""
+        for k, b in self._buffers.items():
+            if b is None:
+                continue
+            nb = fn(b)
+            if nb.dtype != b.dtype:
+                nb = b.to(nb.device)
+            self._buffers[k] = nb
         self._qw = None
         return self
 

@@ -137,8 +137,8 @@ def _fp8_mma_ok(device) -> bool:
 def default_config(T: int, N: int, KQ: int, w_fmt: str, a_fmt: str, device=None) -> GemmConfig:
     """Tile heuristic (tuned on H100 by benchmarks/bench_blocks.py; see docs/benchmarks.md)."""
     if INTERPRET:
-        BT = min(64, max(16, triton.next_power_of_2(T)))
-        return GemmConfig(BN=32, BT=BT, BK=64, split_k=1, num_warps=4, num_stages=1)
+        BT = min(64, max(16, triton.next_power_of_2(T)))   # the interpreter pays per program: few, large tiles
+        return GemmConfig(BN=64, BT=BT, BK=128, split_k=1, num_warps=4, num_stages=1)
     BT = min(128, max(16, triton.next_power_of_2(T)))
     fp8_native = w_fmt == "fp8_e4m3" and a_fmt == "fp8_e4m3"
     if BT >= 128:

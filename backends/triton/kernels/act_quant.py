@@ -1,6 +1,6 @@
 """Fused per-token activation quantizer: (online Hadamard) -> / smoothing -> permutation -> main / outlier split ->
 NVFP4 (packed codes + e4m3 block scales + per-token fp32 scale) or FP8 E4M3 per token or BF16, plus the BF16 outlier
-columns. One program per token row; no host synchronisation (CUDA-graph capturable).
+columns. One program per token row (ROWS rows in the interpreter); no host synchronisation (CUDA-graph capturable).
 
 Bit-identity with qwc (``backends/emulator/linear.py`` + ``qwc.formats.activation``):
 
@@ -18,6 +18,7 @@ Bit-identity with qwc (``backends/emulator/linear.py`` + ``qwc.formats.activatio
 """
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass
 from typing import Optional
 
@@ -28,6 +29,7 @@ import triton.language as tl
 from .common import e2m1_round, e4m3_round, f32_to_bf16_rne
 
 FMT_CODES = {"nvfp4": 0, "fp8_e4m3": 1, "bf16": 2}
+_INTERP = os.environ.get("TRITON_INTERPRET", "0") == "1"
 PTS_MIN = 2.0 ** -120
 
 
@@ -47,16 +49,17 @@ def _fwht_rows(v, R: tl.constexpr, P: tl.constexpr, LOGP: tl.constexpr):
 
 
 @triton.jit
-def _xt(row_ptr, smooth_ptr, perm_ptr, j, mask, APPLY_SMOOTH: tl.constexpr, HAS_PERM: tl.constexpr):
-    """Transformed (quantizer-input) values at positions j: src = perm[j]; x[src] (/ smooth[src])."""
+def _xt(base_ptr, row_off, rmask, smooth_ptr, perm_ptr, j, jmask, APPLY_SMOOTH: tl.constexpr, HAS_PERM: tl.constexpr):
+    """Transformed (quantizer-input) values [ROWS, CHUNK] at columns j: src = perm[j]; x[row, src] (/ smooth[src])."""
     if HAS_PERM:
-        src = tl.load(perm_ptr + j, mask=mask, other=0)
+        src = tl.load(perm_ptr + j, mask=jmask, other=0)
     else:
         src = j
-    v = tl.load(row_ptr + src, mask=mask, other=0.0).to(tl.float32)
+    m = rmask[:, None] & jmask[None, :]
+    v = tl.load(base_ptr + row_off[:, None] + src[None, :], mask=m, other=0.0).to(tl.float32)
     if APPLY_SMOOTH:
-        s = tl.load(smooth_ptr + src, mask=mask, other=1.0)
-        v = tl.math.div_rn(v, s)
+        s = tl.load(smooth_ptr + src, mask=jmask, other=1.0)
+        v = tl.math.div_rn(v, s[None, :])
     return v
 
 
@@ -64,21 +67,23 @@ def _xt(row_ptr, smooth_ptr, perm_ptr, j, mask, APPLY_SMOOTH: tl.constexpr, HAS_
 def _act_quant_kernel(
     x_ptr, stride_x, scratch_ptr, hbt_ptr, smooth_ptr, perm_ptr,
     q_ptr, stride_q, sc_ptr, stride_sc, g_ptr, stride_g, rs_ptr, xo_ptr, stride_xo, dbg_ptr,
-    K, KM, KP, inv_sqrt_n,
+    T, K, KM, KP, inv_sqrt_n,
     FMT: tl.constexpr, ROT: tl.constexpr, HM: tl.constexpr, M_PAD: tl.constexpr, P: tl.constexpr,
     LOGP: tl.constexpr, HAS_SMOOTH: tl.constexpr, HAS_PERM: tl.constexpr, HAS_OUT: tl.constexpr,
     WRITE_PACKED: tl.constexpr, WRITE_GRID: tl.constexpr, DEBUG: tl.constexpr, CHUNK: tl.constexpr,
+    ROWS: tl.constexpr,
 ):
-    row = tl.program_id(0).to(tl.int64)
-    x_row = x_ptr + row * stride_x
+    rows = tl.program_id(0).to(tl.int64) * ROWS + tl.arange(0, ROWS)
+    rmask = rows < T
 
-    # ---- stage A: online Hadamard (x @ H_n) and smoothing into an fp32 scratch row -----------------------------
+    # ---- stage A (ROWS == 1): online Hadamard (x @ H_n) and smoothing into an fp32 scratch row -------------------
     if ROT:
+        row = tl.program_id(0).to(tl.int64)
         i = tl.arange(0, M_PAD)[:, None]
         jj = tl.arange(0, P)[None, :]
         idx = i * P + jj
-        rmask = (i < HM) & (jj < P)
-        v = tl.load(x_row + idx, mask=rmask, other=0.0).to(tl.float32)
+        hmask = (i < HM) & (jj < P)
+        v = tl.load(x_ptr + row * stride_x + idx, mask=hmask, other=0.0).to(tl.float32)
         v = _fwht_rows(v, M_PAD, P, LOGP)
         if HM > 1:
             ii = tl.arange(0, M_PAD)
@@ -86,79 +91,85 @@ def _act_quant_kernel(
             v = tl.dot(hbt, v, input_precision="ieee")
         v = v * inv_sqrt_n
         if HAS_SMOOTH:
-            s = tl.load(smooth_ptr + idx, mask=rmask, other=1.0)
+            s = tl.load(smooth_ptr + idx, mask=hmask, other=1.0)
             v = tl.math.div_rn(v, s)
-        tl.store(scratch_ptr + row * K + idx, v, mask=rmask)
+        tl.store(scratch_ptr + row * K + idx, v, mask=hmask)
         tl.debug_barrier()
-        src_row = scratch_ptr + row * K
+        base = scratch_ptr
+        row_off = rows * K
     else:
-        src_row = x_row
+        base = x_ptr
+        row_off = rows * stride_x
     APPLY_SMOOTH: tl.constexpr = HAS_SMOOTH and not ROT
 
     # ---- pass 1: per-token amax of the main part ----------------------------------------------------------------
-    amax = tl.zeros((CHUNK,), dtype=tl.float32)
+    amax = tl.zeros((ROWS, CHUNK), dtype=tl.float32)
     for c0 in range(0, KM, CHUNK):
         j = c0 + tl.arange(0, CHUNK)
-        v = _xt(src_row, smooth_ptr, perm_ptr, j, j < KM, APPLY_SMOOTH, HAS_PERM)
+        v = _xt(base, row_off, rmask, smooth_ptr, perm_ptr, j, j < KM, APPLY_SMOOTH, HAS_PERM)
         amax = tl.maximum(amax, tl.abs(v))
-    amax_s = tl.max(amax, axis=0)
+    amax_r = tl.max(amax, axis=1)                                                   # [ROWS]
 
     # ---- pass 2: quantize -------------------------------------------------------------------------------------------
     if FMT == 0:
-        pts = tl.maximum(tl.math.div_rn(amax_s, 2688.0), 7.52316384526264e-37)  # 2**-120 = nvfp4.PTS_MIN
-        pts = tl.where(amax_s == 0.0, 1.0, pts)
-        inv_pts = tl.math.div_rn(1.0, pts)
-        tl.store(rs_ptr + row, pts)
+        pts = tl.maximum(tl.math.div_rn(amax_r, 2688.0), 7.52316384526264e-37)   # 2**-120 = nvfp4.PTS_MIN
+        pts = tl.where(amax_r == 0.0, 1.0, pts)
+        inv_pts = tl.math.div_rn(tl.full((ROWS,), 1.0, tl.float32), pts)
+        tl.store(rs_ptr + rows, pts, mask=rmask)
         for c0 in range(0, KP, CHUNK):
             j = c0 + tl.arange(0, CHUNK)
-            v = _xt(src_row, smooth_ptr, perm_ptr, j, j < KM, APPLY_SMOOTH, HAS_PERM)
+            v = _xt(base, row_off, rmask, smooth_ptr, perm_ptr, j, j < KM, APPLY_SMOOTH, HAS_PERM)
             if DEBUG:
-                tl.store(dbg_ptr + row * KP + j, v, mask=j < KP)
-            blk = tl.reshape(v, (CHUNK // 16, 16))
-            bamax = tl.max(tl.abs(blk), axis=1)
-            sc = tl.math.div_rn(tl.math.div_rn(bamax, 6.0), pts)
+                tl.store(dbg_ptr + rows[:, None] * KP + j[None, :], v, mask=rmask[:, None] & (j[None, :] < KP))
+            blk = tl.reshape(v, (ROWS, CHUNK // 16, 16))
+            bamax = tl.max(tl.abs(blk), axis=2)                                      # [ROWS, CHUNK/16]
+            sc = tl.math.div_rn(tl.math.div_rn(bamax, 6.0), pts[:, None])
             sc = tl.minimum(tl.maximum(sc, 0.015625), 448.0)
             s8v, s8b = e4m3_round(sc)
-            recip = tl.math.div_rn(inv_pts, s8v)
-            d = blk * recip[:, None]
+            recip = tl.math.div_rn(inv_pts[:, None] + tl.zeros_like(s8v), s8v)
+            d = blk * recip[:, :, None]
             d = tl.minimum(tl.maximum(d, -6.0), 6.0)
             val, code = e2m1_round(d)
             if WRITE_PACKED:
-                lo, hi = tl.split(tl.reshape(code, (CHUNK // 2, 2)))
+                lo, hi = tl.split(tl.reshape(code, (ROWS, CHUNK // 2, 2)))
                 packed = (lo | (hi << 4)).to(tl.uint8)
                 jp = c0 // 2 + tl.arange(0, CHUNK // 2)
-                tl.store(q_ptr + row * stride_q + jp, packed, mask=jp < KP // 2)
+                tl.store(q_ptr + rows[:, None] * stride_q + jp[None, :], packed,
+                         mask=rmask[:, None] & (jp[None, :] < KP // 2))
                 js = c0 // 16 + tl.arange(0, CHUNK // 16)
-                tl.store(sc_ptr + row * stride_sc + js, s8b, mask=js < KP // 16)
+                tl.store(sc_ptr + rows[:, None] * stride_sc + js[None, :], s8b,
+                         mask=rmask[:, None] & (js[None, :] < KP // 16))
             if WRITE_GRID:
-                g = tl.reshape(val * s8v[:, None], (CHUNK,)).to(tl.float16)   # exact: <= 6 significant bits
-                tl.store(g_ptr + row * stride_g + j, g, mask=j < KP)
+                g = tl.reshape(val * s8v[:, :, None], (ROWS, CHUNK)).to(tl.float16)   # exact: <= 6 significant bits
+                tl.store(g_ptr + rows[:, None] * stride_g + j[None, :], g, mask=rmask[:, None] & (j[None, :] < KP))
     elif FMT == 1:
-        scale = tl.math.div_rn(amax_s, 448.0)
+        scale = tl.math.div_rn(amax_r, 448.0)
         scale = tl.where(scale == 0.0, 1.0, scale)
-        tl.store(rs_ptr + row, scale)
+        tl.store(rs_ptr + rows, scale, mask=rmask)
         for c0 in range(0, KM, CHUNK):
             j = c0 + tl.arange(0, CHUNK)
-            v = _xt(src_row, smooth_ptr, perm_ptr, j, j < KM, APPLY_SMOOTH, HAS_PERM)
+            v = _xt(base, row_off, rmask, smooth_ptr, perm_ptr, j, j < KM, APPLY_SMOOTH, HAS_PERM)
             if DEBUG:
-                tl.store(dbg_ptr + row * KP + j, v, mask=j < KM)
-            d = tl.minimum(tl.maximum(tl.math.div_rn(v, scale), -448.0), 448.0)
+                tl.store(dbg_ptr + rows[:, None] * KP + j[None, :], v, mask=rmask[:, None] & (j[None, :] < KM))
+            d = tl.minimum(tl.maximum(tl.math.div_rn(v, scale[:, None]), -448.0), 448.0)
             _, bits = e4m3_round(d)
-            tl.store(q_ptr + row * stride_q + j, bits, mask=j < KM)
+            tl.store(q_ptr + rows[:, None] * stride_q + j[None, :], bits, mask=rmask[:, None] & (j[None, :] < KM))
     else:
         for c0 in range(0, KM, CHUNK):
             j = c0 + tl.arange(0, CHUNK)
-            v = _xt(src_row, smooth_ptr, perm_ptr, j, j < KM, APPLY_SMOOTH, HAS_PERM)
+            v = _xt(base, row_off, rmask, smooth_ptr, perm_ptr, j, j < KM, APPLY_SMOOTH, HAS_PERM)
             if DEBUG:
-                tl.store(dbg_ptr + row * KP + j, v, mask=j < KM)
-            tl.store(q_ptr + row * stride_q + j, f32_to_bf16_rne(v), mask=j < KM)
+                tl.store(dbg_ptr + rows[:, None] * KP + j[None, :], v, mask=rmask[:, None] & (j[None, :] < KM))
+            tl.store(q_ptr + rows[:, None] * stride_q + j[None, :], f32_to_bf16_rne(v),
+                     mask=rmask[:, None] & (j[None, :] < KM))
 
     # ---- the BF16 outlier channels [KM, K) ----------------------------------------------------------------------
     if HAS_OUT:
         for c0 in range(KM, K, CHUNK):
             j = c0 + tl.arange(0, CHUNK)
-            v = _xt(src_row, smooth_ptr, perm_ptr, j, j < K, APPLY_SMOOTH, HAS_PERM)
-            tl.store(xo_ptr + row * stride_xo + (j - KM), f32_to_bf16_rne(v), mask=j < K)
+            v = _xt(base, row_off, rmask, smooth_ptr, perm_ptr, j, j < K, APPLY_SMOOTH, HAS_PERM)
+            tl.store(xo_ptr + rows[:, None] * stride_xo + (j[None, :] - KM), f32_to_bf16_rne(v),
+                     mask=rmask[:, None] & (j[None, :] < K))
 
 
 # ------------------------------------------------------------------------------------------------ host side
@@ -213,7 +224,8 @@ class QAct:
 def act_quant(x2: torch.Tensor, fmt: str, *, km: int, smooth: Optional[torch.Tensor] = None,
               perm: Optional[torch.Tensor] = None, rotation: Optional[Rotation] = None,
               write_packed: bool = True, write_grid: bool = False, debug: bool = False,
-              chunk: Optional[int] = None, num_warps: Optional[int] = None) -> QAct:
+              chunk: Optional[int] = None, num_warps: Optional[int] = None,
+              rows: Optional[int] = None) -> QAct:
     """Quantize x2 [T, K] (fp32 / bf16 / fp16, rows contiguous) per token. ``km`` = K - k (outliers: the trailing k
     transformed channels). perm: int32 [K] (src index of each transformed channel); smooth: fp32 [K] (rotated coords)."""
     assert x2.dim() == 2 and x2.stride(1) == 1
@@ -245,12 +257,15 @@ def act_quant(x2: torch.Tensor, fmt: str, *, km: int, smooth: Optional[torch.Ten
         M_PAD, P, HM = 1, 1, 1
     if chunk is None:
         chunk = 512 if KM >= 2048 else (256 if KM >= 256 else 64)
+    if rows is None:
+        rows = 1 if (rot or not _INTERP) else 16       # the interpreter pays per program: batch rows there
+    assert rows == 1 or not rot
     if num_warps is None:
         num_warps = 8 if (K >= 4096 or (rot and M_PAD * P >= 4096)) else 4
     if T == 0:
         return QAct(fmt, T, KM, KP, data, scales, rowscale, grid, outl, dbg)
     dummy = rowscale if rowscale is not None else data
-    _act_quant_kernel[(T,)](
+    _act_quant_kernel[(triton.cdiv(T, rows),)](
         x2, x2.stride(0), scratch if rot else dummy, rotation.hbt if rot else dummy,
         smooth if smooth is not None else dummy, perm if perm is not None else dummy,
         data if data is not None else dummy, data.stride(0) if data is not None else 0,
@@ -259,9 +274,9 @@ def act_quant(x2: torch.Tensor, fmt: str, *, km: int, smooth: Optional[torch.Ten
         rowscale if rowscale is not None else dummy,
         outl if outl is not None else dummy, outl.stride(0) if outl is not None else 0,
         dbg if dbg is not None else dummy,
-        K, KM, KP, rotation.inv_sqrt_n if rot else 1.0,
+        T, K, KM, KP, rotation.inv_sqrt_n if rot else 1.0,
         FMT=fc, ROT=rot, HM=HM, M_PAD=M_PAD, P=P, LOGP=max(P.bit_length() - 1, 0),
         HAS_SMOOTH=smooth is not None, HAS_PERM=perm is not None, HAS_OUT=k_out > 0,
-        WRITE_PACKED=write_packed, WRITE_GRID=write_grid, DEBUG=debug, CHUNK=chunk, num_warps=num_warps,
+        WRITE_PACKED=write_packed, WRITE_GRID=write_grid, DEBUG=debug, CHUNK=chunk, ROWS=rows, num_warps=num_warps,
     )
     return QAct(fmt, T, KM, KP, data, scales, rowscale, grid, outl, dbg)

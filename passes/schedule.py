@@ -33,8 +33,8 @@ class Schedule(Pass):
     name = "schedule"
     requires = ("formats",)
     provides = ("schedule",)
-    stream: str = "action"
-    k: int = 1
+    stream: str = "default"   # a stream name, or "default": every stream the arch protects by default
+    k: int = 0                # protected steps; 0 = the arch's default for that stream
     protected: str = "fp8_e4m3"
     method: str = "replay"
     task: str = ""            # closed-loop task for rollouts and the audit ("" = the arch's default)
@@ -45,8 +45,8 @@ class Schedule(Pass):
     def __post_init__(self):
         if self.method not in METHODS:
             raise PipelineError(f"schedule: unknown method {self.method!r} (known: {', '.join(METHODS)})")
-        if self.k < 1:
-            raise PipelineError(f"schedule: k={self.k} must be at least 1")
+        if self.k < 0:
+            raise PipelineError(f"schedule: k={self.k} must be positive (0 = the arch's default)")
 
     # -- helpers ------------------------------------------------------------------------------------------------
     def _env(self, state):
@@ -56,48 +56,60 @@ class Schedule(Pass):
                                 f"{state.arch.name!r} has no rollout environment (use method=synthetic)")
         return env
 
-    def _rollout_calls(self, state, model, seeds, mode_specs):
-        with record_calls(model, mode_specs, {self.stream}) as calls:
+    def _rollout_calls(self, state, model, seeds, mode_specs, stream):
+        with record_calls(model, mode_specs, {stream}) as calls:
             self._env(state)(model, seeds, self.task or None)
         return calls
 
+    def plan_streams(self, state) -> dict[str, int]:
+        defaults = state.arch.schedule_defaults(state.model)
+        if self.stream == "default":
+            return dict(defaults) if self.k == 0 else {s: self.k for s in defaults}
+        if self.k == 0 and self.stream not in defaults:
+            raise PipelineError(f"schedule: arch {state.arch.name!r} has no default k for stream {self.stream!r}")
+        return {self.stream: self.k or defaults[self.stream]}
+
     def run(self, state: CompileState) -> None:
+        for stream, k in self.plan_streams(state).items():
+            self.run_stream(state, stream, k)
+
+    def run_stream(self, state: CompileState, stream: str, k: int) -> None:
         plan = state.plan
-        if self.stream not in plan.schedules:
-            raise PipelineError(f"schedule: unknown stream {self.stream!r} (streams: {', '.join(plan.schedules)})")
-        sched = plan.schedules[self.stream]
-        if self.k > sched.steps:
-            raise PipelineError(f"schedule: k={self.k} is above the {self.stream} stream's {sched.steps} steps")
-        modes = [m for m in state.arch.modes(state.model) if m.stream == self.stream]
+        if stream not in plan.schedules:
+            raise PipelineError(f"schedule: unknown stream {stream!r} (streams: {', '.join(plan.schedules)})")
+        sched = plan.schedules[stream]
+        if k > sched.steps:
+            raise PipelineError(f"schedule: k={k} is above the {stream} stream's {sched.steps} steps")
+        modes = [m for m in state.arch.modes(state.model) if m.stream == stream]
         mode_names = {m.name for m in modes}
         targets = [f for f, lp in plan.layers.items() if lp.a_format == "nvfp4" and set(lp.modes) & mode_names]
         if not targets:
-            raise PipelineError(f"schedule: no NVFP4-activation Linear runs in the {self.stream} stream")
+            raise PipelineError(f"schedule: no NVFP4-activation Linear runs in the {stream} stream")
         q0 = state.emulated_model()
         fp = state.model
         # synthetic profile: open-loop FP sampler states on D_cal
-        with record_calls(fp, modes, {self.stream}) as calls:
+        with record_calls(fp, modes, {stream}) as calls:
             for traj in state.bar(state.calibration, desc="profile (synthetic)"):
                 state.arch.policy(fp, state.arch.trajectory_obs(traj))
-        s_syn = replay(calls, q0, fp, self.stream, sched.steps)
-        incumbent = topk_steps(s_syn, self.k)
+        s_syn = replay(calls, q0, fp, stream, sched.steps)
+        incumbent = topk_steps(s_syn, k)
         ev = {"targets": len(targets), "S_syn": s_syn, "incumbent": incumbent}
         chosen, how = incumbent, "synthetic"
         if self.method != "synthetic":
             roles = state.arch.benchmark_roles(self.protocol_seed, n_prof=self.rollouts, n_val=self.val_episodes)
             ev["protocol_seed"] = self.protocol_seed
             if self.method == "observational":
-                q_inc = state.emulated_model(protect=(self.stream, incumbent, self.protected, targets))
-                obs_calls = self._rollout_calls(state, q_inc, roles.prof, modes)
-                s_obs = replay(obs_calls, q_inc, fp, self.stream, sched.steps)
-                chosen, how = topk_steps(s_obs, self.k), "observational"
+                q_inc = state.emulated_model(protect=(stream, incumbent, self.protected, targets))
+                obs_calls = self._rollout_calls(state, q_inc, roles.prof, modes, stream)
+                s_obs = replay(obs_calls, q_inc, fp, stream, sched.steps)
+                chosen, how = topk_steps(s_obs, k), "observational"
                 ev["S_obs"] = s_obs
             else:
-                fp_calls = self._rollout_calls(state, fp, roles.prof, modes)
-                s_rep = replay(fp_calls, q0, fp, self.stream, sched.steps)
-                q0_calls = self._rollout_calls(state, q0, roles.prof, modes)
-                s_rep_q0 = replay(q0_calls, q0, fp, self.stream, sched.steps)
-                t_replay = topk_steps(s_rep, self.k)
+                fp_calls = self._rollout_calls(state, fp, roles.prof, modes, stream)
+                s_rep = replay(fp_calls, q0, fp, stream, sched.steps)
+                q0_calls = self._rollout_calls(state, q0, roles.prof, modes, stream)
+                s_rep_q0 = replay(q0_calls, q0, fp, stream, sched.steps)
+                t_replay = topk_steps(s_rep, k)
                 ev.update({"S_replay": s_rep, "S_replay_lowbit_states": s_rep_q0,
                            "delta_prof": [abs(a - b) for a, b in zip(s_rep, s_rep_q0)], "T_replay": t_replay,
                            "recorded_states": len(fp_calls)})
@@ -107,7 +119,7 @@ class Schedule(Pass):
                 else:
                     succ = {}
                     for name, steps in (("incumbent", incumbent), ("replay", t_replay)):
-                        qm = state.emulated_model(protect=(self.stream, steps, self.protected, targets))
+                        qm = state.emulated_model(protect=(stream, steps, self.protected, targets))
                         succ[name] = float(self._env(state)(qm, roles.val, self.task or None).mean())
                     accept = succ["replay"] > succ["incumbent"]
                     chosen, how = (t_replay, "replay") if accept else (incumbent, "synthetic (replay rejected)")
@@ -119,6 +131,8 @@ class Schedule(Pass):
         sched.evidence = ev
 
     def verify(self, state: CompileState) -> None:
-        s = state.plan.schedules[self.stream]
-        if len(s.protected_steps) != self.k:
-            raise PipelineError(f"schedule: {len(s.protected_steps)} protected steps, the recipe fixes {self.k}")
+        for stream, k in self.plan_streams(state).items():
+            s = state.plan.schedules[stream]
+            if len(s.protected_steps) != k:
+                raise PipelineError(f"schedule: {stream} has {len(s.protected_steps)} protected steps, the recipe "
+                                    f"fixes {k}")

@@ -159,6 +159,10 @@ class ArchPlugin:
     def groups(self, model: nn.Module, exchangeable_depth: bool = False) -> list[GroupDecl]:
         raise NotImplementedError
 
+    def schedule_defaults(self, model: nn.Module) -> dict[str, int]:
+        """Stream -> protected step count K of the default step schedule (paper defaults)."""
+        return {}
+
     def value_pathways(self, model: nn.Module) -> dict[str, str]:
         """fqn -> declared input coordinate system, for cross-Linear groups (see validate_groups)."""
         return {}

@@ -15,8 +15,8 @@ RECIPES = [
            "NVFP4 W4A4 with the top 20% of the Linears by joint co-training saliency benefit at FP8 W8A8; RTN weights."),
     Recipe("gptq-mixed", "assign_formats{w=nvfp4,a=nvfp4},saliency,allocate_bits,gptq",
            "rtn-mixed with GPTQ weights (NVFP4 two-level block scales / FP8 per-channel) on the calibration Hessians."),
-    Recipe("sched-synthetic", "assign_formats{w=nvfp4,a=nvfp4},schedule{stream=action,k=1,method=synthetic}",
-           "RTN W4A4 with the action stream's step schedule chosen by the synthetic (open-loop) profile."),
+    Recipe("sched-synthetic", "assign_formats{w=nvfp4,a=nvfp4},schedule{method=synthetic}",
+           "RTN W4A4 with the arch's default step schedules chosen by the synthetic (open-loop) profile."),
     Recipe("rtn-w8a8", "assign_formats{w=fp8_e4m3,a=fp8_e4m3}",
            "FP8 E4M3 weights (per output channel) and activations (per token) by round to nearest."),
 ]

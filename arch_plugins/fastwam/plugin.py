@@ -91,6 +91,9 @@ class FastWAMPlugin(ArchPlugin):
     def streams(self, model):
         return {"video": 1, "action": model.cfg.action_steps}
 
+    def schedule_defaults(self, model):
+        return {"action": 1}    # paper default: K = 1 of the 10 action steps
+
     def stream_module(self, model, stream):
         return model.mot.mixtures[stream]
 

@@ -207,6 +207,11 @@ class LingBotVAPlugin(ArchPlugin):
                 ModeSpec("action_denoise", "action_denoise", "action", cfg.action_steps + 1),
                 ModeSpec("commit", "commit", COMMIT_STREAM, 1)]
 
+    def schedule_defaults(self, model):
+        """Paper defaults on LIBERO: video K = 2 of 20, action K = 6 of 50; the tiny config keeps the proportions."""
+        cfg = model.cfg
+        return {"video": max(1, round(2 * cfg.video_steps / 20)), "action": max(1, round(6 * cfg.action_steps / 50))}
+
     def streams(self, model):
         """Stream -> number of step indices (Euler steps + the t = 0 cache-writing call)."""
         return {"video": model.cfg.video_steps + 1, "action": model.cfg.action_steps + 1}

@@ -1,0 +1,78 @@
+"""Step schedules and fixed-intervention replay on the tiny Fast-WAM in push2d closed loop."""
+import copy
+
+import pytest
+import torch
+
+import qwc
+from qwc.errors import PipelineError
+from qwc.passes.schedule import topk_steps
+from qwc.replay import record_calls, replay
+
+from helpers import compile_tiny, fastwam, tiny_checkpoint
+
+
+@pytest.fixture(scope="module")
+def models(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("sched")
+    p = fastwam()
+    fp = p.load(str(tiny_checkpoint(tmp)), "tiny")
+    q0 = qwc.load(compile_tiny(tmp, "rtn-w4a4").path)
+    return p, fp, q0, tmp
+
+
+def _record(p, fp, seeds):
+    with record_calls(fp, p.modes(fp), {"action"}) as calls:
+        p.closed_loop(fp, seeds, "push_short")
+    return calls
+
+
+def test_replay_is_deterministic_and_never_mutates_the_recording(models):
+    p, fp, q0, _ = models
+    calls = _record(p, fp, [10_000_001, 10_000_002])
+    assert {c.step for c in calls} == set(range(10)) and all(c.mode == "action_denoise" for c in calls)
+    before = copy.deepcopy([c.args for c in calls])
+    s1 = replay(calls, q0, fp, "action", 10)
+    s2 = replay(calls, q0, fp, "action", 10)
+    assert s1 == s2 and all(v > 0 for v in s1)
+    for a, b in zip(before, [c.args for c in calls]):
+        assert all(torch.equal(x, y) for x, y in zip(a, b))
+    # the FP model replayed against itself scores exactly zero: inputs and noise are matched
+    assert replay(calls, fp, fp, "action", 10) == [0.0] * 10
+
+
+def test_topk_steps():
+    assert topk_steps([0.1, 0.5, 0.2, 0.5], 2) == [1, 3]
+    assert topk_steps([3.0, 1.0, 2.0], 1) == [0]
+
+
+def test_replay_schedule_keeps_counts_and_records_evidence(models):
+    _, _, _, tmp = models
+    art = compile_tiny(tmp, "fp16", name="replay", calib_size=3,
+                       pipeline="assign_formats{w=nvfp4,a=nvfp4},schedule{method=replay,rollouts=3,val_episodes=4,"
+                                "task=push_short}")
+    s = art.plan.schedules["action"]
+    assert len(s.protected_steps) == 1 and s.protected_format == "fp8_e4m3"
+    ev = s.evidence
+    assert len(ev["S_replay"]) == len(ev["S_syn"]) == len(ev["delta_prof"]) == 10
+    assert ev["recorded_states"] > 0 and "audit" in ev and "T_replay" in ev
+    assert s.method in ("replay", "synthetic (replay rejected)")
+    # the protected step really switches the target Linears to FP8 activations
+    m = qwc.load(art.path)
+    lin = m.get_submodule("mot.mixtures.action.blocks.0.ffn.0")
+    from qwc.runtime import step_context
+    with step_context("action_denoise", "action", s.protected_steps[0]):
+        assert lin.a_format() == "fp8_e4m3"
+    other = next(t for t in range(10) if t not in s.protected_steps)
+    with step_context("action_denoise", "action", other):
+        assert lin.a_format() == "nvfp4"
+
+
+def test_schedule_option_errors(models):
+    _, _, _, tmp = models
+    for pipe, msg in [("assign_formats,schedule{stream=action,k=11,method=synthetic}", "above the action"),
+                      ("assign_formats,schedule{stream=joint,k=1,method=synthetic}", "unknown stream 'joint'"),
+                      ("assign_formats,schedule{method=magic}", "unknown method 'magic'"),
+                      ("assign_formats{w=fp8_e4m3,a=fp8_e4m3},schedule{method=synthetic}", "no NVFP4-activation")]:
+        with pytest.raises(PipelineError, match=msg):
+            compile_tiny(tmp, "fp16", name="bad", calib_size=2, pipeline=pipe)

@@ -1,0 +1,313 @@
+"""gptq: second-order weight rounding (GPTQ, Frantar et al. 2022) on the NVFP4 and FP8 E4M3 grids of qwc.
+
+``gptq{damp=0.01,block=128,order=act|natural|column,max_damp=10}``
+
+For every candidate Linear with ``w_format`` nvfp4 or fp8_e4m3, on the layer's TRANSFORMED weight
+(``LayerWeights.weight`` = W R diag(s) P) and the Hessian Sigma_L = E[x^T x] of the transformed calibration inputs
+(``state.calibrate(hessian_for=...)`` on the current rotation / smoothing, permuted like the weight columns, i.e.
+``state.input_transform(fqn, permute=True)``). Only the main part, the first K - k columns, is quantized: the k
+trailing outlier columns stay BF16 and are neither updated nor used to absorb error (their rows/columns of H are
+dropped, as for inputs quantized separately).
+
+Grids (bit-compatible with qwc.lowering; the pass writes ``LayerWeights.lowered``, so the artifact decodes to
+exactly the dequantized weights GPTQ minimised against -- the pass checks this):
+
+* NVFP4, two-level: the FP32 per-tensor scale is fixed up front from the whole main weight (amax / 2688, as RTN);
+  each 16-column block's E4M3 scales (one per row) are computed when GPTQ reaches the block, from the block's
+  error-updated weights at that moment (GPTQ's dynamic group handling), with the torchao scale math of
+  qwc.formats.nvfp4 op for op. Later error updates of the block's own columns can push a value past 6 * scale:
+  it saturates, as the format does. The last block of a main part with K - k % 16 != 0 is zero-padded (codes 0).
+* FP8 E4M3: per-output-channel scales amax / 448 fixed from the original weight up front (static), RNE cast.
+
+Column order (``order``), a processing order only -- the result is written back in the weight's column order before
+packing, so block scales always cover the 16 contiguous stored columns:
+
+* ``natural``: columns left to right.
+* ``act`` (default): act-order by diag(H) descending. For NVFP4 the order is two-level so that each 16-column scale
+  block is processed contiguously and its scale is taken when the block is reached: blocks by their total diag(H)
+  descending, columns by diag(H) descending inside each block. FP8 (static scales) uses the plain column act-order.
+* ``column``: the same two-level order with the saliency column scores C_L(j) = sum_i s_L(i, j) (paper eq.
+  element-benefit, lo = nvfp4, hi = fp8_e4m3) instead of diag(H); FP8 layers use their column distortion
+  1/2 sum_i G_ii Sigma_jj eps_ij^2. Needs the saliency pass earlier in the pipeline.
+
+Lazy batches of ``block`` columns (a multiple of 16, whole scale blocks). Damping adds damp * mean(diag H) * I;
+columns the calibration never excited (H_jj = 0) get H_jj = 1 (they are then rounded to nearest, untouched by the
+updates). Ill-conditioned Hessians: when the Cholesky factorisation of H or of H^-1 fails, or the result is not
+finite, damp is multiplied by 10 and the layer redone, up to ``max_damp``; beyond that the pass raises a
+PipelineError naming the layer. NaN weights are never produced.
+
+Evidence per layer (``evidence["gptq"]``): damping used and the escalations, the order, the Hessian token count, and
+the proxy loss tr(E H E^T) (the mean squared output error on the calibration inputs, E = W - Q) of round-to-nearest
+("before") and of GPTQ ("after"); ``weight_method`` becomes "gptq". Run it last among the weight passes: a pass that
+changes a layer's format or transforms afterwards would leave stale lowered tensors.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+
+from qwc.errors import FormatError, PipelineError
+from qwc.formats import e2m1, fp8, nvfp4
+from qwc.lowering import padded
+from qwc.pipeline import CompileState, Pass
+
+from .allocate_bits import column_scores, quant_error_sq, rtn_dequant
+
+GPTQ_FORMATS = ("nvfp4", "fp8_e4m3")
+ORDERS = ("act", "natural", "column")
+NOT_QUANTIZED = ("fp32", "bf16")
+
+
+class _Retry(Exception):
+    pass
+
+
+@dataclass
+class GPTQResult:
+    lowered: dict[str, torch.Tensor]   # qwc.lowering layout of the main part
+    dequant: torch.Tensor              # [N, Km] fp32, the dequantized weight GPTQ produced (== decode(lowered))
+    damp: float
+    escalations: int
+    dead_columns: int
+
+
+def processing_order(scores: torch.Tensor, fmt: str, order: str) -> torch.Tensor:
+    """The column processing permutation [Km] (see the module docstring)."""
+    km = scores.numel()
+    if order == "natural":
+        return torch.arange(km)
+    if fmt != "nvfp4":
+        return torch.sort(scores, descending=True, stable=True).indices
+    nb = -(-km // nvfp4.BLOCK)
+    blocks = [torch.arange(b * 16, min(b * 16 + 16, km)) for b in range(nb)]
+    totals = torch.stack([scores[c].sum() for c in blocks])
+    out = []
+    for b in torch.sort(totals, descending=True, stable=True).indices.tolist():
+        c = blocks[b]
+        out.append(c[torch.sort(scores[c], descending=True, stable=True).indices])
+    return torch.cat(out)
+
+
+def _nvfp4_block_scale(cols: torch.Tensor, pts: torch.Tensor) -> torch.Tensor:
+    """E4M3 scales [N] of one block from its current values cols [N, <=16] (fp32), as nvfp4._scale_and_data."""
+    max_abs = cols.abs().amax(dim=1)
+    s8 = torch.clamp((max_abs / nvfp4.E2M1_MAX) / pts, min=nvfp4.E4M3_TINY, max=nvfp4.E4M3_MAX)
+    return s8.to(torch.float8_e4m3fn)
+
+
+def gptq_quantize(w: torch.Tensor, h: torch.Tensor, fmt: str, damp: float = 0.01, block: int = 128,
+                  order: str = "act", scores: torch.Tensor | None = None, max_damp: float = 10.0,
+                  name: str = "?") -> GPTQResult:
+    """GPTQ of a main weight part w [N, Km] against the Hessian h [Km, Km] in ``fmt`` (nvfp4 or fp8_e4m3)."""
+    if fmt not in GPTQ_FORMATS:
+        raise PipelineError(f"gptq: {name} has w_format {fmt!r}; GPTQ supports {', '.join(GPTQ_FORMATS)}")
+    n, km = w.shape
+    if h.shape != (km, km):
+        raise PipelineError(f"gptq: {name}: Hessian {tuple(h.shape)} does not match the main weight {tuple(w.shape)}")
+    if not (torch.isfinite(w).all() and torch.isfinite(h).all()):
+        raise PipelineError(f"gptq: {name}: non-finite weight or Hessian")
+    h = h.double().clone()
+    h = 0.5 * (h + h.T)
+    diag = torch.diagonal(h).clone()
+    dead = diag <= 0
+    h[dead, :] = 0
+    h[:, dead] = 0
+    h[dead, dead] = 1.0
+    if order == "column":
+        if scores is None:
+            raise PipelineError(f"gptq: {name}: order=column needs column scores")
+        key = scores.double()
+    else:
+        key = torch.diagonal(h).clone()
+    perm = processing_order(key, fmt, order)
+    mean_diag = float(torch.diagonal(h).mean())
+    d, escalations = damp, 0
+    while True:
+        try:
+            deq, lowered = _run(w, h, fmt, d * mean_diag, block, perm, name)
+            return GPTQResult(lowered, deq, d, escalations, int(dead.sum()))
+        except _Retry as exc:
+            reason = str(exc)
+        if d * 10 > max_damp * (1 + 1e-9):
+            raise PipelineError(f"gptq: {name}: the Hessian stays ill-conditioned up to damp={d:g} (max_damp="
+                                f"{max_damp:g}): {reason}; raise max_damp or check the calibration inputs")
+        d, escalations = d * 10, escalations + 1
+
+
+def _run(w, h, fmt, damp_abs, block, perm, name):
+    n, km = w.shape
+    hp = h[perm][:, perm].clone()
+    hp.diagonal().add_(damp_abs)
+    lchol, info = torch.linalg.cholesky_ex(hp)
+    if int(info) != 0:
+        raise _Retry(f"Cholesky of H failed at column {int(info)}")
+    hinv = torch.cholesky_inverse(lchol)
+    u, info = torch.linalg.cholesky_ex(hinv, upper=True)
+    if int(info) != 0 or not torch.isfinite(u).all():
+        raise _Retry("Cholesky of H^-1 failed")
+    W = w.double()[:, perm].clone()
+    Q = torch.zeros(n, km, dtype=torch.float32)
+    wf = w.float()
+    if fmt == "nvfp4":
+        pts = nvfp4.default_per_tensor_scale(wf)
+        codes = torch.zeros(n, km, dtype=torch.uint8)
+        nblk = padded(km) // nvfp4.BLOCK
+        scales = torch.zeros(n, nblk, dtype=torch.float8_e4m3fn)
+        blk_of = perm // nvfp4.BLOCK                       # the scale block of each processed column
+        starts = [0] + [i for i in range(1, km) if blk_of[i] != blk_of[i - 1]]
+        ends = starts[1:] + [km]
+        bounds, cur = [], None                              # lazy batches: whole scale blocks, <= block columns
+        for s, e in zip(starts, ends):
+            if cur is None or e - cur[0] > block:
+                if cur is not None:
+                    bounds.append(cur)
+                cur = [s, e]
+            else:
+                cur[1] = e
+        bounds.append(cur)
+        group_end = dict(zip(starts, ends))
+    else:
+        scale = fp8.compute_scale(wf, axis=-1)           # [N, 1], static per output channel
+        data = torch.zeros(n, km, dtype=torch.float8_e4m3fn)
+        bounds = [[i, min(i + block, km)] for i in range(0, km, block)]
+    s8 = recip = hscale = None
+    for i1, i2 in bounds:
+        W1 = W[:, i1:i2].clone()
+        E1 = torch.zeros_like(W1)
+        U1 = u[i1:i2, i1:i2]
+        for i in range(i2 - i1):
+            p = i1 + i
+            col = W1[:, i].float()
+            if not torch.isfinite(col).all():
+                raise _Retry(f"non-finite updated weights at column {int(perm[p])}")
+            if fmt == "nvfp4":
+                if p in group_end:
+                    cols = W1[:, i:group_end[p] - i1].float()
+                    s8 = _nvfp4_block_scale(cols, pts)
+                    scales[:, int(blk_of[p])] = s8
+                    sf = s8.to(torch.float32)
+                    recip, hscale = (1.0 / pts) / sf, pts * sf
+                try:
+                    c = e2m1.encode(torch.clamp(col * recip, -nvfp4.E2M1_MAX, nvfp4.E2M1_MAX), name=name)
+                except FormatError as exc:
+                    raise _Retry(str(exc)) from None
+                codes[:, int(perm[p])] = c
+                q = e2m1.decode(c) * hscale
+            else:
+                c = torch.clamp(col / scale[:, 0], -fp8.E4M3_MAX, fp8.E4M3_MAX).to(torch.float8_e4m3fn)
+                data[:, int(perm[p])] = c
+                q = c.to(torch.float32) * scale[:, 0]
+            Q[:, int(perm[p])] = q
+            err = (W1[:, i] - q.double()) / U1[i, i]
+            W1[:, i:] -= err[:, None] * U1[i, i:][None, :]
+            E1[:, i] = err
+        W[:, i2:] -= E1 @ u[i1:i2, i2:]
+    if not torch.isfinite(Q).all():
+        raise _Retry("non-finite quantized weights")
+    if fmt == "nvfp4":
+        codes = torch.nn.functional.pad(codes, (0, padded(km) - km))
+        lowered = {"weight_packed": e2m1.pack(codes), "weight_scale": scales, "weight_global_scale": pts}
+    else:
+        lowered = {"weight_fp8": data, "weight_scale": scale.float()}
+    return Q, lowered
+
+
+def decode_main(lowered: dict[str, torch.Tensor], fmt: str, km: int) -> torch.Tensor:
+    """The dequantized main part [N, Km] of ``lowered`` as qwc.lowering.decode_layer computes it."""
+    if fmt == "nvfp4":
+        return nvfp4.dequantize(lowered["weight_packed"], lowered["weight_scale"],
+                                lowered["weight_global_scale"])[:, :km]
+    return lowered["weight_fp8"].float() * lowered["weight_scale"].float()
+
+
+def proxy_loss(err: torch.Tensor, h: torch.Tensor) -> float:
+    """tr(E H E^T): the mean over calibration tokens of ||x E^T||^2."""
+    e = err.double()
+    return float(((e @ h.double()) * e).sum())
+
+
+@dataclass(frozen=True)
+class GPTQ(Pass):
+    name = "gptq"
+    requires = ("formats",)
+    provides = ("weights",)
+    damp: float = 0.01
+    block: int = 128
+    order: str = "act"
+    max_damp: float = 10.0
+
+    def __post_init__(self):
+        if not self.damp > 0 or not self.max_damp >= self.damp:
+            raise PipelineError(f"gptq: need 0 < damp <= max_damp, got damp={self.damp}, max_damp={self.max_damp}")
+        if self.block < 16 or self.block % 16:
+            raise PipelineError(f"gptq: block={self.block} must be a positive multiple of 16 (whole NVFP4 scale "
+                                f"blocks per lazy batch)")
+        if self.order not in ORDERS:
+            raise PipelineError(f"gptq: order={self.order!r} (known: {', '.join(ORDERS)})")
+
+    def targets(self, state: CompileState) -> list[str]:
+        out = []
+        for fqn, lp in state.plan.layers.items():
+            if lp.w_format in NOT_QUANTIZED:
+                continue
+            if lp.w_format not in GPTQ_FORMATS:
+                raise PipelineError(f"gptq: {fqn} has w_format {lp.w_format!r}; GPTQ supports "
+                                    f"{', '.join(GPTQ_FORMATS)}")
+            out.append(fqn)
+        if not out:
+            raise PipelineError("gptq: no Linear has a quantized weight format (nvfp4 / fp8_e4m3)")
+        return out
+
+    def run(self, state: CompileState) -> None:
+        fqns = self.targets(state)
+        sal = None
+        if self.order == "column":
+            from .saliency import get
+            sal = get(state)
+        stats = state.calibrate(hessian_for=fqns)
+        for fqn in state.bar(fqns, desc="gptq"):
+            lp, lw = state.plan.layers[fqn], state.weights[fqn]
+            km = lp.in_features - lp.outlier_channels
+            h = stats.hessian[fqn]
+            if lp.permuted:
+                h = h[lw.perm][:, lw.perm]
+            h = h[:km, :km].double()
+            w = lw.weight.float()[:, :km]
+            scores = None
+            if sal is not None:
+                g, s = sal.factors(fqn)
+                if lp.w_format == "nvfp4":
+                    delta = quant_error_sq(state, fqn, "nvfp4") - quant_error_sq(state, fqn, "fp8_e4m3")
+                else:
+                    delta = quant_error_sq(state, fqn, lp.w_format)
+                scores = column_scores(g, s, delta)
+            res = gptq_quantize(w, h, lp.w_format, self.damp, self.block, self.order, scores, self.max_damp, fqn)
+            dec = decode_main(res.lowered, lp.w_format, km)
+            if not torch.equal(dec, res.dequant):
+                raise PipelineError(f"gptq: {fqn}: the lowered tensors do not decode to GPTQ's weights")
+            before = proxy_loss(rtn_dequant(w, lp.w_format, fqn) - w, h)
+            after = proxy_loss(res.dequant - w, h)
+            lw.lowered = res.lowered
+            lp.weight_method = "gptq"
+            lp.evidence["gptq"] = {
+                "format": lp.w_format, "damp": res.damp, "damp_requested": self.damp,
+                "damp_escalations": res.escalations, "order": self.order, "block": self.block,
+                "hessian_tokens": int(stats.hessian_tokens[fqn]), "dead_columns": res.dead_columns,
+                "proxy_loss_rtn": before, "proxy_loss_gptq": after,
+                "proxy_ratio": after / before if before > 0 else (0.0 if after == 0 else float("inf")),
+                "proxy_loss_weight": proxy_loss(w, h),
+            }
+            if not all(map(lambda v: not isinstance(v, float) or v == v and abs(v) != float("inf"),
+                           lp.evidence["gptq"].values())):
+                raise PipelineError(f"gptq: {fqn}: non-finite evidence {lp.evidence['gptq']}")
+
+    def verify(self, state: CompileState) -> None:
+        for fqn, lp in state.plan.layers.items():
+            if lp.w_format in GPTQ_FORMATS:
+                lw = state.weights[fqn]
+                if lp.weight_method != "gptq" or lw.lowered is None:
+                    raise PipelineError(f"gptq: {fqn} ({lp.w_format}) was not quantized by GPTQ")
+                if lp.evidence.get("gptq", {}).get("format") != lp.w_format:
+                    raise PipelineError(f"gptq: {fqn}: lowered for {lp.evidence['gptq'].get('format')}, plan says "
+                                        f"{lp.w_format}")

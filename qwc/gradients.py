@@ -1,0 +1,236 @@
+"""Output-gradient statistics of the co-training objective (paper section 3.2, eqs. weight-factors / joint-vs-fusion).
+
+One training forward per calibration trajectory (a trajectory dict is also a loss batch of ``arch.loss``), at the
+plugin's training-time loss weights ``arch.loss_weights`` (lambda_v, lambda_a), then one backward per objective:
+``autograd.grad(l_v, outputs)`` and ``autograd.grad(l_a, outputs)`` w.r.t. the captured outputs y_L of every candidate
+Linear. Both gradients are kept apart, so that every saliency source can be formed from the same pass:
+
+    joint   G_ii = E[(lambda_v g_v + lambda_a g_a)_i^2]        (accumulated directly from the combined gradient)
+    video   E[g_v,i^2],  action  E[g_a,i^2],  cross  E[g_v,i g_a,i]
+    fusion  = lambda_v^2 E[g_v^2] + lambda_a^2 E[g_a^2]          (so diag(joint - fusion) = 2 lambda_v lambda_a cross)
+
+plus Sigma_jj = E[x_j^2], the input second-moment diagonal of the same training forward, in the quantizer coordinates
+the plan defines so far (``state.input_transform(fqn, permute=True)``: rotated, smoothed, permuted, i.e. the columns
+of ``LayerWeights.weight``).
+
+Conventions (documented because they fix the scale of D_L and of the benefits B_L):
+
+* g is the gradient of the trajectory's batch loss as ``arch.loss`` returns it (a mean over the trajectory's points),
+  w.r.t. every token of y_L. Per trajectory we keep the SUM over tokens (and calls) of g_i^2; G is the mean of these
+  sums over trajectories. Sigma is the token-weighted MEAN of x_j^2. Then 1/2 sum_ij G_ii Sigma_jj eps_ij^2 is the
+  Kronecker-factored estimate of the expected increase of a trajectory's co-training loss (tokens independent).
+* The loss noise comes from ``torch.Generator().manual_seed(seed * 1000003 + trajectory id)``: deterministic, and the
+  same for a trajectory whatever else is in the set (so per-trajectory statistics are resample-invariant).
+* The pretrained weights are never updated: only the candidate Linears' weights get ``requires_grad`` (so that their
+  outputs join the autograd graph), no parameter gradient is ever computed (``autograd.grad`` w.r.t. the outputs
+  only), and the flags are restored afterwards. The model's train/eval mode is not touched.
+* Memory: one trajectory's graph at a time, plus running sums: per Linear float64 totals and per-trajectory sums
+  ([N_traj, N] for each of the 4 gradient statistics, [N_traj, K] for Sigma; ``dtype`` float32 halves it).
+
+A NaN or Inf loss or output gradient is a CalibrationError naming the Linear, the objective and the trajectory.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import torch
+from tqdm.auto import tqdm
+
+from .errors import CalibrationError
+
+SOURCES = ("joint", "fusion", "video", "action", "activation")
+_STATS = ("gv2", "ga2", "gva", "joint")
+
+
+@dataclass
+class GradStats:
+    """Per-trajectory sums of the output-gradient and input statistics of every candidate Linear.
+
+    ``traj[stat][fqn]`` is [N_traj, N_out] (stat in gv2, ga2, gva, joint: per-trajectory sums over tokens of
+    g_v^2, g_a^2, g_v g_a and (lv g_v + la g_a)^2); ``sumsq[fqn]`` [N_traj, K] and ``tokens[fqn]`` [N_traj] give
+    Sigma. ``with_gradients`` is False for a forward-only collection (the activation-only source).
+    """
+    fqns: list[str]
+    trajectories: list[int]
+    lambda_v: float
+    lambda_a: float
+    with_gradients: bool
+    traj: dict[str, dict[str, torch.Tensor]] = field(default_factory=dict)
+    sumsq: dict[str, torch.Tensor] = field(default_factory=dict)
+    tokens: dict[str, torch.Tensor] = field(default_factory=dict)
+    losses: list[dict[str, float]] = field(default_factory=list)
+    out_features: dict[str, int] = field(default_factory=dict)
+
+    @property
+    def n(self) -> int:
+        return len(self.trajectories)
+
+    def _mean_over(self, t: torch.Tensor, idx: torch.Tensor | None) -> torch.Tensor:
+        t = t.double()
+        return t.mean(0) if idx is None else t.index_select(0, idx).mean(0)
+
+    def stat(self, name: str, fqn: str, idx: torch.Tensor | None = None) -> torch.Tensor:
+        """E over trajectories (or over the resample ``idx``, repeats counted) of a per-trajectory sum [N_out]."""
+        if not self.with_gradients:
+            raise CalibrationError("these statistics were collected without gradients (activation-only source)")
+        return self._mean_over(self.traj[name][fqn], idx)
+
+    def fisher_traj(self, fqn: str, source: str = "joint") -> torch.Tensor:
+        """Per-trajectory sums [N_traj, N_out] of a saliency source's diag G (float64); ``activation``: ones."""
+        lv, la = self.lambda_v, self.lambda_a
+        if source == "activation":
+            return torch.ones(self.n, self.out_features[fqn], dtype=torch.float64)
+        if source not in SOURCES:
+            raise ValueError(f"unknown saliency source {source!r} (known: {', '.join(SOURCES)})")
+        if not self.with_gradients:
+            raise CalibrationError("these statistics were collected without gradients (activation-only source)")
+        t = {k: v[fqn].double() for k, v in self.traj.items()}
+        if source == "joint":
+            return t["joint"]
+        if source == "fusion":
+            return lv * lv * t["gv2"] + la * la * t["ga2"]
+        if source == "video":
+            return lv * lv * t["gv2"]
+        return la * la * t["ga2"]
+
+    def fisher_diag(self, fqn: str, source: str = "joint", idx: torch.Tensor | None = None) -> torch.Tensor:
+        """diag(G_L) [N_out] for a saliency source (float64): the mean of ``fisher_traj`` over the trajectories (or
+        the resample ``idx``). ``activation`` is G = I."""
+        return self._mean_over(self.fisher_traj(fqn, source), idx)
+
+    def sigma_diag(self, fqn: str, idx: torch.Tensor | None = None) -> torch.Tensor:
+        """diag(Sigma_L) [K]: token-weighted mean of x_j^2 over the trajectories (or the resample ``idx``)."""
+        s, tok = self.sumsq[fqn].double(), self.tokens[fqn].double()
+        if idx is not None:
+            s, tok = s.index_select(0, idx), tok.index_select(0, idx)
+        return s.sum(0) / tok.sum().clamp_min(1.0)
+
+
+def collect(arch, model: torch.nn.Module, calibration: list[dict], fqns: list[str], transform=None,
+            seed: int = 0, gradients: bool = True, progress: bool = True, dtype=torch.float64) -> GradStats:
+    """Run the co-training loss over ``calibration`` and collect GradStats for ``fqns`` (see the module docstring).
+
+    ``transform(fqn)`` returns the input transform of a Linear (or None); ``gradients=False`` is a forward-only pass
+    (Sigma only) under ``torch.no_grad``.
+    """
+    lw = getattr(arch, "loss_weights", None) or {}
+    if "video" not in lw or "action" not in lw:
+        raise CalibrationError(f"arch {arch.name!r}: loss_weights must give 'video' and 'action' weights, got {lw!r}")
+    lam_v, lam_a = float(lw["video"]), float(lw["action"])
+    ids = [int(t["id"]) for t in calibration]
+    if not ids:
+        raise CalibrationError("the calibration set is empty: no trajectory for the co-training gradients")
+    stats = GradStats(fqns=list(fqns), trajectories=ids, lambda_v=lam_v, lambda_a=lam_a, with_gradients=gradients)
+    mods = {f: model.get_submodule(f) for f in fqns}
+    transforms = {f: (transform(f) if transform is not None else None) for f in fqns}
+    n = len(ids)
+    for f, m in mods.items():
+        stats.out_features[f] = m.out_features
+        stats.sumsq[f] = torch.zeros(n, m.in_features, dtype=dtype)
+        stats.tokens[f] = torch.zeros(n, dtype=torch.float64)
+        if gradients:
+            for s in _STATS:
+                stats.traj.setdefault(s, {})[f] = torch.zeros(n, m.out_features, dtype=dtype)
+
+    captured: dict[str, list[torch.Tensor]] = {}
+    row = {"i": 0, "tid": None}
+
+    def hook_for(fqn):
+        def hook(mod, inputs, output):
+            x = inputs[0].detach().reshape(-1, inputs[0].shape[-1]).float()
+            if not torch.isfinite(x).all():
+                raise CalibrationError(f"NaN or Inf in the training-forward input of {fqn} on calibration trajectory "
+                                       f"{row['tid']}")
+            t = transforms[fqn]
+            if t is not None:
+                x = t(x)
+            stats.sumsq[fqn][row["i"]] += x.double().pow(2).sum(0).to(dtype)
+            stats.tokens[fqn][row["i"]] += x.shape[0]
+            if gradients:
+                captured.setdefault(fqn, []).append(output)
+        return hook
+
+    saved_flags = {f: m.weight.requires_grad for f, m in mods.items()}
+    handles = [m.register_forward_hook(hook_for(f)) for f, m in mods.items()]
+    try:
+        if gradients:
+            for m in mods.values():
+                m.weight.requires_grad_(True)
+        for i, traj in enumerate(tqdm(calibration, desc="co-training gradients" if gradients else "training forward",
+                                      disable=not progress, leave=False)):
+            row["i"], row["tid"] = i, ids[i]
+            captured.clear()
+            gen = torch.Generator().manual_seed(seed * 1000003 + ids[i])
+            with torch.set_grad_enabled(gradients):
+                losses = arch.loss(model, traj, generator=gen)
+            _check_losses(losses, lam_v, lam_a, ids[i])
+            stats.losses.append({k: float(losses[k].detach()) for k in ("video", "action", "total")})
+            missing = [f for f in fqns if stats.tokens[f][i] == 0]
+            if missing:
+                raise CalibrationError(f"{len(missing)} candidate Linears never ran in the training forward of "
+                                       f"calibration trajectory {ids[i]}, e.g. {missing[:3]}")
+            if gradients:
+                _backward(stats, captured, losses, i, ids[i], dtype)
+            del losses
+            captured.clear()
+    finally:
+        for h in handles:
+            h.remove()
+        for f, m in mods.items():
+            m.weight.requires_grad_(saved_flags[f])
+        captured.clear()
+    return stats
+
+
+def _check_losses(losses, lam_v, lam_a, tid):
+    for k in ("video", "action", "total"):
+        if k not in losses:
+            raise CalibrationError(f"arch.loss returned no {k!r} term (got {sorted(losses)})")
+        if not torch.isfinite(losses[k]).all():
+            raise CalibrationError(f"the co-training loss term {k!r} is NaN or Inf on calibration trajectory {tid}")
+    tot, lv, la = (float(losses[k].detach()) for k in ("total", "video", "action"))
+    if not math.isclose(tot, lam_v * lv + lam_a * la, rel_tol=1e-4, abs_tol=1e-6):
+        raise CalibrationError(f"arch.loss 'total' ({tot:.6g}) is not loss_weights['video']*video + "
+                               f"loss_weights['action']*action ({lam_v}*{lv:.6g} + {lam_a}*{la:.6g}) on trajectory "
+                               f"{tid}: the loss_weights are not the training-time weights the loss uses")
+
+
+def _backward(stats: GradStats, captured, losses, i: int, tid: int, dtype) -> None:
+    order = [(f, j) for f in stats.fqns for j in range(len(captured.get(f, ())))]
+    outs = [captured[f][j] for f, j in order]
+    if not outs:
+        raise CalibrationError("no candidate Linear output joined the autograd graph of the co-training loss")
+    gv = torch.autograd.grad(losses["video"], outs, retain_graph=True, allow_unused=True)
+    ga = torch.autograd.grad(losses["action"], outs, retain_graph=False, allow_unused=True)
+    lv, la = stats.lambda_v, stats.lambda_a
+    for (f, _), y, a, b in zip(order, outs, gv, ga):
+        nout = y.shape[-1]
+        a = torch.zeros_like(y) if a is None else a
+        b = torch.zeros_like(y) if b is None else b
+        for name, g in (("video", a), ("action", b)):
+            if not torch.isfinite(g).all():
+                raise CalibrationError(f"NaN or Inf in the {name} output gradient of Linear {f} on calibration "
+                                       f"trajectory {tid}")
+        a = a.detach().reshape(-1, nout).double()
+        b = b.detach().reshape(-1, nout).double()
+        joint = lv * a + la * b
+        t = stats.traj
+        t["gv2"][f][i] += a.pow(2).sum(0).to(dtype)
+        t["ga2"][f][i] += b.pow(2).sum(0).to(dtype)
+        t["gva"][f][i] += (a * b).sum(0).to(dtype)
+        t["joint"][f][i] += joint.pow(2).sum(0).to(dtype)
+
+
+def gradient_stats(state, gradients: bool = True) -> GradStats:
+    """GradStats of every candidate Linear of a CompileState, on its current input transforms (cached until a pass
+    changes the transforms; a gradient collection also serves forward-only requests)."""
+    ver = state.cache.get("transform_version", 0)
+    for key in (("gradients", ver, True), ("gradients", ver, gradients)):
+        if key in state.cache:
+            return state.cache[key]
+    st = collect(state.arch, state.model, state.calibration, list(state.linears),
+                 transform=lambda f: state.input_transform(f, permute=True), seed=state.seed, gradients=gradients,
+                 progress=state.progress)
+    state.cache[("gradients", ver, gradients)] = st
+    return st

@@ -84,6 +84,37 @@ def bootstrap_stability(z: torch.Tensor, k: int, weights: torch.Tensor, reps: in
     return {"pooled": sum(pooled) / reps, "per_context": sum(ctx) / reps}
 
 
+def sample_size_curves(z: torch.Tensor, k: int, weights: torch.Tensor, reps: int, seed: int) -> dict:
+    """Diagnostics against the full-data estimates as the reference, for N = 1 .. N_cal trajectories subsampled:
+    the pooled / per-context risk ratio of the energy estimates (measured, and predicted 1/M + (M-1)/M N/N*), and
+    the share of each context's full-data Top-K energy that pooled and per-context masks recover."""
+    g = torch.Generator().manual_seed(seed + 1)
+    m, n, _ = z.shape
+    e_full = z.double().mean(1)                                          # [M, C]
+    sigma2, tau2 = random_effects(z)
+    top_energy = torch.stack([e_full[i][topk_mask(e_full[i], k)].sum() for i in range(m)])
+    ns = sorted({max(1, round(n * f)) for f in (0.125, 0.25, 0.5, 0.75, 1.0)})
+    risk, pred, rec_pool, rec_ctx = [], [], [], []
+    for nn in ns:
+        r_pool = r_ctx = rp = rc = 0.0
+        for _ in range(reps):
+            idx = torch.randint(0, n, (nn,), generator=g)
+            est = z[:, idx].double().mean(1)
+            pooled = (est * weights[:, None]).sum(0)
+            r_pool += float(((pooled[None] - e_full) ** 2).mean())
+            r_ctx += float(((est - e_full) ** 2).mean())
+            pm = topk_mask(pooled, k)
+            rp += float(sum(e_full[i][pm].sum() / top_energy[i] for i in range(m)) / m)
+            rc += float(sum(e_full[i][topk_mask(est[i], k)].sum() / top_energy[i] for i in range(m)) / m)
+        risk.append(r_pool / max(r_ctx, 1e-300))
+        n_star = float((sigma2 / tau2.clamp_min(1e-12)).median())
+        pred.append(1 / m + (m - 1) / m * nn / n_star)
+        rec_pool.append(rp / reps)
+        rec_ctx.append(rc / reps)
+    return {"curves": {"N": ns, "risk_ratio_measured": risk, "risk_ratio_predicted": pred,
+                       "recovered_topk_energy_pooled": rec_pool, "recovered_topk_energy_per_context": rec_ctx}}
+
+
 @dataclass(frozen=True)
 class Outliers(Pass):
     name = "outliers"
@@ -149,6 +180,8 @@ class Outliers(Pass):
             ctx_masks = {c: topk_mask(z[i].mean(0), k) for i, c in enumerate(members)}
             if len(members) > 1:
                 ev["member_iou"] = [[round(iou(ctx_masks[a], ctx_masks[b]), 4) for b in members] for a in members]
+                ev["context_masks"] = {f"{f}|{m}": ctx_masks[(f, m)].sort().values.tolist() for f, m in members}
+                ev.update(sample_size_curves(z, k, w, self.bootstrap, state.seed))
             if pool:
                 mask = topk_mask(_pooled_energy(z, w), k)
                 for f in fqns:

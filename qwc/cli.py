@@ -65,6 +65,13 @@ def _cmd_archs(a) -> int:
     return 0
 
 
+def _cmd_report(a) -> int:
+    from .report import report
+    for p in report(a.dir, a.out):
+        print(p)
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="qwc", description="Post-training quantization compiler for World Action Models")
     sub = p.add_subparsers(dest="cmd", required=True)
@@ -94,6 +101,12 @@ def build_parser() -> argparse.ArgumentParser:
     ar.add_argument("--config", default="tiny")
     ar.add_argument("--json", action="store_true")
     ar.set_defaults(fn=_cmd_archs)
+    rp = sub.add_parser("report", help="plot the plan's evidence (pooling curves, IoU, schedule profiles)")
+    rp.add_argument("dir")
+    rp.add_argument("--out", default=None, help="output folder (default: DIR-report)")
+    rp.set_defaults(fn=_cmd_report)
+    from .evaluate import register_cli as register_eval
+    register_eval(sub)
     return p
 
 

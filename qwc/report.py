@@ -1,0 +1,99 @@
+"""`qwc report DIR`: plots of the evidence in an artifact's plan (matplotlib, PNG files)."""
+from __future__ import annotations
+
+from pathlib import Path
+
+from .artifact import read_artifact
+from .errors import QwcError
+
+
+def _plt():
+    try:
+        import matplotlib
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError:
+        raise QwcError("qwc report needs matplotlib: pip install 'qwc[report]'") from None
+    return plt
+
+
+def report(artifact_dir, out=None) -> list[Path]:
+    art = read_artifact(artifact_dir)
+    plan = art.plan
+    out = Path(out) if out else Path(str(art.path).rstrip("/") + "-report")
+    out.mkdir(parents=True, exist_ok=True)
+    plt = _plt()
+    written = []
+
+    def save(fig, name):
+        p = out / name
+        fig.tight_layout()
+        fig.savefig(p, dpi=110)
+        plt.close(fig)
+        written.append(p)
+
+    groups = [g for g in plan.groups.values() if "curves" in g.evidence.get("outliers", {})]
+    if groups:
+        fig, (a1, a2) = plt.subplots(1, 2, figsize=(11, 4))
+        for g in groups:
+            c = g.evidence["outliers"]["curves"]
+            line, = a1.plot(c["N"], c["risk_ratio_measured"], "o-", label=f"{g.id} measured")
+            a1.plot(c["N"], c["risk_ratio_predicted"], "--", color=line.get_color(), label=f"{g.id} predicted")
+            a2.plot(c["N"], c["recovered_topk_energy_pooled"], "o-", color=line.get_color(), label=f"{g.id} pooled")
+            a2.plot(c["N"], c["recovered_topk_energy_per_context"], "x:", color=line.get_color(),
+                    label=f"{g.id} per-context")
+        a1.axhline(1.0, color="grey", lw=0.8)
+        a1.set(xlabel="calibration trajectories N", ylabel="pooled / per-context risk R(N)",
+               title="R(N) vs 1/M + (M-1)/M N/N*")
+        a2.set(xlabel="calibration trajectories N", ylabel="recovered Top-K energy", title="mask recovery (bootstrap)")
+        for a in (a1, a2):
+            a.legend(fontsize=6)
+        save(fig, "outlier_pooling.png")
+        # video x action Top-K IoU across depth (paired o groups)
+        vid, act = {}, {}
+        for g in groups:
+            for key, chans in g.evidence["outliers"].get("context_masks", {}).items():
+                fqn = key.split("|")[0]
+                depth = plan.layers[fqn].evidence.get("depth")
+                depth = depth if depth is not None else _depth(fqn)
+                (vid if plan.layers[fqn].stream == "video" else act)[depth] = set(chans)
+        if vid and act:
+            import numpy as np
+            dv, da = sorted(vid), sorted(act)
+            mat = np.array([[len(vid[i] & act[j]) / max(len(vid[i] | act[j]), 1) for j in da] for i in dv])
+            fig, ax = plt.subplots(figsize=(5, 4))
+            im = ax.imshow(mat, vmin=0, vmax=1, cmap="viridis")
+            ax.set(xlabel="action self_attn.o depth", ylabel="video self_attn.o depth", title="Top-K mask IoU",
+                   xticks=range(len(da)), yticks=range(len(dv)), xticklabels=da, yticklabels=dv)
+            fig.colorbar(im)
+            save(fig, "outlier_iou_video_action.png")
+    scheds = [s for s in plan.schedules.values() if s.evidence]
+    if scheds:
+        fig, axes = plt.subplots(1, len(scheds), figsize=(5.5 * len(scheds), 4), squeeze=False)
+        for ax, s in zip(axes[0], scheds):
+            ev = s.evidence
+            for key, style in (("S_syn", "o-"), ("S_obs", "s-"), ("S_replay", "^-"), ("delta_prof", "x:")):
+                if key in ev:
+                    ax.plot(range(len(ev[key])), ev[key], style, label=key)
+            for t in s.protected_steps:
+                ax.axvline(t, color="red", alpha=0.3)
+            ax.set(xlabel="denoising step", ylabel="||f_q - f_fp||^2", yscale="log",
+                   title=f"{s.stream}: protected {s.protected_steps} ({s.method})")
+            ax.legend(fontsize=7)
+        save(fig, "schedule_profiles.png")
+    benefit = [(f, lp.evidence["allocation"]["benefit"]) for f, lp in plan.layers.items()
+               if isinstance(lp.evidence.get("allocation"), dict) and "benefit" in lp.evidence["allocation"]]
+    if benefit:
+        fig, ax = plt.subplots(figsize=(max(6, len(benefit) * 0.12), 4))
+        ax.bar(range(len(benefit)), [b for _, b in benefit],
+               color=["tab:red" if plan.layers[f].w_format != "nvfp4" else "tab:blue" for f, _ in benefit])
+        ax.set(yscale="log", xlabel="candidate Linear", ylabel="benefit B_L", title="weight-bit allocation (red: W8)")
+        save(fig, "allocation.png")
+    if not written:
+        raise QwcError(f"{art.path}: the plan holds no diagnostics to plot (recipe {plan.recipe})")
+    return written
+
+
+def _depth(fqn: str):
+    parts = fqn.split(".")
+    return int(parts[parts.index("blocks") + 1]) if "blocks" in parts else None

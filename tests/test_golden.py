@@ -1,4 +1,4 @@
-"""Golden graphs and plans of the tiny Fast-WAM, each paired with a numeric bound against the FP model.
+"""Golden graphs and plans of the tiny Fast-WAM and LingBot-VA, each paired with a numeric bound against the FP model.
 
 Regenerate on purpose with `pytest tests/test_golden.py --update-goldens` and review the diff.
 """
@@ -7,26 +7,29 @@ from pathlib import Path
 import pytest
 
 import qwc
+from qwc.plugins import registry
 
-from helpers import compile_tiny, fastwam, rel_err, tiny_checkpoint
+from helpers import compile_tiny, rel_err, tiny_checkpoint
 
-GOLDEN = Path(__file__).parent / "golden" / "fastwam_tiny"
-BOUNDS = {"fp16": 1e-6, "rtn-w4a4": 0.10}   # relative L2 error of one action chunk vs the FP model
+GOLDEN = Path(__file__).parent / "golden"
+# relative L2 error of one policy call's action chunk vs the FP model (seeded random tiny models)
+BOUNDS = {("fastwam", "fp16"): 1e-6, ("fastwam", "rtn-w4a4"): 0.10,
+          ("lingbot_va", "fp16"): 1e-6, ("lingbot_va", "rtn-w4a4"): 0.15}
 
 
-@pytest.mark.parametrize("recipe", sorted(BOUNDS))
-def test_golden(recipe, tmp_path, request):
-    art = compile_tiny(tmp_path, recipe)
-    files = ["plan.json"] + [f"graphs/{m}.txt" for m in ("video_prefill", "action_denoise")]
+@pytest.mark.parametrize("arch, recipe", sorted(BOUNDS))
+def test_golden(arch, recipe, tmp_path, request):
+    art = compile_tiny(tmp_path, recipe, arch=arch, calib_size=2)
+    p = registry().arch(arch)
+    fp = p.load(str(tiny_checkpoint(tmp_path, arch=arch)), "tiny")
+    files = ["plan.json"] + [f"graphs/{m.name}.txt" for m in p.modes(fp)]
     for rel in files:
         got = (art.path / rel).read_text()
-        ref = GOLDEN / recipe / rel
+        ref = GOLDEN / f"{arch}_tiny" / recipe / rel
         if request.config.getoption("--update-goldens"):
             ref.parent.mkdir(parents=True, exist_ok=True)
             ref.write_text(got)
         assert ref.exists(), f"missing golden {ref}; run pytest --update-goldens"
-        assert got == ref.read_text(), f"{rel} of {recipe} differs from {ref} (intended? --update-goldens)"
-    p = fastwam()
-    fp = p.load(str(tiny_checkpoint(tmp_path)), "tiny")
+        assert got == ref.read_text(), f"{rel} of {arch}/{recipe} differs from {ref} (intended? --update-goldens)"
     obs = p.trajectory_obs(p.calibration_set(fp, 1, 11)[0])
-    assert rel_err(p.policy(qwc.load(art.path), obs), p.policy(fp, obs)) <= BOUNDS[recipe]
+    assert rel_err(p.policy(qwc.load(art.path), obs), p.policy(fp, obs)) <= BOUNDS[(arch, recipe)]

@@ -137,7 +137,7 @@ def test_load_artifact_matches_emulator(tiny_artifact):
     flat_o = [t for t in torch.utils._pytree.tree_leaves(out) if isinstance(t, torch.Tensor)]
     assert len(flat_r) == len(flat_o)
     # Quantized layers are chained: a ~1e-7 difference in one GEMM can move a value across a rounding boundary of the
-    # next layer's quantizer, so whole-model outputs agree to a quantization step locally, not to 1e-5.
+    # next layer's quantizer, so whole-model outputs are compared at 1e-3 (measured on the CPU: ~2e-7).
     errs = [rel(o, r) for o, r in zip(flat_o, flat_r) if r.float().norm() > 0]
     print("model-level relative errors", errs)
-    assert max(errs) < 2e-2, errs
+    assert max(errs) < 1e-3, errs

@@ -1,6 +1,6 @@
 """gptq: second-order weight rounding (GPTQ, Frantar et al. 2022) on the NVFP4 and FP8 E4M3 grids of qwc.
 
-``gptq{damp=0.01,block=128,order=act|natural|column,max_damp=10}``
+``gptq{damp=0.01,block=128,order=act|natural|column,max_damp=10,hessian_batch=0}``
 
 For every candidate Linear with ``w_format`` nvfp4 or fp8_e4m3, on the layer's TRANSFORMED weight
 (``LayerWeights.weight`` = W R diag(s) P) and the Hessian Sigma_L = E[x^T x] of the transformed calibration inputs
@@ -35,6 +35,9 @@ columns the calibration never excited (H_jj = 0) get H_jj = 1 (they are then rou
 updates). Ill-conditioned Hessians: when the Cholesky factorisation of H or of H^-1 fails, or the result is not
 finite, damp is multiplied by 10 and the layer redone, up to ``max_damp``; beyond that the pass raises a
 PipelineError naming the layer. NaN weights are never produced.
+
+Memory: the full Hessians of ``hessian_batch`` Linears are collected per calibration pass (0: all at once, one pass;
+each costs K^2 float64) and dropped from the compile-state cache once their layers are done.
 
 Evidence per layer (``evidence["gptq"]``): damping used and the escalations, the order, the Hessian token count, and
 the proxy loss tr(E H E^T) (the mean squared output error on the calibration inputs, E = W - Q) of round-to-nearest
@@ -236,8 +239,11 @@ class GPTQ(Pass):
     block: int = 128
     order: str = "act"
     max_damp: float = 10.0
+    hessian_batch: int = 0
 
     def __post_init__(self):
+        if self.hessian_batch < 0:
+            raise PipelineError(f"gptq: hessian_batch={self.hessian_batch} must be >= 0 (0: all layers at once)")
         if not self.damp > 0 or not self.max_damp >= self.damp:
             raise PipelineError(f"gptq: need 0 < damp <= max_damp, got damp={self.damp}, max_damp={self.max_damp}")
         if self.block < 16 or self.block % 16:
@@ -265,42 +271,50 @@ class GPTQ(Pass):
         if self.order == "column":
             from .saliency import get
             sal = get(state)
-        stats = state.calibrate(hessian_for=fqns)
-        for fqn in state.bar(fqns, desc="gptq"):
-            lp, lw = state.plan.layers[fqn], state.weights[fqn]
-            km = lp.in_features - lp.outlier_channels
-            h = stats.hessian[fqn]
-            if lp.permuted:
-                h = h[lw.perm][:, lw.perm]
-            h = h[:km, :km].double()
-            w = lw.weight.float()[:, :km]
-            scores = None
-            if sal is not None:
-                g, s = sal.factors(fqn)
-                if lp.w_format == "nvfp4":
-                    delta = quant_error_sq(state, fqn, "nvfp4") - quant_error_sq(state, fqn, "fp8_e4m3")
-                else:
-                    delta = quant_error_sq(state, fqn, lp.w_format)
-                scores = column_scores(g, s, delta)
-            res = gptq_quantize(w, h, lp.w_format, self.damp, self.block, self.order, scores, self.max_damp, fqn)
-            dec = decode_main(res.lowered, lp.w_format, km)
-            if not torch.equal(dec, res.dequant):
-                raise PipelineError(f"gptq: {fqn}: the lowered tensors do not decode to GPTQ's weights")
-            before = proxy_loss(rtn_dequant(w, lp.w_format, fqn) - w, h)
-            after = proxy_loss(res.dequant - w, h)
-            lw.lowered = res.lowered
-            lp.weight_method = "gptq"
-            lp.evidence["gptq"] = {
-                "format": lp.w_format, "damp": res.damp, "damp_requested": self.damp,
-                "damp_escalations": res.escalations, "order": self.order, "block": self.block,
-                "hessian_tokens": int(stats.hessian_tokens[fqn]), "dead_columns": res.dead_columns,
-                "proxy_loss_rtn": before, "proxy_loss_gptq": after,
-                "proxy_ratio": after / before if before > 0 else (0.0 if after == 0 else float("inf")),
-                "proxy_loss_weight": proxy_loss(w, h),
-            }
-            if not all(map(lambda v: not isinstance(v, float) or v == v and abs(v) != float("inf"),
-                           lp.evidence["gptq"].values())):
-                raise PipelineError(f"gptq: {fqn}: non-finite evidence {lp.evidence['gptq']}")
+        chunk = self.hessian_batch or len(fqns)
+        for c0 in range(0, len(fqns), chunk):
+            part = fqns[c0:c0 + chunk]
+            stats = state.calibrate(hessian_for=part)
+            for fqn in state.bar(part, desc=f"gptq {c0 + len(part)}/{len(fqns)}"):
+                self._layer(state, fqn, stats, sal)
+            for key in [k for k, v in state.cache.items() if v is stats]:   # the Hessians are not needed again
+                del state.cache[key]
+
+    def _layer(self, state: CompileState, fqn: str, stats, sal) -> None:
+        lp, lw = state.plan.layers[fqn], state.weights[fqn]
+        km = lp.in_features - lp.outlier_channels
+        h = stats.hessian[fqn]
+        if lp.permuted:
+            h = h[lw.perm][:, lw.perm]
+        h = h[:km, :km].double()
+        w = lw.weight.float()[:, :km]
+        scores = None
+        if sal is not None:
+            g, s = sal.factors(fqn)
+            if lp.w_format == "nvfp4":
+                delta = quant_error_sq(state, fqn, "nvfp4") - quant_error_sq(state, fqn, "fp8_e4m3")
+            else:
+                delta = quant_error_sq(state, fqn, lp.w_format)
+            scores = column_scores(g, s, delta)
+        res = gptq_quantize(w, h, lp.w_format, self.damp, self.block, self.order, scores, self.max_damp, fqn)
+        dec = decode_main(res.lowered, lp.w_format, km)
+        if not torch.equal(dec, res.dequant):
+            raise PipelineError(f"gptq: {fqn}: the lowered tensors do not decode to GPTQ's weights")
+        before = proxy_loss(rtn_dequant(w, lp.w_format, fqn) - w, h)
+        after = proxy_loss(res.dequant - w, h)
+        lw.lowered = res.lowered
+        lp.weight_method = "gptq"
+        lp.evidence["gptq"] = {
+            "format": lp.w_format, "damp": res.damp, "damp_requested": self.damp,
+            "damp_escalations": res.escalations, "order": self.order, "block": self.block,
+            "hessian_tokens": int(stats.hessian_tokens[fqn]), "dead_columns": res.dead_columns,
+            "proxy_loss_rtn": before, "proxy_loss_gptq": after,
+            "proxy_ratio": after / before if before > 0 else (0.0 if after == 0 else float("inf")),
+            "proxy_loss_weight": proxy_loss(w, h),
+        }
+        if not all(map(lambda v: not isinstance(v, float) or v == v and abs(v) != float("inf"),
+                       lp.evidence["gptq"].values())):
+            raise PipelineError(f"gptq: {fqn}: non-finite evidence {lp.evidence['gptq']}")
 
     def verify(self, state: CompileState) -> None:
         for fqn, lp in state.plan.layers.items():

@@ -171,16 +171,19 @@ def test_processing_orders():
 
 
 def test_column_order_uses_saliency(state):
+    """order=column processes blocks / columns by the saliency column scores C_L(j); still beats RTN everywhere."""
     from qwc.passes.gptq import GPTQ
-    before = {f: state.weights[f].lowered for f in state.linears}
+    saved = {f: (state.weights[f].lowered, dict(state.plan.layers[f].evidence["gptq"])) for f in state.linears}
     try:
         GPTQ(order="column").run(state)
         assert all(lp.evidence["gptq"]["order"] == "column" for lp in state.plan.layers.values())
         assert all(lp.evidence["gptq"]["proxy_ratio"] < 1 for lp in state.plan.layers.values())
+        assert any(not torch.equal(state.weights[f].lowered[k].view(torch.uint8), saved[f][0][k].view(torch.uint8))
+                   for f in state.linears for k in ("weight_packed", "weight_fp8") if k in saved[f][0])
     finally:
-        for f, low in before.items():
+        for f, (low, ev) in saved.items():
             state.weights[f].lowered = low
-        GPTQ().run(state)
+            state.plan.layers[f].evidence["gptq"] = ev
 
 
 def test_ill_conditioned_hessian_escalates_damping_or_raises():
@@ -236,3 +239,18 @@ def test_cli_compile_gptq_mixed(tmp_path):
     obs = p.trajectory_obs(p.calibration_set(fp, 1, 3)[0])
     err = rel_err(p.policy(qwc.load(out), obs), p.policy(fp, obs))
     assert 0 < err < 0.10
+
+
+def test_hessian_batches_give_identical_weights(state):
+    """Collecting the Hessians a few layers per calibration pass (bounded memory) changes nothing, and the pass
+    leaves no Hessian behind in the compile-state cache."""
+    from qwc.passes.gptq import GPTQ
+    ref = {f: dict(state.weights[f].lowered) for f in state.linears}
+    GPTQ(hessian_batch=20).run(state)
+    for f in state.linears:
+        low = state.weights[f].lowered
+        assert low.keys() == ref[f].keys()
+        assert all(torch.equal(low[k].view(torch.uint8) if low[k].dtype == torch.float8_e4m3fn else low[k],
+                               ref[f][k].view(torch.uint8) if ref[f][k].dtype == torch.float8_e4m3fn else ref[f][k])
+                   for k in low), f
+    assert not any(getattr(v, "hessian", None) for v in state.cache.values())

@@ -282,29 +282,38 @@ def graph_time(fns, reps, per=1):
 
 
 def candidates(T, N, KQ, w_fmt, a_fmt):
+    """The heuristic's config first, then a few neighbours (tile shape, split-K, MMA orientation, activation operand
+    as packed codes or fp16 grid values, inline-PTX decoder on/off)."""
     h = K.default_config(T, N, KQ, w_fmt, a_fmt, DEV)
     out = [h]
     fp8n = w_fmt == a_fmt == "fp8_e4m3"
 
-    def add(c):
+    def add(**kw):
+        d = dict(BN=h.BN, BT=h.BT, BK=h.BK, split_k=h.split_k, num_warps=h.num_warps, num_stages=h.num_stages,
+                 use_grid=h.use_grid, swap=h.swap, fast=h.fast)
+        d.update(kw)
+        c = GemmConfig(**d)
         if c.key() not in [o.key() for o in out]:
             out.append(c)
     s = h.split_k
     if T <= 32:
-        for BN in (64, 32):
-            add(GemmConfig(BN, h.BT, 128, split_k=max(1, s // 2), num_warps=4, num_stages=4))
-        add(GemmConfig(128, h.BT, 128, split_k=s * 2, num_warps=4, num_stages=3))
-        add(GemmConfig(128, h.BT, 128, split_k=1, num_warps=4, num_stages=4))
-    else:
-        if not fp8n:
-            add(GemmConfig(h.BN, h.BT, h.BK, split_k=s, num_warps=h.num_warps, num_stages=h.num_stages,
-                           use_grid=not h.use_grid))
-        add(GemmConfig(h.BN, h.BT, h.BK, split_k=s * 2, num_warps=h.num_warps, num_stages=h.num_stages,
-                       use_grid=h.use_grid))
+        add(split_k=s * 2)
         if s > 1:
-            add(GemmConfig(h.BN, h.BT, h.BK, split_k=s // 2, num_warps=h.num_warps, num_stages=h.num_stages,
-                           use_grid=h.use_grid))
-        add(GemmConfig(128, 64, 128, split_k=s, num_warps=4, num_stages=3, use_grid=True))
+            add(split_k=s // 2)
+        add(BN=64, split_k=max(1, s // 2), num_stages=4)
+        if not fp8n:
+            add(fast=False)
+    else:
+        add(split_k=s * 2)
+        if s > 1:
+            add(split_k=s // 2)
+        if not fp8n:
+            add(use_grid=not h.use_grid)
+            add(BK=128, num_warps=8)
+            add(swap=True, BT=32 if T <= 64 else 64, BK=128, num_warps=4)
+            add(fast=False)
+        else:
+            add(BT=64, num_warps=4)
     return out
 
 

@@ -314,3 +314,28 @@ def test_gpu_cuda_graph_capture():
         torch.cuda.synchronize()
         assert torch.equal(y, f(x))
         check_gemm(y, ref_gemm(x, "nvfp4", "nvfp4", main, parts, k))
+
+
+@needs_cuda
+@pytest.mark.parametrize("T", [32, 98])
+def test_gpu_config_variants(T):
+    """Every tile / orientation / decoder variant the benchmark may pick computes the emulator's function; the
+    inline-PTX nibble decoder is bitwise the portable one."""
+    N, Kd, k = 3072, 3072, 32
+    qw, main, parts = make_weight("nvfp4", N, Kd, k)
+    x = rnd(T, Kd).to(torch.bfloat16)
+    ref = ref_gemm(x, "nvfp4", "nvfp4", main, parts, k)
+    h = K.default_config(T, N, padded(Kd - k), "nvfp4", "nvfp4", torch.device(DEV))
+    base = dict(BN=h.BN, BT=h.BT, BK=h.BK, split_k=h.split_k, num_warps=h.num_warps, num_stages=h.num_stages,
+                use_grid=h.use_grid)
+    variants = [dict(), dict(fast=False), dict(fast=True), dict(split_k=1), dict(split_k=max(2, h.split_k * 2)),
+                dict(use_grid=not h.use_grid), dict(swap=True, BT=32, BK=128, num_warps=4),
+                dict(swap=False, BT=64, BK=128, num_warps=8)]
+    q = act_quant(x, "nvfp4", km=Kd - k, write_packed=True, write_grid=True)
+    outs = {}
+    for v in variants:
+        cfg = GemmConfig(**dict(base, **v))
+        y = qgemm(q, qw, out_dtype=torch.float32, config=cfg, out=poisoned(T, N, torch.float32))
+        check_gemm(y, ref)
+        outs[tuple(sorted(v.items()))] = y
+    assert torch.equal(outs[(("fast", False),)], outs[(("fast", True),)])

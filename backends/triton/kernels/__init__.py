@@ -94,9 +94,12 @@ class GemmConfig:
     num_warps: int = 4
     num_stages: int = 3
     use_grid: bool = False     # nvfp4 activations: read the fp16 grid values instead of decoding the packed codes
+    swap: Optional[bool] = None  # weight rows as the MMA M dimension (default: when BT < 64, i.e. few tokens)
+    fast: Optional[bool] = None  # inline-PTX nibble decoder (default: on the GPU; the interpreter cannot run PTX)
 
     def key(self):
-        return (self.BN, self.BT, self.BK, self.split_k, self.num_warps, self.num_stages, self.use_grid)
+        return (self.BN, self.BT, self.BK, self.split_k, self.num_warps, self.num_stages, self.use_grid,
+                self.swap, self.fast)
 
 
 @dataclass
@@ -141,9 +144,9 @@ def default_config(T: int, N: int, KQ: int, w_fmt: str, a_fmt: str, device=None)
         return GemmConfig(BN=64, BT=BT, BK=128, split_k=1, num_warps=4, num_stages=1)
     BT = min(128, max(16, triton.next_power_of_2(T)))
     fp8_native = w_fmt == "fp8_e4m3" and a_fmt == "fp8_e4m3"
-    if BT >= 128:
-        BN, BK, warps = (128, 128, 8) if fp8_native else (128, 64, 8)
-    else:
+    if BT >= 64:   # tokens are the MMA M dimension; the decoded weight tile goes through shared memory
+        BN, BK, warps = (128, 128, 8) if (fp8_native or BT == 64) else (128, 64, 8)
+    else:          # few tokens: weight rows are the MMA M dimension ("swap AB"), tokens its N
         BN, BK, warps = (128, 128, 4)
     sms = 132
     if device is not None and device.type == "cuda":
@@ -232,5 +235,7 @@ def qgemm(act: QAct, w: QWeight, out_dtype=torch.float32, config: Optional[GemmC
         T, N, KW, KA, KQ, k_out, k_per_split,
         W_FMT=W_CODES[w.fmt], A_FMT=a_fmt, MMA_BF16=mma_bf16, HAS_ROWSCALE=act.rowscale is not None,
         HAS_OUT=k_out > 0, HAS_BIAS=w.bias is not None, OUT_KIND=ok, SPLIT_K=split, EVEN_K=even_k,
-        BN=cfg.BN, BT=cfg.BT, BK=BK, KO_BLOCK=32, DOT_F32=INTERPRET, **common)
+        BN=cfg.BN, BT=cfg.BT, BK=BK, KO_BLOCK=32, DOT_F32=INTERPRET,
+        FAST=(not INTERPRET) if cfg.fast is None else (cfg.fast and not INTERPRET),
+        SWAP=(cfg.BT < 64) if cfg.swap is None else cfg.swap, **common)
     return y

@@ -35,15 +35,13 @@ PTS_MIN = 2.0 ** -120
 
 @triton.jit
 def _fwht_rows(v, R: tl.constexpr, P: tl.constexpr, LOGP: tl.constexpr):
-    """Unnormalised Sylvester Walsh-Hadamard transform along the last axis of v [R, P], butterfly order of
-    qwc.hadamard._fwht_ (stage h pairs element i with i + h inside blocks of 2h: (a + b, a - b))."""
+    """Unnormalised Sylvester Walsh-Hadamard transform along the last axis of v [R, P] with exactly the additions of
+    qwc.hadamard._fwht_ (index bit 0 first, then bit 1, ...; (a + b, a - b) with a the element whose bit is clear), in a
+    constant-geometry form: every stage combines the pair (2i, 2i + 1) and writes it to (i, i + P/2), i.e. the
+    processed bit rotates to the top, so after LOGP stages the order is natural again and every stage has one shape."""
     for s in tl.static_range(LOGP):
-        h: tl.constexpr = 1 << s
-        y = tl.reshape(v, (R, P // (2 * h), 2, h))
-        y = tl.permute(y, (0, 1, 3, 2))
-        a, b = tl.split(y)
-        z = tl.join(a + b, a - b)
-        z = tl.permute(z, (0, 1, 3, 2))
+        a, b = tl.split(tl.reshape(v, (R, P // 2, 2)))
+        z = tl.permute(tl.join(a + b, a - b), (0, 2, 1))
         v = tl.reshape(z, (R, P))
     return v
 
@@ -83,17 +81,17 @@ def _act_quant_kernel(
         jj = tl.arange(0, P)[None, :]
         idx = i * P + jj
         hmask = (i < HM) & (jj < P)
-        v = tl.load(x_ptr + row * stride_x + idx, mask=hmask, other=0.0).to(tl.float32)
-        v = _fwht_rows(v, M_PAD, P, LOGP)
+        hv = tl.load(x_ptr + row * stride_x + idx, mask=hmask, other=0.0).to(tl.float32)
+        hv = _fwht_rows(hv, M_PAD, P, LOGP)
         if HM > 1:
             ii = tl.arange(0, M_PAD)
             hbt = tl.load(hbt_ptr + ii[:, None] * M_PAD + ii[None, :])
-            v = tl.dot(hbt, v, input_precision="ieee")
-        v = v * inv_sqrt_n
+            hv = tl.dot(hbt, hv, input_precision="ieee")
+        hv = hv * inv_sqrt_n
         if HAS_SMOOTH:
             s = tl.load(smooth_ptr + idx, mask=hmask, other=1.0)
-            v = tl.math.div_rn(v, s)
-        tl.store(scratch_ptr + row * K + idx, v, mask=hmask)
+            hv = tl.math.div_rn(hv, s)
+        tl.store(scratch_ptr + row * K + idx, hv, mask=hmask)
         tl.debug_barrier()
         base = scratch_ptr
         row_off = rows * K

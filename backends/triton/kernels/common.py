@@ -72,12 +72,49 @@ def e2m1_codes_to_f16(c):
     return b.to(tl.float8e4nv, bitcast=True).to(tl.float16)
 
 
+_E2M1X8_ASM = tl.constexpr("""
+{
+.reg .b32 t0, t1, el, eh;
+.reg .b16 l0, l1, h0, h1;
+shl.b32 t0, $4, 4;
+and.b32 t0, t0, 0x80808080;
+shl.b32 t1, $4, 2;
+and.b32 t1, t1, 0x1C1C1C1C;
+or.b32 el, t0, t1;
+shr.b32 t1, $4, 2;
+and.b32 t1, t1, 0x1C1C1C1C;
+and.b32 t0, $4, 0x80808080;
+or.b32 eh, t0, t1;
+mov.b32 {l0, l1}, el;
+mov.b32 {h0, h1}, eh;
+cvt.rn.f16x2.e4m3x2 $0, l0;
+cvt.rn.f16x2.e4m3x2 $1, l1;
+cvt.rn.f16x2.e4m3x2 $2, h0;
+cvt.rn.f16x2.e4m3x2 $3, h1;
+}
+""")
+
+
 @triton.jit
-def nvfp4_tile(p, s, R: tl.constexpr, C: tl.constexpr, OUT_BF16: tl.constexpr):
+def e2m1_bytes_to_f16_asm(p):
+    """GPU (sm_89+) fast path of unpack_nibbles + e2m1_codes_to_f16: packed bytes -> (low-nibble values, high-nibble
+    values) as fp16 * 2**-6, 4 bytes per 32-bit register: the nibbles become e4m3 bytes with word-wide shifts / masks
+    (5 logic ops per 8 elements) and cvt.rn.f16x2.e4m3x2 converts two at a time. Exact, same values as the portable
+    path (the GPU tests compare both)."""
+    return tl.inline_asm_elementwise(_E2M1X8_ASM, "=r,=r,=r,=r,r", [p], dtype=(tl.float16, tl.float16),
+                                     is_pure=True, pack=4)
+
+
+@triton.jit
+def nvfp4_tile(p, s, R: tl.constexpr, C: tl.constexpr, OUT_BF16: tl.constexpr, FAST: tl.constexpr = False):
     """Decode one NVFP4 tile WITHOUT its fp32 second-level scale: packed [R, C//2] uint8 and e4m3 block-scale bits
     [R, C//16] uint8 -> [R, C] fp16 (or bf16) holding e2m1 * block_scale EXACTLY (<= 6 significant bits, magnitude in
-    [2**-10, 2688]: representable in both fp16 and bf16)."""
-    v = e2m1_codes_to_f16(unpack_nibbles(p, R, C))                                   # e2m1 * 2**-6
+    [2**-10, 2688]: representable in both fp16 and bf16). FAST: the inline-PTX nibble decoder (GPU only)."""
+    if FAST:
+        lo, hi = e2m1_bytes_to_f16_asm(p)
+        v = tl.reshape(tl.join(lo, hi), (R, C))                                        # e2m1 * 2**-6
+    else:
+        v = e2m1_codes_to_f16(unpack_nibbles(p, R, C))                                 # e2m1 * 2**-6
     sf = (s.to(tl.float8e4nv, bitcast=True).to(tl.float32) * 64.0).to(tl.float16)     # block scale * 2**6 (exact)
     v = tl.reshape(v, (R, C // 16, 16)) * tl.reshape(sf, (R, C // 16, 1))
     v = tl.reshape(v, (R, C))

@@ -30,7 +30,7 @@ from .common import fp8_tile, mma16, nvfp4_tile, splitk_epilogue
 @triton.jit
 def _load_w_tile(w_ptr, stride_wn, wsc_ptr, stride_wsn, offs_n, n_mask, k0, KW,
                  W_FMT: tl.constexpr, BN: tl.constexpr, BK: tl.constexpr, EVEN_K: tl.constexpr,
-                 MMA_BF16: tl.constexpr):
+                 MMA_BF16: tl.constexpr, FAST: tl.constexpr):
     if W_FMT == 0:
         pk = k0 // 2 + tl.arange(0, BK // 2)
         sk = k0 // 16 + tl.arange(0, BK // 16)
@@ -42,7 +42,7 @@ def _load_w_tile(w_ptr, stride_wn, wsc_ptr, stride_wsn, offs_n, n_mask, k0, KW,
                         mask=n_mask[:, None] & (pk[None, :] < KW // 2), other=0)
             s = tl.load(wsc_ptr + offs_n[:, None] * stride_wsn + sk[None, :],
                         mask=n_mask[:, None] & (sk[None, :] < KW // 16), other=0)
-        w = nvfp4_tile(p, s, BN, BK, MMA_BF16)
+        w = nvfp4_tile(p, s, BN, BK, MMA_BF16, FAST)
     else:
         kk = k0 + tl.arange(0, BK)
         if EVEN_K:
@@ -60,7 +60,7 @@ def _load_w_tile(w_ptr, stride_wn, wsc_ptr, stride_wsn, offs_n, n_mask, k0, KW,
 @triton.jit
 def _load_a_tile(a_ptr, stride_at, asc_ptr, stride_ast, offs_t, t_mask, k0, KA,
                  A_FMT: tl.constexpr, BT: tl.constexpr, BK: tl.constexpr, EVEN_K: tl.constexpr,
-                 MMA_BF16: tl.constexpr):
+                 MMA_BF16: tl.constexpr, FAST: tl.constexpr):
     if A_FMT == 0:
         pk = k0 // 2 + tl.arange(0, BK // 2)
         sk = k0 // 16 + tl.arange(0, BK // 16)
@@ -72,7 +72,7 @@ def _load_a_tile(a_ptr, stride_at, asc_ptr, stride_ast, offs_t, t_mask, k0, KA,
                         mask=t_mask[:, None] & (pk[None, :] < KA // 2), other=0)
             s = tl.load(asc_ptr + offs_t[:, None] * stride_ast + sk[None, :],
                         mask=t_mask[:, None] & (sk[None, :] < KA // 16), other=0)
-        a = nvfp4_tile(p, s, BT, BK, MMA_BF16)
+        a = nvfp4_tile(p, s, BT, BK, MMA_BF16, FAST)
     else:
         kk = k0 + tl.arange(0, BK)
         if EVEN_K:
@@ -103,6 +103,7 @@ def _qgemm_kernel(
     HAS_ROWSCALE: tl.constexpr, HAS_OUT: tl.constexpr, HAS_BIAS: tl.constexpr, OUT_KIND: tl.constexpr,
     SPLIT_K: tl.constexpr, EVEN_K: tl.constexpr,
     BN: tl.constexpr, BT: tl.constexpr, BK: tl.constexpr, KO_BLOCK: tl.constexpr, DOT_F32: tl.constexpr,
+    FAST: tl.constexpr = False, SWAP: tl.constexpr = True,
 ):
     pid_n = tl.program_id(0)
     pid_t = tl.program_id(1)
@@ -114,13 +115,21 @@ def _qgemm_kernel(
     t_mask = offs_t < T
     k_start = pid_k * k_per_split
     k_end = tl.minimum(k_start + k_per_split, KQ)
-    acc = tl.zeros((BN, BT), dtype=tl.float32)
+    if SWAP:
+        acc = tl.zeros((BN, BT), dtype=tl.float32)
+    else:
+        acc = tl.zeros((BT, BN), dtype=tl.float32)
     for k0 in range(k_start, k_end, BK):
         w = _load_w_tile(w_ptr, stride_wn, wsc_ptr, stride_wsn, offs_n, n_mask, k0, KW, W_FMT, BN, BK, EVEN_K,
-                         MMA_BF16)
+                         MMA_BF16, FAST)
         a = _load_a_tile(a_ptr, stride_at, asc_ptr, stride_ast, offs_t, t_mask, k0, KA, A_FMT, BT, BK, EVEN_K,
-                         MMA_BF16)
-        acc = mma16(w, tl.trans(a), acc, DOT_F32)
+                         MMA_BF16, FAST)
+        if SWAP:
+            acc = mma16(w, tl.trans(a), acc, DOT_F32)      # weight rows = MMA M, tokens = MMA N
+        else:
+            acc = mma16(a, tl.trans(w), acc, DOT_F32)      # tokens = MMA M; the decoded weight is the smem operand
+    if not SWAP:
+        acc = tl.trans(acc)
     splitk_epilogue(acc, pid_n, pid_t, pid_k, num_t_tiles, offs_n, offs_t, N, T,
                     y_ptr, stride_yt, colscale_ptr, rowscale_ptr, xo_ptr, stride_xot, wo_ptr, stride_won, KOUT,
                     bias_ptr, ws_ptr, cnt_ptr, HAS_ROWSCALE, HAS_OUT, HAS_BIAS, KO_BLOCK, OUT_KIND, SPLIT_K, DOT_F32)

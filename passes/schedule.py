@@ -50,11 +50,12 @@ class Schedule(Pass):
 
     # -- helpers ------------------------------------------------------------------------------------------------
     def _env(self, state):
-        env = getattr(state.arch, "closed_loop", None)
-        if env is None:
+        missing = [h for h in ("closed_loop", "benchmark_roles") if not callable(getattr(state.arch, h, None))]
+        if missing:
             raise PipelineError(f"schedule{{method={self.method}}} needs closed-loop rollouts, but arch "
-                                f"{state.arch.name!r} has no rollout environment (use method=synthetic)")
-        return env
+                                f"{state.arch.name!r} has no rollout environment (hooks {', '.join(missing)}); use "
+                                f"method=synthetic (recipe quantwams-synthetic)")
+        return state.arch.closed_loop
 
     def _rollout_calls(self, state, model, seeds, mode_specs, stream):
         with record_calls(model, mode_specs, {stream}) as calls:
@@ -70,6 +71,8 @@ class Schedule(Pass):
         return {self.stream: self.k or defaults[self.stream]}
 
     def run(self, state: CompileState) -> None:
+        if self.method != "synthetic":
+            self._env(state)      # fail before any profiling work
         for stream, k in self.plan_streams(state).items():
             self.run_stream(state, stream, k)
 

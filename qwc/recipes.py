@@ -2,7 +2,17 @@
 from .pipeline import Recipe
 from .plugins import hookimpl
 
+QUANTWAMS = ("assign_formats{w=nvfp4,a=nvfp4},rotate,smooth{alpha=0.5},outliers{rho=0.02,grouping=screened},"
+             "saliency{source=joint},allocate_bits{budget=0.2,granularity=layer},gptq,schedule{method=replay}")
+
 RECIPES = [
+    Recipe("quantwams-synthetic", QUANTWAMS.replace("schedule{method=replay}", "schedule{method=synthetic}"),
+           "QuantWAMs with the step schedule chosen by the synthetic (open-loop) profile, for archs without a "
+           "closed-loop environment to record rollouts in."),
+    Recipe("quantwams", QUANTWAMS,
+           "QuantWAMs: Hadamard rotation, smoothing, screened shared-basis outlier masks (2% BF16), joint co-training "
+           "saliency with the top 20% of Linears at W8A8, GPTQ, and replay-audited step schedules (W4A4 NVFP4 "
+           "elsewhere)."),
     Recipe("fp16", "assign_formats{w=fp32,a=fp32}",
            "No quantization: every Linear keeps its full-precision weight and input (the FP reference)."),
     Recipe("rtn-w4a4", "assign_formats{w=nvfp4,a=nvfp4}",

@@ -65,6 +65,7 @@ BLOCKS = {
     "lingbot_va_128": dict(T=128, D=3072, A=3072, F=14336),
 }
 K_OUT = 32
+MAX_CANDS = 8
 SMOKE = not torch.cuda.is_available()     # CPU: a tiny interpreter run of every code path (no timings worth reading)
 DEV = torch.device("cpu" if SMOKE else "cuda")
 if SMOKE:
@@ -296,25 +297,20 @@ def candidates(T, N, KQ, w_fmt, a_fmt):
         if c.key() not in [o.key() for o in out]:
             out.append(c)
     s = h.split_k
+    if not fp8n:
+        add(fast=False)                     # portable decoder: what the inline-PTX one saves
+    add(split_k=s * 2)
+    if s > 1:
+        add(split_k=s // 2)
     if T <= 32:
-        add(split_k=s * 2)
-        if s > 1:
-            add(split_k=s // 2)
         add(BN=64, split_k=max(1, s // 2), num_stages=4)
-        if not fp8n:
-            add(fast=False)
+    elif not fp8n:
+        add(use_grid=not h.use_grid)
+        add(BK=128, num_warps=8)
+        add(swap=True, BT=32 if T <= 64 else 64, BK=128, num_warps=4)
     else:
-        add(split_k=s * 2)
-        if s > 1:
-            add(split_k=s // 2)
-        if not fp8n:
-            add(use_grid=not h.use_grid)
-            add(BK=128, num_warps=8)
-            add(swap=True, BT=32 if T <= 64 else 64, BK=128, num_warps=4)
-            add(fast=False)
-        else:
-            add(BT=64, num_warps=4)
-    return out
+        add(BT=64, num_warps=4)
+    return out[:MAX_CANDS]
 
 
 def tune_role(qls, reps, deadline):
@@ -442,7 +438,10 @@ def main():
     ap.add_argument("--methods", default="bf16,bf16_qkv,fp8_rowwise,fp8_mm_only,w4a4,w4a4_qkv,w4a4_plain,w8a8,w4a4_rot")
     ap.add_argument("--budget-s", type=float, default=420.0)
     ap.add_argument("--tune", type=int, default=1)
+    ap.add_argument("--max-cands", type=int, default=8, help="tile configs tried per GEMM shape")
     args = ap.parse_args()
+    global MAX_CANDS
+    MAX_CANDS = args.max_cands
     os.makedirs(args.out, exist_ok=True)
     deadline = T0 + args.budget_s
     import triton

@@ -314,16 +314,28 @@ def candidates(T, N, KQ, w_fmt, a_fmt):
 
 
 def tune_role(qls, reps, deadline):
-    """Pick the fastest config for one GEMM shape (over the L copies); returns (best cfg, best time, table)."""
+    """Pick the fastest config for one GEMM shape (over the L copies); returns (best cfg, best time, table).
+    Every candidate's fp32 output on layer 0 must match the portable-decoder heuristic config (rel. err <= 1e-5),
+    otherwise it is rejected, so a broken variant can never be the one that is timed."""
+    import dataclasses
     q0 = qls[0]
     T, N = q0.x.shape[0], q0.w.N
     cands = candidates(T, N, kq(q0.w, q0.fmt), q0.w.fmt, q0.fmt)
+    safe = dataclasses.replace(cands[0], fast=False)
+    qs = act_quant(q0.x, q0.fmt, km=q0.w.KM, smooth=q0.smooth, perm=q0.perm, rotation=q0.rot, write_packed=True,
+                   write_grid=q0.fmt == "nvfp4")
+    y_ref = qgemm(qs, q0.w, out_dtype=torch.float32, config=safe)
     table = []
     best = None
     for c in cands:
         if time.time() > deadline and best is not None:
             break
         try:
+            y = qgemm(qs, q0.w, out_dtype=torch.float32, config=c)
+            err = float((y - y_ref).norm() / y_ref.norm())
+            if not (err <= 1e-5):
+                table.append((c.key(), f"REJECTED: rel err {err:.2e} vs the portable decoder"))
+                continue
             for ql in qls:
                 ql.cfg = c
                 ql.quant()
@@ -332,7 +344,9 @@ def tune_role(qls, reps, deadline):
             if best is None or t < best[1]:
                 best = (c, t)
         except Exception as exc:  # a config that fails to compile / launch is skipped, not fatal
-            table.append((c.key(), f"failed: {type(exc).__name__}: {str(exc)[:120]}"))
+            table.append((c.key(), f"failed: {type(exc).__name__}: {str(exc)[:160]}"))
+    if best is None:
+        best = (safe, float("nan"))
     for ql in qls:
         ql.cfg = best[0]
         ql.quant()

@@ -390,3 +390,20 @@ def apply_hadamard(x: torch.Tensor, n: Optional[int] = None, block_diagonal: boo
         y = torch.matmul(A if inverse else A.t(), y)
     y = y * (1.0 / math.sqrt(n))
     return y.reshape(x.shape).to(out_dtype)
+
+
+DENSE_MAX_N = 8192
+
+
+@functools.lru_cache(maxsize=64)
+def _rotation_matrix_cached(n: int, block_diagonal: bool) -> torch.Tensor:
+    return hadamard(n, torch.float64, block_diagonal=block_diagonal).to(torch.float32)
+
+
+def rotate(x: torch.Tensor, n: int, block_diagonal: bool = False) -> torch.Tensor:
+    """x @ H_n in fp32 for run-time activations: one dense GEMM with the cached matrix up to DENSE_MAX_N (the
+    emulator's and the compiler's online rotation), the fast transform above that. Both equal x @ hadamard(n) to
+    float32 rounding."""
+    if n <= DENSE_MAX_N:
+        return x.float() @ _rotation_matrix_cached(n, bool(block_diagonal))
+    return apply_hadamard(x.float(), n, block_diagonal=block_diagonal)

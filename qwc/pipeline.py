@@ -63,7 +63,7 @@ class CompileState:
 
         def f(x):
             if rot:
-                x = hadamard.apply_hadamard(x, lp.in_features, block_diagonal=rot == "hadamard_blockdiag")
+                x = hadamard.rotate(x, lp.in_features, block_diagonal=rot == "hadamard_blockdiag")
             if smooth is not None:
                 x = x / smooth
             if perm is not None:

@@ -6,6 +6,12 @@ HYPOTHESIS_PROFILE=long or `pytest --hypothesis-profile=long`.
 
 import os
 
+import torch
+
+# The tiny models' ops are far too small to gain from intra-op threads, and on a shared 2-core machine those threads
+# oversubscribe the cores (10x slower seen here). Benchmarks set their own thread counts.
+torch.set_num_threads(1)
+
 from hypothesis import HealthCheck, settings
 
 settings.register_profile(

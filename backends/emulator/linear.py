@@ -56,7 +56,7 @@ class EmulatedLinear(nn.Module):
     def transform_input(self, x2: torch.Tensor) -> torch.Tensor:
         """The quantizer-input coordinates: ((x R) / s)[:, perm]."""
         if self.lp.rotation:
-            x2 = hadamard.apply_hadamard(x2, self.in_features, block_diagonal=self.lp.rotation == "hadamard_blockdiag")
+            x2 = hadamard.rotate(x2, self.in_features, block_diagonal=self.lp.rotation == "hadamard_blockdiag")
         if self.smooth is not None:
             x2 = x2 / self.smooth
         if self.perm is not None:

@@ -89,7 +89,9 @@ def test_archs_full_counts(capsys):
 
 def test_cli_compile_default_and_bad_inputs(tmp_path, capsys):
     out = tmp_path / "art"
-    assert main(["compile", "--out", str(out), "--quiet", "--calib-size", "2"]) == 0
+    # the default recipe runs closed-loop rollouts (minutes); the default compile itself is covered by
+    # tests/reliability's determinism test, this one checks the CLI's paths on a quick recipe
+    assert main(["compile", "--out", str(out), "--quiet", "--calib-size", "2", "--recipe", "rtn-w4a4"]) == 0
     assert (out / "manifest.json").exists()
     # an existing output directory is refused without --force, and left untouched
     before = (out / "manifest.json").read_bytes()

@@ -172,6 +172,7 @@ class _Builder:
         self.value_info: dict[str, TSpec] = {}
         self.scope = "g"
         self._consts: dict = {}
+        self.taps: dict[str, dict] = {}    # quantized layer FQN -> names of its input / quantized input / output
 
     def uniq(self, base: str) -> str:
         name, i = base, 1
@@ -291,6 +292,23 @@ def _need_opset(b: _Builder, need: int, who: str, what: str) -> None:
         raise ExportError(f"{who}: {what} needs ONNX opset {need}+, the export asked for opset {b.opset}")
 
 
+def emit_rotation(b: _Builder, x: str, T: int, K: int, block_diagonal: bool, who: str) -> str:
+    """The online rotation x [T, K] @ H_K exactly as the emulator applies it (``qwc.hadamard.rotate``): one MatMul by
+    the cached fp32 matrix ``hadamard(K, float64).float()`` (initializer ``qwc.hadamard.<K>``, shared by every layer of
+    that size) up to ``hadamard.DENSE_MAX_N``, the fast transform (``emit_hadamard``) above it."""
+    from . import hadamard as had
+    from .errors import HadamardError
+    dense_max = getattr(had, "DENSE_MAX_N", 0) if hasattr(had, "rotate") else 0
+    if K > dense_max:
+        return emit_hadamard(b, x, T, K, K, block_diagonal, who)
+    bd = bool(block_diagonal) and not had.is_supported(K)
+    try:
+        H = had.hadamard(K, torch.float64, block_diagonal=bool(block_diagonal)).to(torch.float32)
+    except HadamardError as exc:
+        raise ExportError(f"{who}: {exc}") from None
+    return b.op("MatMul", [x, b.init(f"qwc.hadamard.{K}{'.blockdiag' if bd else ''}", H)])
+
+
 def emit_hadamard(b: _Builder, x: str, T: int, K: int, n: int, block_diagonal: bool, who: str) -> str:
     """x [T, K] @ H_n (per consecutive chunk of n), as qwc.hadamard.apply_hadamard computes it: the Sylvester part as
     log2(p) butterfly stages (exact fp32 adds), the base matrix (m > 1) as a constant MatMul, then * 1/sqrt(n)."""
@@ -373,21 +391,27 @@ def emit_emulated_linear(b: _Builder, x2: str, lp, a_fmt: str, tensors: dict, T:
                           f"{', '.join(EXPORT_A_FORMATS)})")
     w, kw = emit_weight(b, lp, tensors, k_main, who)
     bias = f"{lp.fqn}.bias"
+    tap = b.taps[lp.fqn] = {"w_format": lp.w_format, "a_format": a_fmt, "input": x2}
     if plain:
         ins = [x2, w] + ([b.init(bias, tensors[bias].float())] if bias in tensors else [])
-        return b.op("Gemm", ins, transB=1)
+        y = b.op("Gemm", ins, transB=1)
+        tap.update(transformed=x2, quantizer_input=x2, quantized=x2, output=y)
+        return y
     if lp.rotation:
-        x2 = emit_hadamard(b, x2, T, K, K, lp.rotation == "hadamard_blockdiag", who)
+        x2 = emit_rotation(b, x2, T, K, lp.rotation == "hadamard_blockdiag", who)
     if lp.smoothing:
         x2 = b.op("Div", [x2, b.init(f"{lp.fqn}.smooth", _need(tensors, f"{lp.fqn}.smooth", who).float())])
     if lp.permuted:
         x2 = b.op("Gather", [x2, b.init(f"{lp.fqn}.perm", _need(tensors, f"{lp.fqn}.perm", who).long())], axis=1)
+    tap["transformed"] = x2
     main = b.op("Slice", [x2, b.ints([0]), b.ints([k_main]), b.ints([1])]) if k_out else x2
     if kw not in (k_main, _pad16(k_main)):
         raise ExportError(f"{who}: stored main weight has {kw} input channels, the plan says {k_main}")
     if kw != k_main:
         main = b.op("Pad", [main, b.ints([0, 0, 0, kw - k_main])])
-    y = b.op("Gemm", [emit_activation_quant(b, main, a_fmt, T, kw, who), w], transB=1)
+    aq = emit_activation_quant(b, main, a_fmt, T, kw, who)
+    y = b.op("Gemm", [aq, w], transB=1)
+    tap.update(quantizer_input=main, quantized=aq)
     if k_out:
         xo = b.op("Slice", [x2, b.ints([k_main]), b.ints([K]), b.ints([1])])
         xo = b.op("Cast", [b.op("Cast", [xo], to=TP.BFLOAT16)], to=TP.FLOAT)
@@ -396,6 +420,7 @@ def emit_emulated_linear(b: _Builder, x2: str, lp, a_fmt: str, tensors: dict, T:
         y = b.op("Add", [y, b.op("Gemm", [xo, wo], transB=1)])
     if bias in tensors:
         y = b.op("Add", [y, b.init(bias, tensors[bias].float())])
+    tap["output"] = y
     return y
 
 
@@ -439,15 +464,16 @@ class _Converter:
         self.gm, self.rec, self.b, self.tensors, self.formats = gm, rec, b, tensors, formats
         self.where = where
         self.env: dict[fx.Node, Any] = {}
-        self.param_names = param_names     # id(tensor) -> FQN (parameters and buffers of the model)
+        self.param_names = param_names     # storage data_ptr -> FQN (parameters and buffers of the model)
         self.inputs: list = []
         self.outputs: list = []
         self.baked: dict = {}
 
     # --- helpers ----------------------------------------------------------------------------------------------
     def fail(self, n: fx.Node, why: str):
-        tgt = n.target if isinstance(n.target, str) else getattr(n.target, "__qualname__", str(n.target))
-        mod = getattr(n.target, "__module__", "") if not isinstance(n.target, str) else ""
+        tgt = n.target if isinstance(n.target, str) else getattr(n.target, "__name__", str(n.target))
+        mod = (getattr(n.target, "__module__", "") or "") if not isinstance(n.target, str) else ""
+        mod = mod.replace("torch._C._nn", "torch.nn.functional")
         raise ExportError(f"{self.where}: node %{n.name} ({n.op} {mod + '.' if mod else ''}{tgt}) cannot be "
                           f"exported to ONNX: {why}")
 
@@ -685,9 +711,10 @@ class _Converter:
         def param(p, what, fill):
             if isinstance(p, fx.Node):
                 return self.tensor(p, s.dtype)
-            if p is None:
-                return b.init(b.uniq_init(f"{fqn or 'layer_norm'}.{what}:{fill}"), torch.full(shape, float(fill),
-                                                                                         dtype=s.dtype))
+            if p is None:   # no affine parameter: one shared constant per shape
+                tag = str(s.dtype).replace("torch.", "")
+                return b.init(f"qwc.{'ones' if fill else 'zeros'}.{tag}.{list(shape)}".replace(" ", ""),
+                              torch.full(shape, float(fill), dtype=s.dtype))
             return b.init(f"{fqn}.{what}", p.detach().to(s.dtype))
         ins = [self.tensor(x), param(weight, "weight", 1)]
         if bias is not None:
@@ -1085,6 +1112,7 @@ def convert_graph_module(gm: fx.GraphModule, example_inputs: tuple, *, opset: in
                               producer_version=_qwc_version())
     model.ir_version = helper.find_min_ir_version_for([helper.make_opsetid("", opset)])
     model.doc_string = where
+    helper.set_model_props(model, {"qwc.layers": json.dumps(b.taps, sort_keys=True)})
     return model, conv
 
 
@@ -1166,6 +1194,23 @@ def _externalize(models: list, out: Path, force: bool | None) -> bool:
     return True
 
 
+def _add_props(model, props: dict) -> None:
+    for k, v in props.items():
+        e = model.metadata_props.add()
+        e.key, e.value = k, str(v)
+
+
+def layer_taps(model) -> dict:
+    """{fqn: {w_format, a_format, input, transformed, quantizer_input, quantized, output}}: the value names of every
+    quantized Linear in an exported model (its 'qwc.layers' metadata), e.g. to extract or probe one layer: ``input``
+    [T, K] fp32, ``transformed`` after rotation / smoothing / permutation, ``quantizer_input`` the (padded) main part,
+    ``quantized`` its dequantized activations, ``output`` [T, N] before the final reshape."""
+    for e in model.metadata_props:
+        if e.key == "qwc.layers":
+            return json.loads(e.value)
+    return {}
+
+
 def _io(specs) -> list[dict]:
     return [{"name": k, "shape": list(s.shape), "dtype": str(s.dtype).replace("torch.", "")} for k, s in specs]
 
@@ -1225,6 +1270,8 @@ def export_onnx(artifact_dir, mode: str | None = None, opset: int = 23, out=None
                                                    param_names=param_names)
             proto.doc_string = (f"qwc {_qwc_version()} export of {plan.arch}/{plan.config} recipe {plan.recipe}, "
                                 f"mode {m.name}, stream {m.stream} steps {vsteps}")
+            _add_props(proto, {"qwc.arch": plan.arch, "qwc.config": plan.config, "qwc.recipe": plan.recipe,
+                               "qwc.mode": m.name, "qwc.stream": m.stream, "qwc.steps": json.dumps(vsteps)})
             fmts: dict = {}
             for f in fqns:
                 key = f"w={plan.layers[f].w_format},a={cfg[f]}"
@@ -1314,48 +1361,50 @@ def run_graph(path, feeds: dict, runtime: str = "reference") -> list:
     raise ExportError(f"unknown runtime {runtime!r} (reference, onnxruntime)")
 
 
-def compare_with_emulator(artifact_dir, onnx_dir, runtime: str = "reference", seed: int = 1,
+def compare_with_emulator(artifact_dir, onnx_dir, runtime="reference", seed: int = 1,
                           graphs: list | None = None) -> list[dict]:
-    """Run every exported graph (or those named in ``graphs``) on ``runtime`` and the emulator on the same example
-    inputs (seed ``seed``, the manifest's batch), at the graph's first step. Returns one dict per graph: graph, mode,
-    step, status ('ok' or the runtime's error), max_abs, rel (||d|| / ||ref||), max_rel_ulp-free stats."""
+    """Run every exported graph (or those named in ``graphs``) on ``runtime`` ('reference', 'onnxruntime' or a
+    tuple of both) and the emulator on the same example inputs (seed ``seed``, the manifest's batch), at the graph's
+    first step. Returns one dict per (graph, runtime): graph, mode, step, runtime, status ('ok' or the runtime's own
+    error, e.g. onnxruntime's NOT_IMPLEMENTED for FLOAT4E2M1), max_abs, rel (||onnx - emulator|| / ||emulator||
+    over all outputs) and ref_max."""
     import numpy as np
     from .artifact import read_artifact
     from .compiler import load
     from .plugins import registry
     from .runtime import step_context
+    runtimes = (runtime,) if isinstance(runtime, str) else tuple(runtime)
     art = read_artifact(artifact_dir)
     man = read_manifest(onnx_dir)
     model = load(art)
     plugin = registry().arch(art.plan.arch)
     results = []
     for mname, e in man["modes"].items():
+        inputs = plugin.example_inputs(model, mname, batch=man["batch"], seed=seed)
+        feeds = {io["name"]: t.numpy() for io, t in zip(e["inputs"], _flatten(inputs))}
         for fname, g in e["graphs"].items():
             if graphs is not None and fname not in graphs:
                 continue
             step = g["steps"][0]
-            inputs = plugin.example_inputs(model, mname, batch=man["batch"], seed=seed)
             with torch.no_grad(), step_context(mname, e["stream"], step):
                 ref = [t.detach().float().numpy() for t in _flatten(getattr(model, e["method"])(*inputs))]
-            tens = _flatten(inputs)
-            feeds = {io["name"]: t.numpy() for io, t in zip(e["inputs"], tens)}
-            res = {"graph": fname, "mode": mname, "step": step, "runtime": runtime}
-            try:
-                got = run_graph(Path(onnx_dir) / fname, feeds, runtime)
-            except Exception as exc:  # the runtime's own error (e.g. onnxruntime NOT_IMPLEMENTED for FLOAT4E2M1)
-                res.update(status=f"{type(exc).__name__}: {exc}".splitlines()[0][:500])
+            for rt in runtimes:
+                res = {"graph": fname, "mode": mname, "step": step, "runtime": rt}
+                try:
+                    got = run_graph(Path(onnx_dir) / fname, feeds, rt)
+                except Exception as exc:  # the runtime's own error, reported (the caller decides)
+                    res.update(status=f"{type(exc).__name__}: {exc}".splitlines()[0][:500])
+                    results.append(res)
+                    continue
+                worst, num, den = 0.0, 0.0, 0.0
+                for a, r in zip(got, ref):
+                    a, r = np.asarray(a, dtype=np.float64), r.astype(np.float64)
+                    worst = max(worst, float(np.abs(a - r).max()) if a.size else 0.0)
+                    num += float(((a - r) ** 2).sum())
+                    den += float((r ** 2).sum())
+                res.update(status="ok", max_abs=worst, rel=math.sqrt(num / max(den, 1e-300)),
+                           ref_max=max(float(np.abs(r).max()) for r in ref))
                 results.append(res)
-                continue
-            worst_abs, num, den = 0.0, 0.0, 0.0
-            for a, r in zip(got, ref):
-                a = np.asarray(a, dtype=np.float64)
-                r = r.astype(np.float64)
-                worst_abs = max(worst_abs, float(np.abs(a - r).max()) if a.size else 0.0)
-                num += float(((a - r) ** 2).sum())
-                den += float((r ** 2).sum())
-            res.update(status="ok", max_abs=worst_abs, rel=math.sqrt(num / max(den, 1e-300)),
-                       ref_max=max(float(np.abs(r).max()) for r in ref))
-            results.append(res)
     return results
 
 
@@ -1372,13 +1421,12 @@ def _cmd_export_onnx(a) -> int:
     print(f"wrote {out / MANIFEST_NAME}")
     if a.check:
         failed = False
-        for runtime in ("reference", "onnxruntime"):
-            for r in compare_with_emulator(a.dir, out, runtime=runtime):
-                if r["status"] == "ok":
-                    print(f"  {runtime:<12} {r['graph']:<32} rel {r['rel']:.2e}  max_abs {r['max_abs']:.2e}")
-                else:
-                    print(f"  {runtime:<12} {r['graph']:<32} {r['status'][:100]}")
-                    failed |= runtime == "reference"
+        for r in compare_with_emulator(a.dir, out, runtime=("reference", "onnxruntime")):
+            if r["status"] == "ok":
+                print(f"  {r['runtime']:<12} {r['graph']:<32} rel {r['rel']:.2e}  max_abs {r['max_abs']:.2e}")
+            else:
+                print(f"  {r['runtime']:<12} {r['graph']:<32} {r['status'][:100]}")
+                failed |= r["runtime"] == "reference"
         return 1 if failed else 0
     return 0
 

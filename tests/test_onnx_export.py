@@ -1,0 +1,392 @@
+"""ONNX export of compiled artifacts, validated by real ONNX consumers (issue 10).
+
+Tolerances asserted here (measured values in docs/onnx.md):
+* the activation quantizers (FP8 per token, NVFP4 per-token two-level) are BIT-IDENTICAL to qwc.formats.activation
+  on adversarial rows (exact ties of E2M1 / E4M3, zero rows, tiny and huge values), in the ReferenceEvaluator and,
+  for FP8, in onnxruntime;
+* each quantized Linear of an exported graph, fed the emulator's input of that layer (teacher forcing), reproduces
+  its online transform (the rotation is a dense fp32 GEMM, as in the emulator) to rel 1e-6 and, fed the emulator's
+  transformed input, its quantized activations bit for bit and its output to rel 1e-6 (fp32 GEMM summation order);
+* end to end (whole graph vs emulator): FP32 / BF16 graphs rel <= 1e-5 and FP8 graphs rel <= 1e-3 (measured ~2e-7
+  for both); NVFP4 graphs rel <= 2e-2 (measured 1e-7 .. 4e-4: an fp32-rounding difference upstream, e.g. in the
+  attention softmax, can move a value across an E2M1 / E4M3 rounding boundary, which then changes that element by
+  one grid step; nothing in the quantizers themselves differs).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from torch import nn
+
+onnx = pytest.importorskip("onnx")
+ort = pytest.importorskip("onnxruntime")
+from onnx import TensorProto as TP  # noqa: E402
+from onnx import helper  # noqa: E402
+from onnx.reference import ReferenceEvaluator  # noqa: E402
+
+import qwc  # noqa: E402
+from qwc.artifact import read_artifact, write_artifact  # noqa: E402
+from qwc.backends.emulator.linear import EmulatedLinear  # noqa: E402
+from qwc.formats import activation  # noqa: E402
+from qwc.lowering import decode_layer, lower_layer  # noqa: E402
+from qwc.onnx_export import (ExportError, _Builder, compare_with_emulator, convert_graph_module,  # noqa: E402
+                             emit_activation_quant, export_onnx, graph_for, layer_taps, read_manifest,
+                             register_cli)
+from qwc.pipeline import LayerWeights  # noqa: E402
+from qwc.plan import LayerPlan, QuantPlan  # noqa: E402
+from qwc.plugins import registry  # noqa: E402
+from qwc.runtime import step_context  # noqa: E402
+
+from helpers import compile_tiny, fastwam  # noqa: E402
+
+TOL_FP = 1e-5       # fp32 / bf16 graphs, whole graph
+TOL_FP8 = 1e-3      # FP8 graphs, whole graph
+TOL_NVFP4 = 2e-2    # NVFP4 graphs, whole graph (see the module docstring)
+TOL_LAYER = 1e-6    # one layer, teacher-forced
+
+
+def _edit_plan(art, out: Path, edit) -> qwc.artifact.Artifact:
+    """A copy of ``art`` with its plan changed by ``edit(plan)`` (weights untouched)."""
+    files = {rel: (art.path / rel).read_bytes() for rel in art.manifest["files"]}
+    plan = QuantPlan.from_json(files["plan.json"].decode())
+    edit(plan)
+    files["plan.json"] = plan.to_json().encode()
+    man = {k: v for k, v in art.manifest.items()
+           if k not in ("format", "schema_version", "qwc_version", "files", "manifest_sha256")}
+    return read_artifact(write_artifact(out, files, man))
+
+
+def _protect_step(plan, step=3, fmt="fp8_e4m3"):
+    s = plan.schedules["action"]
+    s.protected_steps, s.protected_format, s.method = [step], fmt, "synthetic"
+    for lp in plan.layers.values():
+        if lp.stream == "action":
+            lp.a_format_protected = fmt
+
+
+@pytest.fixture(scope="module")
+def exported(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("onnx")
+    arts = {r: compile_tiny(tmp, r) for r in ("fp16", "rtn-w8a8", "rtn-w4a4")}
+    if "sbc-w4a4" in registry().names("recipe"):
+        arts["sbc-w4a4"] = compile_tiny(tmp, "sbc-w4a4", calib_size=3)
+    arts["sched"] = _edit_plan(arts["rtn-w4a4"], tmp / "sched", _protect_step)
+    outs = {}
+    for name, art in arts.items():
+        out = tmp / f"{name}-onnx"
+        export_onnx(art.path, out=out)
+        outs[name] = out
+    return arts, outs
+
+
+def _kind(man, fname):
+    g = next(g for e in man["modes"].values() for f, g in e["graphs"].items() if f == fname)
+    return "nvfp4" if g["float4e2m1"] else "fp8" if g["float8e4m3fn"] else "fp"
+
+
+# --- structure --------------------------------------------------------------------------------------------------
+
+def test_every_mode_exported_and_full_checked(exported):
+    arts, outs = exported
+    p = fastwam()
+    modes = {m.name: m for m in p.modes(p.build("tiny"))}
+    for name, out in outs.items():
+        man = read_manifest(out)
+        assert set(man["modes"]) == set(modes), name
+        for mname, e in man["modes"].items():
+            assert e["stream"] == modes[mname].stream
+            assert sorted(map(int, e["schedule"])) == list(range(e["steps"]))
+            for fname in e["graphs"]:
+                path = out / fname
+                onnx.checker.check_model(str(path), full_check=True)
+                m = onnx.load(str(path))
+                assert m.opset_import[0].version == 23
+                inits = {t.name for t in m.graph.initializer}
+                assert {io["name"] for io in e["inputs"]} == {i.name for i in m.graph.input}
+                # initializers are named by the artifact's FQN keys
+                taps = layer_taps(m)
+                plan = arts[name].plan
+                assert set(taps) == {f for f, lp in plan.layers.items() if mname in lp.modes}
+                for fqn, t in taps.items():
+                    w = plan.layers[fqn].w_format
+                    key = {"nvfp4": "weight_packed", "fp8_e4m3": "weight_fp8"}.get(w, "weight")
+                    assert f"{fqn}.{key}" in inits
+
+
+def test_quantized_layers_are_explicit_qdq(exported):
+    """No quantized layer is exported dequantized: every NVFP4 / FP8 weight is a FLOAT4E2M1 / FLOAT8E4M3FN
+    initializer feeding a DequantizeLinear, and every quantized activation goes through a QuantizeLinear."""
+    arts, outs = exported
+    for name in ("rtn-w8a8", "rtn-w4a4"):
+        m = onnx.load(str(outs[name] / "action_denoise.onnx"))
+        types = {t.name: t.data_type for t in m.graph.initializer}
+        q_outs = {n.output[0]: n for n in m.graph.node if n.op_type == "QuantizeLinear"}
+        dq_ins = {n.input[0] for n in m.graph.node if n.op_type == "DequantizeLinear"}
+        by_out = {o: n for n in m.graph.node for o in n.output}
+        for fqn, t in layer_taps(m).items():
+            lp = arts[name].plan.layers[fqn]
+            wkey, wtype = ((f"{fqn}.weight_packed", TP.FLOAT4E2M1) if lp.w_format == "nvfp4"
+                           else (f"{fqn}.weight_fp8", TP.FLOAT8E4M3FN))
+            assert types[wkey] == wtype and wkey in dq_ins
+            dq = by_out[t["quantized"]]
+            assert dq.op_type == "DequantizeLinear" and dq.input[0] in q_outs
+            q_type = {a.name: a.i for a in q_outs[dq.input[0]].attribute}.get("output_dtype")
+            assert q_type == (TP.FLOAT4E2M1 if lp.a_format == "nvfp4" else TP.FLOAT8E4M3FN)
+            if lp.w_format == "nvfp4":   # two-level scale: DQ(e4m3 block scales, fp32 global) feeds the FP4 DQ
+                wdq = next(n for n in m.graph.node if n.op_type == "DequantizeLinear" and n.input[0] == wkey)
+                sdq = by_out[wdq.input[1]]
+                assert sdq.op_type == "DequantizeLinear" and types[sdq.input[0]] == TP.FLOAT8E4M3FN
+                assert sdq.input[1] == f"{fqn}.weight_global_scale"
+                assert {a.name: a.i for a in wdq.attribute}["block_size"] == 16
+
+
+def test_schedule_manifest_one_graph_per_configuration(exported):
+    arts, outs = exported
+    out = outs["sched"]
+    man = read_manifest(out)
+    e = man["modes"]["action_denoise"]
+    assert set(e["graphs"]) == {"action_denoise.onnx", "action_denoise.protected.onnx"}
+    assert e["graphs"]["action_denoise.protected.onnx"]["steps"] == [3]
+    assert e["graphs"]["action_denoise.onnx"]["steps"] == [0, 1, 2, 4, 5, 6, 7, 8, 9]
+    assert graph_for(out, "action_denoise", 3).name == "action_denoise.protected.onnx"
+    assert graph_for(out, "action_denoise", 4).name == "action_denoise.onnx"
+    assert graph_for(out, "video_prefill", 0).name == "video_prefill.onnx"
+    assert {(r["mode"], r["step"]) for r in man["schedule"]} == \
+        {("video_prefill", 0)} | {("action_denoise", t) for t in range(10)}
+    prot = onnx.load(str(out / "action_denoise.protected.onnx"))
+    assert {t["a_format"] for t in layer_taps(prot).values()} == {"fp8_e4m3"}
+    assert {t["a_format"] for t in layer_taps(onnx.load(str(out / "action_denoise.onnx"))).values()} == {"nvfp4"}
+    with pytest.raises(ExportError, match="no step 10"):
+        graph_for(out, "action_denoise", 10)
+
+
+# --- numerics: whole graphs ---------------------------------------------------------------------------------------
+
+def test_runtimes_match_emulator(exported):
+    """ReferenceEvaluator runs every graph; onnxruntime (CPU) runs the FP32 / BF16 / FP8 graphs; both match the
+    emulator. NVFP4 graphs on onnxruntime: its known NOT_IMPLEMENTED for FLOAT4E2M1, or (a later onnxruntime) a
+    match."""
+    arts, outs = exported
+    seen = set()
+    for name, out in outs.items():
+        man = read_manifest(out)
+        for r in compare_with_emulator(arts[name].path, out, runtime=("reference", "onnxruntime")):
+            kind = _kind(man, r["graph"])
+            seen.add((kind, r["runtime"], r["status"] == "ok"))
+            if kind == "nvfp4" and r["runtime"] == "onnxruntime" and r["status"] != "ok":
+                assert "NOT_IMPLEMENTED" in r["status"] and "DequantizeLinear" in r["status"], r
+                continue
+            assert r["status"] == "ok", (name, r)
+            assert r["rel"] <= {"fp": TOL_FP, "fp8": TOL_FP8, "nvfp4": TOL_NVFP4}[kind], (name, r)
+    assert {("fp", "onnxruntime", True), ("fp8", "onnxruntime", True), ("nvfp4", "reference", True),
+            ("fp8", "reference", True), ("fp", "reference", True)} <= seen
+
+
+def _capture_layer_inputs(art, mode):
+    model = qwc.load(art)
+    p = registry().arch(art.plan.arch)
+    spec = next(m for m in p.modes(model) if m.name == mode)
+    caps = {}
+
+    def hook(mod, inp, out):
+        caps.setdefault(mod.fqn, (inp[0].detach().clone(), out.detach().clone()))
+    hooks = [m.register_forward_hook(hook) for m in model.modules() if isinstance(m, EmulatedLinear)]
+    inputs = p.example_inputs(model, mode, seed=1)
+    with torch.no_grad(), step_context(mode, spec.stream, 0):
+        getattr(model, spec.method)(*inputs)
+    for h in hooks:
+        h.remove()
+    return model, caps
+
+
+def _check_layer_taps(m, fqn, t, mod, x2, y, ext=None):
+    """One quantized Linear of model ``m`` against its EmulatedLinear ``mod`` on input x2 (emulator output y):
+    the online transform (rotation / smoothing / permutation) to fp32 GEMM rounding; fed the emulator's transformed
+    input, the quantized activations bit for bit and the layer output to TOL_LAYER."""
+    ext = ext or onnx.utils.Extractor(onnx.shape_inference.infer_shapes(m))
+    lp = mod.lp
+    xt = mod.transform_input(x2)
+    if t["transformed"] != t["input"]:
+        sub = ext.extract_model([t["input"]], [t["transformed"]])
+        (got_t,) = ReferenceEvaluator(sub).run(None, {t["input"]: x2.numpy()})
+        assert np.linalg.norm(got_t - xt.numpy()) <= TOL_LAYER * np.linalg.norm(xt.numpy()), fqn
+    sub = ext.extract_model([t["transformed"]], [t["quantized"], t["output"]])
+    q, got = ReferenceEvaluator(sub).run(None, {t["transformed"]: xt.numpy()})
+    main = torch.nn.functional.pad(xt[:, :mod.k_main], (0, mod.k_pad - mod.k_main))
+    q_ref = activation.fake_quant(main, lp.a_format).numpy()
+    assert np.array_equal(q.view(np.uint32), q_ref.view(np.uint32)), fqn
+    ref = y.reshape(-1, lp.out_features).numpy()
+    assert np.linalg.norm(got - ref) <= TOL_LAYER * np.linalg.norm(ref), fqn
+
+
+@pytest.mark.parametrize("name", ["rtn-w4a4", "sbc-w4a4"])
+def test_each_layer_teacher_forced_is_exact(exported, name):
+    """Every quantized Linear of the exported graph, cut out of the file and fed the emulator's input of that layer:
+    the online transform matches to fp32 rounding, the quantized activations are bit-identical and the output matches
+    to fp32 GEMM rounding."""
+    arts, outs = exported
+    if name not in arts:
+        pytest.skip(f"recipe {name} is not registered")
+    art = arts[name]
+    model, caps = _capture_layer_inputs(art, "action_denoise")
+    full = onnx.load(str(outs[name] / "action_denoise.onnx"))
+    ext = onnx.utils.Extractor(onnx.shape_inference.infer_shapes(full))
+    taps = layer_taps(full)
+    assert taps
+    for fqn, t in taps.items():
+        x, y = caps[fqn]
+        mod = model.get_submodule(fqn)
+        _check_layer_taps(full, fqn, t, mod, x.reshape(-1, mod.in_features).float(), y, ext)
+
+
+# --- numerics: the quantizers on adversarial rows -----------------------------------------------------------------
+
+def _adversarial(K=64):
+    g = torch.Generator().manual_seed(0)
+    rows = [torch.randn(K, generator=g) * 3, torch.randn(K, generator=g) * 1e-3, torch.zeros(K), -torch.zeros(K)]
+    r = torch.zeros(K)      # NVFP4: row amax 10.5 -> pts = 2^-8 exactly; block amax 1.5 -> s8 = 64, recip = 4
+    r[0] = 10.5
+    ties = torch.tensor([0.0625, 0.1875, 0.3125, 0.4375, 0.625, 0.875, 1.25, 1.5])  # data 0.25, 0.75, ... 5, 6
+    r[16:24], r[24:32] = ties, -ties
+    r[32], r[33] = 0.02490234375, 0.01     # block scale exactly 1.0625: an E4M3 tie (-> 1.0)
+    rows.append(r)
+    f = torch.zeros(K)      # FP8: row amax 28 -> scale 1/16: E4M3 ties (normal and subnormal)
+    f[0], f[1], f[2], f[3], f[4] = 28.0, 1.0625 / 16, -1.1875 / 16, 2.0 ** -10 / 16, 3 * 2.0 ** -10 / 16
+    rows.append(f)
+    rows += [torch.full((K,), 1e-36) * torch.sign(torch.randn(K, generator=g)),   # pts clamped at 2^-120
+             torch.full((K,), 1e-40), torch.randn(K, generator=g) * 1e30, torch.eye(K)[5] * -7.0]
+    return torch.stack(rows)
+
+
+def _quantizer_model(fmt, T, K, opset):
+    b = _Builder(opset)
+    y = emit_activation_quant(b, "x", fmt, T, K, "test")
+    b.nodes.append(helper.make_node("Identity", [y], ["y"]))
+    g = helper.make_graph(b.nodes, "q", [helper.make_tensor_value_info("x", TP.FLOAT, [T, K])],
+                          [helper.make_tensor_value_info("y", TP.FLOAT, [T, K])], list(b.inits.values()))
+    m = helper.make_model(g, opset_imports=[helper.make_opsetid("", opset)])
+    m.ir_version = helper.find_min_ir_version_for([helper.make_opsetid("", opset)])
+    onnx.checker.check_model(m, full_check=True)
+    return m
+
+
+@pytest.mark.parametrize("fmt,opset,runtimes", [("fp8_e4m3", 19, ("reference", "onnxruntime")),
+                                                ("fp8_e4m3", 23, ("reference", "onnxruntime")),
+                                                ("nvfp4", 23, ("reference",)), ("bf16", 23, ("reference",
+                                                                                            "onnxruntime"))])
+def test_activation_quantizer_bit_exact(fmt, opset, runtimes):
+    x = _adversarial()
+    ref = activation.fake_quant(x, fmt).numpy()
+    m = _quantizer_model(fmt, *x.shape, opset)
+    for rt in runtimes:
+        if rt == "reference":
+            got = ReferenceEvaluator(m).run(None, {"x": x.numpy()})[0]
+        else:
+            got = ort.InferenceSession(m.SerializeToString(), providers=["CPUExecutionProvider"]).run(
+                None, {"x": x.numpy()})[0]
+        assert np.array_equal(got.view(np.uint32), ref.view(np.uint32)), (fmt, rt, np.argwhere(got != ref)[:5])
+
+
+# --- one hand-made layer with every online transform -------------------------------------------------------------
+
+class _Wrap(nn.Module):
+    def __init__(self, lin):
+        super().__init__()
+        self.lin = lin
+
+    def forward(self, x):
+        return self.lin(x)
+
+
+def _layer(K, N, w, a, k_out, rotation, seed=0):
+    lp = LayerPlan(fqn="lin", stream="s", in_features=K, out_features=N, modes=["m"], w_format=w, a_format=a,
+                   rotation=rotation, smoothing=True, outlier_channels=k_out, permuted=True)
+    plan = QuantPlan(arch="fastwam", config="tiny", recipe="test", pipeline=[], layers={"lin": lp})
+    g = torch.Generator().manual_seed(seed)
+    lw = LayerWeights(weight=torch.randn(N, K, generator=g) / math.sqrt(K), bias=torch.randn(N, generator=g),
+                      smooth=torch.rand(K, generator=g) + 0.5, perm=torch.randperm(K, generator=g))
+    tensors = lower_layer(lp, lw)
+    return _Wrap(EmulatedLinear(lp, plan, decode_layer(lp, tensors))), tensors
+
+
+@pytest.mark.parametrize("K,w,a,k_out,rotation,runtimes", [
+    (64, "fp8_e4m3", "fp8_e4m3", 3, "hadamard", ("reference", "onnxruntime")),       # Sylvester 64
+    (48, "fp8_e4m3", "fp8_e4m3", 5, "hadamard", ("reference", "onnxruntime")),       # 12 x 4: base-matrix MatMul
+    (50, "fp8_e4m3", "bf16", 2, "hadamard_blockdiag", ("reference", "onnxruntime")),  # block-diagonal H_2
+    (48, "nvfp4", "nvfp4", 5, "hadamard", ("reference",)),                           # padded 43 -> 48
+    (64, "bf16", "nvfp4", 0, None, ("reference",)),
+])
+def test_transformed_layer_matches_emulator(K, w, a, k_out, rotation, runtimes):
+    from qwc.graph import _Tracer
+    mod, tensors = _layer(K, 24, w, a, k_out, rotation)
+    gm = torch.fx.GraphModule(mod, _Tracer().trace(mod))
+    x = torch.randn(2, 5, K, generator=torch.Generator().manual_seed(1))
+    with torch.no_grad():
+        ref = mod(x).numpy()
+    m, _ = convert_graph_module(gm, (x,), opset=23, tensors=tensors)
+    onnx.checker.check_model(m, full_check=True)
+    (t,) = layer_taps(m).values()
+    _check_layer_taps(m, "lin", t, mod.lin, x.reshape(-1, K), torch.from_numpy(ref))
+    tol = TOL_LAYER if a in ("fp32", "bf16") else TOL_FP8 if a == "fp8_e4m3" else TOL_NVFP4
+    for rt in runtimes:
+        if rt == "reference":
+            got = ReferenceEvaluator(m).run(None, {"x": x.numpy()})[0]
+        else:
+            got = ort.InferenceSession(m.SerializeToString(), providers=["CPUExecutionProvider"]).run(
+                None, {"x": x.numpy()})[0]
+        assert got.shape == ref.shape
+        assert np.linalg.norm(got - ref) <= tol * np.linalg.norm(ref), (rt, np.abs(got - ref).max())
+
+
+# --- errors ---------------------------------------------------------------------------------------------------------
+
+def test_unexpressible_things_are_named_errors(exported, tmp_path):
+    arts, _ = exported
+    with pytest.raises(ExportError, match=r"layer mot\.mixtures\.\S+: NVFP4 \(FLOAT4E2M1\) needs ONNX opset 23"):
+        export_onnx(arts["rtn-w4a4"].path, opset=21, out=tmp_path / "o21")
+    with pytest.raises(ExportError, match="no mode 'joint'"):
+        export_onnx(arts["fp16"].path, mode="joint", out=tmp_path / "x")
+    with pytest.raises(ExportError, match="opset 18 is outside"):
+        export_onnx(arts["fp16"].path, opset=18, out=tmp_path / "x")
+
+    def int8(plan):
+        plan.layers["mot.mixtures.video.blocks.1.ffn.2"].a_format = "int8"
+    bad = _edit_plan(arts["rtn-w8a8"], tmp_path / "int8", int8)
+    with pytest.raises(ExportError, match=r"layer mot\.mixtures\.video\.blocks\.1\.ffn\.2: activation format 'int8'"):
+        export_onnx(bad.path, out=tmp_path / "o8")
+
+    class Cum(nn.Module):
+        def forward(self, x):
+            return torch.cumsum(x, dim=0) + 1.0
+    gm = torch.fx.symbolic_trace(Cum())
+    with pytest.raises(ExportError, match=r"node %cumsum \(call_function torch\.cumsum\).*no ONNX converter"):
+        convert_graph_module(gm, (torch.randn(3, 4),))
+
+
+# --- CLI and external data ---------------------------------------------------------------------------------------
+
+def test_cli_and_external_data(exported, tmp_path, capsys):
+    arts, _ = exported
+    parser = argparse.ArgumentParser(prog="qwc")
+    register_cli(parser.add_subparsers(dest="cmd", required=True))
+    out = tmp_path / "ext"
+    args = parser.parse_args(["export-onnx", str(arts["rtn-w8a8"].path), "--mode", "video_prefill", "--out",
+                              str(out), "--external-data", "--opset", "21"])
+    assert args.fn(args) == 0
+    assert "video_prefill.onnx" in capsys.readouterr().out
+    assert sorted(p.name for p in out.iterdir()) == ["onnx_manifest.json", "video_prefill.onnx", "weights.bin"]
+    man = json.loads((out / "onnx_manifest.json").read_text())
+    assert man["external_data"] == "weights.bin" and man["opset"] == 21 and list(man["modes"]) == ["video_prefill"]
+    m = onnx.load(str(out / "video_prefill.onnx"), load_external_data=False)
+    ext = [t for t in m.graph.initializer if t.data_location == TP.EXTERNAL]
+    assert ext and all(e.value == "weights.bin" for t in ext for e in t.external_data if e.key == "location")
+    onnx.checker.check_model(str(out / "video_prefill.onnx"), full_check=True)
+    for rt in ("reference", "onnxruntime"):
+        (r,) = compare_with_emulator(arts["rtn-w8a8"].path, out, runtime=rt)
+        assert r["status"] == "ok" and r["rel"] <= TOL_FP8, r

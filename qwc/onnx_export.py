@@ -1249,7 +1249,13 @@ def export_onnx(artifact_dir, mode: str | None = None, opset: int = 23, out=None
     modes = [m for m in all_modes if mode is None or m.name == mode]
     _check_plan(plan, opset, {m.name for m in modes})
     out = Path(out) if out is not None else art.path.parent / f"{art.path.name}-onnx"
+    if out.resolve() == art.path.resolve() or art.path.resolve() in out.resolve().parents:
+        raise ExportError(f"output directory {out} is inside the artifact {art.path} (its files are hash-checked); "
+                          f"choose another --out")
+    if out.exists() and not out.is_dir():
+        raise ExportError(f"output path {out} exists and is not a directory")
     out.mkdir(parents=True, exist_ok=True)
+    _remove_previous_export(out)
     streams = plugin.streams(model)
     param_names = _param_storage_names(model)
     built: list = []       # (file, model proto)
@@ -1308,6 +1314,27 @@ def export_onnx(artifact_dir, mode: str | None = None, opset: int = 23, out=None
                                                                            key=lambda kv: int(kv[0]))]}
     (out / MANIFEST_NAME).write_text(json.dumps(manifest, indent=1, sort_keys=True) + "\n")
     return paths
+
+
+def _remove_previous_export(out: Path) -> None:
+    """Delete the graphs, weights and manifest of an earlier export into ``out`` (nothing else)."""
+    p = out / MANIFEST_NAME
+    if not p.is_file():
+        return
+    try:
+        man = json.loads(p.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError):
+        return
+    if not isinstance(man, dict) or man.get("format") != MANIFEST_FORMAT:
+        return
+    names = {f for e in man.get("modes", {}).values() for f in e.get("graphs", {})}
+    if man.get("external_data"):
+        names.add(man["external_data"])
+    for name in names:
+        q = out / name
+        if q.parent == out and q.is_file():
+            q.unlink()
+    p.unlink()
 
 
 def read_manifest(onnx_dir) -> dict:

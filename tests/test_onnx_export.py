@@ -74,8 +74,11 @@ def _protect_step(plan, step=3, fmt="fp8_e4m3"):
 def exported(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("onnx")
     arts = {r: compile_tiny(tmp, r) for r in ("fp16", "rtn-w8a8", "rtn-w4a4")}
-    if "sbc-w4a4" in registry().names("recipe"):
+    recipes = registry().names("recipe")
+    if "sbc-w4a4" in recipes:             # rotation + smoothing + BF16 outliers
         arts["sbc-w4a4"] = compile_tiny(tmp, "sbc-w4a4", calib_size=3)
+    if "quantwams-synthetic" in recipes:  # the default recipe's pipeline (GPTQ, FP8/NVFP4 mix, a protected step)
+        arts["quantwams-synthetic"] = compile_tiny(tmp, "quantwams-synthetic", calib_size=3)
     arts["sched"] = _edit_plan(arts["rtn-w4a4"], tmp / "sched", _protect_step)
     outs = {}
     for name, art in arts.items():
@@ -225,7 +228,7 @@ def _check_layer_taps(m, fqn, t, mod, x2, y, ext=None):
     assert np.linalg.norm(got - ref) <= TOL_LAYER * np.linalg.norm(ref), fqn
 
 
-@pytest.mark.parametrize("name", ["rtn-w4a4", "sbc-w4a4"])
+@pytest.mark.parametrize("name", ["rtn-w4a4", "sbc-w4a4", "quantwams-synthetic"])
 def test_each_layer_teacher_forced_is_exact(exported, name):
     """Every quantized Linear of the exported graph, cut out of the file and fed the emulator's input of that layer:
     the online transform matches to fp32 rounding, the quantized activations are bit-identical and the output matches
@@ -354,6 +357,8 @@ def test_unexpressible_things_are_named_errors(exported, tmp_path):
         export_onnx(arts["fp16"].path, mode="joint", out=tmp_path / "x")
     with pytest.raises(ExportError, match="opset 18 is outside"):
         export_onnx(arts["fp16"].path, opset=18, out=tmp_path / "x")
+    with pytest.raises(ExportError, match="inside the artifact"):
+        export_onnx(arts["fp16"].path, out=arts["fp16"].path / "onnx")
 
     def int8(plan):
         plan.layers["mot.mixtures.video.blocks.1.ffn.2"].a_format = "int8"
@@ -387,6 +392,9 @@ def test_cli_and_external_data(exported, tmp_path, capsys):
     ext = [t for t in m.graph.initializer if t.data_location == TP.EXTERNAL]
     assert ext and all(e.value == "weights.bin" for t in ext for e in t.external_data if e.key == "location")
     onnx.checker.check_model(str(out / "video_prefill.onnx"), full_check=True)
-    for rt in ("reference", "onnxruntime"):
-        (r,) = compare_with_emulator(arts["rtn-w8a8"].path, out, runtime=rt)
+    for r in compare_with_emulator(arts["rtn-w8a8"].path, out, runtime=("reference", "onnxruntime")):
         assert r["status"] == "ok" and r["rel"] <= TOL_FP8, r
+    # exporting again into the same directory replaces the previous export (inline weights now)
+    (out / "notes.txt").write_text("kept")
+    export_onnx(arts["rtn-w8a8"].path, mode="action_denoise", out=out)
+    assert sorted(p.name for p in out.iterdir()) == ["action_denoise.onnx", "notes.txt", "onnx_manifest.json"]

@@ -15,9 +15,9 @@ weights.safetensors, with the emulator's numerics (backends/emulator/linear.py) 
   (RNE, saturate), elements ``clip(x * ((1/pts)/s), -6, 6)`` cast to FLOAT4E2M1 by ``QuantizeLinear`` (RNE), and
   ``DequantizeLinear(q4, DequantizeLinear(s8, pts, axis=0), axis=1, block_size=16)``.
 * BF16 outlier channels: their own MatMul on ``Cast(Cast(x, BFLOAT16), FLOAT)`` against the BF16 initializer.
-* Hadamard rotation: the emulator's fast Walsh-Hadamard transform as Split/Add/Sub/Concat stages (bit-identical for
-  power-of-two sizes) plus a constant MatMul by the base matrix for non-power-of-two sizes; smoothing a Div by
-  ``{fqn}.smooth``; the channel permutation a Gather by ``{fqn}.perm``. The weights are already fused (lowering).
+* Hadamard rotation as the emulator applies it (``qwc.hadamard.rotate``): a MatMul by the constant fp32 matrix up to
+  ``hadamard.DENSE_MAX_N``, the fast Walsh-Hadamard transform (Split/Add/Sub/Concat stages) above; smoothing a Div
+  by ``{fqn}.smooth``; the channel permutation a Gather by ``{fqn}.perm``. The weights are already fused (lowering).
 
 Step-indexed schedules are exported as one graph per distinct precision configuration of a mode, plus
 ``onnx_manifest.json`` mapping every (mode, stream, step) to the graph file to run (see docs/onnx.md for why).

@@ -99,7 +99,12 @@ class Calibrator:
             with torch.no_grad():
                 for traj in tqdm(calibration, desc="calibrate", disable=not self.progress, leave=False):
                     with runtime.trajectory_context(int(traj["id"])):
-                        arch.policy(self.model, arch.trajectory_obs(traj))
+                        try:
+                            arch.policy(self.model, arch.trajectory_obs(traj))
+                        except (KeyError, IndexError, TypeError, ValueError, RuntimeError) as exc:
+                            raise CalibrationError(f"calibration trajectory {traj['id']} cannot run through "
+                                                   f"{arch.name}.policy (missing keys or wrong shapes?): "
+                                                   f"{type(exc).__name__}: {exc}") from exc
         finally:
             for h in handles:
                 h.remove()

@@ -39,3 +39,18 @@ def load_into(module: nn.Module, state: dict[str, torch.Tensor], where: str) -> 
         if not torch.isfinite(v.float()).all():
             raise CheckpointError(f"{where}: tensor {k} holds NaN or Inf")
     module.load_state_dict({k: v.to(expected[k].dtype) for k, v in state.items()}, strict=True)
+
+
+def verify_zip_crcs(path, where: str, error: type[Exception] = CheckpointError) -> None:
+    """torch.save files are zip archives whose records carry CRC-32s that torch.load never checks: verify them, so a
+    flipped byte anywhere in the pickle or the tensor data is an error instead of silently different values."""
+    import zipfile
+    try:
+        if not zipfile.is_zipfile(path):
+            return  # the legacy (pre-1.6) format has no checksums; torch.load judges it
+        with zipfile.ZipFile(path) as zf:
+            bad = zf.testzip()
+    except Exception as exc:  # BadZipFile, OSError, NotImplementedError (a flipped method field), ...
+        raise error(f"{where}: corrupt zip archive: {type(exc).__name__}: {exc}") from None
+    if bad is not None:
+        raise error(f"{where}: record {bad} does not match its CRC-32 (the file is corrupt)")

@@ -8,7 +8,7 @@ from pathlib import Path
 import torch
 
 from .arch import validate_groups
-from .artifact import Artifact, read_artifact, sha256_file, weights_bytes, write_artifact
+from .artifact import Artifact, check_output, read_artifact, sha256_file, weights_bytes, write_artifact
 from .errors import CalibrationError, QwcError
 from .graph import graph_text, trace_mode
 from .lowering import lower
@@ -39,6 +39,9 @@ def calibration_digest(calibration: list[dict]) -> str:
 def check_calibration(calibration: list[dict]) -> None:
     if not calibration:
         raise CalibrationError("the calibration set is empty")
+    for i, t in enumerate(calibration):
+        if not isinstance(t.get("id"), int) or isinstance(t.get("id"), bool):
+            raise CalibrationError(f"calibration trajectory #{i}: 'id' must be an integer, got {t.get('id')!r}")
     ids = [t.get("id") for t in calibration]
     if len(set(ids)) != len(ids):
         raise CalibrationError(f"calibration trajectory ids repeat: {sorted(i for i in set(ids) if ids.count(i) > 1)}")
@@ -46,6 +49,23 @@ def check_calibration(calibration: list[dict]) -> None:
         for k, v in t.items():
             if isinstance(v, torch.Tensor) and v.is_floating_point() and not torch.isfinite(v).all():
                 raise CalibrationError(f"calibration trajectory {t.get('id')}: input {k!r} holds NaN or Inf")
+
+
+def check_data_roles(plugin, model, calibration: list[dict], seed: int) -> None:
+    """D_cal must be disjoint from the other data roles of the protocol seed (D_prof, D_val, D_test): a calibration
+    trajectory whose initial-state seed is an evaluation episode would leak it into the compile."""
+    roles_of = getattr(plugin, "benchmark_roles", None)
+    if roles_of is None or model.qwc_config not in getattr(plugin, "benchmark_configs", (model.qwc_config,)):
+        return
+    roles = roles_of(seed).as_dict()
+    for t in calibration:
+        s = t.get("seed")
+        if not isinstance(s, int) or isinstance(s, bool):
+            continue
+        for role in ("prof", "val", "test"):
+            if s in set(roles[role]):
+                raise CalibrationError(f"calibration trajectory {t.get('id')} (initial-state seed {s}) is also in "
+                                       f"D_{role} of protocol seed {seed}: data roles must be disjoint")
 
 
 def init_state(arch, model, recipe_name, pipeline, calibration, seed, progress, exchangeable_depth=False):
@@ -117,10 +137,12 @@ def compile(arch: str = "fastwam", config: str | None = None, checkpoint: str | 
     recipe_name = recipe or default_recipe(reg)
     recipe_obj = reg.recipe(recipe_name)
     passes = build_passes(reg, pipeline or recipe_obj.pipeline)   # unknown names/options fail before any work
+    if not isinstance(seed, int) or isinstance(seed, bool) or seed < 0:
+        raise QwcError(f"seed must be a non-negative integer, got {seed!r}")
+    if not calib and (not isinstance(calib_size, int) or calib_size < 1):
+        raise CalibrationError(f"calib_size must be a positive number of trajectories, got {calib_size!r}")
     out = Path(out)
-    if out.exists() and not force:
-        from .errors import ArtifactError
-        raise ArtifactError(f"output directory {out} exists (pass --force to replace it)")
+    check_output(out, force)
     if checkpoint:
         model = plugin.load(checkpoint, config)
         ckpt_id = {"path": str(checkpoint), "sha256": _checkpoint_sha(checkpoint)}
@@ -136,6 +158,7 @@ def compile(arch: str = "fastwam", config: str | None = None, checkpoint: str | 
     model.requires_grad_(False)
     calibration = _load_calibration(calib) if calib else plugin.calibration_set(model, calib_size, seed)
     check_calibration(calibration)
+    check_data_roles(plugin, model, calibration, seed)
     state = init_state(plugin, model, recipe_name, [p.spec() for p in passes], calibration, seed, progress)
     PassManager(passes).run(state)
     state.plan.descriptors = descriptors(state.plan)
@@ -178,6 +201,8 @@ def _checkpoint_sha(path) -> str:
 
 
 def _load_calibration(path) -> list[dict]:
+    from .checkpoint import verify_zip_crcs
+    verify_zip_crcs(path, f"calibration set {path}", CalibrationError)
     try:
         data = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as exc:
@@ -191,6 +216,7 @@ def load(path, backend: str = "emulator", **kwargs):
     """Load an artifact (a directory or an Artifact) with ``backend``; returns the quantized model."""
     art = path if isinstance(path, Artifact) else read_artifact(path)
     be = registry().backend(backend)
+    be.check(art.plan)   # an unsupported plan is a hard error naming the layer, whatever the backend's load does
     model = be.load(art, **kwargs)
     model.qwc_artifact = art
     return model

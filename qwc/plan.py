@@ -148,16 +148,19 @@ class QuantPlan:
             raise PlanError(f"plan.schema_version: expected an integer, got {ver!r}")
         if ver > SCHEMA_VERSION:
             raise PlanError(f"plan schema_version {ver} is newer than this qwc ({SCHEMA_VERSION}); upgrade qwc")
-        plan = _build(cls, d, "plan")
-        plan.validate()
+        try:
+            plan = _build(cls, d, "plan")
+            plan.validate()
+        except RecursionError:
+            raise PlanError("plan: nested too deeply") from None
         return plan
 
     @classmethod
-    def from_json(cls, text: str) -> "QuantPlan":
+    def from_json(cls, text: str | bytes) -> "QuantPlan":
         try:
             d = json.loads(text)
-        except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-            raise PlanError(f"plan.json is not valid JSON: {exc}") from None
+        except (json.JSONDecodeError, UnicodeDecodeError, RecursionError) as exc:
+            raise PlanError(f"plan.json is not valid JSON: {type(exc).__name__}: {exc}") from None
         return cls.from_dict(d)
 
 

@@ -100,12 +100,19 @@ class Registry:
         return out
 
 
-def _collect(pm: pluggy.PluginManager, reg: Registry, plugin: Any, package: str, module: str) -> None:
+def _collect(pm: pluggy.PluginManager, reg: Registry, plugin: Any, package: str, module: str,
+             entry_point: str = "") -> None:
     for kind, hook in _HOOK_OF_KIND.items():
         impl = getattr(plugin, hook, None)
         if impl is None:
             continue
-        for obj in impl() or []:
+        try:
+            objs = list(impl() or [])
+        except Exception as exc:  # a hook that raises is reported like a plugin that raises at import
+            reg.failures.append({"package": package, "entry_point": entry_point or module, "module": module,
+                                 "error": f"{hook}() raised {type(exc).__name__}: {exc}"})
+            continue
+        for obj in objs:
             reg.add(kind, obj, package, module)
 
 
@@ -118,7 +125,7 @@ def build_registry(extra_plugins: list[tuple[Any, str]] | None = None) -> Regist
     pm.add_hookspecs(Hooks)
     reg = Registry()
     eps = sorted(md.entry_points(group=GROUP), key=lambda e: (e.dist.name if e.dist else "", e.name))
-    loaded: list[tuple[Any, str, str]] = []
+    loaded: list[tuple[Any, str, str, str]] = []
     for ep in eps:
         package = ep.dist.name if ep.dist else "?"
         try:
@@ -127,12 +134,18 @@ def build_registry(extra_plugins: list[tuple[Any, str]] | None = None) -> Regist
             reg.failures.append({"package": package, "entry_point": ep.name, "module": ep.value,
                                  "error": f"{type(exc).__name__}: {exc}"})
             continue
-        loaded.append((plugin, package, ep.value))
+        loaded.append((plugin, package, ep.value, ep.name))
     for plugin, package in extra_plugins or []:
-        loaded.append((plugin, package, getattr(plugin, "__name__", repr(plugin))))
-    for plugin, package, module in loaded:
-        pm.register(plugin, name=f"{package}:{module}")
-        _collect(pm, reg, plugin, package, module)
+        name = getattr(plugin, "__name__", repr(plugin))
+        loaded.append((plugin, package, name, name))
+    for plugin, package, module, ep_name in loaded:
+        try:
+            pm.register(plugin, name=f"{package}:{module}")
+        except Exception as exc:  # e.g. pluggy's validation of a hookimpl against the hookspecs
+            reg.failures.append({"package": package, "entry_point": ep_name, "module": module,
+                                 "error": f"{type(exc).__name__}: {exc}"})
+            continue
+        _collect(pm, reg, plugin, package, module, ep_name)
     return reg
 
 

@@ -8,7 +8,7 @@ import torch
 from torch import nn
 
 from qwc.arch import ArchPlugin, GroupDecl, LinearSpec, ModeSpec
-from qwc.checkpoint import load_into
+from qwc.checkpoint import load_into, verify_zip_crcs
 from qwc.errors import CheckpointError
 from qwc.plugins import hookimpl
 from qwc.runtime import step_context
@@ -61,13 +61,15 @@ class FastWAMPlugin(ArchPlugin):
 
     def load(self, path, config=None):
         where = f"Fast-WAM checkpoint {path}"
+        verify_zip_crcs(path, where)
         try:
             ckpt = torch.load(path, map_location="cpu", weights_only=True)
         except pickle.UnpicklingError as exc:
             raise CheckpointError(f"{where}: refused by weights_only loading (it needs arbitrary code to unpickle): "
-                                  f"{str(exc).splitlines()[0]}") from None
-        except (RuntimeError, EOFError, OSError, ValueError) as exc:
-            raise CheckpointError(f"{where}: cannot be read (truncated or corrupt?): {exc}") from None
+                                  f"{(str(exc).splitlines() or [''])[0]}") from None
+        except Exception as exc:  # RuntimeError, EOFError, OSError, ... from a truncated or corrupt file
+            raise CheckpointError(f"{where}: cannot be read (truncated or corrupt?): {type(exc).__name__}: "
+                                  f"{exc}") from None
         if not isinstance(ckpt, dict):
             raise CheckpointError(f"{where}: expected a dict with 'mot' and 'proprio_encoder', got {type(ckpt).__name__}")
         missing = [k for k in ("mot", "proprio_encoder") if k not in ckpt]

@@ -5,7 +5,7 @@ from torch import nn
 
 from qwc.backend import Backend, Capabilities
 from qwc.errors import ArtifactError
-from qwc.lowering import decode_layer
+from qwc.lowering import QUANT_SUFFIXES, decode_layer
 from qwc.plan import QuantPlan
 from qwc.plugins import registry
 
@@ -40,6 +40,15 @@ def build_fp_shell(plan: QuantPlan, tensors: dict) -> nn.Module:
     missing = sorted(want - set(tensors))
     if missing:
         raise ArtifactError(f"weights.safetensors lacks model tensors: {missing[:10]}")
+    # a planned Linear's bias is optional in the layout, but not for a Linear that has one: never drop it silently
+    no_bias = sorted(f for f in quantized if f"{f}.bias" in state and f"{f}.bias" not in tensors)
+    if no_bias:
+        raise ArtifactError(f"weights.safetensors lacks the bias of planned Linears: "
+                            f"{', '.join(f + '.bias' for f in no_bias[:10])}")
+    known = want | {f"{f}.{s}" for f in quantized for s in QUANT_SUFFIXES}
+    extra = sorted(set(tensors) - known)
+    if extra:
+        raise ArtifactError(f"weights.safetensors holds tensors neither the plan nor the model has: {extra[:10]}")
     for k in want:
         if tuple(tensors[k].shape) != tuple(state[k].shape):
             raise ArtifactError(f"weights.safetensors: {k} has shape {tuple(tensors[k].shape)}, the model expects "

@@ -668,7 +668,14 @@ def data_roles(protocol_seed: int, n_cal: int = 32, n_prof: int = 32, n_val: int
       (protocol_seed, role), so each role is a prefix-stable function of protocol_seed and its size
       only: the test set is the same for every method given the protocol seed.
     """
+    if not isinstance(protocol_seed, (int, np.integer)) or isinstance(protocol_seed, bool) or protocol_seed < 0:
+        raise ValueError(f"protocol_seed must be a non-negative integer, got {protocol_seed!r}")
+    for name, n in (("n_cal", n_cal), ("n_prof", n_prof), ("n_val", n_val), ("n_test", n_test)):
+        if not isinstance(n, (int, np.integer)) or n < 0:
+            raise ValueError(f"{name}={n!r} must be a non-negative integer")
     pool = np.asarray(train_seeds(1024) if train_pool is None else list(train_pool), np.int64)
+    if len(np.unique(pool)) != len(pool):
+        raise ValueError("train_pool repeats seeds: one trajectory would appear twice in D_cal")
     if n_cal > len(pool):
         raise ValueError(f"n_cal={n_cal} exceeds the training pool ({len(pool)})")
     if np.any((pool < TRAIN_SEED_BASE) | (pool >= TRAIN_SEED_BASE + TRAIN_SEED_SPAN)):

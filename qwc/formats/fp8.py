@@ -68,6 +68,8 @@ def compute_scale(x: torch.Tensor, axis: Axis = -1, name: Optional[str] = None) 
 
 def _scale(xf: torch.Tensor, axis: Axis, name: Optional[str]) -> torch.Tensor:
     dims = _dims(xf, axis, name)
+    if any(xf.shape[d] == 0 for d in dims):
+        raise FormatError(f"fp8: empty reduction dim (axis {axis!r}) in shape {tuple(xf.shape)}{_nm(name)}")
     if xf.dim() == 0:
         amax = xf.abs()
     else:

@@ -25,6 +25,8 @@ def _nm(name: Optional[str]) -> str:
 
 
 def _scale_q(x: torch.Tensor, bits: int, clip_ratio: float, dims) -> torch.Tensor:
+    if any(x.shape[d] == 0 for d in dims):
+        raise FormatError(f"intq: empty reduction dim in shape {tuple(x.shape)}")
     qmax = 2 ** (bits - 1) - 1
     amax = torch.amax(x.abs(), dim=dims, keepdim=True) if x.dim() else x.abs()
     scale = amax * float(clip_ratio) / qmax

@@ -60,6 +60,8 @@ def _prepare(x: torch.Tensor, name: Optional[str], what: str) -> torch.Tensor:
         raise FormatError(f"nvfp4.{what}: expected fp32/bf16/fp16 input{_nm(name)}, got dtype {x.dtype} shape {tuple(x.shape)}")
     if x.dim() == 0:
         raise FormatError(f"nvfp4.{what}: 0-dim tensor{_nm(name)} has no reduction dim; NVFP4 needs shape [..., K] with K % 16 == 0")
+    if x.shape[-1] == 0:
+        raise FormatError(f"nvfp4.{what}: empty reduction dim K=0 in shape {tuple(x.shape)}{_nm(name)}")
     if x.shape[-1] % BLOCK != 0:
         raise FormatError(
             f"nvfp4.{what}: last dim K={x.shape[-1]} of shape {tuple(x.shape)}{_nm(name)} is not divisible by the block size 16"
@@ -72,6 +74,8 @@ def _prepare(x: torch.Tensor, name: Optional[str], what: str) -> torch.Tensor:
 
 def default_per_tensor_scale(x: torch.Tensor) -> torch.Tensor:
     """amax(|x|)/(448*6) as an fp32 0-dim tensor (1.0 for an all-zero tensor, clamped below at PTS_MIN)."""
+    if x.numel() == 0:  # no rows: nothing to scale
+        return torch.tensor(ZERO_TENSOR_PTS, dtype=torch.float32, device=x.device)
     amax = x.detach().abs().amax().to(torch.float32)
     if float(amax) == 0.0:
         return torch.tensor(ZERO_TENSOR_PTS, dtype=torch.float32, device=x.device)

@@ -121,12 +121,17 @@ def ceilings():
     y = torch.randn(8192, 8192, device=DEV, dtype=torch.bfloat16)
     t = ev_time(lambda: x @ y)
     bf = 2 * 8192 ** 3 / t
-    x8 = x.to(torch.float8_e4m3fn)
-    y8 = y.to(torch.float8_e4m3fn)
-    one = torch.ones((), device=DEV)
-    t = ev_time(lambda: torch._scaled_mm(x8, y8.t(), scale_a=one, scale_b=one, out_dtype=torch.bfloat16))
-    f8 = 2 * 8192 ** 3 / t
-    del x, y, x8, y8
+    try:
+        x8 = x.to(torch.float8_e4m3fn)
+        y8 = y.to(torch.float8_e4m3fn)
+        one = torch.ones((), device=DEV)
+        t = ev_time(lambda: torch._scaled_mm(x8, y8.t(), scale_a=one, scale_b=one, out_dtype=torch.bfloat16))
+        f8 = 2 * 8192 ** 3 / t
+        del x8, y8
+    except Exception as exc:  # keep going: the fp8 floors then use 2x the bf16 rate
+        log(f"fp8 peak measurement failed ({type(exc).__name__}: {exc}); using 2 x bf16")
+        f8 = 2 * bf
+    del x, y
     torch.cuda.empty_cache()
     return dict(copy_bw=bw, bf16_flops=bf, fp8_flops=f8)
 
@@ -545,8 +550,8 @@ def main():
                 t, sd = graph_time(fns, args.reps, per=len(layers))
                 mem = block_memory(layers[0], wbytes)
                 if not m.startswith(("bf16", "fp8_")):
-                    ws = K._SCRATCH.get(str(DEV))
-                    mem += 0 if ws is None else ws.ws.numel() * 4 + ws.cnt.numel() * 4
+                    for ws in K._SCRATCH.values():      # split-K workspace + tile counters (shared, persistent)
+                        mem += ws.ws.numel() * 4 + ws.cnt.numel() * 4
                 br["methods"][m] = dict(t_block=t, sd=sd, mem=mem, weight_bytes=wbytes,
                                         build_and_tune_s=time.time() - t_start)
                 log(f"[{bname}] {m}: {t * 1e6:.1f} us/block (sd {sd * 1e6:.1f}), peak w+a memory "

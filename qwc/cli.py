@@ -17,6 +17,10 @@ def _cmd_compile(a) -> int:
     print(f"wrote {art.path}: {art.manifest['arch']}/{art.manifest['config']} recipe {art.manifest['recipe']} "
           f"({d['linears']} Linears, {d['avg_weight_bits_by_count']:.2f} avg weight bits, "
           f"{d['avg_activation_bits_by_count']:.2f} avg activation bits)")
+    if "onnx" in a.emit:
+        from .onnx_export import export_onnx
+        paths = export_onnx(art.path)
+        print(f"wrote {len(paths)} ONNX files to {paths[0].parent}")
     return 0
 
 
@@ -88,6 +92,8 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--seed", type=int, default=42, help="protocol seed: draws D_cal, seeds random init and bootstraps")
     c.add_argument("--force", action="store_true", help="replace an existing output directory")
     c.add_argument("--quiet", action="store_true", help="no progress bars")
+    c.add_argument("--emit", choices=["onnx"], action="append", default=[],
+                   help="also export the artifact (onnx: one graph per mode next to DIR, in DIR-onnx)")
     c.set_defaults(fn=_cmd_compile)
     i = sub.add_parser("inspect", help="summarise an artifact")
     i.add_argument("dir")
@@ -106,7 +112,9 @@ def build_parser() -> argparse.ArgumentParser:
     rp.add_argument("--out", default=None, help="output folder (default: DIR-report)")
     rp.set_defaults(fn=_cmd_report)
     from .evaluate import register_cli as register_eval
+    from .onnx_export import register_cli as register_onnx
     register_eval(sub)
+    register_onnx(sub)
     return p
 
 

@@ -134,7 +134,7 @@ def compile(arch: str = "fastwam", config: str | None = None, checkpoint: str | 
     reg = registry()
     plugin = reg.arch(arch)
     backend_obj = reg.backend(backend)
-    recipe_name = recipe or default_recipe(reg)
+    recipe_name = recipe or default_recipe(reg, plugin)
     recipe_obj = reg.recipe(recipe_name)
     passes = build_passes(reg, pipeline or recipe_obj.pipeline)   # unknown names/options fail before any work
     if not isinstance(seed, int) or isinstance(seed, bool) or seed < 0:
@@ -161,7 +161,7 @@ def compile(arch: str = "fastwam", config: str | None = None, checkpoint: str | 
     check_data_roles(plugin, model, calibration, seed)
     state = init_state(plugin, model, recipe_name, [p.spec() for p in passes], calibration, seed, progress)
     PassManager(passes).run(state)
-    state.plan.descriptors = descriptors(state.plan)
+    state.plan.descriptors = {**state.plan.descriptors, **descriptors(state.plan)}
     backend_obj.check(state.plan)
     tensors = lower(state)
     files = {"plan.json": state.plan.to_json().encode(), "weights.safetensors": weights_bytes(tensors)}
@@ -182,8 +182,12 @@ def lowered_graphs(plugin, plan: QuantPlan, tensors: dict) -> dict[str, bytes]:
     return {f"graphs/{m.name}.txt": graph_text(trace_mode(model, m)).encode() for m in plugin.modes(model)}
 
 
-def default_recipe(reg) -> str:
-    for name in ("quantwams", DEFAULT_RECIPE):
+def default_recipe(reg, plugin=None) -> str:
+    """The best registered recipe for this arch: quantwams (replay-audited schedules) where the arch can run
+    closed-loop rollouts, quantwams-synthetic where it cannot, else rtn-w4a4. The choice is in the manifest."""
+    has_env = plugin is not None and callable(getattr(plugin, "closed_loop", None))
+    order = ("quantwams", "quantwams-synthetic") if has_env else ("quantwams-synthetic",)
+    for name in order + (DEFAULT_RECIPE,):
         if name in reg.names("recipe"):
             return name
     return DEFAULT_RECIPE

@@ -8,7 +8,9 @@ from qwc.formats import get_format
 from qwc.pipeline import CompileState, Pass
 from qwc.plan import ACTIVATION_FORMATS
 
-BLOCKED = {"nvfp4": 16, "int4_g128": 128}
+# formats whose block must divide in_features; int4_g128 zero-pads the main part's last group of 128 instead
+# (a partial group: the padding leaves the group's absmax unchanged), so any K works -- K < 128 is one group per row
+BLOCKED = {"nvfp4": 16}
 
 
 @dataclass(frozen=True)

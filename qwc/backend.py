@@ -16,6 +16,8 @@ class Capabilities:
     smoothing: bool = True
     outliers: bool = True
     step_schedules: bool = True
+    low_rank: bool = False            # a BF16 low-rank branch beside the quantized GEMM (LayerPlan.low_rank)
+    activation_clipping: bool = False  # int4_g128 activation clip ratios below 1 (LayerPlan.a_clip_ratio)
     notes: str = ""
 
 
@@ -40,6 +42,12 @@ class Backend:
                 raise CapabilityError(f"backend {self.name!r} cannot run {fqn}: smoothing unsupported")
             if lp.outlier_channels and not cap.outliers:
                 raise CapabilityError(f"backend {self.name!r} cannot run {fqn}: BF16 outlier channels unsupported")
+            if lp.low_rank and not cap.low_rank:
+                raise CapabilityError(f"backend {self.name!r} cannot run {fqn}: low-rank branch (rank "
+                                      f"{lp.low_rank}) unsupported")
+            if lp.a_clip_ratio != 1.0 and not cap.activation_clipping:
+                raise CapabilityError(f"backend {self.name!r} cannot run {fqn}: activation clip ratio "
+                                      f"{lp.a_clip_ratio} unsupported")
         if not cap.step_schedules and any(s.protected_steps for s in plan.schedules.values()):
             raise CapabilityError(f"backend {self.name!r} cannot run step-indexed schedules")
 

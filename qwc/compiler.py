@@ -108,13 +108,21 @@ def descriptors(plan: QuantPlan) -> dict:
         main = get_format(lp.w_format).bits
         return (main * (lp.in_features - k) + 16 * k) / lp.in_features
 
-    weight_bytes = 0.0
+    weight_bytes = low_rank_bytes = 0.0
     for lp in layers:
         b = get_format(lp.w_format).bits
         km = lp.in_features - lp.outlier_channels
-        scale_bits = 8 / 16 if lp.w_format == "nvfp4" else (32 / km if lp.w_format == "fp8_e4m3" else 0)
-        weight_bytes += lp.out_features * (km * (b + scale_bits) + 16 * lp.outlier_channels) / 8
-    return {
+        if lp.w_format == "int4_g128":        # codes of the zero-padded groups + one fp32 scale per 128
+            groups = -(-km // 128)
+            main_bits = groups * (128 * b + 32)
+        else:
+            scale_bits = 8 / 16 if lp.w_format == "nvfp4" else (32 / km if lp.w_format in ("fp8_e4m3", "int8")
+                                                                 else 0)
+            main_bits = km * (b + scale_bits)
+        weight_bytes += lp.out_features * (main_bits + 16 * lp.outlier_channels) / 8
+        low_rank_bytes += 2 * lp.low_rank * (lp.in_features + lp.out_features)   # BF16 L1 [N, r] + L2 [r, K]
+    extra = {"low_rank_bytes": int(low_rank_bytes)} if low_rank_bytes else {}
+    return {**extra,
         "linears": n,
         "avg_weight_bits_by_count": sum(get_format(lp.w_format).bits for lp in layers) / max(n, 1),
         "avg_activation_bits_by_count": sum(get_format(lp.a_format).bits for lp in layers) / max(n, 1),

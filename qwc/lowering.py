@@ -4,15 +4,25 @@ This layout is the artifact contract every backend reads. Per quantized Linear `
 
   {fqn}.weight                 fp32 / bf16 weight          (w_format fp32 / bf16)
   {fqn}.weight_packed          uint8 [N, Kp/2]             (nvfp4: E2M1 codes, first element in the low nibble)
-  {fqn}.weight_scale           float8_e4m3fn [N, Kp/16]    (nvfp4 block scales)  |  fp32 [N, 1] (fp8 per channel)
+  {fqn}.weight_scale           float8_e4m3fn [N, Kp/16]    (nvfp4 block scales)  |  fp32 [N, 1] (fp8 and int8 per
+                               output channel)  |  fp32 [N, Kg/128] (int4_g128 group scales)
   {fqn}.weight_global_scale    fp32 []                     (nvfp4 per-tensor scale)
   {fqn}.weight_fp8             float8_e4m3fn [N, Km]       (fp8_e4m3)
+  {fqn}.weight_int8            int8 [N, Km]                (int8: symmetric codes in [-128, 127], value = code * scale)
+  {fqn}.weight_int4            uint8 [N, Kg/2]             (int4_g128: two's-complement 4-bit codes in [-8, 7], two
+                               per byte, first element in the low nibble; value = code * scale of its group)
   {fqn}.weight_outlier         bf16 [N, k]                 (the k trailing input channels on the BF16 path)
+  {fqn}.lora_down              bf16 [r, K]                 (low_rank = r > 0: the low-rank branch L2, all K input
+  {fqn}.lora_up                bf16 [N, r]                  channels in the quantizer-input coordinates; y += x L2^T L1^T)
   {fqn}.bias, {fqn}.smooth (fp32 [K]), {fqn}.perm (int64 [K])
 
 K is the Linear's input dim, k its outlier count, Km = K - k the main (quantized) part and Kp = Km rounded up to a
-multiple of 16: the main part's last NVFP4 block is zero-padded (zeros contribute nothing to the product). Every
-other model tensor (non-candidate Linears, norms, embeddings) is stored under its own state-dict key, unchanged.
+multiple of 16, Kg = Km rounded up to a multiple of 128: the main part's last NVFP4 block / INT4 group is zero-padded
+(zeros contribute nothing to the product, and leave the group's absmax, hence its scale, unchanged: a partial last
+group). Integer scales follow qwc.formats.intq: scale = clip * absmax / qmax (1.0 for an all-zero group), code =
+clamp(round_half_even(w / scale)), so decoding reproduces intq.quantize_dequantize bit for bit. With a low-rank
+branch the stored main/outlier weight is the residual W - L1 L2 (L1, L2 as stored in BF16). Every other model tensor
+(non-candidate Linears, norms, embeddings) is stored under its own state-dict key, unchanged.
 """
 from __future__ import annotations
 
@@ -24,15 +34,59 @@ from .pipeline import CompileState, LayerWeights
 from .plan import LayerPlan
 
 QUANT_SUFFIXES = ("weight", "weight_packed", "weight_scale", "weight_global_scale", "weight_fp8", "weight_outlier",
-                  "bias", "smooth", "perm")
+                  "weight_int8", "weight_int4", "lora_down", "lora_up", "bias", "smooth", "perm")
+INT_GROUP = 128          # int4_g128 group size along K
+PAD_BLOCK = {"nvfp4": 16, "int4_g128": INT_GROUP}
 
 
 def padded(k: int, block: int = 16) -> int:
     return -(-k // block) * block
 
 
-def quantize_weight(w_main: torch.Tensor, fmt: str, fqn: str) -> dict[str, torch.Tensor]:
-    """Round-to-nearest encoding of the main weight part [N, Km] in ``fmt``."""
+def int_scales(w: torch.Tensor, bits: int, group: int | None, clip: float = 1.0) -> torch.Tensor:
+    """Symmetric integer scales of w [N, K] exactly as qwc.formats.intq computes them: [N, K/group] (K a multiple
+    of group) or [N, 1] per row for group None."""
+    qmax = 2 ** (bits - 1) - 1
+    x = w.float()
+    g = x.reshape(x.shape[0], x.shape[1] // group, group) if group else x
+    scale = torch.amax(g.abs(), dim=-1, keepdim=True) * float(clip) / qmax
+    scale = torch.where(scale == 0, torch.ones_like(scale), scale)
+    return scale.reshape(x.shape[0], -1)
+
+
+def int_codes(w: torch.Tensor, scale: torch.Tensor, bits: int) -> torch.Tensor:
+    """int8 codes of w [N, K] under per-row [N, 1] or per-group [N, K/g] scales (intq's rounding and clamp)."""
+    qmax = 2 ** (bits - 1) - 1
+    n, k = w.shape
+    g = k // scale.shape[1]
+    x = w.float().reshape(n, scale.shape[1], g)
+    q = torch.clamp(torch.round(x / scale.unsqueeze(-1)), -qmax - 1, qmax)
+    return q.reshape(n, k).to(torch.int8)
+
+
+def pack_int4(q: torch.Tensor) -> torch.Tensor:
+    """int8 codes in [-8, 7] [N, K] (K even) -> uint8 [N, K/2], first element in the low nibble."""
+    u = (q.to(torch.int16) & 0xF).to(torch.uint8)
+    return (u[:, 0::2] | (u[:, 1::2] << 4)).contiguous()
+
+
+def unpack_int4(packed: torch.Tensor) -> torch.Tensor:
+    """uint8 [N, K/2] -> int8 codes [N, K] (two's complement nibbles)."""
+    p = packed.to(torch.int16)
+    nib = torch.stack([p & 0xF, (p >> 4) & 0xF], dim=-1).reshape(packed.shape[0], -1)
+    return torch.where(nib >= 8, nib - 16, nib).to(torch.int8)
+
+
+def int_dequantize(codes: torch.Tensor, scale: torch.Tensor) -> torch.Tensor:
+    n, k = codes.shape
+    g = k // scale.shape[1]
+    return (codes.float().reshape(n, scale.shape[1], g) * scale.float().unsqueeze(-1)).reshape(n, k)
+
+
+def quantize_weight(w_main: torch.Tensor, fmt: str, fqn: str, clip: float = 1.0) -> dict[str, torch.Tensor]:
+    """Round-to-nearest encoding of the main weight part [N, Km] in ``fmt`` (``clip``: integer formats' clip ratio)."""
+    if clip != 1.0 and fmt not in ("int8", "int4_g128"):
+        raise CapabilityError(f"{fqn}: a weight clip ratio applies to integer formats only, not {fmt!r}")
     if fmt == "fp32":
         return {"weight": w_main.float().contiguous()}
     if fmt == "bf16":
@@ -45,6 +99,14 @@ def quantize_weight(w_main: torch.Tensor, fmt: str, fqn: str) -> dict[str, torch
     if fmt == "fp8_e4m3":
         q = fp8.quantize(w_main.float(), axis=-1, name=f"{fqn}.weight")
         return {"weight_fp8": q.data, "weight_scale": q.scale.float()}
+    if fmt == "int8":
+        scale = int_scales(w_main, 8, None, clip)
+        return {"weight_int8": int_codes(w_main, scale, 8), "weight_scale": scale}
+    if fmt == "int4_g128":
+        km = w_main.shape[1]
+        wp = torch.nn.functional.pad(w_main.float(), (0, padded(km, INT_GROUP) - km))
+        scale = int_scales(wp, 4, INT_GROUP, clip)
+        return {"weight_int4": pack_int4(int_codes(wp, scale, 4)), "weight_scale": scale}
     raise CapabilityError(f"{fqn}: lowering of weight format {fmt!r} is not implemented")
 
 
@@ -65,10 +127,23 @@ def lower_layer(lp: LayerPlan, lw: LayerWeights) -> dict[str, torch.Tensor]:
         if lw.perm is None:
             raise ArtifactError(f"{lp.fqn}: plan says permuted but no permutation was computed")
         parts["perm"] = lw.perm.to(torch.int64).contiguous()
+    if lp.low_rank:
+        up, down = getattr(lw, "lora_up", None), getattr(lw, "lora_down", None)
+        r = lp.low_rank
+        if up is None or down is None or tuple(up.shape) != (lp.out_features, r) or \
+                tuple(down.shape) != (r, lp.in_features):
+            raise ArtifactError(f"{lp.fqn}: plan says low_rank={r} but the compile state holds no "
+                                f"[{lp.out_features}, {r}] / [{r}, {lp.in_features}] low-rank factors")
+        parts["lora_up"] = up.to(torch.bfloat16).contiguous()
+        parts["lora_down"] = down.to(torch.bfloat16).contiguous()
     return {f"{lp.fqn}.{name}": t for name, t in parts.items()}
 
 
 def lower(state: CompileState) -> dict[str, torch.Tensor]:
+    at = state.cache.get("low_rank_transform_version")
+    if at is not None and at != state.cache.get("transform_version", 0):
+        raise ArtifactError("a pass changed the input transforms (rotation, smoothing, permutation) after low_rank: "
+                            "the low-rank factors no longer match; run low_rank after every transform pass")
     tensors: dict[str, torch.Tensor] = {}
     quantized = set(state.plan.layers)
     for key, t in state.model.state_dict().items():
@@ -81,8 +156,9 @@ def lower(state: CompileState) -> dict[str, torch.Tensor]:
 
 
 def decode_layer(lp: LayerPlan, tensors: dict[str, torch.Tensor]) -> dict[str, torch.Tensor | None]:
-    """Dequantize one layer's stored tensors: {'main' [N, Kp] fp32, 'outlier' [N, k] fp32 or None, 'bias', 'smooth',
-    'perm'}. A missing tensor is an ArtifactError naming it."""
+    """Dequantize one layer's stored tensors: {'main' [N, Km or padded Km] fp32, 'outlier' [N, k] fp32 or None,
+    'bias', 'smooth', 'perm', 'lora_up' [N, r] / 'lora_down' [r, K] fp32 or None}. A missing tensor is an
+    ArtifactError naming it."""
     def get(name, required=True):
         key = f"{lp.fqn}.{name}"
         if key not in tensors:
@@ -98,13 +174,31 @@ def decode_layer(lp: LayerPlan, tensors: dict[str, torch.Tensor]) -> dict[str, t
         main = nvfp4.dequantize(get("weight_packed"), get("weight_scale"), get("weight_global_scale"), name=lp.fqn)
     elif fmt == "fp8_e4m3":
         main = get("weight_fp8").float() * get("weight_scale").float()
+    elif fmt == "int8":
+        main = int_dequantize(get("weight_int8"), get("weight_scale"))
+    elif fmt == "int4_g128":
+        packed, scale = get("weight_int4"), get("weight_scale")
+        if packed.dtype != torch.uint8 or scale.shape[0] != packed.shape[0] or \
+                packed.shape[1] * 2 != scale.shape[1] * INT_GROUP:
+            raise ArtifactError(f"{lp.fqn}: int4_g128 codes {tuple(packed.shape)} ({packed.dtype}) and scales "
+                                f"{tuple(scale.shape)} do not match (two codes per byte, {INT_GROUP} per scale)")
+        main = int_dequantize(unpack_int4(packed), scale)
     else:
         raise CapabilityError(f"{lp.fqn}: weight format {fmt!r} cannot be decoded")
     k = lp.outlier_channels
     out = get("weight_outlier", required=k > 0)
     expect_main = lp.in_features - k
-    if main.shape[0] != lp.out_features or main.shape[1] not in (expect_main, padded(expect_main)):
+    pads = (expect_main, padded(expect_main, PAD_BLOCK.get(fmt, 16)))
+    if main.shape[0] != lp.out_features or main.shape[1] not in pads:
         raise ArtifactError(f"{lp.fqn}: stored weight has shape {tuple(main.shape)}, plan says "
                             f"{lp.out_features}x{expect_main} (+{k} outliers)")
+    up, down = get("lora_up", lp.low_rank > 0), get("lora_down", lp.low_rank > 0)
+    if lp.low_rank and (tuple(up.shape) != (lp.out_features, lp.low_rank)
+                        or tuple(down.shape) != (lp.low_rank, lp.in_features)):
+        raise ArtifactError(f"{lp.fqn}: low-rank factors {tuple(up.shape)} / {tuple(down.shape)} do not match "
+                            f"low_rank={lp.low_rank} of a {lp.in_features}->{lp.out_features} Linear")
+    if not lp.low_rank and (up is not None or down is not None):
+        raise ArtifactError(f"{lp.fqn}: weights.safetensors holds low-rank factors, the plan says low_rank=0")
     return {"main": main, "outlier": None if out is None else out.float(), "bias": get("bias", False),
-            "smooth": get("smooth", lp.smoothing), "perm": get("perm", lp.permuted)}
+            "smooth": get("smooth", lp.smoothing), "perm": get("perm", lp.permuted),
+            "lora_up": None if not lp.low_rank else up.float(), "lora_down": None if not lp.low_rank else down.float()}

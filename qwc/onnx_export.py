@@ -1134,6 +1134,9 @@ def _check_plan(plan, opset: int, modes: set | None) -> None:
             if a is not None and a not in EXPORT_A_FORMATS:
                 raise ExportError(f"{who}: activation format {a!r} cannot be exported to ONNX (supported: "
                                   f"{', '.join(EXPORT_A_FORMATS)})")
+        if lp.low_rank or lp.a_clip_ratio != 1.0:
+            raise ExportError(f"{who}: the low-rank branch / activation clipping of this plan has no ONNX emission "
+                              f"yet (low_rank={lp.low_rank}, a_clip_ratio={lp.a_clip_ratio})")
         fmts = {lp.w_format, lp.a_format, lp.a_format_protected}
         if "nvfp4" in fmts and opset < NVFP4_OPSET:
             raise ExportError(f"{who}: NVFP4 (FLOAT4E2M1) needs ONNX opset {NVFP4_OPSET}+, the export asked for "

@@ -35,6 +35,8 @@ class LayerWeights:
     smooth: torch.Tensor | None = None   # [K], in rotated coordinates, before the permutation
     perm: torch.Tensor | None = None     # [K] int64; the outlier channels are the trailing ones
     lowered: dict[str, torch.Tensor] | None = None  # weight tensors already quantized by a pass (e.g. GPTQ)
+    lora_up: torch.Tensor | None = None  # [N, r] low-rank branch L1 (pass low_rank); ``weight`` is then W - L1 L2
+    lora_down: torch.Tensor | None = None  # [r, K] low-rank branch L2, in the same (transformed) input coordinates
 
 
 @dataclass

@@ -37,6 +37,13 @@ class LayerPlan:
     permuted: bool = False            # a channel permutation is stored in the weights file
     weight_method: str = "rtn"        # "rtn" or "gptq"
     evidence: dict = field(default_factory=dict)
+    # optional fields, omitted from plan.json at their defaults (plans without them read and write unchanged)
+    low_rank: int = 0                 # rank r of a BF16 low-rank branch (SVDQuant) on the transformed input; 0: none
+    a_clip_ratio: float = 1.0         # clip ratio of the int4_g128 activation quantizer (Atom); other formats: 1.0
+
+
+# LayerPlan fields left out of the JSON while they hold these defaults
+OPTIONAL_DEFAULTS = {"low_rank": 0, "a_clip_ratio": 1.0}
 
 
 @dataclass
@@ -107,6 +114,13 @@ class QuantPlan:
                 raise PlanError(f"{where}: non-positive features {lp.in_features}x{lp.out_features}")
             if not 0 <= lp.outlier_channels < lp.in_features:
                 raise PlanError(f"{where}.outlier_channels {lp.outlier_channels} outside [0, {lp.in_features})")
+            if not 0 <= lp.low_rank <= min(lp.in_features, lp.out_features):
+                raise PlanError(f"{where}.low_rank {lp.low_rank} outside [0, {min(lp.in_features, lp.out_features)}]")
+            if not (math.isfinite(lp.a_clip_ratio) and 0.0 < lp.a_clip_ratio <= 1.0):
+                raise PlanError(f"{where}.a_clip_ratio {lp.a_clip_ratio!r} outside (0, 1]")
+            if lp.a_clip_ratio != 1.0 and "int4_g128" not in (lp.a_format, lp.a_format_protected):
+                raise PlanError(f"{where}.a_clip_ratio {lp.a_clip_ratio} needs an int4_g128 activation format "
+                                f"(a_format {lp.a_format!r})")
             if lp.group is not None and lp.group not in self.groups:
                 raise PlanError(f"{where}.group {lp.group!r} is not a group of the plan")
         dup = set(self.bypass) & set(self.layers)
@@ -133,7 +147,12 @@ class QuantPlan:
 
     # --- (de)serialisation ---------------------------------------------------------------------------------------
     def to_dict(self) -> dict:
-        return dataclasses.asdict(self)
+        d = dataclasses.asdict(self)
+        for lp in d["layers"].values():
+            for k, default in OPTIONAL_DEFAULTS.items():
+                if k in lp and lp[k] == default and type(lp[k]) is type(default):
+                    del lp[k]
+        return d
 
     def to_json(self) -> str:
         self.validate()

@@ -46,12 +46,16 @@ def test_missing_and_extra_files(art, tmp_path):
 
 
 def test_capability_check_names_the_layer(art, tmp_path):
-    from qwc.backends.emulator.backend import EmulatorBackend
+    from qwc.backend import Backend, Capabilities
+
+    class NoInt(Backend):   # the emulator runs every format; a backend without the integer formats must refuse
+        name = "noint"
+        capabilities = Capabilities(w_formats=("fp32", "nvfp4"), a_formats=("fp32", "nvfp4"), devices=("cpu",))
     plan = read_artifact(art.path).plan
     fqn = sorted(plan.layers)[3]
     plan.layers[fqn].w_format = "int4_g128"
     with pytest.raises(CapabilityError, match=f"cannot run {fqn}: weight format 'int4_g128'"):
-        EmulatorBackend().check(plan)
+        NoInt().check(plan)
 
 
 def test_write_is_atomic_under_interrupt(tmp_path, monkeypatch):

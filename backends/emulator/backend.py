@@ -11,7 +11,7 @@ from qwc.plugins import registry
 
 from .linear import EmulatedLinear
 
-FORMATS = ("fp32", "bf16", "nvfp4", "fp8_e4m3")
+FORMATS = ("fp32", "bf16", "nvfp4", "fp8_e4m3", "int4_g128", "int8")
 
 
 def quantize_model(model: nn.Module, plan: QuantPlan, tensors: dict) -> nn.Module:
@@ -59,7 +59,8 @@ def build_fp_shell(plan: QuantPlan, tensors: dict) -> nn.Module:
 
 class EmulatorBackend(Backend):
     name = "emulator"
-    capabilities = Capabilities(w_formats=FORMATS, a_formats=FORMATS, devices=("cpu",),
+    capabilities = Capabilities(w_formats=FORMATS, a_formats=FORMATS, devices=("cpu",), low_rank=True,
+                                activation_clipping=True,
                                 notes="fp32 matmuls on dequantized operands; defines the numerics")
 
     def load(self, artifact, **kwargs):

@@ -2,7 +2,12 @@
 
 Online, in this order: Hadamard rotation (x R), smoothing (/ s), channel permutation, split into the main part and
 the trailing outlier channels, per-token activation quantization of the main part in the format the schedule gives
-for the current (stream, step), fp32 matmul with the dequantized weight, plus the BF16 outlier product, plus bias.
+for the current (stream, step), fp32 matmul with the dequantized weight, plus the BF16 outlier product, plus the
+low-rank branch when the plan has one, plus bias.
+
+Low-rank branch (LayerPlan.low_rank = r, SVDQuant): on the transformed but unquantized input x2 (all K channels),
+16-bit throughout: h = bf16(bf16(x2) @ L2^T) (the [T, r] down-projection, kept in BF16 like the 16-bit kernel's
+intermediate), y += h @ L1^T with fp32 accumulation; L1, L2 are the stored BF16 factors.
 """
 from __future__ import annotations
 
@@ -12,7 +17,6 @@ from torch import nn
 
 from qwc import hadamard, runtime
 from qwc.formats import activation, bf16
-from qwc.lowering import padded
 from qwc.plan import LayerPlan, QuantPlan
 
 
@@ -25,12 +29,16 @@ class EmulatedLinear(nn.Module):
         self.in_features, self.out_features = lp.in_features, lp.out_features
         self.k_out = lp.outlier_channels
         self.k_main = lp.in_features - self.k_out
-        self.k_pad = padded(self.k_main) if dec["main"].shape[1] != self.k_main else self.k_main
+        self.k_pad = dec["main"].shape[1]   # the main part, zero-padded to whole NVFP4 blocks / INT4 groups
         self.register_buffer("weight_main", dec["main"].float().contiguous())
         self.register_buffer("weight_outlier", None if dec["outlier"] is None else dec["outlier"].float().contiguous())
         self.register_buffer("bias", None if dec["bias"] is None else dec["bias"].float())
         self.register_buffer("smooth", None if dec["smooth"] is None else dec["smooth"].float())
         self.register_buffer("perm", None if dec["perm"] is None else dec["perm"].long())
+        up, down = dec.get("lora_up"), dec.get("lora_down")
+        self.register_buffer("lora_up", None if up is None else up.float().contiguous())
+        self.register_buffer("lora_down", None if down is None else down.float().contiguous())
+        self.a_clip = lp.a_clip_ratio
         # the schedule lookup: (stream, step) -> activation format, resolved once per distinct key
         self._formats = {}
         self._fixed = None if plan.step_dependent(lp.fqn) else lp.a_format
@@ -50,7 +58,9 @@ class EmulatedLinear(nn.Module):
         a = lp.a_format + (f"|{lp.a_format_protected}@protected" if lp.a_format_protected else "")
         extra = "".join([f" rot={lp.rotation}" if lp.rotation else "", " smooth" if lp.smoothing else "",
                          f" outliers={lp.outlier_channels}" if lp.outlier_channels else "",
-                         f" {lp.weight_method}" if lp.weight_method != "rtn" else ""])
+                         f" {lp.weight_method}" if lp.weight_method != "rtn" else "",
+                         f" low_rank={lp.low_rank}" if lp.low_rank else "",
+                         f" a_clip={lp.a_clip_ratio:g}" if lp.a_clip_ratio != 1.0 else ""])
         return f"EmulatedLinear {lp.in_features}->{lp.out_features} w={lp.w_format} a={a}{extra}"
 
     def transform_input(self, x2: torch.Tensor) -> torch.Tensor:
@@ -69,15 +79,20 @@ class EmulatedLinear(nn.Module):
         x2 = x.reshape(-1, self.in_features).float()
         lp = self.lp
         if fmt == "fp32" and lp.w_format == "fp32" and not (lp.rotation or self.smooth is not None
-                                                            or self.perm is not None or self.k_out):
+                                                            or self.perm is not None or self.k_out
+                                                            or self.lora_up is not None):
             return F.linear(x2, self.weight_main, self.bias).reshape(*lead, self.out_features).to(x.dtype)
         x2 = self.transform_input(x2)
         main = x2[:, :self.k_main]
         if self.k_pad != self.k_main:
             main = F.pad(main, (0, self.k_pad - self.k_main))
-        y = activation.fake_quant(main, fmt, name=self.fqn) @ self.weight_main.T
+        clip = self.a_clip if fmt == "int4_g128" else 1.0
+        y = activation.fake_quant(main, fmt, name=self.fqn, clip_ratio=clip) @ self.weight_main.T
         if self.k_out:
             y = y + bf16.quantize_dequantize(x2[:, self.k_main:], name=self.fqn) @ self.weight_outlier.T
+        if self.lora_up is not None:
+            h = bf16.quantize_dequantize(bf16.quantize_dequantize(x2, name=self.fqn) @ self.lora_down.T, name=self.fqn)
+            y = y + h @ self.lora_up.T
         if self.bias is not None:
             y = y + self.bias
         return y.reshape(*lead, self.out_features).to(x.dtype)

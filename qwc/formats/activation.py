@@ -29,8 +29,12 @@ def nvfp4_rows(x2: torch.Tensor, name: str | None = None) -> torch.Tensor:
     return (vals * (pts * s8.to(torch.float32)).unsqueeze(-1)).reshape(xf.shape)
 
 
-def fake_quant(x2: torch.Tensor, fmt: str, name: str | None = None) -> torch.Tensor:
-    """Quantize-dequantize activations x2 [T, K] (fp32) in ``fmt``; fp32 out."""
+def fake_quant(x2: torch.Tensor, fmt: str, name: str | None = None, clip_ratio: float = 1.0) -> torch.Tensor:
+    """Quantize-dequantize activations x2 [T, K] (fp32) in ``fmt``; fp32 out. ``clip_ratio`` (< 1 only for
+    int4_g128, Atom's activation clipping) scales the per-group absmax before the scale is taken."""
+    if clip_ratio != 1.0 and fmt != "int4_g128":
+        raise FormatError(f"activation clip ratio {clip_ratio} applies to int4_g128 only, not {fmt!r}"
+                          f"{f' ({name})' if name else ''}")
     if fmt == "fp32":
         return x2
     if fmt == "bf16":
@@ -40,7 +44,7 @@ def fake_quant(x2: torch.Tensor, fmt: str, name: str | None = None) -> torch.Ten
     if fmt == "fp8_e4m3":
         return fp8.quantize_dequantize(x2, axis=-1, name=name)
     if fmt == "int8":
-        return intq.quantize_dequantize(x2, bits=8, group_size=None, axis=-1)
+        return intq.quantize_dequantize(x2, bits=8, group_size=None, axis=-1, name=name)
     if fmt == "int4_g128":
-        return intq.quantize_dequantize(x2, bits=4, group_size=128, axis=-1)
+        return intq.quantize_dequantize(x2, bits=4, group_size=128, axis=-1, clip_ratio=clip_ratio, name=name)
     raise FormatError(f"unknown activation format {fmt!r} for {name or 'tensor'}")

@@ -42,22 +42,29 @@ from functools import reduce
 import torch
 
 from qwc.errors import PipelineError
-from qwc.formats import bf16, fp8, nvfp4
+from qwc.formats import bf16, fp8, intq, nvfp4
 from qwc.lowering import padded
 from qwc.pipeline import CompileState, Pass
 from qwc.plan import ACTIVATION_FORMATS
 
 from . import saliency as saliency_mod
 
-ERROR_FORMATS = ("nvfp4", "fp8_e4m3", "bf16", "fp32")
+ERROR_FORMATS = ("nvfp4", "fp8_e4m3", "int4_g128", "int8", "bf16", "fp32")
 GRANULARITIES = ("element", "column", "layer")
 DP_MAX_CELLS = 20_000_000
 
 
 # --- quantization error and scores ------------------------------------------------------------------------------
-def rtn_dequant(w_main: torch.Tensor, fmt: str, name: str | None = None) -> torch.Tensor:
-    """Round-to-nearest fake-quant of a main weight part [N, Km] exactly as qwc.lowering encodes it (fp32 out)."""
+def rtn_dequant(w_main: torch.Tensor, fmt: str, name: str | None = None, clip: float = 1.0) -> torch.Tensor:
+    """Round-to-nearest fake-quant of a main weight part [N, Km] exactly as qwc.lowering encodes it (fp32 out;
+    ``clip``: the integer formats' clip ratio)."""
     w = w_main.float()
+    if fmt == "int4_g128":
+        km = w.shape[1]
+        wp = torch.nn.functional.pad(w, (0, padded(km, 128) - km))
+        return intq.quantize_dequantize(wp, 4, group_size=128, clip_ratio=clip, name=name)[:, :km]
+    if fmt == "int8":
+        return intq.quantize_dequantize(w, 8, axis=-1, clip_ratio=clip, name=name)
     if fmt == "nvfp4":
         km = w.shape[1]
         wp = torch.nn.functional.pad(w, (0, padded(km) - km))

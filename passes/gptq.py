@@ -1,6 +1,7 @@
-"""gptq: second-order weight rounding (GPTQ, Frantar et al. 2022) on the NVFP4 and FP8 E4M3 grids of qwc.
+"""gptq: second-order weight rounding (GPTQ, Frantar et al. 2022) on the NVFP4, FP8 E4M3, INT4 group-128 and INT8
+grids of qwc.
 
-``gptq{damp=0.01,block=128,order=act|natural|column,max_damp=10,hessian_batch=0}``
+``gptq{damp=0.01,block=128,order=act|natural|column,max_damp=10,hessian_batch=0,clip=1.0}``
 
 For every candidate Linear with ``w_format`` nvfp4 or fp8_e4m3, on the layer's TRANSFORMED weight
 (``LayerWeights.weight`` = W R diag(s) P) and the Hessian Sigma_L = E[x^T x] of the transformed calibration inputs
@@ -18,14 +19,23 @@ exactly the dequantized weights GPTQ minimised against -- the pass checks this):
   qwc.formats.nvfp4 op for op. Later error updates of the block's own columns can push a value past 6 * scale:
   it saturates, as the format does. The last block of a main part with K - k % 16 != 0 is zero-padded (codes 0).
 * FP8 E4M3: per-output-channel scales amax / 448 fixed from the original weight up front (static), RNE cast.
+* INT4 group-128 (GPTQ's groupsize=128, Atom's weights): each 128-column group's per-row scale clip * absmax / 7 is
+  taken when GPTQ reaches the group, from its error-updated weights (GPTQ's dynamic groups, as for NVFP4 blocks);
+  codes round half-even and clamp to [-8, 7] (qwc.formats.intq). A main part with K - k % 128 != 0 has a partial
+  last group (zero-padded codes when lowered).
+* INT8: per-output-channel scales clip * absmax / 127 fixed from the original weight (static), codes in [-128, 127].
+
+``clip`` (< 1: Atom's w_clip_ratio 0.85) scales the INT4 group absmax; INT8 layers use 1.0 (Atom's 8-bit paths are
+not clipped) and so do the floating-point grids.
 
 Column order (``order``), a processing order only -- the result is written back in the weight's column order before
 packing, so block scales always cover the 16 contiguous stored columns:
 
 * ``natural``: columns left to right.
-* ``act`` (default): act-order by diag(H) descending. For NVFP4 the order is two-level so that each 16-column scale
-  block is processed contiguously and its scale is taken when the block is reached: blocks by their total diag(H)
-  descending, columns by diag(H) descending inside each block. FP8 (static scales) uses the plain column act-order.
+* ``act`` (default): act-order by diag(H) descending. For NVFP4 (INT4 g128) the order is two-level so that each 16-
+  (128-) column scale block is processed contiguously and its scale is taken when the block is reached: blocks by
+  their total diag(H) descending, columns by diag(H) descending inside each block. FP8 and INT8 (static scales) use
+  the plain column act-order.
 * ``column``: the same two-level order with the saliency column scores C_L(j) = sum_i s_L(i, j) (paper eq.
   element-benefit, lo = nvfp4, hi = fp8_e4m3) instead of diag(H); FP8 layers use their column distortion
   1/2 sum_i G_ii Sigma_jj eps_ij^2. Needs the saliency pass earlier in the pipeline.
@@ -52,12 +62,13 @@ import torch
 
 from qwc.errors import FormatError, PipelineError
 from qwc.formats import e2m1, fp8, nvfp4
-from qwc.lowering import padded
+from qwc.lowering import INT_GROUP, int_dequantize, int_scales, pack_int4, padded, unpack_int4
 from qwc.pipeline import CompileState, Pass
 
 from .allocate_bits import column_scores, quant_error_sq, rtn_dequant
 
-GPTQ_FORMATS = ("nvfp4", "fp8_e4m3")
+GPTQ_FORMATS = ("nvfp4", "fp8_e4m3", "int4_g128", "int8")
+GROUP = {"nvfp4": nvfp4.BLOCK, "int4_g128": INT_GROUP}   # grids with dynamic per-group scales
 ORDERS = ("act", "natural", "column")
 NOT_QUANTIZED = ("fp32", "bf16")
 
@@ -80,10 +91,11 @@ def processing_order(scores: torch.Tensor, fmt: str, order: str) -> torch.Tensor
     km = scores.numel()
     if order == "natural":
         return torch.arange(km)
-    if fmt != "nvfp4":
+    if fmt not in GROUP:
         return torch.sort(scores, descending=True, stable=True).indices
-    nb = -(-km // nvfp4.BLOCK)
-    blocks = [torch.arange(b * 16, min(b * 16 + 16, km)) for b in range(nb)]
+    gs = GROUP[fmt]
+    nb = -(-km // gs)
+    blocks = [torch.arange(b * gs, min(b * gs + gs, km)) for b in range(nb)]
     totals = torch.stack([scores[c].sum() for c in blocks])
     out = []
     for b in torch.sort(totals, descending=True, stable=True).indices.tolist():
@@ -101,8 +113,9 @@ def _nvfp4_block_scale(cols: torch.Tensor, pts: torch.Tensor) -> torch.Tensor:
 
 def gptq_quantize(w: torch.Tensor, h: torch.Tensor, fmt: str, damp: float = 0.01, block: int = 128,
                   order: str = "act", scores: torch.Tensor | None = None, max_damp: float = 10.0,
-                  name: str = "?") -> GPTQResult:
-    """GPTQ of a main weight part w [N, Km] against the Hessian h [Km, Km] in ``fmt`` (nvfp4 or fp8_e4m3)."""
+                  name: str = "?", clip: float = 1.0) -> GPTQResult:
+    """GPTQ of a main weight part w [N, Km] against the Hessian h [Km, Km] in ``fmt`` (nvfp4, fp8_e4m3, int4_g128
+    or int8); ``clip`` scales the int4_g128 group absmax."""
     if fmt not in GPTQ_FORMATS:
         raise PipelineError(f"gptq: {name} has w_format {fmt!r}; GPTQ supports {', '.join(GPTQ_FORMATS)}")
     n, km = w.shape
@@ -128,7 +141,7 @@ def gptq_quantize(w: torch.Tensor, h: torch.Tensor, fmt: str, damp: float = 0.01
     d, escalations = damp, 0
     while True:
         try:
-            deq, lowered = _run(w, h, fmt, d * mean_diag, block, perm, name)
+            deq, lowered = _run(w, h, fmt, d * mean_diag, block, perm, name, clip if fmt == "int4_g128" else 1.0)
             return GPTQResult(lowered, deq, d, escalations, int(dead.sum()))
         except _Retry as exc:
             reason = str(exc)
@@ -138,7 +151,7 @@ def gptq_quantize(w: torch.Tensor, h: torch.Tensor, fmt: str, damp: float = 0.01
         d, escalations = d * 10, escalations + 1
 
 
-def _run(w, h, fmt, damp_abs, block, perm, name):
+def _run(w, h, fmt, damp_abs, block, perm, name, clip=1.0):
     n, km = w.shape
     hp = h[perm][:, perm].clone()
     hp.diagonal().add_(damp_abs)
@@ -152,12 +165,17 @@ def _run(w, h, fmt, damp_abs, block, perm, name):
     W = w.double()[:, perm].clone()
     Q = torch.zeros(n, km, dtype=torch.float32)
     wf = w.float()
-    if fmt == "nvfp4":
-        pts = nvfp4.default_per_tensor_scale(wf)
-        codes = torch.zeros(n, km, dtype=torch.uint8)
-        nblk = padded(km) // nvfp4.BLOCK
-        scales = torch.zeros(n, nblk, dtype=torch.float8_e4m3fn)
-        blk_of = perm // nvfp4.BLOCK                       # the scale block of each processed column
+    if fmt in GROUP:
+        gs = GROUP[fmt]
+        nblk = padded(km, gs) // gs
+        if fmt == "nvfp4":
+            pts = nvfp4.default_per_tensor_scale(wf)
+            codes = torch.zeros(n, km, dtype=torch.uint8)
+            scales = torch.zeros(n, nblk, dtype=torch.float8_e4m3fn)
+        else:
+            codes = torch.zeros(n, km, dtype=torch.int8)
+            scales = torch.zeros(n, nblk, dtype=torch.float32)
+        blk_of = perm // gs                                 # the scale block of each processed column
         starts = [0] + [i for i in range(1, km) if blk_of[i] != blk_of[i - 1]]
         ends = starts[1:] + [km]
         bounds, cur = [], None                              # lazy batches: whole scale blocks, <= block columns
@@ -170,6 +188,10 @@ def _run(w, h, fmt, damp_abs, block, perm, name):
                 cur[1] = e
         bounds.append(cur)
         group_end = dict(zip(starts, ends))
+    elif fmt == "int8":
+        scale = int_scales(wf, 8, None, clip)             # [N, 1], static per output channel
+        data = torch.zeros(n, km, dtype=torch.int8)
+        bounds = [[i, min(i + block, km)] for i in range(0, km, block)]
     else:
         scale = fp8.compute_scale(wf, axis=-1)           # [N, 1], static per output channel
         data = torch.zeros(n, km, dtype=torch.float8_e4m3fn)
@@ -197,6 +219,18 @@ def _run(w, h, fmt, damp_abs, block, perm, name):
                     raise _Retry(str(exc)) from None
                 codes[:, int(perm[p])] = c
                 q = e2m1.decode(c) * hscale
+            elif fmt == "int4_g128":
+                if p in group_end:
+                    cols = W1[:, i:group_end[p] - i1].float()
+                    gscale = int_scales(cols, 4, cols.shape[1], clip)[:, 0]     # [N]: the group's absmax scale
+                    scales[:, int(blk_of[p])] = gscale
+                c = torch.clamp(torch.round(col / gscale), -8, 7)
+                codes[:, int(perm[p])] = c.to(torch.int8)
+                q = c * gscale
+            elif fmt == "int8":
+                c = torch.clamp(torch.round(col / scale[:, 0]), -128, 127)
+                data[:, int(perm[p])] = c.to(torch.int8)
+                q = c * scale[:, 0]
             else:
                 c = torch.clamp(col / scale[:, 0], -fp8.E4M3_MAX, fp8.E4M3_MAX).to(torch.float8_e4m3fn)
                 data[:, int(perm[p])] = c
@@ -211,6 +245,11 @@ def _run(w, h, fmt, damp_abs, block, perm, name):
     if fmt == "nvfp4":
         codes = torch.nn.functional.pad(codes, (0, padded(km) - km))
         lowered = {"weight_packed": e2m1.pack(codes), "weight_scale": scales, "weight_global_scale": pts}
+    elif fmt == "int4_g128":
+        codes = torch.nn.functional.pad(codes, (0, padded(km, INT_GROUP) - km))
+        lowered = {"weight_int4": pack_int4(codes), "weight_scale": scales}
+    elif fmt == "int8":
+        lowered = {"weight_int8": data, "weight_scale": scale}
     else:
         lowered = {"weight_fp8": data, "weight_scale": scale.float()}
     return Q, lowered
@@ -221,6 +260,10 @@ def decode_main(lowered: dict[str, torch.Tensor], fmt: str, km: int) -> torch.Te
     if fmt == "nvfp4":
         return nvfp4.dequantize(lowered["weight_packed"], lowered["weight_scale"],
                                 lowered["weight_global_scale"])[:, :km]
+    if fmt == "int4_g128":
+        return int_dequantize(unpack_int4(lowered["weight_int4"]), lowered["weight_scale"])[:, :km]
+    if fmt == "int8":
+        return int_dequantize(lowered["weight_int8"], lowered["weight_scale"])
     return lowered["weight_fp8"].float() * lowered["weight_scale"].float()
 
 
@@ -240,8 +283,11 @@ class GPTQ(Pass):
     order: str = "act"
     max_damp: float = 10.0
     hessian_batch: int = 0
+    clip: float = 1.0
 
     def __post_init__(self):
+        if not 0.0 < self.clip <= 1.0:
+            raise PipelineError(f"gptq: clip={self.clip} must be in (0, 1] (the int4_g128 scale's absmax ratio)")
         if self.hessian_batch < 0:
             raise PipelineError(f"gptq: hessian_batch={self.hessian_batch} must be >= 0 (0: all layers at once)")
         if not self.damp > 0 or not self.max_damp >= self.damp:
@@ -262,7 +308,9 @@ class GPTQ(Pass):
                                     f"{', '.join(GPTQ_FORMATS)}")
             out.append(fqn)
         if not out:
-            raise PipelineError("gptq: no Linear has a quantized weight format (nvfp4 / fp8_e4m3)")
+            raise PipelineError(f"gptq: no Linear has a quantized weight format ({' / '.join(GPTQ_FORMATS)})")
+        if self.clip != 1.0 and not any(state.plan.layers[f].w_format == "int4_g128" for f in out):
+            raise PipelineError(f"gptq: clip={self.clip} applies to int4_g128 weights, and no Linear has them")
         return out
 
     def run(self, state: CompileState) -> None:
@@ -291,16 +339,19 @@ class GPTQ(Pass):
         scores = None
         if sal is not None:
             g, s = sal.factors(fqn)
-            if lp.w_format == "nvfp4":
-                delta = quant_error_sq(state, fqn, "nvfp4") - quant_error_sq(state, fqn, "fp8_e4m3")
+            if lp.w_format in ("nvfp4", "int4_g128"):
+                hi = "fp8_e4m3" if lp.w_format == "nvfp4" else "int8"
+                delta = quant_error_sq(state, fqn, lp.w_format) - quant_error_sq(state, fqn, hi)
             else:
                 delta = quant_error_sq(state, fqn, lp.w_format)
             scores = column_scores(g, s, delta)
-        res = gptq_quantize(w, h, lp.w_format, self.damp, self.block, self.order, scores, self.max_damp, fqn)
+        res = gptq_quantize(w, h, lp.w_format, self.damp, self.block, self.order, scores, self.max_damp, fqn,
+                            self.clip)
         dec = decode_main(res.lowered, lp.w_format, km)
         if not torch.equal(dec, res.dequant):
             raise PipelineError(f"gptq: {fqn}: the lowered tensors do not decode to GPTQ's weights")
-        before = proxy_loss(rtn_dequant(w, lp.w_format, fqn) - w, h)
+        clip = self.clip if lp.w_format == "int4_g128" else 1.0
+        before = proxy_loss(rtn_dequant(w, lp.w_format, fqn, clip=clip) - w, h)
         after = proxy_loss(res.dequant - w, h)
         lw.lowered = res.lowered
         lp.weight_method = "gptq"
@@ -312,6 +363,8 @@ class GPTQ(Pass):
             "proxy_ratio": after / before if before > 0 else (0.0 if after == 0 else float("inf")),
             "proxy_loss_weight": proxy_loss(w, h),
         }
+        if lp.w_format == "int4_g128":
+            lp.evidence["gptq"]["clip"] = clip
         if not all(map(lambda v: not isinstance(v, float) or v == v and abs(v) != float("inf"),
                        lp.evidence["gptq"].values())):
             raise PipelineError(f"gptq: {fqn}: non-finite evidence {lp.evidence['gptq']}")

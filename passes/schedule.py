@@ -1,7 +1,8 @@
 """schedule: a step-indexed precision schedule per stream, with fixed-intervention replay auditing (paper 3.3).
 
-In K protected steps of the stream's T denoising steps the target Linears (those running A4 in this stream's modes)
-run A8 (FP8 activations); the other steps run A4. Profiles share l_t(x_t; a) = ||f_a(x_t) - f_fp(x_t)||^2:
+In K protected steps of the stream's T denoising steps the target Linears (those running A4 -- nvfp4 or int4_g128
+activations -- in this stream's modes) run A8 (``protected``: FP8 activations by default, int8 for the INT baselines);
+the other steps run A4. Profiles share l_t(x_t; a) = ||f_a(x_t) - f_fp(x_t)||^2:
 
 - synthetic: open-loop states, the FP sampler's own denoising states on the D_cal observations;
 - observational: states from closed-loop rollouts under the incumbent schedule q, scored under q (self-masked);
@@ -21,6 +22,7 @@ from qwc.pipeline import CompileState, Pass
 from qwc.replay import record_calls, replay
 
 METHODS = ("synthetic", "observational", "replay")
+A4_FORMATS = ("nvfp4", "int4_g128")
 
 
 def topk_steps(profile: list[float], k: int) -> list[int]:
@@ -47,6 +49,10 @@ class Schedule(Pass):
             raise PipelineError(f"schedule: unknown method {self.method!r} (known: {', '.join(METHODS)})")
         if self.k < 0:
             raise PipelineError(f"schedule: k={self.k} must be positive (0 = the arch's default)")
+        from qwc.plan import ACTIVATION_FORMATS
+        if self.protected not in ACTIVATION_FORMATS:
+            raise PipelineError(f"schedule: protected={self.protected!r} is not an activation format (known: "
+                                f"{', '.join(ACTIVATION_FORMATS)})")
 
     # -- helpers ------------------------------------------------------------------------------------------------
     def _env(self, state):
@@ -85,9 +91,10 @@ class Schedule(Pass):
             raise PipelineError(f"schedule: k={k} is above the {stream} stream's {sched.steps} steps")
         modes = [m for m in state.arch.modes(state.model) if m.stream == stream]
         mode_names = {m.name for m in modes}
-        targets = [f for f, lp in plan.layers.items() if lp.a_format == "nvfp4" and set(lp.modes) & mode_names]
+        targets = [f for f, lp in plan.layers.items() if lp.a_format in A4_FORMATS and set(lp.modes) & mode_names]
         if not targets:
-            raise PipelineError(f"schedule: no NVFP4-activation Linear runs in the {stream} stream")
+            raise PipelineError(f"schedule: no NVFP4-activation (or int4_g128-activation) Linear runs in the "
+                                f"{stream} stream")
         q0 = state.emulated_model()
         fp = state.model
         # synthetic profile: open-loop FP sampler states on D_cal

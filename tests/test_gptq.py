@@ -213,13 +213,17 @@ def test_bad_options(opts, match):
 
 
 def test_unsupported_format_is_an_error():
+    # every quantized weight format of qwc has a GPTQ grid (int4_g128 / int8 since the baselines); a grid it does not
+    # know is refused by name, and a pipeline without any quantized weight is refused by the pass
+    with pytest.raises(PipelineError, match="GPTQ supports nvfp4, fp8_e4m3, int4_g128, int8"):
+        gptq_quantize(torch.randn(4, 16), torch.eye(16), "bf16", name="x")
     p = fastwam()
     model = p.build("tiny")
     model.requires_grad_(False)
-    passes = build_passes(registry(), "assign_formats{w=int8,a=int8},gptq")
+    passes = build_passes(registry(), "assign_formats{w=bf16,a=bf16},gptq")
     st = init_state(p, model, "t", [q.spec() for q in passes], p.calibration_set(model, 1, 0), 0, False)
     passes[0].run(st)
-    with pytest.raises(PipelineError, match="GPTQ supports nvfp4, fp8_e4m3"):
+    with pytest.raises(PipelineError, match="no Linear has a quantized weight format"):
         passes[1].run(st)
 
 

@@ -486,7 +486,7 @@ def main():
         with open(os.path.join(args.out, "bench.log"), "w") as f:
             f.write("\n".join(LOG) + "\n")
 
-    first = [m for m in ("bf16", "fp8_rowwise", "w4a4", "w8a8", "fp8_mm_only") if m in methods]
+    first = [m for m in methods if m in ("bf16", "fp8_rowwise", "w4a4", "w8a8", "fp8_mm_only")]
     jobs = [(bn, m) for m in first for bn in args.blocks.split(",")]       # the headline numbers first
     jobs += [(bn, m) for bn in args.blocks.split(",") for m in methods if m not in first]
     for bname, m in jobs:

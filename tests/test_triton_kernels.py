@@ -339,3 +339,62 @@ def test_gpu_config_variants(T):
         check_gemm(y, ref)
         outs[tuple(sorted(v.items()))] = y
     assert torch.equal(outs[(("fast", False),)], outs[(("fast", True),)])
+
+
+# ----------------------------------------------------------------------------- compile-only (no GPU needed)
+
+def _compile_sm90(kern, types, consts, num_warps):
+    """Lower a kernel to sm_90a PTX with Triton's bundled CUDA backend, on any machine: catches code that the CPU
+    interpreter accepts but the compiler rejects (e.g. non-constexpr shapes). Returns the PTX text."""
+    import inspect
+    import triton
+    from triton.backends.compiler import GPUTarget
+    from triton.compiler import ASTSource
+    params = list(inspect.signature(kern.fn).parameters)
+    sig = {p: ("constexpr" if p in consts else types.get(p, "i32")) for p in params}
+    src = ASTSource(kern, sig, constexprs={(params.index(k),): v for k, v in consts.items()})
+    return triton.compile(src, target=GPUTarget("cuda", 90, 32),
+                          options={"num_warps": num_warps, "num_stages": 3}).asm["ptx"]
+
+
+def _compile_in_subprocess(code):
+    import subprocess
+    import sys
+    env = dict(os.environ, TRITON_INTERPRET="0", TRITON_DEFAULT_FP_FUSION="1")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=300)
+    assert r.returncode == 0, r.stderr[-3000:]
+    return r.stdout
+
+
+def test_kernels_compile_for_sm90():
+    """The GPU code paths (inline-PTX decoder, both MMA orientations, split-K epilogue, online Hadamard, FP8 MMA) lower
+    to sm_90a PTX with wgmma. Compile-only: runs in CI without a GPU (skipped if Triton's CUDA backend is absent)."""
+    pytest.importorskip("triton.backends.nvidia.compiler")
+    code = f"""
+import sys
+sys.path.insert(0, {os.path.dirname(os.path.abspath(__file__))!r})
+from test_triton_kernels import _compile_sm90
+from qwc.backends.triton.kernels.act_quant import _act_quant_kernel
+from qwc.backends.triton.kernels.gemm_nvfp4 import _qgemm_kernel
+from qwc.backends.triton.kernels.gemm_fp8 import _fp8_gemm_kernel
+act_t = dict(x_ptr="*bf16", scratch_ptr="*fp32", hbt_ptr="*fp32", smooth_ptr="*fp32", perm_ptr="*i32", q_ptr="*u8",
+             sc_ptr="*u8", g_ptr="*fp16", rs_ptr="*fp32", xo_ptr="*bf16", dbg_ptr="*fp32", inv_sqrt_n="fp32")
+base = dict(FMT=0, ROT=True, HM=12, M_PAD=16, P=256, LOGP=8, HAS_SMOOTH=True, HAS_PERM=True, HAS_OUT=True,
+            WRITE_PACKED=True, WRITE_GRID=True, DEBUG=False, CHUNK=512, ROWS=1)
+ptx = _compile_sm90(_act_quant_kernel, act_t, base, 8)
+assert "div.rn.f32" in ptx
+g_t = dict(w_ptr="*u8", wsc_ptr="*u8", colscale_ptr="*fp32", asc_ptr="*u8", rowscale_ptr="*fp32", xo_ptr="*bf16",
+           wo_ptr="*bf16", bias_ptr="*fp32", ws_ptr="*fp32", cnt_ptr="*i32", y_ptr="*bf16")
+for a_fmt, swap, bt in ((3, False, 128), (0, True, 32)):
+    c = dict(W_FMT=0, A_FMT=a_fmt, MMA_BF16=False, HAS_ROWSCALE=True, HAS_OUT=True, HAS_BIAS=True, OUT_KIND=1,
+             SPLIT_K=2, EVEN_K=False, BN=128, BT=bt, BK=64 if not swap else 128, KO_BLOCK=32, DOT_F32=False,
+             FAST=True, SWAP=swap)
+    ptx = _compile_sm90(_qgemm_kernel, dict(g_t, a_ptr="*fp16" if a_fmt == 3 else "*u8"), c, 8 if not swap else 4)
+    assert "wgmma.mma_async" in ptx and "cvt.rn.f16x2.e4m3x2" in ptx and "atom" in ptx
+c = dict(HAS_OUT=True, HAS_BIAS=False, OUT_KIND=1, SPLIT_K=1, EVEN_K=True, BN=128, BT=32, BK=128, KO_BLOCK=32,
+         DOT_F32=False, IMPRECISE=32)
+ptx = _compile_sm90(_fp8_gemm_kernel, dict(g_t, a_ptr="*u8"), c, 4)
+assert "e4m3" in ptx and "wgmma.mma_async" in ptx
+print("ok")
+"""
+    assert "ok" in _compile_in_subprocess(code)

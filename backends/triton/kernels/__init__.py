@@ -15,6 +15,7 @@ if "TRITON_INTERPRET" not in os.environ and not torch.cuda.is_available():
 
 INTERPRET = os.environ.get("TRITON_INTERPRET", "0") == "1"
 
+import functools  # noqa: E402
 from dataclasses import dataclass, field  # noqa: E402
 from typing import Optional  # noqa: E402
 
@@ -131,6 +132,11 @@ def _scratch(device, ws_elems: int) -> _Scratch:
     return s
 
 
+@functools.lru_cache(maxsize=None)
+def _sm_count(index: int) -> int:
+    return torch.cuda.get_device_properties(index).multi_processor_count
+
+
 def _fp8_mma_ok(device) -> bool:
     if INTERPRET or device.type != "cuda":
         return True
@@ -148,9 +154,8 @@ def default_config(T: int, N: int, KQ: int, w_fmt: str, a_fmt: str, device=None)
         BN, BK, warps = (128, 128, 8) if (fp8_native or BT == 64) else (128, 64, 8)
     else:          # few tokens: weight rows are the MMA M dimension ("swap AB"), tokens its N
         BN, BK, warps = (128, 128, 4)
-    sms = 132
-    if device is not None and device.type == "cuda":
-        sms = torch.cuda.get_device_properties(device).multi_processor_count
+    sms = _sm_count(device.index if device.index is not None else torch.cuda.current_device()) \
+        if (device is not None and device.type == "cuda") else 132
     tiles = triton.cdiv(N, BN) * triton.cdiv(T, BT)
     iters = triton.cdiv(KQ, BK)
     split = 1

@@ -251,3 +251,22 @@ def test_backends_without_the_features_refuse_them(compiled):
     from qwc.backends.emulator.backend import EmulatorBackend
     for a in arts.values():
         EmulatorBackend().check(a.plan)
+
+
+@pytest.mark.parametrize("fmt, k, clip", [("int4_g128", 200, 1.0), ("int4_g128", 128, 0.85), ("int8", 72, 1.0)])
+def test_gptq_int_grids_match_rtn_on_a_diagonal_hessian(fmt, k, clip):
+    """With H = I no error propagates, so GPTQ on the INT grids must reproduce round-to-nearest exactly (the grids,
+    scales, clip and partial last group are those of the lowering), and its lowered tensors decode to its weights."""
+    from qwc.passes.allocate_bits import rtn_dequant
+    from qwc.passes.gptq import decode_main, gptq_quantize
+    g = torch.Generator().manual_seed(k)
+    w = torch.randn(16, k, generator=g)
+    for order in ("natural", "act"):
+        res = gptq_quantize(w, torch.eye(k), fmt, order=order, clip=clip, name="x")
+        assert torch.equal(res.dequant, rtn_dequant(w, fmt, clip=clip if fmt == "int4_g128" else 1.0))
+        assert torch.equal(decode_main(res.lowered, fmt, k), res.dequant)
+    h = torch.randn(k, 2 * k, generator=g)
+    h = h @ h.T / (2 * k)
+    res = gptq_quantize(w, h, fmt, clip=clip, name="x")
+    err = lambda q: float(((q - w).double() @ h.double() * (q - w).double()).sum())
+    assert err(res.dequant) < err(rtn_dequant(w, fmt, clip=clip if fmt == "int4_g128" else 1.0))

@@ -101,6 +101,8 @@ class Calibrator:
                     with runtime.trajectory_context(int(traj["id"])):
                         try:
                             arch.policy(self.model, arch.trajectory_obs(traj))
+                        except torch.OutOfMemoryError:
+                            raise
                         except (KeyError, IndexError, TypeError, ValueError, RuntimeError) as exc:
                             raise CalibrationError(f"calibration trajectory {traj['id']} cannot run through "
                                                    f"{arch.name}.policy (missing keys or wrong shapes?): "

@@ -102,6 +102,10 @@ def test_check_names_the_layer():
     lp, _ = make_layer("mot.blocks.5.k", a="nvfp4", prot="int4_g128")
     with pytest.raises(CapabilityError, match=r"mot\.blocks\.5\.k"):
         be.check(make_plan([lp]))
+    lp, _ = make_layer("mot.blocks.6.v", prot=None)
+    lp.low_rank = 8
+    with pytest.raises(CapabilityError, match=r"mot\.blocks\.6\.v.*low-rank"):
+        be.check(make_plan([lp]))
     lp, _ = make_layer("ok", rot=True)
     be.check(make_plan([lp]))
 

@@ -60,6 +60,9 @@ class TritonLinear(nn.Module):
         self.k_main = lp.in_features - self.k_out
         self.w_format = lp.w_format
         dev = torch.device(device) if device is not None else torch.device("cpu")
+        if getattr(lp, "low_rank", 0) or getattr(lp, "a_clip_ratio", 1.0) != 1.0:
+            raise CapabilityError(f"backend 'triton' cannot run {lp.fqn}: low-rank branch / activation clipping "
+                                  f"unsupported")
         for a in filter(None, (lp.a_format, lp.a_format_protected)):
             if not supported_pair(lp.w_format, a):
                 raise CapabilityError(f"backend 'triton' cannot run {lp.fqn}: weight format {lp.w_format!r} with "

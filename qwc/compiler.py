@@ -142,9 +142,12 @@ def compile(arch: str = "fastwam", config: str | None = None, checkpoint: str | 
     reg = registry()
     plugin = reg.arch(arch)
     backend_obj = reg.backend(backend)
-    recipe_name = recipe or default_recipe(reg, plugin)
-    recipe_obj = reg.recipe(recipe_name)
-    passes = build_passes(reg, pipeline or recipe_obj.pipeline)   # unknown names/options fail before any work
+    if pipeline:   # an explicit pipeline is its own recipe: the manifest must not claim a named one
+        recipe_name = "custom"
+        passes = build_passes(reg, pipeline)
+    else:
+        recipe_name = recipe or default_recipe(reg, plugin)
+        passes = build_passes(reg, reg.recipe(recipe_name).pipeline)   # unknown names/options fail before any work
     if not isinstance(seed, int) or isinstance(seed, bool) or seed < 0:
         raise QwcError(f"seed must be a non-negative integer, got {seed!r}")
     if not calib and (not isinstance(calib_size, int) or calib_size < 1):

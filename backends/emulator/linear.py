@@ -17,7 +17,11 @@ from torch import nn
 
 from qwc import hadamard, runtime
 from qwc.formats import activation, bf16
+from qwc.lowering import padded
 from qwc.plan import LayerPlan, QuantPlan
+
+
+ACT_BLOCK = {"nvfp4": 16, "int4_g128": 128}
 
 
 class EmulatedLinear(nn.Module):
@@ -29,8 +33,14 @@ class EmulatedLinear(nn.Module):
         self.in_features, self.out_features = lp.in_features, lp.out_features
         self.k_out = lp.outlier_channels
         self.k_main = lp.in_features - self.k_out
-        self.k_pad = dec["main"].shape[1]   # the main part, zero-padded to whole NVFP4 blocks / INT4 groups
-        self.register_buffer("weight_main", dec["main"].float().contiguous())
+        # the main part is zero-padded to whole NVFP4 blocks / INT4 groups of every format it meets: the weight's
+        # stored width, and the block of each activation format the schedule can select (zeros add nothing)
+        blocks = [ACT_BLOCK.get(f, 1) for f in (lp.a_format, lp.a_format_protected) if f]
+        self.k_pad = max([dec["main"].shape[1]] + [padded(self.k_main, b) for b in blocks])
+        main = dec["main"].float()
+        if main.shape[1] < self.k_pad:
+            main = F.pad(main, (0, self.k_pad - main.shape[1]))
+        self.register_buffer("weight_main", main.contiguous())
         self.register_buffer("weight_outlier", None if dec["outlier"] is None else dec["outlier"].float().contiguous())
         self.register_buffer("bias", None if dec["bias"] is None else dec["bias"].float())
         self.register_buffer("smooth", None if dec["smooth"] is None else dec["smooth"].float())

@@ -1,8 +1,24 @@
+from qwc.backend import Backend, Capabilities
+from qwc.errors import CapabilityError
 from qwc.plugins import hookimpl
 
-from .backend import TritonBackend
+
+class TritonUnavailable(Backend):
+    """Stands in for the triton backend where the triton package is missing: any use names the fix."""
+    name = "triton"
+    capabilities = Capabilities(w_formats=(), a_formats=(), devices=(), notes="triton is not installed")
+
+    def check(self, plan):
+        raise CapabilityError("backend 'triton' needs the triton package: pip install 'qwc[triton]'")
+
+    load = check
 
 
 @hookimpl
 def qwc_backends():
+    try:
+        import triton  # noqa: F401
+    except ImportError:
+        return [TritonUnavailable()]
+    from .backend import TritonBackend
     return [TritonBackend()]

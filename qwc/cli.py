@@ -18,7 +18,7 @@ def _cmd_compile(a) -> int:
           f"({d['linears']} Linears, {d['avg_weight_bits_by_count']:.2f} avg weight bits, "
           f"{d['avg_activation_bits_by_count']:.2f} avg activation bits)")
     if "onnx" in a.emit:
-        from .onnx_export import export_onnx
+        from .onnx import export_onnx
         paths = export_onnx(art.path)
         print(f"wrote {len(paths)} ONNX files to {paths[0].parent}")
     return 0
@@ -112,7 +112,7 @@ def build_parser() -> argparse.ArgumentParser:
     rp.add_argument("--out", default=None, help="output folder (default: DIR-report)")
     rp.set_defaults(fn=_cmd_report)
     from .evaluate import register_cli as register_eval
-    from .onnx_export import register_cli as register_onnx
+    from .onnx import register_cli as register_onnx
     register_eval(sub)
     register_onnx(sub)
     return p

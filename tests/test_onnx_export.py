@@ -35,9 +35,9 @@ from qwc.artifact import read_artifact, write_artifact  # noqa: E402
 from qwc.backends.emulator.linear import EmulatedLinear  # noqa: E402
 from qwc.formats import activation  # noqa: E402
 from qwc.lowering import decode_layer, lower_layer  # noqa: E402
-from qwc.onnx_export import (ExportError, _Builder, compare_with_emulator, convert_graph_module,  # noqa: E402
-                             emit_activation_quant, export_onnx, graph_for, layer_taps, read_manifest,
-                             register_cli)
+from qwc.onnx import (ExportError, compare_with_emulator, convert_graph_module, emit_activation_quant,  # noqa: E402
+                      export_onnx, graph_for, layer_taps, read_manifest, register_cli)
+from qwc.onnx.builder import _Builder  # noqa: E402
 from qwc.pipeline import LayerWeights  # noqa: E402
 from qwc.plan import LayerPlan, QuantPlan  # noqa: E402
 from qwc.plugins import registry  # noqa: E402

@@ -1,0 +1,244 @@
+"""Closed-loop evaluation under the paper's protocol (QuantWAMs section 4.2) and the ``qwc eval`` subcommand.
+
+For every protocol seed ``s`` the final-test initial states are ``data_roles(s).test`` (the first ``episodes`` of the
+role, so every compared method runs on identical states), all episodes run batched in lockstep, the policy's sampling
+noise is fixed per call (``noise_seed`` 42, as Fast-WAM's released loop seeds it), and Fast-WAM's control loop is
+followed: execute ``execute_steps`` actions of each chunk, then replan. Results are the mean and the sample std over
+protocol seeds, with the per-seed values, the final puck-goal distance, steps to success and, when an FP reference
+model is given, the open-loop action-chunk error against it on held-out states (expert demonstrations from the D_val
+seeds of each protocol seed, never a test state), beside the reference's own noise floor (the same error between two
+sampling-noise seeds of the reference).
+"""
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+from typing import Optional, Sequence
+
+import numpy as np
+import torch
+
+__all__ = ["evaluate", "open_loop_error", "load_model", "format_table", "register_cli", "BENCHMARKS"]
+
+BENCHMARKS = ("push2d",)
+DEFAULT_SEEDS = (42, 43, 44)
+
+
+def _sample_std(x) -> float:
+    x = np.asarray(x, np.float64)
+    return float(x.std(ddof=1)) if len(x) > 1 else 0.0
+
+
+def load_model(model_or_artifact, plugin=None, config: Optional[str] = None):
+    """(model, plugin, description) from an nn.Module, an Artifact, an artifact directory or an FP checkpoint file."""
+    from .plugins import registry
+    obj = model_or_artifact
+    if isinstance(obj, torch.nn.Module):
+        if plugin is None:
+            art = getattr(obj, "qwc_artifact", None)
+            if art is None:
+                raise ValueError("evaluate: pass the arch plugin with a bare model")
+            plugin = registry().arch(art.plan.arch)
+        art = getattr(obj, "qwc_artifact", None)
+        return obj, plugin, {"kind": "artifact" if art is not None else "model",
+                             "path": str(art.path) if art is not None else None}
+    from .artifact import Artifact
+    if isinstance(obj, Artifact):
+        from . import load
+        model = load(obj, backend="emulator")
+        return model, plugin or registry().arch(obj.plan.arch), {"kind": "artifact", "path": str(obj.path),
+                                                                   "recipe": obj.manifest.get("recipe")}
+    path = Path(obj)
+    if path.is_dir():
+        from . import load
+        model = load(path, backend="emulator")
+        art = model.qwc_artifact
+        return model, plugin or registry().arch(art.plan.arch), {"kind": "artifact", "path": str(path),
+                                                                   "recipe": art.manifest.get("recipe")}
+    if path.is_file():
+        plugin = plugin or registry().arch("fastwam")
+        model = plugin.load(str(path), config)
+        return model, plugin, {"kind": "checkpoint", "path": str(path), "recipe": "fp32"}
+    from .errors import QwcError
+    raise QwcError(f"qwc eval: {obj} is neither an artifact directory nor a checkpoint file")
+
+
+def _held_out_obs(task: str, protocol_seed: int, trajectories: int):
+    """Observation batch at held-out states: clean expert demos of the D_val seeds, 4 points per trajectory."""
+    from .bench import wam_adapter as W
+    from .bench.demos import collect_demos
+    from .bench.push2d import data_roles
+    seeds = data_roles(protocol_seed, n_val=trajectories).val
+    demos = collect_demos(task, seeds, noise_std=0.0, frame_stride=10 ** 6)
+    tr, ts = [], []
+    for i in range(len(demos)):
+        t = W.calibration_points(int(demos.lengths[i]))
+        tr.append(np.full(len(t), i))
+        ts.append(t)
+    ex = W.chunk_examples(demos, np.concatenate(tr), np.concatenate(ts))
+    return {"image": ex["frames"][:, 0], "proprio": ex["proprio"], "task_id": ex["task_id"], "t": ex["t"]}
+
+
+def open_loop_error(plugin, model, reference, task: str, protocol_seed: int = 42, trajectories: int = 32,
+                    noise_seed: int = 42, ref_plugin=None) -> dict:
+    """Relative MSE of the model's action chunks vs the reference's (same obs, same noise seed) on held-out states,
+    and the reference's noise floor (reference with ``noise_seed`` vs ``noise_seed + 1``)."""
+    from .bench.wam_adapter import make_policy_fn
+    ref_plugin = ref_plugin or plugin
+    obs = _held_out_obs(task, protocol_seed, trajectories)
+    a = make_policy_fn(plugin, model, seed=noise_seed)(obs)
+    r = make_policy_fn(ref_plugin, reference, seed=noise_seed)(obs)
+    r2 = make_policy_fn(ref_plugin, reference, seed=noise_seed + 1)(obs)
+    den = float(np.mean(r ** 2))
+    return {"rel_mse": float(np.mean((a - r) ** 2) / den), "mse": float(np.mean((a - r) ** 2)),
+            "noise_floor_rel_mse": float(np.mean((r2 - r) ** 2) / den), "states": int(len(a))}
+
+
+def evaluate(model_or_artifact, plugin=None, task: str = "push_short", episodes: int = 256,
+             protocol_seeds: Sequence[int] = DEFAULT_SEEDS, execute_steps: int = 8, progress: bool = True,
+             reference=None, noise_seed: int = 42, open_loop_trajectories: int = 32,
+             keep_outcomes: bool = True, max_steps: Optional[int] = None) -> dict:
+    """Closed-loop push2d evaluation of one task under the paper's protocol; returns a JSON-able dict.
+
+    ``model_or_artifact``: an FP or loaded quantized model (with ``plugin``), an Artifact, an artifact directory
+    (loaded with the emulator backend) or an FP checkpoint file. ``reference`` (same kinds, usually the FP model)
+    enables the open-loop action-chunk error. Keys: success_mean, success_std (sample std over protocol seeds),
+    success_per_seed, per_seed (success, final_dist, steps_to_success, outcomes per seed), final_dist_mean/std,
+    steps_to_success_mean/std (over successful episodes), open_loop (or None) and the protocol settings.
+    ``max_steps`` cuts episodes before the task's horizon (smoke tests only; not the protocol).
+    """
+    from .bench.push2d import data_roles, get_task, rollout
+    from .bench.wam_adapter import make_policy_fn
+    t0 = time.time()
+    spec = get_task(task)
+    model, plugin, desc = load_model(model_or_artifact, plugin)
+    ref = None
+    if reference is not None:
+        ref, ref_plugin, ref_desc = load_model(reference, plugin)
+    model.eval()
+    bar = None
+    seeds = [int(s) for s in protocol_seeds]
+    if progress:
+        from tqdm import tqdm
+        bar = tqdm(total=len(seeds), desc=f"eval push2d {spec.name}", leave=False)
+    per_seed = []
+    for ps in seeds:
+        test = data_roles(ps, n_test=episodes).test
+        r = rollout(make_policy_fn(plugin, model, seed=noise_seed), spec.name, test, execute_steps=execute_steps,
+                    max_steps=max_steps, progress=progress)
+        succ = r["success"]
+        sts = r["steps_to_success"][succ]
+        entry = {"protocol_seed": ps, "episodes": int(len(test)), "success": float(succ.mean()),
+                 "final_dist": float(np.mean(r["final_dist"])),
+                 "final_dist_median": float(np.median(r["final_dist"])),
+                 "steps_to_success": float(sts.mean()) if len(sts) else None,
+                 "stage_mean": float(np.mean(r["stage"])), "policy_calls": int(r["policy_calls"])}
+        if keep_outcomes:
+            entry["outcomes"] = "".join("1" if s else "0" for s in succ)
+        if ref is not None:
+            entry["open_loop"] = open_loop_error(plugin, model, ref, spec.name, ps, open_loop_trajectories,
+                                                 noise_seed, ref_plugin)
+        per_seed.append(entry)
+        if bar is not None:
+            bar.update(1)
+            bar.set_postfix(success=f"{entry['success']:.3f}")
+    if bar is not None:
+        bar.close()
+    sv = [e["success"] for e in per_seed]
+    fd = [e["final_dist"] for e in per_seed]
+    st = [e["steps_to_success"] for e in per_seed if e["steps_to_success"] is not None]
+    out = {"benchmark": "push2d", "task": spec.name, "episodes_per_seed": int(episodes), "protocol_seeds": seeds,
+           "execute_steps": int(execute_steps), "noise_seed": int(noise_seed),
+           "horizon": spec.max_steps if max_steps is None else int(max_steps),
+           "tolerance": spec.tol, "model": desc,
+           "success_mean": float(np.mean(sv)), "success_std": _sample_std(sv), "success_per_seed": sv,
+           "final_dist_mean": float(np.mean(fd)), "final_dist_std": _sample_std(fd),
+           "steps_to_success_mean": float(np.mean(st)) if st else None,
+           "steps_to_success_std": _sample_std(st) if st else None,
+           "per_seed": per_seed, "open_loop": None, "wall_s": None}
+    if ref is not None:
+        ol = [e["open_loop"] for e in per_seed]
+        out["reference"] = ref_desc
+        out["open_loop"] = {"rel_mse_mean": float(np.mean([o["rel_mse"] for o in ol])),
+                            "rel_mse_std": _sample_std([o["rel_mse"] for o in ol]),
+                            "noise_floor_rel_mse_mean": float(np.mean([o["noise_floor_rel_mse"] for o in ol])),
+                            "states_per_seed": ol[0]["states"], "held_out_role": "val"}
+    out["wall_s"] = round(time.time() - t0, 1)
+    return out
+
+
+def format_table(results: Sequence[dict]) -> str:
+    """One row per task: success mean +- std, per-seed values, final distance, steps to success, open-loop error."""
+    hdr = f"{'task':<11} {'episodes':>8} {'success':>15}  {'per seed':<22} {'final dist':>10} {'steps':>7} {'open-loop rel MSE':>18}"
+    lines = [hdr, "-" * len(hdr)]
+    for r in results:
+        ps = " ".join(f"{v:.3f}" for v in r["success_per_seed"])
+        st = f"{r['steps_to_success_mean']:.1f}" if r["steps_to_success_mean"] is not None else "-"
+        ol = r.get("open_loop")
+        ol_s = f"{ol['rel_mse_mean']:.4f} (floor {ol['noise_floor_rel_mse_mean']:.3f})" if ol else "-"
+        n = f"{r['episodes_per_seed']}x{len(r['protocol_seeds'])}"
+        lines.append(f"{r['task']:<11} {n:>8} {r['success_mean']:>7.3f} +- {r['success_std']:.3f}  {ps:<22} "
+                     f"{r['final_dist_mean']:>10.4f} {st:>7} {ol_s:>18}")
+    return "\n".join(lines)
+
+
+# --------------------------------------------------------------------------------------------------------------------
+# CLI
+# --------------------------------------------------------------------------------------------------------------------
+
+def _parse_seeds(s: str) -> list:
+    try:
+        return [int(x) for x in s.split(",") if x.strip()]
+    except ValueError:
+        from .errors import QwcError
+        raise QwcError(f"--seeds must be comma-separated integers, got {s!r}") from None
+
+
+def _cmd_eval(a) -> int:
+    from .errors import QwcError
+    if a.benchmark not in BENCHMARKS:
+        raise QwcError(f"unknown benchmark {a.benchmark!r}; known: {list(BENCHMARKS)}")
+    from .bench.push2d import TASKS
+    tasks = sorted(TASKS) if a.task in (None, "all") else [a.task]
+    for t in tasks:
+        if t not in TASKS:
+            raise QwcError(f"unknown push2d task {t!r}; known: {sorted(TASKS)}")
+    model, plugin, _ = load_model(a.dir, None, a.config)
+    ref = load_model(a.reference, plugin, a.config)[0] if a.reference else None
+    results = [evaluate(model, plugin, t, a.episodes, _parse_seeds(a.seeds), a.execute_steps, not a.quiet, ref,
+                        a.noise_seed, max_steps=a.max_steps) for t in tasks]
+    for r in results:
+        r["model"] = {"kind": "artifact" if Path(a.dir).is_dir() else "checkpoint", "path": str(a.dir)}
+        if a.reference:
+            r["reference"] = {"path": str(a.reference)}
+    print(format_table(results))
+    if a.json:
+        payload = results[0] if len(results) == 1 else {"benchmark": a.benchmark, "results": results}
+        Path(a.json).write_text(json.dumps(payload, indent=1, sort_keys=True))
+        print(f"wrote {a.json}")
+    return 0
+
+
+def argparse_suppress():
+    import argparse
+    return argparse.SUPPRESS
+
+
+def register_cli(subparsers) -> None:
+    """Add ``qwc eval DIR --benchmark push2d [--task T] [--episodes N] [--seeds 42,43,44] [--json PATH]
+    [--reference FP_DIR]`` to a ``qwc`` argparse subparsers object."""
+    e = subparsers.add_parser("eval", help="closed-loop evaluation of an artifact under the paper's protocol")
+    e.add_argument("dir", help="artifact directory (loaded with the emulator backend) or an FP checkpoint .pt")
+    e.add_argument("--benchmark", default="push2d", choices=BENCHMARKS)
+    e.add_argument("--task", default=None, help="push_short, push_long or all (default: all)")
+    e.add_argument("--episodes", type=int, default=256, help="test episodes per protocol seed")
+    e.add_argument("--seeds", default="42,43,44", help="protocol seeds")
+    e.add_argument("--execute-steps", type=int, default=8, help="actions executed per chunk before replanning")
+    e.add_argument("--noise-seed", type=int, default=42, help="sampling-noise seed of every policy call")
+    e.add_argument("--reference", default=None, help="FP artifact or checkpoint: adds the open-loop chunk error")
+    e.add_argument("--config", default=None, help="arch config when DIR is a checkpoint file")
+    e.add_argument("--json", default=None, help="write the results as JSON here")
+    e.add_argument("--max-steps", type=int, default=None, help=argparse_suppress())
+    e.add_argument("--quiet", action="store_true", help="no progress bars")
+    e.set_defaults(fn=_cmd_eval)

@@ -1,0 +1,340 @@
+#!/usr/bin/env python
+"""Train the bundled tiny Fast-WAM on push2d (both tasks) with its co-training loss.
+
+    python scripts/train_fastwam_push2d.py                      # the recipe of the bundled checkpoint (CPU)
+    python scripts/train_fastwam_push2d.py --device cuda --steps 20000
+
+Data: DART-style expert demonstrations (the executed action is the expert's plus Gaussian noise, the label is the clean
+expert action at the visited state) of push_short and push_long from *training* initial-state seeds
+``train_seeds(n, offset)`` with offset >= 1024, i.e. disjoint from every D_cal draw (``data_roles`` draws D_cal from
+``train_seeds(1024)``) and from the held-out D_prof / D_val / D_test ranges. Frames are rendered on the fly from the
+stored states, so no image is kept in memory.
+
+Model and loss: ``FastWAMPlugin`` (config ``tiny`` by default), ``plugin.loss`` = video flow-matching loss + action
+flow-matching loss with the released training weights (1.0 each). AdamW, linear warmup + cosine decay, gradient
+clipping, EMA of the weights (the EMA weights are what is evaluated and saved). Seeded and deterministic for a given
+device and thread count.
+
+Validation: closed-loop success on D_val seeds (``data_roles(VAL_PROTOCOL_SEED).val``, never a test seed) of both
+tasks every ``--eval-every`` steps; the best EMA checkpoint (mean success over the tasks) is kept and saved with
+``plugin.save`` (the released layout). A JSON next to it records the command, config, data, steps, losses, timing and
+the measured validation success.
+"""
+from __future__ import annotations
+
+import argparse
+import copy
+import json
+import math
+import os
+import platform
+import sys
+import time
+
+sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
+
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
+
+from qwc.bench import wam_adapter as W  # noqa: E402
+from qwc.bench.demos import collect_demos  # noqa: E402
+from qwc.bench.push2d import data_roles, rollout, train_seeds  # noqa: E402
+
+VAL_PROTOCOL_SEED = 7
+TRAIN_OFFSET = W.TRAIN_SEED_OFFSET   # training demos start above every D_cal draw
+
+
+def parse_args(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--config", default="tiny")
+    ap.add_argument("--device", default="cpu", help="cpu, cuda, cuda:1, ... (auto: cuda if available)")
+    ap.add_argument("--threads", type=int, default=2, help="torch CPU threads")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--steps", type=int, default=3000)
+    ap.add_argument("--batch", type=int, default=32)
+    ap.add_argument("--lr", type=float, default=1e-3)
+    ap.add_argument("--min-lr-frac", type=float, default=0.05)
+    ap.add_argument("--warmup", type=int, default=200)
+    ap.add_argument("--weight-decay", type=float, default=0.01)
+    ap.add_argument("--clip", type=float, default=1.0)
+    ap.add_argument("--ema", type=float, default=0.999, help="EMA decay (0 disables)")
+    ap.add_argument("--demos-short", type=int, default=1500)
+    ap.add_argument("--demos-long", type=int, default=1500)
+    ap.add_argument("--noise", default="0.0,0.1,0.2,0.35", help="DART noise stds, cycled over trajectories")
+    ap.add_argument("--labels", default="expert-chunk", choices=("expert-chunk", "trajectory"),
+                    help="chunk labels: the expert's clean open-loop chunk from each visited state, or the noisy "
+                         "trajectory's own next expert labels (ChunkDataset)")
+    ap.add_argument("--long-frac", type=float, default=0.6, help="fraction of each batch from push_long")
+    ap.add_argument("--eval-every", type=int, default=1000)
+    ap.add_argument("--evals", type=int, default=0, help="instead of --eval-every: this many evaluations in all")
+    ap.add_argument("--define-config", default=None, metavar="JSON",
+                    help="register config 'push2d' = tiny with these FastWAMConfig fields replaced (in this process "
+                         "only), e.g. '{\"num_layers\": 4}'; use with --config push2d")
+    ap.add_argument("--val-episodes", type=int, default=64, help="validation episodes per task")
+    ap.add_argument("--execute-steps", type=int, default=8)
+    ap.add_argument("--init", default=None, help="start from this checkpoint (fine-tuning)")
+    ap.add_argument("--out", default=os.path.join("qwc", "data", "fastwam_push2d.pt"))
+    ap.add_argument("--meta", default=None, help="metadata JSON (default: --out with .json)")
+    ap.add_argument("--time-limit", type=float, default=0.0, help="stop training after this many minutes (0: none)")
+    ap.add_argument("--budget-minutes", type=float, default=0.0,
+                    help="set --steps from the speed of the first 100 steps to fill this many training minutes")
+    ap.add_argument("--final-episodes", type=int, default=0,
+                    help="after training, qwc.evaluate the saved model on this many test episodes per protocol seed")
+    ap.add_argument("--preload", default="auto", choices=("auto", "on", "off"),
+                    help="render every demo state once onto the device (auto: on for CUDA)")
+    ap.add_argument("--no-progress", action="store_true")
+    return ap.parse_args(argv)
+
+
+def make_data(args, cfg):
+    """Per task: flat example arrays (collect_chunk_examples layout) from DART-noised trajectories of training seeds."""
+    noise = [float(x) for x in args.noise.split(",")]
+    vstride = cfg.chunk // (cfg.latent_frames - 1)
+    out, stats, off = {}, {}, TRAIN_OFFSET
+    for task, n in (("push_short", args.demos_short), ("push_long", args.demos_long)):
+        seeds = train_seeds(n, off)
+        off += n
+        stds = np.array([noise[i % len(noise)] for i in range(n)])
+        parts = []
+        for i in range(0, n, 512):
+            if args.labels == "expert-chunk":
+                parts.append(W.collect_chunk_examples(task, seeds[i:i + 512], stds[i:i + 512], cfg.chunk, vstride,
+                                                      progress=not args.no_progress))
+            else:
+                d = collect_demos(task, seeds[i:i + 512], stds[i:i + 512], frame_stride=10 ** 6,
+                                  progress=not args.no_progress)
+                keep = np.flatnonzero(d.success)
+                traj = np.concatenate([np.full(int(d.lengths[j]), j) for j in keep])
+                tt = np.concatenate([np.arange(int(d.lengths[j])) for j in keep])
+                ix = W.chunk_example_index(d, traj, tt, cfg.chunk, vstride)
+                parts.append({"state": d.states[ix["rows"][:, 0]], "future_states": d.states[ix["rows"][:, 1:]],
+                              "goals": d.goals[traj], "proprio": ix["proprio"], "actions": ix["actions"],
+                              "traj": traj, "t": tt, "task_id": np.full(len(traj), d.task_id, np.int64),
+                              "seeds": d.seeds, "success": d.success, "lengths": d.lengths})
+        ex = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
+        out[task] = ex
+        stats[task] = {"trajectories": n, "successful": int(ex["success"].sum()),
+                       "mean_length": float(ex["lengths"].mean()), "examples": int(len(ex["t"])),
+                       "seeds": [int(seeds[0]), int(seeds[-1])]}
+    return out, stats
+
+
+class Sampler:
+    """Uniform sampling of examples of each task; tasks mixed by long_frac.
+
+    Without ``preload`` every batch is rendered on the fly from the stored states (little memory, for the CPU). With
+    ``preload`` (a device) every example's frames are rendered once into a uint8 tensor on that device and batches are
+    gathered there (several GB; for a GPU, where rendering on the fly would starve it)."""
+
+    def __init__(self, data, long_frac, seed, preload=None):
+        self.data, self.long_frac = data, long_frac
+        self.rng = np.random.default_rng([seed, 0x5A])
+        self.dev = None
+        if preload is not None:
+            self.dev = torch.device(preload)
+            self.gpu = {}
+            for task, ex in data.items():
+                n = len(ex["t"])
+                fr = torch.cat([torch.from_numpy(np.concatenate(
+                    [(r := W.render_examples(ex, np.arange(i, min(i + 2048, n))))["frames"], r["future_frames"]], 1))
+                    .to(self.dev) for i in range(0, n, 2048)])
+                self.gpu[task] = {"frames": fr, "proprio": torch.from_numpy(ex["proprio"]).to(self.dev),
+                                  "actions": torch.from_numpy(ex["actions"]).to(self.dev),
+                                  "task_id": int(ex["task_id"][0])}
+            self.gen = torch.Generator(device=self.dev).manual_seed(seed * 31 + 7)
+
+    def sizes(self):
+        return {k: int(len(v["t"])) for k, v in self.data.items()}
+
+    def counts(self, n):
+        n_long = int(round(n * self.long_frac))
+        return (("push_short", n - n_long), ("push_long", n_long))
+
+    def batch(self, n):
+        out = []
+        for task, m in self.counts(n):
+            if m == 0:
+                continue
+            if self.dev is not None:
+                g = self.gpu[task]
+                idx = torch.randint(0, len(g["proprio"]), (m,), generator=self.gen, device=self.dev)
+                f = g["frames"][idx]
+                out.append({"frames": f[:, :1], "future_frames": f[:, 1:], "proprio": g["proprio"][idx],
+                            "actions": g["actions"][idx],
+                            "task_id": torch.full((m,), g["task_id"], dtype=torch.long, device=self.dev)})
+            else:
+                out.append(W.render_examples(self.data[task], self.rng.integers(0, len(self.data[task]["t"]), m)))
+        if self.dev is not None:
+            return {k: torch.cat([o[k] for o in out]) for k in out[0]}
+        return {k: np.concatenate([o[k] for o in out]) for k in out[0]}
+
+
+def evaluate_val(plugin, model, episodes, execute_steps, progress):
+    res = {}
+    seeds = data_roles(VAL_PROTOCOL_SEED, n_val=episodes).val
+    for task in ("push_short", "push_long"):
+        r = rollout(W.make_policy_fn(plugin, model, seed=42), task, seeds, execute_steps=execute_steps,
+                    progress=progress)
+        res[task] = {"success": float(r["success"].mean()), "final_dist": float(np.mean(r["final_dist"])),
+                     "episodes": len(seeds)}
+    return res
+
+
+def main(argv=None):
+    args = parse_args(argv)
+    from qwc.plugins import registry
+    torch.set_num_threads(args.threads)
+    dev = args.device
+    if dev == "auto":
+        dev = "cuda" if torch.cuda.is_available() else "cpu"
+    device = torch.device(dev)
+    torch.manual_seed(args.seed)
+    np.random.seed(args.seed)
+    plugin = registry().arch("fastwam")
+    if args.define_config:
+        import dataclasses
+        type(plugin).configs["push2d"] = dataclasses.replace(type(plugin).configs["tiny"],
+                                                             **json.loads(args.define_config))
+    t_start = time.time()
+
+    t0 = time.time()
+    cfg = plugin.get_config(args.config)
+    data, demo_stats = make_data(args, cfg)
+    preload = args.preload == "on" or (args.preload == "auto" and device.type == "cuda")
+    sampler = Sampler(data, args.long_frac, args.seed, device if preload else None)
+    t_demos = time.time() - t0
+    print(f"demos ({t_demos:.0f}s): {demo_stats}; examples {sampler.sizes()}", flush=True)
+
+    model = plugin.load(args.init, args.config) if args.init else plugin.build(args.config, seed=args.seed)
+    model = model.to(device).train()
+    ema = copy.deepcopy(model).eval().requires_grad_(False) if args.ema > 0 else model
+    decay, no_decay = [], []
+    for n, p in model.named_parameters():
+        (no_decay if p.ndim < 2 or "modulation" in n or "norm" in n else decay).append(p)
+    opt = torch.optim.AdamW([{"params": decay, "weight_decay": args.weight_decay},
+                             {"params": no_decay, "weight_decay": 0.0}], lr=args.lr, betas=(0.9, 0.99))
+
+    def lr_at(step):
+        if step < args.warmup:
+            return args.lr * (step + 1) / args.warmup
+        q = (step - args.warmup) / max(args.steps - args.warmup, 1)
+        return args.lr * (args.min_lr_frac + (1 - args.min_lr_frac) * 0.5 * (1 + math.cos(math.pi * min(q, 1.0))))
+
+    gen = torch.Generator(device=device).manual_seed(args.seed * 7919 + 1)
+    hist, best, evals = [], None, []
+    bar = None
+    if not args.no_progress:
+        from tqdm import tqdm
+        bar = tqdm(total=args.steps, desc="train fastwam push2d", dynamic_ncols=True)
+    t_train0, t_eval, step = time.time(), 0.0, 0
+    run_avg = None
+
+    def do_eval(step):
+        nonlocal best, t_eval
+        te = time.time()
+        ema.eval()
+        r = evaluate_val(plugin, ema, args.val_episodes, args.execute_steps, progress=False)
+        score = float(np.mean([v["success"] for v in r.values()]))
+        entry = {"step": step, "score": score, **{k: v["success"] for k, v in r.items()},
+                 "final_dist": {k: v["final_dist"] for k, v in r.items()}, "train_minutes": (time.time() - t_train0 - t_eval) / 60}
+        evals.append(entry)
+        if best is None or score >= best["score"]:
+            best = {"step": step, "score": score, "val": r,
+                    "state": {k: v.detach().cpu().clone() for k, v in ema.state_dict().items()}}
+            snap = plugin.build(args.config)       # keep the best so far on disk (an interrupted run still has it)
+            snap.load_state_dict(best["state"])
+            os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
+            plugin.save(snap, args.out)
+        t_eval += time.time() - te
+        msg = f"[eval step {step}] val success short {r['push_short']['success']:.3f} long {r['push_long']['success']:.3f}"
+        (bar.write if bar is not None else print)(msg)
+        model.train()
+
+    step = 0
+    while step < args.steps:
+        ex = sampler.batch(args.batch)
+        batch = W.training_batch(ex, cfg, device)
+        for g in opt.param_groups:
+            g["lr"] = lr_at(step)
+        with torch.device(device):   # plugin.loss draws its noise on the default device
+            losses = plugin.loss(model, batch, generator=gen)
+        opt.zero_grad(set_to_none=True)
+        losses["total"].backward()
+        gn = torch.nn.utils.clip_grad_norm_(model.parameters(), args.clip)
+        opt.step()
+        if args.ema > 0:
+            d = min(args.ema, (1 + step) / (10 + step))
+            with torch.no_grad():
+                for pe, pm in zip(ema.parameters(), model.parameters()):
+                    pe.lerp_(pm, 1 - d)
+        rec = {k: float(v.detach()) for k, v in losses.items()}
+        if args.budget_minutes and step == 99:
+            per = (time.time() - t_train0) / 100
+            args.steps = max(200, int(args.budget_minutes * 60 / per))
+            if bar is not None:
+                bar.total = args.steps
+            (bar.write if bar is not None else print)(f"{per * 1e3:.1f} ms/step -> --steps {args.steps}")
+        if args.evals and (step == 99 or not args.budget_minutes) and step <= 99:
+            args.eval_every = max(1, args.steps // args.evals)
+        run_avg = rec if run_avg is None else {k: 0.98 * run_avg[k] + 0.02 * rec[k] for k in rec}
+        if step % 50 == 0 or step == args.steps - 1:
+            hist.append({"step": step, **rec, "grad_norm": float(gn), "lr": lr_at(step)})
+        if bar is not None:
+            bar.update(1)
+            bar.set_postfix(video=f"{run_avg['video']:.3f}", action=f"{run_avg['action']:.3f}")
+        if (step + 1) % args.eval_every == 0 and step + 1 < args.steps and not (args.budget_minutes and step < 100):
+            do_eval(step + 1)
+        step += 1
+        if args.time_limit and (time.time() - t_train0 - t_eval) > args.time_limit * 60:
+            (bar.write if bar is not None else print)(f"time limit reached at step {step}")
+            break
+    steps_done = step
+    t_train = time.time() - t_train0 - t_eval
+    do_eval(steps_done)
+    if bar is not None:
+        bar.close()
+
+    ema.load_state_dict(best["state"])
+    final = plugin.build(args.config)  # CPU copy in the released layout
+    final.load_state_dict(best["state"])
+    os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
+    plugin.save(final, args.out)
+    meta = {
+        "command": "python " + " ".join([os.path.relpath(__file__)] + (sys.argv[1:] if argv is None else list(argv))),
+        "arch": "fastwam", "config": args.config, "config_fields": {k: (list(v) if isinstance(v, tuple) else v)
+                                                                     for k, v in cfg.__dict__.items()},
+        "args": vars(args), "seed": args.seed, "device": str(device), "threads": args.threads,
+        "torch": torch.__version__, "python": platform.python_version(), "machine": platform.machine(),
+        "steps": steps_done, "best_step": best["step"], "parameters": sum(p.numel() for p in model.parameters()),
+        "data": {"train_seed_offset": TRAIN_OFFSET, "demos": demo_stats, "examples": sampler.sizes(),
+                 "noise_stds": args.noise, "labels": args.labels},
+        "final_losses": {k: float(np.mean([h[k] for h in hist[-10:]])) for k in ("video", "action", "total")},
+        "loss_history": hist[::max(1, len(hist) // 60)],
+        "timing_s": {"demos": round(t_demos, 1), "train": round(t_train, 1), "eval": round(t_eval, 1),
+                     "total": round(time.time() - t_start, 1)},
+        "validation": {"protocol_seed": VAL_PROTOCOL_SEED, "role": "val", "episodes_per_task": args.val_episodes,
+                       "execute_steps": args.execute_steps, "history": evals, "best": best["val"]},
+        "adapter": {"action_scale": W.ACTION_SCALE, "context_seed": W.CONTEXT_SEED, "space_to_depth": W.SPACE_TO_DEPTH},
+    }
+    if args.final_episodes:
+        from qwc.evaluate import evaluate, format_table
+        te = time.time()
+        fp = plugin.load(args.out).to(device)
+        res = [evaluate(fp, plugin, t, args.final_episodes, execute_steps=args.execute_steps,
+                        progress=not args.no_progress, keep_outcomes=False) for t in ("push_short", "push_long")]
+        print(format_table(res), flush=True)
+        meta["test"] = {r["task"]: {k: r[k] for k in ("success_mean", "success_std", "success_per_seed",
+                                                      "episodes_per_seed", "protocol_seeds", "final_dist_mean",
+                                                      "steps_to_success_mean", "execute_steps")} for r in res}
+        meta["test"]["command"] = (f"evaluate(plugin.load({args.out!r}), task, episodes={args.final_episodes}, "
+                                   f"protocol_seeds=(42, 43, 44), execute_steps={args.execute_steps}) on {device}")
+        meta["timing_s"]["final_eval"] = round(time.time() - te, 1)
+    meta_path = args.meta or os.path.splitext(args.out)[0] + ".json"
+    with open(meta_path, "w") as f:
+        json.dump(meta, f, indent=1, sort_keys=True)
+    print(f"saved {args.out} ({os.path.getsize(args.out) / 1e6:.2f} MB, step {best['step']}, val {best['val']}); "
+          f"train {t_train / 60:.1f} min; metadata {meta_path}")
+
+
+if __name__ == "__main__":
+    main()

@@ -32,7 +32,8 @@ def _scale_q(x: torch.Tensor, bits: int, clip_ratio: float, dims) -> torch.Tenso
     scale = amax * float(clip_ratio) / qmax
     scale = torch.where(scale == 0, torch.ones_like(scale), scale)
     q = torch.clamp(torch.round(x / scale), -qmax - 1, qmax)
-    return q * scale
+    f32_max = torch.finfo(torch.float32).max   # qmax * (amax / qmax) can round past float32's max: saturate there
+    return torch.clamp(q * scale, -f32_max, f32_max)
 
 
 def quantize_dequantize(x: torch.Tensor, bits: int, group_size: Optional[int] = None, axis: Optional[int] = -1,

@@ -16,9 +16,8 @@ class TritonUnavailable(Backend):
 
 @hookimpl
 def qwc_backends():
-    try:
-        import triton  # noqa: F401
-    except ImportError:
+    import importlib.util
+    if importlib.util.find_spec("triton") is None:   # a probe, not an import: the kernels set TRITON_INTERPRET first
         return [TritonUnavailable()]
     from .backend import TritonBackend
     return [TritonBackend()]

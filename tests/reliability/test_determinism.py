@@ -70,7 +70,7 @@ def _twice(tmp_path, capsys, args):
 
 def test_default_checkpoint_calibration_and_recipe_axis_are_byte_identical(tmp_path, capsys):
     art = _twice(tmp_path, capsys, ["compile", "--quiet", "--calib-size", "2", "--pipeline", ci_pipeline()])
-    assert art.manifest["recipe"] == default_recipe_name() and art.manifest["seed"] == 42
+    assert art.manifest["recipe"] == "custom" and art.manifest["seed"] == 42   # an explicit pipeline is "custom"
     assert [p.split("{")[0] for p in art.manifest["pipeline"]] == list(CI_PASSES)
     assert any(g.pooled is not None for g in art.plan.groups.values())   # the screening really ran
 

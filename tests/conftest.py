@@ -8,6 +8,11 @@ import os
 
 import torch
 
+# Without CUDA the Triton kernels run in Triton's CPU interpreter, which must be chosen before anything imports triton
+# (torchao and torch import it early, and triton's own library functions are created at import).
+if not torch.cuda.is_available():
+    os.environ.setdefault("TRITON_INTERPRET", "1")
+
 # The tiny models' ops are far too small to gain from intra-op threads, and on a shared 2-core machine those threads
 # oversubscribe the cores (10x slower seen here). Benchmarks set their own thread counts.
 torch.set_num_threads(1)

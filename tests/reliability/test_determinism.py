@@ -3,8 +3,8 @@ every file, the manifest included), in one process and in another with a differe
 
 The default compile is `qwc compile` with no recipe argument: the default recipe (qwc.compiler.default_recipe; now
 quantwams: rotate, smooth, screened outliers, joint saliency, bit allocation, GPTQ, replay-audited schedules) on the
-bundled tiny Fast-WAM with its push2d calibration set. With --calib-size 2 one such compile takes more than eight
-CPU-minutes (the closed-loop schedule audit dominates), so the literal default runs in the long run
+bundled tiny Fast-WAM with its push2d calibration set. With --calib-size 2 one such compile takes more than nine
+CPU-minutes (the closed-loop schedule rollouts dominate), so the literal default runs in the long run
 (HYPOTHESIS_PROFILE=long, see docs/reliability.md). CI runs the default recipe's activation axis (its passes up to the
 screened outlier masks, with their trajectory bootstrap, on the default checkpoint and calibration set): the passes
 whose decisions depend on calibration statistics, iteration order and seeded resampling, at a cost CI can afford."""
@@ -75,7 +75,7 @@ def test_default_checkpoint_calibration_and_recipe_axis_are_byte_identical(tmp_p
     assert any(g.pooled is not None for g in art.plan.groups.values())   # the screening really ran
 
 
-@pytest.mark.skipif(not LONG, reason="more than eight CPU-minutes per compile: runs in the long run "
+@pytest.mark.skipif(not LONG, reason="more than nine CPU-minutes per compile: runs in the long run "
                                      "(HYPOTHESIS_PROFILE=long)")
 def test_literal_default_compile_is_byte_identical(tmp_path, capsys):
     art = _twice(tmp_path, capsys, ["compile", "--quiet", "--calib-size", "2"])

@@ -291,6 +291,16 @@ class Results:
             return None
         return [(a + b) / 2 for a, b in zip(*s)]
 
+    def dist(self, recipe):
+        """Final puck-goal distance, push_short / push_long, mean over seeds (a continuous closed-loop measure)."""
+        out = []
+        for t in TASKS:
+            rs = self.get("fastwam", recipe)
+            if any(r is None or r["status"] != "ok" for r in rs):
+                return "-"
+            out.append(sum(r["tasks"][t]["final_dist_mean"] for r in rs) / len(rs))
+        return " / ".join(f"{x:.3f}" for x in out)
+
     def cell(self, recipe, task=None):
         v = self.avg_success(recipe) if task is None else self.success(recipe, task)
         if v is None:
@@ -384,15 +394,15 @@ def render(res: Results, meta: dict) -> str:
     A("## Fast-WAM on push2d (cf. the paper's Fast-WAM table)")
     A("")
     A("| Method | Precision | push_short ↑ | push_long ↑ | Average ↑ | W / A bits | Mem KiB (% BF16) ↓ | "
-      "open-loop rel. MSE ↓ | noise floor |")
-    A("|---|---|---|---|---|---|---|---|---|")
+      "open-loop rel. MSE ↓ | noise floor | final dist short / long ↓ |")
+    A("|---|---|---|---|---|---|---|---|---|---|")
     for key, label, recipe in MAIN_ROWS:
         plan = res.plan("fastwam", recipe)
         ol, fl = _ol(res, "fastwam", recipe)
         name = f"**{label}**" if key == "quantwams" else label
         A(f"| {name} (`{recipe}`) | {_precision(plan)} | {res.cell(recipe, 'push_short')} | "
           f"{res.cell(recipe, 'push_long')} | {res.cell(recipe)} | {_fmt_bits(plan)} | {_mem(plan, ref_bytes)} | "
-          f"{ol} | {fl} |")
+          f"{ol} | {fl} | {res.dist(recipe)} |")
     A("")
     A(ordering_notes(res))
     A("")

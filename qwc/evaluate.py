@@ -19,7 +19,8 @@ from typing import Optional, Sequence
 import numpy as np
 import torch
 
-__all__ = ["evaluate", "open_loop_error", "load_model", "format_table", "register_cli", "BENCHMARKS"]
+__all__ = ["evaluate", "open_loop_error", "expert_chunk_error", "load_model", "format_table", "register_cli",
+           "BENCHMARKS", "main"]
 
 BENCHMARKS = ("push2d",)
 DEFAULT_SEEDS = (42, 43, 44)
@@ -77,7 +78,18 @@ def _held_out_obs(task: str, protocol_seed: int, trajectories: int):
         tr.append(np.full(len(t), i))
         ts.append(t)
     ex = W.chunk_examples(demos, np.concatenate(tr), np.concatenate(ts))
-    return {"image": ex["frames"][:, 0], "proprio": ex["proprio"], "task_id": ex["task_id"], "t": ex["t"]}
+    obs = {"image": ex["frames"][:, 0], "proprio": ex["proprio"], "task_id": ex["task_id"], "t": ex["t"]}
+    return obs, ex["actions"].astype(np.float64)
+
+
+def expert_chunk_error(plugin, model, task: str, protocol_seed: int = 42, trajectories: int = 16,
+                       noise_seed: int = 42) -> dict:
+    """Relative MSE of the model's action chunks vs the scripted expert's clean chunks on held-out states (clean
+    expert demos of the D_val seeds, 4 points each): a closed-loop-free check of how well the policy imitates."""
+    from .bench.wam_adapter import make_policy_fn
+    obs, expert = _held_out_obs(task, protocol_seed, trajectories)
+    a = make_policy_fn(plugin, model, seed=noise_seed)(obs)
+    return {"rel_mse": float(np.mean((a - expert) ** 2) / np.mean(expert ** 2)), "states": int(len(a))}
 
 
 def open_loop_error(plugin, model, reference, task: str, protocol_seed: int = 42, trajectories: int = 32,
@@ -86,7 +98,7 @@ def open_loop_error(plugin, model, reference, task: str, protocol_seed: int = 42
     and the reference's noise floor (reference with ``noise_seed`` vs ``noise_seed + 1``)."""
     from .bench.wam_adapter import make_policy_fn
     ref_plugin = ref_plugin or plugin
-    obs = _held_out_obs(task, protocol_seed, trajectories)
+    obs, _ = _held_out_obs(task, protocol_seed, trajectories)
     a = make_policy_fn(plugin, model, seed=noise_seed)(obs)
     r = make_policy_fn(ref_plugin, reference, seed=noise_seed)(obs)
     r2 = make_policy_fn(ref_plugin, reference, seed=noise_seed + 1)(obs)
@@ -98,7 +110,7 @@ def open_loop_error(plugin, model, reference, task: str, protocol_seed: int = 42
 def evaluate(model_or_artifact, plugin=None, task: str = "push_short", episodes: int = 256,
              protocol_seeds: Sequence[int] = DEFAULT_SEEDS, execute_steps: int = 8, progress: bool = True,
              reference=None, noise_seed: int = 42, open_loop_trajectories: int = 32,
-             keep_outcomes: bool = True, max_steps: Optional[int] = None) -> dict:
+             keep_outcomes: bool = True, max_steps: Optional[int] = None, expert_error: bool = True) -> dict:
     """Closed-loop push2d evaluation of one task under the paper's protocol; returns a JSON-able dict.
 
     ``model_or_artifact``: an FP or loaded quantized model (with ``plugin``), an Artifact, an artifact directory
@@ -136,6 +148,8 @@ def evaluate(model_or_artifact, plugin=None, task: str = "push_short", episodes:
                  "stage_mean": float(np.mean(r["stage"])), "policy_calls": int(r["policy_calls"])}
         if keep_outcomes:
             entry["outcomes"] = "".join("1" if s else "0" for s in succ)
+        if expert_error:
+            entry["expert_chunk_rel_mse"] = expert_chunk_error(plugin, model, spec.name, ps, 16, noise_seed)["rel_mse"]
         if ref is not None:
             entry["open_loop"] = open_loop_error(plugin, model, ref, spec.name, ps, open_loop_trajectories,
                                                  noise_seed, ref_plugin)
@@ -156,6 +170,8 @@ def evaluate(model_or_artifact, plugin=None, task: str = "push_short", episodes:
            "final_dist_mean": float(np.mean(fd)), "final_dist_std": _sample_std(fd),
            "steps_to_success_mean": float(np.mean(st)) if st else None,
            "steps_to_success_std": _sample_std(st) if st else None,
+           "expert_chunk_rel_mse": (float(np.mean([e["expert_chunk_rel_mse"] for e in per_seed]))
+                                    if expert_error else None),
            "per_seed": per_seed, "open_loop": None, "wall_s": None}
     if ref is not None:
         ol = [e["open_loop"] for e in per_seed]
@@ -169,8 +185,10 @@ def evaluate(model_or_artifact, plugin=None, task: str = "push_short", episodes:
 
 
 def format_table(results: Sequence[dict]) -> str:
-    """One row per task: success mean +- std, per-seed values, final distance, steps to success, open-loop error."""
-    hdr = f"{'task':<11} {'episodes':>8} {'success':>15}  {'per seed':<22} {'final dist':>10} {'steps':>7} {'open-loop rel MSE':>18}"
+    """One row per task: success mean +- std, per-seed values, final distance, steps to success, open-loop chunk
+    error vs the scripted expert and (with a reference) vs the reference model."""
+    hdr = (f"{'task':<11} {'episodes':>8} {'success':>15}  {'per seed':<22} {'final dist':>10} {'steps':>7} "
+           f"{'vs expert':>9} {'open-loop rel MSE vs ref':>26}")
     lines = [hdr, "-" * len(hdr)]
     for r in results:
         ps = " ".join(f"{v:.3f}" for v in r["success_per_seed"])
@@ -178,8 +196,10 @@ def format_table(results: Sequence[dict]) -> str:
         ol = r.get("open_loop")
         ol_s = f"{ol['rel_mse_mean']:.4f} (floor {ol['noise_floor_rel_mse_mean']:.3f})" if ol else "-"
         n = f"{r['episodes_per_seed']}x{len(r['protocol_seeds'])}"
+        ex = r.get("expert_chunk_rel_mse")
+        ex_s = f"{ex:.3f}" if ex is not None else "-"
         lines.append(f"{r['task']:<11} {n:>8} {r['success_mean']:>7.3f} +- {r['success_std']:.3f}  {ps:<22} "
-                     f"{r['final_dist_mean']:>10.4f} {st:>7} {ol_s:>18}")
+                     f"{r['final_dist_mean']:>10.4f} {st:>7} {ex_s:>9} {ol_s:>26}")
     return "\n".join(lines)
 
 
@@ -242,3 +262,23 @@ def register_cli(subparsers) -> None:
     e.add_argument("--max-steps", type=int, default=None, help=argparse_suppress())
     e.add_argument("--quiet", action="store_true", help="no progress bars")
     e.set_defaults(fn=_cmd_eval)
+
+
+def main(argv=None) -> int:
+    """``python -m qwc.evaluate DIR ...``: the same as ``qwc eval DIR ...``."""
+    import argparse
+    import sys
+    from .errors import QwcError
+    p = argparse.ArgumentParser(prog="python -m qwc.evaluate")
+    sub = p.add_subparsers(dest="cmd", required=True)
+    register_cli(sub)
+    a = p.parse_args(["eval"] + list(sys.argv[1:] if argv is None else argv))
+    try:
+        return a.fn(a)
+    except QwcError as exc:
+        print(f"qwc: error: {exc}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -130,8 +130,19 @@ class ArchPlugin:
             raise PluginError(f"arch {self.name!r} has no config {config!r} (known: {', '.join(sorted(self.configs))})")
         return self.configs[config]
 
+    model_class: type | None = None   # built with model_class(config object) by the default build
+
     def build(self, config: str, device: str | torch.device = "cpu", seed: int = 0) -> nn.Module:
-        raise NotImplementedError
+        """A seeded model of ``config`` on ``device`` ("meta" for shape-only builds), in eval mode."""
+        if self.model_class is None:
+            raise NotImplementedError(f"arch {self.name!r} sets no model_class and does not override build")
+        cfg = self.get_config(config)
+        with torch.random.fork_rng(devices=[]):
+            torch.manual_seed(seed)
+            with torch.device(device):
+                model = self.model_class(cfg)
+        model.qwc_config = config
+        return model.eval()
 
     def load(self, path: str, config: str | None = None) -> nn.Module:
         """Load a checkpoint in the released layout with strict key, shape and dtype checks."""

@@ -44,16 +44,9 @@ class FastWAMPlugin(ArchPlugin):
     name = "fastwam"
     configs = CONFIGS
     loss_weights = {"video": 1.0, "action": 1.0}
+    model_class = FastWAM
 
     # --- model ---------------------------------------------------------------------------------------------------
-    def build(self, config="tiny", device="cpu", seed=0):
-        cfg = self.get_config(config)
-        with torch.random.fork_rng(devices=[]):
-            torch.manual_seed(seed)
-            with torch.device(device):
-                model = FastWAM(cfg)
-        model.qwc_config = config
-        return model.eval()
 
     def save(self, model, path):
         torch.save({"mot": model.mot.state_dict(), "proprio_encoder": model.proprio_encoder.state_dict(),

@@ -183,16 +183,9 @@ class LingBotVAPlugin(ArchPlugin):
     name = "lingbot_va"
     configs = CONFIGS
     loss_weights = {"video": 1.0, "action": 1.0}
+    model_class = WanTransformer3DModel
 
     # --- model ---------------------------------------------------------------------------------------------------
-    def build(self, config="tiny", device="cpu", seed=0):
-        cfg = self.get_config(config)
-        with torch.random.fork_rng(devices=[]):
-            torch.manual_seed(seed)
-            with torch.device(device):
-                model = WanTransformer3DModel(cfg)
-        model.qwc_config = config
-        return model.eval()
 
     def save(self, model, path, max_shard_bytes=None):
         ckpt.save(model, path, max_shard_bytes=max_shard_bytes)

@@ -1,14 +1,18 @@
 #!/usr/bin/env python
 """Train the bundled tiny Fast-WAM on push2d (both tasks) with its co-training loss.
 
-    python scripts/train_fastwam_push2d.py                      # the recipe of the bundled checkpoint (CPU)
-    python scripts/train_fastwam_push2d.py --device cuda --steps 20000
+    python scripts/train_fastwam_push2d.py                      # CPU, 3000 steps of batch 32 from scratch
+    python scripts/train_fastwam_push2d.py --device cuda --budget-minutes 20 --batch 256 --evals 8 --final-episodes 256
 
-Data: DART-style expert demonstrations (the executed action is the expert's plus Gaussian noise, the label is the clean
-expert action at the visited state) of push_short and push_long from *training* initial-state seeds
+(docs/push2d.md has the exact commands behind the bundled checkpoint, and what they measured.)
+
+Data: DART-style expert trajectories (the executed action is the expert's plus Gaussian noise) of push_short and
+push_long; by default every visited state is labelled with the chunk the expert would execute open loop from it
+(``--labels expert-chunk``, :func:`qwc.bench.wam_adapter.collect_chunk_examples`), otherwise with the trajectory's own
+next expert labels (``--labels trajectory``). Trajectories come from *training* initial-state seeds
 ``train_seeds(n, offset)`` with offset >= 1024, i.e. disjoint from every D_cal draw (``data_roles`` draws D_cal from
-``train_seeds(1024)``) and from the held-out D_prof / D_val / D_test ranges. Frames are rendered on the fly from the
-stored states, so no image is kept in memory.
+``train_seeds(1024)``) and from the held-out D_prof / D_val / D_test ranges. Frames are rendered from the stored states:
+on the fly per batch on the CPU, once onto the device with ``--preload`` (the default for CUDA).
 
 Model and loss: ``FastWAMPlugin`` (config ``tiny`` by default), ``plugin.loss`` = video flow-matching loss + action
 flow-matching loss with the released training weights (1.0 each). AdamW, linear warmup + cosine decay, gradient

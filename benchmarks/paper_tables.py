@@ -145,6 +145,7 @@ def run_unit(arch: str, recipe: str, seed: int, a) -> dict:
             res["tasks"][task] = {k: r[k] for k in ("success_mean", "final_dist_mean", "steps_to_success_mean",
                                                    "episodes_per_seed")}
             res["tasks"][task]["outcomes"] = r["per_seed"][0].get("outcomes")
+            res["tasks"][task]["expert_chunk_rel_mse"] = r["per_seed"][0].get("expert_chunk_rel_mse")
             res["tasks"][task]["open_loop"] = r["per_seed"][0]["open_loop"]
     else:
         res["open_loop"] = synthetic_open_loop(p, qwc.load(art.path), fp, seed, a.open_loop_trajectories)
@@ -301,6 +302,19 @@ class Results:
             out.append(sum(r["tasks"][t]["final_dist_mean"] for r in rs) / len(rs))
         return " / ".join(f"{x:.3f}" for x in out)
 
+    def expert(self, recipe):
+        """Open-loop chunk error vs the scripted expert, push_short / push_long, mean over seeds."""
+        rs = self.get("fastwam", recipe)
+        if any(r is None or r["status"] != "ok" for r in rs):
+            return "-"
+        vals = []
+        for t in TASKS:
+            v = [r["tasks"][t].get("expert_chunk_rel_mse") for r in rs]
+            if any(x is None for x in v):
+                return "-"
+            vals.append(sum(v) / len(v))
+        return " / ".join(f"{x:.3f}" for x in vals)
+
     def cell(self, recipe, task=None):
         v = self.avg_success(recipe) if task is None else self.success(recipe, task)
         if v is None:
@@ -381,6 +395,14 @@ def render(res: Results, meta: dict) -> str:
     if "random" in meta["checkpoint"]["fastwam"]:
         A("- **The Fast-WAM model is untrained: closed-loop success is not meaningful in this run** (every method, "
           "FP included, fails); re-run once `qwc/data/fastwam_push2d.pt` exists.")
+    fp_succ = res.avg_success("fp16")
+    if fp_succ is not None and max(fp_succ) == 0.0:
+        A("- **The FP model itself solves no episode (0.0% on both tasks, see docs/push2d.md: the bundled checkpoint "
+          "misses its training targets), so every success cell is 0.0 and closed-loop success cannot rank the "
+          "methods.** The comparisons below therefore rest on the continuous measures: the open-loop chunk error "
+          "against the FP model (quantization fidelity, same sampling noise), the chunk error against the scripted "
+          "expert, and the closed-loop final puck-goal distance. Re-run the command once a checkpoint that solves "
+          "the tasks is bundled; the success columns and the ordering notes are generated from the measurements.")
     A("- push_short is the single-stage task, push_long the two-stage long-horizon one (the LIBERO-Long analogue the "
       "paper's ablations use). Open-loop error: relative MSE of the action chunk against the FP model with the same "
       "sampling noise, on held-out D_val^(r) demonstration states, averaged over the two tasks; the FP model's own "
@@ -394,15 +416,15 @@ def render(res: Results, meta: dict) -> str:
     A("## Fast-WAM on push2d (cf. the paper's Fast-WAM table)")
     A("")
     A("| Method | Precision | push_short ↑ | push_long ↑ | Average ↑ | W / A bits | Mem KiB (% BF16) ↓ | "
-      "open-loop rel. MSE ↓ | noise floor | final dist short / long ↓ |")
-    A("|---|---|---|---|---|---|---|---|---|---|")
+      "open-loop rel. MSE vs FP ↓ | noise floor | vs expert short / long ↓ | final dist short / long ↓ |")
+    A("|---|---|---|---|---|---|---|---|---|---|---|")
     for key, label, recipe in MAIN_ROWS:
         plan = res.plan("fastwam", recipe)
         ol, fl = _ol(res, "fastwam", recipe)
         name = f"**{label}**" if key == "quantwams" else label
         A(f"| {name} (`{recipe}`) | {_precision(plan)} | {res.cell(recipe, 'push_short')} | "
           f"{res.cell(recipe, 'push_long')} | {res.cell(recipe)} | {_fmt_bits(plan)} | {_mem(plan, ref_bytes)} | "
-          f"{ol} | {fl} | {res.dist(recipe)} |")
+          f"{ol} | {fl} | {res.expert(recipe)} | {res.dist(recipe)} |")
     A("")
     A(ordering_notes(res))
     A("")
@@ -540,6 +562,21 @@ def ordering_notes(res: Results) -> str:
     order = sorted(rows, key=lambda r: -r[2])
     out = ["Ordering by average success (measured): " + " > ".join(f"{l} {100 * m:.1f}" for l, _, m, _ in order)
            + "."]
+    ol = []
+    for key, label, recipe in MAIN_ROWS:
+        v, _ = res.open_loop("fastwam", recipe)
+        if v is not None and recipe != "fp16":
+            ol.append((label, recipe, float(np.mean(v)), float(np.std(v, ddof=1)) if len(v) > 1 else 0.0))
+    if ol:
+        out.append("Ordering by open-loop error vs FP (lower is closer to FP): " + " < ".join(
+            f"{l} {m:.3g}" for l, _, m, _ in sorted(ol, key=lambda r: r[2])) + ".")
+        q = next((r for r in ol if r[1] == "quantwams"), None)
+        if q is not None:
+            closer = [l for l, rc, m, sd in ol if rc != "quantwams" and m + max(sd, q[3]) < q[2]]
+            if closer:
+                out.append(f"**Closer to FP than QuantWAMs in open loop (beyond the seed std): {', '.join(closer)}.**")
+    if max(m for _, _, m, _ in rows) == 0.0:
+        return "\n".join(f"- {x}" for x in out)
     q = next((r for r in rows if r[1] == "quantwams"), None)
     if q is None:
         return out[0]
@@ -574,6 +611,14 @@ RECIPE_NOTES = """## What each row runs
 | QuantWAMs | `assign_formats{w=nvfp4,a=nvfp4},rotate,smooth{alpha=0.5},outliers{rho=0.02,grouping=screened},saliency{source=joint},allocate_bits{budget=0.2,granularity=layer},gptq,schedule{method=replay}` | The full method. The matched controls get the same counts but neither the co-training gradients nor D_prof / D_val rollouts (the paper's calibration-information note). |
 
 Ablations swap one component of the full pipeline (`qwc/recipes.py`): the ladder's base uses per-context masks, post-hoc fusion saliency and the synthetic schedule; grouping, saliency source and schedule method variants keep everything else of `quantwams`.
+
+## Caveats (what these tables do and do not show)
+
+- Scale: tiny models (Fast-WAM: 2 layers per expert, dims 64-256, 40 candidate Linears; LingBot-VA: 2 shared layers, 20 Linears) on push2d, not the released checkpoints on RoboTwin / LIBERO. Quantization error on dims this small behaves differently (e.g. an INT4 group of 128 is the whole row of the action expert's 64-dim inputs, 2% outliers are 1-5 channels).
+- Mask grouping on Fast-WAM: qwc's admissible groups are per depth (`exchangeable_depth` off; `qwc.compile` does not expose it), and the only multi-member groups are the paired `self_attn.o` of each block. So `paired_o` and `global` pool exactly the same groups (their plans are identical), and the ladder's Base -> + Shared basis step changes only those pairs' masks, where the screen pools. The paper's across-depth global collapse is not run.
+- LingBot-VA: every Linear serves all three modes with one weight, so per-context masks (ladder base, per-context grouping) need a weight copy per mode, which no qwc backend executes: the compiler refuses them. Replay and observational schedules need rollouts, which qwc has for push2d's Fast-WAM only.
+- Atom's keeper channels run at BF16 here (Atom's own options are INT8 or FP16); SVDQuant's 4-bit path is NVFP4 (its INT4 path uses group-64 scales, not a qwc format).
+- Memory is the emulated weight footprint of the targeted Linears; the paper's Mem is measured peak weight + activation memory on GPU. No speedups are measured (CPU emulator).
 """
 
 

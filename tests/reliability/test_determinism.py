@@ -16,6 +16,7 @@ import subprocess
 import sys
 
 import pytest
+import torch
 
 from reliability_util import cli, tree
 
@@ -47,7 +48,11 @@ def ci_pipeline() -> str:
 
 
 def _subprocess_compile(args, hashseed):
-    env = dict(os.environ, PYTHONHASHSEED=str(hashseed))
+    """The same compile in a fresh process with another hash seed and this process's intra-op thread count
+    (tests/conftest.py runs the tests single-threaded; see test_bit_allocation_evidence_is_thread_count_invariant
+    for what a different thread count changes)."""
+    threads = str(torch.get_num_threads())
+    env = dict(os.environ, PYTHONHASHSEED=str(hashseed), OMP_NUM_THREADS=threads, MKL_NUM_THREADS=threads)
     r = subprocess.run([sys.executable, "-m", "qwc.cli", *map(str, args)], env=env, capture_output=True, text=True,
                        timeout=3600)
     assert r.returncode == 0, r.stderr[-2000:]
@@ -80,3 +85,27 @@ def test_default_checkpoint_calibration_and_recipe_axis_are_byte_identical(tmp_p
 def test_literal_default_compile_is_byte_identical(tmp_path, capsys):
     art = _twice(tmp_path, capsys, ["compile", "--quiet", "--calib-size", "2"])
     assert art.manifest["recipe"] == default_recipe_name()
+
+
+@pytest.mark.xfail(strict=True, reason="passes/allocate_bits.py layer_benefit computes 0.5 * g @ delta @ s with a "
+                   "float64 BLAS matrix-vector product whose rounding depends on MKL's thread partition, so the plan's "
+                   "D_lo / D_hi / benefit evidence (and, at a near-tie, the selection) changes with the number of CPU "
+                   "threads: the literal default compile at 1 vs 2 threads gave plan.json files differing in the last "
+                   "digits of 20 such values (weights and graphs identical). Fix: a reduction order that does not depend on "
+                   "the thread count, e.g. per-row sums (delta * s[:km]).sum(1) (each row reduced by one thread), then "
+                   "the dot with g.")
+def test_bit_allocation_evidence_is_thread_count_invariant():
+    from qwc.passes.allocate_bits import layer_benefit
+    gen = torch.Generator().manual_seed(0)
+    g = torch.rand(256, dtype=torch.float64, generator=gen) * 1e-3        # a 256 x 128 Linear of the tiny Fast-WAM
+    delta = torch.randn(256, 128, dtype=torch.float64, generator=gen) * 1e-4
+    s = torch.rand(128, dtype=torch.float64, generator=gen)
+    before = torch.get_num_threads()
+    try:
+        values = []
+        for n in (1, 2):
+            torch.set_num_threads(n)
+            values.append(float(layer_benefit(g, s, delta)))
+    finally:
+        torch.set_num_threads(before)
+    assert values[0] == values[1], values

@@ -260,8 +260,7 @@ def main(argv=None):
         batch = W.training_batch(ex, cfg, device)
         for g in opt.param_groups:
             g["lr"] = lr_at(step)
-        with torch.device(device):   # plugin.loss draws its noise on the default device
-            losses = plugin.loss(model, batch, generator=gen)
+        losses = plugin.loss(model, batch, generator=gen)
         opt.zero_grad(set_to_none=True)
         losses["total"].backward()
         gn = torch.nn.utils.clip_grad_norm_(model.parameters(), args.clip)

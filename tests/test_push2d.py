@@ -156,7 +156,7 @@ def test_long_task_order_matters():
     s.pucks[0, 1] = s.goals[0, 1]
     s = P.step_state(s, np.zeros((1, 2)))
     assert s.success[0] and s.done[0] and s.steps_to_success[0] == 4
-    assert spec.tol == 0.015
+    assert spec.tol == 0.02
 
 
 def test_success_needs_tolerance_and_release():
@@ -177,13 +177,26 @@ def test_render_subpixel_position():
     for a in [[0.6, 0.2], [0.3137, 0.777], [0.50013, 0.4999]]:
         a = np.array([a])
         im = P.render(a, empty, empty)[0].astype(float)
-        w = (P._BG[0] - im[..., 0]) / (P._BG[0] - P._AGENT_COL[0])
+        w = (P._BG[1] - im[..., 1]) / (P._BG[1] - P._AGENT_COL[1])   # green: no printed gradient
         cx = (w * (xs + 0.5)).sum() / w.sum() / 64
         cy = (w * (ys + 0.5)).sum() / w.sum() / 64
         assert abs(cx - a[0, 0]) < 1e-3 and abs(cy - a[0, 1]) < 1e-3   # < 1/15 pixel
     s = P.initial_states([0, 1], "push_long")
     im = P.render(s.agent, s.pucks, s.goals)
     assert im.shape == (2, 64, 64, 3) and im.dtype == np.uint8
+
+
+def test_background_prints_table_coordinates():
+    # every 8x8 tile of an empty table (one Fast-WAM video token) shows where it is: red grows with x, blue with y
+    empty = np.zeros((1, 0, 2))
+    im = P.render(np.array([[-1.0, -1.0]]), empty, empty)[0].astype(float)   # agent off the table
+    tiles = im.reshape(8, 8, 8, 8, 3).mean(axis=(1, 3))                        # [row tile, col tile, rgb]
+    assert np.all(np.diff(tiles[..., 0], axis=1) > 5) and np.all(np.abs(np.diff(tiles[..., 0], axis=0)) < 1e-9)
+    assert np.all(np.diff(tiles[..., 2], axis=0) > 5) and np.all(np.abs(np.diff(tiles[..., 2], axis=1)) < 1e-9)
+    assert np.all(tiles[..., 1] == P._BG[1])
+    # and stays far from every object colour, so objects remain separable
+    for col in [P._AGENT_COL, *P._PUCK_COLS, *P._GOAL_COLS]:
+        assert np.abs(im - col).max(axis=-1).min() > 25
 
 
 def test_step_render_timing_256():

@@ -167,11 +167,12 @@ class FastWAMPlugin(ArchPlugin):
         video, actions = batch["video"], batch["actions"]
         b = video.shape[0]
         shift = lambda s: cfg.shift * s / (1 + (cfg.shift - 1) * s)
-        sv = shift(torch.rand(b, generator=g))
-        sa = shift(torch.rand(b, generator=g))
-        nv = torch.randn(video.shape, generator=g)
-        na = torch.randn(actions.shape, generator=g)
-        sv_f = torch.cat([torch.zeros(b, 1), sv[:, None].expand(b, cfg.latent_frames - 1)], dim=1)   # [B, F]
+        dev = video.device          # noise on the batch's device (a generator, if given, must live there too)
+        sv = shift(torch.rand(b, generator=g, device=dev))
+        sa = shift(torch.rand(b, generator=g, device=dev))
+        nv = torch.randn(video.shape, generator=g, device=dev)
+        na = torch.randn(actions.shape, generator=g, device=dev)
+        sv_f = torch.cat([torch.zeros(b, 1, device=dev), sv[:, None].expand(b, cfg.latent_frames - 1)], dim=1)   # [B, F]
         xv = (1 - sv_f[:, None, :, None, None]) * video + sv_f[:, None, :, None, None] * nv
         xa = (1 - sa[:, None, None]) * actions + sa[:, None, None] * na
         pv, pa = model.forward_train(xv, sv_f * 1000, xa, sa * 1000, batch["context"], batch["proprio"])

@@ -6,8 +6,12 @@ import numpy as np
 
 from .tasks import IMG, R_AGENT, R_PUCK
 
-# Colours (RGB uint8).
-_BG = np.array([236, 234, 226], np.float32)
+# Colours (RGB uint8). The table has a coordinate gradient printed on it (red grows with x, blue with y, both
+# within a light band): a real tabletop has landmarks, and without them a model whose video side is translation-
+# equivariant (Fast-WAM: Conv3d patches + RoPE, which never enters the attention *values*) cannot read where a puck
+# is from the token that shows it.
+_BG = np.array([220, 234, 220], np.float32)      # colour at the table centre
+_BG_GRAD = np.array([60.0, 0.0, 60.0], np.float32)  # colour change from x (y) = 0 to 1, red (blue) channel
 _AGENT_COL = np.array([35, 35, 40], np.float32)
 _PUCK_COLS = np.array([[214, 48, 40], [40, 86, 214]], np.float32)
 _GOAL_COLS = np.array([[246, 178, 170], [170, 192, 246]], np.float32)
@@ -44,7 +48,17 @@ def _blend_disks(canvas: np.ndarray, centers: np.ndarray, radius: float, color: 
     flat[idx] = patch.reshape(-1).astype(np.uint8)
 
 
-_BG_TILE = np.broadcast_to(_BG.astype(np.uint8), (IMG + 2 * _PAD, IMG + 2 * _PAD, 3)).copy()
+def _background() -> np.ndarray:
+    """The padded background canvas [S, S, 3] uint8: _BG at the centre plus the printed coordinate gradient."""
+    S = IMG + 2 * _PAD
+    u = (np.arange(S, dtype=np.float32) - _PAD + 0.5) / IMG            # table coordinate of each pixel centre
+    bg = np.broadcast_to(_BG, (S, S, 3)).copy()
+    bg[:, :, 0] += _BG_GRAD[0] * (u[None, :] - 0.5)                    # x -> columns
+    bg[:, :, 2] += _BG_GRAD[2] * (u[:, None] - 0.5)                    # y -> rows
+    return np.clip(np.round(bg), 0, 255).astype(np.uint8)
+
+
+_BG_TILE = _background()
 
 
 def render(agent: np.ndarray, pucks: np.ndarray, goals: np.ndarray) -> np.ndarray:

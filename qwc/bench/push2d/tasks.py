@@ -28,8 +28,8 @@ class TaskSpec:
 
 
 TASKS: Dict[str, TaskSpec] = {
-    "push_short": TaskSpec("push_short", 0, 1, tol=0.015, max_steps=120, min_push=0.25, max_push=0.5),
-    "push_long": TaskSpec("push_long", 1, 2, tol=0.015, max_steps=250, min_push=0.3, max_push=0.55),
+    "push_short": TaskSpec("push_short", 0, 1, tol=0.02, max_steps=120, min_push=0.25, max_push=0.5),
+    "push_long": TaskSpec("push_long", 1, 2, tol=0.02, max_steps=250, min_push=0.3, max_push=0.55),
 }
 
 

@@ -1,0 +1,43 @@
+#!/usr/bin/env bash
+# Train several push2d Fast-WAM variants side by side on one GPU (each its own process, in the background so a
+# training run can outlast one device command), then collect them.
+#
+#   bash scripts/gpu_sweep_push2d.sh start BUDGET_MIN      # launch the variants below (setsid, logs in runs/sweep)
+#   bash scripts/gpu_sweep_push2d.sh wait SECONDS DEST     # print progress until all finished or SECONDS passed;
+#                                                          # copy every finished .pt/.json and one log to DEST
+set -u
+cd "$(dirname "$0")/.."
+RUNS=runs/sweep
+VARIANTS=(
+  "tiny|--config tiny --batch 512 --lr 2e-3"
+  "h8|--config push2d --define-config {\"num_heads\":8} --batch 512 --lr 2e-3"
+  "h8l3|--config push2d --define-config {\"num_heads\":8,\"num_layers\":3} --batch 512 --lr 1.5e-3"
+)
+case "$1" in
+start)
+  budget=$2; mkdir -p $RUNS
+  for v in "${VARIANTS[@]}"; do
+    name=${v%%|*}; args=${v#*|}
+    # shellcheck disable=SC2086
+    setsid nohup python scripts/train_fastwam_push2d.py --device cuda --threads 4 --budget-minutes "$budget" \
+      --time-limit "$(python -c "print($budget + 1)")" --evals 6 --val-episodes 64 --final-episodes 256 \
+      --demos-short 2000 --demos-long 2000 --no-progress $args --out $RUNS/$name.pt \
+      > $RUNS/$name.log 2>&1 < /dev/null &
+    echo "started $name: $args"
+  done ;;
+wait)
+  limit=$2; dest=$3; t0=$(date +%s)
+  while :; do
+    done_n=0
+    for v in "${VARIANTS[@]}"; do name=${v%%|*}; grep -q "^saved .*metadata" $RUNS/$name.log 2>/dev/null && done_n=$((done_n+1)); done
+    [ $done_n -eq ${#VARIANTS[@]} ] && break
+    [ $(( $(date +%s) - t0 )) -ge "$limit" ] && break
+    sleep 20
+  done
+  for v in "${VARIANTS[@]}"; do
+    name=${v%%|*}; echo "== $name"; grep -E "ms/step|eval step|success|saved|Error|error" $RUNS/$name.log | tail -14
+    grep -q "^saved .*metadata" $RUNS/$name.log && cp $RUNS/$name.pt $RUNS/$name.json "$dest"/
+  done
+  tail -n 40 $RUNS/*.log > "$dest"/sweep.log ;;
+*) echo "usage: $0 start BUDGET_MIN | wait SECONDS DEST" >&2; exit 2 ;;
+esac

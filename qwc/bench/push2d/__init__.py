@@ -7,13 +7,13 @@ moved by 2-D continuous actions; coloured pucks (radius ``R_PUCK``) must be push
 regions of matching colour (a tinted disk of the puck's own radius, so a perfectly placed puck
 exactly covers its goal and any residual error shows as a visible tinted crescent).
 
-* ``push_short`` -- one red puck into the red goal.            tolerance 0.015, horizon 100 steps.
+* ``push_short`` -- one red puck into the red goal.            tolerance 0.02, horizon 120 steps.
 * ``push_long``  -- red puck A into goal A, *then* blue puck B into goal B; both must be inside
-  their goals at the same time, with the same tight tolerance. Horizon 300 steps. This is the
+  their goals at the same time, with the same tight tolerance. Horizon 250 steps. This is the
   long-horizon multi-stage analogue of LIBERO-Long.
 
 Actions are normalised displacements: ``a in R^2`` is clipped to ``|a| <= 1`` and the agent moves
-by ``MAX_STEP * a`` (0.02 of the table width per step). Contact is kinematic and deterministic:
+by ``MAX_STEP * a`` (0.015 of the table width per step). Contact is kinematic and deterministic:
 after the agent moves, any puck it overlaps is projected out *along the contact normal* (so
 off-centre pushes make the puck slide sideways, like frictionless quasi-static pushing), pucks
 push each other the same way, pucks and the agent never penetrate the walls, and a puck that is
@@ -24,8 +24,10 @@ Why it is designed so (precision matters)
 The benchmark exists to compare post-training-quantised World Action Models by closed-loop task
 success, so small action errors must have consequences:
 
-* The success tolerance (puck centre within 0.015 of the goal centre, i.e. < 1 pixel at 64x64)
-  is far smaller than the puck (0.05) and comparable to one action step (0.02).
+* The success tolerance (puck centre within 0.02 of the goal centre, 1.3 pixels at 64x64)
+  is far smaller than the puck (0.05) and comparable to one action step (0.015). (At 0.015 a
+  3-level-quantised expert loses 21 points on push_long, at 0.02 12, at 0.025 2: 0.02 keeps
+  precision decisive while leaving a small learned policy a margin.)
 * Pushing is one-sided: a puck that overshoots its goal can only be recovered by walking all the
   way around it and pushing back, which costs many steps against a tight horizon. A sideways
   error rotates the push direction and needs re-alignment. Errors therefore cost time, and the
@@ -39,6 +41,11 @@ more often on ``push_long`` -- see tests/test_push2d.py for the measured numbers
 
 Observations
 ------------
+The table carries a printed coordinate gradient (red grows with x, blue with y, inside a light
+band), as a real tabletop has landmarks: a model whose video side is translation-equivariant
+(Fast-WAM's Conv3d patches with RoPE, which never reaches the attention values) can then read an
+object's absolute position from the token that shows it.
+
 ``obs = {"image": uint8 [B, 64, 64, 3], "proprio": float32 [B, 4], "task_id": int64 [B], "t": int64 [B]}``.
 The image is rendered with a signed-distance anti-aliasing rule (per-pixel coverage
 ``clip(r - d + 0.5, 0, 1)`` in pixel units), so object positions are recoverable from pixels to

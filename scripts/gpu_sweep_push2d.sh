@@ -11,7 +11,6 @@ RUNS=runs/sweep
 VARIANTS=(
   "tiny|--config tiny --batch 512 --lr 2e-3"
   "h8|--config push2d --define-config {\"num_heads\":8} --batch 512 --lr 2e-3"
-  "h8l3|--config push2d --define-config {\"num_heads\":8,\"num_layers\":3} --batch 512 --lr 1.5e-3"
 )
 case "$1" in
 start)

@@ -12,6 +12,9 @@ VARIANTS=(
   "tiny|--config tiny --batch 512 --lr 2e-3"
   "h8|--config push2d --define-config {\"num_heads\":8} --batch 512 --lr 2e-3"
 )
+# SWEEP_VARIANTS="name|args;name|args" replaces the list above
+if [ -n "${SWEEP_VARIANTS:-}" ]; then IFS=';' read -r -a VARIANTS <<< "$SWEEP_VARIANTS"; fi
+EVALS=${SWEEP_EVALS:-6}
 case "$1" in
 start)
   budget=$2; mkdir -p $RUNS
@@ -19,7 +22,7 @@ start)
     name=${v%%|*}; args=${v#*|}
     # shellcheck disable=SC2086
     setsid nohup python scripts/train_fastwam_push2d.py --device cuda --threads 4 --budget-minutes "$budget" \
-      --time-limit "$(python -c "print($budget + 1)")" --evals 6 --val-episodes 64 --final-episodes 256 \
+      --time-limit "$(python -c "print($budget + 1)")" --evals $EVALS --val-episodes 64 --final-episodes 256 \
       --demos-short 2000 --demos-long 2000 --no-progress $args --out $RUNS/$name.pt \
       > $RUNS/$name.log 2>&1 < /dev/null &
     echo "started $name: $args"

@@ -20,6 +20,10 @@ CONFIGS = {
     "tiny": FastWAMConfig(video_dim=128, action_hidden=64, num_heads=4, head_dim=32, num_layers=2, video_ffn=256,
                           action_ffn=128, text_dim=64, text_len=8, latent_channels=48, latent_frames=3, latent_h=16,
                           latent_w=16, action_size=2, proprio_dim=4, chunk=16),
+    # Meta-World MT1 (qwc/bench/metaworld_wam.py): tiny's shapes, 4-d actions, proprio hand xyz + gripper + goal xyz
+    "metaworld": FastWAMConfig(video_dim=128, action_hidden=64, num_heads=4, head_dim=32, num_layers=2, video_ffn=256,
+                               action_ffn=128, text_dim=64, text_len=8, latent_channels=48, latent_frames=3,
+                               latent_h=16, latent_w=16, action_size=4, proprio_dim=7, chunk=16),
 }
 
 BLOCK_ROLES = ("self_attn.q", "self_attn.k", "self_attn.v", "self_attn.o", "cross_attn.q", "cross_attn.k",

@@ -76,7 +76,8 @@ def test_bundled_checkpoint_closed_loop_smoke(plugin):
     """CI's closed-loop smoke: 16 push_short episodes with the bundled FP model, plus its open-loop chunk error vs the
     scripted expert on held-out states. Thresholds come from what the checkpoint measured (its metadata JSON, see
     docs/push2d.md): success may not fall below 60% of the measured test success (minus 10 points for 16 episodes),
-    and the chunk error may not exceed twice the measured one (a collapsed or random model is far above: ~3.4)."""
+    the chunk error may not exceed twice the measured one (a collapsed or random model is far above: ~3.4), and the
+    pushing progress may not fall below half the measured one."""
     assert BUNDLED.is_file(), f"bundled checkpoint {BUNDLED} is missing (scripts/train_fastwam_push2d.py writes it)"
     meta = json.loads(META.read_text())
     model = plugin.load(str(BUNDLED))
@@ -89,3 +90,14 @@ def test_bundled_checkpoint_closed_loop_smoke(plugin):
           f"(measured {measured['expert_chunk_rel_mse']:.3f})")
     assert r["success_mean"] >= 0.6 * measured["success_mean"] - 0.1
     assert r["expert_chunk_rel_mse"] <= max(0.6, 2.0 * measured["expert_chunk_rel_mse"])
+    # pushing progress: the share of the initial puck-goal distance removed by the end of the episode. While success is
+    # rare this is what catches a collapse (a random or frozen model leaves the pucks where they were: progress 0)
+    def initial_dist(seeds):
+        return float(P.initial_states(list(seeds), "push_short").distances().mean())
+    n = measured["episodes_per_seed"]
+    init_measured = np.mean([initial_dist(P.data_roles(s).test[:n]) for s in measured["protocol_seeds"]])
+    progress_measured = 1.0 - measured["final_dist_mean"] / init_measured
+    progress = 1.0 - r["final_dist_mean"] / initial_dist(P.data_roles(42).test[:16])
+    print(f"[push2d smoke] pushing progress {progress:.3f} (measured {progress_measured:.3f})")
+    if progress_measured > 0.05:
+        assert progress >= 0.5 * progress_measured

@@ -396,13 +396,16 @@ def render(res: Results, meta: dict) -> str:
         A("- **The Fast-WAM model is untrained: closed-loop success is not meaningful in this run** (every method, "
           "FP included, fails); re-run once `qwc/data/fastwam_push2d.pt` exists.")
     fp_succ = res.avg_success("fp16")
-    if fp_succ is not None and max(fp_succ) == 0.0:
-        A("- **The FP model itself solves no episode (0.0% on both tasks, see docs/push2d.md: the bundled checkpoint "
-          "misses its training targets), so every success cell is 0.0 and closed-loop success cannot rank the "
-          "methods.** The comparisons below therefore rest on the continuous measures: the open-loop chunk error "
-          "against the FP model (quantization fidelity, same sampling noise), the chunk error against the scripted "
-          "expert, and the closed-loop final puck-goal distance. Re-run the command once a checkpoint that solves "
-          "the tasks is bundled; the success columns and the ordering notes are generated from the measurements.")
+    if fp_succ is not None and max(fp_succ) < 0.2:
+        fs = {t: res.success("fp16", t) for t in TASKS}
+        A(f"- **The FP model itself rarely succeeds (push_short {100 * sum(fs['push_short']) / len(fs['push_short']):.1f}%, "
+          f"push_long {100 * sum(fs['push_long']) / len(fs['push_long']):.1f}% over these episodes; see docs/push2d.md: "
+          "the bundled checkpoint misses its training targets), so success differences of a few episodes between "
+          "methods are noise and closed-loop success cannot rank them.** The comparisons rest on the continuous "
+          "measures: the open-loop chunk error against the FP model (quantization fidelity, same sampling noise), the "
+          "chunk error against the scripted expert, and the closed-loop final puck-goal distance. Re-run the command "
+          "once a checkpoint that solves the tasks is bundled; the success columns and the ordering notes are "
+          "generated from the measurements.")
     A("- push_short is the single-stage task, push_long the two-stage long-horizon one (the LIBERO-Long analogue the "
       "paper's ablations use). Open-loop error: relative MSE of the action chunk against the FP model with the same "
       "sampling noise, on held-out D_val^(r) demonstration states, averaged over the two tasks; the FP model's own "

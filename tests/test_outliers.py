@@ -107,7 +107,10 @@ def test_pass_option_errors(tmp_path):
     assert not (tmp_path / "x").exists() and not (tmp_path / "y").exists()
 
 
-def _planted_outlier_model(tmp):
+PLANTED_MAGNITUDE = 150.0   # hundreds-fold, as DiTs grow them; at 40x NVFP4's 16-element block scales absorb them
+
+
+def _planted_outlier_model(tmp, magnitude=PLANTED_MAGNITUDE):
     """The seeded tiny Fast-WAM with a few massive activation channels planted the way DiTs grow them (the
     modulation's scale terms and the affine norm before cross-attention), so the BF16 outlier path has work to do."""
     p = fastwam()
@@ -118,25 +121,27 @@ def _planted_outlier_model(tmp):
             d = expert.blocks[0].modulation.shape[-1]
             for blk in expert.blocks:
                 ch = torch.randperm(d, generator=g)[:2]
-                blk.modulation[0, 1, ch] += 40.0
-                blk.modulation[0, 4, ch] += 40.0
-                blk.norm3.weight[ch] *= 40.0
+                blk.modulation[0, 1, ch] += magnitude
+                blk.modulation[0, 4, ch] += magnitude
+                blk.norm3.weight[ch] *= magnitude
     path = tmp / "planted.pt"
     p.save(m, path)
     return p, path
 
 
 def test_outlier_masks_beat_rtn_on_held_out_trajectories(tmp_path):
-    """Measured on held-out push2d trajectories (protocol seeds never used for calibration): rtn-w4a4 0.0280,
-    screened shared-basis outlier masks 0.0259 relative action-chunk error. (Rotation and smoothing on top raise it
-    on this model: 0.031-0.042; see docs/results.md.)"""
+    """Held-out push2d trajectories (protocol seeds never used for calibration), 150x planted channels: rtn-w4a4 0.061,
+    screened shared-basis outlier masks 0.045 mean relative action-chunk error, lower on each of the 8 trajectories.
+    (At 40x the masks gain nothing on the current push2d inputs, 0.0299 vs 0.0303; rotation and smoothing raise the
+    error: docs/activation-axis.md, benchmarks/activation_axis_ablation.py.)"""
     p, ckpt = _planted_outlier_model(tmp_path)
     fp = p.load(str(ckpt), "tiny")
+    held_out = [p.trajectory_obs(p.calibration_set(fp, 1, 1000 + s)[0]) for s in range(8)]
     errs = {}
     for name, pipe in (("rtn", "assign_formats{w=nvfp4,a=nvfp4}"),
                        ("sbc", "assign_formats{w=nvfp4,a=nvfp4},outliers{grouping=screened}")):
         art = qwc.compile(checkpoint=str(ckpt), pipeline=pipe, out=tmp_path / name, calib_size=8, progress=False)
         q = qwc.load(art.path)
-        held_out = [p.trajectory_obs(p.calibration_set(fp, 1, 1000 + s)[0]) for s in range(4)]
-        errs[name] = sum(rel_err(p.policy(q, o), p.policy(fp, o)) for o in held_out) / len(held_out)
-    assert errs["sbc"] < errs["rtn"], errs
+        errs[name] = [float(rel_err(p.policy(q, o), p.policy(fp, o))) for o in held_out]
+    assert sum(errs["sbc"]) < 0.85 * sum(errs["rtn"]), errs
+    assert sum(a < b for a, b in zip(errs["sbc"], errs["rtn"])) >= 7, errs

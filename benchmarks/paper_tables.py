@@ -512,6 +512,10 @@ def render(res: Results, meta: dict) -> str:
         A(f"| {label} (`{recipe}`) | {res.cell(recipe, 'push_long')} | {res.cell(recipe, 'push_short')} | "
           f"{_ol(res, 'fastwam', recipe)[0]} | {_steps(res, recipe)} |")
     A("")
+    if meta.get("audits"):
+        A("What the replay audit decided (`quantwams`' plan.json, `schedules.*.evidence`; step indices count the "
+          "denoising steps from 0): " + "; ".join(meta["audits"]) + ".")
+        A("")
     # --- per seed
     A("## Per-seed success (Fast-WAM; push_short / push_long, percent)")
     A("")
@@ -677,12 +681,28 @@ def main(argv=None) -> int:
             "machine": f"{platform.machine()} CPU, torch threads 1", "seeds": seeds, "episodes": a.episodes,
             "calib_size": a.calib_size, "wall": _wall(rows),
             "checkpoint": {arch: checkpoint_for(arch, workdir)[1] for arch in ARCHS},
-            "granularity": granularity_refusals()}
+            "granularity": granularity_refusals(), "audits": schedule_audits(workdir, seeds)}
     text = render(Results(rows, seeds), meta)
     Path(a.out).parent.mkdir(parents=True, exist_ok=True)
     Path(a.out).write_text(text)
     print(f"wrote {a.out} ({len(rows)} units, {time.time() - t0:.0f} s)")
     return 0
+
+
+def schedule_audits(workdir: Path, seeds) -> list:
+    """Per seed, what the replay schedule pass of ``quantwams`` decided (from the compiled artifacts' plan.json)."""
+    out = []
+    for sd in seeds:
+        f = workdir / "artifacts" / "fastwam" / "quantwams" / f"seed{sd}" / "plan.json"
+        if not f.exists():
+            continue
+        for stream, sc in json.loads(f.read_text())["schedules"].items():
+            e = sc.get("evidence", {})
+            if sc.get("method") == "replay":
+                out.append(f"seed {sd} {stream}: synthetic incumbent {e.get('incumbent')}, replay top-K "
+                           f"{e.get('T_replay')}, protected {sc.get('protected_steps')} "
+                           f"({e.get('audit', {}).get('decision', 'no audit recorded')})")
+    return out
 
 
 def _safe_unit(u, a):

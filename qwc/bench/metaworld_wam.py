@@ -31,7 +31,7 @@ from typing import Callable, Dict, Optional, Sequence
 import numpy as np
 import torch
 
-from .wam_adapter import LATENT_CHANNELS, LATENT_HW, encode_frames
+from .wam_adapter import LATENT_CHANNELS, LATENT_HW, _model_device, encode_frames
 
 __all__ = ["CONFIG", "PROPRIO_DIM", "ACTION_SCALE", "POS_CENTER", "POS_SCALE", "VIDEO_STRIDE", "CONTEXT_SEED",
            "seeds_for", "task_context", "contexts_for", "proprio_from_state", "normalize_actions",
@@ -105,14 +105,6 @@ def denormalize_actions(a) -> torch.Tensor:
 # --------------------------------------------------------------------------------------------------------------------
 # Policy and closed loop
 # --------------------------------------------------------------------------------------------------------------------
-
-def _model_device(model) -> torch.device:
-    for p in model.parameters():
-        return p.device
-    for b in model.buffers():
-        return b.device
-    return torch.device("cpu")
-
 
 def policy_obs(obs: Dict[str, np.ndarray], task: str, cfg_or_model, device=None) -> Dict[str, torch.Tensor]:
     """Batched Meta-World observation (image [B, 64, 64, 3], state [B, 39]) -> FastWAMPlugin.policy's inputs."""

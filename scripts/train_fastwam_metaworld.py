@@ -23,7 +23,6 @@ from __future__ import annotations
 import argparse
 import copy
 import json
-import math
 import os
 import platform
 import sys
@@ -35,6 +34,7 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
 from qwc.bench import metaworld_wam as M  # noqa: E402
+from qwc.bench.training import ema_update, make_optimizer, optimizer_step, warmup_cosine_lr  # noqa: E402
 
 
 def parse_args(argv=None):
@@ -95,17 +95,10 @@ def main(argv=None):
 
     model = plugin.build(args.config, seed=args.seed).train()
     ema = copy.deepcopy(model).eval().requires_grad_(False) if args.ema > 0 else model
-    decay, no_decay = [], []
-    for n, p in model.named_parameters():
-        (no_decay if p.ndim < 2 or "modulation" in n or "norm" in n else decay).append(p)
-    opt = torch.optim.AdamW([{"params": decay, "weight_decay": args.weight_decay},
-                             {"params": no_decay, "weight_decay": 0.0}], lr=args.lr, betas=(0.9, 0.99))
+    opt = make_optimizer(model, args.lr, args.weight_decay)
 
     def lr_at(step):
-        if step < args.warmup:
-            return args.lr * (step + 1) / args.warmup
-        q = (step - args.warmup) / max(args.steps - args.warmup, 1)
-        return args.lr * (args.min_lr_frac + (1 - args.min_lr_frac) * 0.5 * (1 + math.cos(math.pi * min(q, 1.0))))
+        return warmup_cosine_lr(step, args.lr, args.warmup, args.steps, args.min_lr_frac)
 
     gen = torch.Generator().manual_seed(args.seed * 7919 + 1)
     val_seeds = M.seeds_for("val", args.val_episodes)
@@ -137,18 +130,10 @@ def main(argv=None):
         idx = rng.integers(0, len(tt), args.batch)
         batch = M.training_batch(M.training_examples(demos, traj[idx], tt[idx], cfg.chunk, M.VIDEO_STRIDE,
                                                      cfg.latent_frames - 1), args.task, cfg)
-        for g in opt.param_groups:
-            g["lr"] = lr_at(step)
         losses = plugin.loss(model, batch, generator=gen)
-        opt.zero_grad(set_to_none=True)
-        losses["total"].backward()
-        gn = torch.nn.utils.clip_grad_norm_(model.parameters(), args.clip)
-        opt.step()
+        gn = optimizer_step(opt, model, losses["total"], lr_at(step), args.clip)
         if args.ema > 0:
-            d = min(args.ema, (1 + step) / (10 + step))
-            with torch.no_grad():
-                for pe, pm in zip(ema.parameters(), model.parameters()):
-                    pe.lerp_(pm, 1 - d)
+            ema_update(ema, model, args.ema, step)
         rec = {k: float(v.detach()) for k, v in losses.items()}
         if args.budget_minutes and step == 29:
             per = (time.time() - t_train0) / 30

@@ -29,7 +29,6 @@ from __future__ import annotations
 import argparse
 import copy
 import json
-import math
 import os
 import platform
 import sys
@@ -41,6 +40,7 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
 from qwc.bench import wam_adapter as W  # noqa: E402
+from qwc.bench.training import ema_update, make_optimizer, optimizer_step, warmup_cosine_lr  # noqa: E402
 from qwc.bench.demos import collect_demos  # noqa: E402
 from qwc.bench.push2d import data_roles, rollout, train_seeds  # noqa: E402
 
@@ -212,17 +212,10 @@ def main(argv=None):
     model = plugin.load(args.init, args.config) if args.init else plugin.build(args.config, seed=args.seed)
     model = model.to(device).train()
     ema = copy.deepcopy(model).eval().requires_grad_(False) if args.ema > 0 else model
-    decay, no_decay = [], []
-    for n, p in model.named_parameters():
-        (no_decay if p.ndim < 2 or "modulation" in n or "norm" in n else decay).append(p)
-    opt = torch.optim.AdamW([{"params": decay, "weight_decay": args.weight_decay},
-                             {"params": no_decay, "weight_decay": 0.0}], lr=args.lr, betas=(0.9, 0.99))
+    opt = make_optimizer(model, args.lr, args.weight_decay)
 
     def lr_at(step):
-        if step < args.warmup:
-            return args.lr * (step + 1) / args.warmup
-        q = (step - args.warmup) / max(args.steps - args.warmup, 1)
-        return args.lr * (args.min_lr_frac + (1 - args.min_lr_frac) * 0.5 * (1 + math.cos(math.pi * min(q, 1.0))))
+        return warmup_cosine_lr(step, args.lr, args.warmup, args.steps, args.min_lr_frac)
 
     gen = torch.Generator(device=device).manual_seed(args.seed * 7919 + 1)
     hist, best, evals = [], None, []
@@ -258,18 +251,10 @@ def main(argv=None):
     while step < args.steps:
         ex = sampler.batch(args.batch)
         batch = W.training_batch(ex, cfg, device)
-        for g in opt.param_groups:
-            g["lr"] = lr_at(step)
         losses = plugin.loss(model, batch, generator=gen)
-        opt.zero_grad(set_to_none=True)
-        losses["total"].backward()
-        gn = torch.nn.utils.clip_grad_norm_(model.parameters(), args.clip)
-        opt.step()
+        gn = optimizer_step(opt, model, losses["total"], lr_at(step), args.clip)
         if args.ema > 0:
-            d = min(args.ema, (1 + step) / (10 + step))
-            with torch.no_grad():
-                for pe, pm in zip(ema.parameters(), model.parameters()):
-                    pe.lerp_(pm, 1 - d)
+            ema_update(ema, model, args.ema, step)
         rec = {k: float(v.detach()) for k, v in losses.items()}
         if args.budget_minutes and step == 99:
             per = (time.time() - t_train0) / 100

@@ -4,7 +4,8 @@
 #
 #   bash scripts/gpu_sweep_push2d.sh start BUDGET_MIN      # launch the variants below (setsid, logs in runs/sweep)
 #   bash scripts/gpu_sweep_push2d.sh wait SECONDS DEST     # print progress until all finished or SECONDS passed;
-#                                                          # copy every finished .pt/.json and one log to DEST
+#                                                          # copy every finished .pt/.json (an unfinished run's
+#                                                          # best-so-far as NAME.partial.pt) and the logs to DEST
 set -u
 cd "$(dirname "$0")/.."
 RUNS=runs/sweep
@@ -15,6 +16,7 @@ VARIANTS=(
 # SWEEP_VARIANTS="name|args;name|args" replaces the list above
 if [ -n "${SWEEP_VARIANTS:-}" ]; then IFS=';' read -r -a VARIANTS <<< "$SWEEP_VARIANTS"; fi
 EVALS=${SWEEP_EVALS:-6}
+DEMOS=${SWEEP_DEMOS:-2000}   # expert trajectories per task
 case "$1" in
 start)
   budget=$2; mkdir -p $RUNS
@@ -23,7 +25,7 @@ start)
     # shellcheck disable=SC2086
     setsid nohup python scripts/train_fastwam_push2d.py --device cuda --threads 4 --budget-minutes "$budget" \
       --time-limit "$(python -c "print($budget + 1)")" --evals $EVALS --val-episodes 64 --final-episodes 256 \
-      --demos-short 2000 --demos-long 2000 --no-progress $args --out $RUNS/$name.pt \
+      --demos-short "$DEMOS" --demos-long "$DEMOS" --no-progress $args --out $RUNS/$name.pt \
       > $RUNS/$name.log 2>&1 < /dev/null &
     echo "started $name: $args"
   done ;;
@@ -37,8 +39,9 @@ wait)
     sleep 20
   done
   for v in "${VARIANTS[@]}"; do
-    name=${v%%|*}; echo "== $name"; grep -E "ms/step|eval step|success|saved|Error|error" $RUNS/$name.log | tail -14
-    grep -q "^saved .*metadata" $RUNS/$name.log && cp $RUNS/$name.pt $RUNS/$name.json "$dest"/
+    name=${v%%|*}; echo "== $name"; grep -E "ms/step|eval step|dagger step|success|saved|Error|error" $RUNS/$name.log | tail -14
+    if grep -q "^saved .*metadata" $RUNS/$name.log; then cp $RUNS/$name.pt $RUNS/$name.json "$dest"/
+    elif [ -f $RUNS/$name.pt ]; then cp $RUNS/$name.pt "$dest"/$name.partial.pt; fi   # best so far, if cut off
   done
   tail -n 40 $RUNS/*.log > "$dest"/sweep.log ;;
 *) echo "usage: $0 start BUDGET_MIN | wait SECONDS DEST" >&2; exit 2 ;;

@@ -46,6 +46,7 @@ from qwc.bench.push2d import data_roles, rollout, train_seeds  # noqa: E402
 
 VAL_PROTOCOL_SEED = 7
 TRAIN_OFFSET = W.TRAIN_SEED_OFFSET   # training demos start above every D_cal draw
+DAGGER_OFFSET = 500_000              # DAgger rounds' training seeds: far above any demo count used
 
 
 def parse_args(argv=None):
@@ -69,6 +70,11 @@ def parse_args(argv=None):
                     help="chunk labels: the expert's clean open-loop chunk from each visited state, or the noisy "
                          "trajectory's own next expert labels (ChunkDataset)")
     ap.add_argument("--long-frac", type=float, default=0.6, help="fraction of each batch from push_long")
+    ap.add_argument("--dagger-rounds", type=int, default=0,
+                    help="DAgger: this many times during training (evenly spaced), roll out the EMA model on fresh "
+                         "training seeds, label every visited state with the expert's chunk and add the examples")
+    ap.add_argument("--dagger-episodes", type=int, default=512, help="DAgger trajectories per task and round")
+    ap.add_argument("--dagger-noise", default="0.0,0.1", help="noise stds on the driven actions, cycled")
     ap.add_argument("--eval-every", type=int, default=1000)
     ap.add_argument("--evals", type=int, default=0, help="instead of --eval-every: this many evaluations in all")
     ap.add_argument("--define-config", default=None, metavar="JSON",
@@ -131,24 +137,35 @@ class Sampler:
     gathered there (several GB; for a GPU, where rendering on the fly would starve it)."""
 
     def __init__(self, data, long_frac, seed, preload=None):
-        self.data, self.long_frac = data, long_frac
+        self.data, self.long_frac = {}, long_frac
         self.rng = np.random.default_rng([seed, 0x5A])
-        self.dev = None
-        if preload is not None:
-            self.dev = torch.device(preload)
-            self.gpu = {}
-            for task, ex in data.items():
-                n = len(ex["t"])
-                fr = torch.cat([torch.from_numpy(np.concatenate(
-                    [(r := W.render_examples(ex, np.arange(i, min(i + 2048, n))))["frames"], r["future_frames"]], 1))
-                    .to(self.dev) for i in range(0, n, 2048)])
-                self.gpu[task] = {"frames": fr, "proprio": torch.from_numpy(ex["proprio"]).to(self.dev),
-                                  "actions": torch.from_numpy(ex["actions"]).to(self.dev),
-                                  "task_id": int(ex["task_id"][0])}
+        self.dev = None if preload is None else torch.device(preload)
+        self.gpu = {}
+        if self.dev is not None:
             self.gen = torch.Generator(device=self.dev).manual_seed(seed * 31 + 7)
+        for task, ex in data.items():
+            self.add(task, ex)
+
+    def add(self, task, ex):
+        """Append examples (collect_chunk_examples layout) of ``task``; rendered onto the device when preloading."""
+        keys = ("state", "future_states", "goals", "proprio", "actions", "task_id")
+        new = {k: ex[k] for k in keys}
+        old = self.data.get(task)
+        self.data[task] = new if old is None else {k: np.concatenate([old[k], new[k]]) for k in keys}
+        if self.dev is None:
+            return
+        n = len(new["proprio"])
+        fr = torch.cat([torch.from_numpy(np.concatenate(
+            [(r := W.render_examples(new, np.arange(i, min(i + 2048, n))))["frames"], r["future_frames"]], 1))
+            .to(self.dev) for i in range(0, n, 2048)])
+        g = {"frames": fr, "proprio": torch.from_numpy(new["proprio"]).to(self.dev),
+             "actions": torch.from_numpy(new["actions"]).to(self.dev), "task_id": int(new["task_id"][0])}
+        if task in self.gpu:
+            g = {k: (torch.cat([self.gpu[task][k], v]) if torch.is_tensor(v) else v) for k, v in g.items()}
+        self.gpu[task] = g
 
     def sizes(self):
-        return {k: int(len(v["t"])) for k, v in self.data.items()}
+        return {k: int(len(v["proprio"])) for k, v in self.data.items()}
 
     def counts(self, n):
         n_long = int(round(n * self.long_frac))
@@ -167,10 +184,31 @@ class Sampler:
                             "actions": g["actions"][idx],
                             "task_id": torch.full((m,), g["task_id"], dtype=torch.long, device=self.dev)})
             else:
-                out.append(W.render_examples(self.data[task], self.rng.integers(0, len(self.data[task]["t"]), m)))
+                out.append(W.render_examples(self.data[task], self.rng.integers(0, len(self.data[task]["proprio"]), m)))
         if self.dev is not None:
             return {k: torch.cat([o[k] for o in out]) for k in out[0]}
         return {k: np.concatenate([o[k] for o in out]) for k in out[0]}
+
+
+def dagger_round(args, plugin, model, sampler, cfg, seed_offset):
+    """Roll the model out on fresh training seeds of both tasks (noisy driven actions), label with expert chunks, add
+    the examples to the sampler. Returns the round's record (the driver's success on these seeds included)."""
+    noise = [float(x) for x in args.dagger_noise.split(",")]
+    vstride = cfg.chunk // (cfg.latent_frames - 1)
+    n = args.dagger_episodes
+    rec, off = {}, seed_offset
+    policy = W.make_policy_fn(plugin, model, seed=42)
+    for task in ("push_short", "push_long"):
+        seeds = train_seeds(n, off)
+        off += n
+        stds = np.array([noise[i % len(noise)] for i in range(n)])
+        with torch.no_grad():
+            ex = W.collect_chunk_examples(task, seeds, stds, cfg.chunk, vstride, progress=not args.no_progress,
+                                          driver=policy, execute_steps=args.execute_steps)
+        sampler.add(task, ex)
+        rec[task] = {"seeds": [int(seeds[0]), int(seeds[-1])], "examples": int(len(ex["t"])),
+                     "driver_success": float(ex["success"].mean())}
+    return rec, off
 
 
 def evaluate_val(plugin, model, episodes, execute_steps, progress):
@@ -233,7 +271,7 @@ def main(argv=None):
         r = evaluate_val(plugin, ema, args.val_episodes, args.execute_steps, progress=False)
         score = float(np.mean([v["success"] for v in r.values()]))
         entry = {"step": step, "score": score, **{k: v["success"] for k, v in r.items()},
-                 "final_dist": {k: v["final_dist"] for k, v in r.items()}, "train_minutes": (time.time() - t_train0 - t_eval) / 60}
+                 "final_dist": {k: v["final_dist"] for k, v in r.items()}, "train_minutes": (time.time() - t_train0 - t_eval - t_dagger) / 60}
         evals.append(entry)
         if best is None or score >= best["score"]:
             best = {"step": step, "score": score, "val": r,
@@ -247,8 +285,30 @@ def main(argv=None):
         (bar.write if bar is not None else print)(msg)
         model.train()
 
+    dagger, dagger_off, t_dagger = [], DAGGER_OFFSET, 0.0
+
+    def dagger_due(step):
+        r = args.dagger_rounds
+        return r > 0 and len(dagger) < r and step >= (len(dagger) + 1) * args.steps // (r + 1) \
+            and not (args.budget_minutes and step < 100)
+
+    def do_dagger(step):
+        nonlocal dagger_off, t_dagger
+        td = time.time()
+        ema.eval()
+        rec, dagger_off = dagger_round(args, plugin, ema, sampler, cfg, dagger_off)
+        rec = {"step": step, **rec, "examples_now": sampler.sizes(), "seconds": round(time.time() - td, 1)}
+        dagger.append(rec)
+        t_dagger += time.time() - td
+        (bar.write if bar is not None else print)(
+            f"[dagger step {step}] driver success short {rec['push_short']['driver_success']:.3f} "
+            f"long {rec['push_long']['driver_success']:.3f}; examples {rec['examples_now']} ({rec['seconds']}s)")
+        model.train()
+
     step = 0
     while step < args.steps:
+        if dagger_due(step):
+            do_dagger(step)
         ex = sampler.batch(args.batch)
         batch = W.training_batch(ex, cfg, device)
         losses = plugin.loss(model, batch, generator=gen)
@@ -273,11 +333,11 @@ def main(argv=None):
         if (step + 1) % args.eval_every == 0 and step + 1 < args.steps and not (args.budget_minutes and step < 100):
             do_eval(step + 1)
         step += 1
-        if args.time_limit and (time.time() - t_train0 - t_eval) > args.time_limit * 60:
+        if args.time_limit and (time.time() - t_train0 - t_eval - t_dagger) > args.time_limit * 60:
             (bar.write if bar is not None else print)(f"time limit reached at step {step}")
             break
     steps_done = step
-    t_train = time.time() - t_train0 - t_eval
+    t_train = time.time() - t_train0 - t_eval - t_dagger
     do_eval(steps_done)
     if bar is not None:
         bar.close()
@@ -295,10 +355,13 @@ def main(argv=None):
         "torch": torch.__version__, "python": platform.python_version(), "machine": platform.machine(),
         "steps": steps_done, "best_step": best["step"], "parameters": sum(p.numel() for p in model.parameters()),
         "data": {"train_seed_offset": TRAIN_OFFSET, "demos": demo_stats, "examples": sampler.sizes(),
-                 "noise_stds": args.noise, "labels": args.labels},
+                 "noise_stds": args.noise, "labels": args.labels,
+                 "dagger": {"rounds": dagger, "episodes_per_task": args.dagger_episodes, "noise_stds": args.dagger_noise,
+                            "seed_offset": DAGGER_OFFSET}},
         "final_losses": {k: float(np.mean([h[k] for h in hist[-10:]])) for k in ("video", "action", "total")},
         "loss_history": hist[::max(1, len(hist) // 60)],
         "timing_s": {"demos": round(t_demos, 1), "train": round(t_train, 1), "eval": round(t_eval, 1),
+                     "dagger": round(t_dagger, 1),
                      "total": round(time.time() - t_start, 1)},
         "validation": {"protocol_seed": VAL_PROTOCOL_SEED, "role": "val", "episodes_per_task": args.val_episodes,
                        "execute_steps": args.execute_steps, "history": evals, "best": best["val"]},

@@ -246,7 +246,9 @@ def chunk_examples(demos, traj: Sequence[int], t: Sequence[int], horizon: int = 
 
 
 def collect_chunk_examples(task, seeds: Sequence[int], noise_std=0.0, horizon: int = 16,
-                           video_stride: int = VIDEO_STRIDE, progress: bool = False) -> Dict[str, np.ndarray]:
+                           video_stride: int = VIDEO_STRIDE, progress: bool = False,
+                           driver: Optional[Callable[[Dict[str, np.ndarray]], np.ndarray]] = None,
+                           execute_steps: int = 8) -> Dict[str, np.ndarray]:
     """DART-style data with *expert-chunk* labels, as flat per-example arrays (one example per visited state).
 
     The trajectories are run like :func:`qwc.bench.demos.collect_demos` (executed action = clean expert action +
@@ -255,6 +257,11 @@ def collect_chunk_examples(task, seeds: Sequence[int], noise_std=0.0, horizon: i
     copy of the full state), and the future frames are the states of that clean rollout at ``t + video_stride * j``.
     So the label is a deterministic function of the state (a trajectory's own later labels are not: they answer the
     noise injected after t). With ``noise_std = 0`` the labels equal the demo's own next actions.
+
+    With a ``driver`` (a :func:`qwc.bench.push2d.rollout` chunk policy, e.g. :func:`make_policy_fn` of the model being
+    trained) the executed actions are the driver's instead of the expert's, in the released loop's rhythm (a chunk
+    every ``execute_steps`` steps, called on the whole batch), plus the same noise: DAgger, the states the *learner*
+    visits, labelled by the expert. ``success`` / ``lengths`` then describe the driver's episodes.
 
     Returns ``state`` [M, 2 + 2K] (agent xy, puck xys at t), ``future_states`` [M, F-1, 2 + 2K], ``goals`` [M, K, 2],
     ``proprio`` [M, 4], ``actions`` [M, horizon, 2], ``traj`` [M], ``t`` [M], ``task_id`` [M], and per trajectory
@@ -292,7 +299,15 @@ def collect_chunk_examples(task, seeds: Sequence[int], noise_std=0.0, horizon: i
         rec["actions"].append(np.stack(acts, axis=1).astype(np.float32))
         rec["traj"].append(live)
         rec["t"].append(np.full(len(live), t))
-        label = expert_action(state)
+        if driver is None:
+            label = expert_action(state)
+        else:
+            if t % execute_steps == 0:
+                chunk = np.asarray(driver(_driver_obs(state, spec)), np.float64)
+                if chunk.shape[:1] + chunk.shape[2:] != (n, 2) or chunk.shape[1] < execute_steps:
+                    raise ValueError(f"collect_chunk_examples: driver returned chunks of shape {chunk.shape}; "
+                                     f"expected [{n}, >= {execute_steps}, 2]")
+            label = chunk[:, t % execute_steps]
         eps = np.stack([r.standard_normal(2) for r in rngs])
         state = step_state(state, _clip_norm(label + noise[:, None] * eps))
         t += 1
@@ -305,6 +320,14 @@ def collect_chunk_examples(task, seeds: Sequence[int], noise_std=0.0, horizon: i
     out["task_id"] = np.full(len(out["traj"]), spec.task_id, np.int64)
     out.update(seeds=np.asarray(seeds, np.int64), success=state.success.copy(), lengths=state.t.copy())
     return out
+
+
+def _driver_obs(state, spec) -> Dict[str, np.ndarray]:
+    """The observation a rollout policy sees (Push2DEnv.observe's fields, ``frames`` with one frame)."""
+    from .push2d import render
+    img = render(state.agent, state.pucks, state.goals)
+    return {"image": img, "frames": img[:, None], "proprio": np.concatenate([state.agent, state.vel], 1).astype(np.float32),
+            "task_id": np.full(state.batch_size, spec.task_id, np.int64), "t": state.t.copy(), "active": ~state.done}
 
 
 def render_examples(ex: Dict[str, np.ndarray], idx=None) -> Dict[str, np.ndarray]:

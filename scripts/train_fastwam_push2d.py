@@ -158,11 +158,24 @@ class Sampler:
         fr = torch.cat([torch.from_numpy(np.concatenate(
             [(r := W.render_examples(new, np.arange(i, min(i + 2048, n))))["frames"], r["future_frames"]], 1))
             .to(self.dev) for i in range(0, n, 2048)])
-        g = {"frames": fr, "proprio": torch.from_numpy(new["proprio"]).to(self.dev),
+        g = {"frames": [fr], "proprio": torch.from_numpy(new["proprio"]).to(self.dev),
              "actions": torch.from_numpy(new["actions"]).to(self.dev), "task_id": int(new["task_id"][0])}
-        if task in self.gpu:
-            g = {k: (torch.cat([self.gpu[task][k], v]) if torch.is_tensor(v) else v) for k, v in g.items()}
+        if task in self.gpu:   # frames stay in parts: concatenating would need twice their memory for a moment
+            old = self.gpu[task]
+            g = {"frames": old["frames"] + g["frames"], "proprio": torch.cat([old["proprio"], g["proprio"]]),
+                 "actions": torch.cat([old["actions"], g["actions"]]), "task_id": g["task_id"]}
         self.gpu[task] = g
+
+    @staticmethod
+    def _gather(parts, idx):
+        """parts[...] concatenated, then [idx], without concatenating."""
+        out = parts[0].new_empty((len(idx),) + parts[0].shape[1:])
+        start = 0
+        for p in parts:
+            sel = (idx >= start) & (idx < start + len(p))
+            out[sel] = p[idx[sel] - start]
+            start += len(p)
+        return out
 
     def sizes(self):
         return {k: int(len(v["proprio"])) for k, v in self.data.items()}
@@ -179,7 +192,7 @@ class Sampler:
             if self.dev is not None:
                 g = self.gpu[task]
                 idx = torch.randint(0, len(g["proprio"]), (m,), generator=self.gen, device=self.dev)
-                f = g["frames"][idx]
+                f = self._gather(g["frames"], idx)
                 out.append({"frames": f[:, :1], "future_frames": f[:, 1:], "proprio": g["proprio"][idx],
                             "actions": g["actions"][idx],
                             "task_id": torch.full((m,), g["task_id"], dtype=torch.long, device=self.dev)})

@@ -91,7 +91,9 @@ def test_random_and_zero_policies_fail(task):
 
 
 def test_crude_policy_worse_on_long():
-    """Precision matters: a coarsely quantised or very noisy expert fails clearly more often."""
+    """A very noisy expert fails clearly more often. A 3-level-quantised one does not: the expert replans every step
+    and counts a puck within 0.7 tol as placed, so actuation resolution alone is not what push2d tests (it was while
+    the expert insisted on 0.35 tol: 0.92); a learned chunk policy's errors are systematic (docs/push2d.md)."""
     seeds = list(range(4000, 4100))
     expert = _run_expert("push_long", seeds).success.mean()
     quant3 = _run_expert("push_long", seeds, quant_levels=3).success.mean()
@@ -99,7 +101,7 @@ def test_crude_policy_worse_on_long():
     print(f"\n[push2d] push_long success over 100 seeds: expert {expert:.2f}  "
           f"3-level-quantised expert {quant3:.2f}  expert+N(0,1) noise {noisy:.2f}")
     assert expert >= 0.95
-    assert quant3 <= expert - 0.1
+    assert quant3 >= 0.95
     assert noisy <= expert - 0.3
 
 

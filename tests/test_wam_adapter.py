@@ -152,3 +152,48 @@ def test_expert_chunk_labels():
     s.agent[:] = noisy["state"][i, :2]
     s.pucks[:] = noisy["state"][i, 2:].reshape(1, -1, 2)
     assert np.allclose(P.expert_action(s)[0], noisy["actions"][i, 0], atol=1e-4)
+
+
+def test_dagger_driver_executes_the_driver_and_labels_with_the_expert():
+    """With a driver, the visited states are the driver's (here: standing still), called every execute_steps steps on
+    the whole batch, and every visited state is still labelled with the clean expert chunk from it."""
+    seeds = [31, 32, 33]
+    calls = []
+
+    def still(obs):
+        calls.append((int(obs["t"][0]), obs["image"].shape, obs["proprio"].shape))
+        return np.zeros((len(obs["t"]), 16, 2))
+
+    ex = W.collect_chunk_examples("push_short", seeds, 0.0, driver=still, execute_steps=8)
+    T = P.get_task("push_short").max_steps
+    assert not ex["success"].any() and (ex["lengths"] == T).all() and len(ex["t"]) == len(seeds) * T
+    assert [c[0] for c in calls] == list(range(0, T, 8))
+    assert calls[0][1] == (3, 64, 64, 3) and calls[0][2] == (3, 4)
+    s0 = P.initial_states(seeds, "push_short")
+    first = W.collect_chunk_examples("push_short", seeds, 0.0)
+    for j in range(len(seeds)):
+        rows = np.flatnonzero(ex["traj"] == j)
+        assert np.allclose(ex["state"][rows, :2], s0.agent[j], atol=1e-6)     # never moved
+        rows = rows[ex["t"][rows] < T - 16]     # later chunks run into the horizon (the expert stops there)
+        f0 = np.flatnonzero((first["traj"] == j) & (first["t"] == 0))[0]
+        assert np.allclose(ex["actions"][rows], first["actions"][f0], atol=1e-6)  # the expert's chunk from that state
+
+
+def test_dagger_driver_bad_chunks_fail_loudly():
+    with pytest.raises(ValueError, match="driver returned chunks of shape"):
+        W.collect_chunk_examples("push_short", [1, 2], 0.0, driver=lambda o: np.zeros((2, 4, 2)), execute_steps=8)
+
+
+def test_training_sampler_gathers_parts_like_one_tensor():
+    """The training script keeps preloaded frames in parts (DAgger appends); gathering must equal indexing the
+    concatenation."""
+    import importlib.util
+    from pathlib import Path
+    path = Path(__file__).resolve().parents[1] / "scripts" / "train_fastwam_push2d.py"
+    spec = importlib.util.spec_from_file_location("train_fastwam_push2d", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    g = torch.Generator().manual_seed(0)
+    parts = [torch.randint(0, 255, (n, 3, 2, 2), generator=g, dtype=torch.uint8) for n in (5, 1, 7)]
+    idx = torch.randint(0, 13, (40,), generator=g)
+    assert torch.equal(mod.Sampler._gather(parts, idx), torch.cat(parts)[idx])

@@ -10,7 +10,9 @@ from .dynamics import _clip_norm, step_state
 from .state import Push2DState
 from .tasks import MAX_STEP, R_CONTACT, get_task
 
-_EXPERT_TOL_FRAC = 0.35   # expert aims for |puck-goal| <= 0.35 * tol before moving on
+_EXPERT_TOL_FRAC = 0.7    # a puck this close (x tol) counts as placed: the expert moves on (next puck, withdraw).
+# Its pushes still aim at distance 0. Was 0.35: a learner that lands pucks at ~0.75 tol then imitated "keep refining"
+# forever and never started the second puck of push_long (docs/push2d.md).
 _PUSH_COS = np.cos(np.deg2rad(22.0))
 _PRE_GAP = 0.02           # stand-off behind the puck before pushing
 _CLEAR = R_CONTACT + 0.012  # agent keeps this distance from pucks while navigating
@@ -29,7 +31,7 @@ def expert_action(state: Push2DState) -> np.ndarray:
     """Scripted expert, batched: normalised actions [B, 2] (norm <= 1).
 
     Stateless (a function of the current state only, so it can label any visited state, e.g.
-    for DART). Target = the first puck (in task order) that is not within 0.35*tol of its goal.
+    for DART). Target = the first puck (in task order) that is not within 0.7*tol of its goal.
     Navigation mode: walk to a stand-off point behind the puck on the goal line, circling around
     any puck in the way. Push mode (agent behind the puck within 22 deg of the goal line):
     move so that the contact point after the move puts the puck exactly on the line, advancing

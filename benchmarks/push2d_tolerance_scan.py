@@ -4,8 +4,9 @@
     python benchmarks/push2d_tolerance_scan.py [--tols 0.015,0.02,0.025,0.03] [--seeds 100]
 
 For each tolerance, the success rate over seeds 4000.. of the scripted expert, of the expert with its actions
-quantised to 3 levels per axis, and of the expert with N(0, 0.5) action noise, on both tasks (the figures behind the
-choice of tolerance in docs/push2d.md). The tolerance is swapped in this process only.
+quantised to 3 levels per axis, of the expert with N(0, 0.5) action noise, and of the expert's 16-step chunks with
+N(0, 0.5) added after planning, executed 8 at a time (the released loop), on both tasks (the figures behind the choice
+of tolerance in docs/push2d.md). The tolerance is swapped in this process only.
 """
 from __future__ import annotations
 
@@ -30,6 +31,19 @@ def run_expert(task, seeds, noise_std=0.0, quant_levels=None, seed=0):
     return s
 
 
+def run_noisy_chunks(task, seeds, noise_std, execute_steps=8, seed=0):
+    """The expert's open-loop 16-step chunks with N(0, noise_std) added *after* planning (errors the plan does not
+    know of, as a learned chunk policy's are), executed ``execute_steps`` at a time: the released Fast-WAM loop."""
+    policy = P.ExpertChunkPolicy(task, 16)
+    rng = np.random.default_rng(seed)
+
+    def noisy(obs):
+        c = policy(obs)
+        return c + noise_std * rng.standard_normal(c.shape)
+
+    return P.rollout(noisy, task, seeds, execute_steps=execute_steps, privileged=True, progress=False)
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--tols", default="0.015,0.02,0.025,0.03")
@@ -37,7 +51,8 @@ def main(argv=None):
     a = ap.parse_args(argv)
     seeds = list(range(4000, 4000 + a.seeds))
     original = dict(T.TASKS)
-    print(f"{'tol':>6} {'task':<11} {'expert':>7} {'3-level':>8} {'noise 0.5':>10} {'median steps':>13}")
+    print(f"{'tol':>6} {'task':<11} {'expert':>7} {'3-level':>8} {'noise 0.5':>10} {'chunks+noise 0.5':>17} "
+          f"{'median steps':>13}")
     try:
         for tol in [float(x) for x in a.tols.split(",")]:
             for k in original:
@@ -46,8 +61,10 @@ def main(argv=None):
                 e = run_expert(task, seeds)
                 q = run_expert(task, seeds, quant_levels=3)
                 n = run_expert(task, seeds, noise_std=0.5, seed=1)
+                c = run_noisy_chunks(task, seeds, 0.5)
                 med = np.median(e.steps_to_success[e.success]) if e.success.any() else float("nan")
                 print(f"{tol:6.3f} {task:<11} {e.success.mean():7.2f} {q.success.mean():8.2f} {n.success.mean():10.2f} "
+                      f"{c['success'].mean():17.2f} "
                       f"{med:9.0f}/{original[task].max_steps}")
     finally:
         T.TASKS.update(original)

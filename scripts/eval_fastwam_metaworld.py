@@ -27,7 +27,6 @@ import time
 
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
 
-import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
 from qwc.bench import metaworld_wam as M  # noqa: E402
@@ -69,26 +68,12 @@ def main(argv=None):
         info = {"artifact": out, "calibration": art.manifest["calibration"], "compile_s": round(time.time() - tc, 1),
                 "descriptors": {k: v for k, v in art.plan.descriptors.items() if not isinstance(v, (dict, list))}}
     model.eval()
-    per_seed = []
-    for ps in [int(s) for s in args.protocol_seeds.split(",")]:
-        ts = time.time()
-        seeds = M.seeds_for("test", args.episodes, ps)
-        r = M.rollout_wam(M.make_policy_fn(plugin, model, args.task, seed=42), args.task, seeds, args.execute_steps,
-                          args.max_steps)
-        sts = r["steps_to_success"][r["success"]]
-        per_seed.append({"protocol_seed": ps, "seeds": [seeds[0], seeds[-1]], "success": float(r["success"].mean()),
-                         "steps_to_success": float(sts.mean()) if len(sts) else None,
-                         "outcomes": "".join("1" if s else "0" for s in r["success"]),
-                         "policy_calls": r["policy_calls"], "wall_s": round(time.time() - ts, 1)})
-        print(f"{args.recipe} protocol seed {ps}: success {per_seed[-1]['success']:.3f} "
-              f"({per_seed[-1]['wall_s']}s)", flush=True)
-    sv = [e["success"] for e in per_seed]
-    res = {"task": args.task, "recipe": args.recipe, "checkpoint": args.checkpoint, "episodes_per_seed": args.episodes,
-           "max_steps": args.max_steps, "execute_steps": args.execute_steps, "noise_seed": 42,
-           "success_mean": float(np.mean(sv)), "success_std": float(np.std(sv, ddof=1)) if len(sv) > 1 else 0.0,
-           "success_per_seed": sv, "per_seed": per_seed, "wall_s": round(time.time() - t0, 1),
-           "command": "python " + " ".join([os.path.relpath(__file__)] + (sys.argv[1:] if argv is None else argv)),
-           **info}
+    res = M.evaluate(model, plugin, args.task, args.episodes, [int(s) for s in args.protocol_seeds.split(",")],
+                     args.execute_steps, args.max_steps, progress=False)
+    res.update(recipe=args.recipe, checkpoint=args.checkpoint, max_steps=args.max_steps, wall_s=round(time.time() - t0, 1),
+               command="python " + " ".join([os.path.relpath(__file__)] + (sys.argv[1:] if argv is None else argv)),
+               **info)
+    sv = res["success_per_seed"]
     print(f"{args.task} {args.recipe}: success {res['success_mean']:.3f} +- {res['success_std']:.3f} over "
           f"{len(sv)} seeds x {args.episodes} episodes {sv} ({res['wall_s']}s)", flush=True)
     if args.json:

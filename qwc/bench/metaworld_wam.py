@@ -35,7 +35,8 @@ from .wam_adapter import LATENT_CHANNELS, LATENT_HW, _model_device, encode_frame
 
 __all__ = ["CONFIG", "PROPRIO_DIM", "ACTION_SCALE", "POS_CENTER", "POS_SCALE", "VIDEO_STRIDE", "CONTEXT_SEED",
            "seeds_for", "task_context", "contexts_for", "proprio_from_state", "normalize_actions",
-           "denormalize_actions", "policy_obs", "make_policy_fn", "rollout_wam", "collect_dart_demos",
+           "denormalize_actions", "policy_obs", "make_policy_fn", "rollout_wam", "evaluate", "TASKS",
+           "collect_dart_demos",
            "training_examples", "training_batch", "calibration_set", "encode_frames", "LATENT_CHANNELS",
            "LATENT_HW"]
 
@@ -164,6 +165,51 @@ def rollout_wam(policy_fn, task: str, seeds: Sequence[int], execute_steps: int =
     finally:
         if own:
             batch.close()
+
+
+TASKS = ("reach-v3", "push-v3", "pick-place-v3", "drawer-open-v3", "button-press-v3")   # MT1 tasks with experts
+
+
+def evaluate(model, plugin, task: str = "reach-v3", episodes: int = 50, protocol_seeds: Sequence[int] = (42, 43, 44),
+             execute_steps: int = 8, max_steps: Optional[int] = 200, noise_seed: int = 42,
+             progress: bool = True) -> Dict:
+    """Closed-loop MT1 evaluation under the paper's protocol: per protocol seed the ``episodes`` test seeds
+    ``seeds_for("test", episodes, p)`` (disjoint from training, validation and calibration seeds, identical for every
+    method), in lockstep, noise seed fixed per call. Returns the push2d evaluation's keys that apply (success_mean,
+    success_std = sample std over seeds, success_per_seed, per_seed with outcomes, steps_to_success_mean)."""
+    import time
+    if task not in TASKS:
+        raise ValueError(f"unknown Meta-World task {task!r}; qwc's MT1 tasks: {list(TASKS)}")
+    if model.qwc_config != CONFIG and getattr(model, "qwc_artifact", None) is None:
+        raise ValueError(f"Meta-World needs a fastwam {CONFIG!r} model, got config {model.qwc_config!r}")
+    t0 = time.time()
+    bar = None
+    if progress:
+        from tqdm import tqdm
+        bar = tqdm(total=len(protocol_seeds), desc=f"eval metaworld {task}", leave=False)
+    per_seed = []
+    for ps in [int(x) for x in protocol_seeds]:
+        seeds = seeds_for("test", episodes, ps)
+        r = rollout_wam(make_policy_fn(plugin, model, task, seed=noise_seed), task, seeds, execute_steps, max_steps)
+        sts = r["steps_to_success"][r["success"]]
+        per_seed.append({"protocol_seed": ps, "episodes": len(seeds), "seeds": [seeds[0], seeds[-1]],
+                         "success": float(r["success"].mean()),
+                         "steps_to_success": float(sts.mean()) if len(sts) else None,
+                         "outcomes": "".join("1" if s else "0" for s in r["success"]),
+                         "policy_calls": int(r["policy_calls"])})
+        if bar is not None:
+            bar.update(1)
+            bar.set_postfix(success=f"{per_seed[-1]['success']:.3f}")
+    if bar is not None:
+        bar.close()
+    sv = [e["success"] for e in per_seed]
+    st = [e["steps_to_success"] for e in per_seed if e["steps_to_success"] is not None]
+    return {"benchmark": "metaworld", "task": task, "episodes_per_seed": int(episodes),
+            "protocol_seeds": [int(x) for x in protocol_seeds], "execute_steps": int(execute_steps),
+            "noise_seed": int(noise_seed), "horizon": max_steps,
+            "success_mean": float(np.mean(sv)), "success_std": float(np.std(sv, ddof=1)) if len(sv) > 1 else 0.0,
+            "success_per_seed": sv, "steps_to_success_mean": float(np.mean(st)) if st else None,
+            "per_seed": per_seed, "wall_s": round(time.time() - t0, 1)}
 
 
 # --------------------------------------------------------------------------------------------------------------------

@@ -51,6 +51,10 @@ def load_model(model_or_artifact, plugin=None, config: Optional[str] = None):
         return model, plugin or registry().arch(obj.plan.arch), {"kind": "artifact", "path": str(obj.path),
                                                                    "recipe": obj.manifest.get("recipe")}
     path = Path(obj)
+    if path.is_dir() and not (path / "manifest.json").is_file() and (path / "transformer" / "config.json").is_file():
+        plugin = plugin or registry().arch("lingbot_va")     # the diffusers folder layout of LingBot-VA
+        model = plugin.load(str(path), config)
+        return model, plugin, {"kind": "checkpoint", "path": str(path), "recipe": "fp32"}
     if path.is_dir():
         from . import load
         model = load(path, backend="emulator")
@@ -62,7 +66,8 @@ def load_model(model_or_artifact, plugin=None, config: Optional[str] = None):
         model = plugin.load(str(path), config)
         return model, plugin, {"kind": "checkpoint", "path": str(path), "recipe": "fp32"}
     from .errors import QwcError
-    raise QwcError(f"qwc eval: {obj} is neither an artifact directory nor a checkpoint file")
+    raise QwcError(f"qwc eval: {obj} is neither an artifact directory nor a checkpoint (a Fast-WAM .pt file or a "
+                   f"LingBot-VA folder with transformer/config.json)")
 
 
 def _held_out_obs(task: str, protocol_seed: int, trajectories: int):
@@ -82,29 +87,54 @@ def _held_out_obs(task: str, protocol_seed: int, trajectories: int):
     return obs, ex["actions"].astype(np.float64)
 
 
+def _held_out_chunks(plugin, model, task: str, protocol_seed: int, trajectories: int, noise_seed: int):
+    """(model actions, expert actions, states) at held-out states: the plugin's ``push2d_held_out_chunks`` where it
+    has one (LingBot-VA: chunks sampled against the cache of a demo's true history), else the policy at 4 points of
+    each clean expert demo of the D_val seeds."""
+    hook = getattr(plugin, "push2d_held_out_chunks", None)
+    if hook is not None:
+        return hook(model, task, protocol_seed, trajectories, noise_seed)
+    from .bench.wam_adapter import make_policy_fn
+    obs, expert = _held_out_obs(task, protocol_seed, trajectories)
+    return make_policy_fn(plugin, model, seed=noise_seed)(obs), expert, len(expert)
+
+
+def _rollout(plugin, model, task: str, seeds, execute_steps: int, max_steps, progress: bool, noise_seed: int):
+    """push2d episodes under the arch's released control loop: the plugin's ``push2d_rollout`` where it has one
+    (LingBot-VA: persistent cache, commit after every chunk), else execute ``execute_steps`` and replan."""
+    hook = getattr(plugin, "push2d_rollout", None)
+    if hook is not None:
+        return hook(model, task, seeds, seed=noise_seed, execute_steps=execute_steps, max_steps=max_steps,
+                    progress=progress)
+    from .bench.push2d import rollout
+    from .bench.wam_adapter import make_policy_fn
+    return rollout(make_policy_fn(plugin, model, seed=noise_seed), task, seeds, execute_steps=execute_steps,
+                   max_steps=max_steps, progress=progress)
+
+
 def expert_chunk_error(plugin, model, task: str, protocol_seed: int = 42, trajectories: int = 16,
                        noise_seed: int = 42) -> dict:
     """Relative MSE of the model's action chunks vs the scripted expert's clean chunks on held-out states (clean
     expert demos of the D_val seeds, 4 points each): a closed-loop-free check of how well the policy imitates."""
-    from .bench.wam_adapter import make_policy_fn
-    obs, expert = _held_out_obs(task, protocol_seed, trajectories)
-    a = make_policy_fn(plugin, model, seed=noise_seed)(obs)
-    return {"rel_mse": float(np.mean((a - expert) ** 2) / np.mean(expert ** 2)), "states": int(len(a))}
+    a, expert, states = _held_out_chunks(plugin, model, task, protocol_seed, trajectories, noise_seed)
+    return {"rel_mse": float(np.mean((a - expert) ** 2) / np.mean(expert ** 2)), "states": int(states)}
 
 
 def open_loop_error(plugin, model, reference, task: str, protocol_seed: int = 42, trajectories: int = 32,
                     noise_seed: int = 42, ref_plugin=None) -> dict:
     """Relative MSE of the model's action chunks vs the reference's (same obs, same noise seed) on held-out states,
     and the reference's noise floor (reference with ``noise_seed`` vs ``noise_seed + 1``)."""
-    from .bench.wam_adapter import make_policy_fn
     ref_plugin = ref_plugin or plugin
-    obs, _ = _held_out_obs(task, protocol_seed, trajectories)
-    a = make_policy_fn(plugin, model, seed=noise_seed)(obs)
-    r = make_policy_fn(ref_plugin, reference, seed=noise_seed)(obs)
-    r2 = make_policy_fn(ref_plugin, reference, seed=noise_seed + 1)(obs)
+    if ref_plugin.name != plugin.name:
+        from .errors import QwcError
+        raise QwcError(f"open-loop error: the reference is a {ref_plugin.name} model, the evaluated one "
+                       f"{plugin.name}: chunks are only comparable within one arch")
+    a, _, states = _held_out_chunks(plugin, model, task, protocol_seed, trajectories, noise_seed)
+    r = _held_out_chunks(ref_plugin, reference, task, protocol_seed, trajectories, noise_seed)[0]
+    r2 = _held_out_chunks(ref_plugin, reference, task, protocol_seed, trajectories, noise_seed + 1)[0]
     den = float(np.mean(r ** 2))
     return {"rel_mse": float(np.mean((a - r) ** 2) / den), "mse": float(np.mean((a - r) ** 2)),
-            "noise_floor_rel_mse": float(np.mean((r2 - r) ** 2) / den), "states": int(len(a))}
+            "noise_floor_rel_mse": float(np.mean((r2 - r) ** 2) / den), "states": int(states)}
 
 
 def evaluate(model_or_artifact, plugin=None, task: str = "push_short", episodes: int = 256,
@@ -120,8 +150,7 @@ def evaluate(model_or_artifact, plugin=None, task: str = "push_short", episodes:
     steps_to_success_mean/std (over successful episodes), open_loop (or None) and the protocol settings.
     ``max_steps`` cuts episodes before the task's horizon (smoke tests only; not the protocol).
     """
-    from .bench.push2d import data_roles, get_task, rollout
-    from .bench.wam_adapter import make_policy_fn
+    from .bench.push2d import data_roles, get_task
     t0 = time.time()
     spec = get_task(task)
     model, plugin, desc = load_model(model_or_artifact, plugin)
@@ -137,8 +166,7 @@ def evaluate(model_or_artifact, plugin=None, task: str = "push_short", episodes:
     per_seed = []
     for ps in seeds:
         test = data_roles(ps, n_test=episodes).test
-        r = rollout(make_policy_fn(plugin, model, seed=noise_seed), spec.name, test, execute_steps=execute_steps,
-                    max_steps=max_steps, progress=progress)
+        r = _rollout(plugin, model, spec.name, test, execute_steps, max_steps, progress, noise_seed)
         succ = r["success"]
         sts = r["steps_to_success"][succ]
         entry = {"protocol_seed": ps, "episodes": int(len(test)), "success": float(succ.mean()),
@@ -224,12 +252,12 @@ def _cmd_eval(a) -> int:
     for t in tasks:
         if t not in TASKS:
             raise QwcError(f"unknown push2d task {t!r}; known: {sorted(TASKS)}")
-    model, plugin, _ = load_model(a.dir, None, a.config)
-    ref = load_model(a.reference, plugin, a.config)[0] if a.reference else None
+    model, plugin, desc = load_model(a.dir, None, a.config)
+    ref = load_model(a.reference, None, a.config)[0] if a.reference else None
     results = [evaluate(model, plugin, t, a.episodes, _parse_seeds(a.seeds), a.execute_steps, not a.quiet, ref,
                         a.noise_seed, max_steps=a.max_steps) for t in tasks]
     for r in results:
-        r["model"] = {"kind": "artifact" if Path(a.dir).is_dir() else "checkpoint", "path": str(a.dir)}
+        r["model"] = {"kind": desc["kind"], "path": str(a.dir)}
         if a.reference:
             r["reference"] = {"path": str(a.reference)}
     print(format_table(results))

@@ -41,6 +41,15 @@ CONFIGS = {
                     in_channels=48, out_channels=48, action_dim=30, latent_h=4, latent_w=4, frame_chunk=2,
                     action_per_frame=2, used_action_channels=(0, 1, 2, 3), attn_window=6, video_steps=4,
                     action_steps=6),
+    # push2d (qwc/bench/lingbot_adapter.py): 48 x 16 x 16 latents from the exact space-to-depth "VAE", (1, 2, 2)
+    # patches -> 64 tokens per latent frame; 2 latent frames x 4 actions = 8 actions per chunk (keyframes every 4
+    # steps); 2-D actions in channels 0, 1 of the released 30; cache of attn_window // 2 = 3 chunks, trained on
+    # sequences of train_chunks = 3 chunks; no CFG (guidance 1, no text dropout); short CPU-sized sampler loops.
+    "push2d": replace(FULL, num_heads=4, head_dim=32, num_layers=3, ffn_dim=512, text_dim=64, freq_dim=64, text_len=8,
+                      in_channels=48, out_channels=48, action_dim=30, patch=(1, 4, 4), latent_h=16, latent_w=16, frame_chunk=2,
+                      action_per_frame=4, used_action_channels=(0, 1), attn_window=6, video_steps=4, action_steps=8,
+                      video_shift=5.0, action_shift=1.0, video_guidance=1.0, action_guidance=1.0, cfg_prob=0.0,
+                      train_chunks=3),
 }
 
 # (role, submodule path inside a block): roles use the same vocabulary as Fast-WAM so the core can compare archs
@@ -295,37 +304,132 @@ class LingBotVAPlugin(ArchPlugin):
         """Teacher-forced co-training loss over n chunks: batch video [B, C, n*F, H, W], actions [B, n*A, used
         channels], context [B, Lt, text_dim] (optional neg_context). One shifted sigma per chunk and stream; the clean
         copies are the conditioning; flow-matching targets noise - x, action loss over the used channels only; the
-        context is replaced by the negative one with probability cfg_prob (per sample)."""
+        context is replaced by the negative one with probability cfg_prob (per sample).
+
+        Optional keys (push2d training, qwc/bench/lingbot_adapter.py):
+          - ``target_video`` / ``target_actions`` (shapes of video / actions): what the noisy copies denoise to, when
+            it differs from the conditioning history (DART data: the history is what was executed, the target the
+            expert's clean chunk from the same state); default: video / actions;
+          - ``first_chunk`` [B] bool: chunk 0 of the sequence is the episode's chunk 0, sampled as the rollout does:
+            latent frame 0 is the observation (clean, t = 0) and its action slots are the zero condition (t = 0),
+            neither scored;
+          - ``chunk_weight`` [B, n]: per-chunk loss weight (0: the chunk is history only, e.g. the first chunk of a
+            sequence cut from mid-episode, which sees no observation).
+        """
         cfg = model.cfg
         g = generator
         video, used = batch["video"], batch["actions"]
         b = video.shape[0]
         n = video.shape[2] // cfg.frame_chunk
-        actions = used.new_zeros(b, used.shape[1], cfg.action_dim)
-        actions[..., list(cfg.used_action_channels)] = used
+        dev = video.device
+        ch = list(cfg.used_action_channels)
+
+        def full_actions(u):
+            out = u.new_zeros(b, u.shape[1], cfg.action_dim)
+            out[..., ch] = u
+            return out
+
+        actions = full_actions(used)
+        tv = batch.get("target_video", video)
+        ta = actions if batch.get("target_actions") is None else full_actions(batch["target_actions"])
+        if tv.shape != video.shape or ta.shape != actions.shape:
+            raise ValueError(f"lingbot_va loss: target_video {tuple(tv.shape)} / target_actions {tuple(ta.shape)} "
+                             f"must match video {tuple(video.shape)} / actions {tuple(actions.shape)}")
         shift = lambda s, k: k * s / (1 + (k - 1) * s)
-        sv = shift(torch.rand(b, n, generator=g), cfg.video_shift)
-        sa = shift(torch.rand(b, n, generator=g), cfg.action_shift)
-        nv = torch.randn(video.shape, generator=g)
-        na = torch.randn(actions.shape, generator=g)
-        drop = torch.rand(b, generator=g) < cfg.cfg_prob
+        sv = shift(torch.rand(b, n, generator=g, device=dev), cfg.video_shift)
+        sa = shift(torch.rand(b, n, generator=g, device=dev), cfg.action_shift)
+        nv = torch.randn(video.shape, generator=g, device=dev)
+        na = torch.randn(actions.shape, generator=g, device=dev)
+        drop = torch.rand(b, generator=g, device=dev) < cfg.cfg_prob
         sv_f = sv.repeat_interleave(cfg.frame_chunk, dim=1)                     # [B, n*F]
-        sa_t = sa.repeat_interleave(cfg.action_tokens, dim=1)                   # [B, n*A]
-        xv = (1 - sv_f[:, None, :, None, None]) * video + sv_f[:, None, :, None, None] * nv
-        xa = (1 - sa_t[..., None]) * actions + sa_t[..., None] * na
+        sa_f = sa.repeat_interleave(cfg.frame_chunk, dim=1)                     # [B, n*F] (actions per latent frame)
+        wv = torch.ones(b, n * cfg.frame_chunk, device=dev)                     # video loss weight per latent frame
+        wa = torch.ones(b, n * cfg.frame_chunk, device=dev)                     # action loss weight per latent frame
+        first = batch.get("first_chunk")
+        if first is not None:
+            first = first.to(dev).bool()
+            keep = (~first).float()[:, None]
+            sv_f = torch.cat([sv_f[:, :1] * keep, sv_f[:, 1:]], 1)
+            sa_f = torch.cat([sa_f[:, :1] * keep, sa_f[:, 1:]], 1)
+            wv = torch.cat([wv[:, :1] * keep, wv[:, 1:]], 1)
+            wa = torch.cat([wa[:, :1] * keep, wa[:, 1:]], 1)
+            zero = torch.cat([first[:, None].expand(b, cfg.action_per_frame),
+                              first.new_zeros(b, ta.shape[1] - cfg.action_per_frame)], 1)
+            ta = ta.masked_fill(zero[..., None], 0.0)
+        cw = batch.get("chunk_weight")
+        if cw is not None:
+            if tuple(cw.shape) != (b, n):
+                raise ValueError(f"lingbot_va loss: chunk_weight must be [{b}, {n}], got {tuple(cw.shape)}")
+            cw_f = cw.to(dev).float().repeat_interleave(cfg.frame_chunk, dim=1)
+            wv, wa = wv * cw_f, wa * cw_f
+        sa_t = sa_f.repeat_interleave(cfg.action_per_frame, dim=1)              # [B, n*A]
+        xv = (1 - sv_f[:, None, :, None, None]) * tv + sv_f[:, None, :, None, None] * nv
+        xa = (1 - sa_t[..., None]) * ta + sa_t[..., None] * na
         ctx = batch["context"]
         neg = batch.get("neg_context")
         neg = torch.zeros_like(ctx) if neg is None else neg
         ctx = torch.where(drop[:, None, None], neg, ctx)
-        pv, pa = model.forward_train(xv, video, sv_f * 1000, xa, actions, sa.repeat_interleave(cfg.frame_chunk, 1) * 1000,
-                                     ctx)
-        amask = model.action_channel_mask.to(pa.device)
-        lv = ((pv - (nv - video)) ** 2).mean()
-        la = (((pa - (na - actions)) ** 2) * amask).sum() / (amask.sum() * pa.shape[0] * pa.shape[1])
+        pv, pa = model.forward_train(xv, video, sv_f * 1000, xa, actions, sa_f * 1000, ctx)
+        amask = model.action_channel_mask.to(pa.device).float()
+        ev = ((pv - (nv - tv)) ** 2).mean(dim=(1, 3, 4))                        # [B, n*F]
+        wa_t = wa.repeat_interleave(cfg.action_per_frame, dim=1)                # [B, n*A]
+        ea = (((pa - (na - ta)) ** 2) * amask).sum(-1) / amask.sum()            # [B, n*A]
+        lv = (ev * wv).sum() / wv.sum().clamp_min(1.0)
+        la = (ea * wa_t).sum() / wa_t.sum().clamp_min(1.0)
         lw = self.loss_weights
         return {"video": lv, "action": la, "total": lw["video"] * lv + lw["action"] * la}
 
+    # --- the push2d benchmark (config push2d: 48 x 16 x 16 latents, 2-D actions; qwc/bench/lingbot_adapter.py) ------
+    benchmark_configs = ("push2d",)
+
+    def bundled_checkpoint(self, config):
+        """The folder trained on push2d by scripts/train_lingbot_push2d.py, shipped in the package (released layout)."""
+        from pathlib import Path
+        if config in self.benchmark_configs:
+            import qwc
+            path = Path(qwc.__file__).resolve().parent / "data" / "lingbot_va_push2d"
+            return str(path) if (path / "transformer" / "config.json").is_file() else None
+        return None
+
+    def _check_benchmark(self, model):
+        if getattr(model, "qwc_config", None) not in self.benchmark_configs:
+            from qwc.errors import PipelineError
+            raise PipelineError(f"lingbot_va config {getattr(model, 'qwc_config', None)!r} has no closed-loop "
+                                f"benchmark (push2d runs the {', '.join(self.benchmark_configs)} config)")
+
+    def benchmark_roles(self, protocol_seed, **sizes):
+        from qwc.bench.push2d import data_roles
+        return data_roles(protocol_seed, **sizes)
+
+    def push2d_rollout(self, model, task, seeds, seed=42, execute_steps=None, max_steps=None, progress=False):
+        """push2d episodes under the released loop (persistent cache per episode batch; commit the observed keyframes
+        and executed actions after every chunk); returns ``qwc.bench.push2d.rollout``'s result dict."""
+        self._check_benchmark(model)
+        from qwc.bench import lingbot_adapter
+        return lingbot_adapter.closed_loop(self, model, task, seeds, seed=seed, progress=progress,
+                                           max_steps=max_steps, execute_steps=execute_steps)
+
+    def closed_loop(self, model, seeds, task=None):
+        """Run push2d episodes from the given initial-state seeds; returns the per-episode success (bool array)."""
+        return self.push2d_rollout(model, task or "push_long", list(seeds))["success"]
+
+    def push2d_held_out_chunks(self, model, task, protocol_seed, trajectories, noise_seed=42):
+        """(model actions [M, 2], expert actions [M, 2], chunks): every chunk of clean expert demos of the D_val seeds,
+        sampled against the cache of the demo's true history (teacher-forced), env units."""
+        self._check_benchmark(model)
+        from qwc.bench import lingbot_adapter
+        return lingbot_adapter.held_out_chunks(self, model, task, protocol_seed, trajectories, noise_seed)
+
     def calibration_set(self, model, n, seed):
+        """D_cal: push2d expert episodes of the D_cal seeds of protocol seed ``seed`` for the benchmark configs
+        (observed keyframes + executed actions, qwc.bench.lingbot_adapter.calibration_set); synthetic seeded
+        trajectories for the others (which have no benchmark)."""
+        if getattr(model, "qwc_config", None) in self.benchmark_configs:
+            from qwc.bench import lingbot_adapter
+            return lingbot_adapter.calibration_set(self, model, n, protocol_seed=seed)
+        return self.synthetic_calibration_set(model, n, seed)
+
+    def synthetic_calibration_set(self, model, n, seed):
         """n synthetic seeded trajectories of ``train_chunks`` chunks (2 observation points each): observed latent
         keyframes (frame 0 = the first observation), executed actions, text and negative context."""
         cfg = model.cfg

@@ -1,0 +1,443 @@
+"""Glue between the push2d benchmark and LingBot-VA: the released closed loop, training sequences, held-out chunks.
+
+The observation encoding, the task "instruction embeddings" and the action normalisation are Fast-WAM's
+(:mod:`qwc.bench.wam_adapter`): the exact 4x4 space-to-depth latents ``[B, 48, F, 16, 16]``, ``contexts_for`` and the
+division by ``ACTION_SCALE``. What is LingBot-VA's own is the timeline of its persistent-cache control loop (the
+released ``evaluation/robotwin/eval_polict_client_openpi.py`` + ``wan_va_server.py``):
+
+* latent frame ``j`` is the observation at env step ``apf * j`` (``apf = action_per_frame``); the action slots of
+  latent frame ``j >= 1`` are the actions executed at steps ``apf * (j - 1) .. apf * j - 1`` (the actions that lead
+  to frame ``j``); frame 0's slots are the zero action condition;
+* chunk ``c`` holds latent frames ``c F .. c F + F - 1`` (``F = frame_chunk``). Chunk 0 is conditioned on the first
+  observation and executes only the actions of its frames 1..F-1 (``(F - 1) apf``); every later chunk executes all
+  ``A = F apf`` of its actions. After executing a chunk, the observed keyframes (the frames at the chunk's latent-frame
+  times: the last ``F`` frames ``apf`` steps apart, frame 0 = the first observation for chunk 0) and the executed
+  actions are committed to the cache (``Rollout.commit``), and the next chunk is sampled against it;
+* so chunk ``c`` is sampled at env step ``T_c = 0`` (``c = 0``) or ``apf (c F - 1)``, and
+  :func:`qwc.bench.push2d.rollout` runs the loop with ``execute_steps = A``, ``n_hist = F``, ``hist_stride = apf``
+  (:func:`rollout_kwargs`); :class:`ClosedLoopPolicy` keeps one :class:`Rollout` per episode batch (all episodes in
+  lockstep) and checks that it is called at exactly those steps.
+
+Committed actions are the executed ones, i.e. the chunk as the env applied it (norm-clipped to 1, as
+:func:`qwc.bench.push2d.step_state` does), in model units.
+
+Training data (:func:`collect_sequences`, :func:`sequence_batch`): DART-style trajectories of training seeds (executed
+action = expert + N(0, noise_std^2), clipped); at every chunk call time the expert's clean chunk from that exact state
+and the states of that clean branch at the chunk's keyframe times are stored, so a teacher-forced sequence of
+``train_chunks`` chunks conditions on what was executed and observed (the clean copies) and denoises to what the
+expert would do from there (the noisy copies' targets).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Dict, List, Optional, Sequence
+
+import numpy as np
+import torch
+
+from . import wam_adapter as W
+from .push2d import IMG, data_roles, get_task, render, rollout
+
+__all__ = ["ChunkGeometry", "geometry", "rollout_kwargs", "ClosedLoopPolicy", "closed_loop", "collect_sequences",
+           "chunk_table", "render_table", "sequence_starts", "sequence_rows", "sequence_batch", "teacher_forced_chunks",
+           "held_out_chunks", "calibration_set"]
+
+
+# --------------------------------------------------------------------------------------------------------------------
+# The chunk timeline
+# --------------------------------------------------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class ChunkGeometry:
+    frame_chunk: int          # F: latent frames per chunk
+    per_frame: int            # apf: actions per latent frame (= env steps between keyframes)
+
+    @property
+    def actions(self) -> int:
+        """A: action slots per chunk."""
+        return self.frame_chunk * self.per_frame
+
+    def call_time(self, c: int) -> int:
+        """Env step at which chunk c is sampled."""
+        return 0 if c == 0 else self.per_frame * (c * self.frame_chunk - 1)
+
+    def executed(self, c: int) -> int:
+        """Actions of chunk c that are executed (chunk 0: not frame 0's condition slots)."""
+        return self.actions - (self.per_frame if c == 0 else 0)
+
+    def frame_times(self, c: int) -> np.ndarray:
+        """Env steps of chunk c's latent frames (its keyframes)."""
+        return self.per_frame * (c * self.frame_chunk + np.arange(self.frame_chunk))
+
+    def slot_steps(self, c: int) -> np.ndarray:
+        """Env step of each of chunk c's A action slots (negative: frame 0's condition slots)."""
+        f = c * self.frame_chunk + np.arange(self.frame_chunk)
+        return (self.per_frame * (f[:, None] - 1) + np.arange(self.per_frame)[None]).reshape(-1)
+
+    def chunks_for(self, length: int) -> int:
+        """Chunks sampled in an episode of ``length`` steps (the loop stops once the episode has ended)."""
+        c = 0
+        while self.call_time(c) < length:
+            c += 1
+        return c
+
+
+def geometry(cfg_or_model) -> ChunkGeometry:
+    cfg = getattr(cfg_or_model, "cfg", cfg_or_model)
+    if tuple(cfg.used_action_channels) != (0, 1):
+        raise ValueError(f"push2d has 2-D actions: the LingBot-VA config must use action channels (0, 1), got "
+                         f"{tuple(cfg.used_action_channels)}")
+    if (cfg.in_channels, cfg.latent_h, cfg.latent_w) != (W.LATENT_CHANNELS, W.LATENT_HW, W.LATENT_HW):
+        raise ValueError(f"push2d latents are {W.LATENT_CHANNELS} x {W.LATENT_HW} x {W.LATENT_HW}; the LingBot-VA "
+                         f"config has {cfg.in_channels} x {cfg.latent_h} x {cfg.latent_w}")
+    return ChunkGeometry(int(cfg.frame_chunk), int(cfg.action_per_frame))
+
+
+def rollout_kwargs(cfg_or_model) -> dict:
+    """The :func:`qwc.bench.push2d.rollout` arguments of LingBot-VA's loop: execute whole chunks, keyframe history."""
+    g = geometry(cfg_or_model)
+    return {"execute_steps": g.actions, "n_hist": g.frame_chunk, "hist_stride": g.per_frame}
+
+
+def _clip_executed(model_actions: torch.Tensor) -> torch.Tensor:
+    """What the env executes, in model units: env action = ACTION_SCALE * a, clipped to norm <= 1."""
+    env = W.denormalize_actions(model_actions)
+    n = env.norm(dim=-1, keepdim=True)
+    env = torch.where(n > 1.0, env / n.clamp_min(1e-12), env)
+    return W.normalize_actions(env)
+
+
+# --------------------------------------------------------------------------------------------------------------------
+# The closed loop
+# --------------------------------------------------------------------------------------------------------------------
+
+class ClosedLoopPolicy:
+    """LingBot-VA's released control loop as a stateful :func:`qwc.bench.push2d.rollout` policy.
+
+    A call with every episode at t = 0 starts a fresh :class:`Rollout` (one persistent cache for the batch); every
+    later call first commits the previous chunk (the observed keyframes ``obs["frames"]`` and the executed actions),
+    then samples the next chunk. Returns the chunk's executed actions in env units ``[B, n, 2]``. Run it with
+    :func:`rollout_kwargs`; a call at any other step is an error (the cache would no longer match the episode).
+    """
+
+    def __init__(self, plugin, model, seed: int = 42):
+        self.plugin, self.model, self.seed = plugin, model, int(seed)
+        self.geo = geometry(model)
+        self.state = None          # the Rollout of the current episode batch
+        self.last = None           # model-unit actions [B, A, 2] of the last sampled chunk
+
+    def __call__(self, obs: Dict[str, np.ndarray]) -> np.ndarray:
+        geo, model = self.geo, self.model
+        t = np.asarray(obs["t"])
+        dev = W._model_device(model)
+        if np.all(t == 0):
+            lat = W.encode_frames(obs["image"]).to(dev)
+            ctx = W.contexts_for(obs["task_id"], model.cfg).to(dev)
+            self.state = self.plugin.start_rollout(model, {"latent": lat, "context": ctx}, seed=self.seed)
+        else:
+            if self.state is None:
+                raise RuntimeError("LingBot-VA closed loop: first call at t > 0; an episode batch starts at t = 0")
+            c = self.state.chunk + 1
+            want = geo.call_time(c)
+            active = np.asarray(obs.get("active", np.ones(len(t), bool)))
+            if np.any(t[active] != want):
+                raise RuntimeError(f"LingBot-VA closed loop: chunk {c} must be sampled at step {want} (after the whole "
+                                   f"previous chunk ran), got t = {sorted(set(t[active].tolist()))}; run rollout with "
+                                   f"{rollout_kwargs(model)}")
+            frames = np.asarray(obs["frames"])
+            if frames.ndim != 5 or frames.shape[1] != geo.frame_chunk:
+                raise ValueError(f"LingBot-VA closed loop: obs['frames'] must hold the chunk's {geo.frame_chunk} "
+                                 f"keyframes [B, {geo.frame_chunk}, {IMG}, {IMG}, 3], got {frames.shape}; run rollout "
+                                 f"with {rollout_kwargs(model)}")
+            keyframes = W.encode_frames(frames).to(dev)
+            self.state.commit(model, keyframes, _clip_executed(self.last))
+        with torch.no_grad():
+            actions, _ = self.state.infer_chunk(model)
+        self.last = actions
+        out = actions[:, self.geo.actions - self.geo.executed(self.state.chunk):]
+        return W.denormalize_actions(out).double().cpu().numpy()
+
+
+def closed_loop(plugin, model, task, seeds: Sequence[int], seed: int = 42, progress: bool = False,
+                max_steps: Optional[int] = None, execute_steps: Optional[int] = None) -> dict:
+    """Run push2d episodes from ``seeds`` with LingBot-VA's loop; returns :func:`rollout`'s result dict."""
+    kw = rollout_kwargs(model)
+    if execute_steps is not None and int(execute_steps) != kw["execute_steps"]:
+        raise ValueError(f"LingBot-VA's released loop executes every action of a chunk ({kw['execute_steps']} for "
+                         f"config {getattr(model, 'qwc_config', '?')!r}) before committing it; execute_steps="
+                         f"{execute_steps} is not supported")
+    return rollout(ClosedLoopPolicy(plugin, model, seed), task, list(seeds), progress=progress, max_steps=max_steps,
+                   **kw)
+
+
+# --------------------------------------------------------------------------------------------------------------------
+# Trajectories with expert labels at the chunk call times
+# --------------------------------------------------------------------------------------------------------------------
+
+def _snap(st) -> np.ndarray:
+    return np.concatenate([st.agent, st.pucks.reshape(len(st.agent), -1)], axis=1).astype(np.float32)
+
+
+def collect_sequences(task, seeds: Sequence[int], noise_std, geo: ChunkGeometry, progress: bool = False) -> dict:
+    """DART-style trajectories of ``seeds`` with, at every chunk call time, the expert's clean chunk from that state.
+
+    Executed action = clean expert action + N(0, noise_std^2), norm-clipped (the per-seed noise streams of
+    :func:`qwc.bench.demos.collect_demos`). Returns per trajectory ``states`` [L+1, 2+2K] (agent xy, puck xys; env
+    steps 0..L), ``actions`` [L, 2] (executed, env units), ``goals`` [K, 2], ``length`` L, ``success``, ``seed``,
+    and per chunk call time T_c: ``labels`` [n_c, A, 2] (the expert's clean open-loop actions from the state at T_c) and
+    ``branch`` [n_c, F+1, 2+2K] (that clean branch's states at T_c + apf * j, j = 0..F). Stored as lists of arrays."""
+    from .demos import _NOISE_TAG
+    from .push2d import _clip_norm, expert_action, initial_states, step_state
+    spec = get_task(task)
+    seeds = [int(s) for s in seeds]
+    n = len(seeds)
+    noise = np.broadcast_to(np.asarray(noise_std, np.float64), (n,)).copy()
+    rngs = [np.random.default_rng([s, _NOISE_TAG]) for s in seeds]
+    state = initial_states(seeds, spec)
+    states, acts = [_snap(state)], []
+    labels = [[] for _ in range(n)]
+    branch = [[] for _ in range(n)]
+    call_times, c = set(), 0
+    while geo.call_time(c) < spec.max_steps:
+        call_times.add(geo.call_time(c))
+        c += 1
+    bar = None
+    if progress:
+        from tqdm import tqdm
+        bar = tqdm(total=spec.max_steps, desc=f"lingbot sequences {spec.name} N={n}", leave=False)
+    t = 0
+    while t < spec.max_steps and not state.done.all():
+        if t in call_times:
+            live = np.flatnonzero(~state.done)
+            sim = state.select(live)
+            la, br = [], [_snap(sim)]
+            for k in range(geo.actions):
+                a = expert_action(sim)
+                la.append(a)
+                sim = step_state(sim, a)
+                if (k + 1) % geo.per_frame == 0:
+                    br.append(_snap(sim))
+            la, br = np.stack(la, 1).astype(np.float32), np.stack(br, 1)
+            for j, i in enumerate(live):
+                labels[i].append(la[j])
+                branch[i].append(br[j])
+        label = expert_action(state)
+        eps = np.stack([r.standard_normal(2) for r in rngs])
+        a = _clip_norm(label + noise[:, None] * eps)
+        a = np.where(state.done[:, None], 0.0, a)          # finished episodes stand still (and are frozen anyway)
+        state = step_state(state, a)
+        states.append(_snap(state))
+        acts.append(a.astype(np.float32))
+        t += 1
+        if bar is not None:
+            bar.update(1)
+    if bar is not None:
+        bar.close()
+    S, A = np.stack(states, 1), np.stack(acts, 1) if acts else np.zeros((n, 0, 2), np.float32)
+    L = state.t.copy()
+    out = {"task": spec.name, "task_id": spec.task_id, "seeds": np.asarray(seeds, np.int64),
+           "success": state.success.copy(), "length": L, "goals": state.goals.astype(np.float32),
+           "states": [S[i, :L[i] + 1] for i in range(n)], "actions": [A[i, :L[i]] for i in range(n)],
+           "labels": [np.stack(x) for x in labels], "branch": [np.stack(x) for x in branch]}
+    for i in range(n):
+        if len(out["labels"][i]) != geo.chunks_for(int(L[i])):
+            raise AssertionError(f"trajectory {seeds[i]}: {len(out['labels'][i])} labelled chunks for length {L[i]}")
+    return out
+
+
+def _render_states(states: np.ndarray, goals: np.ndarray) -> np.ndarray:
+    """states [..., 2+2K], goals [..., K, 2] (same leading shape) -> uint8 frames [..., 64, 64, 3]."""
+    lead = states.shape[:-1]
+    K = goals.shape[-2]
+    s = states.reshape(-1, states.shape[-1]).astype(np.float64)
+    g = goals.reshape(-1, K, 2).astype(np.float64)
+    return render(s[:, :2], s[:, 2:].reshape(-1, K, 2), g).reshape(*lead, IMG, IMG, 3)
+
+
+def chunk_table(data: dict, geo: ChunkGeometry, pad: int) -> dict:
+    """One row per (trajectory, chunk): the chunks sampled inside the episode plus ``pad`` chunks past its end (the
+    frozen final state, standing still), so every training sequence is a run of consecutive rows.
+
+    ``hist_states`` [R, F, 2+2K] (the observed keyframes' states), ``hist_actions`` [R, A, 2] (the executed actions
+    in the chunk's slots, env units; frame 0's condition slots of chunk 0 are zero), ``target_states`` /
+    ``target_actions`` (the expert's clean branch from the chunk's call time: what the noisy copies denoise to),
+    ``labelled`` [R] (the chunk is sampled inside the episode), ``traj`` / ``chunk`` [R], ``first_row`` [N] (row of
+    each trajectory's chunk 0), ``goals`` [N, K, 2], ``task_id``."""
+    F, apf, A = geo.frame_chunk, geo.per_frame, geo.actions
+    rows = {k: [] for k in ("hist_states", "target_states", "hist_actions", "target_actions", "labelled", "traj",
+                            "chunk")}
+    first_row, r = [], 0
+    for i, (st, ac, lab, br) in enumerate(zip(data["states"], data["actions"], data["labels"], data["branch"])):
+        L = len(ac)
+        first_row.append(r)
+        for c in range(len(lab) + pad):
+            hs = st[np.minimum(geo.frame_times(c), L)]
+            steps = geo.slot_steps(c)
+            ok = (steps >= 0) & (steps < L)
+            ha = np.zeros((A, 2), np.float32)
+            ha[ok] = ac[steps[ok]]
+            if c < len(lab):
+                off = 0 if c == 0 else 1
+                ts = br[c][off:off + F]
+                ta = np.zeros((A, 2), np.float32)
+                if c == 0:
+                    ta[apf:] = lab[c][:A - apf]
+                else:
+                    ta[:] = lab[c]
+            else:
+                ts, ta = hs, np.zeros((A, 2), np.float32)
+            for k, v in (("hist_states", hs), ("target_states", ts), ("hist_actions", ha), ("target_actions", ta),
+                         ("labelled", c < len(lab)), ("traj", i), ("chunk", c)):
+                rows[k].append(v)
+            r += 1
+    out = {k: np.asarray(v) for k, v in rows.items()}
+    out["hist_states"] = out["hist_states"].astype(np.float32)
+    out["target_states"] = out["target_states"].astype(np.float32)
+    out.update(first_row=np.asarray(first_row, np.int64), goals=data["goals"], task_id=int(data["task_id"]),
+               n_chunks=np.asarray([len(x) for x in data["labels"]], np.int64))
+    return out
+
+
+def render_table(table: dict) -> dict:
+    """Frames of a chunk table: ``hist_frames`` / ``target_frames`` uint8 [R, F, 64, 64, 3]."""
+    goals = np.repeat(table["goals"][table["traj"]][:, None], table["hist_states"].shape[1], axis=1)
+    return {"hist_frames": _render_states(table["hist_states"], goals),
+            "target_frames": _render_states(table["target_states"], goals)}
+
+
+def sequence_starts(table: dict) -> np.ndarray:
+    """[M, 2] (trajectory, first chunk) of every training sequence: chunk 0 of each episode, and every later chunk
+    sampled inside the episode that is followed by another one (a mid-episode first chunk is history only)."""
+    return np.asarray([(i, s) for i, n in enumerate(table["n_chunks"]) for s in range(int(n)) if s == 0 or s + 1 < n],
+                      np.int64).reshape(-1, 2)
+
+
+def sequence_rows(table: dict, starts: np.ndarray, chunks: int):
+    """(rows [M, chunks] of the chunk table, first_chunk [M] bool, chunk_weight [M, chunks]) of the sequences."""
+    starts = np.asarray(starts, np.int64).reshape(-1, 2)
+    rows = table["first_row"][starts[:, 0]][:, None] + starts[:, 1:2] + np.arange(chunks)[None]
+    if np.any(table["traj"][rows] != starts[:, :1]):
+        raise ValueError(f"sequence of {chunks} chunks runs past its trajectory's rows (chunk table padded too little)")
+    first = starts[:, 1] == 0
+    weight = table["labelled"][rows].astype(np.float32)
+    weight[:, 0] *= first                     # a mid-episode first chunk sees no observation: history only
+    return rows, first, weight
+
+
+def sequence_batch(table: dict, starts: np.ndarray, cfg, device=None, frames: Optional[dict] = None
+                   ) -> Dict[str, torch.Tensor]:
+    """Batch for ``LingBotVAPlugin.loss``: the teacher-forced sequences of ``cfg.train_chunks`` chunks from
+    ``starts`` [M, 2] (trajectory, first chunk). ``video`` / ``actions`` are the history (observed keyframes and
+    executed actions: the clean copies), ``target_video`` / ``target_actions`` the expert's clean chunks (the noisy
+    copies), plus ``first_chunk``, ``chunk_weight`` and the task ``context``. Frames are rendered here, or gathered
+    from ``frames`` (``render_table`` output, numpy or torch tensors on ``device``)."""
+    n = int(cfg.train_chunks)
+    rows, first, weight = sequence_rows(table, starts, n)
+    m = len(rows)
+    flat = rows.reshape(-1)
+
+    def video(key):
+        if frames is not None:
+            src = frames[key]
+            if isinstance(src, torch.Tensor):
+                idx = torch.from_numpy(flat).to(src.device)
+                f = src[idx]
+            else:
+                f = src[flat]
+        else:
+            st = table[key.replace("frames", "states")][flat]
+            g = np.repeat(table["goals"][table["traj"][flat]][:, None], st.shape[1], axis=1)
+            f = _render_states(st, g)
+        f = f.reshape(m, -1, IMG, IMG, 3)
+        return W.encode_frames(f)
+
+    acts = lambda key: W.normalize_actions(table[key][rows].reshape(m, -1, 2))
+    batch = {"video": video("hist_frames"), "target_video": video("target_frames"), "actions": acts("hist_actions"),
+             "target_actions": acts("target_actions"), "context": W.contexts_for(np.full(m, table["task_id"]), cfg),
+             "first_chunk": torch.from_numpy(first), "chunk_weight": torch.from_numpy(weight)}
+    if device is not None:
+        batch = {k: v.to(device) for k, v in batch.items()}
+    return batch
+
+
+# --------------------------------------------------------------------------------------------------------------------
+# Teacher-forced chunks along expert demonstrations (open-loop chunk error), calibration trajectories
+# --------------------------------------------------------------------------------------------------------------------
+
+def _episode_tensors(data: dict, i: int, geo: ChunkGeometry, chunks: int):
+    """Observed keyframes [C, chunks*F, H, W] (latents) and executed actions [chunks*A, 2] (model units) of
+    trajectory i's first ``chunks`` chunks (frozen final state / zero actions past its end)."""
+    st, ac = data["states"][i], data["actions"][i]
+    L = len(ac)
+    times = np.concatenate([geo.frame_times(c) for c in range(chunks)])
+    frames = _render_states(st[np.minimum(times, L)], np.repeat(data["goals"][i][None], len(times), 0))
+    steps = np.concatenate([geo.slot_steps(c) for c in range(chunks)])
+    ok = (steps >= 0) & (steps < L)
+    acts = np.zeros((len(steps), 2), np.float32)
+    acts[ok] = ac[steps[ok]]
+    return W.encode_frames(frames[None])[0], W.normalize_actions(acts)
+
+
+@torch.no_grad()
+def teacher_forced_chunks(plugin, model, data: dict, seed: int = 42):
+    """Replay expert trajectories (batched) through the persistent-cache loop: at every chunk, sample it against the
+    cache of the true history, then commit the trajectory's own keyframes and actions. Returns (model actions [M, 2],
+    trajectory actions [M, 2], chunks scored) over every executed action slot of every chunk that runs entirely
+    inside its episode, in env units."""
+    geo = geometry(model)
+    dev = W._model_device(model)
+    n = len(data["states"])
+    lengths = np.asarray(data["length"])
+    n_chunks = max(geo.chunks_for(int(L)) for L in lengths)
+    ep = [_episode_tensors(data, i, geo, n_chunks) for i in range(n)]
+    video = torch.stack([v for v, _ in ep]).to(dev)          # [B, C, n*F, H, W]
+    acts = torch.stack([a for _, a in ep]).to(dev)           # [B, n*A, 2]
+    ctx = W.contexts_for(np.full(n, data["task_id"]), model.cfg).to(dev)
+    r = plugin.start_rollout(model, {"latent": video[:, :, :1], "context": ctx}, seed=seed)
+    F, A = geo.frame_chunk, geo.actions
+    pred, ref, scored = [], [], 0
+    for c in range(n_chunks):
+        a, _ = r.infer_chunk(model)
+        k = A - geo.executed(c)
+        inside = torch.from_numpy(geo.call_time(c) + geo.executed(c) <= lengths)
+        if inside.any():
+            pred.append(a[inside.to(dev), k:].reshape(-1, 2).cpu())
+            ref.append(acts[inside.to(dev), c * A + k:(c + 1) * A].reshape(-1, 2).cpu())
+            scored += int(inside.sum())
+        r.commit(model, video[:, :, c * F:(c + 1) * F], acts[:, c * A:(c + 1) * A])
+    p = W.denormalize_actions(torch.cat(pred)).double().numpy()
+    e = W.denormalize_actions(torch.cat(ref)).double().numpy()
+    return p, e, scored
+
+
+def held_out_chunks(plugin, model, task: str, protocol_seed: int, trajectories: int, noise_seed: int = 42):
+    """(model actions, expert actions, chunks) along clean expert demos of the D_val seeds of ``protocol_seed``."""
+    seeds = data_roles(protocol_seed, n_val=trajectories).val
+    data = collect_sequences(task, seeds, 0.0, geometry(model))
+    return teacher_forced_chunks(plugin, model, data, seed=noise_seed)
+
+
+def calibration_set(plugin, model, n: int = 32, protocol_seed: int = 42, tasks: Sequence[str] = W.CALIB_TASKS,
+                    max_chunks: int = 12) -> List[dict]:
+    """The paper's D_cal for LingBot-VA: ``n`` clean expert demos of the D_cal seeds of ``data_roles(protocol_seed)``
+    (trajectory i on task ``tasks[i % len(tasks)]``), each as one episode of its first chunks (all of them, at most
+    ``max_chunks``): observed keyframes ``video`` [1, 48, k*F, 16, 16] (frame 0 = the first observation), executed
+    actions ``actions`` [1, k*A, 2] (model units), the task context; the format ``LingBotVAPlugin.trajectory_obs``
+    replays (every chunk but the last as history, then the last is sampled)."""
+    cfg = model.cfg
+    geo = geometry(model)
+    cal = data_roles(protocol_seed, n_cal=n).cal
+    out: List[Optional[dict]] = [None] * len(cal)
+    by_task: Dict[str, list] = {}
+    for i, s in enumerate(cal):
+        by_task.setdefault(get_task(tasks[i % len(tasks)]).name, []).append((i, s))
+    for task, items in by_task.items():
+        data = collect_sequences(task, [s for _, s in items], 0.0, geo)
+        for j, (i, s) in enumerate(items):
+            k = min(max_chunks, geo.chunks_for(int(data["length"][j])))
+            video, acts = _episode_tensors(data, j, geo, k)
+            ctx = W.contexts_for(np.array([data["task_id"]]), cfg)
+            out[i] = {"id": i, "seed": int(s), "task": task, "frame_chunk": geo.frame_chunk,
+                      "action_tokens": geo.actions, "video": video[None], "actions": acts[None], "context": ctx,
+                      "neg_context": torch.zeros_like(ctx)}
+    return out

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import contextlib
 import copy
+import weakref
 from dataclasses import dataclass
 
 import torch
@@ -29,10 +30,46 @@ class RecordedCall:
         return copy.deepcopy(self.args)
 
 
+class SnapshotStore:
+    """Deep copies of call inputs, one copy per (tensor, version) while that tensor lives.
+
+    Consecutive calls often read a large tensor that did not change between them (LingBot-VA's persistent KV cache is
+    read by every denoising step of a chunk and written only at its end): their snapshots share one copy. A tensor is
+    the same input again only if it is the same live object (a weak reference, so a freed tensor's reused id never
+    matches) at the same ``_version`` (bumped by every in-place write), so a snapshot stays the exact input of its
+    call; replay copies it again before each branch, so the shared copy is never mutated.
+    """
+
+    def __init__(self):
+        self._copies: dict[tuple[int, int], tuple[weakref.ref, torch.Tensor]] = {}
+
+    def copy(self, args):
+        tensors = [a for a in _leaves(args) if isinstance(a, torch.Tensor)]
+        memo = {}
+        for t in tensors:
+            hit = self._copies.get((id(t), t._version))
+            if hit is not None and hit[0]() is t:
+                memo[id(t)] = hit[1]
+        out = copy.deepcopy(args, memo)
+        for t in tensors:
+            if id(t) in memo and (id(t), t._version) not in self._copies:
+                self._copies[(id(t), t._version)] = (weakref.ref(t), memo[id(t)])
+        return out
+
+
+def _leaves(x):
+    if isinstance(x, (tuple, list)):
+        for y in x:
+            yield from _leaves(y)
+    else:
+        yield x
+
+
 @contextlib.contextmanager
 def record_calls(model, modes, streams: set[str] | None = None):
     """Record every call of the given ModeSpecs' methods on ``model`` (optionally only for some streams)."""
     calls: list[RecordedCall] = []
+    store = SnapshotStore()
     originals = {}
     for m in modes:
         fn = getattr(model, m.method)
@@ -41,7 +78,7 @@ def record_calls(model, modes, streams: set[str] | None = None):
         def wrapper(*args, _fn=fn, _m=m):
             ctx = runtime.require_current(f"recorded mode {_m.name}")
             if streams is None or ctx.stream in streams:
-                calls.append(RecordedCall(ctx.mode, ctx.stream, ctx.step, _m.method, copy.deepcopy(args)))
+                calls.append(RecordedCall(ctx.mode, ctx.stream, ctx.step, _m.method, store.copy(args)))
             return _fn(*args)
         setattr(model, m.method, wrapper)
     try:

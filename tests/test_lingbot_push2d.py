@@ -1,0 +1,351 @@
+"""LingBot-VA on push2d: the released closed loop (persistent cache, commit keyframes + executed actions), its cache
+over many chunks, the teacher-forced training sequences, D_cal, replay recording, compile + eval, and a closed-loop
+smoke test of the bundled checkpoint (fails if its behaviour collapses)."""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+import qwc
+from qwc.bench import lingbot_adapter as L
+from qwc.bench import push2d as P2
+from qwc.bench import wam_adapter as W
+from qwc.evaluate import evaluate
+from qwc.plugins import registry
+
+BUNDLED = Path(qwc.__file__).resolve().parent / "data" / "lingbot_va_push2d"
+META = Path(str(BUNDLED) + ".json")
+
+
+@pytest.fixture(scope="module", autouse=True)
+def _one_thread():
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+@pytest.fixture(scope="module")
+def plugin():
+    return registry().arch("lingbot_va")
+
+
+@pytest.fixture(scope="module")
+def model(plugin):
+    return plugin.build("push2d", seed=0).eval()
+
+
+@pytest.fixture(scope="module")
+def demo(model):
+    """Clean expert demos of two push_long training seeds (above TRAIN_SEED_OFFSET)."""
+    return L.collect_sequences("push_long", [W.TRAIN_SEED_OFFSET + 5, W.TRAIN_SEED_OFFSET + 6], 0.0, L.geometry(model))
+
+
+def _start(plugin, model, demo, seed=42):
+    geo = L.geometry(model)
+    video, acts = zip(*[L._episode_tensors(demo, i, geo, 40) for i in range(len(demo["states"]))])
+    video, acts = torch.stack(video), torch.stack(acts)
+    ctx = W.contexts_for(np.full(len(video), demo["task_id"]), model.cfg)
+    return plugin.start_rollout(model, {"latent": video[:, :, :1], "context": ctx}, seed=seed), video, acts
+
+
+# --- the chunk timeline ----------------------------------------------------------------------------------------------
+
+def test_config_and_geometry(plugin, model):
+    cfg = model.cfg
+    n = sum(p.numel() for p in model.parameters())
+    assert 300_000 < n < 1_500_000, n
+    assert (cfg.in_channels, cfg.latent_h, cfg.latent_w) == (48, 16, 16) and cfg.used_action_channels == (0, 1)
+    assert not cfg.use_cfg and cfg.cfg_prob == 0.0
+    geo = L.geometry(model)
+    assert geo.actions == cfg.action_tokens == 8 and geo.frame_chunk == 2 and geo.per_frame == 4
+    # chunk 0 at step 0 executes frame 1's 4 actions; chunk c >= 1 at 4 (2c - 1) executes all 8
+    assert [geo.call_time(c) for c in range(4)] == [0, 4, 12, 20]
+    assert [geo.executed(c) for c in range(3)] == [4, 8, 8]
+    assert geo.frame_times(0).tolist() == [0, 4] and geo.frame_times(2).tolist() == [16, 20]
+    assert geo.slot_steps(0).tolist() == [-4, -3, -2, -1, 0, 1, 2, 3]
+    assert geo.slot_steps(1).tolist() == list(range(4, 12))
+    for c in range(1, 5):   # the chunk's first action is the one executed at its call time, its last keyframe ends it
+        assert geo.slot_steps(c)[0] == geo.call_time(c) and geo.frame_times(c)[-1] == geo.call_time(c + 1)
+    assert L.rollout_kwargs(model) == {"execute_steps": 8, "n_hist": 2, "hist_stride": 4}
+    assert geo.chunks_for(250) == 32 and geo.chunks_for(4) == 1 and geo.chunks_for(5) == 2
+    with pytest.raises(ValueError, match="action channels"):
+        L.geometry(plugin.build("tiny"))
+
+
+# --- the closed loop ---------------------------------------------------------------------------------------------
+
+def test_closed_loop_commits_observed_keyframes_and_executed_actions(plugin, model, monkeypatch):
+    from qwc.arch_plugins.lingbot_va.plugin import Rollout
+    commits, obs_seen = [], []
+    orig = Rollout.commit
+
+    def spy(self, m, keyframes, executed):
+        commits.append((keyframes.clone(), executed.clone(), self.chunk))
+        return orig(self, m, keyframes, executed)
+
+    monkeypatch.setattr(Rollout, "commit", spy)
+    pol = L.ClosedLoopPolicy(plugin, model, seed=42)
+    outs = []
+
+    def fn(obs):
+        obs_seen.append({k: np.array(v) for k, v in obs.items()})
+        outs.append(pol(obs))
+        return outs[-1]
+
+    seeds = P2.data_roles(42).test[:3]
+    r = P2.rollout(fn, "push_short", seeds, max_steps=28, progress=False, **L.rollout_kwargs(model))
+    assert r["policy_calls"] == 4 and len(commits) == 3 and pol.state.chunk == 3
+    assert [o.shape[1] for o in outs] == [4, 8, 8, 8]          # chunk 0 executes frame 1's actions only
+    assert [int(o["t"][0]) for o in obs_seen] == [0, 4, 12, 20]
+    for k, (kf, ex, chunk) in enumerate(commits):
+        assert chunk == k
+        assert torch.equal(kf, W.encode_frames(obs_seen[k + 1]["frames"]))      # the observed keyframes ...
+        assert obs_seen[k + 1]["frames"].shape[1] == 2
+        env = outs[k]
+        sent = W.normalize_actions(env / np.maximum(1.0, np.linalg.norm(env, axis=-1, keepdims=True)))
+        assert torch.allclose(ex[:, -env.shape[1]:], sent.float(), atol=1e-6)  # ... and the executed actions
+        if k == 0:
+            assert torch.equal(ex[:, :4], torch.zeros_like(ex[:, :4]))       # frame 0's zero action condition
+    # frame 0 of chunk 0's keyframes is the first observation, its frame 1 the observation 4 steps later
+    assert np.array_equal(obs_seen[1]["frames"][:, 0], obs_seen[0]["image"])
+    # the loop is deterministic: same seeds, same noise seed -> same episodes
+    r2 = plugin.push2d_rollout(model, "push_short", seeds, max_steps=28)
+    assert np.array_equal(r2["final_dist"], r["final_dist"])
+
+
+def test_next_chunk_depends_on_committed_history(plugin, model, demo):
+    base, video, acts = _start(plugin, model, demo)
+    base.infer_chunk(model)
+    forks = [base.snapshot() for _ in range(3)]
+    kf, ex = video[:, :, :2], acts[:, :8]
+    forks[0].commit(model, kf, ex)
+    forks[1].commit(model, kf, ex)
+    changed = kf.clone()
+    changed[:, :, 1] = torch.flip(changed[:, :, 1], dims=[-1])           # another observed keyframe
+    forks[2].commit(model, changed, ex)
+    a0, a1, a2 = (f.infer_chunk(model)[0] for f in forks)
+    assert torch.equal(a0, a1)
+    assert (a0 - a2).abs().max() > 1e-4
+    other = base.snapshot()
+    ex2 = ex.clone()
+    ex2[:, 4:] = -ex2[:, 4:]                                              # other executed actions
+    other.commit(model, kf, ex2)
+    assert (other.infer_chunk(model)[0] - a0).abs().max() > 1e-4
+
+
+def test_closed_loop_refuses_a_broken_timeline(plugin, model):
+    pol = L.ClosedLoopPolicy(plugin, model)
+    env = P2.Push2DEnv("push_short", 2)
+    obs = env.reset([1, 2])
+    obs["frames"], obs["active"] = obs["image"][:, None], np.ones(2, bool)
+    with pytest.raises(RuntimeError, match="first call at t > 0"):
+        pol({**obs, "t": np.array([3, 3])})
+    pol(obs)
+    for _ in range(2):                                                      # chunk 1 is due at step 4, not 2
+        obs = env.step(np.zeros((2, 2)))[0]
+    with pytest.raises(RuntimeError, match="must be sampled at step 4"):
+        pol({**obs, "frames": np.stack([obs["image"]] * 2, 1), "active": np.ones(2, bool)})
+    for _ in range(2):
+        obs = env.step(np.zeros((2, 2)))[0]
+    with pytest.raises(ValueError, match="keyframes"):
+        pol({**obs, "frames": obs["image"][:, None], "active": np.ones(2, bool)})
+    with pytest.raises(ValueError, match="executes every action of a chunk"):
+        plugin.push2d_rollout(model, "push_short", [1], execute_steps=5)
+    with pytest.raises(qwc.errors.PipelineError, match="no closed-loop"):
+        plugin.closed_loop(plugin.build("tiny"), [1])
+
+
+def test_cache_over_many_chunks(plugin, model, demo):
+    """Past attn_window // 2 chunks the pool evicts the oldest writes, so after every commit it holds exactly the last
+    attn_window // 2 committed chunks (never a predicted entry), with the K/V each commit wrote."""
+    cfg = model.cfg
+    keep = cfg.attn_window // 2
+    r, video, acts = _start(plugin, model, demo)
+    written = []
+    orig_write = r.cache.write
+
+    def write(k, v, update_cache):
+        slots = orig_write(k, v, update_cache)
+        if update_cache == 2:
+            written.append((slots.clone(), k.clone()))
+        return slots
+
+    r.cache.write = write
+    n = 32                                                         # push_long's 250 steps
+    for c in range(n):
+        r.infer_chunk(model)
+        assert r.cache.used <= r.cache.capacity
+        r.commit(model, video[:, :, 2 * c:2 * c + 2], acts[:, 8 * c:8 * c + 8])
+        assert r.cache.used == min(c + 1, keep) * cfg.chunk_tokens and not r.cache.is_pred.any()
+        ids = sorted(set(r.cache.ids[r.cache.valid].tolist()))
+        assert len(ids) == min(c + 1, keep)
+        for slots, k in written[-min(c + 1, keep):]:               # the kept chunks are the newest, unmodified
+            assert r.cache.valid[slots].all()
+            assert torch.equal(r.cache.k[:, :, slots], k)
+    assert r.frame == 2 * n and r.chunk == n
+    a, lat = r.infer_chunk(model)
+    assert torch.isfinite(a).all() and torch.isfinite(lat).all()
+
+
+# --- training data ---------------------------------------------------------------------------------------------------
+
+def test_training_sequences(plugin, model, demo):
+    geo = L.geometry(model)
+    cfg = model.cfg
+    d = L.collect_sequences("push_short", [W.TRAIN_SEED_OFFSET, W.TRAIN_SEED_OFFSET + 1], [0.0, 0.3], geo)
+    assert d["success"].all()
+    assert [len(x) for x in d["labels"]] == [geo.chunks_for(int(n)) for n in d["length"]]
+    tab = L.chunk_table(d, geo, cfg.train_chunks - 1)
+    starts = L.sequence_starts(tab)
+    rows, first, w = L.sequence_rows(tab, starts, cfg.train_chunks)
+    assert (w.sum(1) > 0).all() and first.sum() == 2 and (w[~first, 0] == 0).all()
+    clean = np.flatnonzero((tab["traj"] == 0) & tab["labelled"])
+    # noise 0: the expert's clean branch is the trajectory itself, so targets equal the history
+    assert np.array_equal(tab["target_states"][clean], tab["hist_states"][clean])
+    assert np.array_equal(tab["target_actions"][clean], tab["hist_actions"][clean])
+    noisy = np.flatnonzero((tab["traj"] == 1) & tab["labelled"])
+    assert np.abs(tab["target_actions"][noisy] - tab["hist_actions"][noisy]).mean() > 0.05
+    # the history is what was executed: the states follow from the executed actions
+    st, ac = d["states"][1], d["actions"][1]
+    s = P2.initial_states([W.TRAIN_SEED_OFFSET + 1], "push_short")
+    for t in range(len(ac)):
+        s = P2.step_state(s, ac[t:t + 1].astype(np.float64))
+    assert np.allclose(np.concatenate([s.agent, s.pucks.reshape(1, -1)], 1), st[-1], atol=1e-5)
+    b = L.sequence_batch(tab, starts[:4], cfg)
+    assert b["video"].shape == (4, 48, 6, 16, 16) and b["actions"].shape == (4, 24, 2)
+    assert b["target_video"].shape == b["video"].shape and b["target_actions"].shape == b["actions"].shape
+    frames = {k: torch.from_numpy(v) for k, v in L.render_table(tab).items()}
+    b2 = L.sequence_batch(tab, starts[:4], cfg, frames=frames)
+    assert all(torch.equal(b[k], b2[k]) for k in b)
+    # the loss ignores what it does not score: a zero-weight chunk's targets and chunk 0's frame-0 slots
+    g = lambda: torch.Generator().manual_seed(0)
+    ref = plugin.loss(model, b, g())
+    alt = {k: v.clone() for k, v in b.items()}
+    i = int(np.flatnonzero(~first[:4])[0])
+    alt["target_actions"][i, :8] += 1.0
+    alt["target_video"][i, :, :2] += 1.0
+    j = int(np.flatnonzero(first[:4])[0])
+    alt["target_actions"][j, :4] = 5.0
+    out = plugin.loss(model, alt, g())
+    assert torch.allclose(out["video"], ref["video"]) and torch.allclose(out["action"], ref["action"])
+    alt["target_actions"][i, 8:] += 1.0
+    assert not torch.allclose(plugin.loss(model, alt, g())["action"], ref["action"])
+    with pytest.raises(ValueError, match="chunk_weight"):
+        plugin.loss(model, {**b, "chunk_weight": b["chunk_weight"][:, :2]}, g())
+
+
+def test_training_seeds_never_touch_a_data_role():
+    import importlib.util
+    spec = importlib.util.spec_from_file_location("train_lb", Path(__file__).parents[1] / "scripts" /
+                                                  "train_lingbot_push2d.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    a = mod.parse_args([])
+    used = set(P2.train_seeds(a.demos_short + a.demos_long, mod.TRAIN_OFFSET)) | set(P2.train_seeds(4000, mod.TRAIN_OFFSET))
+    assert mod.TRAIN_OFFSET >= W.TRAIN_SEED_OFFSET
+    for ps in (7, 42, 43, 44):
+        for role, seeds in P2.data_roles(ps).as_dict().items():
+            assert not used & set(seeds), (ps, role)
+
+
+# --- calibration, recording ------------------------------------------------------------------------------------------
+
+def test_calibration_set_is_d_cal(plugin, model):
+    cal = plugin.calibration_set(model, 4, 42)
+    roles = P2.data_roles(42, n_cal=4)
+    assert [c["seed"] for c in cal] == roles.cal and [c["id"] for c in cal] == [0, 1, 2, 3]
+    assert [c["task"] for c in cal] == ["push_short", "push_long"] * 2
+    for c in cal:
+        k = c["video"].shape[2] // 2
+        assert c["video"].shape == (1, 48, 2 * k, 16, 16) and c["actions"].shape == (1, 8 * k, 2)
+        first = P2.initial_states([c["seed"]], c["task"])
+        img = P2.render(first.agent, first.pucks, first.goals)
+        assert torch.equal(c["video"][:, :, 0], W.encode_frames(img)[:, :, 0])     # frame 0 = the first observation
+        assert torch.equal(c["actions"][:, :4], torch.zeros(1, 4, 2))
+    obs = plugin.trajectory_obs(cal[1])
+    assert obs["history_latents"].shape[2] == cal[1]["video"].shape[2] - 2
+    assert plugin.policy(model, obs).shape == (1, 8, 2)
+    synth = plugin.calibration_set(plugin.build("tiny"), 1, 3)
+    assert synth[0]["video"].shape[1] == 48 and "task" not in synth[0]
+
+
+def test_recorded_rollout_shares_unchanged_cache_and_replays(plugin, model):
+    from qwc.replay import record_calls, replay
+    modes = plugin.modes(model)
+    with record_calls(model, modes, {"video", "action"}) as calls:
+        plugin.push2d_rollout(model, "push_short", [3, 4], max_steps=20)
+    per_chunk = model.cfg.video_steps + 1 + model.cfg.action_steps + 1 + 1
+    assert len(calls) == 3 * per_chunk - 1                # 3 chunks sampled, 2 committed
+    video = [c for c in calls if c.mode == "video_denoise"]
+    # the video loop of a chunk reads one unchanged cache: one stored copy, shared by its calls
+    assert video[1].args[4] is video[0].args[4] and video[6].args[4] is video[5].args[4]
+    assert video[5].args[4] is not video[0].args[4]
+    # each snapshot is its call's input: replaying a chunk's calls under the FP model reproduces them exactly
+    s = replay(calls, model, model, "action", model.cfg.action_steps + 1)
+    assert s == [0.0] * (model.cfg.action_steps + 1)
+
+
+# --- compile + eval ----------------------------------------------------------------------------------------------
+
+@pytest.fixture(scope="module")
+def bundled(plugin):
+    assert BUNDLED.is_dir(), f"bundled checkpoint {BUNDLED} is missing (scripts/train_lingbot_push2d.py writes it)"
+    assert plugin.bundled_checkpoint("push2d") == str(BUNDLED) and plugin.bundled_checkpoint("tiny") is None
+    return plugin.load(str(BUNDLED))
+
+
+def test_compile_rtn_and_eval_against_the_fp_folder(tmp_path, plugin, bundled):
+    import argparse
+    from qwc.evaluate import register_cli
+    art = qwc.compile(arch="lingbot_va", config="push2d", recipe="rtn-w4a4", out=tmp_path / "rtn", progress=False)
+    assert art.manifest["checkpoint"]["path"] == "bundled:lingbot_va_push2d"
+    assert art.manifest["calibration"]["trajectories"] == 32
+    p = argparse.ArgumentParser(prog="qwc")
+    register_cli(p.add_subparsers(dest="cmd", required=True))
+    out = tmp_path / "r.json"
+    a = p.parse_args(["eval", str(tmp_path / "rtn"), "--benchmark", "push2d", "--task", "push_short", "--episodes",
+                      "2", "--seeds", "42", "--json", str(out), "--quiet", "--max-steps", "20"])
+    assert a.fn(a) == 0
+    r = json.loads(out.read_text())
+    assert r["model"]["kind"] == "artifact" and r["per_seed"][0]["policy_calls"] == 3
+    assert r["expert_chunk_rel_mse"] > 0
+    q = evaluate(str(tmp_path / "rtn"), task="push_short", episodes=2, protocol_seeds=(42,), progress=False,
+                 max_steps=20, reference=str(BUNDLED), open_loop_trajectories=4, expert_error=False)
+    ol = q["open_loop"]
+    assert ol["rel_mse_mean"] > 0 and ol["noise_floor_rel_mse_mean"] > 0 and ol["states_per_seed"] >= 4 * 4
+    assert q["model"]["recipe"] == "rtn-w4a4"
+    fp = evaluate(str(BUNDLED), task="push_short", episodes=2, protocol_seeds=(42,), progress=False, max_steps=20,
+                  reference=str(BUNDLED), open_loop_trajectories=4, expert_error=False)
+    assert fp["model"]["kind"] == "checkpoint" and fp["open_loop"]["rel_mse_mean"] == 0.0
+
+
+def test_bundled_checkpoint_closed_loop_smoke(plugin, bundled):
+    """16 push_short episodes of protocol seed 42 with the bundled FP folder, and its open-loop chunk error vs the
+    expert. Thresholds follow what the checkpoint measured (its JSON, docs/push2d.md): the pushing progress (the share of
+    the initial puck-goal distance removed by the end) may not fall below half the measured one, the chunk error may not
+    exceed twice the measured one (an untrained model is near 3), success may not fall below 60% of the measured
+    success minus 10 points."""
+    meta = json.loads(META.read_text())
+    assert bundled.qwc_config == meta["config"] == "push2d"
+    measured = meta["test"]["push_short"]
+    r = evaluate(bundled, plugin, "push_short", episodes=16, protocol_seeds=(42,), progress=False)
+
+    def initial_dist(seeds):
+        return float(P2.initial_states(list(seeds), "push_short").distances().mean())
+
+    n = measured["episodes_per_seed"]
+    init_measured = np.mean([initial_dist(P2.data_roles(s).test[:n]) for s in measured["protocol_seeds"]])
+    progress_measured = 1.0 - measured["final_dist_mean"] / init_measured
+    progress = 1.0 - r["final_dist_mean"] / initial_dist(P2.data_roles(42).test[:16])
+    print(f"\n[push2d smoke] bundled LingBot-VA push_short: success {r['success_mean']:.3f} (measured "
+          f"{measured['success_mean']:.3f}), progress {progress:.3f} (measured {progress_measured:.3f}), chunk error "
+          f"vs expert {r['expert_chunk_rel_mse']:.3f} (measured {measured['expert_chunk_rel_mse']:.3f})")
+    assert r["success_mean"] >= 0.6 * measured["success_mean"] - 0.1
+    assert r["expert_chunk_rel_mse"] <= 2.0 * measured["expert_chunk_rel_mse"]
+    assert progress_measured > 0.05, "the bundled model should at least push the puck towards its goal"
+    assert progress >= 0.5 * progress_measured

@@ -9,14 +9,15 @@
 (docs/push2d.md, section LingBot-VA, has the commands behind the bundled folder and what they measured; the folder's
 ``lingbot_va_push2d.json`` records its lineage.)
 
-Data: DART-style expert trajectories (executed action = expert + Gaussian noise, clipped) of push_short and push_long
-from *training* initial-state seeds ``train_seeds(n, offset)`` with offset >= 1024, so no data role of any protocol
+Data: expert trajectories of push_short and push_long with chunk-granular DART noise (a share of the chunks of a
+trajectory is executed with Gaussian noise on every action, clipped; those chunks are history only) from *training*
+initial-state seeds ``train_seeds(n, offset)`` with offset >= 1024, so no data role of any protocol
 seed is touched (D_cal is drawn from ``train_seeds(1024)``; D_prof / D_val / D_test live in the held-out ranges).
 Teacher-forced sequences of ``train_chunks`` consecutive chunks cut at chunk boundaries of LingBot-VA's loop
-(:mod:`qwc.bench.lingbot_adapter`): the clean copies are what was executed and observed (keyframes every
-``action_per_frame`` steps, executed actions), the noisy copies denoise to the expert's clean chunk from the same
-state and its clean keyframes; sequences that start the episode have chunk 0's frame 0 as the clean condition, as the
-rollout does.
+(:mod:`qwc.bench.lingbot_adapter`): the observed keyframes (every ``action_per_frame`` steps) and the executed actions;
+the clean chunks are scored (they are the expert's own chunk from their state, and their keyframes show it), the noisy
+ones put the states they lead to off the expert's path; sequences that start the episode have chunk 0's frame 0 as
+the clean condition, as the rollout does.
 
 Model and loss: ``LingBotVAPlugin`` (config ``push2d``), ``plugin.loss`` = video + action flow matching (weights 1.0
 each, block-causal teacher-forcing mask). AdamW, linear warmup + cosine decay, gradient clipping, EMA of the weights
@@ -69,7 +70,9 @@ def parse_args(argv=None):
     ap.add_argument("--ema", type=float, default=0.999, help="EMA decay (0 disables)")
     ap.add_argument("--demos-short", type=int, default=400)
     ap.add_argument("--demos-long", type=int, default=400)
-    ap.add_argument("--noise", default="0.0,0.1,0.2,0.35", help="DART noise stds, cycled over trajectories")
+    ap.add_argument("--noise", default="0.0,0.2,0.4,0.6", help="DART noise stds, cycled over trajectories")
+    ap.add_argument("--noisy-frac", type=float, default=0.5,
+                    help="share of the chunks of a noisy trajectory executed with noise (history only, not scored)")
     ap.add_argument("--long-frac", type=float, default=0.6, help="fraction of each batch from push_long")
     ap.add_argument("--eval-every", type=int, default=1000)
     ap.add_argument("--evals", type=int, default=0, help="instead of --eval-every: this many evaluations in all")
@@ -97,15 +100,16 @@ def make_data(args, geo, pad):
         seeds = train_seeds(n, off)
         off += n
         stds = np.array([noise[i % len(noise)] for i in range(n)])
-        parts = [L.collect_sequences(task, seeds[i:i + 256], stds[i:i + 256], geo, progress=not args.no_progress)
-                 for i in range(0, n, 256)]
+        parts = [L.collect_sequences(task, seeds[i:i + 256], stds[i:i + 256], geo, args.noisy_frac,
+                                     progress=not args.no_progress) for i in range(0, n, 256)]
         data = {k: (sum((p[k] for p in parts), []) if isinstance(parts[0][k], list)
                     else np.concatenate([p[k] for p in parts]) if isinstance(parts[0][k], np.ndarray) else parts[0][k])
                 for k in parts[0]}
         tab = L.chunk_table(data, geo, pad)
-        tables[task] = {"table": tab, "starts": L.sequence_starts(tab)}
+        tables[task] = {"table": tab, "starts": L.sequence_starts(tab, pad + 1)}
         stats[task] = {"trajectories": n, "successful": int(data["success"].sum()),
-                       "mean_length": float(np.mean(data["length"])), "chunks": int(tab["labelled"].sum()),
+                       "mean_length": float(np.mean(data["length"])), "scored_chunks": int(tab["scored"].sum()),
+                       "chunks": int(sum(len(x) for x in data["noisy"])),
                        "sequences": int(len(tables[task]["starts"])), "seeds": [int(seeds[0]), int(seeds[-1])]}
     return tables, stats
 
@@ -120,8 +124,7 @@ class Sampler:
         self.frames = {}
         if preload is not None:
             for task, d in tables.items():
-                fr = L.render_table(d["table"])
-                self.frames[task] = {k: torch.from_numpy(v).to(preload) for k, v in fr.items()}
+                self.frames[task] = torch.from_numpy(L.render_table(d["table"])).to(preload)
 
     def batch(self, n, cfg, device):
         n_long = int(round(n * self.long_frac))
@@ -243,6 +246,7 @@ def main(argv=None):
         "python": platform.python_version(), "machine": platform.machine(),
         "steps": step, "best_step": best["step"], "parameters": sum(p.numel() for p in model.parameters()),
         "data": {"train_seed_offset": TRAIN_OFFSET, "demos": demo_stats, "noise_stds": args.noise,
+                 "noisy_chunk_frac": args.noisy_frac,
                  "sequence_chunks": cfg.train_chunks},
         "final_losses": {k: float(np.mean([h[k] for h in hist[-10:]])) for k in ("video", "action", "total")},
         "loss_history": hist[::max(1, len(hist) // 60)],

@@ -194,47 +194,65 @@ def test_cache_over_many_chunks(plugin, model, demo):
 
 # --- training data ---------------------------------------------------------------------------------------------------
 
-def test_training_sequences(plugin, model, demo):
+def test_training_sequences(plugin, model):
     geo = L.geometry(model)
     cfg = model.cfg
-    d = L.collect_sequences("push_short", [W.TRAIN_SEED_OFFSET, W.TRAIN_SEED_OFFSET + 1], [0.0, 0.3], geo)
+    seeds = [W.TRAIN_SEED_OFFSET, W.TRAIN_SEED_OFFSET + 1]
+    d = L.collect_sequences("push_short", seeds, [0.0, 0.5], geo, noisy_frac=0.5)
     assert d["success"].all()
-    assert [len(x) for x in d["labels"]] == [geo.chunks_for(int(n)) for n in d["length"]]
+    assert [len(x) for x in d["noisy"]] == [geo.chunks_for(int(n)) for n in d["length"]]
+    assert not d["noisy"][0].any() and d["noisy"][1].any() and not d["noisy"][1].all()
+    # the history is what was executed: replaying the executed actions reproduces the states
+    for i, s0 in enumerate(seeds):
+        st = P2.initial_states([s0], "push_short")
+        for a in d["actions"][i]:
+            st = P2.step_state(st, a[None].astype(np.float64))
+        assert np.allclose(np.concatenate([st.agent, st.pucks.reshape(1, -1)], 1), d["states"][i][-1], atol=1e-5)
+    # clean chunks execute the scripted expert's own actions, noisy ones do not
+    from qwc.bench.push2d import expert_action
+    for c in range(len(d["noisy"][1])):
+        t = geo.call_time(c)
+        st = P2.initial_states([seeds[1]], "push_short")
+        for a in d["actions"][1][:t]:
+            st = P2.step_state(st, a[None].astype(np.float64))
+        same = np.allclose(expert_action(st)[0], d["actions"][1][t], atol=1e-3)   # float32 replay drift
+        assert same != bool(d["noisy"][1][c]), c
     tab = L.chunk_table(d, geo, cfg.train_chunks - 1)
-    starts = L.sequence_starts(tab)
+    starts = L.sequence_starts(tab, cfg.train_chunks)
     rows, first, w = L.sequence_rows(tab, starts, cfg.train_chunks)
     assert (w.sum(1) > 0).all() and first.sum() == 2 and (w[~first, 0] == 0).all()
-    clean = np.flatnonzero((tab["traj"] == 0) & tab["labelled"])
-    # noise 0: the expert's clean branch is the trajectory itself, so targets equal the history
-    assert np.array_equal(tab["target_states"][clean], tab["hist_states"][clean])
-    assert np.array_equal(tab["target_actions"][clean], tab["hist_actions"][clean])
-    noisy = np.flatnonzero((tab["traj"] == 1) & tab["labelled"])
-    assert np.abs(tab["target_actions"][noisy] - tab["hist_actions"][noisy]).mean() > 0.05
-    # the history is what was executed: the states follow from the executed actions
-    st, ac = d["states"][1], d["actions"][1]
-    s = P2.initial_states([W.TRAIN_SEED_OFFSET + 1], "push_short")
-    for t in range(len(ac)):
-        s = P2.step_state(s, ac[t:t + 1].astype(np.float64))
-    assert np.allclose(np.concatenate([s.agent, s.pucks.reshape(1, -1)], 1), st[-1], atol=1e-5)
+    assert not w[tab["chunk"][rows] >= tab["n_chunks"][tab["traj"][rows]]].any()      # past the end: history only
+    noisy_rows = np.concatenate([tab["first_row"][i] + np.flatnonzero(d["noisy"][i]) for i in range(2)])
+    assert not tab["scored"][noisy_rows].any()
+    assert np.array_equal(tab["actions"][tab["first_row"]][:, :4], np.zeros((2, 4, 2)))  # chunk 0's condition slots
     b = L.sequence_batch(tab, starts[:4], cfg)
     assert b["video"].shape == (4, 48, 6, 16, 16) and b["actions"].shape == (4, 24, 2)
-    assert b["target_video"].shape == b["video"].shape and b["target_actions"].shape == b["actions"].shape
-    frames = {k: torch.from_numpy(v) for k, v in L.render_table(tab).items()}
-    b2 = L.sequence_batch(tab, starts[:4], cfg, frames=frames)
+    b2 = L.sequence_batch(tab, starts[:4], cfg, frames=torch.from_numpy(L.render_table(tab)))
     assert all(torch.equal(b[k], b2[k]) for k in b)
-    # the loss ignores what it does not score: a zero-weight chunk's targets and chunk 0's frame-0 slots
+    r0 = tab["first_row"][0]
+    assert torch.equal(b["video"][0, :, :2], W.encode_frames(L._render_states(
+        d["states"][0][[0, 4]], np.repeat(d["goals"][:1], 2, 0))[None])[0])
+    assert torch.allclose(b["actions"][0, 4:8], W.normalize_actions(d["actions"][0][:4]))
+    assert r0 == 0
+    # the loss ignores what it does not score: a zero-weight chunk, chunk 0's frame-0 slots
     g = lambda: torch.Generator().manual_seed(0)
     ref = plugin.loss(model, b, g())
-    alt = {k: v.clone() for k, v in b.items()}
     i = int(np.flatnonzero(~first[:4])[0])
-    alt["target_actions"][i, :8] += 1.0
-    alt["target_video"][i, :, :2] += 1.0
+    alt = {k: v.clone() for k, v in b.items()}
+    alt["chunk_weight"][i, 1:] = 0.0
+    zeroed = plugin.loss(model, alt, g())
+    assert not torch.allclose(zeroed["action"], ref["action"])
+    alt["actions"] = alt["actions"].clone()
+    alt["video"] = alt["video"].clone()
+    # changing a chunk that nothing scored sees (the last chunk of a sequence whose later chunks weigh 0) is invisible
+    alt["actions"][i, 16:] += 1.0
+    alt["video"][i, :, 4:] += 0.5
+    assert torch.allclose(plugin.loss(model, alt, g())["action"], zeroed["action"])
     j = int(np.flatnonzero(first[:4])[0])
-    alt["target_actions"][j, :4] = 5.0
-    out = plugin.loss(model, alt, g())
-    assert torch.allclose(out["video"], ref["video"]) and torch.allclose(out["action"], ref["action"])
-    alt["target_actions"][i, 8:] += 1.0
-    assert not torch.allclose(plugin.loss(model, alt, g())["action"], ref["action"])
+    alt2 = {k: v.clone() for k, v in b.items()}
+    alt2["actions"][j, :4] = 5.0                    # frame 0's slots of chunk 0 are the zero condition either way
+    out = plugin.loss(model, alt2, g())
+    assert torch.allclose(out["action"], ref["action"]) and torch.allclose(out["video"], ref["video"])
     with pytest.raises(ValueError, match="chunk_weight"):
         plugin.loss(model, {**b, "chunk_weight": b["chunk_weight"][:, :2]}, g())
 

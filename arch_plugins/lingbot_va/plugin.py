@@ -307,9 +307,6 @@ class LingBotVAPlugin(ArchPlugin):
         context is replaced by the negative one with probability cfg_prob (per sample).
 
         Optional keys (push2d training, qwc/bench/lingbot_adapter.py):
-          - ``target_video`` / ``target_actions`` (shapes of video / actions): what the noisy copies denoise to, when
-            it differs from the conditioning history (DART data: the history is what was executed, the target the
-            expert's clean chunk from the same state); default: video / actions;
           - ``first_chunk`` [B] bool: chunk 0 of the sequence is the episode's chunk 0, sampled as the rollout does:
             latent frame 0 is the observation (clean, t = 0) and its action slots are the zero condition (t = 0),
             neither scored;
@@ -330,11 +327,7 @@ class LingBotVAPlugin(ArchPlugin):
             return out
 
         actions = full_actions(used)
-        tv = batch.get("target_video", video)
-        ta = actions if batch.get("target_actions") is None else full_actions(batch["target_actions"])
-        if tv.shape != video.shape or ta.shape != actions.shape:
-            raise ValueError(f"lingbot_va loss: target_video {tuple(tv.shape)} / target_actions {tuple(ta.shape)} "
-                             f"must match video {tuple(video.shape)} / actions {tuple(actions.shape)}")
+        tv, ta = video, actions                        # what the noisy copies denoise to
         shift = lambda s, k: k * s / (1 + (k - 1) * s)
         sv = shift(torch.rand(b, n, generator=g, device=dev), cfg.video_shift)
         sa = shift(torch.rand(b, n, generator=g, device=dev), cfg.action_shift)
@@ -355,7 +348,8 @@ class LingBotVAPlugin(ArchPlugin):
             wa = torch.cat([wa[:, :1] * keep, wa[:, 1:]], 1)
             zero = torch.cat([first[:, None].expand(b, cfg.action_per_frame),
                               first.new_zeros(b, ta.shape[1] - cfg.action_per_frame)], 1)
-            ta = ta.masked_fill(zero[..., None], 0.0)
+            actions = actions.masked_fill(zero[..., None], 0.0)      # the zero action condition, as the rollout
+            ta = actions
         cw = batch.get("chunk_weight")
         if cw is not None:
             if tuple(cw.shape) != (b, n):

@@ -21,11 +21,13 @@ released ``evaluation/robotwin/eval_polict_client_openpi.py`` + ``wan_va_server.
 Committed actions are the executed ones, i.e. the chunk as the env applied it (norm-clipped to 1, as
 :func:`qwc.bench.push2d.step_state` does), in model units.
 
-Training data (:func:`collect_sequences`, :func:`sequence_batch`): DART-style trajectories of training seeds (executed
-action = expert + N(0, noise_std^2), clipped); at every chunk call time the expert's clean chunk from that exact state
-and the states of that clean branch at the chunk's keyframe times are stored, so a teacher-forced sequence of
-``train_chunks`` chunks conditions on what was executed and observed (the clean copies) and denoises to what the
-expert would do from there (the noisy copies' targets).
+Training data (:func:`collect_sequences`, :func:`chunk_table`, :func:`sequence_batch`): DART at the granularity of
+chunks. Each chunk of a training trajectory is either executed exactly as the scripted expert would (clean) or with
+Gaussian noise on every action (noisy, norm-clipped). A teacher-forced sequence of ``train_chunks`` chunks conditions
+on everything that was executed and observed, but only clean chunks are scored: what a scored chunk denoises to is
+then both the expert's clean chunk from that state and what its keyframes show (the action stream attends to the
+chunk's own clean video, as in the released teacher forcing), while the noisy chunks put the states it starts from off
+the expert's path.
 """
 from __future__ import annotations
 
@@ -178,14 +180,14 @@ def _snap(st) -> np.ndarray:
     return np.concatenate([st.agent, st.pucks.reshape(len(st.agent), -1)], axis=1).astype(np.float32)
 
 
-def collect_sequences(task, seeds: Sequence[int], noise_std, geo: ChunkGeometry, progress: bool = False) -> dict:
-    """DART-style trajectories of ``seeds`` with, at every chunk call time, the expert's clean chunk from that state.
-
-    Executed action = clean expert action + N(0, noise_std^2), norm-clipped (the per-seed noise streams of
-    :func:`qwc.bench.demos.collect_demos`). Returns per trajectory ``states`` [L+1, 2+2K] (agent xy, puck xys; env
-    steps 0..L), ``actions`` [L, 2] (executed, env units), ``goals`` [K, 2], ``length`` L, ``success``, ``seed``,
-    and per chunk call time T_c: ``labels`` [n_c, A, 2] (the expert's clean open-loop actions from the state at T_c) and
-    ``branch`` [n_c, F+1, 2+2K] (that clean branch's states at T_c + apf * j, j = 0..F). Stored as lists of arrays."""
+def collect_sequences(task, seeds: Sequence[int], noise_std, geo: ChunkGeometry, noisy_frac: float = 0.5,
+                      progress: bool = False) -> dict:
+    """Trajectories of ``seeds`` under chunk-granular DART: chunk c (the steps from its call time on that it executes)
+    is noisy with probability ``noisy_frac`` where the trajectory's ``noise_std`` > 0 (every action = expert action +
+    N(0, noise_std^2), norm-clipped), else clean (the expert's own actions). Seeded per trajectory (the noise streams of
+    :func:`qwc.bench.demos.collect_demos`). Returns per trajectory ``states`` [L+1, 2+2K] (agent xy, puck xys at env
+    steps 0..L), ``actions`` [L, 2] (executed, env units), ``noisy`` [n_c] bool (per chunk sampled inside the episode),
+    and ``goals`` [N, K, 2], ``length`` [N], ``success`` [N], ``seeds``, ``task``, ``task_id``."""
     from .demos import _NOISE_TAG
     from .push2d import _clip_norm, expert_action, initial_states, step_state
     spec = get_task(task)
@@ -193,37 +195,22 @@ def collect_sequences(task, seeds: Sequence[int], noise_std, geo: ChunkGeometry,
     n = len(seeds)
     noise = np.broadcast_to(np.asarray(noise_std, np.float64), (n,)).copy()
     rngs = [np.random.default_rng([s, _NOISE_TAG]) for s in seeds]
+    n_max = geo.chunks_for(spec.max_steps)
+    noisy = np.stack([(r.random(n_max) < noisy_frac) & (sd > 0) for r, sd in zip(rngs, noise)])   # [N, chunks]
     state = initial_states(seeds, spec)
     states, acts = [_snap(state)], []
-    labels = [[] for _ in range(n)]
-    branch = [[] for _ in range(n)]
-    call_times, c = set(), 0
-    while geo.call_time(c) < spec.max_steps:
-        call_times.add(geo.call_time(c))
-        c += 1
+    c = 0
     bar = None
     if progress:
         from tqdm import tqdm
         bar = tqdm(total=spec.max_steps, desc=f"lingbot sequences {spec.name} N={n}", leave=False)
     t = 0
     while t < spec.max_steps and not state.done.all():
-        if t in call_times:
-            live = np.flatnonzero(~state.done)
-            sim = state.select(live)
-            la, br = [], [_snap(sim)]
-            for k in range(geo.actions):
-                a = expert_action(sim)
-                la.append(a)
-                sim = step_state(sim, a)
-                if (k + 1) % geo.per_frame == 0:
-                    br.append(_snap(sim))
-            la, br = np.stack(la, 1).astype(np.float32), np.stack(br, 1)
-            for j, i in enumerate(live):
-                labels[i].append(la[j])
-                branch[i].append(br[j])
+        if c + 1 < n_max and t == geo.call_time(c + 1):
+            c += 1
         label = expert_action(state)
         eps = np.stack([r.standard_normal(2) for r in rngs])
-        a = _clip_norm(label + noise[:, None] * eps)
+        a = np.where(noisy[:, c:c + 1], _clip_norm(label + noise[:, None] * eps), label)
         a = np.where(state.done[:, None], 0.0, a)          # finished episodes stand still (and are frozen anyway)
         state = step_state(state, a)
         states.append(_snap(state))
@@ -233,16 +220,13 @@ def collect_sequences(task, seeds: Sequence[int], noise_std, geo: ChunkGeometry,
             bar.update(1)
     if bar is not None:
         bar.close()
-    S, A = np.stack(states, 1), np.stack(acts, 1) if acts else np.zeros((n, 0, 2), np.float32)
+    S = np.stack(states, 1)
+    A = np.stack(acts, 1) if acts else np.zeros((n, 0, 2), np.float32)
     L = state.t.copy()
-    out = {"task": spec.name, "task_id": spec.task_id, "seeds": np.asarray(seeds, np.int64),
-           "success": state.success.copy(), "length": L, "goals": state.goals.astype(np.float32),
-           "states": [S[i, :L[i] + 1] for i in range(n)], "actions": [A[i, :L[i]] for i in range(n)],
-           "labels": [np.stack(x) for x in labels], "branch": [np.stack(x) for x in branch]}
-    for i in range(n):
-        if len(out["labels"][i]) != geo.chunks_for(int(L[i])):
-            raise AssertionError(f"trajectory {seeds[i]}: {len(out['labels'][i])} labelled chunks for length {L[i]}")
-    return out
+    return {"task": spec.name, "task_id": spec.task_id, "seeds": np.asarray(seeds, np.int64),
+            "success": state.success.copy(), "length": L, "goals": state.goals.astype(np.float32),
+            "states": [S[i, :L[i] + 1] for i in range(n)], "actions": [A[i, :L[i]] for i in range(n)],
+            "noisy": [noisy[i, :geo.chunks_for(int(L[i]))] for i in range(n)]}
 
 
 def _render_states(states: np.ndarray, goals: np.ndarray) -> np.ndarray:
@@ -258,102 +242,81 @@ def chunk_table(data: dict, geo: ChunkGeometry, pad: int) -> dict:
     """One row per (trajectory, chunk): the chunks sampled inside the episode plus ``pad`` chunks past its end (the
     frozen final state, standing still), so every training sequence is a run of consecutive rows.
 
-    ``hist_states`` [R, F, 2+2K] (the observed keyframes' states), ``hist_actions`` [R, A, 2] (the executed actions
-    in the chunk's slots, env units; frame 0's condition slots of chunk 0 are zero), ``target_states`` /
-    ``target_actions`` (the expert's clean branch from the chunk's call time: what the noisy copies denoise to),
-    ``labelled`` [R] (the chunk is sampled inside the episode), ``traj`` / ``chunk`` [R], ``first_row`` [N] (row of
-    each trajectory's chunk 0), ``goals`` [N, K, 2], ``task_id``."""
-    F, apf, A = geo.frame_chunk, geo.per_frame, geo.actions
-    rows = {k: [] for k in ("hist_states", "target_states", "hist_actions", "target_actions", "labelled", "traj",
-                            "chunk")}
+    ``states`` [R, F, 2+2K] (the chunk's observed keyframes), ``actions`` [R, A, 2] (the executed actions in the
+    chunk's slots, env units; chunk 0's frame-0 condition slots are zero), ``scored`` [R] (sampled inside the episode
+    and executed clean), ``traj`` / ``chunk`` [R], ``first_row`` [N] (row of each trajectory's chunk 0),
+    ``n_chunks`` [N], ``goals`` [N, K, 2], ``task_id``."""
+    A = geo.actions
+    rows = {k: [] for k in ("states", "actions", "scored", "traj", "chunk")}
     first_row, r = [], 0
-    for i, (st, ac, lab, br) in enumerate(zip(data["states"], data["actions"], data["labels"], data["branch"])):
+    for i, (st, ac, noisy) in enumerate(zip(data["states"], data["actions"], data["noisy"])):
         L = len(ac)
         first_row.append(r)
-        for c in range(len(lab) + pad):
-            hs = st[np.minimum(geo.frame_times(c), L)]
+        for c in range(len(noisy) + pad):
             steps = geo.slot_steps(c)
             ok = (steps >= 0) & (steps < L)
-            ha = np.zeros((A, 2), np.float32)
-            ha[ok] = ac[steps[ok]]
-            if c < len(lab):
-                off = 0 if c == 0 else 1
-                ts = br[c][off:off + F]
-                ta = np.zeros((A, 2), np.float32)
-                if c == 0:
-                    ta[apf:] = lab[c][:A - apf]
-                else:
-                    ta[:] = lab[c]
-            else:
-                ts, ta = hs, np.zeros((A, 2), np.float32)
-            for k, v in (("hist_states", hs), ("target_states", ts), ("hist_actions", ha), ("target_actions", ta),
-                         ("labelled", c < len(lab)), ("traj", i), ("chunk", c)):
+            a = np.zeros((A, 2), np.float32)
+            a[ok] = ac[steps[ok]]
+            for k, v in (("states", st[np.minimum(geo.frame_times(c), L)]), ("actions", a),
+                         ("scored", c < len(noisy) and not noisy[c]), ("traj", i), ("chunk", c)):
                 rows[k].append(v)
             r += 1
     out = {k: np.asarray(v) for k, v in rows.items()}
-    out["hist_states"] = out["hist_states"].astype(np.float32)
-    out["target_states"] = out["target_states"].astype(np.float32)
+    out["states"] = out["states"].astype(np.float32)
     out.update(first_row=np.asarray(first_row, np.int64), goals=data["goals"], task_id=int(data["task_id"]),
-               n_chunks=np.asarray([len(x) for x in data["labels"]], np.int64))
+               n_chunks=np.asarray([len(x) for x in data["noisy"]], np.int64))
     return out
 
 
-def render_table(table: dict) -> dict:
-    """Frames of a chunk table: ``hist_frames`` / ``target_frames`` uint8 [R, F, 64, 64, 3]."""
-    goals = np.repeat(table["goals"][table["traj"]][:, None], table["hist_states"].shape[1], axis=1)
-    return {"hist_frames": _render_states(table["hist_states"], goals),
-            "target_frames": _render_states(table["target_states"], goals)}
+def render_table(table: dict) -> np.ndarray:
+    """Frames of a chunk table's keyframes: uint8 [R, F, 64, 64, 3]."""
+    goals = np.repeat(table["goals"][table["traj"]][:, None], table["states"].shape[1], axis=1)
+    return _render_states(table["states"], goals)
 
 
-def sequence_starts(table: dict) -> np.ndarray:
-    """[M, 2] (trajectory, first chunk) of every training sequence: chunk 0 of each episode, and every later chunk
-    sampled inside the episode that is followed by another one (a mid-episode first chunk is history only)."""
-    return np.asarray([(i, s) for i, n in enumerate(table["n_chunks"]) for s in range(int(n)) if s == 0 or s + 1 < n],
-                      np.int64).reshape(-1, 2)
+def sequence_starts(table: dict, chunks: int) -> np.ndarray:
+    """[M, 2] (trajectory, first chunk) of every training sequence of ``chunks`` chunks that scores at least one
+    chunk (a mid-episode first chunk is history only: it sees no observation)."""
+    out = []
+    for i, n in enumerate(table["n_chunks"]):
+        sc = table["scored"][table["first_row"][i]:table["first_row"][i] + int(n) + chunks]
+        for s in range(int(n)):
+            if sc[s + (0 if s == 0 else 1):s + chunks].any():
+                out.append((i, s))
+    return np.asarray(out, np.int64).reshape(-1, 2)
 
 
 def sequence_rows(table: dict, starts: np.ndarray, chunks: int):
     """(rows [M, chunks] of the chunk table, first_chunk [M] bool, chunk_weight [M, chunks]) of the sequences."""
     starts = np.asarray(starts, np.int64).reshape(-1, 2)
     rows = table["first_row"][starts[:, 0]][:, None] + starts[:, 1:2] + np.arange(chunks)[None]
-    if np.any(table["traj"][rows] != starts[:, :1]):
+    if rows.max(initial=0) >= len(table["traj"]) or np.any(table["traj"][rows] != starts[:, :1]):
         raise ValueError(f"sequence of {chunks} chunks runs past its trajectory's rows (chunk table padded too little)")
     first = starts[:, 1] == 0
-    weight = table["labelled"][rows].astype(np.float32)
+    weight = table["scored"][rows].astype(np.float32)
     weight[:, 0] *= first                     # a mid-episode first chunk sees no observation: history only
     return rows, first, weight
 
 
-def sequence_batch(table: dict, starts: np.ndarray, cfg, device=None, frames: Optional[dict] = None
-                   ) -> Dict[str, torch.Tensor]:
+def sequence_batch(table: dict, starts: np.ndarray, cfg, device=None, frames=None) -> Dict[str, torch.Tensor]:
     """Batch for ``LingBotVAPlugin.loss``: the teacher-forced sequences of ``cfg.train_chunks`` chunks from
-    ``starts`` [M, 2] (trajectory, first chunk). ``video`` / ``actions`` are the history (observed keyframes and
-    executed actions: the clean copies), ``target_video`` / ``target_actions`` the expert's clean chunks (the noisy
-    copies), plus ``first_chunk``, ``chunk_weight`` and the task ``context``. Frames are rendered here, or gathered
-    from ``frames`` (``render_table`` output, numpy or torch tensors on ``device``)."""
+    ``starts`` [M, 2] (trajectory, first chunk): ``video`` (observed keyframes), ``actions`` (executed, model units),
+    ``first_chunk``, ``chunk_weight`` and the task ``context``. Frames are rendered here, or gathered from ``frames``
+    (:func:`render_table` output, a numpy array or a uint8 tensor on ``device``)."""
     n = int(cfg.train_chunks)
     rows, first, weight = sequence_rows(table, starts, n)
     m = len(rows)
     flat = rows.reshape(-1)
-
-    def video(key):
-        if frames is not None:
-            src = frames[key]
-            if isinstance(src, torch.Tensor):
-                idx = torch.from_numpy(flat).to(src.device)
-                f = src[idx]
-            else:
-                f = src[flat]
-        else:
-            st = table[key.replace("frames", "states")][flat]
-            g = np.repeat(table["goals"][table["traj"][flat]][:, None], st.shape[1], axis=1)
-            f = _render_states(st, g)
-        f = f.reshape(m, -1, IMG, IMG, 3)
-        return W.encode_frames(f)
-
-    acts = lambda key: W.normalize_actions(table[key][rows].reshape(m, -1, 2))
-    batch = {"video": video("hist_frames"), "target_video": video("target_frames"), "actions": acts("hist_actions"),
-             "target_actions": acts("target_actions"), "context": W.contexts_for(np.full(m, table["task_id"]), cfg),
+    if frames is None:
+        st = table["states"][flat]
+        f = _render_states(st, np.repeat(table["goals"][table["traj"][flat]][:, None], st.shape[1], axis=1))
+    elif isinstance(frames, torch.Tensor):
+        f = frames[torch.from_numpy(flat).to(frames.device)]
+    else:
+        f = frames[flat]
+    batch = {"video": W.encode_frames(f.reshape(m, -1, IMG, IMG, 3)),
+             "actions": W.normalize_actions(table["actions"][rows].reshape(m, -1, 2)),
+             "context": W.contexts_for(np.full(m, table["task_id"]), cfg),
              "first_chunk": torch.from_numpy(first), "chunk_weight": torch.from_numpy(weight)}
     if device is not None:
         batch = {k: v.to(device) for k, v in batch.items()}

@@ -228,7 +228,8 @@ def main(argv=None):
             bar.update(1)
             bar.set_postfix(video=f"{run_avg['video']:.3f}", action=f"{run_avg['action']:.3f}")
         step += 1
-        if step % args.eval_every == 0 and step < args.steps and not (args.budget_minutes and step < 50):
+        if (step % args.eval_every == 0 and args.steps - step >= args.eval_every // 2
+                and not (args.budget_minutes and step < 50)):       # the final evaluation follows the last step
             do_eval(step)
         if args.time_limit and (time.time() - t_train0 - t_eval) > args.time_limit * 60:
             say(f"time limit reached at step {step}")

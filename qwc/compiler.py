@@ -167,6 +167,9 @@ def compile(arch: str = "fastwam", config: str | None = None, checkpoint: str | 
             model = plugin.build(config, seed=seed)
             ckpt_id = {"path": None, "seeded_random_init": seed}
     model.requires_grad_(False)
+    if not pipeline and not recipe and default_recipe(reg, plugin, model.qwc_config) != recipe_name:
+        recipe_name = default_recipe(reg, plugin, model.qwc_config)    # this config has no closed-loop benchmark
+        passes = build_passes(reg, reg.recipe(recipe_name).pipeline)
     calibration = _load_calibration(calib) if calib else plugin.calibration_set(model, calib_size, seed)
     check_calibration(calibration)
     check_data_roles(plugin, model, calibration, seed)
@@ -193,10 +196,13 @@ def lowered_graphs(plugin, plan: QuantPlan, tensors: dict) -> dict[str, bytes]:
     return {f"graphs/{m.name}.txt": graph_text(trace_mode(model, m)).encode() for m in plugin.modes(model)}
 
 
-def default_recipe(reg, plugin=None) -> str:
-    """The best registered recipe for this arch: quantwams (replay-audited schedules) where the arch can run
-    closed-loop rollouts, quantwams-synthetic where it cannot, else rtn-w4a4. The choice is in the manifest."""
+def default_recipe(reg, plugin=None, config: str | None = None) -> str:
+    """The best registered recipe for this arch (and config, where given): quantwams (replay-audited schedules) where
+    it can run closed-loop rollouts (an arch with ``benchmark_configs`` only for those), quantwams-synthetic where it
+    cannot, else rtn-w4a4. The choice is in the manifest."""
     has_env = plugin is not None and callable(getattr(plugin, "closed_loop", None))
+    if has_env and config is not None and config not in getattr(plugin, "benchmark_configs", (config,)):
+        has_env = False
     order = ("quantwams", "quantwams-synthetic") if has_env else ("quantwams-synthetic",)
     for name in order + (DEFAULT_RECIPE,):
         if name in reg.names("recipe"):

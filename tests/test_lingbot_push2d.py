@@ -396,3 +396,12 @@ def test_bundled_checkpoint_closed_loop_smoke(plugin, bundled):
     assert r["expert_chunk_rel_mse"] <= bound
     if progress_measured > 0.05:
         assert progress >= 0.5 * progress_measured
+
+
+def test_default_recipe_follows_the_config_benchmark(plugin):
+    """quantwams (replay-audited schedules, closed-loop rollouts) only where the config has the push2d loop."""
+    from qwc.compiler import default_recipe
+    reg = registry()
+    assert default_recipe(reg, plugin, "push2d") == "quantwams"
+    assert default_recipe(reg, plugin, "tiny") == "quantwams-synthetic"
+    assert default_recipe(reg, reg.arch("fastwam"), "tiny") == "quantwams"

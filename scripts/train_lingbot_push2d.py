@@ -258,6 +258,16 @@ def main(argv=None):
         "adapter": {"action_scale": W.ACTION_SCALE, "context_seed": W.CONTEXT_SEED, "space_to_depth": W.SPACE_TO_DEPTH,
                     "loop": L.rollout_kwargs(cfg)},
     }
+    stage = {k: meta[k] for k in ("command", "device", "threads", "steps", "best_step", "timing_s", "final_losses",
+                                  "data")}
+    stage["validation"] = {"history": evals, "best": best["val"]}
+    prior = os.path.join(os.path.dirname(os.path.abspath(args.init.rstrip("/"))),
+                         os.path.basename(args.init.rstrip("/")) + ".json") if args.init else None
+    lineage = []
+    if prior and os.path.isfile(prior):          # fine-tuning a folder with metadata: carry its lineage on
+        with open(prior) as f:
+            lineage = json.load(f).get("lineage", [])
+    meta["lineage"] = lineage + [{**stage, "init": args.init}]
     if args.final_episodes:
         from qwc.evaluate import evaluate, format_table
         te = time.time()

@@ -22,7 +22,7 @@ import torch
 __all__ = ["evaluate", "open_loop_error", "expert_chunk_error", "load_model", "format_table", "register_cli",
            "BENCHMARKS", "main"]
 
-BENCHMARKS = ("push2d",)
+BENCHMARKS = ("push2d", "metaworld")   # metaworld: the optional extra qwc[metaworld], MT1 tasks
 DEFAULT_SEEDS = (42, 43, 44)
 
 
@@ -226,8 +226,10 @@ def format_table(results: Sequence[dict]) -> str:
         n = f"{r['episodes_per_seed']}x{len(r['protocol_seeds'])}"
         ex = r.get("expert_chunk_rel_mse")
         ex_s = f"{ex:.3f}" if ex is not None else "-"
+        fd = r.get("final_dist_mean")
+        fd_s = f"{fd:.4f}" if fd is not None else "-"
         lines.append(f"{r['task']:<11} {n:>8} {r['success_mean']:>7.3f} +- {r['success_std']:.3f}  {ps:<22} "
-                     f"{r['final_dist_mean']:>10.4f} {st:>7} {ex_s:>9} {ol_s:>26}")
+                     f"{fd_s:>10} {st:>7} {ex_s:>9} {ol_s:>26}")
     return "\n".join(lines)
 
 
@@ -247,6 +249,9 @@ def _cmd_eval(a) -> int:
     from .errors import QwcError
     if a.benchmark not in BENCHMARKS:
         raise QwcError(f"unknown benchmark {a.benchmark!r}; known: {list(BENCHMARKS)}")
+    if a.benchmark == "metaworld":
+        return _cmd_eval_metaworld(a)
+    a.episodes = 256 if a.episodes is None else a.episodes
     from .bench.push2d import TASKS
     tasks = sorted(TASKS) if a.task in (None, "all") else [a.task]
     for t in tasks:
@@ -268,6 +273,34 @@ def _cmd_eval(a) -> int:
     return 0
 
 
+def _cmd_eval_metaworld(a) -> int:
+    """``qwc eval DIR --benchmark metaworld --task reach-v3``: the MT1 closed loop (qwc.bench.metaworld_wam.evaluate)."""
+    from .errors import QwcError
+    from .bench import metaworld_wam as M
+    tasks = list(M.TASKS) if a.task == "all" else [a.task or "reach-v3"]
+    for t in tasks:
+        if t not in M.TASKS:
+            raise QwcError(f"unknown Meta-World task {t!r}; known: {list(M.TASKS)}")
+    if a.reference:
+        raise QwcError("qwc eval --benchmark metaworld: --reference (the open-loop chunk error) is push2d-only")
+    model, plugin, desc = load_model(a.dir, None, a.config or (None if Path(a.dir).is_dir() else M.CONFIG))
+    if plugin.name != "fastwam":
+        raise QwcError(f"qwc eval --benchmark metaworld: runs Fast-WAM ({M.CONFIG!r} config) models, got {plugin.name}")
+    try:
+        results = [M.evaluate(model, plugin, t, 50 if a.episodes is None else a.episodes, _parse_seeds(a.seeds),
+                              a.execute_steps, a.max_steps or 200, a.noise_seed, not a.quiet) for t in tasks]
+    except ValueError as e:
+        raise QwcError(f"qwc eval --benchmark metaworld: {e}") from None
+    for r in results:
+        r["model"] = {"kind": desc["kind"], "path": str(a.dir)}
+    print(format_table(results))
+    if a.json:
+        payload = results[0] if len(results) == 1 else {"benchmark": a.benchmark, "results": results}
+        Path(a.json).write_text(json.dumps(payload, indent=1, sort_keys=True))
+        print(f"wrote {a.json}")
+    return 0
+
+
 def argparse_suppress():
     import argparse
     return argparse.SUPPRESS
@@ -279,8 +312,10 @@ def register_cli(subparsers) -> None:
     e = subparsers.add_parser("eval", help="closed-loop evaluation of an artifact under the paper's protocol")
     e.add_argument("dir", help="artifact directory (loaded with the emulator backend) or an FP checkpoint .pt")
     e.add_argument("--benchmark", default="push2d", choices=BENCHMARKS)
-    e.add_argument("--task", default=None, help="push_short, push_long or all (default: all)")
-    e.add_argument("--episodes", type=int, default=256, help="test episodes per protocol seed")
+    e.add_argument("--task", default=None, help="push2d: push_short, push_long or all (default: all); metaworld: an "
+                                                 "MT1 task such as reach-v3 (the default) or all")
+    e.add_argument("--episodes", type=int, default=None,
+                   help="test episodes per protocol seed (default: 256 on push2d, 50 on metaworld)")
     e.add_argument("--seeds", default="42,43,44", help="protocol seeds")
     e.add_argument("--execute-steps", type=int, default=8, help="actions executed per chunk before replanning")
     e.add_argument("--noise-seed", type=int, default=42, help="sampling-noise seed of every policy call")

@@ -124,3 +124,35 @@ def test_demos_roundtrip_and_replay(mw, tmp_path):
             obs, _, success, _ = env.step(a, render=False)
     np.testing.assert_allclose(obs["state"], tr["states"][-1], rtol=0, atol=1e-6)
     assert success
+
+
+def _reach_checkpoint() -> str:
+    from pathlib import Path
+    return str(Path(__file__).resolve().parents[1] / "qwc" / "data" / "fastwam_metaworld_reach.pt")
+
+
+def _qwc_eval(argv):
+    from qwc.evaluate import main
+    return main(argv)
+
+
+def test_qwc_eval_metaworld_rejects_unknown_tasks_and_references(capsys):
+    """Checked before anything is loaded, so these fail loudly with or without the extra."""
+    ck = _reach_checkpoint()
+    assert _qwc_eval([ck, "--benchmark", "metaworld", "--task", "reach-v2"]) == 2
+    assert "unknown Meta-World task 'reach-v2'" in capsys.readouterr().err
+    assert _qwc_eval([ck, "--benchmark", "metaworld", "--reference", ck]) == 2
+    assert "--reference" in capsys.readouterr().err
+
+
+def test_qwc_eval_metaworld_runs_the_bundled_reach_model(mw, tmp_path):
+    """`qwc eval CKPT --benchmark metaworld`: the MT1 protocol end to end on a few short episodes."""
+    import json
+    out = tmp_path / "mw.json"
+    rc = _qwc_eval([_reach_checkpoint(), "--benchmark", "metaworld", "--episodes", "2",
+                    "--seeds", "42,43", "--max-steps", "24", "--json", str(out), "--quiet"])
+    assert rc == 0
+    r = json.loads(out.read_text())
+    assert r["benchmark"] == "metaworld" and r["task"] == "reach-v3" and r["protocol_seeds"] == [42, 43]
+    assert len(r["success_per_seed"]) == 2 and all(len(e["outcomes"]) == 2 for e in r["per_seed"])
+    assert r["per_seed"][0]["seeds"] != r["per_seed"][1]["seeds"]          # each protocol seed its own test states

@@ -184,12 +184,13 @@ def render(res: Results, meta: dict) -> str:
     A(ordering_notes(res))
     A("")
     # --- table 2
-    A("## LingBot-VA (compile-only: no closed-loop environment exists for it in qwc)")
+    A("## LingBot-VA (compile-only, config `tiny`)")
     A("")
-    A("Closed-loop success is not reported (N/A): qwc has no rollout environment for LingBot-VA, so the rows give "
-      "the open-loop action-chunk error against the FP model on held-out synthetic trajectories (seeded apart from "
-      "every D_cal) instead. Recipes that need rollouts or per-context weights cannot compile; the reason is the "
-      "compiler's.")
+    A("Closed-loop success is not reported (N/A). The push2d-trained LingBot-VA (`qwc/data/lingbot_va_push2d`, "
+      "config `push2d`, docs/push2d.md) runs the released closed loop but solves none of either task yet, so success "
+      "could not rank anything; these rows compile the `tiny` config, which has no benchmark, and give the open-loop "
+      "action-chunk error against the FP model on held-out synthetic trajectories (seeded apart from every D_cal) "
+      "instead. Recipes that need rollouts or per-context weights cannot compile there; the reason is the compiler's.")
     A("")
     lb_fp = res.plan("lingbot_va", "fp16")
     lb_ref = lb_fp["weight_bytes_bf16"] if lb_fp else 1

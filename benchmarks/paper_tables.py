@@ -11,7 +11,8 @@ For every recipe and protocol seed r (the paper's end-to-end protocol, section 4
   with the FP model as the reference of the open-loop action-chunk error (held-out D_val^(r) demonstration states).
   The checkpoint is the bundled push2d one (``FastWAMPlugin.bundled_checkpoint``) when present; without it a seeded
   random tiny model is used and the document says so (success is then meaningless).
-* LingBot-VA (tiny): no closed-loop environment exists for it in qwc, so its rows are compile-only: the open-loop
+* LingBot-VA (tiny): compile-only (the push2d-trained LingBot-VA has a closed loop but solves neither task yet, and
+  ``tiny`` has no benchmark): the open-loop
   relative MSE of the action chunk against the FP model on held-out synthetic trajectories (seeded apart from D_cal),
   next to the FP model's own sampling-noise floor. Recipes that need rollouts (replay / observational schedules) or
   per-context masks on its shared weights cannot compile; the table gives the compiler's reason.

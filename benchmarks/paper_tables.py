@@ -70,7 +70,7 @@ def checkpoint_for(arch: str, workdir: Path) -> tuple[str, str]:
     if not path.exists():
         path.parent.mkdir(parents=True, exist_ok=True)
         p.save(p.build("tiny", seed=0), path)
-    return str(path), "seeded random initialisation (seed 0): no trained checkpoint exists for it"
+    return str(path), "seeded random initialisation (seed 0) of the `tiny` config: no trained checkpoint of it exists"
 
 
 def unit_key(arch, recipe, pipeline, seed, ckpt_sha, a) -> str:

@@ -265,6 +265,11 @@ def _cmd_eval(a) -> int:
         r["model"] = {"kind": desc["kind"], "path": str(a.dir)}
         if a.reference:
             r["reference"] = {"path": str(a.reference)}
+    return _report(a, results)
+
+
+def _report(a, results) -> int:
+    """Print the table of ``qwc eval``'s results and write them as JSON where asked."""
     print(format_table(results))
     if a.json:
         payload = results[0] if len(results) == 1 else {"benchmark": a.benchmark, "results": results}
@@ -293,12 +298,7 @@ def _cmd_eval_metaworld(a) -> int:
         raise QwcError(f"qwc eval --benchmark metaworld: {e}") from None
     for r in results:
         r["model"] = {"kind": desc["kind"], "path": str(a.dir)}
-    print(format_table(results))
-    if a.json:
-        payload = results[0] if len(results) == 1 else {"benchmark": a.benchmark, "results": results}
-        Path(a.json).write_text(json.dumps(payload, indent=1, sort_keys=True))
-        print(f"wrote {a.json}")
-    return 0
+    return _report(a, results)
 
 
 def argparse_suppress():

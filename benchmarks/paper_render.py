@@ -32,31 +32,31 @@ class Results:
         bad = [r for r in rs if r["status"] != "ok"]
         return ("ok", None) if not bad else ("not compilable", bad[0]["error"])
 
-    def success(self, recipe, task):
-        rs = self.get("fastwam", recipe)
+    def success(self, recipe, task, arch="fastwam"):
+        rs = self.get(arch, recipe)
         if any(r is None or r["status"] != "ok" for r in rs):
             return None
         return [r["tasks"][task]["success_mean"] for r in rs]
 
-    def avg_success(self, recipe):
-        s = [self.success(recipe, t) for t in TASKS]
+    def avg_success(self, recipe, arch="fastwam"):
+        s = [self.success(recipe, t, arch) for t in TASKS]
         if any(x is None for x in s):
             return None
         return [(a + b) / 2 for a, b in zip(*s)]
 
-    def dist(self, recipe):
+    def dist(self, recipe, arch="fastwam"):
         """Final puck-goal distance, push_short / push_long, mean over seeds (a continuous closed-loop measure)."""
         out = []
         for t in TASKS:
-            rs = self.get("fastwam", recipe)
+            rs = self.get(arch, recipe)
             if any(r is None or r["status"] != "ok" for r in rs):
                 return "-"
             out.append(sum(r["tasks"][t]["final_dist_mean"] for r in rs) / len(rs))
         return " / ".join(f"{x:.3f}" for x in out)
 
-    def expert(self, recipe):
+    def expert(self, recipe, arch="fastwam"):
         """Open-loop chunk error vs the scripted expert, push_short / push_long, mean over seeds."""
-        rs = self.get("fastwam", recipe)
+        rs = self.get(arch, recipe)
         if any(r is None or r["status"] != "ok" for r in rs):
             return "-"
         vals = []
@@ -67,10 +67,10 @@ class Results:
             vals.append(sum(v) / len(v))
         return " / ".join(f"{x:.3f}" for x in vals)
 
-    def cell(self, recipe, task=None):
-        v = self.avg_success(recipe) if task is None else self.success(recipe, task)
+    def cell(self, recipe, task=None, arch="fastwam"):
+        v = self.avg_success(recipe, arch) if task is None else self.success(recipe, task, arch)
         if v is None:
-            st, err = self.status("fastwam", recipe)
+            st, err = self.status(arch, recipe)
             return {"missing": "not run", "ok": "-"}.get(st, "n/a")
         return _ms(v)
 
@@ -78,12 +78,8 @@ class Results:
         rs = self.get(arch, recipe)
         if any(r is None or r["status"] != "ok" for r in rs):
             return None, None
-        if arch == "fastwam":
-            v = [sum(r["tasks"][t]["open_loop"]["rel_mse"] for t in TASKS) / len(TASKS) for r in rs]
-            f = [sum(r["tasks"][t]["open_loop"]["noise_floor_rel_mse"] for t in TASKS) / len(TASKS) for r in rs]
-        else:
-            v = [r["open_loop"]["rel_mse"] for r in rs]
-            f = [r["open_loop"]["noise_floor_rel_mse"] for r in rs]
+        v = [sum(r["tasks"][t]["open_loop"]["rel_mse"] for t in TASKS) / len(TASKS) for r in rs]
+        f = [sum(r["tasks"][t]["open_loop"]["noise_floor_rel_mse"] for t in TASKS) / len(TASKS) for r in rs]
         return v, f
 
     def plan(self, arch, recipe):
@@ -122,11 +118,52 @@ def _ol(res, arch, recipe):
     return _ms(v, scale=1.0, nd=None), f"{np.mean(f):.3g}"
 
 
+ARCH_LABEL = {"fastwam": "Fast-WAM", "lingbot_va": "LingBot-VA"}
+
+
+def main_table(res: Results, arch: str) -> list[str]:
+    """The paper's main table for one arch: success per task, bits, memory, open-loop and closed-loop measures."""
+    fpplan = res.plan(arch, "fp16")
+    ref_bytes = fpplan["weight_bytes_bf16"] if fpplan else 1
+    L = ["| Method | Precision | push_short ↑ | push_long ↑ | Average ↑ | W / A bits | Mem KiB (% BF16) ↓ | "
+         "open-loop rel. MSE vs FP ↓ | noise floor | vs expert short / long ↓ | final dist short / long ↓ |",
+         "|---|---|---|---|---|---|---|---|---|---|---|"]
+    rows = MAIN_ROWS + ([("quantwams-synthetic", "QuantWAMs (synthetic schedule)", "quantwams-synthetic")]
+                        if arch == "lingbot_va" else [])
+    for key, label, recipe in rows:
+        if res.status(arch, recipe)[0] == "missing" and key == "quantwams-synthetic":
+            continue
+        plan = res.plan(arch, recipe)
+        ol, fl = _ol(res, arch, recipe)
+        name = f"**{label}**" if key == "quantwams" else label
+        st, err = res.status(arch, recipe)
+        if st == "not compilable":
+            L.append(f"| {name} (`{recipe}`) | - | n/a: {_short(err)} | | | | | | | | |")
+            continue
+        L.append(f"| {name} (`{recipe}`) | {_precision(plan)} | {res.cell(recipe, 'push_short', arch)} | "
+                 f"{res.cell(recipe, 'push_long', arch)} | {res.cell(recipe, None, arch)} | {_fmt_bits(plan)} | "
+                 f"{_mem(plan, ref_bytes)} | {ol} | {fl} | {res.expert(recipe, arch)} | {res.dist(recipe, arch)} |")
+    return L
+
+
+def fp_note(res: Results, arch: str) -> str | None:
+    """A warning where the FP model itself rarely succeeds (success cannot rank methods then)."""
+    fp_succ = res.avg_success("fp16", arch)
+    if fp_succ is None or max(fp_succ) >= 0.2:
+        return None
+    fs = {t: res.success("fp16", t, arch) for t in TASKS}
+    return (f"**The FP {ARCH_LABEL[arch]} itself rarely succeeds (push_short "
+            f"{100 * sum(fs['push_short']) / len(fs['push_short']):.1f}%, push_long "
+            f"{100 * sum(fs['push_long']) / len(fs['push_long']):.1f}% over these episodes; docs/push2d.md says why), so "
+            "success differences of a few episodes between methods are noise and closed-loop success cannot rank "
+            "them.** The comparisons rest on the continuous measures: the open-loop chunk error against the FP model "
+            "(quantization fidelity, same sampling noise), the chunk error against the scripted expert, and the "
+            "closed-loop final puck-goal distance.")
+
+
 def render(res: Results, meta: dict) -> str:
     L = []
     A = L.append
-    fpplan = res.plan("fastwam", "fp16")
-    ref_bytes = fpplan["weight_bytes_bf16"] if fpplan else 1
     A("# Results: baselines, matched-budget controls and ablations on push2d (tiny Fast-WAM, tiny LingBot-VA)")
     A("")
     A("Regenerate (resumes from the cache under `--workdir`):")
@@ -138,72 +175,44 @@ def render(res: Results, meta: dict) -> str:
     A(f"- Measured {meta['date']} at commit `{meta['commit']}` on {meta['machine']}; {meta['wall']}.")
     A(f"- Protocol seeds {', '.join(map(str, meta['seeds']))}: for each seed r every recipe is recompiled on "
       f"D_cal^(r) ({meta['calib_size']} trajectories; replay / observational schedules profile on D_prof^(r), 32 "
-      f"rollouts, and audit on D_val^(r), 64 episodes) and evaluated on the same first **{meta['episodes']} "
-      f"final-test initial states of D_test^(r) per task and seed** ({meta['episodes'] * len(meta['seeds'])} "
-      f"episodes per task and method; the paper uses 500 per LIBERO suite and seed). Success is mean ± sample std "
-      f"over the seeds, in percent.")
+      f"rollouts, and audit on D_val^(r), 64 episodes) and evaluated on the same first final-test initial states of "
+      f"D_test^(r) per task and seed: **{meta['episodes']} for Fast-WAM, {meta['lingbot_episodes']} for LingBot-VA** "
+      f"({meta['episodes'] * len(meta['seeds'])} / {meta['lingbot_episodes'] * len(meta['seeds'])} episodes per "
+      f"task and method; the paper uses 500 per LIBERO suite and seed). Success is mean ± sample std over the seeds, "
+      f"in percent.")
     A(f"- Fast-WAM checkpoint: {meta['checkpoint']['fastwam']}.")
     A(f"- LingBot-VA checkpoint: {meta['checkpoint']['lingbot_va']}.")
-    if "random" in meta["checkpoint"]["fastwam"]:
-        A("- **The Fast-WAM model is untrained: closed-loop success is not meaningful in this run** (every method, "
-          "FP included, fails); re-run once `qwc/data/fastwam_push2d.pt` exists.")
-    fp_succ = res.avg_success("fp16")
-    if fp_succ is not None and max(fp_succ) < 0.2:
-        fs = {t: res.success("fp16", t) for t in TASKS}
-        A(f"- **The FP model itself rarely succeeds (push_short {100 * sum(fs['push_short']) / len(fs['push_short']):.1f}%, "
-          f"push_long {100 * sum(fs['push_long']) / len(fs['push_long']):.1f}% over these episodes; see docs/push2d.md: "
-          "the bundled checkpoint misses its training targets), so success differences of a few episodes between "
-          "methods are noise and closed-loop success cannot rank them.** The comparisons rest on the continuous "
-          "measures: the open-loop chunk error against the FP model (quantization fidelity, same sampling noise), the "
-          "chunk error against the scripted expert, and the closed-loop final puck-goal distance. Re-run the command "
-          "once a checkpoint that solves the tasks is bundled; the success columns and the ordering notes are "
-          "generated from the measurements.")
+    for arch in ("fastwam", "lingbot_va"):
+        if "random" in meta["checkpoint"][arch]:
+            A(f"- **The {ARCH_LABEL[arch]} model is untrained: closed-loop success is not meaningful in this run**.")
+        note = fp_note(res, arch)
+        if note:
+            A(f"- {note}")
     A("- push_short is the single-stage task, push_long the two-stage long-horizon one (the LIBERO-Long analogue the "
       "paper's ablations use). Open-loop error: relative MSE of the action chunk against the FP model with the same "
-      "sampling noise, on held-out D_val^(r) demonstration states, averaged over the two tasks; the FP model's own "
-      "noise floor (two noise seeds) is given beside it.")
+      "sampling noise, on held-out D_val^(r) demonstration states (LingBot-VA: teacher-forced along them, the cache "
+      "holding the demo's true history), averaged over the two tasks; the FP model's own noise floor (two noise "
+      "seeds) is given beside it.")
     A("- Bits are the paper's nominal descriptor: W = count average over the candidate Linears; A = count average "
       "including the BF16 outlier bypass and the protected-step fractions (16 for A16). Mem = emulated weight bytes "
       "of the targeted Linears (codes + scales + BF16 outliers + low-rank branch, `plan.descriptors`), in KiB and as "
       "a share of their BF16 size. Peak activation memory and speedups are not measured here (CPU emulator).")
     A("")
-    # --- table 1
     A("## Fast-WAM on push2d (cf. the paper's Fast-WAM table)")
     A("")
-    A("| Method | Precision | push_short ↑ | push_long ↑ | Average ↑ | W / A bits | Mem KiB (% BF16) ↓ | "
-      "open-loop rel. MSE vs FP ↓ | noise floor | vs expert short / long ↓ | final dist short / long ↓ |")
-    A("|---|---|---|---|---|---|---|---|---|---|---|")
-    for key, label, recipe in MAIN_ROWS:
-        plan = res.plan("fastwam", recipe)
-        ol, fl = _ol(res, "fastwam", recipe)
-        name = f"**{label}**" if key == "quantwams" else label
-        A(f"| {name} (`{recipe}`) | {_precision(plan)} | {res.cell(recipe, 'push_short')} | "
-          f"{res.cell(recipe, 'push_long')} | {res.cell(recipe)} | {_fmt_bits(plan)} | {_mem(plan, ref_bytes)} | "
-          f"{ol} | {fl} | {res.expert(recipe)} | {res.dist(recipe)} |")
+    L += main_table(res, "fastwam")
     A("")
-    A(ordering_notes(res))
+    A(ordering_notes(res, "fastwam"))
     A("")
-    # --- table 2
-    A("## LingBot-VA (compile-only, config `tiny`)")
+    A("## LingBot-VA on push2d (config `push2d`; cf. the paper's LingBot-VA table)")
     A("")
-    A("Closed-loop success is not reported (N/A). The push2d-trained LingBot-VA (`qwc/data/lingbot_va_push2d`, "
-      "config `push2d`, docs/push2d.md) runs the released closed loop but solves none of either task yet, so success "
-      "could not rank anything; these rows compile the `tiny` config, which has no benchmark, and give the open-loop "
-      "action-chunk error against the FP model on held-out synthetic trajectories (seeded apart from every D_cal) "
-      "instead. Recipes that need rollouts or per-context weights cannot compile there; the reason is the compiler's.")
+    A("The released loop (persistent K/V cache; the observed keyframes and executed actions committed after every "
+      "chunk). Recipes that need per-context weights cannot compile on its shared backbone; the reason is the "
+      "compiler's.")
     A("")
-    lb_fp = res.plan("lingbot_va", "fp16")
-    lb_ref = lb_fp["weight_bytes_bf16"] if lb_fp else 1
-    A("| Method | Precision | W / A bits | Mem KiB (% BF16) | open-loop rel. MSE ↓ | noise floor | status |")
-    A("|---|---|---|---|---|---|---|")
-    lb_rows = [(label, recipe) for _, label, recipe in MAIN_ROWS] + [("QuantWAMs (synthetic schedule)",
-                                                                       "quantwams-synthetic")]
-    for label, recipe in lb_rows:
-        st, err = res.status("lingbot_va", recipe)
-        plan = res.plan("lingbot_va", recipe)
-        ol, fl = _ol(res, "lingbot_va", recipe)
-        A(f"| {label} (`{recipe}`) | {_precision(plan)} | {_fmt_bits(plan)} | {_mem(plan, lb_ref)} | {ol} | {fl} | "
-          f"{st if st == 'ok' else _short(err)} |")
+    L += main_table(res, "lingbot_va")
+    A("")
+    A(ordering_notes(res, "lingbot_va"))
     A("")
     # --- ladder
     A("## Cumulative ladder (push2d; cf. the paper's LIBERO-Long ladder)")
@@ -308,13 +317,13 @@ def _short(err, n=140):
     return e if len(e) <= n else e[:n] + "..."
 
 
-def ordering_notes(res: Results) -> str:
+def ordering_notes(res: Results, arch: str = "fastwam") -> str:
     """What the measurements show, generated from them: the ordering by average success and QuantWAMs against
     every other row (a difference within the larger seed std is called a tie)."""
     import numpy as np
     rows = []
     for key, label, recipe in MAIN_ROWS:
-        v = res.avg_success(recipe)
+        v = res.avg_success(recipe, arch)
         if v is not None:
             rows.append((label, recipe, float(np.mean(v)), float(np.std(v, ddof=1)) if len(v) > 1 else 0.0))
     if not rows:
@@ -324,7 +333,7 @@ def ordering_notes(res: Results) -> str:
            + "."]
     ol = []
     for key, label, recipe in MAIN_ROWS:
-        v, _ = res.open_loop("fastwam", recipe)
+        v, _ = res.open_loop(arch, recipe)
         if v is not None and recipe != "fp16":
             ol.append((label, recipe, float(np.mean(v)), float(np.std(v, ddof=1)) if len(v) > 1 else 0.0))
     if ol:
@@ -374,9 +383,9 @@ Ablations swap one component of the full pipeline (`qwc/recipes.py`): the ladder
 
 ## Caveats (what these tables do and do not show)
 
-- Scale: tiny models (Fast-WAM: 2 layers per expert, dims 64-256, 40 candidate Linears; LingBot-VA: 2 shared layers, 20 Linears) on push2d, not the released checkpoints on RoboTwin / LIBERO. Quantization error on dims this small behaves differently (e.g. an INT4 group of 128 is the whole row of the action expert's 64-dim inputs, 2% outliers are 1-5 channels).
+- Scale: tiny models (Fast-WAM: 2 layers per expert, dims 64-256, 40 candidate Linears; LingBot-VA `push2d`: 3 shared layers, D 128, 30 Linears) on push2d, not the released checkpoints on RoboTwin / LIBERO. Quantization error on dims this small behaves differently (e.g. an INT4 group of 128 is the whole row of the action expert's 64-dim inputs, 2% outliers are 1-5 channels).
 - Mask grouping on Fast-WAM: qwc's admissible groups are per depth (`exchangeable_depth` off; `qwc.compile` does not expose it), and the only multi-member groups are the paired `self_attn.o` of each block. So `paired_o` and `global` pool exactly the same groups (their plans are identical), and the ladder's Base -> + Shared basis step changes only those pairs' masks, where the screen pools. The paper's across-depth global collapse is not run.
-- LingBot-VA: every Linear serves all three modes with one weight, so per-context masks (ladder base, per-context grouping) need a weight copy per mode, which no qwc backend executes: the compiler refuses them. Replay and observational schedules need rollouts, which qwc has for push2d's Fast-WAM only.
+- LingBot-VA: every Linear serves all three modes with one weight, so per-context masks (ladder base, per-context grouping) need a weight copy per mode, which no qwc backend executes: the compiler refuses them. Its rows run fewer episodes than Fast-WAM's (`--lingbot-episodes`): its emulated closed loop is several times slower on the CPU.
 - Atom's keeper channels run at BF16 here (Atom's own options are INT8 or FP16); SVDQuant's 4-bit path is NVFP4 (its INT4 path uses group-64 scales, not a qwc format).
 - Memory is the emulated weight footprint of the targeted Linears; the paper's Mem is measured peak weight + activation memory on GPU. No speedups are measured (CPU emulator).
 """

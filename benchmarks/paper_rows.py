@@ -21,6 +21,12 @@ SCHEDULE = [("Synthetic Top-K", "ablate-joint"), ("Observational Top-K", "ablate
             ("Fixed-intervention replay (full)", "quantwams")]
 TASKS = ("push_short", "push_long")
 ARCHS = ("fastwam", "lingbot_va")
+CONFIGS = {"fastwam": "tiny", "lingbot_va": "push2d"}     # the configs with a bundled push2d checkpoint
+
+
+def main_recipes() -> list[str]:
+    """The main table's recipes and the synthetic-schedule variant of QuantWAMs (LingBot-VA's default set)."""
+    return [r for _, _, r in MAIN_ROWS] + ["quantwams-synthetic"]
 
 
 def all_recipes() -> list[str]:

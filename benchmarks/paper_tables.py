@@ -5,17 +5,16 @@
 
 For every recipe and protocol seed r (the paper's end-to-end protocol, section 4.2):
 
-* Fast-WAM (tiny, push2d): compile with seed r (D_cal^(r) = the calibration draw of protocol seed r, the replay /
-  observational schedule passes profile on D_prof^(r) and audit on D_val^(r)), then ``qwc.evaluate.evaluate`` on
-  push_short and push_long over the first N final-test initial states of D_test^(r) -- identical for every method --
+* Fast-WAM (config ``tiny``) and LingBot-VA (config ``push2d``), each with its bundled push2d checkpoint: compile with
+  seed r (D_cal^(r) = the calibration draw of protocol seed r, the replay / observational schedule passes profile on
+  D_prof^(r) and audit on D_val^(r)), then ``qwc.evaluate.evaluate`` on push_short and push_long over the first N
+  final-test initial states of D_test^(r) -- identical for every method -- under each model's released control loop,
   with the FP model as the reference of the open-loop action-chunk error (held-out D_val^(r) demonstration states).
-  The checkpoint is the bundled push2d one (``FastWAMPlugin.bundled_checkpoint``) when present; without it a seeded
-  random tiny model is used and the document says so (success is then meaningless).
-* LingBot-VA (tiny): compile-only (the push2d-trained LingBot-VA has a closed loop but solves neither task yet, and
-  ``tiny`` has no benchmark): the open-loop
-  relative MSE of the action chunk against the FP model on held-out synthetic trajectories (seeded apart from D_cal),
-  next to the FP model's own sampling-noise floor. Recipes that need rollouts (replay / observational schedules) or
-  per-context masks on its shared weights cannot compile; the table gives the compiler's reason.
+  Without a bundled checkpoint a seeded random model is used and the document says so (success is then meaningless).
+  LingBot-VA's emulated closed loop is the slower one (a persistent cache, 12 network calls a chunk), so it runs
+  ``--lingbot-episodes`` episodes and, by default, the main table's recipes only (``--lingbot-recipes all`` adds the
+  ablations). Recipes the compiler refuses for an arch (per-context masks on LingBot-VA's shared weights) get the
+  compiler's reason.
 
 Results are cached per (arch, recipe, seed) under ``--workdir`` (keyed by the pipeline, the checkpoint and the
 settings), so an interrupted run resumes and ``--tables-only`` re-renders the document. Numbers are mean +- sample
@@ -40,7 +39,7 @@ sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(Path(__file__).resolve().parent))   # its sibling modules
 
 from paper_render import Results, render  # noqa: E402
-from paper_rows import ARCHS, TASKS, all_recipes  # noqa: E402
+from paper_rows import ARCHS, CONFIGS, TASKS, all_recipes, main_recipes  # noqa: E402
 
 
 # --------------------------------------------------------------------------------------------------------------------
@@ -60,23 +59,27 @@ def _sha(path: str) -> str:
 
 
 def checkpoint_for(arch: str, workdir: Path) -> tuple[str, str]:
-    """(checkpoint path, description): the bundled trained checkpoint, else a seeded random tiny model."""
+    """(checkpoint path, description): the bundled trained checkpoint, else a seeded random model."""
     from qwc.plugins import registry
     p = registry().arch(arch)
-    bundled = getattr(p, "bundled_checkpoint", lambda c: None)("tiny")
+    cfg = CONFIGS[arch]
+    bundled = getattr(p, "bundled_checkpoint", lambda c: None)(cfg)
     if bundled:
-        return bundled, f"bundled trained checkpoint {Path(bundled).name} (sha256 {_sha(bundled)[:12]})"
-    path = workdir / f"{arch}_tiny_random_seed0{'.pt' if arch == 'fastwam' else ''}"
+        return bundled, f"bundled trained checkpoint {Path(bundled).name} (config `{cfg}`, sha256 {_sha(bundled)[:12]})"
+    path = workdir / f"{arch}_{cfg}_random_seed0{'.pt' if arch == 'fastwam' else ''}"
     if not path.exists():
         path.parent.mkdir(parents=True, exist_ok=True)
-        p.save(p.build("tiny", seed=0), path)
-    return str(path), "seeded random initialisation (seed 0) of the `tiny` config: no trained checkpoint of it exists"
+        p.save(p.build(cfg, seed=0), path)
+    return str(path), f"seeded random initialisation (seed 0) of the `{cfg}` config: no trained checkpoint of it exists"
+
+
+def episodes_for(arch: str, a) -> int:
+    return a.episodes if arch == "fastwam" else a.lingbot_episodes
 
 
 def unit_key(arch, recipe, pipeline, seed, ckpt_sha, a) -> str:
-    episodes = a.episodes if arch == "fastwam" else None      # compile-only rows do not run episodes
-    blob = json.dumps([arch, recipe, pipeline, seed, ckpt_sha, episodes, a.calib_size, a.open_loop_trajectories,
-                       list(TASKS)], sort_keys=True)
+    blob = json.dumps([arch, CONFIGS[arch], recipe, pipeline, seed, ckpt_sha, episodes_for(arch, a), a.calib_size,
+                       a.open_loop_trajectories, list(TASKS)], sort_keys=True)
     return hashlib.sha256(blob.encode()).hexdigest()[:16]
 
 
@@ -102,7 +105,7 @@ def run_unit(arch: str, recipe: str, seed: int, a) -> dict:
     out.parent.mkdir(parents=True, exist_ok=True)
     try:
         precheck(reg, arch, pipe)
-        art = qwc.compile(arch=arch, config="tiny", checkpoint=ckpt, recipe=recipe, pipeline=pipe, seed=seed,
+        art = qwc.compile(arch=arch, config=CONFIGS[arch], checkpoint=ckpt, recipe=recipe, pipeline=pipe, seed=seed,
                           out=out, force=True, progress=False, calib_size=a.calib_size)
     except (PipelineError, CapabilityError) as exc:     # the compiler refuses the recipe for this arch
         res.update(status="not compilable", error=f"{type(exc).__name__}: {exc}", wall_s=round(time.time() - t0, 1))
@@ -110,21 +113,17 @@ def run_unit(arch: str, recipe: str, seed: int, a) -> dict:
         return res
     res["compile_s"] = round(time.time() - t0, 1)
     res["plan"] = plan_summary(art.plan)
-    p = reg.arch(arch)
-    fp = p.load(ckpt, "tiny")
-    if arch == "fastwam":
-        from qwc.evaluate import evaluate
-        res["tasks"] = {}
-        for task in TASKS:
-            r = evaluate(art, task=task, episodes=a.episodes, protocol_seeds=(seed,), progress=False, reference=fp,
-                         open_loop_trajectories=a.open_loop_trajectories)
-            res["tasks"][task] = {k: r[k] for k in ("success_mean", "final_dist_mean", "steps_to_success_mean",
-                                                   "episodes_per_seed")}
-            res["tasks"][task]["outcomes"] = r["per_seed"][0].get("outcomes")
-            res["tasks"][task]["expert_chunk_rel_mse"] = r["per_seed"][0].get("expert_chunk_rel_mse")
-            res["tasks"][task]["open_loop"] = r["per_seed"][0]["open_loop"]
-    else:
-        res["open_loop"] = synthetic_open_loop(p, qwc.load(art.path), fp, seed, a.open_loop_trajectories)
+    fp = reg.arch(arch).load(ckpt, CONFIGS[arch])
+    from qwc.evaluate import evaluate
+    res["tasks"] = {}
+    for task in TASKS:
+        r = evaluate(art, task=task, episodes=episodes_for(arch, a), protocol_seeds=(seed,), progress=False,
+                     reference=fp, open_loop_trajectories=a.open_loop_trajectories)
+        res["tasks"][task] = {k: r[k] for k in ("success_mean", "final_dist_mean", "steps_to_success_mean",
+                                               "episodes_per_seed")}
+        res["tasks"][task]["outcomes"] = r["per_seed"][0].get("outcomes")
+        res["tasks"][task]["expert_chunk_rel_mse"] = r["per_seed"][0].get("expert_chunk_rel_mse")
+        res["tasks"][task]["open_loop"] = r["per_seed"][0]["open_loop"]
     res["status"] = "ok"
     res["wall_s"] = round(time.time() - t0, 1)
     _save(cache, res)
@@ -139,22 +138,6 @@ def precheck(reg, arch: str, pipeline: str) -> None:
     for p in build_passes(reg, pipeline):
         if p.name == "schedule" and p.method != "synthetic":
             p._env(SimpleNamespace(arch=reg.arch(arch)))
-
-
-def synthetic_open_loop(p, model, fp, seed: int, n: int) -> dict:
-    """Relative MSE of the action chunk vs FP (same obs, noise seed 42) on n held-out synthetic trajectories, and
-    the FP model's noise floor (noise seed 42 vs 43). The trajectories come from calibration_set's generator under a
-    seed no protocol seed's D_cal uses (10000 + r)."""
-    import torch
-    trajs = p.calibration_set(fp, n, 10_000 + seed)
-    num = den = floor = 0.0
-    for t in trajs:
-        obs = p.trajectory_obs(t)
-        a, r, r2 = p.policy(model, obs, seed=42), p.policy(fp, obs, seed=42), p.policy(fp, obs, seed=43)
-        num += float(((a - r) ** 2).sum())
-        floor += float(((r2 - r) ** 2).sum())
-        den += float((r ** 2).sum())
-    return {"rel_mse": num / den, "noise_floor_rel_mse": floor / den, "trajectories": n}
 
 
 def _save(path: Path, res: dict) -> None:
@@ -232,7 +215,12 @@ def granularity_refusals() -> dict:
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--episodes", type=int, default=256, help="final-test episodes per task and protocol seed")
+    ap.add_argument("--episodes", type=int, default=256,
+                    help="Fast-WAM's final-test episodes per task and protocol seed")
+    ap.add_argument("--lingbot-episodes", type=int, default=32,
+                    help="LingBot-VA's final-test episodes per task and protocol seed")
+    ap.add_argument("--lingbot-recipes", default="main",
+                    help="LingBot-VA's recipes: main (the main table + quantwams-synthetic), all, or a list")
     ap.add_argument("--seeds", default="42,43,44", help="protocol seeds")
     ap.add_argument("--out", default="docs/results.md")
     ap.add_argument("--workdir", default="runs/paper_tables", help="artifacts and the per-unit result cache")
@@ -247,10 +235,10 @@ def main(argv=None) -> int:
     seeds = [int(s) for s in a.seeds.split(",") if s.strip()]
     archs = [x for x in a.archs.split(",") if x]
     recipes = all_recipes() if a.recipes == "all" else a.recipes.split(",")
-    if "lingbot_va" in archs and "quantwams-synthetic" not in recipes and a.recipes == "all":
-        recipes_lb = recipes + ["quantwams-synthetic"]
-    else:
-        recipes_lb = recipes
+    lb = {"main": main_recipes(), "all": list(dict.fromkeys(all_recipes() + main_recipes()))}
+    recipes_lb = lb.get(a.lingbot_recipes, a.lingbot_recipes.split(","))
+    if a.recipes != "all":                  # an explicit subset applies to both archs
+        recipes_lb = [r for r in recipes_lb if r in recipes] or recipes
     workdir = Path(a.workdir)
     workdir.mkdir(parents=True, exist_ok=True)
     t0 = time.time()
@@ -271,11 +259,14 @@ def main(argv=None) -> int:
     # render from every cached unit of the current settings
     rows = load_cached(workdir, a, archs, recipes, recipes_lb, seeds)
     meta = {"command": "OMP_NUM_THREADS=1 python benchmarks/paper_tables.py " + " ".join(
-                f"--{k.replace('_', '-')} {v}" for k, v in (("episodes", a.episodes), ("seeds", a.seeds),
-                                                            ("out", a.out)))
+                f"--{k.replace('_', '-')} {v}" for k, v in (("episodes", a.episodes),
+                                                            ("lingbot_episodes", a.lingbot_episodes),
+                                                            ("lingbot_recipes", a.lingbot_recipes),
+                                                            ("seeds", a.seeds), ("out", a.out)))
             + (f" --jobs {a.jobs}" if a.jobs > 1 else ""),
             "date": datetime.date.today().isoformat(), "commit": _commit(),
             "machine": f"{platform.machine()} CPU, torch threads 1", "seeds": seeds, "episodes": a.episodes,
+            "lingbot_episodes": a.lingbot_episodes,
             "calib_size": a.calib_size, "wall": _wall(rows),
             "checkpoint": {arch: checkpoint_for(arch, workdir)[1] for arch in ARCHS},
             "granularity": granularity_refusals(), "audits": schedule_audits(workdir, seeds)}

@@ -1,0 +1,56 @@
+"""benchmarks/paper_render.py: the tables and ordering notes of docs/results.md follow the cached measurements."""
+import sys
+from pathlib import Path
+
+import pytest
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
+
+from paper_render import Results, main_table, ordering_notes  # noqa: E402
+from paper_rows import MAIN_ROWS, TASKS  # noqa: E402
+
+
+def _row(arch, recipe, seed, succ, ol=0.01):
+    plan = {"w_bits": 4.0, "a_bits": 4.0, "w_formats": ["nvfp4"], "a_formats": ["nvfp4"], "weight_bytes": 100,
+            "weight_bytes_bf16": 400, "protected": {}, "allocation_jaccard": None}
+    if recipe == "fp16":
+        plan.update(w_bits=16.0, a_bits=16.0, w_formats=["fp32"], a_formats=["fp32"], weight_bytes=400)
+    tasks = {t: {"success_mean": succ[i], "final_dist_mean": 0.1, "steps_to_success_mean": 50.0,
+                 "episodes_per_seed": 8, "outcomes": None, "expert_chunk_rel_mse": 0.05,
+                 "open_loop": {"rel_mse": 0.0 if recipe == "fp16" else ol, "noise_floor_rel_mse": 0.1}}
+             for i, t in enumerate(TASKS)}
+    return {"arch": arch, "recipe": recipe, "seed": seed, "status": "ok", "plan": plan, "tasks": tasks}
+
+
+def _results(arch, success_by_recipe, ol_by_recipe=None):
+    seeds = [42, 43, 44]
+    rows = []
+    for recipe, per_seed in success_by_recipe.items():
+        for s, succ in zip(seeds, per_seed):
+            rows.append(_row(arch, recipe, s, succ, (ol_by_recipe or {}).get(recipe, 0.01)))
+    return Results(rows, seeds)
+
+
+@pytest.mark.parametrize("arch", ["fastwam", "lingbot_va"])
+def test_notes_say_where_quantwams_loses(arch):
+    res = _results(arch, {"fp16": [(0.9, 0.7)] * 3, "quantwams": [(0.5, 0.3)] * 3, "rtn-w4a4": [(0.2, 0.1)] * 3,
+                          "gptq-w4a16": [(0.8, 0.7)] * 3},
+                   {"quantwams": 0.05, "rtn-w4a4": 0.2, "gptq-w4a16": 0.01})
+    notes = ordering_notes(res, arch)
+    assert "Full precision 80.0 > GPTQ 75.0 > QuantWAMs 40.0 > RTN (naive) 15.0" in notes
+    assert "**QuantWAMs does not beat GPTQ**" in notes
+    assert "QuantWAMs beats RTN (naive) by 25.0 points" in notes
+    assert "Closer to FP than QuantWAMs in open loop (beyond the seed std): GPTQ" in notes
+
+
+def test_table_rows_carry_measured_success_and_refusals():
+    res = _results("lingbot_va", {"fp16": [(0.5, 0.25), (0.75, 0.25), (1.0, 0.25)]})
+    res.by[("lingbot_va", "quantwams")] = {s: {"arch": "lingbot_va", "recipe": "quantwams", "seed": s,
+                                               "status": "not compilable", "error": "PipelineError: no | way"}
+                                           for s in res.seeds}
+    lines = main_table(res, "lingbot_va")
+    fp = next(x for x in lines if "(`fp16`)" in x)
+    assert "| 75.0 ± 25.0 | 25.0 ± 0.0 | 50.0 ± 12.5 |" in fp
+    q = next(x for x in lines if "(`quantwams`)" in x)
+    assert "n/a: PipelineError: no / way" in q          # the compiler's reason, table-safe
+    assert sum("not run" in x for x in lines) == len(MAIN_ROWS) - 2     # the rows with no cached unit

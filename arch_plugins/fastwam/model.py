@@ -68,7 +68,7 @@ def rope_tables(pos: torch.Tensor, head_dim: int) -> tuple[torch.Tensor, torch.T
     sec = [head_dim // 2 - 2 * (head_dim // 6), head_dim // 6, head_dim // 6]
     angles = []
     for axis, n in enumerate(sec):
-        inv = 1.0 / (10000.0 ** (torch.arange(n, dtype=torch.float64) / max(n, 1)))
+        inv = 1.0 / (10000.0 ** (torch.arange(n, dtype=torch.float64, device=pos.device) / max(n, 1)))
         angles.append(pos[:, axis:axis + 1].double() * inv)
     ang = torch.cat(angles, dim=-1)  # [L, head_dim/2]
     return torch.cos(ang).float(), torch.sin(ang).float()

@@ -243,6 +243,8 @@ def main(argv=None) -> int:
     workdir.mkdir(parents=True, exist_ok=True)
     t0 = time.time()
     units = [(arch, r, s) for arch in archs for r in (recipes if arch == "fastwam" else recipes_lb) for s in seeds]
+    main = set(main_recipes())
+    units.sort(key=lambda u: u[1] not in main)      # the main tables of both archs first, then the ablations
     rows = []
     if not a.tables_only:
         if a.jobs > 1:

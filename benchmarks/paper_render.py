@@ -143,6 +143,10 @@ def main_table(res: Results, arch: str) -> list[str]:
         L.append(f"| {name} (`{recipe}`) | {_precision(plan)} | {res.cell(recipe, 'push_short', arch)} | "
                  f"{res.cell(recipe, 'push_long', arch)} | {res.cell(recipe, None, arch)} | {_fmt_bits(plan)} | "
                  f"{_mem(plan, ref_bytes)} | {ol} | {fl} | {res.expert(recipe, arch)} | {res.dist(recipe, arch)} |")
+    missing = [recipe for _, _, recipe in rows if any(r is None for r in res.get(arch, recipe))]
+    if missing:
+        L += ["", f"_Not run in this measurement: {', '.join(f'`{r}`' for r in missing)} (all or some of the seeds); the "
+                  f"command above resumes from the cache and fills them._"]
     return L
 
 

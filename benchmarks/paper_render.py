@@ -131,12 +131,12 @@ def main_table(res: Results, arch: str) -> list[str]:
     rows = MAIN_ROWS + ([("quantwams-synthetic", "QuantWAMs (synthetic schedule)", "quantwams-synthetic")]
                         if arch == "lingbot_va" else [])
     for key, label, recipe in rows:
-        if res.status(arch, recipe)[0] == "missing" and key == "quantwams-synthetic":
+        st, err = res.status(arch, recipe)
+        if st == "missing" and key == "quantwams-synthetic":
             continue
         plan = res.plan(arch, recipe)
         ol, fl = _ol(res, arch, recipe)
         name = f"**{label}**" if key == "quantwams" else label
-        st, err = res.status(arch, recipe)
         if st == "not compilable":
             L.append(f"| {name} (`{recipe}`) | - | n/a: {_short(err)} | | | | | | | | |")
             continue

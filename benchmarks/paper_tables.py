@@ -316,7 +316,6 @@ def load_cached(workdir, a, archs, recipes, recipes_lb, seeds):
     reg = registry()
     rows = []
     for arch in archs:
-        _, _ = checkpoint_for(arch, workdir)
         sha = _sha(checkpoint_for(arch, workdir)[0])
         for r in (recipes if arch == "fastwam" else recipes_lb):
             for s in seeds:

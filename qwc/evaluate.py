@@ -31,6 +31,16 @@ def _sample_std(x) -> float:
     return float(x.std(ddof=1)) if len(x) > 1 else 0.0
 
 
+def success_summary(per_seed: Sequence[dict]) -> dict:
+    """The protocol's summary over protocol seeds of per-seed entries (``success``, ``steps_to_success`` or None):
+    mean and sample std of success, the per-seed values, and steps to success over the seeds that had any."""
+    sv = [e["success"] for e in per_seed]
+    st = [e["steps_to_success"] for e in per_seed if e["steps_to_success"] is not None]
+    return {"success_mean": float(np.mean(sv)), "success_std": _sample_std(sv), "success_per_seed": sv,
+            "steps_to_success_mean": float(np.mean(st)) if st else None,
+            "steps_to_success_std": _sample_std(st) if st else None}
+
+
 def load_model(model_or_artifact, plugin=None, config: Optional[str] = None):
     """(model, plugin, description) from an nn.Module, an Artifact, an artifact directory or an FP checkpoint file."""
     from .plugins import registry
@@ -187,17 +197,13 @@ def evaluate(model_or_artifact, plugin=None, task: str = "push_short", episodes:
             bar.set_postfix(success=f"{entry['success']:.3f}")
     if bar is not None:
         bar.close()
-    sv = [e["success"] for e in per_seed]
     fd = [e["final_dist"] for e in per_seed]
-    st = [e["steps_to_success"] for e in per_seed if e["steps_to_success"] is not None]
     out = {"benchmark": "push2d", "task": spec.name, "episodes_per_seed": int(episodes), "protocol_seeds": seeds,
            "execute_steps": int(execute_steps), "noise_seed": int(noise_seed),
            "horizon": spec.max_steps if max_steps is None else int(max_steps),
            "tolerance": spec.tol, "model": desc,
-           "success_mean": float(np.mean(sv)), "success_std": _sample_std(sv), "success_per_seed": sv,
+           **success_summary(per_seed),
            "final_dist_mean": float(np.mean(fd)), "final_dist_std": _sample_std(fd),
-           "steps_to_success_mean": float(np.mean(st)) if st else None,
-           "steps_to_success_std": _sample_std(st) if st else None,
            "expert_chunk_rel_mse": (float(np.mean([e["expert_chunk_rel_mse"] for e in per_seed]))
                                     if expert_error else None),
            "per_seed": per_seed, "open_loop": None, "wall_s": None}

@@ -202,13 +202,10 @@ def evaluate(model, plugin, task: str = "reach-v3", episodes: int = 50, protocol
             bar.set_postfix(success=f"{per_seed[-1]['success']:.3f}")
     if bar is not None:
         bar.close()
-    sv = [e["success"] for e in per_seed]
-    st = [e["steps_to_success"] for e in per_seed if e["steps_to_success"] is not None]
+    from ..evaluate import success_summary
     return {"benchmark": "metaworld", "task": task, "episodes_per_seed": int(episodes),
             "protocol_seeds": [int(x) for x in protocol_seeds], "execute_steps": int(execute_steps),
-            "noise_seed": int(noise_seed), "horizon": max_steps,
-            "success_mean": float(np.mean(sv)), "success_std": float(np.std(sv, ddof=1)) if len(sv) > 1 else 0.0,
-            "success_per_seed": sv, "steps_to_success_mean": float(np.mean(st)) if st else None,
+            "noise_seed": int(noise_seed), "horizon": max_steps, **success_summary(per_seed),
             "per_seed": per_seed, "wall_s": round(time.time() - t0, 1)}
 
 

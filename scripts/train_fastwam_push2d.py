@@ -40,7 +40,7 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
 from qwc.bench import wam_adapter as W  # noqa: E402
-from qwc.bench.training import ema_update, make_optimizer, optimizer_step, warmup_cosine_lr  # noqa: E402
+from qwc.bench.training import TrainLoop, ema_update, make_optimizer, optimizer_step, warmup_cosine_lr  # noqa: E402
 from qwc.bench.demos import collect_demos  # noqa: E402
 from qwc.bench.push2d import data_roles, rollout, train_seeds  # noqa: E402
 
@@ -264,96 +264,66 @@ def main(argv=None):
     model = model.to(device).train()
     ema = copy.deepcopy(model).eval().requires_grad_(False) if args.ema > 0 else model
     opt = make_optimizer(model, args.lr, args.weight_decay)
-
-    def lr_at(step):
-        return warmup_cosine_lr(step, args.lr, args.warmup, args.steps, args.min_lr_frac)
-
     gen = torch.Generator(device=device).manual_seed(args.seed * 7919 + 1)
-    hist, best, evals = [], None, []
-    bar = None
-    if not args.no_progress:
-        from tqdm import tqdm
-        bar = tqdm(total=args.steps, desc="train fastwam push2d", dynamic_ncols=True)
-    t_train0, t_eval, step = time.time(), 0.0, 0
-    run_avg = None
+    loop = TrainLoop(args.steps, budget_minutes=args.budget_minutes, calibrate_steps=100, evals=args.evals,
+                     eval_every=args.eval_every, time_limit_minutes=args.time_limit, hist_every=50,
+                     progress_desc=None if args.no_progress else "train fastwam push2d")
+    evals = []
 
     def do_eval(step):
-        nonlocal best, t_eval
-        te = time.time()
-        ema.eval()
-        r = evaluate_val(plugin, ema, args.val_episodes, args.execute_steps, progress=False)
-        score = float(np.mean([v["success"] for v in r.values()]))
-        entry = {"step": step, "score": score, **{k: v["success"] for k, v in r.items()},
-                 "final_dist": {k: v["final_dist"] for k, v in r.items()}, "train_minutes": (time.time() - t_train0 - t_eval - t_dagger) / 60}
-        evals.append(entry)
-        if best is None or score >= best["score"]:
-            best = {"step": step, "score": score, "val": r,
-                    "state": {k: v.detach().cpu().clone() for k, v in ema.state_dict().items()}}
-            snap = plugin.build(args.config)       # keep the best so far on disk (an interrupted run still has it)
-            snap.load_state_dict(best["state"])
-            os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
-            plugin.save(snap, args.out)
-        t_eval += time.time() - te
-        msg = f"[eval step {step}] val success short {r['push_short']['success']:.3f} long {r['push_long']['success']:.3f}"
-        (bar.write if bar is not None else print)(msg)
+        minutes = loop.train_seconds() / 60
+        with loop.timed("eval"):
+            ema.eval()
+            r = evaluate_val(plugin, ema, args.val_episodes, args.execute_steps, progress=False)
+            score = float(np.mean([v["success"] for v in r.values()]))
+            evals.append({"step": step, "score": score, **{k: v["success"] for k, v in r.items()},
+                          "final_dist": {k: v["final_dist"] for k, v in r.items()},
+                          "train_minutes": minutes})
+            state = {k: v.detach().cpu().clone() for k, v in ema.state_dict().items()}
+            if loop.offer(step, score, state, val=r):
+                snap = plugin.build(args.config)       # keep the best so far on disk (an interrupted run still has it)
+                snap.load_state_dict(state)
+                os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
+                plugin.save(snap, args.out)
+        loop.say(f"[eval step {step}] val success short {r['push_short']['success']:.3f} "
+                 f"long {r['push_long']['success']:.3f}")
         model.train()
 
-    dagger, dagger_off, t_dagger = [], DAGGER_OFFSET, 0.0
+    dagger, dagger_off = [], DAGGER_OFFSET
 
-    def dagger_due(step):
-        r = args.dagger_rounds
-        return r > 0 and len(dagger) < r and step >= (len(dagger) + 1) * args.steps // (r + 1) \
-            and not (args.budget_minutes and step < 100)
+    def dagger_due():
+        r = args.dagger_rounds       # evenly spaced over the run, never while the step budget is being calibrated
+        return r > 0 and len(dagger) < r and loop.calibrated and loop.step >= (len(dagger) + 1) * loop.steps // (r + 1)
 
     def do_dagger(step):
-        nonlocal dagger_off, t_dagger
+        nonlocal dagger_off
         td = time.time()
-        ema.eval()
-        rec, dagger_off = dagger_round(args, plugin, ema, sampler, cfg, dagger_off)
+        with loop.timed("dagger"):
+            ema.eval()
+            rec, dagger_off = dagger_round(args, plugin, ema, sampler, cfg, dagger_off)
         rec = {"step": step, **rec, "examples_now": sampler.sizes(), "seconds": round(time.time() - td, 1)}
         dagger.append(rec)
-        t_dagger += time.time() - td
-        (bar.write if bar is not None else print)(
-            f"[dagger step {step}] driver success short {rec['push_short']['driver_success']:.3f} "
-            f"long {rec['push_long']['driver_success']:.3f}; examples {rec['examples_now']} ({rec['seconds']}s)")
+        loop.say(f"[dagger step {step}] driver success short {rec['push_short']['driver_success']:.3f} "
+                 f"long {rec['push_long']['driver_success']:.3f}; examples {rec['examples_now']} ({rec['seconds']}s)")
         model.train()
 
-    step = 0
-    while step < args.steps:
-        if dagger_due(step):
-            do_dagger(step)
-        ex = sampler.batch(args.batch)
-        batch = W.training_batch(ex, cfg, device)
+    while loop.running():
+        if dagger_due():
+            do_dagger(loop.step)
+        batch = W.training_batch(sampler.batch(args.batch), cfg, device)
         losses = plugin.loss(model, batch, generator=gen)
-        gn = optimizer_step(opt, model, losses["total"], lr_at(step), args.clip)
+        lr = warmup_cosine_lr(loop.step, args.lr, args.warmup, loop.steps, args.min_lr_frac)
+        gn = optimizer_step(opt, model, losses["total"], lr, args.clip)
         if args.ema > 0:
-            ema_update(ema, model, args.ema, step)
-        rec = {k: float(v.detach()) for k, v in losses.items()}
-        if args.budget_minutes and step == 99:
-            per = (time.time() - t_train0) / 100
-            args.steps = max(200, int(args.budget_minutes * 60 / per))
-            if bar is not None:
-                bar.total = args.steps
-            (bar.write if bar is not None else print)(f"{per * 1e3:.1f} ms/step -> --steps {args.steps}")
-        if args.evals and (step == 99 or not args.budget_minutes) and step <= 99:
-            args.eval_every = max(1, args.steps // args.evals)
-        run_avg = rec if run_avg is None else {k: 0.98 * run_avg[k] + 0.02 * rec[k] for k in rec}
-        if step % 50 == 0 or step == args.steps - 1:
-            hist.append({"step": step, **rec, "grad_norm": float(gn), "lr": lr_at(step)})
-        if bar is not None:
-            bar.update(1)
-            bar.set_postfix(video=f"{run_avg['video']:.3f}", action=f"{run_avg['action']:.3f}")
-        if (step + 1) % args.eval_every == 0 and step + 1 < args.steps and not (args.budget_minutes and step < 100):
-            do_eval(step + 1)
-        step += 1
-        if args.time_limit and (time.time() - t_train0 - t_eval - t_dagger) > args.time_limit * 60:
-            (bar.write if bar is not None else print)(f"time limit reached at step {step}")
-            break
-    steps_done = step
-    t_train = time.time() - t_train0 - t_eval - t_dagger
+            ema_update(ema, model, args.ema, loop.step)
+        loop.step_done({k: v.detach() for k, v in losses.items()}, gn, lr)
+        if loop.eval_due():
+            do_eval(loop.step)
+    steps_done, t_train = loop.step, loop.train_seconds()
+    args.steps, args.eval_every = loop.steps, loop.eval_every      # as run (the metadata's args)
     do_eval(steps_done)
-    if bar is not None:
-        bar.close()
+    loop.close()
+    best = loop.best
 
     ema.load_state_dict(best["state"])
     final = plugin.build(args.config)  # CPU copy in the released layout
@@ -371,10 +341,10 @@ def main(argv=None):
                  "noise_stds": args.noise, "labels": args.labels,
                  "dagger": {"rounds": dagger, "episodes_per_task": args.dagger_episodes, "noise_stds": args.dagger_noise,
                             "seed_offset": DAGGER_OFFSET}},
-        "final_losses": {k: float(np.mean([h[k] for h in hist[-10:]])) for k in ("video", "action", "total")},
-        "loss_history": hist[::max(1, len(hist) // 60)],
-        "timing_s": {"demos": round(t_demos, 1), "train": round(t_train, 1), "eval": round(t_eval, 1),
-                     "dagger": round(t_dagger, 1),
+        "final_losses": loop.final_losses(),
+        "loss_history": loop.history[::max(1, len(loop.history) // 60)],
+        "timing_s": {"demos": round(t_demos, 1), "train": round(t_train, 1),
+                     "eval": round(loop.phases.get("eval", 0.0), 1), "dagger": round(loop.phases.get("dagger", 0.0), 1),
                      "total": round(time.time() - t_start, 1)},
         "validation": {"protocol_seed": VAL_PROTOCOL_SEED, "role": "val", "episodes_per_task": args.val_episodes,
                        "execute_steps": args.execute_steps, "history": evals, "best": best["val"]},

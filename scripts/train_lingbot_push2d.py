@@ -47,7 +47,7 @@ import torch  # noqa: E402
 from qwc.bench import lingbot_adapter as L  # noqa: E402
 from qwc.bench import wam_adapter as W  # noqa: E402
 from qwc.bench.push2d import data_roles, train_seeds  # noqa: E402
-from qwc.bench.training import ema_update, make_optimizer, optimizer_step, warmup_cosine_lr  # noqa: E402
+from qwc.bench.training import TrainLoop, ema_update, make_optimizer, optimizer_step, warmup_cosine_lr  # noqa: E402
 
 VAL_PROTOCOL_SEED = 7
 TRAIN_OFFSET = W.TRAIN_SEED_OFFSET + 100_000   # above every D_cal draw, and apart from the Fast-WAM demo seeds
@@ -169,16 +169,11 @@ def main(argv=None):
     model = model.to(device).train()
     ema = copy.deepcopy(model).eval().requires_grad_(False) if args.ema > 0 else model
     opt = make_optimizer(model, args.lr, args.weight_decay)
-    lr_at = lambda step: warmup_cosine_lr(step, args.lr, args.warmup, args.steps, args.min_lr_frac)
     gen = torch.Generator(device=device).manual_seed(args.seed * 7919 + 1)
-    hist, evals, best = [], [], None
-    bar = None
-    if not args.no_progress:
-        from tqdm import tqdm
-        bar = tqdm(total=args.steps, desc="train lingbot_va push2d", dynamic_ncols=True)
-    say = bar.write if bar is not None else print
-    t_train0, t_eval = time.time(), 0.0
-    run_avg = None
+    loop = TrainLoop(args.steps, budget_minutes=args.budget_minutes, calibrate_steps=50, evals=args.evals,
+                     eval_every=args.eval_every, time_limit_minutes=args.time_limit, hist_every=25,
+                     progress_desc=None if args.no_progress else "train lingbot_va push2d")
+    evals = []
 
     def save(state, path):
         snap = plugin.build(args.config)
@@ -186,58 +181,37 @@ def main(argv=None):
         plugin.save(snap, path)
 
     def do_eval(step):
-        nonlocal best, t_eval
-        te = time.time()
-        r = evaluate_val(plugin, ema, args.val_episodes)
-        score = float(np.mean([v["success"] for v in r.values()]))
-        dist = float(np.mean([v["final_dist"] for v in r.values()]))
-        entry = {"step": step, "score": score, **{k: v["success"] for k, v in r.items()},
-                 "final_dist": {k: v["final_dist"] for k, v in r.items()},
-                 "train_minutes": (time.time() - t_train0 - t_eval) / 60}
-        evals.append(entry)
-        if best is None or (score, -dist) > (best["score"], -best["dist"]):
-            best = {"step": step, "score": score, "dist": dist, "val": r,
-                    "state": {k: v.detach().cpu().clone() for k, v in ema.state_dict().items()}}
-            save(best["state"], args.out)      # the best so far on disk: an interrupted run still has it
-        t_eval += time.time() - te
-        say(f"[eval step {step}] val success short {r['push_short']['success']:.3f} long "
-            f"{r['push_long']['success']:.3f}; final dist short {r['push_short']['final_dist']:.3f} long "
-            f"{r['push_long']['final_dist']:.3f}")
+        minutes = loop.train_seconds() / 60
+        with loop.timed("eval"):
+            r = evaluate_val(plugin, ema, args.val_episodes)
+            score = float(np.mean([v["success"] for v in r.values()]))
+            dist = float(np.mean([v["final_dist"] for v in r.values()]))
+            evals.append({"step": step, "score": score, **{k: v["success"] for k, v in r.items()},
+                          "final_dist": {k: v["final_dist"] for k, v in r.items()},
+                          "train_minutes": minutes})
+            state = {k: v.detach().cpu().clone() for k, v in ema.state_dict().items()}
+            if loop.offer(step, (score, -dist), state, val=r):
+                save(state, args.out)          # the best so far on disk: an interrupted run still has it
+        loop.say(f"[eval step {step}] val success short {r['push_short']['success']:.3f} long "
+                 f"{r['push_long']['success']:.3f}; final dist short {r['push_short']['final_dist']:.3f} long "
+                 f"{r['push_long']['final_dist']:.3f}")
         model.train()
 
-    step = 0
-    while step < args.steps:
+    while loop.running():
         batch = sampler.batch(args.batch, cfg, device)
         losses = plugin.loss(model, batch, generator=gen)
-        gn = optimizer_step(opt, model, losses["total"], lr_at(step), args.clip)
+        lr = warmup_cosine_lr(loop.step, args.lr, args.warmup, loop.steps, args.min_lr_frac)
+        gn = optimizer_step(opt, model, losses["total"], lr, args.clip)
         if args.ema > 0:
-            ema_update(ema, model, args.ema, step)
-        rec = {k: float(v.detach()) for k, v in losses.items()}
-        if args.budget_minutes and step == 49:
-            per = (time.time() - t_train0) / 50
-            args.steps = max(100, int(args.budget_minutes * 60 / per))
-            if bar is not None:
-                bar.total = args.steps
-            say(f"{per * 1e3:.1f} ms/step -> --steps {args.steps}")
-        if args.evals and step == (49 if args.budget_minutes else 0):
-            args.eval_every = max(1, args.steps // args.evals)
-        run_avg = rec if run_avg is None else {k: 0.98 * run_avg[k] + 0.02 * rec[k] for k in rec}
-        if step % 25 == 0 or step == args.steps - 1:
-            hist.append({"step": step, **rec, "grad_norm": float(gn), "lr": lr_at(step)})
-        if bar is not None:
-            bar.update(1)
-            bar.set_postfix(video=f"{run_avg['video']:.3f}", action=f"{run_avg['action']:.3f}")
-        step += 1
-        if (step % args.eval_every == 0 and args.steps - step >= args.eval_every // 2
-                and not (args.budget_minutes and step < 50)):       # the final evaluation follows the last step
-            do_eval(step)
-        if args.time_limit and (time.time() - t_train0 - t_eval) > args.time_limit * 60:
-            say(f"time limit reached at step {step}")
-            break
-    t_train = time.time() - t_train0 - t_eval
+            ema_update(ema, model, args.ema, loop.step)
+        loop.step_done({k: v.detach() for k, v in losses.items()}, gn, lr)
+        if loop.eval_due():
+            do_eval(loop.step)
+    step, t_train = loop.step, loop.train_seconds()
+    args.steps, args.eval_every = loop.steps, loop.eval_every      # as run (the metadata's args)
     do_eval(step)
-    if bar is not None:
-        bar.close()
+    loop.close()
+    best = loop.best
     save(best["state"], args.out)
     meta = {
         "command": "python " + " ".join([os.path.relpath(__file__)] + (sys.argv[1:] if argv is None else list(argv))),
@@ -249,10 +223,10 @@ def main(argv=None):
         "data": {"train_seed_offset": TRAIN_OFFSET, "demos": demo_stats, "noise_stds": args.noise,
                  "noisy_chunk_frac": args.noisy_frac,
                  "sequence_chunks": cfg.train_chunks},
-        "final_losses": {k: float(np.mean([h[k] for h in hist[-10:]])) for k in ("video", "action", "total")},
-        "loss_history": hist[::max(1, len(hist) // 60)],
-        "timing_s": {"data": round(t_demos, 1), "train": round(t_train, 1), "eval": round(t_eval, 1),
-                     "total": round(time.time() - t_start, 1)},
+        "final_losses": loop.final_losses(),
+        "loss_history": loop.history[::max(1, len(loop.history) // 60)],
+        "timing_s": {"data": round(t_demos, 1), "train": round(t_train, 1),
+                     "eval": round(loop.phases.get("eval", 0.0), 1), "total": round(time.time() - t_start, 1)},
         "validation": {"protocol_seed": VAL_PROTOCOL_SEED, "role": "val", "episodes_per_task": args.val_episodes,
                        "history": evals, "best": best["val"]},
         "adapter": {"action_scale": W.ACTION_SCALE, "context_seed": W.CONTEXT_SEED, "space_to_depth": W.SPACE_TO_DEPTH,

@@ -1,15 +1,19 @@
-"""The pieces of qwc's WAM training scripts that do not depend on the benchmark (scripts/train_fastwam_*.py).
+"""The pieces of qwc's WAM training scripts that do not depend on the benchmark (scripts/train_*.py).
 
 AdamW with weight decay on matrices only (not on norms, modulations or biases), linear warmup then cosine decay to a
-floor, one optimiser step with gradient clipping, and an EMA of the weights with the usual warm-started decay.
+floor, one optimiser step with gradient clipping, an EMA of the weights with the usual warm-started decay, and
+``TrainLoop``: the step bookkeeping every script shares (a step budget in minutes, evaluation spacing, a training-time
+limit that excludes evaluations and data collection, loss history, the progress bar, the best checkpoint so far).
 """
 from __future__ import annotations
 
+import contextlib
 import math
+import time
 
 import torch
 
-__all__ = ["make_optimizer", "warmup_cosine_lr", "optimizer_step", "ema_update"]
+__all__ = ["make_optimizer", "warmup_cosine_lr", "optimizer_step", "ema_update", "TrainLoop"]
 
 
 def make_optimizer(model, lr: float, weight_decay: float) -> torch.optim.AdamW:
@@ -43,3 +47,107 @@ def ema_update(ema, model, decay: float, step: int) -> None:
     d = min(decay, (1 + step) / (10 + step))
     for pe, pm in zip(ema.parameters(), model.parameters()):
         pe.lerp_(pm, 1 - d)
+
+
+class TrainLoop:
+    """Step bookkeeping of a training run; the caller owns the model, the data and what an evaluation is.
+
+    ``while loop.running(): ...; loop.step_done(losses, grad_norm, lr); if loop.eval_due(): ...``
+
+    - ``budget_minutes``: after ``calibrate_steps`` steps the step count becomes the number that fills the budget at the
+      measured speed (at least ``2 * calibrate_steps``); ``steps`` is final from then on (the cosine schedule reads it).
+    - ``evals``: this many evaluations over the run (``eval_every`` derived once ``steps`` is final); an evaluation is
+      due after every ``eval_every`` steps unless fewer than half an interval remain (the caller's final evaluation
+      follows the last step) or the budget is still being calibrated.
+    - ``timed(kind)`` brackets work that is not training (evaluations, DAgger rounds): it is excluded from the budget
+      calibration, from ``time_limit_minutes`` and from ``timing()["train"]``.
+    - ``offer(step, key, state)`` keeps the best state by ``key`` (a later equal key wins); returns whether it was kept.
+    """
+
+    def __init__(self, steps: int, *, budget_minutes: float = 0.0, calibrate_steps: int = 50, evals: int = 0,
+                 eval_every: int = 1000, time_limit_minutes: float = 0.0, hist_every: int = 25,
+                 progress_desc: str | None = None, timer=time.time):
+        self.steps, self.budget, self.calibrate_steps = steps, budget_minutes, calibrate_steps
+        self.evals, self.eval_every, self.limit = evals, eval_every, time_limit_minutes
+        self.hist_every, self.timer = hist_every, timer
+        self.step, self.history, self.running_avg, self.best = 0, [], None, None
+        self.phases: dict[str, float] = {}
+        self.stopped_by_time = False
+        self.calibrated = not budget_minutes
+        if self.calibrated:
+            self._space_evals()
+        self.bar = None
+        if progress_desc:
+            from tqdm import tqdm
+            self.bar = tqdm(total=steps, desc=progress_desc, dynamic_ncols=True)
+        self.t0 = timer()
+
+    def say(self, msg: str) -> None:
+        if self.bar is not None:
+            self.bar.write(msg)
+        else:
+            print(msg, flush=True)
+
+    def _space_evals(self):
+        if self.evals:
+            self.eval_every = max(1, self.steps // self.evals)
+
+    def train_seconds(self) -> float:
+        return self.timer() - self.t0 - sum(self.phases.values())
+
+    @contextlib.contextmanager
+    def timed(self, kind: str):
+        t = self.timer()
+        try:
+            yield
+        finally:
+            self.phases[kind] = self.phases.get(kind, 0.0) + self.timer() - t
+
+    def running(self) -> bool:
+        if self.limit and self.train_seconds() > self.limit * 60:
+            if not self.stopped_by_time:
+                self.stopped_by_time = True
+                self.say(f"time limit reached at step {self.step}")
+            return False
+        return self.step < self.steps
+
+    def step_done(self, losses: dict, grad_norm: float, lr: float) -> None:
+        rec = {k: float(v) for k, v in losses.items()}
+        self.running_avg = rec if self.running_avg is None else {
+            k: 0.98 * self.running_avg[k] + 0.02 * rec[k] for k in rec}
+        if self.step % self.hist_every == 0 or self.step == self.steps - 1:
+            self.history.append({"step": self.step, **rec, "grad_norm": float(grad_norm), "lr": lr})
+        self.step += 1
+        if not self.calibrated and self.step == self.calibrate_steps:
+            per = self.train_seconds() / self.step
+            self.steps = max(2 * self.calibrate_steps, int(self.budget * 60 / per))
+            self.calibrated = True
+            self._space_evals()
+            if self.bar is not None:
+                self.bar.total = self.steps
+            self.say(f"{per * 1e3:.1f} ms/step -> --steps {self.steps}")
+        if self.bar is not None:
+            self.bar.update(1)
+            self.bar.set_postfix({k: f"{v:.3f}" for k, v in self.running_avg.items() if k != "total"})
+
+    def eval_due(self) -> bool:
+        s = self.step
+        return (self.calibrated and s > (self.calibrate_steps if self.budget else 0) and s % self.eval_every == 0
+                and self.steps - s >= self.eval_every // 2)
+
+    def offer(self, step: int, key, state, **info) -> bool:
+        if self.best is not None and key < self.best["key"]:
+            return False
+        self.best = {"step": step, "key": key, "state": state, **info}
+        return True
+
+    def final_losses(self, keys=("video", "action", "total")) -> dict:
+        tail = self.history[-10:]
+        return {k: sum(h[k] for h in tail) / len(tail) for k in keys}
+
+    def timing(self) -> dict:
+        return {"train": self.train_seconds(), **self.phases}
+
+    def close(self) -> None:
+        if self.bar is not None:
+            self.bar.close()

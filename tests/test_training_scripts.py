@@ -1,0 +1,87 @@
+"""The push2d training scripts end to end on the CPU, at a few steps: data, the shared loop of qwc.bench.training
+(EMA, evaluations, DAgger, the best checkpoint on disk), the released checkpoint layout and the metadata JSON."""
+from __future__ import annotations
+
+import importlib.util
+import json
+from pathlib import Path
+
+import pytest
+import torch
+
+from qwc.bench import training as T
+from qwc.plugins import registry
+
+SCRIPTS = Path(__file__).resolve().parents[1] / "scripts"
+
+
+def _script(name):
+    spec = importlib.util.spec_from_file_location(name, SCRIPTS / f"{name}.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_fastwam_script_trains_with_dagger_and_writes_released_layout(tmp_path, capsys):
+    mod = _script("train_fastwam_push2d")
+    out = tmp_path / "fw.pt"
+    mod.main(["--config", "tiny", "--threads", "1", "--steps", "6", "--batch", "4", "--warmup", "2",
+              "--demos-short", "2", "--demos-long", "2", "--evals", "2", "--val-episodes", "1",
+              "--dagger-rounds", "1", "--dagger-episodes", "1", "--no-progress", "--out", str(out)])
+    meta = json.loads(out.with_suffix(".json").read_text())
+    assert meta["steps"] == 6 and meta["arch"] == "fastwam"
+    assert [e["step"] for e in meta["validation"]["history"]] == [3, 6]     # every 3 steps, and after the last
+    assert meta["best_step"] in (3, 6)
+    rounds = meta["data"]["dagger"]["rounds"]
+    assert len(rounds) == 1 and rounds[0]["step"] == 3 and rounds[0]["push_long"]["examples"] > 0
+    assert meta["data"]["examples"] == rounds[0]["examples_now"]
+    assert set(meta["final_losses"]) == {"video", "action", "total"}
+    assert all(torch.isfinite(torch.tensor(v)) for v in meta["final_losses"].values())
+    assert meta["loss_history"][0]["step"] == 0 and "grad_norm" in meta["loss_history"][0]
+    plugin = registry().arch("fastwam")
+    model = plugin.load(str(out))                       # the released layout, through the strict loader
+    best = [e for e in meta["validation"]["history"] if e["step"] == meta["best_step"]]
+    assert best and meta["validation"]["best"]["push_short"]["success"] == best[-1]["push_short"]
+    assert sum(p.numel() for p in model.parameters()) == meta["parameters"]
+
+
+def test_lingbot_script_trains_and_carries_lineage(tmp_path):
+    mod = _script("train_lingbot_push2d")
+    first = tmp_path / "lb1"
+    common = ["--threads", "1", "--steps", "4", "--batch", "2", "--warmup", "1", "--demos-short", "2",
+              "--demos-long", "2", "--evals", "1", "--val-episodes", "1", "--no-progress"]
+    mod.main(common + ["--out", str(first)])
+    meta1 = json.loads((tmp_path / "lb1.json").read_text())
+    assert meta1["steps"] == 4 and len(meta1["lineage"]) == 1 and meta1["lineage"][0]["init"] is None
+    assert [e["step"] for e in meta1["validation"]["history"]] == [4]
+    second = tmp_path / "lb2"
+    mod.main(common + ["--init", str(first), "--out", str(second)])
+    meta2 = json.loads((tmp_path / "lb2.json").read_text())
+    assert [s["init"] for s in meta2["lineage"]] == [None, str(first)]     # the --init folder's lineage carried on
+    registry().arch("lingbot_va").load(str(second))
+
+
+def test_train_loop_budget_evals_time_limit_and_best():
+    """The loop's bookkeeping without a model: --budget-minutes sets the step count from the calibration steps, --evals
+    spaces the evaluations, evaluation and extra time are not training time, the best score is kept."""
+    clock = [0.0]
+    loop = T.TrainLoop(steps=1000, budget_minutes=1.0, evals=4, calibrate_steps=10, timer=lambda: clock[0])
+    scores = {}
+    seen = []
+    while loop.running():
+        clock[0] += 0.5                                 # 0.5 s a step -> 120 steps in the minute
+        loop.step_done({"total": 1.0, "video": 0.5, "action": 0.5}, grad_norm=1.0, lr=1e-3)
+        if loop.eval_due():
+            with loop.timed("eval"):
+                clock[0] += 100.0                       # evaluations do not count against the budget
+                seen.append(loop.step)
+                loop.offer(loop.step, key=scores.setdefault(loop.step, -abs(loop.step - 60)), state={"s": loop.step})
+    assert loop.steps == 120 and loop.step == 120
+    assert seen == [30, 60, 90]                         # the final evaluation is the caller's, after the loop
+    assert loop.best["step"] == 60 and loop.best["state"] == {"s": 60}
+    assert loop.timing()["eval"] == pytest.approx(300.0) and loop.timing()["train"] == pytest.approx(60.0)
+    limited = T.TrainLoop(steps=1000, time_limit_minutes=0.1, timer=lambda: clock[0])
+    while limited.running():
+        clock[0] += 1.0
+        limited.step_done({"total": 1.0}, grad_norm=0.0, lr=0.0)
+    assert limited.step == 7 and limited.stopped_by_time      # stops once more than 6 s of training have passed

@@ -34,7 +34,7 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
 from qwc.bench import metaworld_wam as M  # noqa: E402
-from qwc.bench.training import ema_update, make_optimizer, optimizer_step, warmup_cosine_lr  # noqa: E402
+from qwc.bench.training import TrainLoop, ema_update, make_optimizer, optimizer_step, warmup_cosine_lr  # noqa: E402
 
 
 def parse_args(argv=None):
@@ -97,59 +97,49 @@ def main(argv=None):
     ema = copy.deepcopy(model).eval().requires_grad_(False) if args.ema > 0 else model
     opt = make_optimizer(model, args.lr, args.weight_decay)
 
-    def lr_at(step):
-        return warmup_cosine_lr(step, args.lr, args.warmup, args.steps, args.min_lr_frac)
-
     gen = torch.Generator().manual_seed(args.seed * 7919 + 1)
     val_seeds = M.seeds_for("val", args.val_episodes)
-    hist, evals, best = [], [], None
-    t_train0, t_eval = time.time(), 0.0
-    eval_every = max(1, args.steps // max(args.evals, 1))
+    loop = TrainLoop(args.steps, budget_minutes=args.budget_minutes, calibrate_steps=30, evals=max(args.evals, 1),
+                     hist_every=25)
+    evals = []
 
     def do_eval(step):
-        nonlocal best, t_eval
+        minutes = loop.train_seconds() / 60
         te = time.time()
-        r = M.rollout_wam(M.make_policy_fn(plugin, ema, args.task, seed=42), args.task, val_seeds,
-                          args.execute_steps, args.val_max_steps)
-        score = float(r["success"].mean())
-        sts = r["steps_to_success"][r["success"]]
-        entry = {"step": step, "success": score, "steps_to_success": float(sts.mean()) if len(sts) else None,
-                 "train_minutes": round((time.time() - t_train0 - t_eval) / 60, 2),
-                 "eval_s": round(time.time() - te, 1)}
-        evals.append(entry)
-        if best is None or score >= best["success"]:
-            best = {**entry, "state": {k: v.detach().clone() for k, v in ema.state_dict().items()}}
-            os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
-            plugin.save(ema, args.out)
-        t_eval += time.time() - te
-        print(f"[eval step {step}] val success {score:.3f} ({entry['eval_s']}s)", flush=True)
+        with loop.timed("eval"):
+            r = M.rollout_wam(M.make_policy_fn(plugin, ema, args.task, seed=42), args.task, val_seeds,
+                              args.execute_steps, args.val_max_steps)
+            score = float(r["success"].mean())
+            sts = r["steps_to_success"][r["success"]]
+            entry = {"step": step, "success": score, "steps_to_success": float(sts.mean()) if len(sts) else None,
+                     "train_minutes": round(minutes, 2), "eval_s": round(time.time() - te, 1)}
+            evals.append(entry)
+            state = {k: v.detach().clone() for k, v in ema.state_dict().items()}
+            if loop.offer(step, score, state, entry=entry):
+                os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
+                plugin.save(ema, args.out)
+        loop.say(f"[eval step {step}] val success {score:.3f} ({entry['eval_s']}s)")
         model.train()
 
-    step = 0
-    while step < args.steps:
+    while loop.running():
         idx = rng.integers(0, len(tt), args.batch)
         batch = M.training_batch(M.training_examples(demos, traj[idx], tt[idx], cfg.chunk, M.VIDEO_STRIDE,
                                                      cfg.latent_frames - 1), args.task, cfg)
         losses = plugin.loss(model, batch, generator=gen)
-        gn = optimizer_step(opt, model, losses["total"], lr_at(step), args.clip)
+        lr = warmup_cosine_lr(loop.step, args.lr, args.warmup, loop.steps, args.min_lr_frac)
+        gn = optimizer_step(opt, model, losses["total"], lr, args.clip)
         if args.ema > 0:
-            ema_update(ema, model, args.ema, step)
-        rec = {k: float(v.detach()) for k, v in losses.items()}
-        if args.budget_minutes and step == 29:
-            per = (time.time() - t_train0) / 30
-            args.steps = max(100, int(args.budget_minutes * 60 / per))
-            eval_every = max(1, args.steps // max(args.evals, 1))
-            print(f"{per * 1e3:.0f} ms/step -> --steps {args.steps}, eval every {eval_every}", flush=True)
-        if step % 25 == 0 or step == args.steps - 1:
-            hist.append({"step": step, **rec, "grad_norm": float(gn), "lr": lr_at(step)})
-        if step % 100 == 0:
-            print(f"step {step}/{args.steps} video {rec['video']:.3f} action {rec['action']:.3f} "
-                  f"({(time.time() - t_train0 - t_eval) / 60:.1f} min)", flush=True)
-        step += 1
-        if step % eval_every == 0 and step < args.steps and step >= 30:
-            do_eval(step)
-    t_train = time.time() - t_train0 - t_eval
+            ema_update(ema, model, args.ema, loop.step)
+        if loop.step % 100 == 0:
+            loop.say(f"step {loop.step}/{loop.steps} video {float(losses['video'].detach()):.3f} action "
+                     f"{float(losses['action'].detach()):.3f} ({loop.train_seconds() / 60:.1f} min)")
+        loop.step_done({k: v.detach() for k, v in losses.items()}, gn, lr)
+        if loop.eval_due():
+            do_eval(loop.step)
+    step, t_train = loop.step, loop.train_seconds()
+    args.steps = loop.steps                                   # as run (the metadata's args)
     do_eval(step)
+    best = {**loop.best["entry"], "state": loop.best["state"]}
 
     final = plugin.build(args.config)
     final.load_state_dict(best["state"])
@@ -163,9 +153,10 @@ def main(argv=None):
         "steps": step, "best_step": best["step"], "parameters": sum(p.numel() for p in model.parameters()),
         "data": {"train_seed_base": M.TRAIN_BASE, "demos": demo_stats, "noise_stds": args.noise,
                  "labels": "clean expert action at every visited state (DART)"},
-        "final_losses": {k: float(np.mean([h[k] for h in hist[-8:]])) for k in ("video", "action", "total")},
-        "loss_history": hist,
-        "timing_s": {"demos": round(t_demos, 1), "train": round(t_train, 1), "eval": round(t_eval, 1),
+        "final_losses": loop.final_losses(),
+        "loss_history": loop.history,
+        "timing_s": {"demos": round(t_demos, 1), "train": round(t_train, 1),
+                     "eval": round(loop.phases.get("eval", 0.0), 1),
                      "total": round(time.time() - t_start, 1)},
         "validation": {"seeds": [val_seeds[0], val_seeds[-1]], "episodes": len(val_seeds),
                        "max_steps": args.val_max_steps, "execute_steps": args.execute_steps, "history": evals,

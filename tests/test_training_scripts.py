@@ -61,6 +61,18 @@ def test_lingbot_script_trains_and_carries_lineage(tmp_path):
     registry().arch("lingbot_va").load(str(second))
 
 
+def test_metaworld_script_trains(tmp_path):
+    pytest.importorskip("metaworld")
+    mod = _script("train_fastwam_metaworld")
+    out = tmp_path / "mw.pt"
+    mod.main(["--steps", "4", "--batch", "2", "--warmup", "1", "--demos", "1", "--demo-max-steps", "20", "--evals", "2",
+              "--val-episodes", "1", "--val-max-steps", "10", "--out", str(out)])
+    meta = json.loads(out.with_suffix(".json").read_text())
+    assert meta["steps"] == 4 and [e["step"] for e in meta["validation"]["history"]] == [2, 4]
+    assert meta["validation"]["best"]["step"] == meta["best_step"] == 4      # a later equal score wins
+    registry().arch("fastwam").load(str(out))
+
+
 def test_train_loop_budget_evals_time_limit_and_best():
     """The loop's bookkeeping without a model: --budget-minutes sets the step count from the calibration steps, --evals
     spaces the evaluations, evaluation and extra time are not training time, the best score is kept."""

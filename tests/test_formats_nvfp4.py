@@ -325,3 +325,20 @@ def test_prop_e2m1_encode_matches_torchao(a):
     x = torch.from_numpy(a)
     assert torch.equal(e2m1.encode(x), _f32_to_floatx_unpacked(x.contiguous(), 2, 1))
     assert torch.equal(e2m1.round_to_grid(x).view(torch.int32), e2m1.decode(e2m1.encode(x)).view(torch.int32))
+
+
+@pytest.mark.parametrize("bad", [float("nan"), float("inf"), float("-inf")])
+def test_activation_rows_refuse_non_finite_naming_the_tensor(bad):
+    """The per-token activation path checks finiteness through its row absmax (no separate pass): one bad element
+    anywhere, even in a row whose other blocks are zero, fails with the tensor's name."""
+    from qwc.formats import activation
+    x = torch.zeros(3, 48)
+    x[0] = torch.randn(48)
+    x[2, 37] = bad
+    with pytest.raises(FormatError, match=r"NaN or Inf.*'blocks\.0\.attn\.q'"):
+        activation.fake_quant(x, "nvfp4", name="blocks.0.attn.q")
+    x[2, 37] = 1.0
+    y = activation.fake_quant(x, "nvfp4", name="blocks.0.attn.q")
+    for i in range(3):    # each row as its own tensor with its row scale (the documented equivalence)
+        ref = nvfp4.quantize(x[i], per_tensor_scale=activation.nvfp4_row_scales(x[i:i + 1])[0, 0]).dequantize()
+        assert torch.equal(y[i].view(torch.int32), ref.view(torch.int32))

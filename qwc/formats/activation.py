@@ -14,7 +14,10 @@ from . import bf16, e2m1, fp8, intq, nvfp4
 
 def nvfp4_row_scales(x2: torch.Tensor) -> torch.Tensor:
     """Per-row second-level scale [T, 1]: amax/(448*6); 1.0 for an all-zero row; at least nvfp4.PTS_MIN."""
-    amax = x2.abs().amax(dim=-1, keepdim=True)
+    return _row_scales_from_amax(x2.abs().amax(dim=-1, keepdim=True))
+
+
+def _row_scales_from_amax(amax: torch.Tensor) -> torch.Tensor:
     pts = (amax / (nvfp4.E4M3_MAX * nvfp4.E2M1_MAX)).clamp_min(nvfp4.PTS_MIN)
     return torch.where(amax == 0, torch.full_like(pts, nvfp4.ZERO_TENSOR_PTS), pts)
 
@@ -22,9 +25,15 @@ def nvfp4_row_scales(x2: torch.Tensor) -> torch.Tensor:
 def nvfp4_rows(x2: torch.Tensor, name: str | None = None) -> torch.Tensor:
     """Fake-quant of x2 [T, K] to NVFP4 with per-row second-level scales; equals, row by row,
     nvfp4.quantize(row, per_tensor_scale=nvfp4_row_scales(row)).dequantize()."""
-    xf = nvfp4._prepare(x2, name, "activation")
-    pts = nvfp4_row_scales(xf)
-    s8, data = nvfp4._scale_and_data(xf, pts)
+    xf = nvfp4._prepare(x2, name, "activation", check_finite=False)
+    # the emulator's hot path: one absmax pass serves the block scales, the row scales and the NaN / Inf check (both
+    # propagate through amax), instead of a separate isfinite pass over the whole input
+    max_abs = nvfp4.block_amax(xf)
+    amax = max_abs.amax(dim=-1, keepdim=True)
+    if not bool(torch.isfinite(amax).all()):
+        raise nvfp4.non_finite("activation", x2, name)
+    pts = _row_scales_from_amax(amax)
+    s8, data = nvfp4._scale_and_data(xf, pts, max_abs)
     vals = e2m1.round_to_grid(data)
     return (vals * (pts * s8.to(torch.float32)).unsqueeze(-1)).reshape(xf.shape)
 

@@ -53,7 +53,7 @@ def _nm(name: Optional[str]) -> str:
     return f" (tensor {name!r})" if name else ""
 
 
-def _prepare(x: torch.Tensor, name: Optional[str], what: str) -> torch.Tensor:
+def _prepare(x: torch.Tensor, name: Optional[str], what: str, check_finite: bool = True) -> torch.Tensor:
     if not isinstance(x, torch.Tensor):
         raise FormatError(f"nvfp4.{what}: expected a torch.Tensor{_nm(name)}, got {type(x).__name__}")
     if not x.is_floating_point() or x.dtype in (torch.float8_e4m3fn, torch.float8_e5m2):
@@ -67,9 +67,13 @@ def _prepare(x: torch.Tensor, name: Optional[str], what: str) -> torch.Tensor:
             f"nvfp4.{what}: last dim K={x.shape[-1]} of shape {tuple(x.shape)}{_nm(name)} is not divisible by the block size 16"
         )
     xf = x.float().contiguous()
-    if not bool(torch.isfinite(xf).all()):
-        raise FormatError(f"nvfp4.{what}: NaN or Inf in input of shape {tuple(x.shape)}{_nm(name)}")
+    if check_finite and not bool(torch.isfinite(xf).all()):
+        raise non_finite(what, x, name)
     return xf
+
+
+def non_finite(what: str, x: torch.Tensor, name: Optional[str]) -> FormatError:
+    return FormatError(f"nvfp4.{what}: NaN or Inf in input of shape {tuple(x.shape)}{_nm(name)}")
 
 
 def default_per_tensor_scale(x: torch.Tensor) -> torch.Tensor:
@@ -100,10 +104,17 @@ def _resolve_pts(x: torch.Tensor, per_tensor_scale: ScaleLike, name: Optional[st
     return pts
 
 
-def _scale_and_data(xf: torch.Tensor, pts: torch.Tensor):
-    """Shared core: returns (block scales as float8_e4m3fn [..., K/16], clamped scaled data fp32 [..., K/16, 16])."""
+def block_amax(xf: torch.Tensor) -> torch.Tensor:
+    """Per-block absmax [..., K/16] (NaN and Inf propagate into it)."""
+    return torch.amax(torch.abs(xf.reshape(*xf.shape[:-1], xf.shape[-1] // BLOCK, BLOCK)), dim=-1)
+
+
+def _scale_and_data(xf: torch.Tensor, pts: torch.Tensor, max_abs: Optional[torch.Tensor] = None):
+    """Shared core: returns (block scales as float8_e4m3fn [..., K/16], clamped scaled data fp32 [..., K/16, 16]).
+    ``max_abs``: the blocks' absmax when the caller already has it (``block_amax(xf)``)."""
     blocks = xf.reshape(*xf.shape[:-1], xf.shape[-1] // BLOCK, BLOCK)
-    max_abs = torch.amax(torch.abs(blocks), dim=-1)
+    if max_abs is None:
+        max_abs = block_amax(xf)
     block_scale = max_abs / E2M1_MAX
     scaled = block_scale / pts
     s8 = torch.clamp(scaled, min=E4M3_TINY, max=E4M3_MAX).to(torch.float8_e4m3fn)

@@ -21,14 +21,6 @@ BUNDLED = Path(qwc.__file__).resolve().parent / "data" / "lingbot_va_push2d"
 META = Path(str(BUNDLED) + ".json")
 
 
-@pytest.fixture(scope="module", autouse=True)
-def _one_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
 @pytest.fixture(scope="module")
 def plugin():
     return registry().arch("lingbot_va")

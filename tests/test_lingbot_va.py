@@ -15,19 +15,10 @@ from qwc.arch import GroupDecl, validate_groups
 from qwc.arch_plugins.lingbot_va import checkpoint as ck
 from qwc.arch_plugins.lingbot_va import plugin as plugin_mod
 from qwc.arch_plugins.lingbot_va.model import KVCache
-from qwc.arch_plugins.lingbot_va.plugin import BLOCK_LINEARS, MODES, LingBotVAPlugin, Rollout
+from qwc.arch_plugins.lingbot_va.plugin import BLOCK_LINEARS, MODES, LingBotVAPlugin
 from qwc.errors import AdmissibilityError, CheckpointError
 
 P = LingBotVAPlugin()
-
-
-@pytest.fixture(scope="module", autouse=True)
-def _one_thread():
-    """Tiny matmuls: one intra-op thread is faster and immune to oversubscription on a shared CI box."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
 
 
 @pytest.fixture(scope="module")

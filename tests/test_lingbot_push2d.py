@@ -397,3 +397,17 @@ def test_default_recipe_follows_the_config_benchmark(plugin):
     assert default_recipe(reg, plugin, "push2d") == "quantwams"
     assert default_recipe(reg, plugin, "tiny") == "quantwams-synthetic"
     assert default_recipe(reg, reg.arch("fastwam"), "tiny") == "quantwams"
+
+
+def test_history_probe_splits_chunk0_from_later_chunks(plugin, model):
+    """benchmarks/lingbot_history_probe.py: the copy baseline is a property of the demos (the same for any model), and
+    an untrained model is worse than standing still on every chunk."""
+    import importlib.util
+    spec = importlib.util.spec_from_file_location("probe", Path(__file__).parents[1] / "benchmarks" /
+                                                  "lingbot_history_probe.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    a = mod.probe(plugin, model, "push_short", 42, 2)
+    b = mod.probe(plugin, plugin.build("push2d", seed=1).eval(), "push_short", 42, 2)
+    assert set(a) == {"chunk0", "later", "copy"} and a["copy"] == b["copy"] and 0 < a["copy"] < 1
+    assert a["chunk0"] > 1 and a["later"] > 1 and a["chunk0"] != b["chunk0"]

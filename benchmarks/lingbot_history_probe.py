@@ -1,7 +1,7 @@
 #!/usr/bin/env python
 """Does a push2d LingBot-VA read the scene, or copy its action history? (the "copycat" failure of imitation policies)
 
-    python benchmarks/lingbot_history_probe.py [MODEL_DIR] [--trajectories 32] [--protocol-seed 42]
+    python benchmarks/lingbot_history_probe.py [MODEL_DIR] [--trajectories 32] [--protocol-seed 42] [--closed-loop 16]
 
 Teacher-forced along clean expert demos of D_val seeds (the open-loop chunk error of ``qwc eval``), split by chunk:
 chunk 0 is sampled from the first observation alone (its action condition is the zero frame), every later chunk also
@@ -9,7 +9,9 @@ sees the executed actions committed to the persistent cache. Prints, per task, t
 actions' variance) of chunk 0 and of the later chunks, beside the copy baseline: every action of a later chunk
 predicted as the last action executed before it. A policy that reads the scene beats the copy baseline and is not far
 worse on chunk 0; one that copies its history sits at the baseline on later chunks and fails chunk 0 (above 1.0 =
-worse than standing still), and in closed loop it repeats its own mistakes.
+worse than standing still), and in closed loop it repeats its own mistakes. With ``--closed-loop N`` it also runs the
+released loop on the first N D_test push_short episodes and prints, at every chunk, the mean cosine between the
+model's first executed action and the scripted expert's action from the same state, and the mean agent-puck distance.
 """
 from __future__ import annotations
 
@@ -55,11 +57,33 @@ def probe(plugin, model, task: str, protocol_seed: int, trajectories: int, noise
     return {k: float(torch.cat(v).mean()) / var for k, v in sq.items()}
 
 
+def closed_loop_agreement(plugin, model, protocol_seed: int, episodes: int) -> list:
+    """Per chunk call of a push_short closed loop: (t, mean cosine(model's first action, expert action), mean
+    agent-puck distance)."""
+    from qwc.bench import lingbot_adapter as L
+    from qwc.bench import push2d as P2
+    policy = L.ClosedLoopPolicy(plugin, model)
+    rows = []
+
+    def logged(obs):
+        a = policy(obs)
+        st = obs["state"]
+        e = P2.expert_action(st)
+        cos = (a[:, 0] * e).sum(-1) / (np.linalg.norm(a[:, 0], axis=-1) * np.linalg.norm(e, axis=-1) + 1e-9)
+        rows.append((int(obs["t"][0]), float(cos.mean()), float(np.linalg.norm(st.agent - st.pucks[:, 0], axis=1).mean())))
+        return a
+
+    P2.rollout(logged, "push_short", P2.data_roles(protocol_seed).test[:episodes], privileged=True, progress=False,
+               **L.rollout_kwargs(model))
+    return rows
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("model", nargs="?", default=None, help="a LingBot-VA folder (default: the bundled push2d one)")
     ap.add_argument("--trajectories", type=int, default=32)
     ap.add_argument("--protocol-seed", type=int, default=42)
+    ap.add_argument("--closed-loop", type=int, default=0, metavar="N", help="also N closed-loop push_short episodes")
     ap.add_argument("--threads", type=int, default=1)
     a = ap.parse_args(argv)
     torch.set_num_threads(a.threads)
@@ -74,6 +98,11 @@ def main(argv=None) -> int:
     for task in ("push_short", "push_long"):
         r = probe(plugin, model, task, a.protocol_seed, a.trajectories)
         print(f"{task:<12}{r['chunk0']:>10.3f}{r['later']:>15.3f}{r['copy']:>16.3f}")
+    if a.closed_loop:
+        print(f"closed loop, push_short, {a.closed_loop} D_test episodes: per chunk call")
+        print(f"{'step':>6}{'cos(first action, expert)':>28}{'agent-puck dist':>18}")
+        for t, c, d in closed_loop_agreement(plugin, model, a.protocol_seed, a.closed_loop):
+            print(f"{t:>6}{c:>28.2f}{d:>18.3f}")
     return 0
 
 

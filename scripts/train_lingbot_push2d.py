@@ -74,6 +74,9 @@ def parse_args(argv=None):
     ap.add_argument("--noisy-frac", type=float, default=0.5,
                     help="share of the chunks of a noisy trajectory executed with noise (history only, not scored)")
     ap.add_argument("--long-frac", type=float, default=0.6, help="fraction of each batch from push_long")
+    ap.add_argument("--history-dropout", type=float, default=0.0,
+                    help="share of the sequences whose committed-action history is zeroed in the loss (a regulariser "
+                         "against copying it: benchmarks/lingbot_history_probe.py)")
     ap.add_argument("--eval-every", type=int, default=1000)
     ap.add_argument("--evals", type=int, default=0, help="instead of --eval-every: this many evaluations in all")
     ap.add_argument("--val-episodes", type=int, default=32, help="validation episodes per task")
@@ -199,6 +202,8 @@ def main(argv=None):
 
     while loop.running():
         batch = sampler.batch(args.batch, cfg, device)
+        if args.history_dropout > 0:
+            batch["drop_action_history"] = torch.rand(args.batch, generator=gen, device=device) < args.history_dropout
         losses = plugin.loss(model, batch, generator=gen)
         lr = warmup_cosine_lr(loop.step, args.lr, args.warmup, loop.steps, args.min_lr_frac)
         gn = optimizer_step(opt, model, losses["total"], lr, args.clip)

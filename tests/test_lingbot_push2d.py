@@ -411,3 +411,27 @@ def test_history_probe_splits_chunk0_from_later_chunks(plugin, model):
     b = mod.probe(plugin, plugin.build("push2d", seed=1).eval(), "push_short", 42, 2)
     assert set(a) == {"chunk0", "later", "copy"} and a["copy"] == b["copy"] and 0 < a["copy"] < 1
     assert a["chunk0"] > 1 and a["later"] > 1 and a["chunk0"] != b["chunk0"]
+
+
+def test_loss_drops_the_action_history_of_chosen_sequences_only(plugin, model, demo, monkeypatch):
+    geo = L.geometry(model)
+    tab = L.chunk_table(demo, geo, model.cfg.train_chunks - 1)
+    starts = L.sequence_starts(tab, model.cfg.train_chunks)[:3]
+    b = L.sequence_batch(tab, starts, model.cfg, "cpu")
+    seen = []
+    orig = model.forward_train
+
+    def spy(xv, video, tv, xa, clean_actions, ta, ctx):
+        seen.append((xa.clone(), clean_actions.clone()))
+        return orig(xv, video, tv, xa, clean_actions, ta, ctx)
+
+    monkeypatch.setattr(model, "forward_train", spy)
+    g = lambda: torch.Generator().manual_seed(0)
+    ref = plugin.loss(model, b, g())
+    out = plugin.loss(model, {**b, "drop_action_history": torch.tensor([False, True, False])}, g())
+    (xa0, ca0), (xa1, ca1) = seen
+    assert torch.equal(xa0, xa1)                                    # same noisy inputs, same targets
+    assert torch.equal(ca1[[0, 2]], ca0[[0, 2]]) and not ca1[1].any() and ca0[1].any()
+    assert not torch.equal(out["action"], ref["action"])
+    with pytest.raises(ValueError, match="drop_action_history"):
+        plugin.loss(model, {**b, "drop_action_history": torch.tensor([True])}, g())

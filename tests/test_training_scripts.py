@@ -55,9 +55,10 @@ def test_lingbot_script_trains_and_carries_lineage(tmp_path):
     assert meta1["steps"] == 4 and len(meta1["lineage"]) == 1 and meta1["lineage"][0]["init"] is None
     assert [e["step"] for e in meta1["validation"]["history"]] == [4]
     second = tmp_path / "lb2"
-    mod.main(common + ["--init", str(first), "--out", str(second)])
+    mod.main(common + ["--init", str(first), "--out", str(second), "--history-dropout", "0.5"])
     meta2 = json.loads((tmp_path / "lb2.json").read_text())
     assert [s["init"] for s in meta2["lineage"]] == [None, str(first)]     # the --init folder's lineage carried on
+    assert meta2["args"]["history_dropout"] == 0.5
     registry().arch("lingbot_va").load(str(second))
 
 

@@ -311,7 +311,10 @@ class LingBotVAPlugin(ArchPlugin):
             latent frame 0 is the observation (clean, t = 0) and its action slots are the zero condition (t = 0),
             neither scored;
           - ``chunk_weight`` [B, n]: per-chunk loss weight (0: the chunk is history only, e.g. the first chunk of a
-            sequence cut from mid-episode, which sees no observation).
+            sequence cut from mid-episode, which sees no observation);
+          - ``drop_action_history`` [B] bool: the sequence's clean action copies (the committed-action history every
+            later chunk attends to) are zeroed, its targets kept: the action stream must read the video to denoise, a
+            regulariser against copying the history (benchmarks/lingbot_history_probe.py).
         """
         cfg = model.cfg
         g = generator
@@ -356,6 +359,12 @@ class LingBotVAPlugin(ArchPlugin):
                 raise ValueError(f"lingbot_va loss: chunk_weight must be [{b}, {n}], got {tuple(cw.shape)}")
             cw_f = cw.to(dev).float().repeat_interleave(cfg.frame_chunk, dim=1)
             wv, wa = wv * cw_f, wa * cw_f
+        clean_actions = actions
+        dh = batch.get("drop_action_history")
+        if dh is not None:
+            if tuple(dh.shape) != (b,):
+                raise ValueError(f"lingbot_va loss: drop_action_history must be [{b}], got {tuple(dh.shape)}")
+            clean_actions = actions.masked_fill(dh.to(dev).bool()[:, None, None], 0.0)
         sa_t = sa_f.repeat_interleave(cfg.action_per_frame, dim=1)              # [B, n*A]
         xv = (1 - sv_f[:, None, :, None, None]) * tv + sv_f[:, None, :, None, None] * nv
         xa = (1 - sa_t[..., None]) * ta + sa_t[..., None] * na
@@ -363,7 +372,7 @@ class LingBotVAPlugin(ArchPlugin):
         neg = batch.get("neg_context")
         neg = torch.zeros_like(ctx) if neg is None else neg
         ctx = torch.where(drop[:, None, None], neg, ctx)
-        pv, pa = model.forward_train(xv, video, sv_f * 1000, xa, actions, sa_f * 1000, ctx)
+        pv, pa = model.forward_train(xv, video, sv_f * 1000, xa, clean_actions, sa_f * 1000, ctx)
         amask = model.action_channel_mask.to(pa.device).float()
         ev = ((pv - (nv - tv)) ** 2).mean(dim=(1, 3, 4))                        # [B, n*F]
         wa_t = wa.repeat_interleave(cfg.action_per_frame, dim=1)                # [B, n*A]

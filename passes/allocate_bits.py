@@ -86,14 +86,22 @@ def quant_error_sq(state: CompileState, fqn: str, fmt: str) -> torch.Tensor:
     return (rtn_dequant(w, fmt, fqn).double() - w.double()).pow(2)
 
 
+# The reductions below do not use BLAS matrix-vector products: their rounding depends on how the library splits the
+# work over threads, so the plan's evidence (and a near-tie selection or column order) would change with the machine's
+# thread count. A row-wise sum is one thread's fixed-order reduction per row, and math.fsum is exact.
+def _row_sums(x: torch.Tensor) -> torch.Tensor:
+    return x.contiguous().sum(dim=1)
+
+
 def layer_benefit(g: torch.Tensor, s: torch.Tensor, delta: torch.Tensor) -> torch.Tensor:
     """1/2 sum_ij G_ii Sigma_jj delta_ij (delta [N, Km]; s may be the full [K] Sigma: the main part is used)."""
-    return 0.5 * (g @ delta @ s[:delta.shape[1]])
+    rows = _row_sums(delta * s[:delta.shape[1]])
+    return torch.tensor(0.5 * math.fsum((g.to(rows.dtype) * rows).tolist()), dtype=rows.dtype)
 
 
 def column_scores(g: torch.Tensor, s: torch.Tensor, delta: torch.Tensor) -> torch.Tensor:
     """C_L(j) = sum_i s_L(i, j), [Km]."""
-    return 0.5 * (g @ delta) * s[:delta.shape[1]]
+    return 0.5 * _row_sums((g[:, None] * delta).T) * s[:delta.shape[1]]
 
 
 def element_scores(g: torch.Tensor, s: torch.Tensor, delta: torch.Tensor) -> torch.Tensor:

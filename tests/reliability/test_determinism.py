@@ -87,15 +87,11 @@ def test_literal_default_compile_is_byte_identical(tmp_path, capsys):
     assert art.manifest["recipe"] == default_recipe_name()
 
 
-@pytest.mark.xfail(strict=True, reason="passes/allocate_bits.py layer_benefit computes 0.5 * g @ delta @ s with a "
-                   "float64 BLAS matrix-vector product whose rounding depends on MKL's thread partition, so the plan's "
-                   "D_lo / D_hi / benefit evidence (and, at a near-tie, the selection) changes with the number of CPU "
-                   "threads: the literal default compile at 1 vs 2 threads gave plan.json files differing in the last "
-                   "digits of 20 such values (weights and graphs identical). Fix: a reduction order that does not depend on "
-                   "the thread count, e.g. per-row sums (delta * s[:km]).sum(1) (each row reduced by one thread), then "
-                   "the dot with g.")
 def test_bit_allocation_evidence_is_thread_count_invariant():
-    from qwc.passes.allocate_bits import layer_benefit
+    """The literal default compile at 1 vs 2 threads once gave plan.json files differing in the last digits of 20
+    D_lo / D_hi / benefit values: layer_benefit was a float64 BLAS matrix-vector product, whose rounding depends on the
+    thread partition. Now row-wise sums and math.fsum (passes/allocate_bits.py); the column scores likewise."""
+    from qwc.passes.allocate_bits import column_scores, layer_benefit
     gen = torch.Generator().manual_seed(0)
     g = torch.rand(256, dtype=torch.float64, generator=gen) * 1e-3        # a 256 x 128 Linear of the tiny Fast-WAM
     delta = torch.randn(256, 128, dtype=torch.float64, generator=gen) * 1e-4
@@ -105,7 +101,10 @@ def test_bit_allocation_evidence_is_thread_count_invariant():
         values = []
         for n in (1, 2):
             torch.set_num_threads(n)
-            values.append(float(layer_benefit(g, s, delta)))
+            values.append((float(layer_benefit(g, s, delta)), column_scores(g, s, delta)))
     finally:
         torch.set_num_threads(before)
-    assert values[0] == values[1], values
+    assert values[0][0] == values[1][0], values
+    assert torch.equal(values[0][1], values[1][1])
+    ref = 0.5 * float((g[:, None] * delta * s[None]).sum())
+    assert abs(values[0][0] - ref) <= 1e-12 * abs(ref) + 1e-30

@@ -1,7 +1,7 @@
 """Rendering of benchmarks/paper_tables.py's cached units into docs/results.md: tables, orderings, notes."""
 from __future__ import annotations
 
-from paper_rows import GROUPING, LADDER, MAIN_ROWS, SALIENCY, SCHEDULE, TASKS, all_recipes
+from paper_rows import GRANULARITY, GROUPING, LADDER, MAIN_ROWS, SALIENCY, SCHEDULE, TASKS, all_recipes
 
 
 def _ms(vals, scale=100.0, nd=1):
@@ -243,12 +243,10 @@ def render(res: Results, meta: dict) -> str:
             lb = "n/a: " + _short(res.status("lingbot_va", recipe)[1])
         A(f"| {label} (`{recipe}`) | {res.cell(recipe, 'push_long')} | {res.cell(recipe, 'push_short')} | "
           f"{_ol(res, 'fastwam', recipe)[0]} | {lb} |")
-    A("| *Weight-allocation granularity* | | | | |")
-    for g, msg in meta["granularity"].items():
-        A(f"| {g.capitalize()} (`allocate_bits{{granularity={g}}}`) | not expressible | not expressible | - | "
-          f"not expressible |")
-    A(f"| Layer (full, `quantwams`) | {res.cell('quantwams', 'push_long')} | {res.cell('quantwams', 'push_short')} | "
-      f"{_ol(res, 'fastwam', 'quantwams')[0]} | n/a |")
+    A("| *Weight-allocation granularity* (RTN weights, synthetic schedule) | | | | |")
+    for label, recipe in GRANULARITY:
+        A(f"| {label} (`{recipe}`, W / A bits {_fmt_bits(res.plan('fastwam', recipe))}) | {res.cell(recipe, 'push_long')} | "
+          f"{res.cell(recipe, 'push_short')} | {_ol(res, 'fastwam', recipe)[0]} | {_ol(res, 'lingbot_va', recipe)[0]} |")
     A("")
     jac = [r["plan"]["allocation_jaccard"] for r in res.get("fastwam", "quantwams")
            if r is not None and r["status"] == "ok" and r["plan"].get("allocation_jaccard")]
@@ -257,12 +255,11 @@ def render(res: Results, meta: dict) -> str:
           "Jaccard of the top-20% selection with the full-data one, mean over seeds): " + ", ".join(
               f"{g} {sum(j[g] for j in jac) / len(jac):.3f}" for g in ("element", "column", "layer")) + ".")
         A("")
-    m = meta["granularity"].get("element")
-    if m:
-        A(f"Element / column allocation: the compiler refuses both (element: \"{m}\"). The plan holds one weight "
-          f"format per Linear, so those rows of the paper cannot be run by qwc; the element and column scores only "
-          f"feed the bootstrap stability analysis (`plan.descriptors['bit_allocation']['bootstrap']`: mean "
-          f"Jaccard of the selection per granularity) and GPTQ's column order.")
+    A("Granularity: each unit gets the same 20% count budget of its own units (weights, input columns, Linears) at "
+      "FP8, with round-to-nearest weights (GPTQ quantizes one format per Linear) and the synthetic schedule, so only "
+      "the unit differs. A Linear has one activation format, so element and column allocation upgrade weights only "
+      "(W8 weights inside W4A4 Linears, run by the emulator; the Triton backend and the ONNX export refuse them), "
+      "while the layer level runs its selected Linears W8A8 (hence its higher activation bits in the row).")
     A("")
     # --- saliency / schedule
     A("## Matched-budget saliency-source and schedule-selection ablations (Fast-WAM)")

@@ -14,6 +14,7 @@ LADDER = [("Base", "ablate-base", "-", "-", "-"), ("+ Shared basis", "ablate-sha
           ("+ Joint (synthetic)", "ablate-joint", "x", "x", "-"), ("+ Replay (full)", "quantwams", "x", "x", "x")]
 GROUPING = [("Per-context, no pooling", "ablate-group-per-context"), ("Paired attn.o pooling", "ablate-group-paired-o"),
             ("Unscreened global", "ablate-group-global"), ("Screened (full)", "quantwams")]
+GRANULARITY = [("Element", "ablate-gran-element"), ("Column", "ablate-gran-column"), ("Layer", "ablate-gran-layer")]
 SALIENCY = [("Video-only", "ablate-sal-video"), ("Action-only", "ablate-sal-action"),
             ("Post-hoc fusion", "ablate-sal-fusion"), ("Activation (gradient-free)", "ablate-sal-activation"),
             ("Joint (full)", "quantwams")]
@@ -31,6 +32,6 @@ def main_recipes() -> list[str]:
 
 def all_recipes() -> list[str]:
     out = [r for _, _, r in MAIN_ROWS]
-    for rows in (LADDER, GROUPING, SALIENCY, SCHEDULE):
+    for rows in (LADDER, GROUPING, GRANULARITY, SALIENCY, SCHEDULE):
         out += [row[1] for row in rows]
     return list(dict.fromkeys(out))

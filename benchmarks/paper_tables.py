@@ -191,24 +191,6 @@ def _mode_streams(plan) -> dict:
     return _MODE_STREAMS[plan.arch]
 
 
-def granularity_refusals() -> dict:
-    """allocate_bits{granularity=element|column} cannot be assigned in a plan: the compiler's refusal, verbatim."""
-    from qwc.errors import QwcError
-    from qwc.pipeline import build_passes
-    from qwc.plugins import registry
-    from qwc.recipes import GRANULARITY_PIPELINES
-    out = {}
-    for g, pipe in GRANULARITY_PIPELINES.items():
-        try:
-            build_passes(registry(), pipe)
-            out[g] = None
-        except QwcError as exc:
-            out[g] = str(exc)
-    return out
-
-
-
-
 # --------------------------------------------------------------------------------------------------------------------
 # driver
 # --------------------------------------------------------------------------------------------------------------------
@@ -271,7 +253,7 @@ def main(argv=None) -> int:
             "lingbot_episodes": a.lingbot_episodes,
             "calib_size": a.calib_size, "wall": _wall(rows),
             "checkpoint": {arch: checkpoint_for(arch, workdir)[1] for arch in ARCHS},
-            "granularity": granularity_refusals(), "audits": schedule_audits(workdir, seeds)}
+            "audits": schedule_audits(workdir, seeds)}
     text = render(Results(rows, seeds), meta)
     Path(a.out).parent.mkdir(parents=True, exist_ok=True)
     Path(a.out).write_text(text)

@@ -19,9 +19,13 @@ and solves max sum z_L B_L s.t. sum z_L c_L <= budget units:
 * ``cost=params``: c_L = in*out, capacity floor(budget * sum c_L); exact 0/1 knapsack by dynamic programming over
   cost units of gcd(c_L) (greedy by B_L / c_L, recorded as such, if the table would exceed 2e7 cells).
 
-``granularity`` is the allocation unit; the plan holds one format per Linear, so only ``layer`` can be assigned
-(element/column allocation is not expressible in the artifact and raises). The element and column scores are still
-computed for the stability analysis, and column scores order GPTQ (``gptq{order=column}``).
+``granularity`` is the allocation unit (the paper's granularity ablation). ``layer`` (the method) is the selection
+above. ``element`` and ``column`` rank every candidate's main-part weights (s_L(i,j)) or input columns (C_L(j)) across
+all candidates and give the top floor(budget * units) the ``hi`` weight format (``cost=count`` only; ties in plan,
+then index order); a Linear keeps one activation format, so only weights are upgraded there (W8 weights inside W4A4
+Linears, where the layer level upgrades to W8A8), stored as a mask beside both encodings (qwc/lowering.py) and run by
+the emulator only. Element and column scores also feed the stability analysis, and column scores order GPTQ
+(``gptq{order=column}``), which refuses mixed Linears.
 
 Ranking stability: ``bootstrap`` trajectory-level resamples (whole trajectories with replacement, from the
 per-trajectory statistics; seeded by the plan seed) recompute G and Sigma, the scores and the top-budget selection at
@@ -259,10 +263,9 @@ class AllocateBits(Pass):
             raise PipelineError(f"allocate_bits: cost={self.cost!r} (known: count, params)")
         if self.granularity not in GRANULARITIES:
             raise PipelineError(f"allocate_bits: granularity={self.granularity!r} (known: {', '.join(GRANULARITIES)})")
-        if self.granularity != "layer":
-            raise PipelineError(f"allocate_bits: granularity={self.granularity} cannot be assigned: the plan holds "
-                                f"one weight format per Linear (element and column scores are reported by the "
-                                f"bootstrap stability analysis; column scores order gptq{{order=column}})")
+        if self.granularity != "layer" and self.cost != "count":
+            raise PipelineError(f"allocate_bits: granularity={self.granularity} takes a count budget of "
+                                f"{self.granularity}s (cost=count), not cost={self.cost}")
         for nm in ("lo", "hi"):
             fmt = getattr(self, nm)
             if fmt not in ERROR_FORMATS or fmt not in ACTIVATION_FORMATS:
@@ -286,16 +289,20 @@ class AllocateBits(Pass):
         if capacity < (1 if costs is None else min(costs)):
             raise PipelineError(f"allocate_bits: budget={self.budget} of {total} {self.cost} units upgrades no Linear "
                                 f"(capacity {capacity})")
-        deltas, d_lo, d_hi, ben = {}, [], [], []
+        deltas, factors, d_lo, d_hi, ben = {}, {}, [], [], []
         for f in state.bar(fqns, desc="benefits"):
             g, s = sal.factors(f)
+            factors[f] = (g, s)
             e_lo, e_hi, delta = benefit_delta(state, f, self.lo, self.hi)
             deltas[f] = delta
             d_lo.append(float(layer_benefit(g, s, e_lo)))
             d_hi.append(float(layer_benefit(g, s, e_hi)))
             ben.append(float(layer_benefit(g, s, delta)))
         benefit = torch.tensor(ben, dtype=torch.float64)
-        mask, solver = select(benefit, costs, capacity)
+        if self.granularity == "layer":
+            mask, solver = select(benefit, costs, capacity)
+        else:                          # no Linear is upgraded as a whole: the units are assigned below
+            mask, solver = torch.zeros(len(fqns), dtype=torch.bool), f"top-k {self.granularity}s"
         order = sorted(range(len(fqns)), key=lambda i: (-ben[i], i))
         rank = {fqns[i]: r + 1 for r, i in enumerate(order)}
         stab = bootstrap_stability(sal, fqns, deltas, self.budget, costs, capacity, self.bootstrap, state.seed,
@@ -316,9 +323,40 @@ class AllocateBits(Pass):
             lp.evidence["allocation"] = ev
             if mask[i]:
                 lp.w_format, lp.a_format = self.hi, self.hi
+        if self.granularity != "layer":
+            summary.update(self._assign_units(state, fqns, factors, deltas))
         state.plan.descriptors["bit_allocation"] = summary
         state.cache["allocation"] = {"fqns": fqns, "benefit": benefit, "mask": mask, "summary": summary,
                                      "stability": stab}
+
+    def _assign_units(self, state, fqns, factors, deltas) -> dict:
+        """Element / column granularity: the global top floor(budget * units) by score get the hi weight format."""
+        score = element_scores if self.granularity == "element" else column_scores
+        scores = [score(*factors[f], deltas[f]).reshape(-1) for f in fqns]
+        flat = torch.cat(scores)
+        k = math.floor(self.budget * flat.numel())
+        if k < 1:
+            raise PipelineError(f"allocate_bits: budget={self.budget} of {flat.numel()} {self.granularity}s "
+                                f"upgrades none")
+        chosen = torch.zeros(flat.numel(), dtype=torch.bool)
+        chosen[torch.sort(flat, descending=True, stable=True).indices[:k]] = True
+        off, layers_touched, weights_hi, weights_all = 0, 0, 0, 0
+        for f, sc in zip(fqns, scores):
+            lp, lw = state.plan.layers[f], state.weights[f]
+            m = chosen[off:off + sc.numel()].reshape(deltas[f].shape if self.granularity == "element" else (-1,))
+            off += sc.numel()
+            count = int(m.sum()) * (1 if self.granularity == "element" else lp.out_features)
+            total = deltas[f].numel()
+            weights_hi, weights_all = weights_hi + count, weights_all + total
+            lp.evidence["allocation"].update(hi_units=int(m.sum()), hi_weights=count, hi_share=count / total)
+            if count == total:           # every weight of the Linear: a plain hi-format weight, activations kept
+                lp.w_format = self.hi
+            elif count:
+                lp.w_hi_format, lp.w_hi_unit, lp.w_hi_count = self.hi, self.granularity, count
+                lw.hi_mask = m.clone()
+            layers_touched += bool(count)
+        return {"selected": k, "capacity": k, "units": flat.numel(), "linears_with_hi_weights": layers_touched,
+                "hi_weight_share": weights_hi / max(weights_all, 1)}
 
     def verify(self, state: CompileState) -> None:
         alloc = state.cache.get("allocation")

@@ -306,6 +306,10 @@ class GPTQ(Pass):
             if lp.w_format not in GPTQ_FORMATS:
                 raise PipelineError(f"gptq: {fqn} has w_format {lp.w_format!r}; GPTQ supports "
                                     f"{', '.join(GPTQ_FORMATS)}")
+            if lp.w_hi_format is not None:
+                raise PipelineError(f"gptq: {fqn} mixes {lp.w_format} and {lp.w_hi_format} weights at "
+                                    f"{lp.w_hi_unit} level; GPTQ quantizes one format per Linear (the granularity "
+                                    f"ablation recipes ablate-gran-* use round-to-nearest)")
             out.append(fqn)
         if not out:
             raise PipelineError(f"gptq: no Linear has a quantized weight format ({' / '.join(GPTQ_FORMATS)})")

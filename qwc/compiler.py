@@ -103,10 +103,16 @@ def descriptors(plan: QuantPlan) -> dict:
     n = len(layers)
     params = sum(lp.in_features * lp.out_features for lp in layers)
 
+    def hi_share(lp):       # the main part's share at w_hi_format (the granularity ablation)
+        return lp.w_hi_count / (lp.out_features * (lp.in_features - lp.outlier_channels)) if lp.w_hi_format else 0.0
+
+    def mean_bits(lp):      # a main-part weight's mean bits
+        lo = get_format(lp.w_format).bits
+        return lo + hi_share(lp) * (get_format(lp.w_hi_format).bits - lo) if lp.w_hi_format else lo
+
     def wbits(lp):
         k = lp.outlier_channels
-        main = get_format(lp.w_format).bits
-        return (main * (lp.in_features - k) + 16 * k) / lp.in_features
+        return (mean_bits(lp) * (lp.in_features - k) + 16 * k) / lp.in_features
 
     weight_bytes = low_rank_bytes = 0.0
     for lp in layers:
@@ -119,12 +125,14 @@ def descriptors(plan: QuantPlan) -> dict:
             scale_bits = 8 / 16 if lp.w_format == "nvfp4" else (32 / km if lp.w_format in ("fp8_e4m3", "int8")
                                                                  else 0)
             main_bits = km * (b + scale_bits)
+        if lp.w_hi_format:          # nominal: the selected weights' codes at the high format plus a 1-bit mask
+            main_bits += km * (hi_share(lp) * (get_format(lp.w_hi_format).bits - b) + 1)
         weight_bytes += lp.out_features * (main_bits + 16 * lp.outlier_channels) / 8
         low_rank_bytes += 2 * lp.low_rank * (lp.in_features + lp.out_features)   # BF16 L1 [N, r] + L2 [r, K]
     extra = {"low_rank_bytes": int(low_rank_bytes)} if low_rank_bytes else {}
     return {**extra,
         "linears": n,
-        "avg_weight_bits_by_count": sum(get_format(lp.w_format).bits for lp in layers) / max(n, 1),
+        "avg_weight_bits_by_count": sum(mean_bits(lp) for lp in layers) / max(n, 1),
         "avg_activation_bits_by_count": sum(get_format(lp.a_format).bits for lp in layers) / max(n, 1),
         "avg_weight_bits_by_params_incl_outliers": sum(wbits(lp) * lp.in_features * lp.out_features
                                                        for lp in layers) / max(params, 1),

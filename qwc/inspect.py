@@ -13,7 +13,9 @@ def inspect_json(art: Artifact) -> dict:
     layers = [{"fqn": lp.fqn, "stream": lp.stream, "in_features": lp.in_features, "out_features": lp.out_features,
                "w_format": lp.w_format, "a_format": lp.a_format, "a_format_protected": lp.a_format_protected,
                "outlier_channels": lp.outlier_channels, "group": lp.group, "rotation": lp.rotation,
-               "smoothing": lp.smoothing, "weight_method": lp.weight_method, "modes": lp.modes}
+               "smoothing": lp.smoothing, "weight_method": lp.weight_method, "modes": lp.modes,
+               **({"w_hi_format": lp.w_hi_format, "w_hi_unit": lp.w_hi_unit, "w_hi_count": lp.w_hi_count}
+                  if lp.w_hi_format else {})}
               for lp in plan.layers.values()]
     schedules = {s.stream: {"steps": s.steps, "protected_steps": s.protected_steps,
                             "protected_format": s.protected_format, "method": s.method}
@@ -37,11 +39,16 @@ def inspect_text(art: Artifact) -> str:
            f"(BF16: {d['weight_bytes_bf16'] / 2**20:.3f} MiB, "
            f"{100 * d['weight_bytes_quantized'] / max(d['weight_bytes_bf16'], 1):.1f}%)", ""]
     hdr = f"  {'fqn':<44} {'stream':<7} {'in->out':>11} {'W':<9} {'A':<16} {'outl':>4} {'group':<22}"
+    mixed = [l for l in info["layers"] if l.get("w_hi_format")]
     out += [hdr, "  " + "-" * (len(hdr) - 2)]
     for l in info["layers"]:
         a = l["a_format"] + (f"|{l['a_format_protected']}" if l["a_format_protected"] else "")
         out.append(f"  {l['fqn'][-44:]:<44} {l['stream']:<7} {str(l['in_features']) + '->' + str(l['out_features']):>11} "
                    f"{l['w_format']:<9} {a:<16} {l['outlier_channels']:>4} {str(l['group'])[-22:]:<22}")
+    if mixed:    # the granularity ablation: part of a Linear's weights at a second format
+        out += ["", f"  {len(mixed)} Linears mix weight formats (emulator only):"]
+        out += [f"    {l['fqn'][-44:]:<44} {l['w_hi_count'] / (l['out_features'] * (l['in_features'] - l['outlier_channels'])):7.2%}"
+                f" of the weights at {l['w_hi_format']} ({l['w_hi_unit']}s), the rest {l['w_format']}" for l in mixed]
     out.append("")
     out.append("  schedules:")
     for s, v in info["schedules"].items():

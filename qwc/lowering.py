@@ -15,6 +15,11 @@ This layout is the artifact contract every backend reads. Per quantized Linear `
   {fqn}.lora_down              bf16 [r, K]                 (low_rank = r > 0: the low-rank branch L2, all K input
   {fqn}.lora_up                bf16 [N, r]                  channels in the quantizer-input coordinates; y += x L2^T L1^T)
   {fqn}.bias, {fqn}.smooth (fp32 [K]), {fqn}.perm (int64 [K])
+  {fqn}.weight_hi_mask         uint8 [N, Km] (w_hi_unit element) or [Km] (column): 1 where the main part's weight
+                               runs w_hi_format (the granularity ablation); its encoding is stored beside the
+  {fqn}.hi_<suffix>            w_format one under the same suffixes with a ``hi_`` prefix (e.g. hi_weight_fp8,
+                               hi_weight_scale), quantized over the whole main part (so a row's scale is the one
+                               the bit allocation scored); decoded weight = where(mask, hi, lo)
 
 K is the Linear's input dim, k its outlier count, Km = K - k the main (quantized) part and Kp = Km rounded up to a
 multiple of 16, Kg = Km rounded up to a multiple of 128: the main part's last NVFP4 block / INT4 group is zero-padded
@@ -33,8 +38,10 @@ from .formats import fp8, nvfp4
 from .pipeline import CompileState, LayerWeights
 from .plan import LayerPlan
 
-QUANT_SUFFIXES = ("weight", "weight_packed", "weight_scale", "weight_global_scale", "weight_fp8", "weight_outlier",
-                  "weight_int8", "weight_int4", "lora_down", "lora_up", "bias", "smooth", "perm")
+_MAIN_SUFFIXES = ("weight", "weight_packed", "weight_scale", "weight_global_scale", "weight_fp8", "weight_int8",
+                  "weight_int4")
+QUANT_SUFFIXES = _MAIN_SUFFIXES + ("weight_outlier", "lora_down", "lora_up", "bias", "smooth", "perm",
+                                   "weight_hi_mask") + tuple("hi_" + x for x in _MAIN_SUFFIXES)
 INT_GROUP = 128          # int4_g128 group size along K
 PAD_BLOCK = {"nvfp4": 16, "int4_g128": INT_GROUP}
 
@@ -115,6 +122,14 @@ def lower_layer(lp: LayerPlan, lw: LayerWeights) -> dict[str, torch.Tensor]:
     w = lw.weight.float()
     km = w.shape[1] - k
     parts = dict(lw.lowered) if lw.lowered is not None else quantize_weight(w[:, :km], lp.w_format, lp.fqn)
+    if lp.w_hi_format is not None:
+        mask = lw.hi_mask
+        want = (lp.out_features, km) if lp.w_hi_unit == "element" else (km,)
+        if lw.lowered is not None or mask is None or tuple(mask.shape) != want:
+            raise ArtifactError(f"{lp.fqn}: plan says {lp.w_hi_unit}-level {lp.w_hi_format} weights but the compile "
+                                f"state holds {'a pass-quantized weight' if lw.lowered is not None else 'no ' + str(want) + ' mask'}")
+        parts["weight_hi_mask"] = mask.to(torch.uint8).contiguous()
+        parts.update({"hi_" + n: t for n, t in quantize_weight(w[:, :km], lp.w_hi_format, lp.fqn).items()})
     if k:
         parts["weight_outlier"] = w[:, km:].to(torch.bfloat16).contiguous()
     if lw.bias is not None:
@@ -168,23 +183,7 @@ def decode_layer(lp: LayerPlan, tensors: dict[str, torch.Tensor]) -> dict[str, t
         return tensors[key]
 
     fmt = lp.w_format
-    if fmt in ("fp32", "bf16"):
-        main = get("weight").float()
-    elif fmt == "nvfp4":
-        main = nvfp4.dequantize(get("weight_packed"), get("weight_scale"), get("weight_global_scale"), name=lp.fqn)
-    elif fmt == "fp8_e4m3":
-        main = get("weight_fp8").float() * get("weight_scale").float()
-    elif fmt == "int8":
-        main = int_dequantize(get("weight_int8"), get("weight_scale"))
-    elif fmt == "int4_g128":
-        packed, scale = get("weight_int4"), get("weight_scale")
-        if packed.dtype != torch.uint8 or scale.shape[0] != packed.shape[0] or \
-                packed.shape[1] * 2 != scale.shape[1] * INT_GROUP:
-            raise ArtifactError(f"{lp.fqn}: int4_g128 codes {tuple(packed.shape)} ({packed.dtype}) and scales "
-                                f"{tuple(scale.shape)} do not match (two codes per byte, {INT_GROUP} per scale)")
-        main = int_dequantize(unpack_int4(packed), scale)
-    else:
-        raise CapabilityError(f"{lp.fqn}: weight format {fmt!r} cannot be decoded")
+    main = _decode_main(lp.fqn, fmt, get)
     k = lp.outlier_channels
     out = get("weight_outlier", required=k > 0)
     expect_main = lp.in_features - k
@@ -192,6 +191,10 @@ def decode_layer(lp: LayerPlan, tensors: dict[str, torch.Tensor]) -> dict[str, t
     if main.shape[0] != lp.out_features or main.shape[1] not in pads:
         raise ArtifactError(f"{lp.fqn}: stored weight has shape {tuple(main.shape)}, plan says "
                             f"{lp.out_features}x{expect_main} (+{k} outliers)")
+    if lp.w_hi_format is not None:
+        main = _mix_hi(lp, main, _decode_main(lp.fqn, lp.w_hi_format, get, "hi_"), get("weight_hi_mask"))
+    elif get("weight_hi_mask", False) is not None:
+        raise ArtifactError(f"{lp.fqn}: weights.safetensors holds a weight_hi_mask, the plan has no w_hi_format")
     up, down = get("lora_up", lp.low_rank > 0), get("lora_down", lp.low_rank > 0)
     if lp.low_rank and (tuple(up.shape) != (lp.out_features, lp.low_rank)
                         or tuple(down.shape) != (lp.low_rank, lp.in_features)):
@@ -202,3 +205,43 @@ def decode_layer(lp: LayerPlan, tensors: dict[str, torch.Tensor]) -> dict[str, t
     return {"main": main, "outlier": None if out is None else out.float(), "bias": get("bias", False),
             "smooth": get("smooth", lp.smoothing), "perm": get("perm", lp.permuted),
             "lora_up": None if not lp.low_rank else up.float(), "lora_down": None if not lp.low_rank else down.float()}
+
+
+def _decode_main(fqn: str, fmt: str, get, prefix: str = "") -> torch.Tensor:
+    """The dequantized main part stored under ``prefix`` + the format's suffixes."""
+    if fmt in ("fp32", "bf16"):
+        return get(prefix + "weight").float()
+    if fmt == "nvfp4":
+        return nvfp4.dequantize(get(prefix + "weight_packed"), get(prefix + "weight_scale"),
+                                get(prefix + "weight_global_scale"), name=fqn)
+    if fmt == "fp8_e4m3":
+        return get(prefix + "weight_fp8").float() * get(prefix + "weight_scale").float()
+    if fmt == "int8":
+        return int_dequantize(get(prefix + "weight_int8"), get(prefix + "weight_scale"))
+    if fmt == "int4_g128":
+        packed, scale = get(prefix + "weight_int4"), get(prefix + "weight_scale")
+        if packed.dtype != torch.uint8 or scale.shape[0] != packed.shape[0] or \
+                packed.shape[1] * 2 != scale.shape[1] * INT_GROUP:
+            raise ArtifactError(f"{fqn}: int4_g128 codes {tuple(packed.shape)} ({packed.dtype}) and scales "
+                                f"{tuple(scale.shape)} do not match (two codes per byte, {INT_GROUP} per scale)")
+        return int_dequantize(unpack_int4(packed), scale)
+    raise CapabilityError(f"{fqn}: weight format {fmt!r} cannot be decoded")
+
+
+def _mix_hi(lp: LayerPlan, lo: torch.Tensor, hi: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """where(mask, hi, lo) over the first Km columns of the main part (padding stays as decoded)."""
+    km = lp.in_features - lp.outlier_channels
+    want = (lp.out_features, km) if lp.w_hi_unit == "element" else (km,)
+    if mask.dtype != torch.uint8 or tuple(mask.shape) != want or bool((mask > 1).any()):
+        raise ArtifactError(f"{lp.fqn}: weight_hi_mask must be uint8 0/1 of shape {want} ({lp.w_hi_unit}), got "
+                            f"{mask.dtype} {tuple(mask.shape)}")
+    m = mask.bool() if lp.w_hi_unit == "element" else mask.bool()[None, :].expand(lp.out_features, km)
+    if int(m.sum()) != lp.w_hi_count:
+        raise ArtifactError(f"{lp.fqn}: weight_hi_mask selects {int(m.sum())} weights, the plan says w_hi_count="
+                            f"{lp.w_hi_count}")
+    if hi.shape[0] != lp.out_features or hi.shape[1] < km:
+        raise ArtifactError(f"{lp.fqn}: stored {lp.w_hi_format} weight has shape {tuple(hi.shape)}, plan says "
+                            f"{lp.out_features}x{km}")
+    out = lo.clone()
+    out[:, :km] = torch.where(m, hi[:, :km], lo[:, :km])
+    return out

@@ -37,6 +37,7 @@ class LayerWeights:
     lowered: dict[str, torch.Tensor] | None = None  # weight tensors already quantized by a pass (e.g. GPTQ)
     lora_up: torch.Tensor | None = None  # [N, r] low-rank branch L1 (pass low_rank); ``weight`` is then W - L1 L2
     lora_down: torch.Tensor | None = None  # [r, K] low-rank branch L2, in the same (transformed) input coordinates
+    hi_mask: torch.Tensor | None = None  # bool [N, Km] (element) or [Km] (column): main-part weights at w_hi_format
 
 
 @dataclass

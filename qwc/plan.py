@@ -40,10 +40,16 @@ class LayerPlan:
     # optional fields, omitted from plan.json at their defaults (plans without them read and write unchanged)
     low_rank: int = 0                 # rank r of a BF16 low-rank branch (SVDQuant) on the transformed input; 0: none
     a_clip_ratio: float = 1.0         # clip ratio of the int4_g128 activation quantizer (Atom); other formats: 1.0
+    # sub-layer weight precision (the element / column granularity ablation): the main part's weights selected by the
+    # stored mask {fqn}.weight_hi_mask run w_hi_format, the rest w_format; activations stay at the layer's formats
+    w_hi_format: Optional[str] = None
+    w_hi_unit: Optional[str] = None   # "element" (mask [N, Km]) or "column" (mask [Km])
+    w_hi_count: int = 0               # weight elements at w_hi_format
 
 
 # LayerPlan fields left out of the JSON while they hold these defaults
-OPTIONAL_DEFAULTS = {"low_rank": 0, "a_clip_ratio": 1.0}
+OPTIONAL_DEFAULTS = {"low_rank": 0, "a_clip_ratio": 1.0, "w_hi_format": None, "w_hi_unit": None, "w_hi_count": 0}
+HI_UNITS = ("element", "column")
 
 
 @dataclass
@@ -121,6 +127,15 @@ class QuantPlan:
             if lp.a_clip_ratio != 1.0 and "int4_g128" not in (lp.a_format, lp.a_format_protected):
                 raise PlanError(f"{where}.a_clip_ratio {lp.a_clip_ratio} needs an int4_g128 activation format "
                                 f"(a_format {lp.a_format!r})")
+            if lp.w_hi_format is not None or lp.w_hi_unit is not None or lp.w_hi_count:
+                _check_format(lp.w_hi_format, f"{where}.w_hi_format", tuple(FORMATS))
+                if lp.w_hi_unit not in HI_UNITS:
+                    raise PlanError(f"{where}.w_hi_unit {lp.w_hi_unit!r} (known: {', '.join(HI_UNITS)})")
+                if lp.w_hi_format == lp.w_format:
+                    raise PlanError(f"{where}.w_hi_format equals w_format {lp.w_format!r}")
+                main = lp.out_features * (lp.in_features - lp.outlier_channels)
+                if not 0 < lp.w_hi_count < main:
+                    raise PlanError(f"{where}.w_hi_count {lp.w_hi_count} outside (0, {main}) (the main part's weights)")
             if lp.group is not None and lp.group not in self.groups:
                 raise PlanError(f"{where}.group {lp.group!r} is not a group of the plan")
         dup = set(self.bypass) & set(self.layers)

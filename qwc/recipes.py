@@ -107,10 +107,20 @@ ABLATIONS = [
     Recipe("ablate-sched-observational", _variant(QUANTWAMS, **{_R: "schedule{method=observational}"}),
            "QuantWAMs with the observational Top-K schedule (closed-loop rollouts under the incumbent)."),
 ]
-# weight-allocation granularity: element and column units cannot be assigned (the plan holds one weight format per
-# Linear), so allocate_bits refuses them; they are not recipes. benchmarks/paper_tables.py reports the refusal.
-GRANULARITY_PIPELINES = {g: _variant(QUANTWAMS, **{"granularity=layer": f"granularity={g}"})
-                         for g in ("element", "column")}
+# weight-allocation granularity (paper Table granularity-e2e): the three units at the same 20% count budget of their
+# units, round-to-nearest weights (GPTQ quantizes one format per Linear) and the synthetic schedule, so that only the
+# allocation unit differs between the three
+_GRAN = _variant(QUANTWAMS, **{",gptq,": ",", _R: "schedule{method=synthetic}"})
+ABLATIONS += [
+    Recipe(f"ablate-gran-{g}", _variant(_GRAN, **{"granularity=layer": f"granularity={g}"}),
+           f"Allocation granularity {g}: {what}; RTN weights, synthetic Top-K schedule (the granularity block's "
+           f"shared setting).")
+    for g, what in (("element", "the top 20% of the candidates' weights by element benefit at FP8, activations "
+                                "unchanged (emulator only)"),
+                    ("column", "the top 20% of the candidates' input columns by column score at FP8, activations "
+                               "unchanged (emulator only)"),
+                    ("layer", "the top 20% of the Linears at W8A8, as in the method"))
+]
 RECIPES += BASELINES + ABLATIONS
 
 

@@ -141,8 +141,7 @@ def test_params_cost():
 
 @pytest.mark.parametrize("opts,match", [
     ("budget=1.5", "fraction in"), ("budget=0", "fraction in"), ("budget=-0.2", "fraction in"),
-    ("granularity=element", "cannot be assigned"), ("granularity=column", "cannot be assigned"),
-    ("granularity=row", "known: element"), ("cost=bits", "known: count"), ("lo=int4", "lo='int4'"),
+    ("granularity=element,cost=params", "cost=count"), ("granularity=row", "known: element"), ("cost=bits", "known: count"), ("lo=int4", "lo='int4'"),
     ("hi=nvfp4", "both"),
 ])
 def test_bad_options(opts, match):
@@ -157,3 +156,90 @@ def test_budget_too_small_and_no_candidates():
         run_pipeline("assign_formats{w=fp8_e4m3,a=fp8_e4m3},saliency,allocate_bits{bootstrap=0}", n_cal=1)
     with pytest.raises(PipelineError, match="requires"):
         build_passes(registry(), "assign_formats,allocate_bits")
+
+
+# --- element / column granularity (the paper's granularity ablation) ------------------------------------------------
+
+@pytest.fixture(scope="module", params=["element", "column"])
+def mixed(request):
+    return request.param, run_pipeline(f"assign_formats{{w=nvfp4,a=nvfp4}},saliency,"
+                                       f"allocate_bits{{granularity={request.param},bootstrap=0}}", n_cal=2)
+
+
+def test_element_and_column_units_take_the_global_top_budget(mixed):
+    unit, st = mixed
+    from qwc.passes.allocate_bits import benefit_delta
+    sal = st.cache["saliency"][1]
+    fqns = list(st.plan.layers)
+    score = element_scores if unit == "element" else column_scores
+    scores = {f: score(*sal.factors(f), benefit_delta(st, f, "nvfp4", "fp8_e4m3")[2]).reshape(-1) for f in fqns}
+    flat = torch.cat([scores[f] for f in fqns])
+    k = math.floor(0.2 * flat.numel())
+    threshold = torch.sort(flat, descending=True).values[k - 1]
+    chosen = 0
+    for f, lp in st.plan.layers.items():
+        assert lp.a_format == "nvfp4"                     # activations are per Linear: never upgraded here
+        m = st.weights[f].hi_mask
+        if lp.w_hi_format is None:
+            assert m is None and lp.w_format in ("nvfp4", "fp8_e4m3")
+            chosen += scores[f].numel() if lp.w_format == "fp8_e4m3" else 0
+            continue
+        assert (lp.w_format, lp.w_hi_format, lp.w_hi_unit) == ("nvfp4", "fp8_e4m3", unit)
+        assert m.shape == ((lp.out_features, lp.in_features) if unit == "element" else (lp.in_features,))
+        assert lp.w_hi_count == int(m.sum()) * (1 if unit == "element" else lp.out_features)
+        assert bool((scores[f][m.reshape(-1)] >= threshold).all())      # every chosen unit is in the global top k
+        assert lp.evidence["allocation"]["hi_units"] == int(m.sum())
+        chosen += int(m.sum())
+    assert chosen == k and st.plan.descriptors["bit_allocation"]["selected"] == k
+    d = descriptors(st.plan)
+    share = st.plan.descriptors["bit_allocation"]["hi_weight_share"]
+    assert d["avg_activation_bits_by_count"] == 4.0 and 4.0 < d["avg_weight_bits_by_count"] < 8.0
+    assert d["avg_weight_bits_by_params_incl_outliers"] == pytest.approx(4 + 4 * share)
+
+
+def test_mixed_weights_lower_and_decode_to_where_mask_hi_lo(mixed, tmp_path):
+    """The artifact round trip of a mixed Linear: decoded main = where(mask, Q_fp8(W), Q_nvfp4(W)) bit for bit, the
+    emulator runs it, and the Triton backend, GPTQ and a corrupted mask refuse loudly."""
+    from qwc.errors import ArtifactError, CapabilityError
+    from qwc.lowering import lower_layer
+    from qwc.passes.allocate_bits import rtn_dequant
+    unit, st = mixed
+    f = next(f for f, lp in st.plan.layers.items() if lp.w_hi_format is not None)
+    lp, lw = st.plan.layers[f], st.weights[f]
+    tensors = lower_layer(lp, lw)
+    main = decode_layer(lp, tensors)["main"][:, :lp.in_features]
+    m = lw.hi_mask if unit == "element" else lw.hi_mask[None].expand(lp.out_features, -1)
+    want = torch.where(m, rtn_dequant(lw.weight, "fp8_e4m3"), rtn_dequant(lw.weight, "nvfp4"))
+    assert torch.equal(main.view(torch.int32), want.view(torch.int32))
+    bad = dict(tensors)
+    flip = bad[f"{f}.weight_hi_mask"].clone()
+    flip.view(-1)[0] ^= 1
+    bad[f"{f}.weight_hi_mask"] = flip
+    with pytest.raises(ArtifactError, match="w_hi_count"):
+        decode_layer(lp, bad)
+    plain = type(lp)(**{**lp.__dict__, "w_hi_format": None, "w_hi_unit": None, "w_hi_count": 0})
+    with pytest.raises(ArtifactError, match="holds a weight_hi_mask"):
+        decode_layer(plain, tensors)
+    from qwc.backends.triton.backend import TritonBackend
+    with pytest.raises(CapabilityError, match="mixed weight precision"):
+        TritonBackend().check(st.plan)
+    from qwc.passes.gptq import GPTQ
+    with pytest.raises(PipelineError, match="one format per Linear"):
+        GPTQ().targets(st)
+
+
+def test_granularity_recipes_compile_and_load_in_the_emulator(tmp_path):
+    import qwc
+    art = qwc.compile(arch="fastwam", recipe="ablate-gran-column", out=tmp_path / "col", calib_size=2,
+                      progress=False, pipeline="assign_formats{w=nvfp4,a=nvfp4},saliency,"
+                                               "allocate_bits{granularity=column,bootstrap=0}")
+    assert any(lp.w_hi_unit == "column" for lp in art.plan.layers.values())
+    from qwc.artifact import read_artifact
+    assert read_artifact(tmp_path / "col").plan.to_json() == art.plan.to_json()
+    model = qwc.load(tmp_path / "col", backend="emulator")
+    f = next(f for f, lp in art.plan.layers.items() if lp.w_hi_unit == "column")
+    assert "EmulatedLinear" in model.get_submodule(f).describe()
+    from qwc.plugins import registry
+    for g in ("element", "column", "layer"):
+        pipe = registry().recipe(f"ablate-gran-{g}").pipeline
+        assert f"granularity={g}" in pipe and ",gptq," not in pipe and "schedule{method=synthetic}" in pipe

@@ -70,6 +70,7 @@ class EmulatedLinear(nn.Module):
                          f" outliers={lp.outlier_channels}" if lp.outlier_channels else "",
                          f" {lp.weight_method}" if lp.weight_method != "rtn" else "",
                          f" low_rank={lp.low_rank}" if lp.low_rank else "",
+                         f" +{lp.w_hi_format}@{lp.w_hi_count}{lp.w_hi_unit[0]}" if lp.w_hi_format else "",
                          f" a_clip={lp.a_clip_ratio:g}" if lp.a_clip_ratio != 1.0 else ""])
         return f"EmulatedLinear {lp.in_features}->{lp.out_features} w={lp.w_format} a={a}{extra}"
 

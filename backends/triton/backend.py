@@ -74,6 +74,10 @@ class TritonBackend(Backend):
     def check(self, plan: QuantPlan) -> None:
         super().check(plan)
         for fqn, lp in plan.layers.items():
+            if lp.w_hi_format is not None:
+                raise CapabilityError(f"backend 'triton' cannot run {fqn}: {lp.w_hi_unit}-level mixed weight "
+                                      f"precision ({lp.w_format} + {lp.w_hi_format}, the granularity ablation) has no "
+                                      f"kernel; load it with backend='emulator'")
             for a in filter(None, (lp.a_format, lp.a_format_protected)):
                 if not supported_pair(lp.w_format, a):
                     raise CapabilityError(f"backend 'triton' cannot run {fqn}: weight format {lp.w_format!r} with "

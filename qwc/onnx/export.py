@@ -30,6 +30,9 @@ def _check_plan(plan, opset: int, modes: set | None) -> None:
             if a is not None and a not in EXPORT_A_FORMATS:
                 raise ExportError(f"{who}: activation format {a!r} cannot be exported to ONNX (supported: "
                                   f"{', '.join(EXPORT_A_FORMATS)})")
+        if lp.w_hi_format is not None:
+            raise ExportError(f"{who}: {lp.w_hi_unit}-level mixed weight precision ({lp.w_format} + "
+                              f"{lp.w_hi_format}) has no ONNX emission")
         if lp.low_rank or lp.a_clip_ratio != 1.0:
             raise ExportError(f"{who}: the low-rank branch / activation clipping of this plan has no ONNX emission "
                               f"yet (low_rank={lp.low_rank}, a_clip_ratio={lp.a_clip_ratio})")

@@ -330,8 +330,11 @@ def ordering_notes(res: Results, arch: str = "fastwam") -> str:
     if not rows:
         return "_No closed-loop results yet._"
     order = sorted(rows, key=lambda r: -r[2])
-    out = ["Ordering by average success (measured): " + " > ".join(f"{l} {100 * m:.1f}" for l, _, m, _ in order)
-           + "."]
+    text = f"{order[0][0]} {100 * order[0][2]:.1f}" if order else ""
+    for prev, cur in zip(order, order[1:]):    # "=" where the shown values tie
+        rel = "=" if f"{100 * prev[2]:.1f}" == f"{100 * cur[2]:.1f}" else ">"
+        text += f" {rel} {cur[0]} {100 * cur[2]:.1f}"
+    out = ["Ordering by average success (measured): " + text + "."]
     ol = []
     for key, label, recipe in MAIN_ROWS:
         v, _ = res.open_loop(arch, recipe)

@@ -259,7 +259,9 @@ def render(res: Results, meta: dict) -> str:
       "FP8, with round-to-nearest weights (GPTQ quantizes one format per Linear) and the synthetic schedule, so only "
       "the unit differs. A Linear has one activation format, so element and column allocation upgrade weights only "
       "(W8 weights inside W4A4 Linears, run by the emulator; the Triton backend and the ONNX export refuse them), "
-      "while the layer level runs its selected Linears W8A8 (hence its higher activation bits in the row).")
+      "while the layer level runs its selected Linears W8A8 (hence its higher activation bits in the row); the "
+      "weights-only layer row (`allocate_bits{upgrade=w}`) is the control with the same activations as the element "
+      "and column rows.")
     A("")
     # --- saliency / schedule
     A("## Matched-budget saliency-source and schedule-selection ablations (Fast-WAM)")

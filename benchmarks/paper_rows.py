@@ -14,7 +14,8 @@ LADDER = [("Base", "ablate-base", "-", "-", "-"), ("+ Shared basis", "ablate-sha
           ("+ Joint (synthetic)", "ablate-joint", "x", "x", "-"), ("+ Replay (full)", "quantwams", "x", "x", "x")]
 GROUPING = [("Per-context, no pooling", "ablate-group-per-context"), ("Paired attn.o pooling", "ablate-group-paired-o"),
             ("Unscreened global", "ablate-group-global"), ("Screened (full)", "quantwams")]
-GRANULARITY = [("Element", "ablate-gran-element"), ("Column", "ablate-gran-column"), ("Layer", "ablate-gran-layer")]
+GRANULARITY = [("Element", "ablate-gran-element"), ("Column", "ablate-gran-column"),
+               ("Layer, weights only", "ablate-gran-layer-w"), ("Layer (W8A8)", "ablate-gran-layer")]
 SALIENCY = [("Video-only", "ablate-sal-video"), ("Action-only", "ablate-sal-action"),
             ("Post-hoc fusion", "ablate-sal-fusion"), ("Activation (gradient-free)", "ablate-sal-activation"),
             ("Joint (full)", "quantwams")]

@@ -25,7 +25,8 @@ all candidates and give the top floor(budget * units) the ``hi`` weight format (
 then index order); a Linear keeps one activation format, so only weights are upgraded there (W8 weights inside W4A4
 Linears, where the layer level upgrades to W8A8), stored as a mask beside both encodings (qwc/lowering.py) and run by
 the emulator only. Element and column scores also feed the stability analysis, and column scores order GPTQ
-(``gptq{order=column}``), which refuses mixed Linears.
+(``gptq{order=column}``), which refuses mixed Linears. ``upgrade=w`` makes the layer level upgrade weights only
+too (the control with the element and column levels' activations).
 
 Ranking stability: ``bootstrap`` trajectory-level resamples (whole trajectories with replacement, from the
 per-trajectory statistics; seeded by the plan seed) recompute G and Sigma, the scores and the top-budget selection at
@@ -254,6 +255,7 @@ class AllocateBits(Pass):
     hi: str = "fp8_e4m3"
     bootstrap: int = 100
     max_elements: int = 1 << 22
+    upgrade: str = "auto"      # "wa": weights and activations; "w": weights only; auto: wa for layers, w otherwise
 
     def __post_init__(self):
         if not (isinstance(self.budget, (int, float)) and 0.0 < self.budget <= 1.0):
@@ -272,6 +274,11 @@ class AllocateBits(Pass):
                 raise PipelineError(f"allocate_bits: {nm}={fmt!r} (known: {', '.join(ERROR_FORMATS)})")
         if self.lo == self.hi:
             raise PipelineError(f"allocate_bits: lo and hi are both {self.lo!r}")
+        if self.upgrade not in ("auto", "wa", "w"):
+            raise PipelineError(f"allocate_bits: upgrade={self.upgrade!r} (known: auto, wa, w)")
+        if self.upgrade == "wa" and self.granularity != "layer":
+            raise PipelineError(f"allocate_bits: upgrade=wa needs granularity=layer: a Linear has one activation "
+                                f"format, so {self.granularity}s can only upgrade weights")
         if self.bootstrap < 0 or self.max_elements < 1:
             raise PipelineError("allocate_bits: bootstrap must be >= 0 and max_elements >= 1")
 
@@ -308,6 +315,8 @@ class AllocateBits(Pass):
         stab = bootstrap_stability(sal, fqns, deltas, self.budget, costs, capacity, self.bootstrap, state.seed,
                                    self.max_elements) if self.bootstrap else None
         summary = {"lo": self.lo, "hi": self.hi, "source": sal.source, "cost": self.cost, "budget": self.budget,
+                   "upgrade": "wa" if self.upgrade == "auto" and self.granularity == "layer" else
+                   ("w" if self.upgrade == "auto" else self.upgrade),
                    "capacity": capacity, "candidates": len(fqns), "selected": int(mask.sum()), "solver": solver,
                    "granularity": self.granularity}
         if stab is not None:
@@ -322,7 +331,9 @@ class AllocateBits(Pass):
                 ev["bootstrap_jaccard_mean"] = stab["jaccard_mean"]
             lp.evidence["allocation"] = ev
             if mask[i]:
-                lp.w_format, lp.a_format = self.hi, self.hi
+                lp.w_format = self.hi
+                if self.upgrade != "w":
+                    lp.a_format = self.hi
         if self.granularity != "layer":
             summary.update(self._assign_units(state, fqns, factors, deltas))
         state.plan.descriptors["bit_allocation"] = summary

@@ -120,7 +120,9 @@ ABLATIONS += [
                     ("column", "the top 20% of the candidates' input columns by column score at FP8, activations "
                                "unchanged (emulator only)"),
                     ("layer", "the top 20% of the Linears at W8A8, as in the method"))
-]
+] + [Recipe("ablate-gran-layer-w", _variant(_GRAN, **{"granularity=layer": "granularity=layer,upgrade=w"}),
+            "Allocation granularity layer, weights only: the top 20% of the Linears get FP8 weights and keep NVFP4 "
+            "activations (the element and column rows' activations); RTN weights, synthetic Top-K schedule.")]
 RECIPES += BASELINES + ABLATIONS
 
 

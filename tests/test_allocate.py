@@ -141,7 +141,8 @@ def test_params_cost():
 
 @pytest.mark.parametrize("opts,match", [
     ("budget=1.5", "fraction in"), ("budget=0", "fraction in"), ("budget=-0.2", "fraction in"),
-    ("granularity=element,cost=params", "cost=count"), ("granularity=row", "known: element"), ("cost=bits", "known: count"), ("lo=int4", "lo='int4'"),
+    ("granularity=element,cost=params", "cost=count"), ("granularity=row", "known: element"),
+    ("granularity=column,upgrade=wa", "only upgrade weights"), ("upgrade=a", "known: auto"), ("cost=bits", "known: count"), ("lo=int4", "lo='int4'"),
     ("hi=nvfp4", "both"),
 ])
 def test_bad_options(opts, match):
@@ -240,6 +241,10 @@ def test_granularity_recipes_compile_and_load_in_the_emulator(tmp_path):
     f = next(f for f, lp in art.plan.layers.items() if lp.w_hi_unit == "column")
     assert "EmulatedLinear" in model.get_submodule(f).describe()
     from qwc.plugins import registry
-    for g in ("element", "column", "layer"):
+    st = run_pipeline("assign_formats{w=nvfp4,a=nvfp4},saliency,allocate_bits{upgrade=w,bootstrap=0}", n_cal=2)
+    up = [lp for lp in st.plan.layers.values() if lp.w_format == "fp8_e4m3"]
+    assert len(up) == 8 and all(lp.a_format == "nvfp4" for lp in st.plan.layers.values())
+    assert st.plan.descriptors["bit_allocation"]["upgrade"] == "w"
+    for g in ("element", "column", "layer", "layer-w"):
         pipe = registry().recipe(f"ablate-gran-{g}").pipeline
-        assert f"granularity={g}" in pipe and ",gptq," not in pipe and "schedule{method=synthetic}" in pipe
+        assert f"granularity={g.split('-')[0]}" in pipe and ",gptq," not in pipe and "schedule{method=synthetic}" in pipe

@@ -385,7 +385,7 @@ RECIPE_NOTES = """## What each row runs
 | Atom* | `... reorder{fraction=0.02}, saliency{source=activation}, allocate_bits{lo=int4_g128,hi=int8}, clip, gptq, schedule{method=synthetic,protected=int8}` | Atom's quantizer with QuantWAMs' budget: 2% reordered outliers, top 20% at INT8 W8A8, the protected steps at INT8 activations. |
 | QuantWAMs | `assign_formats{w=nvfp4,a=nvfp4},rotate,smooth{alpha=0.5},outliers{rho=0.02,grouping=screened},saliency{source=joint},allocate_bits{budget=0.2,granularity=layer},gptq,schedule{method=replay}` | The full method. The matched controls get the same counts but neither the co-training gradients nor D_prof / D_val rollouts (the paper's calibration-information note). |
 
-Ablations swap one component of the full pipeline (`qwc/recipes.py`): the ladder's base uses per-context masks, post-hoc fusion saliency and the synthetic schedule; grouping, saliency source and schedule method variants keep everything else of `quantwams`; the three granularity rows (`ablate-gran-element|column|layer`) share `quantwams`' passes with round-to-nearest weights instead of GPTQ and the synthetic schedule, and differ only in the allocation unit.
+Ablations swap one component of the full pipeline (`qwc/recipes.py`): the ladder's base uses per-context masks, post-hoc fusion saliency and the synthetic schedule; grouping, saliency source and schedule method variants keep everything else of `quantwams`; the granularity rows (`ablate-gran-element|column|layer-w|layer`) share `quantwams`' passes with round-to-nearest weights instead of GPTQ and the synthetic schedule, and differ only in the allocation unit (and, for the W8A8 layer row, in the upgraded Linears' activations).
 
 ## Caveats (what these tables do and do not show)
 

@@ -315,8 +315,7 @@ class AllocateBits(Pass):
         stab = bootstrap_stability(sal, fqns, deltas, self.budget, costs, capacity, self.bootstrap, state.seed,
                                    self.max_elements) if self.bootstrap else None
         summary = {"lo": self.lo, "hi": self.hi, "source": sal.source, "cost": self.cost, "budget": self.budget,
-                   "upgrade": "wa" if self.upgrade == "auto" and self.granularity == "layer" else
-                   ("w" if self.upgrade == "auto" else self.upgrade),
+                   "upgrade": "wa" if self.upgrades_activations else "w",
                    "capacity": capacity, "candidates": len(fqns), "selected": int(mask.sum()), "solver": solver,
                    "granularity": self.granularity}
         if stab is not None:
@@ -332,13 +331,18 @@ class AllocateBits(Pass):
             lp.evidence["allocation"] = ev
             if mask[i]:
                 lp.w_format = self.hi
-                if self.upgrade != "w":
+                if self.upgrades_activations:
                     lp.a_format = self.hi
         if self.granularity != "layer":
             summary.update(self._assign_units(state, fqns, factors, deltas))
         state.plan.descriptors["bit_allocation"] = summary
         state.cache["allocation"] = {"fqns": fqns, "benefit": benefit, "mask": mask, "summary": summary,
                                      "stability": stab}
+
+    @property
+    def upgrades_activations(self) -> bool:
+        """Selected Linears run hi activations too (upgrade=wa, or auto at layer granularity)."""
+        return self.upgrade == "wa" or (self.upgrade == "auto" and self.granularity == "layer")
 
     def _assign_units(self, state, fqns, factors, deltas) -> dict:
         """Element / column granularity: the global top floor(budget * units) by score get the hi weight format."""

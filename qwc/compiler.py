@@ -103,12 +103,9 @@ def descriptors(plan: QuantPlan) -> dict:
     n = len(layers)
     params = sum(lp.in_features * lp.out_features for lp in layers)
 
-    def hi_share(lp):       # the main part's share at w_hi_format (the granularity ablation)
-        return lp.w_hi_count / (lp.out_features * (lp.in_features - lp.outlier_channels)) if lp.w_hi_format else 0.0
-
     def mean_bits(lp):      # a main-part weight's mean bits
         lo = get_format(lp.w_format).bits
-        return lo + hi_share(lp) * (get_format(lp.w_hi_format).bits - lo) if lp.w_hi_format else lo
+        return lo + lp.w_hi_share * (get_format(lp.w_hi_format).bits - lo) if lp.w_hi_format else lo
 
     def wbits(lp):
         k = lp.outlier_channels
@@ -126,7 +123,7 @@ def descriptors(plan: QuantPlan) -> dict:
                                                                  else 0)
             main_bits = km * (b + scale_bits)
         if lp.w_hi_format:          # nominal: the selected weights' codes at the high format plus a 1-bit mask
-            main_bits += km * (hi_share(lp) * (get_format(lp.w_hi_format).bits - b) + 1)
+            main_bits += km * (lp.w_hi_share * (get_format(lp.w_hi_format).bits - b) + 1)
         weight_bytes += lp.out_features * (main_bits + 16 * lp.outlier_channels) / 8
         low_rank_bytes += 2 * lp.low_rank * (lp.in_features + lp.out_features)   # BF16 L1 [N, r] + L2 [r, K]
     extra = {"low_rank_bytes": int(low_rank_bytes)} if low_rank_bytes else {}

@@ -14,8 +14,8 @@ def inspect_json(art: Artifact) -> dict:
                "w_format": lp.w_format, "a_format": lp.a_format, "a_format_protected": lp.a_format_protected,
                "outlier_channels": lp.outlier_channels, "group": lp.group, "rotation": lp.rotation,
                "smoothing": lp.smoothing, "weight_method": lp.weight_method, "modes": lp.modes,
-               **({"w_hi_format": lp.w_hi_format, "w_hi_unit": lp.w_hi_unit, "w_hi_count": lp.w_hi_count}
-                  if lp.w_hi_format else {})}
+               **({"w_hi_format": lp.w_hi_format, "w_hi_unit": lp.w_hi_unit, "w_hi_count": lp.w_hi_count,
+                   "w_hi_share": lp.w_hi_share} if lp.w_hi_format else {})}
               for lp in plan.layers.values()]
     schedules = {s.stream: {"steps": s.steps, "protected_steps": s.protected_steps,
                             "protected_format": s.protected_format, "method": s.method}
@@ -47,8 +47,8 @@ def inspect_text(art: Artifact) -> str:
                    f"{l['w_format']:<9} {a:<16} {l['outlier_channels']:>4} {str(l['group'])[-22:]:<22}")
     if mixed:    # the granularity ablation: part of a Linear's weights at a second format
         out += ["", f"  {len(mixed)} Linears mix weight formats (emulator only):"]
-        out += [f"    {l['fqn'][-44:]:<44} {l['w_hi_count'] / (l['out_features'] * (l['in_features'] - l['outlier_channels'])):7.2%}"
-                f" of the weights at {l['w_hi_format']} ({l['w_hi_unit']}s), the rest {l['w_format']}" for l in mixed]
+        out += [f"    {l['fqn'][-44:]:<44} {l['w_hi_share']:7.2%} of the weights at {l['w_hi_format']} "
+                f"({l['w_hi_unit']}s), the rest {l['w_format']}" for l in mixed]
     out.append("")
     out.append("  schedules:")
     for s, v in info["schedules"].items():

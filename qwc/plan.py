@@ -46,6 +46,12 @@ class LayerPlan:
     w_hi_unit: Optional[str] = None   # "element" (mask [N, Km]) or "column" (mask [Km])
     w_hi_count: int = 0               # weight elements at w_hi_format
 
+    @property
+    def w_hi_share(self) -> float:
+        """The main part's share of weights at w_hi_format (0 without one)."""
+        return self.w_hi_count / (self.out_features * (self.in_features - self.outlier_channels)) \
+            if self.w_hi_format else 0.0
+
 
 # LayerPlan fields left out of the JSON while they hold these defaults
 OPTIONAL_DEFAULTS = {"low_rank": 0, "a_clip_ratio": 1.0, "w_hi_format": None, "w_hi_unit": None, "w_hi_count": 0}

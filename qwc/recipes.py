@@ -107,22 +107,22 @@ ABLATIONS = [
     Recipe("ablate-sched-observational", _variant(QUANTWAMS, **{_R: "schedule{method=observational}"}),
            "QuantWAMs with the observational Top-K schedule (closed-loop rollouts under the incumbent)."),
 ]
-# weight-allocation granularity (paper Table granularity-e2e): the three units at the same 20% count budget of their
-# units, round-to-nearest weights (GPTQ quantizes one format per Linear) and the synthetic schedule, so that only the
-# allocation unit differs between the three
+# weight-allocation granularity (paper Table granularity-e2e): each unit at the same 20% count budget of its units,
+# round-to-nearest weights (GPTQ quantizes one format per Linear) and the synthetic schedule, so that only the
+# allocation unit differs (and, for the W8A8 layer row, the upgraded Linears' activations)
 _GRAN = _variant(QUANTWAMS, **{",gptq,": ",", _R: "schedule{method=synthetic}"})
 ABLATIONS += [
-    Recipe(f"ablate-gran-{g}", _variant(_GRAN, **{"granularity=layer": f"granularity={g}"}),
-           f"Allocation granularity {g}: {what}; RTN weights, synthetic Top-K schedule (the granularity block's "
-           f"shared setting).")
-    for g, what in (("element", "the top 20% of the candidates' weights by element benefit at FP8, activations "
-                                "unchanged (emulator only)"),
-                    ("column", "the top 20% of the candidates' input columns by column score at FP8, activations "
-                               "unchanged (emulator only)"),
-                    ("layer", "the top 20% of the Linears at W8A8, as in the method"))
-] + [Recipe("ablate-gran-layer-w", _variant(_GRAN, **{"granularity=layer": "granularity=layer,upgrade=w"}),
-            "Allocation granularity layer, weights only: the top 20% of the Linears get FP8 weights and keep NVFP4 "
-            "activations (the element and column rows' activations); RTN weights, synthetic Top-K schedule.")]
+    Recipe(f"ablate-gran-{name}", _variant(_GRAN, **{"granularity=layer": opts}),
+           f"Allocation granularity {name}: {what}; RTN weights, synthetic Top-K schedule.")
+    for name, opts, what in (
+        ("element", "granularity=element", "the top 20% of the candidates' weights by element benefit at FP8, "
+                                           "activations unchanged (emulator only)"),
+        ("column", "granularity=column", "the top 20% of the candidates' input columns by column score at FP8, "
+                                         "activations unchanged (emulator only)"),
+        ("layer-w", "granularity=layer,upgrade=w", "the top 20% of the Linears get FP8 weights and keep NVFP4 "
+                                                   "activations (the element and column rows' activations)"),
+        ("layer", "granularity=layer", "the top 20% of the Linears at W8A8, as in the method"))
+]
 RECIPES += BASELINES + ABLATIONS
 
 

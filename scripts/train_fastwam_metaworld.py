@@ -34,7 +34,7 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
 from qwc.bench import metaworld_wam as M  # noqa: E402
-from qwc.bench.training import TrainLoop, ema_update, make_optimizer, optimizer_step, warmup_cosine_lr  # noqa: E402
+from qwc.bench.training import TrainLoop, make_optimizer  # noqa: E402
 
 
 def parse_args(argv=None):
@@ -126,14 +126,11 @@ def main(argv=None):
         batch = M.training_batch(M.training_examples(demos, traj[idx], tt[idx], cfg.chunk, M.VIDEO_STRIDE,
                                                      cfg.latent_frames - 1), args.task, cfg)
         losses = plugin.loss(model, batch, generator=gen)
-        lr = warmup_cosine_lr(loop.step, args.lr, args.warmup, loop.steps, args.min_lr_frac)
-        gn = optimizer_step(opt, model, losses["total"], lr, args.clip)
-        if args.ema > 0:
-            ema_update(ema, model, args.ema, loop.step)
         if loop.step % 100 == 0:
             loop.say(f"step {loop.step}/{loop.steps} video {float(losses['video'].detach()):.3f} action "
                      f"{float(losses['action'].detach()):.3f} ({loop.train_seconds() / 60:.1f} min)")
-        loop.step_done({k: v.detach() for k, v in losses.items()}, gn, lr)
+        loop.optimize(opt, model, losses, lr=args.lr, warmup=args.warmup, min_lr_frac=args.min_lr_frac, clip=args.clip,
+                      ema=ema if args.ema > 0 else None, ema_decay=args.ema)
         if loop.eval_due():
             do_eval(loop.step)
     step, t_train = loop.step, loop.train_seconds()

@@ -40,7 +40,7 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
 from qwc.bench import wam_adapter as W  # noqa: E402
-from qwc.bench.training import TrainLoop, ema_update, make_optimizer, optimizer_step, warmup_cosine_lr  # noqa: E402
+from qwc.bench.training import TrainLoop, make_optimizer  # noqa: E402
 from qwc.bench.demos import collect_demos  # noqa: E402
 from qwc.bench.push2d import data_roles, rollout, train_seeds  # noqa: E402
 
@@ -312,11 +312,8 @@ def main(argv=None):
             do_dagger(loop.step)
         batch = W.training_batch(sampler.batch(args.batch), cfg, device)
         losses = plugin.loss(model, batch, generator=gen)
-        lr = warmup_cosine_lr(loop.step, args.lr, args.warmup, loop.steps, args.min_lr_frac)
-        gn = optimizer_step(opt, model, losses["total"], lr, args.clip)
-        if args.ema > 0:
-            ema_update(ema, model, args.ema, loop.step)
-        loop.step_done({k: v.detach() for k, v in losses.items()}, gn, lr)
+        loop.optimize(opt, model, losses, lr=args.lr, warmup=args.warmup, min_lr_frac=args.min_lr_frac, clip=args.clip,
+                      ema=ema if args.ema > 0 else None, ema_decay=args.ema)
         if loop.eval_due():
             do_eval(loop.step)
     steps_done, t_train = loop.step, loop.train_seconds()

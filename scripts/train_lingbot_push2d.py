@@ -47,7 +47,7 @@ import torch  # noqa: E402
 from qwc.bench import lingbot_adapter as L  # noqa: E402
 from qwc.bench import wam_adapter as W  # noqa: E402
 from qwc.bench.push2d import data_roles, train_seeds  # noqa: E402
-from qwc.bench.training import TrainLoop, ema_update, make_optimizer, optimizer_step, warmup_cosine_lr  # noqa: E402
+from qwc.bench.training import TrainLoop, make_optimizer  # noqa: E402
 
 VAL_PROTOCOL_SEED = 7
 TRAIN_OFFSET = W.TRAIN_SEED_OFFSET + 100_000   # above every D_cal draw, and apart from the Fast-WAM demo seeds
@@ -205,11 +205,8 @@ def main(argv=None):
         if args.history_dropout > 0:
             batch["drop_action_history"] = torch.rand(args.batch, generator=gen, device=device) < args.history_dropout
         losses = plugin.loss(model, batch, generator=gen)
-        lr = warmup_cosine_lr(loop.step, args.lr, args.warmup, loop.steps, args.min_lr_frac)
-        gn = optimizer_step(opt, model, losses["total"], lr, args.clip)
-        if args.ema > 0:
-            ema_update(ema, model, args.ema, loop.step)
-        loop.step_done({k: v.detach() for k, v in losses.items()}, gn, lr)
+        loop.optimize(opt, model, losses, lr=args.lr, warmup=args.warmup, min_lr_frac=args.min_lr_frac, clip=args.clip,
+                      ema=ema if args.ema > 0 else None, ema_decay=args.ema)
         if loop.eval_due():
             do_eval(loop.step)
     step, t_train = loop.step, loop.train_seconds()

@@ -130,6 +130,16 @@ class TrainLoop:
             self.bar.update(1)
             self.bar.set_postfix({k: f"{v:.3f}" for k, v in self.running_avg.items() if k != "total"})
 
+    def optimize(self, opt, model, losses: dict, *, lr: float, warmup: int, min_lr_frac: float, clip: float,
+                 ema=None, ema_decay: float = 0.0) -> None:
+        """One step on ``losses["total"]``: the warmup-cosine learning rate of this step (over ``self.steps``), the
+        clipped optimiser step, the EMA update (``ema`` None: no EMA), then ``step_done``."""
+        rate = warmup_cosine_lr(self.step, lr, warmup, self.steps, min_lr_frac)
+        gn = optimizer_step(opt, model, losses["total"], rate, clip)
+        if ema is not None:
+            ema_update(ema, model, ema_decay, self.step)
+        self.step_done({k: v.detach() for k, v in losses.items()}, gn, rate)
+
     def eval_due(self) -> bool:
         s = self.step
         return (self.calibrated and s > (self.calibrate_steps if self.budget else 0) and s % self.eval_every == 0

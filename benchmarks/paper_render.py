@@ -170,7 +170,7 @@ def render(res: Results, meta: dict) -> str:
     A = L.append
     A("# Results: baselines, matched-budget controls and ablations on push2d (tiny Fast-WAM, tiny LingBot-VA)")
     A("")
-    A("Regenerate (resumes from the cache under `--workdir`):")
+    A("Regenerate (resumes from the per-unit results under `--results`, committed beside this document):")
     A("")
     A("```")
     A(meta["command"])

@@ -16,8 +16,9 @@ For every recipe and protocol seed r (the paper's end-to-end protocol, section 4
   ablations). Recipes the compiler refuses for an arch (per-context masks on LingBot-VA's shared weights) get the
   compiler's reason.
 
-Results are cached per (arch, recipe, seed) under ``--workdir`` (keyed by the pipeline, the checkpoint and the
-settings), so an interrupted run resumes and ``--tables-only`` re-renders the document. Numbers are mean +- sample
+Results are stored per (arch, recipe, seed) as small JSON files under ``--results`` (keyed by the pipeline, the
+checkpoint and the settings; committed with the document, so the measurements outlive the machine that made them), so
+an interrupted run resumes and ``--tables-only`` re-renders the document. Compiled artifacts go to ``--workdir``. Numbers are mean +- sample
 std over the protocol seeds.
 """
 from __future__ import annotations
@@ -95,7 +96,7 @@ def run_unit(arch: str, recipe: str, seed: int, a) -> dict:
     sha = _sha(ckpt)
     pipe = with_protocol_seed(reg.recipe(recipe).pipeline, seed)
     key = unit_key(arch, recipe, pipe, seed, sha, a)
-    cache = workdir / "results" / f"{arch}__{recipe}__s{seed}__{key}.json"
+    cache = Path(a.results) / f"{arch}__{recipe}__s{seed}__{key}.json"
     if cache.exists():
         return json.loads(cache.read_text())
     res = {"arch": arch, "recipe": recipe, "seed": seed, "pipeline": pipe, "checkpoint": ckpt_desc,
@@ -176,6 +177,10 @@ def plan_summary(plan) -> dict:
             "outlier_channels": sum(lp.outlier_channels for lp in layers),
             "protected": {s: sc.protected_steps for s, sc in plan.schedules.items() if sc.protected_steps},
             "schedule_method": {s: sc.method for s, sc in plan.schedules.items() if sc.protected_steps},
+            "schedule_evidence": {s: {"incumbent": sc.evidence.get("incumbent"), "T_replay": sc.evidence.get("T_replay"),
+                                      "protected_steps": sc.protected_steps,
+                                      "decision": sc.evidence.get("audit", {}).get("decision")}
+                                  for s, sc in plan.schedules.items() if sc.method == "replay"},
             "allocation_jaccard": d.get("bit_allocation", {}).get("bootstrap", {}).get("jaccard_mean")}
 
 
@@ -205,7 +210,9 @@ def main(argv=None) -> int:
                     help="LingBot-VA's recipes: main (the main table + quantwams-synthetic), all, or a list")
     ap.add_argument("--seeds", default="42,43,44", help="protocol seeds")
     ap.add_argument("--out", default="docs/results.md")
-    ap.add_argument("--workdir", default="runs/paper_tables", help="artifacts and the per-unit result cache")
+    ap.add_argument("--workdir", default="runs/paper_tables", help="compiled artifacts")
+    ap.add_argument("--results", default="benchmarks/results/paper_tables",
+                    help="the per-unit results (JSON, committed): what the document is rendered from")
     ap.add_argument("--calib-size", type=int, default=32, help="|D_cal| trajectories")
     ap.add_argument("--open-loop-trajectories", type=int, default=32)
     ap.add_argument("--archs", default=",".join(ARCHS))
@@ -241,7 +248,7 @@ def main(argv=None) -> int:
                 rows.append(_safe_unit(u, a))
                 _progress(rows[-1], len(rows), len(units), t0)
     # render from every cached unit of the current settings
-    rows = load_cached(workdir, a, archs, recipes, recipes_lb, seeds)
+    rows = load_cached(a, archs, recipes, recipes_lb, seeds)
     meta = {"command": "OMP_NUM_THREADS=1 python benchmarks/paper_tables.py " + " ".join(
                 f"--{k.replace('_', '-')} {v}" for k, v in (("episodes", a.episodes),
                                                             ("lingbot_episodes", a.lingbot_episodes),
@@ -253,7 +260,7 @@ def main(argv=None) -> int:
             "lingbot_episodes": a.lingbot_episodes,
             "calib_size": a.calib_size, "wall": _wall(rows),
             "checkpoint": {arch: checkpoint_for(arch, workdir)[1] for arch in ARCHS},
-            "audits": schedule_audits(workdir, seeds)}
+            "audits": schedule_audits(rows)}
     text = render(Results(rows, seeds), meta)
     Path(a.out).parent.mkdir(parents=True, exist_ok=True)
     Path(a.out).write_text(text)
@@ -261,19 +268,16 @@ def main(argv=None) -> int:
     return 0
 
 
-def schedule_audits(workdir: Path, seeds) -> list:
-    """Per seed, what the replay schedule pass of ``quantwams`` decided (from the compiled artifacts' plan.json)."""
+def schedule_audits(rows) -> list:
+    """Per seed, what the replay schedule pass of Fast-WAM's ``quantwams`` decided (kept in its unit result)."""
     out = []
-    for sd in seeds:
-        f = workdir / "artifacts" / "fastwam" / "quantwams" / f"seed{sd}" / "plan.json"
-        if not f.exists():
+    for r in sorted(rows, key=lambda r: r["seed"]):
+        if r["arch"] != "fastwam" or r["recipe"] != "quantwams" or r.get("status") != "ok":
             continue
-        for stream, sc in json.loads(f.read_text())["schedules"].items():
-            e = sc.get("evidence", {})
-            if sc.get("method") == "replay":
-                out.append(f"seed {sd} {stream}: synthetic incumbent {e.get('incumbent')}, replay top-K "
-                           f"{e.get('T_replay')}, protected {sc.get('protected_steps')} "
-                           f"({e.get('audit', {}).get('decision', 'no audit recorded')})")
+        for stream, e in sorted(r["plan"].get("schedule_evidence", {}).items()):
+            out.append(f"seed {r['seed']} {stream}: synthetic incumbent {e.get('incumbent')}, replay top-K "
+                       f"{e.get('T_replay')}, protected {e.get('protected_steps')} "
+                       f"({e.get('decision') or 'no audit recorded'})")
     return out
 
 
@@ -293,16 +297,16 @@ def _progress(r, i, n, t0):
           + (f" ({r.get('error', '')[:160]})" if r["status"] != "ok" else ""), flush=True)
 
 
-def load_cached(workdir, a, archs, recipes, recipes_lb, seeds):
+def load_cached(a, archs, recipes, recipes_lb, seeds):
     from qwc.plugins import registry
     reg = registry()
     rows = []
     for arch in archs:
-        sha = _sha(checkpoint_for(arch, workdir)[0])
+        sha = _sha(checkpoint_for(arch, Path(a.workdir))[0])
         for r in (recipes if arch == "fastwam" else recipes_lb):
             for s in seeds:
                 pipe = with_protocol_seed(reg.recipe(r).pipeline, s)
-                f = workdir / "results" / f"{arch}__{r}__s{s}__{unit_key(arch, r, pipe, s, sha, a)}.json"
+                f = Path(a.results) / f"{arch}__{r}__s{s}__{unit_key(arch, r, pipe, s, sha, a)}.json"
                 if f.exists():
                     rows.append(json.loads(f.read_text()))
     return rows

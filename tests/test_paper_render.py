@@ -54,3 +54,25 @@ def test_table_rows_carry_measured_success_and_refusals():
     q = next(x for x in lines if "(`quantwams`)" in x)
     assert "n/a: PipelineError: no / way" in q          # the compiler's reason, table-safe
     assert sum("not run" in x for x in lines) == len(MAIN_ROWS) - 2     # the rows with no cached unit
+
+
+def test_driver_stores_units_and_renders_from_them_alone(tmp_path, monkeypatch):
+    """One real unit (compile + closed loop): its result lands under --results; a --tables-only render from those
+    files alone (the artifacts deleted) reproduces the table and the replay audit's decision."""
+    import shutil
+    import paper_tables
+    monkeypatch.chdir(tmp_path)
+    args = ["--episodes", "1", "--seeds", "42", "--archs", "fastwam", "--recipes", "quantwams", "--calib-size", "4",
+            "--open-loop-trajectories", "2", "--results", str(tmp_path / "res"), "--workdir", str(tmp_path / "w")]
+    assert paper_tables.main(args + ["--out", "a.md"]) == 0
+    units = list((tmp_path / "res").glob("fastwam__quantwams__s42__*.json"))
+    assert len(units) == 1
+    shutil.rmtree(tmp_path / "w")
+    assert paper_tables.main(args + ["--out", "b.md", "--tables-only"]) == 0
+    a, b = (tmp_path / "a.md").read_text(), (tmp_path / "b.md").read_text()
+    row = next(x for x in a.splitlines() if "(`quantwams`)" in x and "not run" not in x)
+    assert row in b.splitlines()
+    assert "seed 42 action: synthetic incumbent" in b
+    units[0].unlink()
+    assert paper_tables.main(args + ["--out", "c.md", "--tables-only"]) == 0
+    assert "(`quantwams`) | - | not run" in (tmp_path / "c.md").read_text()

@@ -6,7 +6,7 @@ groups (paper section 3.1), the co-training loss, the sampler and rollout-state 
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any, Callable
 
 import torch

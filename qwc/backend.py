@@ -1,7 +1,7 @@
 """The backend contract: capabilities, a strict plan check, and loading an artifact into a runnable model."""
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 from .errors import CapabilityError
 from .plan import QuantPlan

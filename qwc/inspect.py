@@ -1,7 +1,6 @@
 """Readable summaries: `qwc inspect` (artifacts) and `qwc archs` (architectures)."""
 from __future__ import annotations
 
-import torch
 from torch import nn
 
 from .artifact import Artifact

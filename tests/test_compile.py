@@ -1,13 +1,11 @@
 """End to end: compile the tiny Fast-WAM, inspect it, load it in the emulator and run whole policy calls."""
 import json
-import os
 
 import pytest
 import torch
 
 import qwc
 from qwc.cli import main
-from qwc.errors import ArtifactError, PipelineError, PluginError
 
 from helpers import compile_tiny, fastwam, rel_err, tiny_checkpoint
 

@@ -1,6 +1,5 @@
 """NVFP4 / E2M1: bit-exactness against torchao (a required test dependency: plain import) and properties."""
 
-import math
 
 import pytest
 import torch

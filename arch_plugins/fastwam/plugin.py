@@ -1,11 +1,9 @@
 """The Fast-WAM architecture plugin: configs, the released checkpoint layout, modes, groups, sampler and loss."""
 from __future__ import annotations
 
-import math
 import pickle
 
 import torch
-from torch import nn
 
 from qwc.arch import ArchPlugin, GroupDecl, LinearSpec, ModeSpec
 from qwc.checkpoint import load_into, verify_zip_crcs

@@ -22,7 +22,6 @@ def emit_activation_quant(b: _Builder, x: str, fmt: str, T: int, K: int, who: st
     """Quantize-dequantize the fp32 activations x [T, K] per token in ``fmt`` (fp32 out), exactly as
     ``qwc.formats.activation.fake_quant``."""
     from onnx import TensorProto as TP
-    f32 = torch.float32
     if fmt == "fp32":
         return x
     if fmt == "bf16":
@@ -164,7 +163,7 @@ def emit_weight(b: _Builder, lp, tensors: dict, k_main: int, who: str) -> tuple[
 def emit_emulated_linear(b: _Builder, x2: str, lp, a_fmt: str, tensors: dict, T: int, who: str) -> str:
     """EmulatedLinear.forward on x2 [T, K] fp32 -> [T, N] fp32."""
     from onnx import TensorProto as TP
-    K, N, k_out = lp.in_features, lp.out_features, lp.outlier_channels
+    K, k_out = lp.in_features, lp.outlier_channels
     k_main = K - k_out
     plain = a_fmt == "fp32" and lp.w_format == "fp32" and not (lp.rotation or lp.smoothing or lp.permuted or k_out)
     if a_fmt not in EXPORT_A_FORMATS:

@@ -18,8 +18,8 @@ For every recipe and protocol seed r (the paper's end-to-end protocol, section 4
 
 Results are stored per (arch, recipe, seed) as small JSON files under ``--results`` (keyed by the pipeline, the
 checkpoint and the settings; committed with the document, so the measurements outlive the machine that made them), so
-an interrupted run resumes and ``--tables-only`` re-renders the document. Compiled artifacts go to ``--workdir``. Numbers are mean +- sample
-std over the protocol seeds.
+an interrupted run resumes and ``--tables-only`` re-renders the document. Compiled artifacts go to ``--workdir``.
+Numbers are mean +- sample std over the protocol seeds.
 """
 from __future__ import annotations
 
@@ -59,15 +59,22 @@ def _sha(path: str) -> str:
     return _checkpoint_sha(path)
 
 
-def checkpoint_for(arch: str, workdir: Path) -> tuple[str, str]:
-    """(checkpoint path, description): the bundled trained checkpoint, else a seeded random model."""
+def checkpoint_for(arch: str, a) -> tuple[str, str]:
+    """(checkpoint path, description): ``--checkpoint ARCH=PATH``, else the bundled trained checkpoint, else a seeded
+    random model."""
     from qwc.plugins import registry
     p = registry().arch(arch)
     cfg = CONFIGS[arch]
+    given = dict(x.split("=", 1) for x in a.checkpoint)
+    if arch in given:
+        if not Path(given[arch]).exists():
+            raise SystemExit(f"--checkpoint {arch}={given[arch]}: no such file or folder")
+        return given[arch], (f"trained checkpoint {given[arch]} (config `{cfg}`, sha256 "
+                             f"{_sha(given[arch])[:12]}; not the bundled one)")
     bundled = getattr(p, "bundled_checkpoint", lambda c: None)(cfg)
     if bundled:
         return bundled, f"bundled trained checkpoint {Path(bundled).name} (config `{cfg}`, sha256 {_sha(bundled)[:12]})"
-    path = workdir / f"{arch}_{cfg}_random_seed0{'.pt' if arch == 'fastwam' else ''}"
+    path = Path(a.workdir) / f"{arch}_{cfg}_random_seed0{'.pt' if arch == 'fastwam' else ''}"
     if not path.exists():
         path.parent.mkdir(parents=True, exist_ok=True)
         p.save(p.build(cfg, seed=0), path)
@@ -92,7 +99,7 @@ def run_unit(arch: str, recipe: str, seed: int, a) -> dict:
     from qwc.plugins import registry
     reg = registry()
     workdir = Path(a.workdir)
-    ckpt, ckpt_desc = checkpoint_for(arch, workdir)
+    ckpt, ckpt_desc = checkpoint_for(arch, a)
     sha = _sha(ckpt)
     pipe = with_protocol_seed(reg.recipe(recipe).pipeline, seed)
     key = unit_key(arch, recipe, pipe, seed, sha, a)
@@ -216,10 +223,15 @@ def main(argv=None) -> int:
     ap.add_argument("--calib-size", type=int, default=32, help="|D_cal| trajectories")
     ap.add_argument("--open-loop-trajectories", type=int, default=32)
     ap.add_argument("--archs", default=",".join(ARCHS))
+    ap.add_argument("--checkpoint", action="append", default=[], metavar="ARCH=PATH",
+                    help="evaluate this checkpoint of ARCH instead of the bundled one (repeatable)")
     ap.add_argument("--recipes", default="all", help="comma-separated subset (default: every table row)")
     ap.add_argument("--jobs", type=int, default=1, help="parallel worker processes (one thread each)")
     ap.add_argument("--tables-only", action="store_true", help="render the document from the cache, run nothing")
     a = ap.parse_args(argv)
+    for x in a.checkpoint:
+        if "=" not in x or x.split("=", 1)[0] not in ARCHS:
+            ap.error(f"--checkpoint {x!r}: expected ARCH=PATH with ARCH one of {', '.join(ARCHS)}")
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     seeds = [int(s) for s in a.seeds.split(",") if s.strip()]
     archs = [x for x in a.archs.split(",") if x]
@@ -254,12 +266,12 @@ def main(argv=None) -> int:
                                                             ("lingbot_episodes", a.lingbot_episodes),
                                                             ("lingbot_recipes", a.lingbot_recipes),
                                                             ("seeds", a.seeds), ("out", a.out)))
-            + (f" --jobs {a.jobs}" if a.jobs > 1 else ""),
+            + "".join(f" --checkpoint {x}" for x in a.checkpoint) + (f" --jobs {a.jobs}" if a.jobs > 1 else ""),
             "date": datetime.date.today().isoformat(), "commit": _commit(),
             "machine": f"{platform.machine()} CPU, torch threads 1", "seeds": seeds, "episodes": a.episodes,
             "lingbot_episodes": a.lingbot_episodes,
             "calib_size": a.calib_size, "wall": _wall(rows),
-            "checkpoint": {arch: checkpoint_for(arch, workdir)[1] for arch in ARCHS},
+            "checkpoint": {arch: checkpoint_for(arch, a)[1] for arch in ARCHS},
             "audits": schedule_audits(rows)}
     text = render(Results(rows, seeds), meta)
     Path(a.out).parent.mkdir(parents=True, exist_ok=True)
@@ -302,7 +314,7 @@ def load_cached(a, archs, recipes, recipes_lb, seeds):
     reg = registry()
     rows = []
     for arch in archs:
-        sha = _sha(checkpoint_for(arch, Path(a.workdir))[0])
+        sha = _sha(checkpoint_for(arch, a)[0])
         for r in (recipes if arch == "fastwam" else recipes_lb):
             for s in seeds:
                 pipe = with_protocol_seed(reg.recipe(r).pipeline, s)

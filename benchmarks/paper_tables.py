@@ -107,7 +107,7 @@ def run_unit(arch: str, recipe: str, seed: int, a) -> dict:
     if cache.exists():
         return json.loads(cache.read_text())
     res = {"arch": arch, "recipe": recipe, "seed": seed, "pipeline": pipe, "checkpoint": ckpt_desc,
-           "checkpoint_sha256": sha}
+           "checkpoint_sha256": sha, "torch": torch.__version__, "cpu": platform.processor() or platform.machine()}
     t0 = time.time()
     out = workdir / "artifacts" / arch / recipe / f"seed{seed}"
     out.parent.mkdir(parents=True, exist_ok=True)
@@ -268,8 +268,9 @@ def main(argv=None) -> int:
                                                             ("seeds", a.seeds), ("out", a.out)))
             + "".join(f" --checkpoint {x}" for x in a.checkpoint) + (f" --jobs {a.jobs}" if a.jobs > 1 else ""),
             "date": datetime.date.today().isoformat(), "commit": _commit(),
-            "machine": f"{platform.machine()} CPU, torch threads 1", "seeds": seeds, "episodes": a.episodes,
-            "lingbot_episodes": a.lingbot_episodes,
+            "machine": f"{platform.machine()} CPU, torch threads 1, torch "
+                       + " / ".join(sorted({r.get("torch", "unrecorded") for r in rows})),
+            "seeds": seeds, "episodes": a.episodes, "lingbot_episodes": a.lingbot_episodes,
             "calib_size": a.calib_size, "wall": _wall(rows),
             "checkpoint": {arch: checkpoint_for(arch, a)[1] for arch in ARCHS},
             "audits": schedule_audits(rows)}

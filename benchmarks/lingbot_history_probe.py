@@ -9,7 +9,12 @@ sees the executed actions committed to the persistent cache. Prints, per task, t
 actions' variance) of chunk 0 and of the later chunks, beside the copy baseline: every action of a later chunk
 predicted as the last action executed before it. A policy that reads the scene beats the copy baseline and is not far
 worse on chunk 0; one that copies its history sits at the baseline on later chunks and fails chunk 0 (above 1.0 =
-worse than standing still), and in closed loop it repeats its own mistakes. With ``--closed-loop N`` it also runs the
+worse than standing still), and in closed loop it repeats its own mistakes. The same split is measured with two
+other video streams: "true", the chunk's true keyframes in place of the imagined ones (``Rollout.infer_chunk(video=...)``;
+the action stream then reads its own chunk's clean video, as in training), and "other episode", every frame the model
+sees (first observation, keyframes, committed keyframes) taken from another demo of the batch while the committed
+actions and the labels stay this demo's. A model that reads the scene gets worse with another episode's frames; one
+whose errors do not move ignores the scene. With ``--closed-loop N`` it also runs the
 released loop on the first N D_test push_short episodes and prints, at every chunk, the mean cosine between the
 model's first executed action and the scripted expert's action from the same state, and the mean agent-puck distance.
 """
@@ -25,7 +30,11 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
 
-def probe(plugin, model, task: str, protocol_seed: int, trajectories: int, noise_seed: int = 42) -> dict:
+VIDEO_STREAMS = ("imagined", "true", "other episode")
+
+
+def probe(plugin, model, task: str, protocol_seed: int, trajectories: int, noise_seed: int = 42,
+          video_stream: str = "imagined") -> dict:
     from qwc.bench import lingbot_adapter as L
     from qwc.bench import wam_adapter as W
     from qwc.bench.push2d import data_roles
@@ -35,14 +44,17 @@ def probe(plugin, model, task: str, protocol_seed: int, trajectories: int, noise
     n_chunks = max(geo.chunks_for(int(x)) for x in lengths)
     ep = [L._episode_tensors(data, i, geo, n_chunks) for i in range(len(lengths))]
     video, acts = torch.stack([v for v, _ in ep]), torch.stack([a for _, a in ep])
+    if video_stream not in VIDEO_STREAMS:
+        raise ValueError(f"video_stream must be one of {VIDEO_STREAMS}, got {video_stream!r}")
+    seen = video.roll(1, 0) if video_stream == "other episode" else video     # the frames the model is shown
     ctx = W.contexts_for(np.full(len(lengths), data["task_id"]), model.cfg)
-    roll = plugin.start_rollout(model, {"latent": video[:, :, :1], "context": ctx}, seed=noise_seed)
+    roll = plugin.start_rollout(model, {"latent": seen[:, :, :1], "context": ctx}, seed=noise_seed)
     F, A = geo.frame_chunk, geo.actions
     sq = {"chunk0": [], "later": [], "copy": []}
     ref = []
     with torch.no_grad():
         for c in range(n_chunks):
-            a, _ = roll.infer_chunk(model)
+            a, _ = roll.infer_chunk(model, video=None if video_stream == "imagined" else seen[:, :, c * F:(c + 1) * F])
             k = A - geo.executed(c)
             inside = torch.from_numpy(geo.call_time(c) + geo.executed(c) <= lengths)
             if inside.any():
@@ -51,7 +63,7 @@ def probe(plugin, model, task: str, protocol_seed: int, trajectories: int, noise
                 if c > 0:
                     sq["copy"].append(((acts[inside, c * A - 1:c * A] - want) ** 2).sum(-1).reshape(-1))
                 ref.append(want.reshape(-1, 2))
-            roll.commit(model, video[:, :, c * F:(c + 1) * F], acts[:, c * A:(c + 1) * A])
+            roll.commit(model, seen[:, :, c * F:(c + 1) * F], acts[:, c * A:(c + 1) * A])
     ref = torch.cat(ref)
     var = float(((ref - ref.mean(0)) ** 2).sum(-1).mean())
     return {k: float(torch.cat(v).mean()) / var for k, v in sq.items()}
@@ -94,10 +106,11 @@ def main(argv=None) -> int:
         ap.error("no bundled push2d LingBot-VA; pass a model folder")
     model = plugin.load(path, "push2d").eval()
     print(f"{path}: {a.trajectories} clean D_val demos of protocol seed {a.protocol_seed}, relative MSE vs the expert")
-    print(f"{'task':<12}{'chunk 0':>10}{'later chunks':>15}{'copy baseline':>16}")
+    print(f"{'task':<12}{'video':<15}{'chunk 0':>10}{'later chunks':>15}{'copy baseline':>16}")
     for task in ("push_short", "push_long"):
-        r = probe(plugin, model, task, a.protocol_seed, a.trajectories)
-        print(f"{task:<12}{r['chunk0']:>10.3f}{r['later']:>15.3f}{r['copy']:>16.3f}")
+        for vs in VIDEO_STREAMS:
+            r = probe(plugin, model, task, a.protocol_seed, a.trajectories, video_stream=vs)
+            print(f"{task:<12}{vs:<15}{r['chunk0']:>10.3f}{r['later']:>15.3f}{r['copy']:>16.3f}")
     if a.closed_loop:
         print(f"closed loop, push_short, {a.closed_loop} D_test episodes: per chunk call")
         print(f"{'step':>6}{'cos(first action, expert)':>28}{'agent-puck dist':>18}")

@@ -130,6 +130,33 @@ def test_next_chunk_depends_on_committed_history(plugin, model, demo):
     assert (other.infer_chunk(model)[0] - a0).abs().max() > 1e-4
 
 
+def test_infer_chunk_on_given_keyframes(plugin, model, demo):
+    """infer_chunk(video=...) (the history probe's "true" / "other episode" streams): the chunk's keyframes replace the
+    imagined ones and only the cache-writing call runs on them; the noise drawn is the normal call's; a wrong shape
+    fails naming it."""
+    base, video, acts = _start(plugin, model, demo)
+    base.infer_chunk(model)
+    base.commit(model, video[:, :, :2], acts[:, :8])
+    imagined, given, other = base.snapshot(), base.snapshot(), base.snapshot()
+    kf = video[:, :, 2:4]
+    calls = []
+    orig = model.video_denoise
+    model.video_denoise = lambda *a, **k: calls.append(1) or orig(*a, **k)
+    try:
+        a_img, _ = imagined.infer_chunk(model)
+        n_imagined = len(calls)
+        a_true, lat = given.infer_chunk(model, video=kf)
+    finally:
+        del model.video_denoise
+    assert n_imagined == model.cfg.video_steps + 1 and len(calls) - n_imagined == 1
+    assert torch.equal(lat, kf)
+    assert torch.equal(given.rng_state, imagined.rng_state)              # the action loop drew the same noise
+    a_other, _ = other.infer_chunk(model, video=kf.roll(1, 0))
+    assert (a_other - a_true).abs().max() > 1e-6 and (a_img - a_true).abs().max() > 1e-6
+    with pytest.raises(ValueError, match=r"video must be \(2, 48, 2, 16, 16\)"):
+        base.snapshot().infer_chunk(model, video=kf[:, :, :1])
+
+
 def test_closed_loop_refuses_a_broken_timeline(plugin, model):
     pol = L.ClosedLoopPolicy(plugin, model)
     env = P2.Push2DEnv("push_short", 2)
@@ -411,6 +438,12 @@ def test_history_probe_splits_chunk0_from_later_chunks(plugin, model):
     b = mod.probe(plugin, plugin.build("push2d", seed=1).eval(), "push_short", 42, 2)
     assert set(a) == {"chunk0", "later", "copy"} and a["copy"] == b["copy"] and 0 < a["copy"] < 1
     assert a["chunk0"] > 1 and a["later"] > 1 and a["chunk0"] != b["chunk0"]
+    # the other video streams: same labels and copy baseline, other chunk errors (a random model reads its frames)
+    t = mod.probe(plugin, model, "push_short", 42, 2, video_stream="true")
+    o = mod.probe(plugin, model, "push_short", 42, 2, video_stream="other episode")
+    assert t["copy"] == o["copy"] == a["copy"] and len({a["later"], t["later"], o["later"]}) == 3
+    with pytest.raises(ValueError, match="video_stream"):
+        mod.probe(plugin, model, "push_short", 42, 2, video_stream="noise")
 
 
 def test_loss_drops_the_action_history_of_chosen_sequences_only(plugin, model, demo, monkeypatch):

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import copy
 from dataclasses import dataclass, replace
+from typing import Optional
 
 import torch
 
@@ -41,10 +42,11 @@ CONFIGS = {
                     in_channels=48, out_channels=48, action_dim=30, latent_h=4, latent_w=4, frame_chunk=2,
                     action_per_frame=2, used_action_channels=(0, 1, 2, 3), attn_window=6, video_steps=4,
                     action_steps=6),
-    # push2d (qwc/bench/lingbot_adapter.py): 48 x 16 x 16 latents from the exact space-to-depth "VAE", (1, 2, 2)
-    # patches -> 64 tokens per latent frame; 2 latent frames x 4 actions = 8 actions per chunk (keyframes every 4
-    # steps); 2-D actions in channels 0, 1 of the released 30; cache of attn_window // 2 = 3 chunks, trained on
-    # sequences of train_chunks = 3 chunks; no CFG (guidance 1, no text dropout); short CPU-sized sampler loops.
+    # push2d (qwc/bench/lingbot_adapter.py): 48 x 16 x 16 latents from the exact space-to-depth "VAE", (1, 4, 4)
+    # patches -> 16 tokens per latent frame (for CPU speed; docs/push2d.md); 2 latent frames x 4 actions = 8 actions
+    # per chunk (keyframes every 4 steps); 2-D actions in channels 0, 1 of the released 30; cache of attn_window // 2
+    # = 3 chunks, trained on sequences of train_chunks = 3 chunks; no CFG (guidance 1, no text dropout); short
+    # CPU-sized sampler loops.
     "push2d": replace(FULL, num_heads=4, head_dim=32, num_layers=3, ffn_dim=512, text_dim=64, freq_dim=64, text_len=8,
                       in_channels=48, out_channels=48, action_dim=30, patch=(1, 4, 4), latent_h=16, latent_w=16, frame_chunk=2,
                       action_per_frame=4, used_action_channels=(0, 1), attn_window=6, video_steps=4, action_steps=8,
@@ -127,8 +129,12 @@ class Rollout:
         return head[0] if head else None
 
     @torch.no_grad()
-    def infer_chunk(self, model) -> tuple[torch.Tensor, torch.Tensor]:
-        """Video loop then action loop of the current chunk. Returns (actions [B, A, used channels], latents)."""
+    def infer_chunk(self, model, video: Optional[torch.Tensor] = None) -> tuple[torch.Tensor, torch.Tensor]:
+        """Video loop then action loop of the current chunk. Returns (actions [B, A, used channels], latents).
+
+        ``video`` [B, C, F, H, W] (a diagnostic, benchmarks/lingbot_history_probe.py): the chunk's true keyframes
+        replace the imagined ones; the video loop's Euler steps are skipped, its cache-writing call runs on them (the
+        same noise is drawn, so the action loop's noise is the one of the normal call)."""
         cfg, b = self.cfg, self.batch
         dev = self.cache.k.device
         use_cfg = cfg.use_cfg
@@ -141,9 +147,15 @@ class Rollout:
         amask = torch.zeros(cfg.action_dim, device=dev)
         amask[list(cfg.used_action_channels)] = 1.0   # from the config: a quantized model need not carry buffers
 
+        if video is not None:
+            if tuple(video.shape) != tuple(latents.shape):
+                raise ValueError(f"infer_chunk: video must be {tuple(latents.shape)}, got {tuple(video.shape)}")
+            latents = video.to(dev, latents.dtype).clone()
         sig = flow_sigmas(cfg.video_steps, cfg.video_shift)     # sig[T] = 0: the cache-writing call
         for i in range(cfg.video_steps + 1):
             last = i == cfg.video_steps
+            if video is not None and not last:
+                continue
             t = torch.full((b, cfg.frame_chunk), float(sig[i]) * 1000.0, device=dev)
             if first:
                 latents[:, :, :1] = self.init_latent

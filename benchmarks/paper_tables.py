@@ -227,7 +227,7 @@ def main(argv=None) -> int:
                     help="evaluate this checkpoint of ARCH instead of the bundled one (repeatable)")
     ap.add_argument("--recipes", default="all", help="comma-separated subset (default: every table row)")
     ap.add_argument("--jobs", type=int, default=1, help="parallel worker processes (one thread each)")
-    ap.add_argument("--tables-only", action="store_true", help="render the document from the cache, run nothing")
+    ap.add_argument("--tables-only", action="store_true", help="render the document from the --results files, run nothing")
     a = ap.parse_args(argv)
     for x in a.checkpoint:
         if "=" not in x or x.split("=", 1)[0] not in ARCHS:

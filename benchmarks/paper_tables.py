@@ -67,8 +67,6 @@ def checkpoint_for(arch: str, a) -> tuple[str, str]:
     cfg = CONFIGS[arch]
     given = dict(x.split("=", 1) for x in a.checkpoint)
     if arch in given:
-        if not Path(given[arch]).exists():
-            raise SystemExit(f"--checkpoint {arch}={given[arch]}: no such file or folder")
         return given[arch], (f"trained checkpoint {given[arch]} (config `{cfg}`, sha256 "
                              f"{_sha(given[arch])[:12]}; not the bundled one)")
     bundled = getattr(p, "bundled_checkpoint", lambda c: None)(cfg)
@@ -232,6 +230,8 @@ def main(argv=None) -> int:
     for x in a.checkpoint:
         if "=" not in x or x.split("=", 1)[0] not in ARCHS:
             ap.error(f"--checkpoint {x!r}: expected ARCH=PATH with ARCH one of {', '.join(ARCHS)}")
+        if not Path(x.split("=", 1)[1]).exists():       # before any unit runs, not inside a worker
+            ap.error(f"--checkpoint {x}: no such file or folder")
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     seeds = [int(s) for s in a.seeds.split(",") if s.strip()]
     archs = [x for x in a.archs.split(",") if x]

@@ -152,10 +152,9 @@ class Rollout:
                 raise ValueError(f"infer_chunk: video must be {tuple(latents.shape)}, got {tuple(video.shape)}")
             latents = video.to(dev, latents.dtype).clone()
         sig = flow_sigmas(cfg.video_steps, cfg.video_shift)     # sig[T] = 0: the cache-writing call
-        for i in range(cfg.video_steps + 1):
+        # given keyframes: only the cache-writing call (step T) runs
+        for i in (range(cfg.video_steps + 1) if video is None else [cfg.video_steps]):
             last = i == cfg.video_steps
-            if video is not None and not last:
-                continue
             t = torch.full((b, cfg.frame_chunk), float(sig[i]) * 1000.0, device=dev)
             if first:
                 latents[:, :, :1] = self.init_latent

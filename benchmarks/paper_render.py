@@ -30,7 +30,12 @@ class Results:
         if not rs:
             return "missing", None
         bad = [r for r in rs if r["status"] != "ok"]
-        return ("ok", None) if not bad else ("not compilable", bad[0]["error"])
+        if bad:
+            return "not compilable", bad[0]["error"]
+        if len(rs) < len(self.seeds):       # some seeds measured, others not yet: not a refusal
+            have = [s for s, r in zip(self.seeds, self.get(arch, recipe)) if r is not None]
+            return "partial", "seed " + ", ".join(map(str, have)) + " only"
+        return "ok", None
 
     def success(self, recipe, task, arch="fastwam"):
         rs = self.get(arch, recipe)
@@ -71,7 +76,7 @@ class Results:
         v = self.avg_success(recipe, arch) if task is None else self.success(recipe, task, arch)
         if v is None:
             st, err = self.status(arch, recipe)
-            return {"missing": "not run", "ok": "-"}.get(st, "n/a")
+            return {"missing": "not run", "ok": "-", "partial": f"partial ({err})"}.get(st, "n/a")
         return _ms(v)
 
     def open_loop(self, arch, recipe):
@@ -113,7 +118,8 @@ def _mem(plan, ref_bytes):
 def _ol(res, arch, recipe):
     v, f = res.open_loop(arch, recipe)
     if v is None:
-        return ("not run" if res.status(arch, recipe)[0] == "missing" else "n/a"), "-"
+        st, why = res.status(arch, recipe)
+        return {"missing": "not run", "partial": f"partial ({why})"}.get(st, "n/a"), "-"
     import numpy as np
     return _ms(v, scale=1.0, nd=None), f"{np.mean(f):.3g}"
 
@@ -225,28 +231,24 @@ def render(res: Results, meta: dict) -> str:
       "Fast-WAM open-loop ↓ | LingBot-VA open-loop ↓ |")
     A("|---|---|---|---|---|---|---|---|")
     for label, recipe, sb, j, rp in LADDER:
-        lb = _ol(res, "lingbot_va", recipe)[0]
-        if lb == "n/a":
-            lb = "n/a: " + _short(res.status("lingbot_va", recipe)[1])
+        lb = _lb_ol(res, recipe)
         A(f"| {label} (`{recipe}`) | {sb} | {j} | {rp} | {res.cell(recipe, 'push_long')} | "
           f"{res.cell(recipe, 'push_short')} | {_ol(res, 'fastwam', recipe)[0]} | {lb} |")
     A("")
     # --- structural
-    A("## Matched-budget structural ablations (Fast-WAM)")
+    A("## Matched-budget structural ablations (Fast-WAM; LingBot-VA in the last column)")
     A("")
     A("| Ablation variant | push_long ↑ | push_short ↑ | open-loop ↓ | LingBot-VA open-loop ↓ |")
     A("|---|---|---|---|---|")
     A("| *Mask grouping* | | | | |")
     for label, recipe in GROUPING:
-        lb = _ol(res, "lingbot_va", recipe)[0]
-        if lb == "n/a":
-            lb = "n/a: " + _short(res.status("lingbot_va", recipe)[1])
+        lb = _lb_ol(res, recipe)
         A(f"| {label} (`{recipe}`) | {res.cell(recipe, 'push_long')} | {res.cell(recipe, 'push_short')} | "
           f"{_ol(res, 'fastwam', recipe)[0]} | {lb} |")
     A("| *Weight-allocation granularity* (RTN weights, synthetic schedule) | | | | |")
     for label, recipe in GRANULARITY:
         A(f"| {label} (`{recipe}`, W / A bits {_fmt_bits(res.plan('fastwam', recipe))}) | {res.cell(recipe, 'push_long')} | "
-          f"{res.cell(recipe, 'push_short')} | {_ol(res, 'fastwam', recipe)[0]} | {_ol(res, 'lingbot_va', recipe)[0]} |")
+          f"{res.cell(recipe, 'push_short')} | {_ol(res, 'fastwam', recipe)[0]} | {_lb_ol(res, recipe)} |")
     A("")
     jac = [r["plan"]["allocation_jaccard"] for r in res.get("fastwam", "quantwams")
            if r is not None and r["status"] == "ok" and r["plan"].get("allocation_jaccard")]
@@ -264,18 +266,21 @@ def render(res: Results, meta: dict) -> str:
       "and column rows.")
     A("")
     # --- saliency / schedule
-    A("## Matched-budget saliency-source and schedule-selection ablations (Fast-WAM)")
+    A("## Matched-budget saliency-source and schedule-selection ablations (Fast-WAM; LingBot-VA in the last columns)")
     A("")
-    A("| Ablation variant | push_long ↑ | push_short ↑ | open-loop ↓ | protected steps (seed 42, 43, 44) |")
-    A("|---|---|---|---|---|")
-    A("| *Saliency source* | | | | |")
+    A("| Ablation variant | push_long ↑ | push_short ↑ | open-loop ↓ | protected steps (seed "
+      + ", ".join(map(str, res.seeds)) + ") | LingBot-VA open-loop ↓ | LingBot-VA protected steps |")
+    A("|---|---|---|---|---|---|---|")
+    A("| *Saliency source* | | | | | | |")
     for label, recipe in SALIENCY:
         A(f"| {label} (`{recipe}`) | {res.cell(recipe, 'push_long')} | {res.cell(recipe, 'push_short')} | "
-          f"{_ol(res, 'fastwam', recipe)[0]} | {_steps(res, recipe)} |")
-    A("| *Schedule selection* | | | | |")
+          f"{_ol(res, 'fastwam', recipe)[0]} | {_steps(res, recipe)} | {_lb_ol(res, recipe)} | "
+          f"{_steps(res, recipe, 'lingbot_va')} |")
+    A("| *Schedule selection* | | | | | | |")
     for label, recipe in SCHEDULE:
         A(f"| {label} (`{recipe}`) | {res.cell(recipe, 'push_long')} | {res.cell(recipe, 'push_short')} | "
-          f"{_ol(res, 'fastwam', recipe)[0]} | {_steps(res, recipe)} |")
+          f"{_ol(res, 'fastwam', recipe)[0]} | {_steps(res, recipe)} | {_lb_ol(res, recipe)} | "
+          f"{_steps(res, recipe, 'lingbot_va')} |")
     A("")
     if meta.get("audits"):
         A("What the replay audit decided (`quantwams`' plan.json, `schedules.*.evidence`; step indices count the "
@@ -303,9 +308,17 @@ def render(res: Results, meta: dict) -> str:
     return "\n".join(L) + "\n"
 
 
-def _steps(res, recipe):
+def _lb_ol(res, recipe):
+    """LingBot-VA's open-loop cell; a refusal carries the compiler's reason."""
+    lb = _ol(res, "lingbot_va", recipe)[0]
+    return "n/a: " + _short(res.status("lingbot_va", recipe)[1]) if lb == "n/a" else lb
+
+
+def _steps(res, recipe, arch="fastwam"):
+    if res.status(arch, recipe)[0] == "missing":
+        return "-"
     out = []
-    for r in res.get("fastwam", recipe):
+    for r in res.get(arch, recipe):
         if r is None or r["status"] != "ok":
             out.append("-")
         else:

@@ -3,7 +3,8 @@
 # run more than half its speed): the push2d Fast-WAM first, then the push2d LingBot-VA. Both run in the background
 # (setsid), so the chain can outlast one device command: `start` in one command, `wait` in the next ones.
 #
-#   bash scripts/gpu_chain_push2d.sh start FW_MIN LB_MIN   # training minutes of each (evaluations and DAgger extra)
+#   bash scripts/gpu_chain_push2d.sh start FW_MIN LB_MIN   # training minutes of each (evaluations and DAgger extra;
+#                                                          # LB_MIN 0 skips the LingBot-VA)
 #   bash scripts/gpu_chain_push2d.sh wait SECONDS DEST     # progress until both finished or SECONDS passed, then copy
 #                                                          # what exists (finished or best-so-far) to DEST
 #
@@ -24,7 +25,7 @@ start)
   setsid nohup bash -c "
     python scripts/train_fastwam_push2d.py --device $dev --threads 8 --budget-minutes $fw --time-limit $(lim "$fw") \
       --val-episodes 64 --final-episodes 256 --no-progress $fwa --out $RUNS/fastwam.pt > $RUNS/fastwam.log 2>&1
-    python scripts/train_lingbot_push2d.py --device $dev --threads 8 --budget-minutes $lb --time-limit $(lim "$lb") \
+    [ $lb = 0 ] || python scripts/train_lingbot_push2d.py --device $dev --threads 8 --budget-minutes $lb --time-limit $(lim "$lb") \
       --val-episodes 64 --final-episodes 256 --no-progress $lba --out $RUNS/lingbot_va_push2d \
       > $RUNS/lingbot.log 2>&1
     echo chain-done > $RUNS/done" > $RUNS/chain.log 2>&1 < /dev/null &

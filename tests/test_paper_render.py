@@ -76,3 +76,22 @@ def test_driver_stores_units_and_renders_from_them_alone(tmp_path, monkeypatch):
     units[0].unlink()
     assert paper_tables.main(args + ["--out", "c.md", "--tables-only"]) == 0
     assert "(`quantwams`) | - | not run" in (tmp_path / "c.md").read_text()
+
+
+def test_partial_seeds_are_not_shown_as_refusals():
+    """A row measured on some protocol seeds only says so (it is neither 'n/a' nor 'not run'), and the LingBot-VA
+    columns of the ablation tables carry its measured open-loop error."""
+    from paper_render import render
+    from paper_rows import SALIENCY
+    sal = SALIENCY[0][1]
+    res = _results("lingbot_va", {"fp16": [(0.0, 0.0)] * 3, sal: [(0.0, 0.0)] * 3, "ablate-gran-element": [(0, 0)]},
+                   {sal: 0.0123, "ablate-gran-element": 0.02})
+    assert res.status("lingbot_va", "ablate-gran-element") == ("partial", "seed 42 only")
+    meta = {"command": "x", "date": "d", "commit": "c", "machine": "m", "wall": "w", "seeds": res.seeds,
+            "episodes": 1, "lingbot_episodes": 1, "calib_size": 4, "audits": [],
+            "checkpoint": {"fastwam": "ck", "lingbot_va": "ck"}}
+    doc = render(res, meta).splitlines()
+    el = next(x for x in doc if "(`ablate-gran-element`" in x)
+    assert el.endswith("| partial (seed 42 only) |") and "n/a" not in el
+    s = next(x for x in doc if f"(`{sal}`)" in x)
+    assert "| 0.0123 ± 0 |" in s            # LingBot-VA's open loop, beside Fast-WAM's (not run) cells

@@ -269,7 +269,8 @@ def render(res: Results, meta: dict) -> str:
     A("## Matched-budget saliency-source and schedule-selection ablations (Fast-WAM; LingBot-VA in the last columns)")
     A("")
     A("| Ablation variant | push_long ↑ | push_short ↑ | open-loop ↓ | protected steps (seed "
-      + ", ".join(map(str, res.seeds)) + ") | LingBot-VA open-loop ↓ | LingBot-VA protected steps |")
+      + ", ".join(map(str, res.seeds)) + "; a = action, v = video step) | LingBot-VA open-loop ↓ | "
+      "LingBot-VA protected steps |")
     A("|---|---|---|---|---|---|---|")
     A("| *Saliency source* | | | | | | |")
     for label, recipe in SALIENCY:
@@ -322,7 +323,8 @@ def _steps(res, recipe, arch="fastwam"):
         if r is None or r["status"] != "ok":
             out.append("-")
         else:
-            out.append(",".join(str(t) for s in r["plan"]["protected"].values() for t in s) or "none")
+            out.append(" ".join(f"{stream[0]}{','.join(map(str, steps))}"      # a9 = action step 9, v4 = video 4
+                                for stream, steps in sorted(r["plan"]["protected"].items()) if steps) or "none")
     return " / ".join(out)
 
 

@@ -289,6 +289,12 @@ class AllocateBits(Pass):
             have = sorted({lp.w_format for lp in state.plan.layers.values()})
             raise PipelineError(f"allocate_bits: no candidate Linear has w_format={self.lo} (the plan has {have}); "
                                 f"run assign_formats{{w={self.lo}}} first")
+        if self.granularity != "layer":
+            shared = [f for f in fqns if state.weights[f].copies]
+            if shared:
+                raise PipelineError(f"allocate_bits: granularity={self.granularity} masks the weights of one "
+                                    f"coordinate system; {shared[0]} has per-mode weight copies "
+                                    f"({', '.join(state.plan.layers[shared[0]].mode_copies)})")
         costs = None if self.cost == "count" else [state.plan.layers[f].in_features * state.plan.layers[f].out_features
                                                    for f in fqns]
         total = len(fqns) if costs is None else sum(costs)

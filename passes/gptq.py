@@ -56,6 +56,7 @@ changes a layer's format or transforms afterwards would leave stale lowered tens
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import torch
@@ -334,6 +335,8 @@ class GPTQ(Pass):
 
     def _layer(self, state: CompileState, fqn: str, stats, sal) -> None:
         lp, lw = state.plan.layers[fqn], state.weights[fqn]
+        if lw.copies:
+            return self._copies(state, fqn, stats, sal)
         km = lp.in_features - lp.outlier_channels
         h = stats.hessian[fqn]
         if lp.permuted:
@@ -372,6 +375,44 @@ class GPTQ(Pass):
         if not all(map(lambda v: not isinstance(v, float) or v == v and abs(v) != float("inf"),
                        lp.evidence["gptq"].values())):
             raise PipelineError(f"gptq: {fqn}: non-finite evidence {lp.evidence['gptq']}")
+
+    def _copies(self, state: CompileState, fqn: str, stats, sal) -> None:
+        """Per-mode weight copies (LayerPlan.mode_copies): each copy is GPTQ-quantized against the Hessian of its
+        own mode's inputs, permuted by its own outlier mask."""
+        lp, lw = state.plan.layers[fqn], state.weights[fqn]
+        if sal is not None:
+            raise PipelineError(f"gptq: order=column scores the columns of one weight; {fqn} has per-mode copies "
+                                f"({', '.join(lp.mode_copies)}): use order=act or natural")
+        km = lp.in_features - lp.outlier_channels
+        clip = self.clip if lp.w_format == "int4_g128" else 1.0
+        ev = {}
+        for mode in lp.mode_copies:
+            cw = lw.copies[mode]
+            key = (fqn, mode)
+            if key not in stats.hessian_by_mode:
+                raise PipelineError(f"gptq: no calibration Hessian for {fqn} in mode {mode!r} (its copy's inputs)")
+            h = stats.hessian_by_mode[key][cw.perm][:, cw.perm][:km, :km].double()
+            w = cw.weight.float()[:, :km]
+            res = gptq_quantize(w, h, lp.w_format, self.damp, self.block, self.order, None, self.max_damp,
+                                f"{fqn}[{mode}]", self.clip)
+            if not torch.equal(decode_main(res.lowered, lp.w_format, km), res.dequant):
+                raise PipelineError(f"gptq: {fqn}[{mode}]: the lowered tensors do not decode to GPTQ's weights")
+            before = proxy_loss(rtn_dequant(w, lp.w_format, fqn, clip=clip) - w, h)
+            after = proxy_loss(res.dequant - w, h)
+            cw.lowered = res.lowered
+            ev[mode] = {"damp": res.damp, "damp_escalations": res.escalations, "dead_columns": res.dead_columns,
+                        "hessian_tokens": int(stats.hessian_tokens_by_mode[key]), "proxy_loss_rtn": before,
+                        "proxy_loss_gptq": after,
+                        "proxy_ratio": after / before if before > 0 else (0.0 if after == 0 else float("inf"))}
+        primary = lp.evidence["outliers"]["primary_copy"]
+        lw.lowered = lw.copies[primary].lowered
+        lp.weight_method = "gptq"
+        lp.evidence["gptq"] = {"format": lp.w_format, "damp_requested": self.damp, "order": self.order,
+                               "block": self.block, "copies": ev, **({"clip": clip} if lp.w_format == "int4_g128"
+                                                                     else {})}
+        bad = [m for m, e in ev.items() if not all(not isinstance(v, float) or math.isfinite(v) for v in e.values())]
+        if bad:
+            raise PipelineError(f"gptq: {fqn}: non-finite evidence for the copies of modes {bad}")
 
     def verify(self, state: CompileState) -> None:
         for fqn, lp in state.plan.layers.items():

@@ -68,6 +68,9 @@ class LowRank(Pass):
             lw = state.weights[fqn]
             if lp.low_rank:
                 raise PipelineError(f"low_rank: {fqn} already has a rank-{lp.low_rank} branch")
+            if lw.copies:
+                raise PipelineError(f"low_rank: {fqn} has per-mode weight copies ({', '.join(lp.mode_copies)}); one "
+                                    f"low-rank branch cannot serve their different permutations")
             if lw.lowered is not None:
                 raise PipelineError(f"low_rank: {fqn} was already quantized by {lp.weight_method}; run low_rank "
                                     f"before gptq")

@@ -7,6 +7,11 @@ z_i^(n)(c) = mu(c) + tau_c eta_i(c) + sigma_c xi_i^(n)(c), pooling beats per-con
 N*_g = median over the rank window H_g (half-width h around K) of sigma_c^2 / max(tau_c^2, eps); a trajectory-level
 bootstrap must also show pooled mask stability no worse than per-context. The chosen channels are moved to the end
 of the reduction dim by a permutation fused into the weight.
+
+Per-context masks on one physical Linear that runs in several modes (LingBot-VA's shared backbone; grouping
+per_context or paired_o) give it one weight copy per mode (``LayerPlan.mode_copies``), each permuted by its own mask;
+the run time picks the copy of the executing mode. The screened grouping never does this: where its screen prefers
+per-context masks on a shared Linear it pools, and the evidence says so.
 """
 from __future__ import annotations
 
@@ -61,6 +66,13 @@ def _pooled_energy(z: torch.Tensor, weights: torch.Tensor | None) -> torch.Tenso
 def topk_mask(score: torch.Tensor, k: int) -> torch.Tensor:
     """Indices of the k largest entries (ties broken by the lower index: deterministic)."""
     return torch.argsort(score, descending=True, stable=True)[:k]
+
+
+def _permutation(mask: torch.Tensor, k: int) -> torch.Tensor:
+    """[K] permutation: the kept channels in order, then the outlier channels ``mask`` (sorted) at the end."""
+    is_out = torch.zeros(k, dtype=torch.bool)
+    is_out[mask] = True
+    return torch.cat([torch.nonzero(~is_out).flatten(), mask.sort().values])
 
 
 def iou(a: torch.Tensor, b: torch.Tensor) -> float:
@@ -142,6 +154,7 @@ class Outliers(Pass):
             raise CalibrationError(f"outliers: screening needs at least 2 calibration trajectories, got {n_cal}")
         exposure = {m.name: m.calls_per_policy_step for m in state.arch.modes(state.model)}
         chosen: dict[str, torch.Tensor] = {}
+        per_mode: dict[str, dict[str, torch.Tensor]] = {}     # fqn -> mode -> mask (one weight copy per mode)
         for gid, g in state.plan.groups.items():
             members = [tuple(m) for m in g.members]
             k = math.floor(self.rho * g.dim)
@@ -190,9 +203,8 @@ class Outliers(Pass):
                 for f in fqns:
                     own = [c for c in members if c[0] == f]
                     if len(own) > 1:
-                        raise PipelineError(f"outliers: group {gid!r} keeps per-context masks, but {f} runs in "
-                                            f"{len(own)} modes with one weight; that needs one weight copy per mode, "
-                                            f"which no qwc backend executes yet (use grouping=screened or global)")
+                        per_mode[f] = {m: ctx_masks[(f, m)] for _, m in own}
+                        ev.setdefault("mode_copies", []).append(f)
                     chosen[f] = ctx_masks[own[0]]
             g.pooled = bool(pool) if len(members) > 1 else None
             g.evidence["outliers"] = ev
@@ -201,16 +213,37 @@ class Outliers(Pass):
                 raise PipelineError(f"outliers: {fqn} belongs to no group with a mask decision")
             if lp.permuted:
                 raise PipelineError(f"outliers: {fqn} is already permuted")
-            mask = chosen[fqn]
-            is_out = torch.zeros(lp.in_features, dtype=torch.bool)
-            is_out[mask] = True
-            perm = torch.cat([torch.nonzero(~is_out).flatten(), mask.sort().values])
             lw = state.weights[fqn]
+            if fqn in per_mode:
+                self._mode_copies(lp, lw, per_mode[fqn], exposure)
+                continue
+            mask = chosen[fqn]
+            perm = _permutation(mask, lp.in_features)
             lw.weight = lw.weight.index_select(1, perm).contiguous()
             lw.perm = perm
             lp.permuted, lp.outlier_channels = True, int(mask.numel())
             lp.evidence["outliers"] = {"channels": mask.sort().values.tolist()}
         state.transforms_changed()
+
+    @staticmethod
+    def _mode_copies(lp, lw, masks: dict, exposure: dict) -> None:
+        """One weight copy per mode, permuted by that mode's mask; the primary copy (most calls per policy step,
+        then the layer's mode order) is mirrored in ``lw.weight`` / ``lw.perm`` for the calibration statistics."""
+        from qwc.pipeline import LayerWeights
+        missing = [m for m in lp.modes if m not in masks]
+        if missing:
+            raise PipelineError(f"outliers: {lp.fqn} runs in modes {missing} that its group has no mask for")
+        modes = list(lp.modes)
+        primary = max(modes, key=lambda m: (exposure[m], -modes.index(m)))
+        lw.copies = {}
+        for m in modes:
+            perm = _permutation(masks[m], lp.in_features)
+            lw.copies[m] = LayerWeights(lw.weight.index_select(1, perm).contiguous(), lw.bias, smooth=lw.smooth,
+                                        perm=perm)
+        lw.weight, lw.perm = lw.copies[primary].weight, lw.copies[primary].perm
+        lp.permuted, lp.outlier_channels, lp.mode_copies = True, int(masks[primary].numel()), modes
+        lp.evidence["outliers"] = {"channels": masks[primary].sort().values.tolist(), "primary_copy": primary,
+                                   "channels_by_mode": {m: masks[m].sort().values.tolist() for m in modes}}
 
     def verify(self, state: CompileState) -> None:
         for fqn, lp in state.plan.layers.items():

@@ -18,6 +18,7 @@ class Capabilities:
     step_schedules: bool = True
     low_rank: bool = False            # a BF16 low-rank branch beside the quantized GEMM (LayerPlan.low_rank)
     activation_clipping: bool = False  # int4_g128 activation clip ratios below 1 (LayerPlan.a_clip_ratio)
+    mode_copies: bool = False         # per-mode weight copies of one Linear, picked by the executing mode
     notes: str = ""
 
 
@@ -48,6 +49,10 @@ class Backend:
             if lp.a_clip_ratio != 1.0 and not cap.activation_clipping:
                 raise CapabilityError(f"backend {self.name!r} cannot run {fqn}: activation clip ratio "
                                       f"{lp.a_clip_ratio} unsupported")
+            if lp.mode_copies and not cap.mode_copies:
+                raise CapabilityError(f"backend {self.name!r} cannot run {fqn}: per-mode weight copies "
+                                      f"({', '.join(lp.mode_copies)}; per-context outlier masks on a shared Linear) "
+                                      f"unsupported")
         if not cap.step_schedules and any(s.protected_steps for s in plan.schedules.values()):
             raise CapabilityError(f"backend {self.name!r} cannot run step-indexed schedules")
 

@@ -34,6 +34,9 @@ class CalibStats:
     absmax: dict[tuple[str, str], torch.Tensor] = field(default_factory=dict)        # [K]
     hessian: dict[str, torch.Tensor] = field(default_factory=dict)                   # [K, K] mean of x^T x
     hessian_tokens: dict[str, int] = field(default_factory=dict)
+    # per (fqn, mode), for the Linears with per-mode weight copies (each copy is fitted to its own mode's inputs)
+    hessian_by_mode: dict[tuple[str, str], torch.Tensor] = field(default_factory=dict)
+    hessian_tokens_by_mode: dict[tuple[str, str], int] = field(default_factory=dict)
 
     def contexts(self, fqn: str) -> list[tuple[str, str]]:
         return [c for c in self.energy if c[0] == fqn]
@@ -44,9 +47,11 @@ class CalibStats:
 
 class Calibrator:
     def __init__(self, model: torch.nn.Module, fqns: list[str], transform: Callable[[str], Transform | None],
-                 hessian_for: set[str] | None = None, progress: bool = True):
+                 hessian_for: set[str] | None = None, progress: bool = True,
+                 mode_hessian_for: set[str] | None = None):
         self.model, self.fqns, self.transform = model, fqns, transform
         self.hessian_for = hessian_for or set()
+        self.mode_hessian_for = mode_hessian_for or set()
         self.progress = progress
 
     def run(self, arch, calibration: list[dict]) -> CalibStats:
@@ -91,6 +96,13 @@ class Calibrator:
                         stats.hessian_tokens[fqn] = 0
                     stats.hessian[fqn] += xd.T @ xd
                     stats.hessian_tokens[fqn] += x.shape[0]
+                if fqn in self.mode_hessian_for:
+                    xd = x.double()
+                    if key not in stats.hessian_by_mode:
+                        stats.hessian_by_mode[key] = torch.zeros(k, k, dtype=torch.float64)
+                        stats.hessian_tokens_by_mode[key] = 0
+                    stats.hessian_by_mode[key] += xd.T @ xd
+                    stats.hessian_tokens_by_mode[key] += x.shape[0]
             return hook
 
         for fqn in self.fqns:
@@ -121,4 +133,6 @@ class Calibrator:
             stats.energy[key] = stats.energy[key] / tok[:, None]
         for fqn in stats.hessian:
             stats.hessian[fqn] /= stats.hessian_tokens[fqn]
+        for key in stats.hessian_by_mode:
+            stats.hessian_by_mode[key] /= stats.hessian_tokens_by_mode[key]
         return stats

@@ -124,7 +124,8 @@ def descriptors(plan: QuantPlan) -> dict:
             main_bits = km * (b + scale_bits)
         if lp.w_hi_format:          # nominal: the selected weights' codes at the high format plus a 1-bit mask
             main_bits += km * (lp.w_hi_share * (get_format(lp.w_hi_format).bits - b) + 1)
-        weight_bytes += lp.out_features * (main_bits + 16 * lp.outlier_channels) / 8
+        copies = max(1, len(lp.mode_copies))     # per-mode weight copies each store their own main + outliers
+        weight_bytes += copies * lp.out_features * (main_bits + 16 * lp.outlier_channels) / 8
         low_rank_bytes += 2 * lp.low_rank * (lp.in_features + lp.out_features)   # BF16 L1 [N, r] + L2 [r, K]
     extra = {"low_rank_bytes": int(low_rank_bytes)} if low_rank_bytes else {}
     return {**extra,

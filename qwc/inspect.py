@@ -14,7 +14,8 @@ def inspect_json(art: Artifact) -> dict:
                "outlier_channels": lp.outlier_channels, "group": lp.group, "rotation": lp.rotation,
                "smoothing": lp.smoothing, "weight_method": lp.weight_method, "modes": lp.modes,
                **({"w_hi_format": lp.w_hi_format, "w_hi_unit": lp.w_hi_unit, "w_hi_count": lp.w_hi_count,
-                   "w_hi_share": lp.w_hi_share} if lp.w_hi_format else {})}
+                   "w_hi_share": lp.w_hi_share} if lp.w_hi_format else {}),
+               **({"mode_copies": lp.mode_copies} if lp.mode_copies else {})}
               for lp in plan.layers.values()]
     schedules = {s.stream: {"steps": s.steps, "protected_steps": s.protected_steps,
                             "protected_format": s.protected_format, "method": s.method}
@@ -44,6 +45,11 @@ def inspect_text(art: Artifact) -> str:
         a = l["a_format"] + (f"|{l['a_format_protected']}" if l["a_format_protected"] else "")
         out.append(f"  {l['fqn'][-44:]:<44} {l['stream']:<7} {str(l['in_features']) + '->' + str(l['out_features']):>11} "
                    f"{l['w_format']:<9} {a:<16} {l['outlier_channels']:>4} {str(l['group'])[-22:]:<22}")
+    copied = [l for l in info["layers"] if l.get("mode_copies")]
+    if copied:   # per-context outlier masks on shared weights
+        out += ["", f"  {len(copied)} Linears hold one weight copy per mode (per-context outlier masks, emulator "
+                    f"only): modes {', '.join(copied[0]['mode_copies'])}"
+                + ("" if all(l["mode_copies"] == copied[0]["mode_copies"] for l in copied) else " (and others)")]
     if mixed:    # the granularity ablation: part of a Linear's weights at a second format
         out += ["", f"  {len(mixed)} Linears mix weight formats (emulator only):"]
         out += [f"    {l['fqn'][-44:]:<44} {l['w_hi_share']:7.2%} of the weights at {l['w_hi_format']} "

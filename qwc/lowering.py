@@ -21,6 +21,10 @@ This layout is the artifact contract every backend reads. Per quantized Linear `
                                hi_weight_scale), quantized over the whole main part (so a row's scale is the one
                                the bit allocation scored); decoded weight = where(mask, hi, lo)
 
+A Linear with per-mode weight copies (``LayerPlan.mode_copies``: per-context outlier masks on a weight that runs in
+several modes) stores its main weight, ``weight_outlier`` and ``perm`` once per mode m under ``{fqn}.copies.{m}.``
++ the suffixes above; ``bias`` and ``smooth`` are stored once.
+
 K is the Linear's input dim, k its outlier count, Km = K - k the main (quantized) part and Kp = Km rounded up to a
 multiple of 16, Kg = Km rounded up to a multiple of 128: the main part's last NVFP4 block / INT4 group is zero-padded
 (zeros contribute nothing to the product, and leave the group's absmax, hence its scale, unchanged: a partial last
@@ -30,6 +34,8 @@ branch the stored main/outlier weight is the residual W - L1 L2 (L1, L2 as store
 (non-candidate Linears, norms, embeddings) is stored under its own state-dict key, unchanged.
 """
 from __future__ import annotations
+
+import dataclasses
 
 import torch
 
@@ -117,7 +123,13 @@ def quantize_weight(w_main: torch.Tensor, fmt: str, fqn: str, clip: float = 1.0)
     raise CapabilityError(f"{fqn}: lowering of weight format {fmt!r} is not implemented")
 
 
+def copy_prefix(mode: str) -> str:
+    return f"copies.{mode}."
+
+
 def lower_layer(lp: LayerPlan, lw: LayerWeights) -> dict[str, torch.Tensor]:
+    if lp.mode_copies:
+        return _lower_copies(lp, lw)
     k = lp.outlier_channels
     w = lw.weight.float()
     km = w.shape[1] - k
@@ -154,6 +166,33 @@ def lower_layer(lp: LayerPlan, lw: LayerWeights) -> dict[str, torch.Tensor]:
     return {f"{lp.fqn}.{name}": t for name, t in parts.items()}
 
 
+def _lower_copies(lp: LayerPlan, lw: LayerWeights) -> dict[str, torch.Tensor]:
+    """Each mode's copy as a layer of its own (main weight, outliers, perm) under its prefix; bias / smooth once."""
+    if not lw.copies or sorted(lw.copies) != sorted(lp.mode_copies):
+        raise ArtifactError(f"{lp.fqn}: plan says weight copies for modes {lp.mode_copies}, the compile state holds "
+                            f"{sorted(lw.copies or {})}")
+    out = {}
+    for mode in lp.mode_copies:
+        cw = lw.copies[mode]
+        if cw.weight.shape != lw.weight.shape:
+            raise ArtifactError(f"{lp.fqn}: the {mode} copy has shape {tuple(cw.weight.shape)}, the layer "
+                                f"{tuple(lw.weight.shape)}")
+        part = lower_layer(_single(lp), LayerWeights(cw.weight, None, smooth=None, perm=cw.perm, lowered=cw.lowered))
+        out.update({f"{lp.fqn}.{copy_prefix(mode)}{k[len(lp.fqn) + 1:]}": t for k, t in part.items()})
+    if lw.bias is not None:
+        out[f"{lp.fqn}.bias"] = lw.bias.float().contiguous()
+    if lp.smoothing:
+        if lw.smooth is None:
+            raise ArtifactError(f"{lp.fqn}: plan says smoothing but no smoothing vector was computed")
+        out[f"{lp.fqn}.smooth"] = lw.smooth.float().contiguous()
+    return out
+
+
+def _single(lp: LayerPlan) -> LayerPlan:
+    """The plan of one copy: the layer without copies, smoothing or bias (stored once beside the copies)."""
+    return dataclasses.replace(lp, mode_copies=[], smoothing=False)
+
+
 def lower(state: CompileState) -> dict[str, torch.Tensor]:
     at = state.cache.get("low_rank_transform_version")
     if at is not None and at != state.cache.get("transform_version", 0):
@@ -172,8 +211,24 @@ def lower(state: CompileState) -> dict[str, torch.Tensor]:
 
 def decode_layer(lp: LayerPlan, tensors: dict[str, torch.Tensor]) -> dict[str, torch.Tensor | None]:
     """Dequantize one layer's stored tensors: {'main' [N, Km or padded Km] fp32, 'outlier' [N, k] fp32 or None,
-    'bias', 'smooth', 'perm', 'lora_up' [N, r] / 'lora_down' [r, K] fp32 or None}. A missing tensor is an
+    'bias', 'smooth', 'perm', 'lora_up' [N, r] / 'lora_down' [r, K] fp32 or None}; with per-mode copies also
+    'copies': {mode: that copy's decoded dict} (the top level is then the first copy's). A missing tensor is an
     ArtifactError naming it."""
+    if lp.mode_copies:
+        one = dataclasses.replace(lp, mode_copies=[])
+        copies = {}
+        for mode in lp.mode_copies:
+            pre = f"{lp.fqn}.{copy_prefix(mode)}"
+            sub = {f"{lp.fqn}.{k[len(pre):]}": t for k, t in tensors.items() if k.startswith(pre)}
+            for shared in ("bias", "smooth"):
+                if f"{lp.fqn}.{shared}" in tensors:
+                    sub[f"{lp.fqn}.{shared}"] = tensors[f"{lp.fqn}.{shared}"]
+            try:
+                copies[mode] = decode_layer(one, sub)
+            except ArtifactError as exc:
+                raise ArtifactError(f"{lp.fqn}, weight copy of mode {mode!r}: {exc}") from None
+        return {**copies[lp.mode_copies[0]], "copies": copies}
+
     def get(name, required=True):
         key = f"{lp.fqn}.{name}"
         if key not in tensors:

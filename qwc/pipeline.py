@@ -38,6 +38,9 @@ class LayerWeights:
     lora_up: torch.Tensor | None = None  # [N, r] low-rank branch L1 (pass low_rank); ``weight`` is then W - L1 L2
     lora_down: torch.Tensor | None = None  # [r, K] low-rank branch L2, in the same (transformed) input coordinates
     hi_mask: torch.Tensor | None = None  # bool [N, Km] (element) or [Km] (column): main-part weights at w_hi_format
+    # per-mode copies (LayerPlan.mode_copies): mode -> its own weight / perm / lowered; ``weight`` / ``perm`` above
+    # then mirror the primary copy (the mode called most per policy step), which calibration statistics use
+    copies: dict[str, "LayerWeights"] | None = None
 
 
 @dataclass
@@ -79,8 +82,9 @@ class CompileState:
         from .calib import Calibrator
         key = ("calib", self.cache.get("transform_version", 0), tuple(sorted(hessian_for or ())))
         if key not in self.cache:
+            per_mode = {f for f in hessian_for or () if self.plan.layers[f].mode_copies}
             cal = Calibrator(self.model, list(self.linears), self.input_transform, set(hessian_for or ()),
-                             self.progress)
+                             self.progress, mode_hessian_for=per_mode)
             self.cache[key] = cal.run(self.arch, self.calibration)
         return self.cache[key]
 

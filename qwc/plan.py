@@ -45,6 +45,10 @@ class LayerPlan:
     w_hi_format: Optional[str] = None
     w_hi_unit: Optional[str] = None   # "element" (mask [N, Km]) or "column" (mask [Km])
     w_hi_count: int = 0               # weight elements at w_hi_format
+    # per-context outlier masks on one physical Linear that runs in several modes (LingBot-VA's shared backbone):
+    # one weight copy per listed mode, each with its own outlier channels and permutation, stored under
+    # {fqn}.copies.{mode}.* and selected at run time by the executing mode (qwc.runtime); bias and smoothing shared
+    mode_copies: list[str] = field(default_factory=list)
 
     @property
     def w_hi_share(self) -> float:
@@ -54,7 +58,8 @@ class LayerPlan:
 
 
 # LayerPlan fields left out of the JSON while they hold these defaults
-OPTIONAL_DEFAULTS = {"low_rank": 0, "a_clip_ratio": 1.0, "w_hi_format": None, "w_hi_unit": None, "w_hi_count": 0}
+OPTIONAL_DEFAULTS = {"low_rank": 0, "a_clip_ratio": 1.0, "w_hi_format": None, "w_hi_unit": None, "w_hi_count": 0,
+                     "mode_copies": []}
 HI_UNITS = ("element", "column")
 
 
@@ -142,6 +147,17 @@ class QuantPlan:
                 main = lp.out_features * (lp.in_features - lp.outlier_channels)
                 if not 0 < lp.w_hi_count < main:
                     raise PlanError(f"{where}.w_hi_count {lp.w_hi_count} outside (0, {main}) (the main part's weights)")
+            if lp.mode_copies:
+                bad = [m for m in lp.mode_copies if m not in lp.modes]
+                if bad or len(set(lp.mode_copies)) != len(lp.mode_copies) or len(lp.mode_copies) < 2:
+                    raise PlanError(f"{where}.mode_copies {lp.mode_copies} must be two or more distinct modes of the "
+                                    f"layer ({', '.join(lp.modes)})")
+                if not (lp.permuted and lp.outlier_channels):
+                    raise PlanError(f"{where}.mode_copies: per-mode weight copies carry per-mode outlier channels; "
+                                    f"the layer has none")
+                if lp.low_rank or lp.w_hi_format is not None:
+                    raise PlanError(f"{where}.mode_copies cannot combine with a low-rank branch or sub-layer weight "
+                                    f"precision (one weight coordinate system each)")
             if lp.group is not None and lp.group not in self.groups:
                 raise PlanError(f"{where}.group {lp.group!r} is not a group of the plan")
         dup = set(self.bypass) & set(self.layers)

@@ -5,11 +5,11 @@ from torch import nn
 
 from qwc.backend import Backend, Capabilities
 from qwc.errors import ArtifactError
-from qwc.lowering import QUANT_SUFFIXES, decode_layer
+from qwc.lowering import QUANT_SUFFIXES, copy_prefix, decode_layer
 from qwc.plan import QuantPlan
 from qwc.plugins import registry
 
-from .linear import EmulatedLinear
+from .linear import EmulatedLinear, ModeCopies
 
 FORMATS = ("fp32", "bf16", "nvfp4", "fp8_e4m3", "int4_g128", "int8")
 
@@ -26,7 +26,9 @@ def quantize_model(model: nn.Module, plan: QuantPlan, tensors: dict) -> nn.Modul
                                 f"{type(old).__name__}")
         parent_name, _, child = fqn.rpartition(".")
         parent = model.get_submodule(parent_name) if parent_name else model
-        setattr(parent, child, EmulatedLinear(lp, plan, decode_layer(lp, tensors)))
+        dec = decode_layer(lp, tensors)
+        new = ModeCopies(lp, plan, dec["copies"]) if lp.mode_copies else EmulatedLinear(lp, plan, dec)
+        setattr(parent, child, new)
     return model
 
 
@@ -45,7 +47,10 @@ def build_fp_shell(plan: QuantPlan, tensors: dict) -> nn.Module:
     if no_bias:
         raise ArtifactError(f"weights.safetensors lacks the bias of planned Linears: "
                             f"{', '.join(f + '.bias' for f in no_bias[:10])}")
-    known = want | {f"{f}.{s}" for f in quantized for s in QUANT_SUFFIXES}
+    known = want | {f"{f}.{s}" for f, lp in plan.layers.items() for s in QUANT_SUFFIXES
+                    if not lp.mode_copies or s in ("bias", "smooth")}
+    known |= {f"{f}.{copy_prefix(m)}{s}" for f, lp in plan.layers.items() for m in lp.mode_copies
+              for s in QUANT_SUFFIXES if s not in ("bias", "smooth")}
     extra = sorted(set(tensors) - known)
     if extra:
         raise ArtifactError(f"weights.safetensors holds tensors neither the plan nor the model has: {extra[:10]}")
@@ -60,7 +65,7 @@ def build_fp_shell(plan: QuantPlan, tensors: dict) -> nn.Module:
 class EmulatorBackend(Backend):
     name = "emulator"
     capabilities = Capabilities(w_formats=FORMATS, a_formats=FORMATS, devices=("cpu",), low_rank=True,
-                                activation_clipping=True,
+                                activation_clipping=True, mode_copies=True,
                                 notes="fp32 matmuls on dequantized operands; defines the numerics")
 
     def load(self, artifact, **kwargs):

@@ -11,11 +11,14 @@ intermediate), y += h @ L1^T with fp32 accumulation; L1, L2 are the stored BF16 
 """
 from __future__ import annotations
 
+import dataclasses
+
 import torch
 import torch.nn.functional as F
 from torch import nn
 
 from qwc import hadamard, runtime
+from qwc.errors import QwcError
 from qwc.formats import activation, bf16
 from qwc.lowering import padded
 from qwc.plan import LayerPlan, QuantPlan
@@ -107,3 +110,26 @@ class EmulatedLinear(nn.Module):
         if self.bias is not None:
             y = y + self.bias
         return y.reshape(*lead, self.out_features).to(x.dtype)
+
+
+class ModeCopies(nn.Module):
+    """A Linear with one weight copy per execution mode (LayerPlan.mode_copies: per-context outlier masks on a weight
+    shared by several modes): runs the EmulatedLinear of the mode executing now (qwc.runtime), never a guess."""
+    _qwc_leaf = True
+
+    def __init__(self, lp: LayerPlan, plan: QuantPlan, decoded: dict):
+        super().__init__()
+        self.fqn, self.lp = lp.fqn, lp
+        self.in_features, self.out_features = lp.in_features, lp.out_features
+        one = dataclasses.replace(lp, mode_copies=[])
+        self.copies = nn.ModuleDict({m: EmulatedLinear(one, plan, decoded[m]) for m in lp.mode_copies})
+
+    def describe(self) -> str:
+        return f"ModeCopies[{', '.join(self.lp.mode_copies)}] of {self.copies[self.lp.mode_copies[0]].describe()}"
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        ctx = runtime.require_current(f"quantized Linear {self.fqn} (one weight copy per mode)")
+        if ctx.mode not in self.copies:
+            raise QwcError(f"quantized Linear {self.fqn} has weight copies for modes {', '.join(self.lp.mode_copies)}, "
+                           f"not for the executing mode {ctx.mode!r}")
+        return self.copies[ctx.mode](x)

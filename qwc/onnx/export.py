@@ -33,6 +33,9 @@ def _check_plan(plan, opset: int, modes: set | None) -> None:
         if lp.w_hi_format is not None:
             raise ExportError(f"{who}: {lp.w_hi_unit}-level mixed weight precision ({lp.w_format} + "
                               f"{lp.w_hi_format}) has no ONNX emission")
+        if lp.mode_copies:
+            raise ExportError(f"{who}: per-mode weight copies ({', '.join(lp.mode_copies)}) have no ONNX emission "
+                              f"(a graph per mode would each pick one copy; not built)")
         if lp.low_rank or lp.a_clip_ratio != 1.0:
             raise ExportError(f"{who}: the low-rank branch / activation clipping of this plan has no ONNX emission "
                               f"yet (low_rank={lp.low_rank}, a_clip_ratio={lp.a_clip_ratio})")

@@ -217,8 +217,8 @@ def render(res: Results, meta: dict) -> str:
     A("## LingBot-VA on push2d (config `push2d`; cf. the paper's LingBot-VA table)")
     A("")
     A("The released loop (persistent K/V cache; the observed keyframes and executed actions committed after every "
-      "chunk). Recipes that need per-context weights cannot compile on its shared backbone; the reason is the "
-      "compiler's.")
+      "chunk). Recipes with per-context outlier masks run one weight copy per mode on its shared backbone "
+      "(caveats below); a recipe the compiler refuses gets its reason.")
     A("")
     L += main_table(res, "lingbot_va")
     A("")
@@ -406,7 +406,7 @@ Ablations swap one component of the full pipeline (`qwc/recipes.py`): the ladder
 
 - Scale: tiny models (Fast-WAM: 2 layers per expert, dims 64-256, 40 candidate Linears; LingBot-VA `push2d`: 3 shared layers, D 128, 30 Linears) on push2d, not the released checkpoints on RoboTwin / LIBERO. Quantization error on dims this small behaves differently (e.g. an INT4 group of 128 is the whole row of the action expert's 64-dim inputs, 2% outliers are 1-5 channels).
 - Mask grouping on Fast-WAM: qwc's admissible groups are per depth (`exchangeable_depth` off; `qwc.compile` does not expose it), and the only multi-member groups are the paired `self_attn.o` of each block. So `paired_o` and `global` pool exactly the same groups (their plans are identical), and the ladder's Base -> + Shared basis step changes only those pairs' masks, where the screen pools. The paper's across-depth global collapse is not run.
-- LingBot-VA: every Linear serves all three modes with one weight, so per-context masks (ladder base, per-context grouping) need a weight copy per mode, which no qwc backend executes: the compiler refuses them. Its rows run fewer episodes than Fast-WAM's (`--lingbot-episodes`): its emulated closed loop is several times slower on the CPU.
+- LingBot-VA: every Linear serves all three modes with one weight, so per-context masks (ladder base, per-context and paired-o grouping, where every Linear but the paired ones keeps per-context masks) get one weight copy per mode (`LayerPlan.mode_copies`, each with its own outlier mask and GPTQ fit, run by the emulator on the executing mode): three times the weight memory of the targeted Linears, which the Mem column counts. Its rows run fewer episodes than Fast-WAM's (`--lingbot-episodes`): its emulated closed loop is several times slower on the CPU.
 - Atom's keeper channels run at BF16 here (Atom's own options are INT8 or FP16); SVDQuant's 4-bit path is NVFP4 (its INT4 path uses group-64 scales, not a qwc format).
 - Memory is the emulated weight footprint of the targeted Linears; the paper's Mem is measured peak weight + activation memory on GPU. No speedups are measured (CPU emulator).
 """

@@ -13,8 +13,7 @@ For every recipe and protocol seed r (the paper's end-to-end protocol, section 4
   Without a bundled checkpoint a seeded random model is used and the document says so (success is then meaningless).
   LingBot-VA's emulated closed loop is the slower one (a persistent cache, 12 network calls a chunk), so it runs
   ``--lingbot-episodes`` episodes and, by default, the main table's recipes only (``--lingbot-recipes all`` adds the
-  ablations). Recipes the compiler refuses for an arch (per-context masks on LingBot-VA's shared weights) get the
-  compiler's reason.
+  ablations). Recipes the compiler refuses for an arch get the compiler's reason.
 
 Results are stored per (arch, recipe, seed) as small JSON files under ``--results`` (keyed by the pipeline, the
 checkpoint and the settings; committed with the document, so the measurements outlive the machine that made them), so

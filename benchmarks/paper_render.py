@@ -283,6 +283,10 @@ def render(res: Results, meta: dict) -> str:
           f"{_ol(res, 'fastwam', recipe)[0]} | {_steps(res, recipe)} | {_lb_ol(res, recipe)} | "
           f"{_steps(res, recipe, 'lingbot_va')} |")
     A("")
+    note = lingbot_ablation_note(res)
+    if note:
+        A(note)
+        A("")
     if meta.get("audits"):
         A("What the replay audit decided (`quantwams`' plan.json, `schedules.*.evidence`; step indices count the "
           "denoising steps from 0): " + "; ".join(meta["audits"]) + ".")
@@ -326,6 +330,32 @@ def _steps(res, recipe, arch="fastwam"):
             out.append(" ".join(f"{stream[0]}{','.join(map(str, steps))}"      # a9 = action step 9, v4 = video 4
                                 for stream, steps in sorted(r["plan"]["protected"].items()) if steps) or "none")
     return " / ".join(out)
+
+
+def lingbot_ablation_note(res: Results) -> str | None:
+    """LingBot-VA's ablation rows ranked by open-loop error (its FP model solves nothing, so success cannot rank
+    them), with the weight memory where per-mode copies change it; generated from the measurements."""
+    import numpy as np
+    seen, rows = set(), []
+    for label, recipe, *_ in LADDER + GROUPING + GRANULARITY + SALIENCY + SCHEDULE:
+        if recipe in seen:
+            continue
+        seen.add(recipe)
+        v, _ = res.open_loop("lingbot_va", recipe)
+        if v is not None:
+            plan = res.plan("lingbot_va", recipe)
+            rows.append((float(np.mean(v)), f"`{recipe}` {np.mean(v):.3g}", plan))
+    if len(rows) < 2:
+        return None
+    text = ("LingBot-VA ablation rows by open-loop error vs FP (lower is closer; rows measured on all seeds): "
+            + " < ".join(t for _, t, _ in sorted(rows, key=lambda r: r[0])) + ".")
+    ref = res.plan("lingbot_va", "quantwams")
+    copied = [(t.split()[0], p["weight_bytes"]) for _, t, p in rows if p and ref and p["weight_bytes"] > 1.5 * ref["weight_bytes"]]
+    if copied:
+        text += (" Per-mode weight copies (per-context masks on the shared weights) hold " + ", ".join(
+            f"{r} {b / 1024:.0f} KiB" for r, b in copied) + f" of targeted weights, against QuantWAMs' "
+            f"{ref['weight_bytes'] / 1024:.0f} KiB.")
+    return text
 
 
 def _short(err, n=140):
@@ -406,7 +436,7 @@ Ablations swap one component of the full pipeline (`qwc/recipes.py`): the ladder
 
 - Scale: tiny models (Fast-WAM: 2 layers per expert, dims 64-256, 40 candidate Linears; LingBot-VA `push2d`: 3 shared layers, D 128, 30 Linears) on push2d, not the released checkpoints on RoboTwin / LIBERO. Quantization error on dims this small behaves differently (e.g. an INT4 group of 128 is the whole row of the action expert's 64-dim inputs, 2% outliers are 1-5 channels).
 - Mask grouping on Fast-WAM: qwc's admissible groups are per depth (`exchangeable_depth` off; `qwc.compile` does not expose it), and the only multi-member groups are the paired `self_attn.o` of each block. So `paired_o` and `global` pool exactly the same groups (their plans are identical), and the ladder's Base -> + Shared basis step changes only those pairs' masks, where the screen pools. The paper's across-depth global collapse is not run.
-- LingBot-VA: every Linear serves all three modes with one weight, so per-context masks (ladder base, per-context and paired-o grouping, where every Linear but the paired ones keeps per-context masks) get one weight copy per mode (`LayerPlan.mode_copies`, each with its own outlier mask and GPTQ fit, run by the emulator on the executing mode): three times the weight memory of the targeted Linears, which the Mem column counts. Its rows run fewer episodes than Fast-WAM's (`--lingbot-episodes`): its emulated closed loop is several times slower on the CPU.
+- LingBot-VA: every Linear serves all three modes with one weight, so per-context masks (ladder base, per-context grouping, and paired-o grouping, which pools only paired attn.o groups, of which a single-stream backbone has none) get one weight copy per mode (`LayerPlan.mode_copies`, each with its own outlier mask and GPTQ fit, run by the emulator on the executing mode): three times the weight memory of the targeted Linears (the note under the saliency / schedule table gives it). Its rows run fewer episodes than Fast-WAM's (`--lingbot-episodes`): its emulated closed loop is several times slower on the CPU.
 - Atom's keeper channels run at BF16 here (Atom's own options are INT8 or FP16); SVDQuant's 4-bit path is NVFP4 (its INT4 path uses group-64 scales, not a qwc format).
 - Memory is the emulated weight footprint of the targeted Linears; the paper's Mem is measured peak weight + activation memory on GPU. No speedups are measured (CPU emulator).
 """

@@ -79,8 +79,11 @@ class Results:
             return {"missing": "not run", "ok": "-", "partial": f"partial ({err})"}.get(st, "n/a")
         return _ms(v)
 
-    def open_loop(self, arch, recipe):
+    def open_loop(self, arch, recipe, partial=False):
+        """Per-seed open-loop errors and noise floors (``partial``: of the seeds measured so far)."""
         rs = self.get(arch, recipe)
+        if partial and self.status(arch, recipe)[0] == "partial":
+            rs = [r for r in rs if r is not None]
         if any(r is None or r["status"] != "ok" for r in rs):
             return None, None
         v = [sum(r["tasks"][t]["open_loop"]["rel_mse"] for t in TASKS) / len(TASKS) for r in rs]
@@ -119,7 +122,10 @@ def _ol(res, arch, recipe):
     v, f = res.open_loop(arch, recipe)
     if v is None:
         st, why = res.status(arch, recipe)
-        return {"missing": "not run", "partial": f"partial ({why})"}.get(st, "n/a"), "-"
+        if st == "partial":
+            pv, _ = res.open_loop(arch, recipe, partial=True)
+            return f"{sum(pv) / len(pv):.3g} ({why})", "-"
+        return {"missing": "not run"}.get(st, "n/a"), "-"
     import numpy as np
     return _ms(v, scale=1.0, nd=None), f"{np.mean(f):.3g}"
 
@@ -341,13 +347,15 @@ def lingbot_ablation_note(res: Results) -> str | None:
         if recipe in seen:
             continue
         seen.add(recipe)
-        v, _ = res.open_loop("lingbot_va", recipe)
+        v, _ = res.open_loop("lingbot_va", recipe, partial=True)
         if v is not None:
             plan = res.plan("lingbot_va", recipe)
-            rows.append((float(np.mean(v)), f"`{recipe}` {np.mean(v):.3g}", plan))
+            part = res.status("lingbot_va", recipe)
+            tag = f" ({part[1]})" if part[0] == "partial" else ""
+            rows.append((float(np.mean(v)), f"`{recipe}` {np.mean(v):.3g}{tag}", plan))
     if len(rows) < 2:
         return None
-    text = ("LingBot-VA ablation rows by open-loop error vs FP (lower is closer; rows measured on all seeds): "
+    text = ("LingBot-VA ablation rows by open-loop error vs FP (lower is closer; mean over the seeds measured): "
             + " < ".join(t for _, t, _ in sorted(rows, key=lambda r: r[0])) + ".")
     ref = res.plan("lingbot_va", "quantwams")
     copied = [(t.split()[0], p["weight_bytes"]) for _, t, p in rows if p and ref and p["weight_bytes"] > 1.5 * ref["weight_bytes"]]

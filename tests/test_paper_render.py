@@ -92,6 +92,6 @@ def test_partial_seeds_are_not_shown_as_refusals():
             "checkpoint": {"fastwam": "ck", "lingbot_va": "ck"}}
     doc = render(res, meta).splitlines()
     el = next(x for x in doc if "(`ablate-gran-element`" in x)
-    assert el.endswith("| partial (seed 42 only) |") and "n/a" not in el
+    assert el.endswith("| 0.02 (seed 42 only) |") and "n/a" not in el
     s = next(x for x in doc if f"(`{sal}`)" in x)
     assert "| 0.0123 ± 0 |" in s            # LingBot-VA's open loop, beside Fast-WAM's (not run) cells

@@ -352,13 +352,14 @@ def lingbot_ablation_note(res: Results) -> str | None:
             plan = res.plan("lingbot_va", recipe)
             part = res.status("lingbot_va", recipe)
             tag = f" ({part[1]})" if part[0] == "partial" else ""
-            rows.append((float(np.mean(v)), f"`{recipe}` {np.mean(v):.3g}{tag}", plan))
+            rows.append((float(np.mean(v)), f"`{recipe}` {np.mean(v):.3g}{tag}", plan, recipe))
     if len(rows) < 2:
         return None
     text = ("LingBot-VA ablation rows by open-loop error vs FP (lower is closer; mean over the seeds measured): "
-            + " < ".join(t for _, t, _ in sorted(rows, key=lambda r: r[0])) + ".")
+            + " < ".join(r[1] for r in sorted(rows, key=lambda r: r[0])) + ".")
     ref = res.plan("lingbot_va", "quantwams")
-    copied = [(t.split()[0], p["weight_bytes"]) for _, t, p in rows if p and ref and p["weight_bytes"] > 1.5 * ref["weight_bytes"]]
+    copied = [(f"`{rc}`", p["weight_bytes"]) for _, _, p, rc in rows
+              if p and ref and p["weight_bytes"] > 1.5 * ref["weight_bytes"]]
     if copied:
         text += (" Per-mode weight copies (per-context masks on the shared weights) hold " + ", ".join(
             f"{r} {b / 1024:.0f} KiB" for r, b in copied) + f" of targeted weights, against QuantWAMs' "

@@ -45,6 +45,14 @@ class CalibStats:
         return torch.stack([self.absmax[c] for c in self.contexts(fqn)]).amax(0)
 
 
+def _accumulate(sums: dict, counts: dict, key, xtx: torch.Tensor, tokens: int) -> None:
+    if key not in sums:
+        sums[key] = torch.zeros_like(xtx)
+        counts[key] = 0
+    sums[key] += xtx
+    counts[key] += tokens
+
+
 class Calibrator:
     def __init__(self, model: torch.nn.Module, fqns: list[str], transform: Callable[[str], Transform | None],
                  hessian_for: set[str] | None = None, progress: bool = True,
@@ -89,20 +97,12 @@ class Calibrator:
                 se[ctx.step] = se.get(ctx.step, 0) + sq
                 stats.step_tokens[key][ctx.step] = stats.step_tokens[key].get(ctx.step, 0) + x.shape[0]
                 torch.maximum(stats.absmax[key], x.abs().amax(0), out=stats.absmax[key])
-                if fqn in self.hessian_for:
-                    xd = x.double()
-                    if fqn not in stats.hessian:
-                        stats.hessian[fqn] = torch.zeros(k, k, dtype=torch.float64)
-                        stats.hessian_tokens[fqn] = 0
-                    stats.hessian[fqn] += xd.T @ xd
-                    stats.hessian_tokens[fqn] += x.shape[0]
-                if fqn in self.mode_hessian_for:
-                    xd = x.double()
-                    if key not in stats.hessian_by_mode:
-                        stats.hessian_by_mode[key] = torch.zeros(k, k, dtype=torch.float64)
-                        stats.hessian_tokens_by_mode[key] = 0
-                    stats.hessian_by_mode[key] += xd.T @ xd
-                    stats.hessian_tokens_by_mode[key] += x.shape[0]
+                if fqn in self.hessian_for or fqn in self.mode_hessian_for:
+                    xtx = x.double().T @ x.double()
+                    if fqn in self.hessian_for:
+                        _accumulate(stats.hessian, stats.hessian_tokens, fqn, xtx, x.shape[0])
+                    if fqn in self.mode_hessian_for:
+                        _accumulate(stats.hessian_by_mode, stats.hessian_tokens_by_mode, key, xtx, x.shape[0])
             return hook
 
         for fqn in self.fqns:

@@ -123,8 +123,12 @@ def quantize_weight(w_main: torch.Tensor, fmt: str, fqn: str, clip: float = 1.0)
     raise CapabilityError(f"{fqn}: lowering of weight format {fmt!r} is not implemented")
 
 
-def copy_prefix(mode: str) -> str:
-    return f"copies.{mode}."
+COPY_SHARED = ("bias", "smooth")     # stored once for all per-mode copies of a Linear
+
+
+def copy_key(fqn: str, mode: str, suffix: str) -> str:
+    """The stored key of ``suffix`` of ``mode``'s weight copy of ``fqn`` (bias / smooth: the layer's own)."""
+    return f"{fqn}.{suffix}" if suffix in COPY_SHARED else f"{fqn}.copies.{mode}.{suffix}"
 
 
 def lower_layer(lp: LayerPlan, lw: LayerWeights) -> dict[str, torch.Tensor]:
@@ -178,7 +182,7 @@ def _lower_copies(lp: LayerPlan, lw: LayerWeights) -> dict[str, torch.Tensor]:
             raise ArtifactError(f"{lp.fqn}: the {mode} copy has shape {tuple(cw.weight.shape)}, the layer "
                                 f"{tuple(lw.weight.shape)}")
         part = lower_layer(_single(lp), LayerWeights(cw.weight, None, smooth=None, perm=cw.perm, lowered=cw.lowered))
-        out.update({f"{lp.fqn}.{copy_prefix(mode)}{k[len(lp.fqn) + 1:]}": t for k, t in part.items()})
+        out.update({copy_key(lp.fqn, mode, k[len(lp.fqn) + 1:]): t for k, t in part.items()})
     if lw.bias is not None:
         out[f"{lp.fqn}.bias"] = lw.bias.float().contiguous()
     if lp.smoothing:
@@ -211,23 +215,20 @@ def lower(state: CompileState) -> dict[str, torch.Tensor]:
 
 def decode_layer(lp: LayerPlan, tensors: dict[str, torch.Tensor]) -> dict[str, torch.Tensor | None]:
     """Dequantize one layer's stored tensors: {'main' [N, Km or padded Km] fp32, 'outlier' [N, k] fp32 or None,
-    'bias', 'smooth', 'perm', 'lora_up' [N, r] / 'lora_down' [r, K] fp32 or None}; with per-mode copies also
-    'copies': {mode: that copy's decoded dict} (the top level is then the first copy's). A missing tensor is an
-    ArtifactError naming it."""
+    'bias', 'smooth', 'perm', 'lora_up' [N, r] / 'lora_down' [r, K] fp32 or None}; with per-mode copies only
+    {'copies': {mode: that copy's decoded dict}} (no single weight a caller could run by mistake). A missing tensor
+    is an ArtifactError naming it."""
     if lp.mode_copies:
         one = dataclasses.replace(lp, mode_copies=[])
         copies = {}
         for mode in lp.mode_copies:
-            pre = f"{lp.fqn}.{copy_prefix(mode)}"
-            sub = {f"{lp.fqn}.{k[len(pre):]}": t for k, t in tensors.items() if k.startswith(pre)}
-            for shared in ("bias", "smooth"):
-                if f"{lp.fqn}.{shared}" in tensors:
-                    sub[f"{lp.fqn}.{shared}"] = tensors[f"{lp.fqn}.{shared}"]
+            keys = {s: copy_key(lp.fqn, mode, s) for s in QUANT_SUFFIXES}
+            sub = {f"{lp.fqn}.{s}": tensors[k] for s, k in keys.items() if k in tensors}
             try:
                 copies[mode] = decode_layer(one, sub)
             except ArtifactError as exc:
                 raise ArtifactError(f"{lp.fqn}, weight copy of mode {mode!r}: {exc}") from None
-        return {**copies[lp.mode_copies[0]], "copies": copies}
+        return {"copies": copies}
 
     def get(name, required=True):
         key = f"{lp.fqn}.{name}"

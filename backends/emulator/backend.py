@@ -5,7 +5,7 @@ from torch import nn
 
 from qwc.backend import Backend, Capabilities
 from qwc.errors import ArtifactError
-from qwc.lowering import QUANT_SUFFIXES, copy_prefix, decode_layer
+from qwc.lowering import COPY_SHARED, QUANT_SUFFIXES, copy_key, decode_layer
 from qwc.plan import QuantPlan
 from qwc.plugins import registry
 
@@ -48,9 +48,8 @@ def build_fp_shell(plan: QuantPlan, tensors: dict) -> nn.Module:
         raise ArtifactError(f"weights.safetensors lacks the bias of planned Linears: "
                             f"{', '.join(f + '.bias' for f in no_bias[:10])}")
     known = want | {f"{f}.{s}" for f, lp in plan.layers.items() for s in QUANT_SUFFIXES
-                    if not lp.mode_copies or s in ("bias", "smooth")}
-    known |= {f"{f}.{copy_prefix(m)}{s}" for f, lp in plan.layers.items() for m in lp.mode_copies
-              for s in QUANT_SUFFIXES if s not in ("bias", "smooth")}
+                    if not lp.mode_copies or s in COPY_SHARED}
+    known |= {copy_key(f, m, s) for f, lp in plan.layers.items() for m in lp.mode_copies for s in QUANT_SUFFIXES}
     extra = sorted(set(tensors) - known)
     if extra:
         raise ArtifactError(f"weights.safetensors holds tensors neither the plan nor the model has: {extra[:10]}")

@@ -104,7 +104,7 @@ def main(argv=None) -> int:
     path = a.model or plugin.bundled_checkpoint("push2d")
     if not path:
         ap.error("no bundled push2d LingBot-VA; pass a model folder")
-    model = plugin.load(path, "push2d").eval()
+    model = plugin.load(path).eval()       # the config its config.json names (push2d or push2d_p2)
     print(f"{path}: {a.trajectories} clean D_val demos of protocol seed {a.protocol_seed}, relative MSE vs the expert")
     print(f"{'task':<12}{'video':<15}{'chunk 0':>10}{'later chunks':>15}{'copy baseline':>16}")
     for task in ("push_short", "push_long"):

@@ -11,6 +11,7 @@ import pytest
 import torch
 
 import qwc
+from qwc.errors import CheckpointError
 from qwc.bench import lingbot_adapter as L
 from qwc.bench import push2d as P2
 from qwc.bench import wam_adapter as W
@@ -334,6 +335,20 @@ def bundled(plugin):
     assert BUNDLED.is_dir(), f"bundled checkpoint {BUNDLED} is missing (scripts/train_lingbot_push2d.py writes it)"
     assert plugin.bundled_checkpoint("push2d") == str(BUNDLED) and plugin.bundled_checkpoint("tiny") is None
     return plugin.load(str(BUNDLED))
+
+
+def test_push2d_p2_config_is_a_benchmark_config_without_a_bundled_folder(plugin, tmp_path):
+    # the (1, 2, 2)-patch config: 64 tokens per latent frame, the same loop; the one bundled folder names push2d,
+    # so push2d_p2 gets no bundled checkpoint, and a saved push2d_p2 folder loads back as push2d_p2
+    m = plugin.build("push2d_p2", seed=0).eval()
+    assert m.cfg.video_tokens == 2 * 64 == 4 * plugin.build("push2d", seed=0).cfg.video_tokens   # 2 latent frames a chunk
+    assert "push2d_p2" in plugin.benchmark_configs and plugin.bundled_checkpoint("push2d_p2") is None
+    plugin.save(m, tmp_path / "p2")
+    assert plugin.load(str(tmp_path / "p2")).qwc_config == "push2d_p2"
+    with pytest.raises(CheckpointError, match="patch"):
+        plugin.load(str(tmp_path / "p2"), "push2d")
+    r = plugin.push2d_rollout(m, "push_short", [3, 4], max_steps=12)
+    assert r["success"].shape == (2,)
 
 
 @pytest.fixture(scope="module")

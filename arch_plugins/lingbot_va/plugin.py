@@ -53,6 +53,10 @@ CONFIGS = {
                       video_shift=5.0, action_shift=1.0, video_guidance=1.0, action_guidance=1.0, cfg_prob=0.0,
                       train_chunks=3),
 }
+# push2d with the released (1, 2, 2) patch: 64 tokens per latent frame, one token = an 8x8-pixel tile (192 values into
+# 128 dimensions, as Fast-WAM tiny). The (1, 4, 4) model does not read the scene (docs/push2d.md, LingBot-VA); this is
+# the config its retraining uses. Four times the video tokens: about 4x the CPU cost of a rollout.
+CONFIGS["push2d_p2"] = replace(CONFIGS["push2d"], patch=(1, 2, 2))
 
 # (role, submodule path inside a block): roles use the same vocabulary as Fast-WAM so the core can compare archs
 BLOCK_LINEARS = (("self_attn.q", "attn1.to_q"), ("self_attn.k", "attn1.to_k"), ("self_attn.v", "attn1.to_v"),
@@ -394,15 +398,19 @@ class LingBotVAPlugin(ArchPlugin):
         return {"video": lv, "action": la, "total": lw["video"] * lv + lw["action"] * la}
 
     # --- the push2d benchmark (config push2d: 48 x 16 x 16 latents, 2-D actions; qwc/bench/lingbot_adapter.py) ------
-    benchmark_configs = ("push2d",)
+    benchmark_configs = ("push2d", "push2d_p2")
 
     def bundled_checkpoint(self, config):
-        """The folder trained on push2d by scripts/train_lingbot_push2d.py, shipped in the package (released layout)."""
+        """The folder trained on push2d by scripts/train_lingbot_push2d.py, shipped in the package (released layout),
+        for the config its config.json names (one bundled folder; the other push2d config has none)."""
+        import json
         from pathlib import Path
         if config in self.benchmark_configs:
             import qwc
             path = Path(qwc.__file__).resolve().parent / "data" / "lingbot_va_push2d"
-            return str(path) if (path / "transformer" / "config.json").is_file() else None
+            conf = path / "transformer" / "config.json"
+            if conf.is_file() and json.loads(conf.read_text()).get("qwc_config", "push2d") == config:
+                return str(path)
         return None
 
     def _check_benchmark(self, model):

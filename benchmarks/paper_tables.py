@@ -102,7 +102,10 @@ def run_unit(arch: str, recipe: str, seed: int, a) -> dict:
     key = unit_key(arch, recipe, pipe, seed, sha, a)
     cache = Path(a.results) / f"{arch}__{recipe}__s{seed}__{key}.json"
     if cache.exists():
-        return json.loads(cache.read_text())
+        res = json.loads(cache.read_text())
+        # the key holds no code version: a refusal stays cached until the compiler is asked again (--retry-refused)
+        if not (a.retry_refused and res.get("status") == "not compilable"):
+            return res
     res = {"arch": arch, "recipe": recipe, "seed": seed, "pipeline": pipe, "checkpoint": ckpt_desc,
            "checkpoint_sha256": sha, "torch": torch.__version__, "cpu": platform.processor() or platform.machine()}
     t0 = time.time()
@@ -224,6 +227,8 @@ def main(argv=None) -> int:
                     help="evaluate this checkpoint of ARCH instead of the bundled one (repeatable)")
     ap.add_argument("--recipes", default="all", help="comma-separated subset (default: every table row)")
     ap.add_argument("--jobs", type=int, default=1, help="parallel worker processes (one thread each)")
+    ap.add_argument("--retry-refused", action="store_true",
+                    help="compile again the units cached as 'not compilable' (after a compiler change)")
     ap.add_argument("--tables-only", action="store_true", help="render the document from the --results files, run nothing")
     a = ap.parse_args(argv)
     for x in a.checkpoint:

@@ -1,4 +1,5 @@
 """benchmarks/paper_render.py: the tables and ordering notes of docs/results.md follow the cached measurements."""
+import json
 import sys
 from pathlib import Path
 
@@ -73,9 +74,17 @@ def test_driver_stores_units_and_renders_from_them_alone(tmp_path, monkeypatch):
     row = next(x for x in a.splitlines() if "(`quantwams`)" in x and "not run" not in x)
     assert row in b.splitlines()
     assert "seed 42 action: synthetic incumbent" in b
+    # a cached refusal stays until --retry-refused asks the compiler again (the cache key holds no code version)
+    unit = json.loads(units[0].read_text())
+    units[0].write_text(json.dumps({**unit, "status": "not compilable", "error": "PipelineError: stale refusal"}))
+    assert paper_tables.main(args + ["--out", "c.md"]) == 0
+    assert "stale refusal" in (tmp_path / "c.md").read_text()
+    assert paper_tables.main(args + ["--out", "d.md", "--retry-refused"]) == 0
+    assert row in (tmp_path / "d.md").read_text().splitlines()
+    assert json.loads(units[0].read_text())["status"] == "ok"
     units[0].unlink()
-    assert paper_tables.main(args + ["--out", "c.md", "--tables-only"]) == 0
-    assert "(`quantwams`) | - | not run" in (tmp_path / "c.md").read_text()
+    assert paper_tables.main(args + ["--out", "e.md", "--tables-only"]) == 0
+    assert "(`quantwams`) | - | not run" in (tmp_path / "e.md").read_text()
 
 
 def test_partial_seeds_are_not_shown_as_refusals():

@@ -4,7 +4,8 @@
 # (setsid), so the chain can outlast one device command: `start` in one command, `wait` in the next ones.
 #
 #   bash scripts/gpu_chain_push2d.sh start FW_MIN LB_MIN   # training minutes of each (evaluations and DAgger extra;
-#                                                          # LB_MIN 0 skips the LingBot-VA)
+#                                                          # FW_MIN 0 skips the Fast-WAM,
+#                                                          # LB_MIN 0 the LingBot-VA)
 #   bash scripts/gpu_chain_push2d.sh wait SECONDS DEST     # progress until both finished or SECONDS passed, then copy
 #                                                          # what exists (finished or best-so-far) to DEST
 #
@@ -23,7 +24,7 @@ start)
   lim() { python -c "print($1 + 1)"; }
   # shellcheck disable=SC2086
   setsid nohup bash -c "
-    python scripts/train_fastwam_push2d.py --device $dev --threads 8 --budget-minutes $fw --time-limit $(lim "$fw") \
+    [ $fw = 0 ] || python scripts/train_fastwam_push2d.py --device $dev --threads 8 --budget-minutes $fw --time-limit $(lim "$fw") \
       --val-episodes 64 --final-episodes 256 --no-progress $fwa --out $RUNS/fastwam.pt > $RUNS/fastwam.log 2>&1
     [ $lb = 0 ] || python scripts/train_lingbot_push2d.py --device $dev --threads 8 --budget-minutes $lb --time-limit $(lim "$lb") \
       --val-episodes 64 --final-episodes 256 --no-progress $lba --out $RUNS/lingbot_va_push2d \

@@ -403,13 +403,14 @@ class LingBotVAPlugin(ArchPlugin):
     def bundled_checkpoint(self, config):
         """The folder trained on push2d by scripts/train_lingbot_push2d.py, shipped in the package (released layout),
         for the config its config.json names (one bundled folder; the other push2d config has none)."""
-        import json
         from pathlib import Path
         if config in self.benchmark_configs:
             import qwc
             path = Path(qwc.__file__).resolve().parent / "data" / "lingbot_va_push2d"
-            conf = path / "transformer" / "config.json"
-            if conf.is_file() and json.loads(conf.read_text()).get("qwc_config", "push2d") == config:
+            tdir = path / "transformer"
+            # the loader's own resolution: a config.json matching no config is an error, not a guess
+            if (tdir / "config.json").is_file() and ckpt.resolve_config(
+                    ckpt.read_config(str(tdir)), self.configs, None, f"bundled LingBot-VA {tdir}") == config:
                 return str(path)
         return None
 

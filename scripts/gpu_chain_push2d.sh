@@ -13,8 +13,11 @@
 set -u
 cd "$(dirname "$0")/.."
 RUNS=runs/chain
-FW_ARGS=${FW_ARGS:-"--config tiny --init qwc/data/fastwam_push2d.pt --batch 512 --lr 5e-4 --warmup 50 --long-frac 0.8
-  --dagger-rounds 8 --dagger-episodes 384 --demos-short 1000 --demos-long 1000 --evals 8"}
+# the Fast-WAM continues the bundled model; its first DAgger rounds are driven by that model before the first step
+# (a continuation does not inherit its parent's DAgger data) on seeds its parent's rounds did not take
+FW_ARGS=${FW_ARGS:-"--config tiny --init qwc/data/fastwam_push2d.pt --batch 512 --lr 3e-4 --warmup 50 --long-frac 0.8
+  --dagger-before 2 --dagger-rounds 6 --dagger-episodes 384 --dagger-offset 520000 --demos-short 1000
+  --demos-long 1000 --evals 8"}
 # the LingBot-VA from scratch in config push2d_p2: the (1, 4, 4) patch of push2d hides the scene (docs/push2d.md)
 LB_ARGS=${LB_ARGS:-"--config push2d_p2 --batch 256 --lr 1e-3 --warmup 100 --demos-short 3000 --demos-long 3000
   --evals 4 --val-episodes 32 --history-dropout 0.5"}

@@ -75,6 +75,13 @@ def parse_args(argv=None):
                          "training seeds, label every visited state with the expert's chunk and add the examples")
     ap.add_argument("--dagger-episodes", type=int, default=512, help="DAgger trajectories per task and round")
     ap.add_argument("--dagger-noise", default="0.0,0.1", help="noise stds on the driven actions, cycled")
+    ap.add_argument("--dagger-before", type=int, default=0,
+                    help="with --init: this many DAgger rounds driven by the init model before the first step (a "
+                         "continuation does not inherit its parent's DAgger data, and without them its first steps "
+                         "train on demonstrations only); they are in addition to --dagger-rounds")
+    ap.add_argument("--dagger-offset", type=int, default=DAGGER_OFFSET,
+                    help="first training seed of the DAgger rounds (a continuation can take seeds its parent's "
+                         "rounds did not)")
     ap.add_argument("--eval-every", type=int, default=1000)
     ap.add_argument("--evals", type=int, default=0, help="instead of --eval-every: this many evaluations in all")
     ap.add_argument("--define-config", default=None, metavar="JSON",
@@ -237,6 +244,11 @@ def evaluate_val(plugin, model, episodes, execute_steps, progress):
 
 def main(argv=None):
     args = parse_args(argv)
+    if args.dagger_before and not args.init:
+        raise SystemExit("--dagger-before needs --init: the rounds are driven by the init model")
+    if args.dagger_offset < DAGGER_OFFSET:
+        raise SystemExit(f"--dagger-offset {args.dagger_offset} < {DAGGER_OFFSET}: DAgger seeds must stay above the "
+                         "demonstrations' training seeds")
     from qwc.plugins import registry
     torch.set_num_threads(args.threads)
     dev = args.device
@@ -289,11 +301,12 @@ def main(argv=None):
                  f"long {r['push_long']['success']:.3f}")
         model.train()
 
-    dagger, dagger_off = [], DAGGER_OFFSET
+    dagger, dagger_off = [], args.dagger_offset
 
     def dagger_due():
         r = args.dagger_rounds       # evenly spaced over the run, never while the step budget is being calibrated
-        return r > 0 and len(dagger) < r and loop.calibrated and loop.step >= (len(dagger) + 1) * loop.steps // (r + 1)
+        k = len(dagger) - args.dagger_before                 # rounds done during training
+        return r > 0 and k < r and loop.calibrated and loop.step >= (k + 1) * loop.steps // (r + 1)
 
     def do_dagger(step):
         nonlocal dagger_off
@@ -307,6 +320,10 @@ def main(argv=None):
                  f"long {rec['push_long']['driver_success']:.3f}; examples {rec['examples_now']} ({rec['seconds']}s)")
         model.train()
 
+    if args.init:
+        do_eval(0)           # the init is a candidate: a continuation never ends below its parent's validation
+        for _ in range(args.dagger_before):
+            do_dagger(0)
     while loop.running():
         if dagger_due():
             do_dagger(loop.step)
@@ -337,7 +354,7 @@ def main(argv=None):
         "data": {"train_seed_offset": TRAIN_OFFSET, "demos": demo_stats, "examples": sampler.sizes(),
                  "noise_stds": args.noise, "labels": args.labels,
                  "dagger": {"rounds": dagger, "episodes_per_task": args.dagger_episodes, "noise_stds": args.dagger_noise,
-                            "seed_offset": DAGGER_OFFSET}},
+                            "seed_offset": args.dagger_offset, "before_training": args.dagger_before}},
         "final_losses": loop.final_losses(),
         "loss_history": loop.history[::max(1, len(loop.history) // 60)],
         "timing_s": {"demos": round(t_demos, 1), "train": round(t_train, 1),

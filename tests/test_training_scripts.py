@@ -45,6 +45,30 @@ def test_fastwam_script_trains_with_dagger_and_writes_released_layout(tmp_path, 
     assert sum(p.numel() for p in model.parameters()) == meta["parameters"]
 
 
+def test_fastwam_continuation_evaluates_its_init_and_drives_dagger_before_training(tmp_path):
+    mod = _script("train_fastwam_push2d")
+    plugin = registry().arch("fastwam")
+    init = tmp_path / "init.pt"
+    plugin.save(plugin.build("tiny", seed=3), str(init))
+    out = tmp_path / "fw.pt"
+    mod.main(["--config", "tiny", "--threads", "1", "--steps", "4", "--batch", "4", "--warmup", "1",
+              "--demos-short", "1", "--demos-long", "1", "--evals", "1", "--val-episodes", "1", "--init", str(init),
+              "--dagger-before", "1", "--dagger-rounds", "1", "--dagger-episodes", "1",
+              "--dagger-offset", str(mod.DAGGER_OFFSET + 10_000), "--no-progress", "--out", str(out)])
+    meta = json.loads(out.with_suffix(".json").read_text())
+    assert [e["step"] for e in meta["validation"]["history"]] == [0, 4]       # the init itself, then the end
+    rounds = meta["data"]["dagger"]["rounds"]
+    assert [r["step"] for r in rounds] == [0, 2]                                 # one before training, one during it
+    assert rounds[0]["push_short"]["seeds"][0] == mod.DAGGER_OFFSET + 10_000     # seeds from the offset on
+    assert rounds[1]["push_short"]["seeds"][0] > rounds[0]["push_long"]["seeds"][0]
+    assert meta["data"]["dagger"]["before_training"] == 1
+    with pytest.raises(SystemExit, match="--dagger-before needs --init"):
+        mod.main(["--dagger-before", "1", "--out", str(tmp_path / "x.pt")])
+    with pytest.raises(SystemExit, match="--dagger-offset"):
+        mod.main(["--dagger-offset", "5", "--out", str(tmp_path / "x.pt")])
+    assert not (tmp_path / "x.pt").exists()
+
+
 def test_lingbot_script_trains_and_carries_lineage(tmp_path):
     mod = _script("train_lingbot_push2d")
     first = tmp_path / "lb1"

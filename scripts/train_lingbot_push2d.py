@@ -17,7 +17,10 @@ Teacher-forced sequences of ``train_chunks`` consecutive chunks cut at chunk bou
 (:mod:`qwc.bench.lingbot_adapter`): the observed keyframes (every ``action_per_frame`` steps) and the executed actions;
 the clean chunks are scored (they are the expert's own chunk from their state, and their keyframes show it), the noisy
 ones put the states they lead to off the expert's path; sequences that start the episode have chunk 0's frame 0 as
-the clean condition, as the rollout does.
+the clean condition, as the rollout does. ``--dagger-rounds``: during training the EMA model drives a share of the
+chunks of fresh training trajectories in its own loop (:class:`qwc.bench.lingbot_adapter.ModelDriver`, committed with
+what was executed) and the expert the others, which are scored: clean chunks from the states the learner leads to
+(DAgger's mixture of expert and learner, at the granularity of chunks); each round's sequences join the data.
 
 Model and loss: ``LingBotVAPlugin`` (config ``push2d``), ``plugin.loss`` = video + action flow matching (weights 1.0
 each, block-causal teacher-forcing mask). AdamW, linear warmup + cosine decay, gradient clipping, EMA of the weights
@@ -52,6 +55,7 @@ from qwc.bench.training import TrainLoop, make_optimizer  # noqa: E402
 VAL_PROTOCOL_SEED = 7
 TRAIN_OFFSET = W.TRAIN_SEED_OFFSET + 100_000   # above every D_cal draw, and apart from the Fast-WAM demo seeds
 TASKS = ("push_short", "push_long")
+DAGGER_OFFSET = 600_000                        # DAgger rounds' training seeds: above every demo count used
 
 
 def parse_args(argv=None):
@@ -77,6 +81,14 @@ def parse_args(argv=None):
     ap.add_argument("--history-dropout", type=float, default=0.0,
                     help="share of the sequences whose committed-action history is zeroed in the loss (a regulariser "
                          "against copying it: benchmarks/lingbot_history_probe.py)")
+    ap.add_argument("--dagger-rounds", type=int, default=0,
+                    help="DAgger: this many times during training (evenly spaced), collect sequences of fresh training "
+                         "seeds where the EMA model drives a share of the chunks (--dagger-driven) and the expert the "
+                         "others (scored), and add them to the data")
+    ap.add_argument("--dagger-episodes", type=int, default=256, help="DAgger trajectories per task and round")
+    ap.add_argument("--dagger-driven", type=float, default=0.5, help="share of a DAgger trajectory's chunks the model "
+                                                                     "drives")
+    ap.add_argument("--dagger-noise", default="0.0,0.1", help="noise stds on the driven chunks' actions, cycled")
     ap.add_argument("--eval-every", type=int, default=1000)
     ap.add_argument("--evals", type=int, default=0, help="instead of --eval-every: this many evaluations in all")
     ap.add_argument("--val-episodes", type=int, default=32, help="validation episodes per task")
@@ -118,26 +130,59 @@ def make_data(args, geo, pad):
 
 
 class Sampler:
-    """Uniform sampling of sequence starts of each task, tasks mixed by long_frac; frames rendered per batch (CPU) or
-    gathered from per-chunk frames rendered once onto the device (``preload``)."""
+    """Uniform sampling of the sequence starts of each task over all its chunk tables (demonstrations, then one per
+    DAgger round), tasks mixed by long_frac; frames rendered per batch (CPU) or gathered from per-chunk frames rendered
+    once onto the device (``preload``)."""
 
     def __init__(self, tables, long_frac, seed, preload=None):
-        self.tables, self.long_frac = tables, long_frac
+        self.long_frac, self.preload = long_frac, preload
         self.rng = np.random.default_rng([seed, 0x1B])
-        self.frames = {}
-        if preload is not None:
-            for task, d in tables.items():
-                self.frames[task] = torch.from_numpy(L.render_table(d["table"])).to(preload)
+        self.parts = {task: [] for task in TASKS}
+        for task, d in tables.items():
+            self.add(task, d)
+
+    def add(self, task, d):
+        frames = None if self.preload is None else torch.from_numpy(L.render_table(d["table"])).to(self.preload)
+        self.parts[task].append({**d, "frames": frames})
+
+    def sizes(self):
+        return {task: int(sum(len(p["starts"]) for p in parts)) for task, parts in self.parts.items()}
 
     def batch(self, n, cfg, device):
         n_long = int(round(n * self.long_frac))
-        parts = []
+        out = []
         for task, m in (("push_short", n - n_long), ("push_long", n_long)):
-            if m:
-                d = self.tables[task]
-                idx = self.rng.integers(0, len(d["starts"]), m)
-                parts.append(L.sequence_batch(d["table"], d["starts"][idx], cfg, device, self.frames.get(task)))
-        return {k: torch.cat([p[k] for p in parts]) for k in parts[0]}
+            if not m:
+                continue
+            parts = self.parts[task]
+            ends = np.cumsum([len(p["starts"]) for p in parts])
+            idx = self.rng.integers(0, ends[-1], m)
+            which = np.searchsorted(ends, idx, side="right")
+            for j in np.unique(which):
+                p = parts[j]
+                local = idx[which == j] - (ends[j - 1] if j else 0)
+                out.append(L.sequence_batch(p["table"], p["starts"][local], cfg, device, p["frames"]))
+        return {k: torch.cat([p[k] for p in out]) for k in out[0]}
+
+
+def dagger_round(args, plugin, model, geo, pad, sampler, seed_offset):
+    """Sequences of fresh training seeds of both tasks where the model drives a share of the chunks (DAgger at the
+    granularity of chunks; the expert's chunks are scored), added to the sampler. Returns the round's record."""
+    noise = [float(x) for x in args.dagger_noise.split(",")]
+    rec, off = {}, seed_offset
+    for task in TASKS:
+        seeds = train_seeds(args.dagger_episodes, off)
+        off += args.dagger_episodes
+        stds = np.array([noise[i % len(noise)] for i in range(len(seeds))])
+        with torch.no_grad():
+            data = L.collect_sequences(task, seeds, stds, geo, args.dagger_driven, progress=not args.no_progress,
+                                       driver=L.ModelDriver(plugin, model, seed=42))
+        tab = L.chunk_table(data, geo, pad)
+        d = {"table": tab, "starts": L.sequence_starts(tab, pad + 1)}
+        sampler.add(task, d)
+        rec[task] = {"seeds": [int(seeds[0]), int(seeds[-1])], "sequences": int(len(d["starts"])),
+                     "scored_chunks": int(tab["scored"].sum()), "mixture_success": float(data["success"].mean())}
+    return rec, off
 
 
 def evaluate_val(plugin, model, episodes):
@@ -200,7 +245,27 @@ def main(argv=None):
                  f"{r['push_long']['final_dist']:.3f}")
         model.train()
 
+    dagger, dagger_off = [], DAGGER_OFFSET
+
+    def dagger_due():
+        r = args.dagger_rounds       # evenly spaced over the run, never while the step budget is being calibrated
+        return r > 0 and len(dagger) < r and loop.calibrated and loop.step >= (len(dagger) + 1) * loop.steps // (r + 1)
+
+    def do_dagger(step):
+        nonlocal dagger_off
+        td = time.time()
+        with loop.timed("dagger"):
+            ema.eval()
+            rec, dagger_off = dagger_round(args, plugin, ema, geo, cfg.train_chunks - 1, sampler, dagger_off)
+        rec = {"step": step, **rec, "sequences_now": sampler.sizes(), "seconds": round(time.time() - td, 1)}
+        dagger.append(rec)
+        loop.say(f"[dagger step {step}] mixture success short {rec['push_short']['mixture_success']:.3f} long "
+                 f"{rec['push_long']['mixture_success']:.3f}; sequences {rec['sequences_now']} ({rec['seconds']}s)")
+        model.train()
+
     while loop.running():
+        if dagger_due():
+            do_dagger(loop.step)
         batch = sampler.batch(args.batch, cfg, device)
         if args.history_dropout > 0:
             batch["drop_action_history"] = torch.rand(args.batch, generator=gen, device=device) < args.history_dropout
@@ -224,11 +289,15 @@ def main(argv=None):
         "steps": step, "best_step": best["step"], "parameters": sum(p.numel() for p in model.parameters()),
         "data": {"train_seed_offset": TRAIN_OFFSET, "demos": demo_stats, "noise_stds": args.noise,
                  "noisy_chunk_frac": args.noisy_frac,
-                 "sequence_chunks": cfg.train_chunks},
+                 "sequence_chunks": cfg.train_chunks, "sequences": sampler.sizes(),
+                 "dagger": {"rounds": dagger, "episodes_per_task": args.dagger_episodes,
+                            "driven_chunk_frac": args.dagger_driven, "noise_stds": args.dagger_noise,
+                            "seed_offset": DAGGER_OFFSET}},
         "final_losses": loop.final_losses(),
         "loss_history": loop.history[::max(1, len(loop.history) // 60)],
         "timing_s": {"data": round(t_demos, 1), "train": round(t_train, 1),
-                     "eval": round(loop.phases.get("eval", 0.0), 1), "total": round(time.time() - t_start, 1)},
+                     "eval": round(loop.phases.get("eval", 0.0), 1), "dagger": round(loop.phases.get("dagger", 0.0), 1),
+                     "total": round(time.time() - t_start, 1)},
         "validation": {"protocol_seed": VAL_PROTOCOL_SEED, "role": "val", "episodes_per_task": args.val_episodes,
                        "history": evals, "best": best["val"]},
         "adapter": {"action_scale": W.ACTION_SCALE, "context_seed": W.CONTEXT_SEED, "space_to_depth": W.SPACE_TO_DEPTH,

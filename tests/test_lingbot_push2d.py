@@ -214,6 +214,71 @@ def test_cache_over_many_chunks(plugin, model, demo):
 
 # --- training data ---------------------------------------------------------------------------------------------------
 
+def test_dagger_sequences_with_every_chunk_driven_are_the_models_own_rollout(plugin, model):
+    """noisy_frac 1, no noise: every chunk is the learner's, committed as executed, so the collected trajectories are
+    its released closed loop's (same noise seed), chunk for chunk."""
+    geo = L.geometry(model)
+    seeds = [W.TRAIN_SEED_OFFSET + 11, W.TRAIN_SEED_OFFSET + 12]
+    d = L.collect_sequences("push_short", seeds, 0.0, geo, noisy_frac=1.0, driver=L.ModelDriver(plugin, model, 42))
+    assert all(x.all() for x in d["noisy"])            # every chunk driven: history only
+    r = L.closed_loop(plugin, model, "push_short", seeds, seed=42)
+    assert np.array_equal(d["length"], r["steps"])
+    final = np.stack([st[-1] for st in d["states"]])
+    goal_d = np.linalg.norm(final[:, 2:4] - d["goals"][:, 0], axis=1)
+    assert np.allclose(goal_d, r["final_dists"][:, 0], atol=1e-4), (goal_d, r["final_dists"])
+    assert not np.allclose(d["actions"][0][:16], d["actions"][1][:16])    # the driver's actions, per episode
+
+
+def test_dagger_sequences_mix_expert_and_driver_chunks(plugin, model):
+    """The driver's chunks are executed on the noisy chunks, the expert's on the others; the driver is committed the
+    keyframes and the actions that were executed, expert chunks included."""
+    from qwc.bench.push2d import expert_action
+    geo = L.geometry(model)
+
+    class Recorder(L.ModelDriver):
+        def __init__(self):
+            super().__init__(plugin, model, 42)
+            self.chunks, self.commits = [], []
+
+        def _sample(self):
+            out = super()._sample()
+            self.chunks.append(out)
+            return out
+
+        def next(self, keyframes, executed):
+            self.commits.append((keyframes, executed))
+            return super().next(keyframes, executed)
+
+    drv = Recorder()
+    seeds = [W.TRAIN_SEED_OFFSET + 21, W.TRAIN_SEED_OFFSET + 22]
+    d = L.collect_sequences("push_long", seeds, 0.0, geo, noisy_frac=0.5, driver=drv)
+    for i in range(2):
+        nz = d["noisy"][i]
+        assert nz.any() and not nz.all()
+        for c in range(len(nz)):
+            t0 = geo.call_time(c)
+            k = geo.executed(c)
+            got = d["actions"][i][t0:t0 + k]
+            if nz[c]:
+                want = P2._clip_norm(drv.chunks[c][i][:len(got)])
+                assert np.allclose(got, want, atol=1e-6), c
+            else:
+                st = P2.initial_states([seeds[i]], "push_long")
+                for a in d["actions"][i][:t0]:
+                    st = P2.step_state(st, a[None].astype(np.float64))
+                assert np.allclose(expert_action(st)[0], got[0], atol=1e-3), c
+    # the commit of chunk c-1: its keyframes (rendered states at its frame times) and its executed slots
+    c = 3
+    kf, ex = drv.commits[c - 1]
+    st = d["states"][0][geo.frame_times(c - 1)]
+    want = L._render_states(st, np.repeat(d["goals"][0][None], len(st), 0))
+    assert np.array_equal(kf[0], want)
+    steps = geo.slot_steps(c - 1)
+    assert np.allclose(ex[0], d["actions"][0][steps], atol=1e-7)
+    with pytest.raises(ValueError, match="keyframes"):
+        drv.next(kf[:, :1], ex)
+
+
 def test_training_sequences(plugin, model):
     geo = L.geometry(model)
     cfg = model.cfg

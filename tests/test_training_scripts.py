@@ -10,6 +10,7 @@ import pytest
 import torch
 
 from qwc.bench import training as T
+from qwc.bench.push2d.roles import TRAIN_SEED_BASE as P2_BASE
 from qwc.plugins import registry
 
 SCRIPTS = Path(__file__).resolve().parents[1] / "scripts"
@@ -84,6 +85,24 @@ def test_lingbot_script_trains_and_carries_lineage(tmp_path):
     assert [s["init"] for s in meta2["lineage"]] == [None, str(first)]     # the --init folder's lineage carried on
     assert meta2["args"]["history_dropout"] == 0.5
     registry().arch("lingbot_va").load(str(second))
+
+
+def test_lingbot_script_dagger_round_adds_model_driven_sequences(tmp_path):
+    mod = _script("train_lingbot_push2d")
+    out = tmp_path / "lb"
+    mod.main(["--threads", "1", "--steps", "4", "--batch", "2", "--warmup", "1", "--demos-short", "1",
+              "--demos-long", "1", "--evals", "1", "--val-episodes", "1", "--no-progress", "--dagger-rounds", "1",
+              "--dagger-episodes", "2", "--dagger-driven", "0.5", "--out", str(out)])
+    meta = json.loads((tmp_path / "lb.json").read_text())
+    dg = meta["data"]["dagger"]
+    assert len(dg["rounds"]) == 1 and dg["rounds"][0]["step"] == 2 and dg["driven_chunk_frac"] == 0.5
+    r = dg["rounds"][0]
+    assert r["push_short"]["seeds"] == [mod.DAGGER_OFFSET + P2_BASE, mod.DAGGER_OFFSET + P2_BASE + 1]
+    assert r["push_long"]["seeds"][0] == mod.DAGGER_OFFSET + P2_BASE + 2
+    demo = meta["data"]["demos"]
+    for task in ("push_short", "push_long"):      # the round's sequences are in the sampler beside the demos'
+        assert r[task]["sequences"] > 0 and r[task]["scored_chunks"] > 0
+        assert meta["data"]["sequences"][task] == demo[task]["sequences"] + r[task]["sequences"]
 
 
 def test_metaworld_script_trains(tmp_path):

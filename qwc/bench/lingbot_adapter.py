@@ -40,7 +40,8 @@ import torch
 from . import wam_adapter as W
 from .push2d import IMG, data_roles, get_task, render, rollout
 
-__all__ = ["ChunkGeometry", "geometry", "rollout_kwargs", "ClosedLoopPolicy", "closed_loop", "collect_sequences",
+__all__ = ["ChunkGeometry", "geometry", "rollout_kwargs", "ClosedLoopPolicy", "closed_loop", "ModelDriver",
+           "collect_sequences",
            "chunk_table", "render_table", "sequence_starts", "sequence_rows", "sequence_batch", "teacher_forced_chunks",
            "held_out_chunks", "calibration_set"]
 
@@ -180,14 +181,59 @@ def _snap(st) -> np.ndarray:
     return np.concatenate([st.agent, st.pucks.reshape(len(st.agent), -1)], axis=1).astype(np.float32)
 
 
+class ModelDriver:
+    """The learner driving :func:`collect_sequences` (DAgger): LingBot-VA's released loop, except that what is
+    committed after a chunk is what the env *executed* (the expert's actions on the chunks the expert ran), so its
+    cache always holds the true history of the episode, as it does in a rollout of its own.
+
+    ``start(image, task_id)`` samples chunk 0 from the first observations; ``next(keyframes, executed)`` commits the
+    previous chunk (keyframes uint8 [B, F, 64, 64, 3], executed env actions [B, A, 2] in its slots, chunk 0's
+    condition slots zero) and samples the next. Both return the chunk's executed slots in env units [B, n, 2]."""
+
+    def __init__(self, plugin, model, seed: int = 42):
+        self.plugin, self.model, self.seed = plugin, model, int(seed)
+        self.geo = geometry(model)
+        self.state = None
+
+    @torch.no_grad()
+    def _sample(self) -> np.ndarray:
+        actions, _ = self.state.infer_chunk(self.model)
+        out = actions[:, self.geo.actions - self.geo.executed(self.state.chunk):]
+        return W.denormalize_actions(out).double().cpu().numpy()
+
+    def start(self, image: np.ndarray, task_id) -> np.ndarray:
+        dev = W._model_device(self.model)
+        lat = W.encode_frames(image).to(dev)
+        ctx = W.contexts_for(np.full(len(image), int(task_id), np.int64), self.model.cfg).to(dev)
+        self.state = self.plugin.start_rollout(self.model, {"latent": lat, "context": ctx}, seed=self.seed)
+        return self._sample()
+
+    def next(self, keyframes: np.ndarray, executed: np.ndarray) -> np.ndarray:
+        if self.state is None:
+            raise RuntimeError("ModelDriver.next before start")
+        g = self.geo
+        if keyframes.shape[1:] != (g.frame_chunk, IMG, IMG, 3) or executed.shape[1:] != (g.actions, 2):
+            raise ValueError(f"ModelDriver.next: keyframes [B, {g.frame_chunk}, {IMG}, {IMG}, 3] and executed "
+                             f"[B, {g.actions}, 2] expected, got {keyframes.shape} and {executed.shape}")
+        dev = W._model_device(self.model)
+        self.state.commit(self.model, W.encode_frames(keyframes).to(dev),
+                          W.normalize_actions(executed.astype(np.float32)).to(dev))
+        return self._sample()
+
+
 def collect_sequences(task, seeds: Sequence[int], noise_std, geo: ChunkGeometry, noisy_frac: float = 0.5,
-                      progress: bool = False) -> dict:
+                      progress: bool = False, driver: Optional[ModelDriver] = None) -> dict:
     """Trajectories of ``seeds`` under chunk-granular DART: chunk c (the steps from its call time on that it executes)
     is noisy with probability ``noisy_frac`` where the trajectory's ``noise_std`` > 0 (every action = expert action +
     N(0, noise_std^2), norm-clipped), else clean (the expert's own actions). Seeded per trajectory (the noise streams of
     :func:`qwc.bench.demos.collect_demos`). Returns per trajectory ``states`` [L+1, 2+2K] (agent xy, puck xys at env
     steps 0..L), ``actions`` [L, 2] (executed, env units), ``noisy`` [n_c] bool (per chunk sampled inside the episode),
-    and ``goals`` [N, K, 2], ``length`` [N], ``success`` [N], ``seeds``, ``task``, ``task_id``."""
+    and ``goals`` [N, K, 2], ``length`` [N], ``success`` [N], ``seeds``, ``task``, ``task_id``.
+
+    With a ``driver`` (:class:`ModelDriver`, DAgger at the granularity of chunks, i.e. the original DAgger's mixture of
+    the expert and the learner): a noisy chunk is executed by the driver (its chunk, plus the trajectory's noise where
+    ``noise_std`` > 0) with probability ``noisy_frac`` whatever the noise std, so the clean chunks that are scored start
+    from states the learner led to. The driver is called on the whole batch at every chunk's call time."""
     from .demos import _NOISE_TAG
     from .push2d import _clip_norm, expert_action, initial_states, step_state
     spec = get_task(task)
@@ -196,21 +242,35 @@ def collect_sequences(task, seeds: Sequence[int], noise_std, geo: ChunkGeometry,
     noise = np.broadcast_to(np.asarray(noise_std, np.float64), (n,)).copy()
     rngs = [np.random.default_rng([s, _NOISE_TAG]) for s in seeds]
     n_max = geo.chunks_for(spec.max_steps)
-    noisy = np.stack([(r.random(n_max) < noisy_frac) & (sd > 0) for r, sd in zip(rngs, noise)])   # [N, chunks]
+    noisy = np.stack([(r.random(n_max) < noisy_frac) & (sd > 0 or driver is not None)
+                      for r, sd in zip(rngs, noise)])   # [N, chunks]
     state = initial_states(seeds, spec)
     states, acts = [_snap(state)], []
     c = 0
     bar = None
     if progress:
         from tqdm import tqdm
-        bar = tqdm(total=spec.max_steps, desc=f"lingbot sequences {spec.name} N={n}", leave=False)
+        bar = tqdm(total=spec.max_steps, desc=f"lingbot sequences {spec.name} N={n}"
+                   + (" (DAgger)" if driver is not None else ""), leave=False)
+    if driver is not None:
+        chunk = driver.start(render(state.agent, state.pucks, state.goals), spec.task_id)
     t = 0
     while t < spec.max_steps and not state.done.all():
         if c + 1 < n_max and t == geo.call_time(c + 1):
             c += 1
+            if driver is not None:      # commit chunk c-1 as observed and executed, sample chunk c
+                S = np.stack(states, 1)
+                kf = _render_states(S[:, geo.frame_times(c - 1)],
+                                    np.repeat(state.goals[:, None], geo.frame_chunk, axis=1))
+                ex = np.zeros((n, geo.actions, 2))
+                steps = geo.slot_steps(c - 1)
+                ok = steps >= 0
+                ex[:, ok] = np.stack(acts, 1)[:, steps[ok]]
+                chunk = driver.next(kf, ex)
         label = expert_action(state)
         eps = np.stack([r.standard_normal(2) for r in rngs])
-        a = np.where(noisy[:, c:c + 1], _clip_norm(label + noise[:, None] * eps), label)
+        base = label if driver is None else np.where(noisy[:, c:c + 1], chunk[:, t - geo.call_time(c)], label)
+        a = np.where(noisy[:, c:c + 1], _clip_norm(base + noise[:, None] * eps), label)
         a = np.where(state.done[:, None], 0.0, a)          # finished episodes stand still (and are frozen anyway)
         state = step_state(state, a)
         states.append(_snap(state))

@@ -19,9 +19,9 @@ FW_ARGS=${FW_ARGS:-"--config tiny --init qwc/data/fastwam_push2d.pt --batch 512 
   --dagger-before 2 --dagger-rounds 6 --dagger-episodes 384 --dagger-offset 520000 --demos-short 1000
   --demos-long 1000 --evals 8"}
 # the LingBot-VA from scratch in config push2d_p2: the (1, 4, 4) patch of push2d hides the scene (docs/push2d.md);
-# chunk-level DAgger (the model drives half the chunks, the expert's are scored), as DAgger made the Fast-WAM
+# chunk-level DAgger (the model drives half the chunks, the expert's are scored) over the last 60% of the steps
 LB_ARGS=${LB_ARGS:-"--config push2d_p2 --batch 256 --lr 1e-3 --warmup 100 --demos-short 3000 --demos-long 3000
-  --evals 4 --val-episodes 32 --history-dropout 0.5 --dagger-rounds 4 --dagger-episodes 256"}
+  --evals 4 --val-episodes 32 --history-dropout 0.5 --dagger-rounds 3 --dagger-episodes 256 --dagger-from 0.4"}
 case "$1" in
 start)
   fw=$2; lb=$3; mkdir -p $RUNS; rm -f $RUNS/done

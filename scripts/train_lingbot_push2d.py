@@ -89,6 +89,9 @@ def parse_args(argv=None):
     ap.add_argument("--dagger-driven", type=float, default=0.5, help="share of a DAgger trajectory's chunks the model "
                                                                      "drives")
     ap.add_argument("--dagger-noise", default="0.0,0.1", help="noise stds on the driven chunks' actions, cycled")
+    ap.add_argument("--dagger-from", type=float, default=0.0,
+                    help="the rounds are evenly spaced over this fraction of the steps to the end (a model that "
+                         "cannot act yet drives states no better than noise; docs/push2d.md)")
     ap.add_argument("--eval-every", type=int, default=1000)
     ap.add_argument("--evals", type=int, default=0, help="instead of --eval-every: this many evaluations in all")
     ap.add_argument("--val-episodes", type=int, default=32, help="validation episodes per task")
@@ -197,6 +200,8 @@ def evaluate_val(plugin, model, episodes):
 
 def main(argv=None):
     args = parse_args(argv)
+    if not 0.0 <= args.dagger_from < 1.0:
+        raise SystemExit(f"--dagger-from {args.dagger_from}: a fraction of the steps in [0, 1)")
     from qwc.plugins import registry
     torch.set_num_threads(args.threads)
     dev = "cuda" if args.device == "auto" and torch.cuda.is_available() else args.device
@@ -248,8 +253,10 @@ def main(argv=None):
     dagger, dagger_off = [], DAGGER_OFFSET
 
     def dagger_due():
-        r = args.dagger_rounds       # evenly spaced over the run, never while the step budget is being calibrated
-        return r > 0 and len(dagger) < r and loop.calibrated and loop.step >= (len(dagger) + 1) * loop.steps // (r + 1)
+        r = args.dagger_rounds       # evenly spaced from --dagger-from on, never while the step budget is calibrated
+        s0 = int(args.dagger_from * loop.steps)
+        return (r > 0 and len(dagger) < r and loop.calibrated
+                and loop.step >= s0 + (len(dagger) + 1) * (loop.steps - s0) // (r + 1))
 
     def do_dagger(step):
         nonlocal dagger_off
@@ -292,6 +299,7 @@ def main(argv=None):
                  "sequence_chunks": cfg.train_chunks, "sequences": sampler.sizes(),
                  "dagger": {"rounds": dagger, "episodes_per_task": args.dagger_episodes,
                             "driven_chunk_frac": args.dagger_driven, "noise_stds": args.dagger_noise,
+                            "from_frac": args.dagger_from,
                             "seed_offset": DAGGER_OFFSET}},
         "final_losses": loop.final_losses(),
         "loss_history": loop.history[::max(1, len(loop.history) // 60)],

@@ -103,6 +103,14 @@ def test_lingbot_script_dagger_round_adds_model_driven_sequences(tmp_path):
     for task in ("push_short", "push_long"):      # the round's sequences are in the sampler beside the demos'
         assert r[task]["sequences"] > 0 and r[task]["scored_chunks"] > 0
         assert meta["data"]["sequences"][task] == demo[task]["sequences"] + r[task]["sequences"]
+    late = tmp_path / "late"
+    mod.main(["--threads", "1", "--steps", "8", "--batch", "2", "--warmup", "1", "--demos-short", "1",
+              "--demos-long", "1", "--evals", "1", "--val-episodes", "1", "--no-progress", "--dagger-rounds", "1",
+              "--dagger-episodes", "1", "--dagger-from", "0.5", "--out", str(late)])
+    rounds = json.loads((tmp_path / "late.json").read_text())["data"]["dagger"]["rounds"]
+    assert [x["step"] for x in rounds] == [6]          # halfway through the second half
+    with pytest.raises(SystemExit, match="--dagger-from"):
+        mod.main(["--dagger-from", "1.0", "--out", str(tmp_path / "x")])
 
 
 def test_metaworld_script_trains(tmp_path):

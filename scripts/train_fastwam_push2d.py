@@ -303,11 +303,6 @@ def main(argv=None):
 
     dagger, dagger_off = [], args.dagger_offset
 
-    def dagger_due():
-        r = args.dagger_rounds       # evenly spaced over the run, never while the step budget is being calibrated
-        k = len(dagger) - args.dagger_before                 # rounds done during training
-        return r > 0 and k < r and loop.calibrated and loop.step >= (k + 1) * loop.steps // (r + 1)
-
     def do_dagger(step):
         nonlocal dagger_off
         td = time.time()
@@ -325,7 +320,7 @@ def main(argv=None):
         for _ in range(args.dagger_before):
             do_dagger(0)
     while loop.running():
-        if dagger_due():
+        if loop.round_due(len(dagger) - args.dagger_before, args.dagger_rounds):   # the rounds during training
             do_dagger(loop.step)
         batch = W.training_batch(sampler.batch(args.batch), cfg, device)
         losses = plugin.loss(model, batch, generator=gen)

@@ -252,12 +252,6 @@ def main(argv=None):
 
     dagger, dagger_off = [], DAGGER_OFFSET
 
-    def dagger_due():
-        r = args.dagger_rounds       # evenly spaced from --dagger-from on, never while the step budget is calibrated
-        s0 = int(args.dagger_from * loop.steps)
-        return (r > 0 and len(dagger) < r and loop.calibrated
-                and loop.step >= s0 + (len(dagger) + 1) * (loop.steps - s0) // (r + 1))
-
     def do_dagger(step):
         nonlocal dagger_off
         td = time.time()
@@ -271,7 +265,7 @@ def main(argv=None):
         model.train()
 
     while loop.running():
-        if dagger_due():
+        if loop.round_due(len(dagger), args.dagger_rounds, args.dagger_from):
             do_dagger(loop.step)
         batch = sampler.batch(args.batch, cfg, device)
         if args.history_dropout > 0:

@@ -259,17 +259,16 @@ def collect_sequences(task, seeds: Sequence[int], noise_std, geo: ChunkGeometry,
         if c + 1 < n_max and t == geo.call_time(c + 1):
             c += 1
             if driver is not None:      # commit chunk c-1 as observed and executed, sample chunk c
-                S = np.stack(states, 1)
-                kf = _render_states(S[:, geo.frame_times(c - 1)],
+                kf = _render_states(np.stack([states[k] for k in geo.frame_times(c - 1)], 1),
                                     np.repeat(state.goals[:, None], geo.frame_chunk, axis=1))
                 ex = np.zeros((n, geo.actions, 2))
                 steps = geo.slot_steps(c - 1)
                 ok = steps >= 0
-                ex[:, ok] = np.stack(acts, 1)[:, steps[ok]]
+                ex[:, ok] = np.stack([acts[k] for k in steps[ok]], 1)
                 chunk = driver.next(kf, ex)
         label = expert_action(state)
         eps = np.stack([r.standard_normal(2) for r in rngs])
-        base = label if driver is None else np.where(noisy[:, c:c + 1], chunk[:, t - geo.call_time(c)], label)
+        base = label if driver is None else chunk[:, t - geo.call_time(c)]      # what a noisy chunk perturbs
         a = np.where(noisy[:, c:c + 1], _clip_norm(base + noise[:, None] * eps), label)
         a = np.where(state.done[:, None], 0.0, a)          # finished episodes stand still (and are frozen anyway)
         state = step_state(state, a)

@@ -140,6 +140,13 @@ class TrainLoop:
             ema_update(ema, model, ema_decay, self.step)
         self.step_done({k: v.detach() for k, v in losses.items()}, gn, rate)
 
+    def round_due(self, done: int, rounds: int, from_frac: float = 0.0) -> bool:
+        """Whether round ``done + 1`` of ``rounds`` (e.g. DAgger) is due: the rounds are evenly spaced over the steps
+        from ``from_frac`` of the run to its end, never while the budget is being calibrated."""
+        s0 = int(from_frac * self.steps)
+        return (0 <= done < rounds and self.calibrated
+                and self.step >= s0 + (done + 1) * (self.steps - s0) // (rounds + 1))
+
     def eval_due(self) -> bool:
         s = self.step
         return (self.calibrated and s > (self.calibrate_steps if self.budget else 0) and s % self.eval_every == 0

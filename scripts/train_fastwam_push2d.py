@@ -40,7 +40,7 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
 from qwc.bench import wam_adapter as W  # noqa: E402
-from qwc.bench.training import TrainLoop, make_optimizer  # noqa: E402
+from qwc.bench.training import TrainLoop, cuda_matmul_precision, make_optimizer  # noqa: E402
 from qwc.bench.demos import collect_demos  # noqa: E402
 from qwc.bench.push2d import data_roles, rollout, train_seeds  # noqa: E402
 
@@ -53,6 +53,9 @@ def parse_args(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--config", default="tiny")
     ap.add_argument("--device", default="cpu", help="cpu, cuda, cuda:1, ... (auto: cuda if available)")
+    ap.add_argument("--matmul-precision", default="high", choices=("highest", "high", "medium"),
+                    help="CUDA fp32 matmuls: high allows TF32 for training and validation (the final test evaluation "
+                         "runs at highest); CPU runs always use highest")
     ap.add_argument("--threads", type=int, default=2, help="torch CPU threads")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--steps", type=int, default=3000)
@@ -255,6 +258,7 @@ def main(argv=None):
     if dev == "auto":
         dev = "cuda" if torch.cuda.is_available() else "cpu"
     device = torch.device(dev)
+    matmul_precision = cuda_matmul_precision(device, args.matmul_precision)
     torch.manual_seed(args.seed)
     np.random.seed(args.seed)
     plugin = registry().arch("fastwam")
@@ -344,6 +348,7 @@ def main(argv=None):
         "arch": "fastwam", "config": args.config, "config_fields": {k: (list(v) if isinstance(v, tuple) else v)
                                                                      for k, v in cfg.__dict__.items()},
         "args": vars(args), "seed": args.seed, "device": str(device), "threads": args.threads,
+        "matmul_precision": matmul_precision,
         "torch": torch.__version__, "python": platform.python_version(), "machine": platform.machine(),
         "steps": steps_done, "best_step": best["step"], "parameters": sum(p.numel() for p in model.parameters()),
         "data": {"train_seed_offset": TRAIN_OFFSET, "demos": demo_stats, "examples": sampler.sizes(),
@@ -362,6 +367,7 @@ def main(argv=None):
     if args.final_episodes:
         from qwc.evaluate import evaluate, format_table
         te = time.time()
+        cuda_matmul_precision(device, "highest")    # the test in full fp32, comparable with the CPU's
         fp = plugin.load(args.out).to(device)
         res = [evaluate(fp, plugin, t, args.final_episodes, execute_steps=args.execute_steps,
                         progress=not args.no_progress, keep_outcomes=False) for t in ("push_short", "push_long")]

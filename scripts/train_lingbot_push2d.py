@@ -50,7 +50,7 @@ import torch  # noqa: E402
 from qwc.bench import lingbot_adapter as L  # noqa: E402
 from qwc.bench import wam_adapter as W  # noqa: E402
 from qwc.bench.push2d import data_roles, train_seeds  # noqa: E402
-from qwc.bench.training import TrainLoop, make_optimizer  # noqa: E402
+from qwc.bench.training import TrainLoop, cuda_matmul_precision, make_optimizer  # noqa: E402
 
 VAL_PROTOCOL_SEED = 7
 TRAIN_OFFSET = W.TRAIN_SEED_OFFSET + 100_000   # above every D_cal draw, and apart from the Fast-WAM demo seeds
@@ -62,6 +62,9 @@ def parse_args(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--config", default="push2d")
     ap.add_argument("--device", default="cpu", help="cpu, cuda, cuda:1, ... (auto: cuda if available)")
+    ap.add_argument("--matmul-precision", default="high", choices=("highest", "high", "medium"),
+                    help="CUDA fp32 matmuls: high allows TF32 for training and validation (the final test evaluation "
+                         "runs at highest); CPU runs always use highest")
     ap.add_argument("--threads", type=int, default=1, help="torch CPU threads")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--steps", type=int, default=3000)
@@ -207,6 +210,7 @@ def main(argv=None):
     dev = "cuda" if args.device == "auto" and torch.cuda.is_available() else args.device
     dev = "cpu" if dev == "auto" else dev
     device = torch.device(dev)
+    matmul_precision = cuda_matmul_precision(device, args.matmul_precision)
     torch.manual_seed(args.seed)
     plugin = registry().arch("lingbot_va")
     cfg = plugin.get_config(args.config)
@@ -285,8 +289,8 @@ def main(argv=None):
         "command": "python " + " ".join([os.path.relpath(__file__)] + (sys.argv[1:] if argv is None else list(argv))),
         "arch": "lingbot_va", "config": args.config,
         "config_fields": {k: (list(v) if isinstance(v, tuple) else v) for k, v in cfg.__dict__.items()},
-        "args": vars(args), "device": str(device), "threads": args.threads, "torch": torch.__version__,
-        "python": platform.python_version(), "machine": platform.machine(),
+        "args": vars(args), "device": str(device), "threads": args.threads, "matmul_precision": matmul_precision,
+        "torch": torch.__version__, "python": platform.python_version(), "machine": platform.machine(),
         "steps": step, "best_step": best["step"], "parameters": sum(p.numel() for p in model.parameters()),
         "data": {"train_seed_offset": TRAIN_OFFSET, "demos": demo_stats, "noise_stds": args.noise,
                  "noisy_chunk_frac": args.noisy_frac,
@@ -318,6 +322,7 @@ def main(argv=None):
     if args.final_episodes:
         from qwc.evaluate import evaluate, format_table
         te = time.time()
+        cuda_matmul_precision(device, "highest")    # the test in full fp32, comparable with the CPU's
         fp = plugin.load(args.out).to(device)
         res = [evaluate(fp, plugin, t, args.final_episodes, progress=not args.no_progress, keep_outcomes=False)
                for t in TASKS]

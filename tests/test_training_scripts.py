@@ -44,6 +44,7 @@ def test_fastwam_script_trains_with_dagger_and_writes_released_layout(tmp_path, 
     best = [e for e in meta["validation"]["history"] if e["step"] == meta["best_step"]]
     assert best and meta["validation"]["best"]["push_short"]["success"] == best[-1]["push_short"]
     assert sum(p.numel() for p in model.parameters()) == meta["parameters"]
+    assert meta["matmul_precision"] == "highest"        # a CPU run ignores the default TF32 request
 
 
 def test_fastwam_continuation_evaluates_its_init_and_drives_dagger_before_training(tmp_path):
@@ -149,3 +150,11 @@ def test_train_loop_budget_evals_time_limit_and_best():
         clock[0] += 1.0
         limited.step_done({"total": 1.0}, grad_norm=0.0, lr=0.0)
     assert limited.step == 7 and limited.stopped_by_time      # stops once more than 6 s of training have passed
+
+
+def test_cuda_matmul_precision_leaves_cpu_runs_in_full_fp32():
+    before = torch.get_float32_matmul_precision()
+    assert T.cuda_matmul_precision(torch.device("cpu"), "high") == "highest"
+    assert torch.get_float32_matmul_precision() == before
+    with pytest.raises(ValueError, match="'tf32'"):
+        T.cuda_matmul_precision(torch.device("cpu"), "tf32")

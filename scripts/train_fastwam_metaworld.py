@@ -21,7 +21,6 @@ saved with ``plugin.save`` to ``--out`` with a metadata JSON (command, timing, l
 from __future__ import annotations
 
 import argparse
-import copy
 import json
 import os
 import platform
@@ -34,7 +33,7 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
 from qwc.bench import metaworld_wam as M  # noqa: E402
-from qwc.bench.training import TrainLoop, make_optimizer  # noqa: E402
+from qwc.bench.training import TrainLoop, build_for_training  # noqa: E402
 
 
 def parse_args(argv=None):
@@ -93,11 +92,8 @@ def main(argv=None):
     print(f"demos ({t_demos:.0f}s): {demo_stats}", flush=True)
     rng = np.random.default_rng([args.seed, 0x5A])
 
-    model = plugin.build(args.config, seed=args.seed).train()
-    ema = copy.deepcopy(model).eval().requires_grad_(False) if args.ema > 0 else model
-    opt = make_optimizer(model, args.lr, args.weight_decay)
-
-    gen = torch.Generator().manual_seed(args.seed * 7919 + 1)
+    model, ema, opt, gen = build_for_training(plugin, args.config, torch.device("cpu"), seed=args.seed, lr=args.lr,
+                                              weight_decay=args.weight_decay, ema=args.ema)
     val_seeds = M.seeds_for("val", args.val_episodes)
     loop = TrainLoop(args.steps, budget_minutes=args.budget_minutes, calibrate_steps=30, evals=max(args.evals, 1),
                      hist_every=25)

@@ -27,7 +27,6 @@ the measured validation success.
 from __future__ import annotations
 
 import argparse
-import copy
 import json
 import os
 import platform
@@ -40,7 +39,7 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
 from qwc.bench import wam_adapter as W  # noqa: E402
-from qwc.bench.training import TrainLoop, cuda_matmul_precision, make_optimizer  # noqa: E402
+from qwc.bench.training import TrainLoop, build_for_training, cuda_matmul_precision, resolve_device  # noqa: E402
 from qwc.bench.demos import collect_demos  # noqa: E402
 from qwc.bench.push2d import data_roles, rollout, train_seeds  # noqa: E402
 
@@ -254,10 +253,7 @@ def main(argv=None):
                          "demonstrations' training seeds")
     from qwc.plugins import registry
     torch.set_num_threads(args.threads)
-    dev = args.device
-    if dev == "auto":
-        dev = "cuda" if torch.cuda.is_available() else "cpu"
-    device = torch.device(dev)
+    device = resolve_device(args.device)
     matmul_precision = cuda_matmul_precision(device, args.matmul_precision)
     torch.manual_seed(args.seed)
     np.random.seed(args.seed)
@@ -276,11 +272,8 @@ def main(argv=None):
     t_demos = time.time() - t0
     print(f"demos ({t_demos:.0f}s): {demo_stats}; examples {sampler.sizes()}", flush=True)
 
-    model = plugin.load(args.init, args.config) if args.init else plugin.build(args.config, seed=args.seed)
-    model = model.to(device).train()
-    ema = copy.deepcopy(model).eval().requires_grad_(False) if args.ema > 0 else model
-    opt = make_optimizer(model, args.lr, args.weight_decay)
-    gen = torch.Generator(device=device).manual_seed(args.seed * 7919 + 1)
+    model, ema, opt, gen = build_for_training(plugin, args.config, device, seed=args.seed, lr=args.lr,
+                                              weight_decay=args.weight_decay, ema=args.ema, init=args.init)
     loop = TrainLoop(args.steps, budget_minutes=args.budget_minutes, calibrate_steps=100, evals=args.evals,
                      eval_every=args.eval_every, time_limit_minutes=args.time_limit, hist_every=50,
                      progress_desc=None if args.no_progress else "train fastwam push2d")

@@ -35,7 +35,6 @@ beside it records the command, config, data, steps, losses, timing and the valid
 from __future__ import annotations
 
 import argparse
-import copy
 import json
 import os
 import platform
@@ -50,7 +49,7 @@ import torch  # noqa: E402
 from qwc.bench import lingbot_adapter as L  # noqa: E402
 from qwc.bench import wam_adapter as W  # noqa: E402
 from qwc.bench.push2d import data_roles, train_seeds  # noqa: E402
-from qwc.bench.training import TrainLoop, cuda_matmul_precision, make_optimizer  # noqa: E402
+from qwc.bench.training import TrainLoop, build_for_training, cuda_matmul_precision, resolve_device  # noqa: E402
 
 VAL_PROTOCOL_SEED = 7
 TRAIN_OFFSET = W.TRAIN_SEED_OFFSET + 100_000   # above every D_cal draw, and apart from the Fast-WAM demo seeds
@@ -207,9 +206,7 @@ def main(argv=None):
         raise SystemExit(f"--dagger-from {args.dagger_from}: a fraction of the steps in [0, 1)")
     from qwc.plugins import registry
     torch.set_num_threads(args.threads)
-    dev = "cuda" if args.device == "auto" and torch.cuda.is_available() else args.device
-    dev = "cpu" if dev == "auto" else dev
-    device = torch.device(dev)
+    device = resolve_device(args.device)
     matmul_precision = cuda_matmul_precision(device, args.matmul_precision)
     torch.manual_seed(args.seed)
     plugin = registry().arch("lingbot_va")
@@ -222,11 +219,8 @@ def main(argv=None):
     t_demos = time.time() - t_start
     print(f"data ({t_demos:.0f}s): {demo_stats}", flush=True)
 
-    model = plugin.load(args.init, args.config) if args.init else plugin.build(args.config, seed=args.seed)
-    model = model.to(device).train()
-    ema = copy.deepcopy(model).eval().requires_grad_(False) if args.ema > 0 else model
-    opt = make_optimizer(model, args.lr, args.weight_decay)
-    gen = torch.Generator(device=device).manual_seed(args.seed * 7919 + 1)
+    model, ema, opt, gen = build_for_training(plugin, args.config, device, seed=args.seed, lr=args.lr,
+                                              weight_decay=args.weight_decay, ema=args.ema, init=args.init)
     loop = TrainLoop(args.steps, budget_minutes=args.budget_minutes, calibrate_steps=50, evals=args.evals,
                      eval_every=args.eval_every, time_limit_minutes=args.time_limit, hist_every=25,
                      progress_desc=None if args.no_progress else "train lingbot_va push2d")

@@ -8,12 +8,14 @@ limit that excludes evaluations and data collection, loss history, the progress 
 from __future__ import annotations
 
 import contextlib
+import copy
 import math
 import time
 
 import torch
 
-__all__ = ["make_optimizer", "warmup_cosine_lr", "optimizer_step", "ema_update", "TrainLoop", "cuda_matmul_precision"]
+__all__ = ["make_optimizer", "warmup_cosine_lr", "optimizer_step", "ema_update", "TrainLoop", "cuda_matmul_precision",
+           "resolve_device", "build_for_training"]
 
 
 def cuda_matmul_precision(device: torch.device, precision: str) -> str:
@@ -26,6 +28,24 @@ def cuda_matmul_precision(device: torch.device, precision: str) -> str:
         return "highest"
     torch.set_float32_matmul_precision(precision)
     return precision
+
+
+def resolve_device(name: str) -> torch.device:
+    """``auto`` is CUDA where there is one, else the CPU; any other name is taken as it is."""
+    if name == "auto":
+        name = "cuda" if torch.cuda.is_available() else "cpu"
+    return torch.device(name)
+
+
+def build_for_training(plugin, config: str, device: torch.device, *, seed: int, lr: float, weight_decay: float,
+                       ema: float, init=None):
+    """The model (fresh from ``seed``, or loaded from ``init``) in train mode on ``device``, its EMA copy (the model
+    itself when ``ema`` is 0), the optimiser, and the seeded generator of the loss's noise."""
+    model = plugin.load(init, config) if init else plugin.build(config, seed=seed)
+    model = model.to(device).train()
+    ema_model = copy.deepcopy(model).eval().requires_grad_(False) if ema > 0 else model
+    gen = torch.Generator(device=device).manual_seed(seed * 7919 + 1)
+    return model, ema_model, make_optimizer(model, lr, weight_decay), gen
 
 
 def make_optimizer(model, lr: float, weight_decay: float) -> torch.optim.AdamW:

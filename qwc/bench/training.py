@@ -19,9 +19,9 @@ __all__ = ["make_optimizer", "warmup_cosine_lr", "optimizer_step", "ema_update",
 
 
 def cuda_matmul_precision(device: torch.device, precision: str) -> str:
-    """Float32 matmul precision of a training run: ``high`` lets CUDA's fp32 matmuls use TF32 tensor cores (the tiny
-    WAMs' 128-wide layers ran at a fraction of fp32 peak without them). CPU runs keep ``highest`` whatever is asked, so
-    their seeded results stay bit-stable. Returns the precision in force (for the run's metadata)."""
+    """Float32 matmul precision of a training run: ``high`` lets CUDA's fp32 matmuls use TF32 tensor cores
+    (scripts/gpu_smoke_push2d.sh times a step both ways). CPU runs keep ``highest`` whatever is asked, so their seeded
+    results stay bit-stable. Returns the precision in force (for the run's metadata)."""
     if precision not in ("highest", "high", "medium"):
         raise ValueError(f"matmul precision {precision!r}: one of highest, high, medium")
     if device.type != "cuda":

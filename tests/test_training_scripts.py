@@ -158,3 +158,12 @@ def test_cuda_matmul_precision_leaves_cpu_runs_in_full_fp32():
     assert torch.get_float32_matmul_precision() == before
     with pytest.raises(ValueError, match="'tf32'"):
         T.cuda_matmul_precision(torch.device("cpu"), "tf32")
+
+
+@pytest.mark.parametrize("script", sorted(p.name for p in (Path(__file__).parents[1] / "scripts").glob("*.sh")))
+def test_device_shell_scripts_parse(script):
+    # the GPU chains run only on a lent device: a syntax error there costs a device session, so bash checks them here
+    import subprocess
+    path = Path(__file__).parents[1] / "scripts" / script
+    r = subprocess.run(["bash", "-n", str(path)], capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr

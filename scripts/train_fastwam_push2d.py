@@ -39,7 +39,8 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
 from qwc.bench import wam_adapter as W  # noqa: E402
-from qwc.bench.training import TrainLoop, build_for_training, cuda_matmul_precision, resolve_device  # noqa: E402
+from qwc.bench.training import (TrainLoop, add_matmul_precision_arg, build_for_training,  # noqa: E402
+                                cuda_matmul_precision, resolve_device)
 from qwc.bench.demos import collect_demos  # noqa: E402
 from qwc.bench.push2d import data_roles, rollout, train_seeds  # noqa: E402
 
@@ -52,9 +53,7 @@ def parse_args(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--config", default="tiny")
     ap.add_argument("--device", default="cpu", help="cpu, cuda, cuda:1, ... (auto: cuda if available)")
-    ap.add_argument("--matmul-precision", default="high", choices=("highest", "high", "medium"),
-                    help="CUDA fp32 matmuls: high allows TF32 for training and validation (the final test evaluation "
-                         "runs at highest); CPU runs always use highest")
+    add_matmul_precision_arg(ap)
     ap.add_argument("--threads", type=int, default=2, help="torch CPU threads")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--steps", type=int, default=3000)

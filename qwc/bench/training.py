@@ -15,15 +15,26 @@ import time
 import torch
 
 __all__ = ["make_optimizer", "warmup_cosine_lr", "optimizer_step", "ema_update", "TrainLoop", "cuda_matmul_precision",
-           "resolve_device", "build_for_training"]
+           "resolve_device", "build_for_training", "MATMUL_PRECISIONS",
+           "add_matmul_precision_arg"]
+
+
+MATMUL_PRECISIONS = ("highest", "high", "medium")    # torch.set_float32_matmul_precision's values
+
+
+def add_matmul_precision_arg(ap) -> None:
+    """The training scripts' ``--matmul-precision`` (see :func:`cuda_matmul_precision`)."""
+    ap.add_argument("--matmul-precision", default="high", choices=MATMUL_PRECISIONS,
+                    help="CUDA fp32 matmuls: high allows TF32 for training and validation (the final test evaluation "
+                         "runs at highest); CPU runs always use highest")
 
 
 def cuda_matmul_precision(device: torch.device, precision: str) -> str:
     """Float32 matmul precision of a training run: ``high`` lets CUDA's fp32 matmuls use TF32 tensor cores
     (scripts/gpu_smoke_push2d.sh times a step both ways). CPU runs keep ``highest`` whatever is asked, so their seeded
     results stay bit-stable. Returns the precision in force (for the run's metadata)."""
-    if precision not in ("highest", "high", "medium"):
-        raise ValueError(f"matmul precision {precision!r}: one of highest, high, medium")
+    if precision not in MATMUL_PRECISIONS:
+        raise ValueError(f"matmul precision {precision!r}: one of {', '.join(MATMUL_PRECISIONS)}")
     if device.type != "cuda":
         return "highest"
     torch.set_float32_matmul_precision(precision)

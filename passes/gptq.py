@@ -279,6 +279,7 @@ class GPTQ(Pass):
     name = "gptq"
     requires = ("formats",)
     provides = ("weights",)
+    scope = "block"
     damp: float = 0.01
     block: int = 128
     order: str = "act"
@@ -300,6 +301,7 @@ class GPTQ(Pass):
             raise PipelineError(f"gptq: order={self.order!r} (known: {', '.join(ORDERS)})")
 
     def targets(self, state: CompileState) -> list[str]:
+        """The active unit's Linears to round (the checks cover every Linear of the plan)."""
         out = []
         for fqn, lp in state.plan.layers.items():
             if lp.w_format in NOT_QUANTIZED:
@@ -316,7 +318,8 @@ class GPTQ(Pass):
             raise PipelineError(f"gptq: no Linear has a quantized weight format ({' / '.join(GPTQ_FORMATS)})")
         if self.clip != 1.0 and not any(state.plan.layers[f].w_format == "int4_g128" for f in out):
             raise PipelineError(f"gptq: clip={self.clip} applies to int4_g128 weights, and no Linear has them")
-        return out
+        active = set(state.layer_names())
+        return [f for f in out if f in active]
 
     def run(self, state: CompileState) -> None:
         fqns = self.targets(state)
@@ -324,7 +327,7 @@ class GPTQ(Pass):
         if self.order == "column":
             from .saliency import get
             sal = get(state)
-        chunk = self.hessian_batch or len(fqns)
+        chunk = self.hessian_batch or max(len(fqns), 1)
         for c0 in range(0, len(fqns), chunk):
             part = fqns[c0:c0 + chunk]
             stats = state.calibrate(hessian_for=part)

@@ -132,6 +132,7 @@ class Outliers(Pass):
     name = "outliers"
     requires = ("formats",)
     provides = ("outliers",)
+    scope = "block"
     rho: float = 0.02
     grouping: str = "screened"
     h: int = 0                 # rank-window half-width; 0 means max(1, K // 2)
@@ -155,7 +156,7 @@ class Outliers(Pass):
         exposure = {m.name: m.calls_per_policy_step for m in state.arch.modes(state.model)}
         chosen: dict[str, torch.Tensor] = {}
         per_mode: dict[str, dict[str, torch.Tensor]] = {}     # fqn -> mode -> mask (one weight copy per mode)
-        for gid, g in state.plan.groups.items():
+        for gid, g in state.active_groups().items():
             members = [tuple(m) for m in g.members]
             k = math.floor(self.rho * g.dim)
             if k == 0:
@@ -208,7 +209,8 @@ class Outliers(Pass):
                     chosen[f] = ctx_masks[own[0]]
             g.pooled = bool(pool) if len(members) > 1 else None
             g.evidence["outliers"] = ev
-        for fqn, lp in state.plan.layers.items():
+        for fqn in state.layer_names():
+            lp = state.plan.layers[fqn]
             if fqn not in chosen:
                 raise PipelineError(f"outliers: {fqn} belongs to no group with a mask decision")
             if lp.permuted:

@@ -40,6 +40,7 @@ class Reorder(Pass):
     name = "reorder"
     requires = ("formats",)
     provides = ("outliers",)
+    scope = "block"
     fraction: float = 1 / 32
     channels: int = 0
     sort: bool = True
@@ -55,7 +56,8 @@ class Reorder(Pass):
 
     def run(self, state: CompileState) -> None:
         stats = state.calibrate()
-        for fqn, lp in state.plan.layers.items():
+        for fqn in state.layer_names():
+            lp = state.plan.layers[fqn]
             if lp.permuted:
                 raise PipelineError(f"reorder: {fqn} is already permuted")
             if lp.low_rank:

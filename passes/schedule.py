@@ -64,7 +64,7 @@ class Schedule(Pass):
         return state.arch.closed_loop
 
     def _rollout_calls(self, state, model, seeds, mode_specs, stream):
-        with record_calls(model, mode_specs, {stream}) as calls:
+        with record_calls(model, mode_specs, {stream}, state.arch) as calls:
             self._env(state)(model, seeds, self.task or None)
         return calls
 
@@ -95,12 +95,11 @@ class Schedule(Pass):
         if not targets:
             raise PipelineError(f"schedule: no NVFP4-activation (or int4_g128-activation) Linear runs in the "
                                 f"{stream} stream")
-        q0 = state.emulated_model()
+        q0 = state.emulated_model()     # shares every tensor but the quantized Linears' with the FP model
         fp = state.model
-        # synthetic profile: open-loop FP sampler states on D_cal
-        with record_calls(fp, modes, {stream}) as calls:
-            for traj in state.bar(state.calibration, desc="profile (synthetic)"):
-                state.arch.policy(fp, state.arch.trajectory_obs(traj))
+        # synthetic profile: open-loop FP sampler states on D_cal (the calls recorded once for calibration)
+        methods = {m.method for m in modes}
+        calls = [c for c in state.recording().calls if c.stream == stream and c.method in methods]
         s_syn = replay(calls, q0, fp, stream, sched.steps)
         incumbent = topk_steps(s_syn, k)
         ev = {"targets": len(targets), "S_syn": s_syn, "incumbent": incumbent}

@@ -22,6 +22,7 @@ class Smooth(Pass):
     name = "smooth"
     requires = ("formats",)
     provides = ("smoothing",)
+    scope = "block"
     alpha: float = 0.5
     per_context: bool = False
 
@@ -31,7 +32,8 @@ class Smooth(Pass):
 
     def run(self, state: CompileState) -> None:
         stats = state.calibrate()
-        for fqn, lp in state.plan.layers.items():
+        for fqn in state.layer_names():
+            lp = state.plan.layers[fqn]
             if lp.smoothing:
                 raise PipelineError(f"smooth: {fqn} is already smoothed")
             contexts = stats.contexts(fqn)
@@ -47,7 +49,7 @@ class Smooth(Pass):
             wmax = lw.weight.double().abs().amax(0)
             s = xmax.pow(self.alpha) / wmax.clamp_min(1e-12).pow(1 - self.alpha)
             s = torch.where((xmax > 0) & (wmax > 0), s, torch.ones_like(s)).clamp(S_MIN, S_MAX)
-            lw.weight = (lw.weight.double() * s).float()
+            lw.weight = (lw.weight.double() * s).to(lw.weight.dtype)     # back in storage dtype
             lw.smooth = s.float()
             lp.smoothing = True
             lp.evidence["smoothing"] = {"alpha": self.alpha, "shared_over_contexts": copies,

@@ -60,6 +60,63 @@ class GroupDecl:
         return tuple(seen)
 
 
+@dataclass(frozen=True)
+class BlockDecl:
+    """A block of the model for block-sequential compilation: a name and the candidate Linears it holds.
+
+    Blocks are declared in execution order (a block's inputs are computed by the blocks before it). The compiler
+    calibrates, transforms and rounds one compile unit at a time: a block, or the blocks a declared group spans
+    (e.g. Fast-WAM's paired attn.o of the two experts' block i), merged (see ``compile_units``).
+    """
+    name: str
+    fqns: tuple[str, ...]
+
+
+def validate_blocks(blocks: list[BlockDecl], linears: dict[str, "LinearSpec"]) -> None:
+    """Every candidate Linear in exactly one block, block names unique, no block empty."""
+    owner: dict[str, str] = {}
+    names: set[str] = set()
+    for b in blocks:
+        if b.name in names:
+            raise PluginError(f"block {b.name!r} is declared twice")
+        names.add(b.name)
+        if not b.fqns:
+            raise PluginError(f"block {b.name!r} holds no candidate Linear")
+        for fqn in b.fqns:
+            if fqn not in linears:
+                raise PluginError(f"block {b.name!r}: {fqn!r} is not a candidate Linear")
+            if fqn in owner:
+                raise PluginError(f"candidate Linear {fqn!r} is in two blocks: {owner[fqn]!r} and {b.name!r}")
+            owner[fqn] = b.name
+    missing = [f for f in linears if f not in owner]
+    if missing:
+        raise PluginError(f"{len(missing)} candidate Linears belong to no block, e.g. {missing[:3]}")
+
+
+def compile_units(blocks: list[BlockDecl], groups: list["GroupDecl"]) -> list[BlockDecl]:
+    """The units the compiler works on, in block order: each block, except that the blocks a group's members span
+    are merged into one unit (named ``a+b``; it takes the position of its first block), because a group's decision
+    (one outlier mask, one rotation) needs every member's statistics at once."""
+    block_of = {f: i for i, b in enumerate(blocks) for f in b.fqns}
+    parent = list(range(len(blocks)))
+
+    def find(i):
+        while parent[i] != i:
+            parent[i] = parent[parent[i]]
+            i = parent[i]
+        return i
+    for g in groups:
+        idx = sorted({block_of[f] for f in g.fqns})
+        for j in idx[1:]:
+            a, b = find(idx[0]), find(j)
+            parent[max(a, b)] = min(a, b)
+    units: dict[int, list[int]] = {}
+    for i in range(len(blocks)):
+        units.setdefault(find(i), []).append(i)
+    return [BlockDecl("+".join(blocks[i].name for i in members), sum((blocks[i].fqns for i in members), ()))
+            for _, members in sorted(units.items())]
+
+
 COUPLINGS = ("same_linear", "shared_value_pathway", "same_role_across_depth", "single")
 
 
@@ -169,6 +226,21 @@ class ArchPlugin:
 
     def groups(self, model: nn.Module, exchangeable_depth: bool = False) -> list[GroupDecl]:
         raise NotImplementedError
+
+    def blocks(self, model: nn.Module) -> list[BlockDecl]:
+        """The model's blocks in execution order, each with the candidate Linears it holds (block-sequential
+        compilation; see BlockDecl). Default: one block per (stream, depth) of ``candidate_linears`` in their
+        order, the Linears outside the block stack (depth None) one block per stream."""
+        blocks: dict[tuple, list[str]] = {}
+        for s in self.candidate_linears(model):
+            blocks.setdefault((s.stream, s.depth), []).append(s.fqn)
+        return [BlockDecl(f"{stream}.{'other' if depth is None else depth}", tuple(fqns))
+                for (stream, depth), fqns in blocks.items()]
+
+    def pack_call_args(self, mode: str, args: tuple, store) -> tuple:
+        """A compact form of one recorded network call's inputs (calibration and schedule recordings keep one per
+        call); leaves with an ``unpack()`` method are expanded back before the call is replayed. Default: as is."""
+        return args
 
     def schedule_defaults(self, model: nn.Module) -> dict[str, int]:
         """Stream -> protected step count K of the default step schedule (paper defaults)."""

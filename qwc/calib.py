@@ -9,9 +9,17 @@ passes need, on the quantizer-input coordinates the current plan defines ((x R) 
 
 Streaming: only running sums are kept, so memory is bounded by the statistics, not by the data. NaN or Inf in an
 activation is a CalibrationError naming the context and the trajectory.
+
+Block-sequential compilation (qwc.pipeline) collects the statistics of one compile unit at a time: every network
+call of the D_cal sampler is recorded once (``record_calibration``: inputs, step context, trajectory, and how many
+times each unit's Linears run in it), and ``Calibrator.run_recorded`` replays the recorded calls with hooks on the
+unit's Linears only, stopping each call right after the unit's last Linear ran. The replayed Linear inputs are the
+ones the sampler produced, bit for bit, and they are accumulated in the same order, so a unit's statistics equal
+the whole-model collection's.
 """
 from __future__ import annotations
 
+import weakref
 from dataclasses import dataclass, field
 from typing import Callable
 
@@ -20,6 +28,7 @@ from tqdm.auto import tqdm
 
 from . import runtime
 from .errors import CalibrationError
+from .replay import RecordedCall, current_recorded_call, record_calls
 
 Transform = Callable[[torch.Tensor], torch.Tensor]
 
@@ -45,25 +54,146 @@ class CalibStats:
         return torch.stack([self.absmax[c] for c in self.contexts(fqn)]).amax(0)
 
 
-def _accumulate(sums: dict, counts: dict, key, xtx: torch.Tensor, tokens: int) -> None:
+class HessianTracker:
+    """Counts the per-layer Hessian tensors of calibration statistics alive now and at most (a memory probe: with
+    block-sequential compilation at most one compile unit's Hessians live at once)."""
+
+    def __init__(self):
+        self.alive = 0
+        self.peak = 0
+
+    def track(self, t: torch.Tensor) -> None:
+        self.alive += 1
+        self.peak = max(self.peak, self.alive)
+        weakref.finalize(t, self._release)
+
+    def _release(self) -> None:
+        self.alive -= 1
+
+
+def _accumulate(sums: dict, counts: dict, key, xtx: torch.Tensor, tokens: int, tracker=None) -> None:
     if key not in sums:
         sums[key] = torch.zeros_like(xtx)
         counts[key] = 0
+        if tracker is not None:
+            tracker.track(sums[key])
     sums[key] += xtx
     counts[key] += tokens
+
+
+class _UnitDone(Exception):
+    """Raised by a hook once the unit's last Linear of a replayed call ran: the rest of the call is not needed."""
+
+
+@dataclass
+class Recording:
+    """The D_cal sampler's network calls, recorded once, and per call how many times each unit's Linears run."""
+    trajectories: list[int]
+    calls: list[RecordedCall]
+    runs: list[dict[int, int]]        # call index -> {unit index: executions of that unit's Linears in the call}
+
+
+def record_calibration(arch, model: torch.nn.Module, calibration: list[dict], unit_of: dict[str, int],
+                       progress: bool = True) -> Recording:
+    """Run the sampler over every calibration trajectory once, recording each network call (qwc.replay, packed by
+    the arch) and counting the executions of every unit's candidate Linears inside it."""
+    runs: list[dict[int, int]] = []
+
+    def count(fqn, unit):
+        def hook(mod, inputs, output):
+            i = current_recorded_call()
+            if i is None:
+                raise CalibrationError(f"candidate Linear {fqn} ran outside an execution-mode call of "
+                                       f"{arch.name}: block-sequential calibration replays mode calls only")
+            while len(runs) <= i:
+                runs.append({})
+            runs[i][unit] = runs[i].get(unit, 0) + 1
+        return hook
+    handles = [model.get_submodule(f).register_forward_hook(count(f, u)) for f, u in unit_of.items()]
+    try:
+        with record_calls(model, arch.modes(model), None, arch) as calls:
+            _run_policy(arch, model, calibration, progress, "record")
+    finally:
+        for h in handles:
+            h.remove()
+    runs += [{} for _ in range(len(calls) - len(runs))]
+    return Recording([int(t["id"]) for t in calibration], calls, runs)
+
+
+def _run_policy(arch, model, calibration, progress, desc):
+    with torch.no_grad():
+        for traj in tqdm(calibration, desc=desc, disable=not progress, leave=False):
+            with runtime.trajectory_context(int(traj["id"])):
+                try:
+                    arch.policy(model, arch.trajectory_obs(traj))
+                except torch.OutOfMemoryError:
+                    raise
+                except (KeyError, IndexError, TypeError, ValueError, RuntimeError) as exc:
+                    raise CalibrationError(f"calibration trajectory {traj['id']} cannot run through "
+                                           f"{arch.name}.policy (missing keys or wrong shapes?): "
+                                           f"{type(exc).__name__}: {exc}") from exc
 
 
 class Calibrator:
     def __init__(self, model: torch.nn.Module, fqns: list[str], transform: Callable[[str], Transform | None],
                  hessian_for: set[str] | None = None, progress: bool = True,
-                 mode_hessian_for: set[str] | None = None):
+                 mode_hessian_for: set[str] | None = None, tracker: HessianTracker | None = None):
         self.model, self.fqns, self.transform = model, fqns, transform
         self.hessian_for = hessian_for or set()
         self.mode_hessian_for = mode_hessian_for or set()
         self.progress = progress
+        self.tracker = tracker
 
     def run(self, arch, calibration: list[dict]) -> CalibStats:
+        """The statistics of ``fqns`` from one run of the sampler over the calibration set."""
         ids = [int(t["id"]) for t in calibration]
+        stats, handles = self._hooks(ids)
+        try:
+            _run_policy(arch, self.model, calibration, self.progress, "calibrate")
+        finally:
+            for h in handles:
+                h.remove()
+        return self._finish(stats, ids)
+
+    def run_recorded(self, rec: Recording, unit: int) -> CalibStats:
+        """The statistics of ``fqns`` (the Linears of unit ``unit``) from replays of the recorded calls that run
+        them, each stopped after its last execution of one of them."""
+        ids = rec.trajectories
+        stats, handles = self._hooks(ids)
+        left = [0]
+
+        def stop(mod, inputs, output):
+            left[0] -= 1
+            if left[0] == 0:
+                raise _UnitDone
+        handles += [self.model.get_submodule(f).register_forward_hook(stop) for f in self.fqns]
+        try:
+            with torch.no_grad():
+                for i, c in enumerate(tqdm(rec.calls, desc="calibrate", disable=not self.progress, leave=False)):
+                    left[0] = rec.runs[i].get(unit, 0)
+                    if left[0] == 0:
+                        continue
+                    with runtime.trajectory_context(c.trajectory), \
+                            runtime.step_context(c.mode, c.stream, c.step):
+                        try:
+                            getattr(self.model, c.method)(*c.snapshot())
+                        except _UnitDone:
+                            continue
+                        except torch.OutOfMemoryError:
+                            raise
+                        except (KeyError, IndexError, TypeError, ValueError, RuntimeError) as exc:
+                            raise CalibrationError(f"replaying recorded call #{i} ({c.mode}, step {c.step}, "
+                                                   f"trajectory {c.trajectory}) failed: {type(exc).__name__}: "
+                                                   f"{exc}") from exc
+                    raise CalibrationError(f"recorded call #{i} ({c.mode}, step {c.step}, trajectory "
+                                           f"{c.trajectory}) ran the unit's Linears fewer times on replay than "
+                                           f"when recorded: the call is not a function of its recorded inputs")
+        finally:
+            for h in handles:
+                h.remove()
+        return self._finish(stats, ids)
+
+    def _hooks(self, ids: list[int]):
         stats = CalibStats(trajectories=ids)
         row = {tid: n for n, tid in enumerate(ids)}
         n_traj = len(ids)
@@ -100,28 +230,17 @@ class Calibrator:
                 if fqn in self.hessian_for or fqn in self.mode_hessian_for:
                     xtx = x.double().T @ x.double()
                     if fqn in self.hessian_for:
-                        _accumulate(stats.hessian, stats.hessian_tokens, fqn, xtx, x.shape[0])
+                        _accumulate(stats.hessian, stats.hessian_tokens, fqn, xtx, x.shape[0], self.tracker)
                     if fqn in self.mode_hessian_for:
-                        _accumulate(stats.hessian_by_mode, stats.hessian_tokens_by_mode, key, xtx, x.shape[0])
+                        _accumulate(stats.hessian_by_mode, stats.hessian_tokens_by_mode, key, xtx, x.shape[0],
+                                    self.tracker)
             return hook
 
         for fqn in self.fqns:
             handles.append(self.model.get_submodule(fqn).register_forward_pre_hook(hook_for(fqn)))
-        try:
-            with torch.no_grad():
-                for traj in tqdm(calibration, desc="calibrate", disable=not self.progress, leave=False):
-                    with runtime.trajectory_context(int(traj["id"])):
-                        try:
-                            arch.policy(self.model, arch.trajectory_obs(traj))
-                        except torch.OutOfMemoryError:
-                            raise
-                        except (KeyError, IndexError, TypeError, ValueError, RuntimeError) as exc:
-                            raise CalibrationError(f"calibration trajectory {traj['id']} cannot run through "
-                                                   f"{arch.name}.policy (missing keys or wrong shapes?): "
-                                                   f"{type(exc).__name__}: {exc}") from exc
-        finally:
-            for h in handles:
-                h.remove()
+        return stats, handles
+
+    def _finish(self, stats: CalibStats, ids: list[int]) -> CalibStats:
         missing = [f for f in self.fqns if not stats.contexts(f)]
         if missing:
             raise CalibrationError(f"{len(missing)} candidate Linears never ran during calibration, e.g. {missing[:3]}")

@@ -7,12 +7,12 @@ from pathlib import Path
 
 import torch
 
-from .arch import validate_groups
+from .arch import compile_units, validate_blocks, validate_groups
 from .artifact import Artifact, check_output, read_artifact, sha256_file, weights_bytes, write_artifact
 from .errors import CalibrationError, QwcError
 from .graph import graph_text, trace_mode
 from .lowering import lower
-from .pipeline import CompileState, LayerWeights, PassManager, build_passes
+from .pipeline import BLOCK_INPUTS, CompileState, LayerWeights, PassManager, build_passes
 from .plan import GroupPlan, LayerPlan, QuantPlan, StreamSchedule
 from .plugins import registry
 
@@ -68,10 +68,13 @@ def check_data_roles(plugin, model, calibration: list[dict], seed: int) -> None:
                                        f"D_{role} of protocol seed {seed}: data roles must be disjoint")
 
 
-def init_state(arch, model, recipe_name, pipeline, calibration, seed, progress, exchangeable_depth=False):
+def init_state(arch, model, recipe_name, pipeline, calibration, seed, progress, exchangeable_depth=False,
+               block_inputs="fp", sequential=True):
     linears = {s.fqn: s for s in arch.candidate_linears(model)}
     groups = arch.groups(model, exchangeable_depth=exchangeable_depth)
     validate_groups(groups, linears, arch.value_pathways(model))
+    blocks = arch.blocks(model)
+    validate_blocks(blocks, linears)
     group_of = {}
     for g in groups:
         for fqn in g.fqns:
@@ -87,13 +90,15 @@ def init_state(arch, model, recipe_name, pipeline, calibration, seed, progress, 
     plan.bypass = sorted(n for n, m in model.named_modules() if isinstance(m, torch.nn.Linear) and n not in linears)
     for stream, steps in arch.streams(model).items():
         plan.schedules[stream] = StreamSchedule(stream=stream, steps=steps)
+    # no copy: a layer's weight is the model's own tensor, in its storage dtype, until a pass transforms it (passes
+    # assign new tensors, never write into these)
     weights = {}
     for fqn in linears:
         lin = model.get_submodule(fqn)
-        weights[fqn] = LayerWeights(lin.weight.detach().float().clone(),
-                                    None if lin.bias is None else lin.bias.detach().float().clone())
+        weights[fqn] = LayerWeights(lin.weight.detach(), None if lin.bias is None else lin.bias.detach())
     return CompileState(arch=arch, model=model, plan=plan, linears=linears, groups=groups, calibration=calibration,
-                        seed=seed, progress=progress, weights=weights)
+                        seed=seed, progress=progress, weights=weights, units=compile_units(blocks, groups),
+                        block_inputs=block_inputs, sequential=sequential)
 
 
 def descriptors(plan: QuantPlan) -> dict:
@@ -143,8 +148,13 @@ def descriptors(plan: QuantPlan) -> dict:
 def compile(arch: str = "fastwam", config: str | None = None, checkpoint: str | None = None,
             recipe: str | None = None, calib: str | None = None, backend: str = "emulator",
             out: str | Path = "qwc-out", seed: int = 42, force: bool = False, progress: bool = True,
-            calib_size: int = DEFAULT_CALIB_SIZE, pipeline: str | None = None) -> Artifact:
-    """Compile a WAM to an artifact directory and return it (the same object `qwc compile` writes)."""
+            calib_size: int = DEFAULT_CALIB_SIZE, pipeline: str | None = None, block_inputs: str = "fp",
+            sequential: bool = True) -> Artifact:
+    """Compile a WAM to an artifact directory and return it (the same object `qwc compile` writes).
+
+    Block-sequential (qwc.pipeline): ``block_inputs`` "fp" calibrates each block on the FP model's activations,
+    "quantized" on those of the earlier blocks quantized so far; ``sequential=False`` calibrates the whole model at
+    once (every Linear's statistics alive together; the same results as "fp")."""
     reg = registry()
     plugin = reg.arch(arch)
     backend_obj = reg.backend(backend)
@@ -156,6 +166,8 @@ def compile(arch: str = "fastwam", config: str | None = None, checkpoint: str | 
         passes = build_passes(reg, reg.recipe(recipe_name).pipeline)   # unknown names/options fail before any work
     if not isinstance(seed, int) or isinstance(seed, bool) or seed < 0:
         raise QwcError(f"seed must be a non-negative integer, got {seed!r}")
+    if block_inputs not in BLOCK_INPUTS:
+        raise QwcError(f"block_inputs must be one of {', '.join(BLOCK_INPUTS)}, got {block_inputs!r}")
     if not calib and (not isinstance(calib_size, int) or calib_size < 1):
         raise CalibrationError(f"calib_size must be a positive number of trajectories, got {calib_size!r}")
     out = Path(out)
@@ -179,27 +191,35 @@ def compile(arch: str = "fastwam", config: str | None = None, checkpoint: str | 
     calibration = _load_calibration(calib) if calib else plugin.calibration_set(model, calib_size, seed)
     check_calibration(calibration)
     check_data_roles(plugin, model, calibration, seed)
-    state = init_state(plugin, model, recipe_name, [p.spec() for p in passes], calibration, seed, progress)
+    state = init_state(plugin, model, recipe_name, [p.spec() for p in passes], calibration, seed, progress,
+                       block_inputs=block_inputs, sequential=sequential)
     PassManager(passes).run(state)
     state.plan.descriptors = {**state.plan.descriptors, **descriptors(state.plan)}
     backend_obj.check(state.plan)
     tensors = lower(state)
     files = {"plan.json": state.plan.to_json().encode(), "weights.safetensors": weights_bytes(tensors)}
-    files.update(lowered_graphs(plugin, state.plan, tensors))
+    graphs, traced_on = lowered_graphs(plugin, state.plan, tensors)
+    files.update(graphs)
     manifest = {"arch": plugin.name, "config": model.qwc_config, "recipe": recipe_name,
                 "pipeline": state.plan.pipeline, "backend": backend_obj.name, "seed": seed, "checkpoint": ckpt_id,
                 "calibration": {"source": str(calib) if calib else f"{plugin.name}.calibration_set(n={calib_size}, "
                                 f"seed={seed})", "trajectories": len(calibration),
-                                "sha256": calibration_digest(calibration)}}
+                                "sha256": calibration_digest(calibration)},
+                "compilation": {"sequential": sequential, "block_inputs": block_inputs,
+                                "units": [u.name for u in state.units], "graphs_traced_on": traced_on}}
     path = write_artifact(out, files, manifest, force=force)
     return read_artifact(path)
 
 
-def lowered_graphs(plugin, plan: QuantPlan, tensors: dict) -> dict[str, bytes]:
-    """graphs/<mode>.txt: the fx graph of each mode of the lowered (emulated) model."""
-    from qwc.backends.emulator.backend import build_fp_shell, quantize_model
-    model = quantize_model(build_fp_shell(plan, tensors), plan, tensors)
-    return {f"graphs/{m.name}.txt": graph_text(trace_mode(model, m)).encode() for m in plugin.modes(model)}
+def lowered_graphs(plugin, plan: QuantPlan, tensors: dict) -> tuple[dict[str, bytes], str]:
+    """graphs/<mode>.txt: the fx graph of each mode of the lowered (emulated) model, and the device it was traced
+    on: "meta" (no weight is materialised: the arch is built on the meta device and each emulated Linear gets meta
+    tensors of its decoded shapes), or "cpu" for an arch that cannot be built on the meta device."""
+    from qwc.backends.emulator.backend import build_fp_shell, meta_model, quantize_model
+    model, on = meta_model(plan, tensors), "meta"
+    if model is None:
+        model, on = quantize_model(build_fp_shell(plan, tensors), plan, tensors), "cpu"
+    return {f"graphs/{m.name}.txt": graph_text(trace_mode(model, m)).encode() for m in plugin.modes(model)}, on
 
 
 def default_recipe(reg, plugin=None, config: str | None = None) -> str:

@@ -4,9 +4,22 @@ A pass is a frozen dataclass: its fields are its options, ``requires`` / ``provi
 establishes, and ``run(state)`` mutates the compile state (plan + transformed weights). Pipelines are written as
 ``name{opt=val,opt2=val}`` strings separated by commas (xDSL style). Requirements are checked before anything runs;
 the plan is verified after every pass.
+
+Block-sequential compilation: a pass with ``scope = "block"`` (rotate, smooth, outliers, reorder, gptq: the passes
+that transform weights or need per-layer statistics) works on the compile unit ``state.active`` only
+(``state.layer_names()``, ``state.active_groups()``; ``state.calibrate()`` then collects that unit's statistics).
+The pass manager runs each maximal run of consecutive block passes as one sweep: for every unit in block order, every
+pass of the run on that unit, then the unit's statistics are dropped before the next unit. Passes that are global by
+nature (assign_formats, saliency, allocate_bits, schedule, ...) run on the whole model between sweeps: they need
+per-layer scalars or the finished plan. ``state.block_inputs`` says what the next unit is calibrated on: "fp" (the
+FP model's activations; the default, and the same statistics as a whole-model calibration) or "quantized" (the
+units done so far run quantized, as the emulator would run them with the plan so far: the error of the earlier
+blocks is part of a later block's calibration inputs). ``state.sequential = False`` runs a sweep as one unit
+holding every Linear (a whole-model calibration: today's memory, the same results as "fp").
 """
 from __future__ import annotations
 
+import copy
 import dataclasses
 import re
 import typing
@@ -16,11 +29,13 @@ from typing import Any, ClassVar
 import torch
 from tqdm.auto import tqdm
 
-from .arch import ArchPlugin, GroupDecl, LinearSpec
+from .arch import ArchPlugin, BlockDecl, GroupDecl, LinearSpec
+from .calib import HessianTracker
 from .errors import PipelineError, QwcError
 from .plan import QuantPlan
 
 INITIAL_FACTS = frozenset({"model", "calibration"})
+BLOCK_INPUTS = ("fp", "quantized")
 
 
 @dataclass
@@ -56,6 +71,34 @@ class CompileState:
     weights: dict[str, LayerWeights] = field(default_factory=dict)
     facts: set[str] = field(default_factory=lambda: set(INITIAL_FACTS))
     cache: dict[str, Any] = field(default_factory=dict)   # shared intermediate results (e.g. calibration stats)
+    units: list[BlockDecl] = field(default_factory=list)  # compile units in block order (qwc.arch.compile_units)
+    block_inputs: str = "fp"          # what a unit is calibrated on: "fp" or "quantized" outputs of earlier units
+    sequential: bool = True           # False: a block sweep is one unit of every Linear (whole-model calibration)
+    active: int | None = None         # the unit a block-scoped pass works on; None: every Linear
+    hessians: HessianTracker = field(default_factory=HessianTracker)
+
+    def layer_names(self) -> list[str]:
+        """The candidate Linears a pass works on now (plan order): the active unit's, else all."""
+        if self.active is None:
+            return list(self.plan.layers)
+        want = set(self.units[self.active].fqns)
+        return [f for f in self.plan.layers if f in want]
+
+    def active_groups(self) -> dict:
+        """The plan's groups of the active unit (a group never spans units), else all."""
+        if self.active is None:
+            return self.plan.groups
+        want = set(self.units[self.active].fqns)
+        return {gid: g for gid, g in self.plan.groups.items() if g.members[0][0] in want}
+
+    def recording(self):
+        """The D_cal sampler's network calls, recorded once per compile (qwc.calib.record_calibration)."""
+        if "calib_recording" not in self.cache:
+            from .calib import record_calibration
+            unit_of = {f: i for i, u in enumerate(self.units) for f in u.fqns}
+            self.cache["calib_recording"] = record_calibration(self.arch, self.model, self.calibration, unit_of,
+                                                               self.progress)
+        return self.cache["calib_recording"]
 
     def input_transform(self, fqn: str, permute: bool = False):
         """The online transform of ``fqn``'s input the plan defines so far: x -> (x R) / s [-> [:, perm]]."""
@@ -78,20 +121,29 @@ class CompileState:
         return f
 
     def calibrate(self, hessian_for=None):
-        """Calibration statistics on the current transforms (cached until a pass changes the transforms)."""
+        """Calibration statistics on the current transforms (cached until a pass changes the transforms or the
+        unit is done): of the active unit's Linears from the recorded calls, else of every Linear."""
         from .calib import Calibrator
-        key = ("calib", self.cache.get("transform_version", 0), tuple(sorted(hessian_for or ())))
+        unit = None if self.active is None else self.units[self.active].name
+        key = ("calib", unit, self.cache.get("transform_version", 0), tuple(sorted(hessian_for or ())))
         if key not in self.cache:
             per_mode = {f for f in hessian_for or () if self.plan.layers[f].mode_copies}
-            cal = Calibrator(self.model, list(self.linears), self.input_transform, set(hessian_for or ()),
-                             self.progress, mode_hessian_for=per_mode)
-            self.cache[key] = cal.run(self.arch, self.calibration)
+            want = None if unit is None else set(self.units[self.active].fqns)
+            fqns = [f for f in self.linears if want is None or f in want]
+            cal = Calibrator(self.model, fqns, self.input_transform, set(hessian_for or ()), self.progress,
+                             mode_hessian_for=per_mode, tracker=self.hessians)
+            self.cache[key] = (cal.run(self.arch, self.calibration) if unit is None
+                               else cal.run_recorded(self.recording(), self.active))
         return self.cache[key]
+
+    def drop_statistics(self) -> None:
+        """Forget every cached calibration statistic (a unit is done, or a sweep ends)."""
+        for key in [k for k in self.cache if isinstance(k, tuple) and k and k[0] == "calib"]:
+            del self.cache[key]
 
     def emulated_model(self, protect=None):
         """The emulator's model of the plan and weights so far; ``protect`` = (stream, steps, format, fqns) applies a
         trial schedule on a copy of the plan (the state's own plan is untouched)."""
-        import copy
         from qwc.backends.emulator.backend import quantize_model
         from .lowering import lower
         plan = self.plan
@@ -102,8 +154,7 @@ class CompileState:
             plan.schedules[stream].protected_format = fmt
             for f in fqns:
                 plan.layers[f].a_format_protected = fmt
-        model = copy.deepcopy(self.model)
-        return quantize_model(model, plan, lower(self)).eval()
+        return quantize_model(structural_copy(self.model), plan, lower(self)).eval()
 
     def transforms_changed(self) -> None:
         self.cache["transform_version"] = self.cache.get("transform_version", 0) + 1
@@ -112,11 +163,30 @@ class CompileState:
         return tqdm(iterable, disable=not self.progress, leave=False, **kw)
 
 
+def structural_copy(model: torch.nn.Module) -> torch.nn.Module:
+    """A copy of the module tree that shares every parameter and buffer tensor with ``model``: swapping a Linear
+    of the copy (setattr on its parent) leaves ``model`` untouched, and no weight is copied."""
+    memo: dict[int, torch.nn.Module] = {}
+
+    def cp(m):
+        if id(m) in memo:
+            return memo[id(m)]
+        new = copy.copy(m)
+        new.__dict__ = {k: (copy.copy(v) if isinstance(v, dict) else v) for k, v in m.__dict__.items()}
+        memo[id(m)] = new
+        for name, child in m._modules.items():
+            new._modules[name] = None if child is None else cp(child)
+        return new
+    return cp(model)
+
+
 class Pass:
-    """Base of passes. Subclasses are frozen dataclasses and set ``name``, ``requires``, ``provides``."""
+    """Base of passes. Subclasses are frozen dataclasses and set ``name``, ``requires``, ``provides``; ``scope``
+    "block" runs the pass once per compile unit in a block sweep (see the module docstring)."""
     name: ClassVar[str] = ""
     requires: ClassVar[tuple[str, ...]] = ()
     provides: ClassVar[tuple[str, ...]] = ()
+    scope: ClassVar[str] = "model"
 
     def run(self, state: CompileState) -> None:
         raise NotImplementedError
@@ -233,14 +303,77 @@ class PassManager:
         self.passes = passes
 
     def run(self, state: CompileState) -> CompileState:
-        bar = tqdm(self.passes, disable=not state.progress, desc="passes", leave=False)
-        for p in bar:
-            bar.set_postfix_str(p.name)
-            p.run(state)
-            state.facts.update(p.provides)
-            try:
-                state.plan.validate()
-                p.verify(state)
-            except QwcError as exc:
-                raise PipelineError(f"verification after pass {p.name!r} failed: {exc}") from exc
+        if state.block_inputs not in BLOCK_INPUTS:
+            raise PipelineError(f"block_inputs={state.block_inputs!r} (known: {', '.join(BLOCK_INPUTS)})")
+        bar = tqdm(total=len(self.passes), disable=not state.progress, desc="passes", leave=False)
+        i = 0
+        try:
+            while i < len(self.passes):
+                j = i + 1
+                if self.passes[i].scope == "block":
+                    while j < len(self.passes) and self.passes[j].scope == "block":
+                        j += 1
+                    bar.set_postfix_str("+".join(p.name for p in self.passes[i:j]))
+                    self._sweep(state, self.passes[i:j])
+                else:
+                    bar.set_postfix_str(self.passes[i].name)
+                    self.passes[i].run(state)
+                for p in self.passes[i:j]:
+                    self._verify(state, p)
+                bar.update(j - i)
+                i = j
+        finally:
+            bar.close()
+            state.cache.pop("calib_recording", None)
         return state
+
+    @staticmethod
+    def _verify(state: CompileState, p: Pass) -> None:
+        state.facts.update(p.provides)
+        try:
+            state.plan.validate()
+            p.verify(state)
+        except QwcError as exc:
+            raise PipelineError(f"verification after pass {p.name!r} failed: {exc}") from exc
+
+    @staticmethod
+    def _sweep(state: CompileState, passes: list[Pass]) -> None:
+        """Every pass of ``passes`` on one compile unit after the other (block order)."""
+        units = state.units
+        if not state.sequential:
+            state.units = [BlockDecl("all", tuple(f for u in units for f in u.fqns))]
+            state.cache.pop("calib_recording", None)
+        swapped: list = []
+        try:
+            for u in range(len(state.units)):
+                state.active = u
+                for p in passes:
+                    p.run(state)
+                state.drop_statistics()
+                if state.block_inputs == "quantized" and u + 1 < len(state.units):
+                    swapped += _swap_quantized(state, state.units[u].fqns)
+        finally:
+            state.active = None
+            state.drop_statistics()
+            for parent, child, module in reversed(swapped):
+                setattr(parent, child, module)
+            if not state.sequential:
+                state.units = units
+                state.cache.pop("calib_recording", None)
+
+
+def _swap_quantized(state: CompileState, fqns) -> list:
+    """Replace ``fqns``' Linears of the model by their emulated quantized modules (plan and weights so far), in
+    place; returns (parent, name, original) for the restore."""
+    from qwc.backends.emulator.backend import quantize_layers
+    from .lowering import lower_layer
+    tensors = {}
+    for f in fqns:
+        tensors.update(lower_layer(state.plan.layers[f], state.weights[f]))
+    out = []
+    for f in fqns:
+        parent_name, _, child = f.rpartition(".")
+        parent = state.model.get_submodule(parent_name) if parent_name else state.model
+        out.append((parent, child, getattr(parent, child)))
+    quantize_layers(state.model, state.plan, tensors, fqns)
+    return out

@@ -2,12 +2,15 @@
 
 ``record_calls`` wraps a model's execution-mode methods so that every inner denoising call of a rollout is stored
 with its complete input state (deep-copied tensors: noisy sample, timestep, caches, context) and its step context.
+An arch may store a call's inputs compactly (``ArchPlugin.pack_call_args``: e.g. LingBot-VA keeps only the valid
+slots of its K/V pool); the snapshot replay runs expands them back to the exact inputs.
 ``replay`` then scores each recorded state under a quantized model and the FP model on identical inputs, with the
 snapshot restored (copied) before each branch, so a replayed branch never mutates the recording.
 """
 from __future__ import annotations
 
 import contextlib
+import contextvars
 import copy
 import weakref
 from dataclasses import dataclass
@@ -24,10 +27,18 @@ class RecordedCall:
     stream: str
     step: int
     method: str
-    args: tuple                      # deep copies of the call's inputs: an immutable snapshot
+    args: tuple                      # deep copies of the call's inputs (packed leaves possible): an immutable snapshot
+    trajectory: int | None = None    # the calibration trajectory id, when recorded during calibration
 
     def snapshot(self) -> tuple:
-        return copy.deepcopy(self.args)
+        """A private copy of the call's exact inputs (packed leaves expanded)."""
+        memo: dict = {}
+        return tuple(a.unpack() if callable(getattr(a, "unpack", None)) else copy.deepcopy(a, memo)
+                     for a in self.args)
+
+    def batch(self) -> int:
+        a = self.args[0]
+        return a.shape[0] if isinstance(a, torch.Tensor) else 1
 
 
 class SnapshotStore:
@@ -42,10 +53,21 @@ class SnapshotStore:
 
     def __init__(self):
         self._copies: dict[tuple[int, int], tuple[weakref.ref, torch.Tensor]] = {}
+        self._shared: dict[tuple, tuple[list, object]] = {}
+
+    def shared(self, tensors: tuple, make):
+        """``make()`` once per (live tensors, versions) key: a packed form of unchanged inputs is shared by calls."""
+        key = tuple((id(t), t._version) for t in tensors)
+        hit = self._shared.get(key)
+        if hit is not None and all(r() is t for r, t in zip(hit[0], tensors)):
+            return hit[1]
+        val = make()
+        self._shared[key] = ([weakref.ref(t) for t in tensors], val)
+        return val
 
     def copy(self, args):
         tensors = [a for a in _leaves(args) if isinstance(a, torch.Tensor)]
-        memo = {}
+        memo = {id(a): a for a in _leaves(args) if callable(getattr(a, "unpack", None))}   # packed: private already
         for t in tensors:
             hit = self._copies.get((id(t), t._version))
             if hit is not None and hit[0]() is t:
@@ -65,11 +87,21 @@ def _leaves(x):
         yield x
 
 
+_recording: contextvars.ContextVar[int | None] = contextvars.ContextVar("qwc_recorded_call", default=None)
+
+
+def current_recorded_call() -> int | None:
+    """The index (in its recording) of the recorded call now executing, None outside one."""
+    return _recording.get()
+
+
 @contextlib.contextmanager
-def record_calls(model, modes, streams: set[str] | None = None):
-    """Record every call of the given ModeSpecs' methods on ``model`` (optionally only for some streams)."""
+def record_calls(model, modes, streams: set[str] | None = None, arch=None):
+    """Record every call of the given ModeSpecs' methods on ``model`` (optionally only for some streams); ``arch``'s
+    ``pack_call_args`` stores the inputs compactly, and the calibration trajectory id is kept with each call."""
     calls: list[RecordedCall] = []
     store = SnapshotStore()
+    pack = getattr(arch, "pack_call_args", None)
     originals = {}
     for m in modes:
         fn = getattr(model, m.method)
@@ -78,7 +110,14 @@ def record_calls(model, modes, streams: set[str] | None = None):
         def wrapper(*args, _fn=fn, _m=m):
             ctx = runtime.require_current(f"recorded mode {_m.name}")
             if streams is None or ctx.stream in streams:
-                calls.append(RecordedCall(ctx.mode, ctx.stream, ctx.step, _m.method, store.copy(args)))
+                kept = pack(ctx.mode, args, store) if pack is not None else args
+                calls.append(RecordedCall(ctx.mode, ctx.stream, ctx.step, _m.method, store.copy(kept),
+                                          runtime.current_trajectory()))
+                token = _recording.set(len(calls) - 1)
+                try:
+                    return _fn(*args)
+                finally:
+                    _recording.reset(token)
             return _fn(*args)
         setattr(model, m.method, wrapper)
     try:
@@ -110,8 +149,7 @@ def replay(calls: list[RecordedCall], model_q, model_fp, stream: str, steps: int
             args = c.snapshot()   # restore the complete snapshot before each branch
             with runtime.step_context(c.mode, c.stream, c.step):
                 outs.append(getattr(m, c.method)(*args))
-        batch = c.args[0].shape[0] if isinstance(c.args[0], torch.Tensor) else 1
-        sums[c.step] += _sqdist(outs[0], outs[1]) / batch
+        sums[c.step] += _sqdist(outs[0], outs[1]) / c.batch()
         counts[c.step] += 1
     missing = [t for t in range(steps) if counts[t] == 0]
     if missing:

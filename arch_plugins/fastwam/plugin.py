@@ -5,7 +5,7 @@ import pickle
 
 import torch
 
-from qwc.arch import ArchPlugin, GroupDecl, LinearSpec, ModeSpec
+from qwc.arch import ArchPlugin, BlockDecl, GroupDecl, LinearSpec, ModeSpec
 from qwc.checkpoint import load_into, verify_zip_crcs
 from qwc.errors import CheckpointError
 from qwc.plugins import hookimpl
@@ -104,6 +104,13 @@ class FastWAMPlugin(ArchPlugin):
                     out.append(LinearSpec(fqn, stream, lin.in_features, lin.out_features, (MODE_OF_STREAM[stream],),
                                           i, role))
         return out
+
+    def blocks(self, model):
+        """Per stream, the DiT blocks of its mixture in execution order (video_prefill runs the video blocks, then
+        every action_denoise call the action blocks). The paired self_attn.o group joins video block i and action
+        block i into one compile unit (qwc.arch.compile_units)."""
+        return [BlockDecl(f"{s}.blocks.{i}", tuple(f"mot.mixtures.{s}.blocks.{i}.{r}" for r in BLOCK_ROLES))
+                for s in ("video", "action") for i in range(model.cfg.num_layers)]
 
     def value_pathways(self, model):
         # both experts' self_attn.o read the joint attention output of block i in the same head-concatenated basis

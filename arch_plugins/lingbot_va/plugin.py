@@ -21,7 +21,7 @@ from typing import Optional
 
 import torch
 
-from qwc.arch import ArchPlugin, GroupDecl, LinearSpec, ModeSpec
+from qwc.arch import ArchPlugin, BlockDecl, GroupDecl, LinearSpec, ModeSpec
 from qwc.arch_plugins.fastwam.plugin import flow_sigmas
 from qwc.plugins import hookimpl
 from qwc.runtime import step_context
@@ -241,6 +241,20 @@ class LingBotVAPlugin(ArchPlugin):
                 lin = model.get_submodule(fqn)
                 out.append(LinearSpec(fqn, "shared", lin.in_features, lin.out_features, MODES, i, role))
         return out
+
+    def blocks(self, model):
+        """The shared backbone's transformer blocks, in order; each runs in every mode."""
+        return [BlockDecl(f"blocks.{i}", tuple(f"blocks.{i}.{sub}" for _, sub in BLOCK_LINEARS))
+                for i in range(model.cfg.num_layers)]
+
+    def pack_call_args(self, mode, args, store):
+        """A recorded call keeps only the valid slots of the K/V pool, in the pool's own (storage) dtype, instead of
+        the whole pool: attention masks the invalid slots, so the call replays to the same outputs with zeros there.
+        Calls that read an unchanged pool share one packed copy."""
+        *head, k, v, mask = args
+        pk = store.shared((k, mask), lambda: PackedSlots(k[:, :, mask], mask.clone()))
+        pv = store.shared((v, mask), lambda: PackedSlots(v[:, :, mask], mask.clone()))
+        return (*head, pk, pv, mask)
 
     def value_pathways(self, model):
         out = {}
@@ -479,6 +493,20 @@ class LingBotVAPlugin(ArchPlugin):
         k = traj["video"].shape[2] // f - 1
         return {"latent": traj["video"][:, :, :1], "context": traj["context"], "neg_context": traj["neg_context"],
                 "history_latents": traj["video"][:, :, :k * f], "history_actions": traj["actions"][:, :k * a]}
+
+
+@dataclass(frozen=True)
+class PackedSlots:
+    """The valid slots [layers, B, n_valid, H, hd] of a K or V slot pool and the pool's validity mask [S]."""
+    slots: torch.Tensor
+    mask: torch.Tensor
+
+    def unpack(self) -> torch.Tensor:
+        """The pool [layers, B, S, H, hd] with these slots at their places and zeros in the invalid ones."""
+        s = self.slots
+        full = torch.zeros((*s.shape[:2], self.mask.numel(), *s.shape[3:]), dtype=s.dtype, device=s.device)
+        full[:, :, self.mask] = s
+        return full
 
 
 @hookimpl

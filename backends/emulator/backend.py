@@ -1,6 +1,7 @@
 """The CPU emulator backend: the executable specification of qwc's numerics."""
 from __future__ import annotations
 
+import torch
 from torch import nn
 
 from qwc.backend import Backend, Capabilities
@@ -16,7 +17,13 @@ FORMATS = ("fp32", "bf16", "nvfp4", "fp8_e4m3", "int4_g128", "int8")
 
 def quantize_model(model: nn.Module, plan: QuantPlan, tensors: dict) -> nn.Module:
     """Replace every planned Linear of ``model`` by its EmulatedLinear (in place); returns the model."""
-    for fqn, lp in plan.layers.items():
+    return quantize_layers(model, plan, tensors, list(plan.layers))
+
+
+def quantize_layers(model: nn.Module, plan: QuantPlan, tensors: dict, fqns) -> nn.Module:
+    """Replace the planned Linears ``fqns`` of ``model`` by their EmulatedLinears (in place); returns the model."""
+    for fqn in fqns:
+        lp = plan.layers[fqn]
         try:
             old = model.get_submodule(fqn)
         except AttributeError:
@@ -29,6 +36,28 @@ def quantize_model(model: nn.Module, plan: QuantPlan, tensors: dict) -> nn.Modul
         dec = decode_layer(lp, tensors)
         new = ModeCopies(lp, plan, dec["copies"]) if lp.mode_copies else EmulatedLinear(lp, plan, dec)
         setattr(parent, child, new)
+    return model
+
+
+def meta_model(plan: QuantPlan, tensors: dict) -> nn.Module | None:
+    """The emulated model of ``plan`` on the meta device, for tracing its modes without materialising weights: the
+    arch built on meta, each planned Linear an emulated module of meta tensors shaped as its decoded ones (decoded
+    one layer at a time). None when the arch cannot be built on the meta device."""
+    arch = registry().arch(plan.arch)
+    try:
+        model = arch.build(plan.config, device="meta", seed=0)
+    except (NotImplementedError, RuntimeError):
+        return None
+
+    def meta(x):
+        if isinstance(x, torch.Tensor):
+            return torch.empty(x.shape, dtype=x.dtype, device="meta")
+        return {k: meta(v) for k, v in x.items()} if isinstance(x, dict) else x
+    for fqn, lp in plan.layers.items():
+        parent_name, _, child = fqn.rpartition(".")
+        parent = model.get_submodule(parent_name) if parent_name else model
+        dec = meta(decode_layer(lp, tensors))
+        setattr(parent, child, ModeCopies(lp, plan, dec["copies"]) if lp.mode_copies else EmulatedLinear(lp, plan, dec))
     return model
 
 

@@ -12,7 +12,7 @@ import torch
 from safetensors import SafetensorError, safe_open
 from safetensors.torch import save_file
 
-from qwc.arch import ArchPlugin, GroupDecl, LinearSpec, ModeSpec
+from qwc.arch import ArchPlugin, BlockDecl, GroupDecl, LinearSpec, ModeSpec
 from qwc.checkpoint import load_into
 from qwc.errors import CheckpointError
 from qwc.plugins import hookimpl
@@ -123,6 +123,11 @@ class ToyWAMPlugin(ArchPlugin):
                 lin = model.get_submodule(fqn)
                 out.append(LinearSpec(fqn, stream, lin.in_features, lin.out_features, modes, i, role))
         return out
+
+    def blocks(self, model):
+        """One block per depth: both experts' FFNs of block i share its attention and residual stream."""
+        return [BlockDecl(f"blocks.{i}", tuple(f"blocks.{i}.{sub}" for _, sub, _, _ in BLOCK_LINEARS))
+                for i in range(model.cfg.layers)]
 
     def value_pathways(self, model):
         # both experts' up-projections read the same modulated residual stream of block i (shared backbone)

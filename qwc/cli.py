@@ -12,7 +12,8 @@ def _cmd_compile(a) -> int:
     from .compiler import compile
     art = compile(arch=a.arch, config=a.config, checkpoint=a.checkpoint, recipe=a.recipe, calib=a.calib,
                   backend=a.backend, out=a.out, seed=a.seed, force=a.force, progress=not a.quiet,
-                  calib_size=a.calib_size, pipeline=a.pipeline)
+                  calib_size=a.calib_size, pipeline=a.pipeline, block_inputs=a.block_inputs,
+                  sequential=not a.whole_model)
     d = art.plan.descriptors
     print(f"wrote {art.path}: {art.manifest['arch']}/{art.manifest['config']} recipe {art.manifest['recipe']} "
           f"({d['linears']} Linears, {d['avg_weight_bits_by_count']:.2f} avg weight bits, "
@@ -88,6 +89,11 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--calib", default=None, help="calibration set (.pt list of trajectories); default: the arch's")
     c.add_argument("--calib-size", type=int, default=32)
     c.add_argument("--backend", default="emulator")
+    c.add_argument("--block-inputs", choices=["fp", "quantized"], default="fp",
+                   help="block-sequential calibration: each block on the FP model's activations (default) or on "
+                        "those of the earlier blocks quantized so far")
+    c.add_argument("--whole-model", action="store_true",
+                   help="calibrate every Linear at once instead of block by block (every Hessian alive together)")
     c.add_argument("--out", default="qwc-out")
     c.add_argument("--seed", type=int, default=42, help="protocol seed: draws D_cal, seeds random init and bootstraps")
     c.add_argument("--force", action="store_true", help="replace an existing output directory")

@@ -1,0 +1,153 @@
+"""Block-sequential compilation: declared blocks and compile units, one unit's statistics alive at a time, results
+equal to a whole-model calibration, FP vs quantized block inputs, no weight copies, packed LingBot-VA recordings."""
+from dataclasses import dataclass
+
+import pytest
+import torch
+
+from qwc.arch import BlockDecl, compile_units, validate_blocks
+from qwc.compiler import init_state
+from qwc.errors import PluginError
+from qwc.lowering import lower
+from qwc.pipeline import Pass, PassManager, build_passes
+from qwc.plugins import registry
+from qwc.replay import record_calls
+
+PIPELINE = "assign_formats{w=nvfp4,a=nvfp4},rotate,smooth,outliers{bootstrap=4}"
+
+
+@dataclass(frozen=True)
+class HessianProbe(Pass):
+    """Collects the full Hessian of every Linear of the unit it runs on (as gptq does), keeps nothing."""
+    name = "hessian_probe"
+    requires = ("formats",)
+    scope = "block"
+
+    def run(self, state):
+        stats = state.calibrate(hessian_for=state.layer_names())
+        assert sorted(stats.hessian) == sorted(state.layer_names())
+
+
+@pytest.fixture(scope="module")
+def fastwam_tiny():
+    p = registry().arch("fastwam")
+    model = p.build("tiny", seed=0)
+    model.requires_grad_(False)
+    return p, model, p.calibration_set(model, 2, 0)
+
+
+def _compile(p, model, cal, passes=None, **kw):
+    passes = passes or build_passes(registry(), PIPELINE)
+    st = init_state(p, model, "t", [q.spec() for q in passes], cal, 0, False, **kw)
+    PassManager(passes).run(st)
+    return st
+
+
+@pytest.fixture(scope="module")
+def fp_state(fastwam_tiny):
+    p, model, cal = fastwam_tiny
+    before = {k: v.clone() for k, v in model.state_dict().items()}
+    return _compile(p, model, cal), before
+
+
+def test_fastwam_units_join_the_experts_blocks_of_one_depth(fastwam_tiny):
+    p, model, _ = fastwam_tiny
+    blocks = p.blocks(model)
+    linears = {s.fqn: s for s in p.candidate_linears(model)}
+    validate_blocks(blocks, linears)
+    assert [b.name for b in blocks] == ["video.blocks.0", "video.blocks.1", "action.blocks.0", "action.blocks.1"]
+    units = compile_units(blocks, p.groups(model))       # the paired attn.o group spans video i and action i
+    assert [u.name for u in units] == ["video.blocks.0+action.blocks.0", "video.blocks.1+action.blocks.1"]
+    assert sorted(f for u in units for f in u.fqns) == sorted(linears)
+    # pooling across depth spans every block: one unit
+    assert len(compile_units(blocks, p.groups(model, exchangeable_depth=True))) == 1
+
+
+def test_block_declarations_are_validated(fastwam_tiny):
+    p, model, _ = fastwam_tiny
+    linears = {s.fqn: s for s in p.candidate_linears(model)}
+    blocks = p.blocks(model)
+    with pytest.raises(PluginError, match="belong to no block"):
+        validate_blocks(blocks[:-1], linears)
+    with pytest.raises(PluginError, match="is in two blocks"):
+        validate_blocks(blocks + [BlockDecl("again", blocks[0].fqns[:1])], linears)
+    with pytest.raises(PluginError, match="is not a candidate Linear"):
+        validate_blocks(blocks + [BlockDecl("x", ("mot.nope",))], linears)
+
+
+def test_one_unit_of_hessians_alive(fastwam_tiny):
+    p, model, cal = fastwam_tiny
+    passes = build_passes(registry(), "assign_formats") + [HessianProbe()]
+    seq = _compile(p, model, cal, passes)
+    assert [len(u.fqns) for u in seq.units] == [20, 20]
+    assert seq.hessians.peak == 20 and seq.hessians.alive == 0
+    whole = _compile(p, model, cal, passes, sequential=False)
+    assert whole.hessians.peak == 40                     # the instrument sees every Linear's Hessian at once
+
+
+def test_sequential_results_equal_whole_model(fastwam_tiny, fp_state):
+    p, model, cal = fastwam_tiny
+    seq, before = fp_state
+    whole = _compile(p, model, cal, sequential=False)
+    a, b = lower(seq), lower(whole)
+    assert sorted(a) == sorted(b) and all(torch.equal(a[k], b[k]) for k in a)
+    assert seq.plan.to_json() == whole.plan.to_json()
+    # the FP model is untouched: no pass wrote into the weights the layers started from (no copy was made)
+    assert all(torch.equal(v, before[k]) for k, v in model.state_dict().items())
+    assert all(type(model.get_submodule(f)) is torch.nn.Linear for f in seq.plan.layers)
+
+
+def test_quantized_block_inputs_change_only_the_later_units(fastwam_tiny, fp_state):
+    p, model, cal = fastwam_tiny
+    fp = lower(fp_state[0])
+    q_state = _compile(p, model, cal, block_inputs="quantized")
+    q = lower(q_state)
+    first, second = (set(u.fqns) for u in q_state.units)
+    owner = {k: k.rsplit(".", 1)[0] for k in fp}
+    keys = [k for k in fp if owner[k] in first | second]
+    assert all(torch.equal(fp[k], q[k]) for k in keys if owner[k] in first)    # unit 0 sees the model's inputs
+    assert not all(torch.equal(fp[k], q[k]) for k in keys if owner[k] in second)
+    # the Linears swapped in for the sweep are back
+    assert all(type(model.get_submodule(f)) is torch.nn.Linear for f in q_state.plan.layers)
+
+
+def test_emulated_model_shares_the_fp_tensors(fastwam_tiny):
+    p, model, cal = fastwam_tiny
+    st = init_state(p, model, "t", [], cal, 0, False)
+    build_passes(registry(), "assign_formats")[0].run(st)
+    q = st.emulated_model()
+    fp_ptr = {k: v.data_ptr() for k, v in model.state_dict().items()}
+    shared = [k for k, v in q.state_dict().items() if k in fp_ptr and v.data_ptr() == fp_ptr[k]]
+    assert "mot.mixtures.video.patch_embedding.weight" in shared and shared
+    assert all(type(model.get_submodule(f)) is torch.nn.Linear for f in st.plan.layers)
+    assert all(type(q.get_submodule(f)).__name__ == "EmulatedLinear" for f in st.plan.layers)
+
+
+def test_lingbot_recording_keeps_only_valid_kv_slots():
+    p = registry().arch("lingbot_va")
+    model = p.build("tiny", seed=0)
+    obs = p.trajectory_obs(p.calibration_set(model, 1, 0)[0])
+    outs = []
+    for arch in (None, p):
+        with record_calls(model, p.modes(model), None, arch) as calls:
+            p.policy(model, obs)
+        outs.append(calls)
+    full, packed = outs
+    assert len(full) == len(packed) > 0
+
+    def nbytes(calls):
+        seen, n = set(), 0
+        for c in calls:
+            for a in c.args:
+                t = getattr(a, "slots", a)
+                if isinstance(t, torch.Tensor) and id(t) not in seen:
+                    seen.add(id(t))
+                    n += t.numel() * t.element_size()
+        return n
+    assert nbytes(packed) < nbytes(full)
+    from qwc import runtime
+    for cf, cp in zip(full, packed):
+        assert (cf.mode, cf.step) == (cp.mode, cp.step)
+        with torch.no_grad(), runtime.step_context(cf.mode, cf.stream, cf.step):
+            a, b = getattr(model, cf.method)(*cf.snapshot()), getattr(model, cp.method)(*cp.snapshot())
+        assert all(torch.equal(x, y) for x, y in zip(a, b))

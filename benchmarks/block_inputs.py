@@ -39,23 +39,23 @@ def main(argv=None) -> int:
     with tempfile.TemporaryDirectory() as tmp:
         for arch in a.archs.split(","):
             p = registry().arch(arch)
-            ckpt = p.bundled_checkpoint("tiny")
-            if not ckpt:
-                raise SystemExit(f"{arch} has no bundled tiny checkpoint")
-            fp = p.load(ckpt, "tiny")
+            config = next(c for c in getattr(p, "benchmark_configs", ("tiny",)) if p.bundled_checkpoint(c))
+            ckpt = p.bundled_checkpoint(config)
+            fp = p.load(ckpt, config)
             for mode in ("fp", "quantized"):
                 t0 = time.time()
-                art = qwc.compile(arch=arch, config="tiny", checkpoint=ckpt, recipe=a.recipe,
+                art = qwc.compile(arch=arch, config=config, checkpoint=ckpt, recipe=a.recipe,
                                   out=Path(tmp) / f"{arch}-{mode}", calib_size=a.calib_size, progress=False,
                                   block_inputs=mode)
                 secs = time.time() - t0
                 err = open_loop_error(p, qwc.load(art), fp, a.task, trajectories=a.trajectories)
-                rows.append({"arch": arch, "recipe": a.recipe, "block_inputs": mode, "calib_size": a.calib_size,
+                rows.append({"arch": arch, "config": config, "recipe": a.recipe, "block_inputs": mode, "calib_size": a.calib_size,
                              "compile_s": round(secs, 1), **err})
                 print(json.dumps(rows[-1]), flush=True)
-    print(f"\n| arch | block inputs | open-loop rel. MSE vs FP | FP noise floor | compile s |\n| --- | --- | --- | --- | --- |")
+    print("\n| arch (config) | block inputs | open-loop rel. MSE vs FP | FP noise floor | compile s |\n"
+          "| --- | --- | --- | --- | --- |")
     for r in rows:
-        print(f"| {r['arch']} | {r['block_inputs']} | {r['rel_mse']:.4g} | {r['noise_floor_rel_mse']:.4g} | "
+        print(f"| {r['arch']} ({r['config']}) | {r['block_inputs']} | {r['rel_mse']:.4g} | {r['noise_floor_rel_mse']:.4g} | "
               f"{r['compile_s']} |")
     if a.json:
         Path(a.json).write_text(json.dumps(rows, indent=1))

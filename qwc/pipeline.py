@@ -340,6 +340,10 @@ class PassManager:
     def _sweep(state: CompileState, passes: list[Pass]) -> None:
         """Every pass of ``passes`` on one compile unit after the other (block order)."""
         units = state.units
+        if not units:                   # no candidate Linear at all: the passes still run (and check) once
+            for p in passes:
+                p.run(state)
+            return
         if not state.sequential:
             state.units = [BlockDecl("all", tuple(f for u in units for f in u.fqns))]
             state.cache.pop("calib_recording", None)

@@ -20,7 +20,7 @@ def quantize_model(model: nn.Module, plan: QuantPlan, tensors: dict) -> nn.Modul
     return quantize_layers(model, plan, tensors, list(plan.layers))
 
 
-def quantize_layers(model: nn.Module, plan: QuantPlan, tensors: dict, fqns) -> nn.Module:
+def quantize_layers(model: nn.Module, plan: QuantPlan, tensors: dict, fqns, decode=decode_layer) -> nn.Module:
     """Replace the planned Linears ``fqns`` of ``model`` by their EmulatedLinears (in place); returns the model."""
     for fqn in fqns:
         lp = plan.layers[fqn]
@@ -33,7 +33,7 @@ def quantize_layers(model: nn.Module, plan: QuantPlan, tensors: dict, fqns) -> n
                                 f"{type(old).__name__}")
         parent_name, _, child = fqn.rpartition(".")
         parent = model.get_submodule(parent_name) if parent_name else model
-        dec = decode_layer(lp, tensors)
+        dec = decode(lp, tensors)
         new = ModeCopies(lp, plan, dec["copies"]) if lp.mode_copies else EmulatedLinear(lp, plan, dec)
         setattr(parent, child, new)
     return model
@@ -48,17 +48,13 @@ def meta_model(plan: QuantPlan, tensors: dict) -> nn.Module | None:
         model = arch.build(plan.config, device="meta", seed=0)
     except (NotImplementedError, RuntimeError):
         return None
+    check_shell_tensors(plan, model.state_dict(), tensors)
 
     def meta(x):
         if isinstance(x, torch.Tensor):
             return torch.empty(x.shape, dtype=x.dtype, device="meta")
         return {k: meta(v) for k, v in x.items()} if isinstance(x, dict) else x
-    for fqn, lp in plan.layers.items():
-        parent_name, _, child = fqn.rpartition(".")
-        parent = model.get_submodule(parent_name) if parent_name else model
-        dec = meta(decode_layer(lp, tensors))
-        setattr(parent, child, ModeCopies(lp, plan, dec["copies"]) if lp.mode_copies else EmulatedLinear(lp, plan, dec))
-    return model
+    return quantize_layers(model, plan, tensors, list(plan.layers), decode=lambda lp, t: meta(decode_layer(lp, t)))
 
 
 def build_fp_shell(plan: QuantPlan, tensors: dict) -> nn.Module:
@@ -66,6 +62,14 @@ def build_fp_shell(plan: QuantPlan, tensors: dict) -> nn.Module:
     arch = registry().arch(plan.arch)
     model = arch.build(plan.config, device="cpu", seed=0)
     state = model.state_dict()
+    for k in check_shell_tensors(plan, state, tensors):
+        state[k].copy_(tensors[k])
+    return model
+
+
+def check_shell_tensors(plan: QuantPlan, state: dict, tensors: dict) -> set[str]:
+    """Strict match of the artifact's tensors with the model's state dict (keys and shapes; the planned Linears'
+    tensors by the layout); returns the keys of the non-quantized tensors to load."""
     quantized = set(plan.layers)
     want = {k for k in state if k.rsplit(".", 1)[0] not in quantized}
     missing = sorted(want - set(tensors))
@@ -86,8 +90,7 @@ def build_fp_shell(plan: QuantPlan, tensors: dict) -> nn.Module:
         if tuple(tensors[k].shape) != tuple(state[k].shape):
             raise ArtifactError(f"weights.safetensors: {k} has shape {tuple(tensors[k].shape)}, the model expects "
                                 f"{tuple(state[k].shape)}")
-        state[k].copy_(tensors[k])
-    return model
+    return want
 
 
 class EmulatorBackend(Backend):

@@ -25,6 +25,17 @@ class ModeSpec:
 
 
 @dataclass(frozen=True)
+class StepCall:
+    """One network call of a control step with fixed inputs (what ``qwc bench`` times): ``method`` of the model,
+    run with ``args`` inside ``step_context(mode, stream, step)``."""
+    mode: str
+    stream: str
+    step: int
+    method: str
+    args: tuple
+
+
+@dataclass(frozen=True)
 class LinearSpec:
     """A candidate Linear: a quantization target with the contexts it runs in."""
     fqn: str
@@ -201,6 +212,16 @@ class ArchPlugin:
     def restore(self, snap: Any) -> Any:
         import copy
         return copy.deepcopy(snap)
+
+
+def model_placement(model: nn.Module) -> tuple[torch.device, torch.dtype]:
+    """(device, floating dtype) of a model's parameters (buffers where it has none): where its inputs must live."""
+    device, dtype = None, None
+    for t in list(model.parameters()) + list(model.buffers()):
+        device = device or t.device
+        if t.is_floating_point():
+            return device, t.dtype
+    return device or torch.device("cpu"), dtype or torch.float32
 
 
 def mode_method(model: nn.Module, mode: ModeSpec) -> Callable:

@@ -5,7 +5,7 @@ import pickle
 
 import torch
 
-from qwc.arch import ArchPlugin, GroupDecl, LinearSpec, ModeSpec
+from qwc.arch import ArchPlugin, GroupDecl, LinearSpec, ModeSpec, model_placement
 from qwc.checkpoint import load_into, verify_zip_crcs
 from qwc.errors import CheckpointError
 from qwc.plugins import hookimpl
@@ -130,18 +130,20 @@ class FastWAMPlugin(ArchPlugin):
         return groups
 
     def example_inputs(self, model, mode, batch=1, seed=0):
+        """Seeded inputs of one ``mode`` call, on the model's device (drawn on the CPU, so equal on every device)."""
         cfg = model.cfg
+        dev = model_placement(model)[0]
         g = torch.Generator().manual_seed(seed)
-        latent = torch.randn(batch, cfg.latent_channels, 1, cfg.latent_h, cfg.latent_w, generator=g)
-        context = torch.randn(batch, cfg.text_len, cfg.text_dim, generator=g)
-        proprio = torch.randn(batch, cfg.proprio_dim, generator=g)
+        latent = torch.randn(batch, cfg.latent_channels, 1, cfg.latent_h, cfg.latent_w, generator=g).to(dev)
+        context = torch.randn(batch, cfg.text_len, cfg.text_dim, generator=g).to(dev)
+        proprio = torch.randn(batch, cfg.proprio_dim, generator=g).to(dev)
         if mode == "video_prefill":
             return (latent, context, proprio)
         if mode == "action_denoise":
             with torch.no_grad(), step_context("video_prefill", "video", 0):
                 kv, actx = model.video_prefill(latent, context, proprio)
-            x = torch.randn(batch, cfg.chunk, cfg.action_size, generator=g)
-            return (x, torch.full((batch,), 500.0), kv, actx)
+            x = torch.randn(batch, cfg.chunk, cfg.action_size, generator=g).to(dev)
+            return (x, torch.full((batch,), 500.0, device=dev), kv, actx)
         raise KeyError(mode)
 
     # --- behaviour -----------------------------------------------------------------------------------------------

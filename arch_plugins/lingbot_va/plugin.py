@@ -21,7 +21,7 @@ from typing import Optional
 
 import torch
 
-from qwc.arch import ArchPlugin, GroupDecl, LinearSpec, ModeSpec
+from qwc.arch import ArchPlugin, GroupDecl, LinearSpec, ModeSpec, StepCall
 from qwc.arch_plugins.fastwam.plugin import flow_sigmas
 from qwc.plugins import hookimpl
 from qwc.runtime import step_context
@@ -261,9 +261,26 @@ class LingBotVAPlugin(ArchPlugin):
 
     def example_inputs(self, model, mode, batch=1, seed=0):
         """Inputs of one ``mode`` call against a cache that already holds one committed chunk."""
-        cfg = model.cfg
         if mode not in MODES:
             raise KeyError(mode)
+        return self._mode_inputs(model, batch, seed)[mode]
+
+    def control_step_calls(self, model, batch=1, seed=0):
+        """One chunk of the released loop: video loop steps 0 .. T, action loop 0 .. Ta, then the commit (at step T of
+        the video stream), each call at batch 2B under classifier-free guidance, against one shared cache holding a
+        committed chunk (the slot pool has a fixed size: a call costs the same at any fill). The cache bookkeeping
+        between calls (slot allocation, eviction) is host logic, not timed."""
+        cfg = model.cfg
+        inputs = self._mode_inputs(model, 2 * batch if cfg.use_cfg else batch, seed)
+        calls = [StepCall("video_denoise", "video", i, "video_denoise", inputs["video_denoise"])
+                 for i in range(cfg.video_steps + 1)]
+        calls += [StepCall("action_denoise", "action", i, "action_denoise", inputs["action_denoise"])
+                  for i in range(cfg.action_steps + 1)]
+        return calls + [StepCall("commit", COMMIT_STREAM, cfg.video_steps, "commit", inputs["commit"])]
+
+    def _mode_inputs(self, model, batch, seed):
+        """mode -> inputs of one call, all against one cache that already holds one committed chunk."""
+        cfg = model.cfg
         g = torch.Generator().manual_seed(seed)
         p = next(model.parameters())
         latents = torch.randn(batch, cfg.in_channels, cfg.frame_chunk, cfg.latent_h, cfg.latent_w, generator=g)
@@ -277,11 +294,9 @@ class LingBotVAPlugin(ArchPlugin):
         cache.write(k, v, 2)
         off = torch.full((1,), float(cfg.frame_chunk), device=p.device)
         t = torch.full((batch, cfg.frame_chunk), 500.0, device=p.device)
-        if mode == "video_denoise":
-            return (latents, t, context, off, *cache.inputs())
-        if mode == "action_denoise":
-            return (actions, t, context, off, *cache.inputs())
-        return (latents, actions, context, off, *cache.inputs())
+        return {"video_denoise": (latents, t, context, off, *cache.inputs()),
+                "action_denoise": (actions, t, context, off, *cache.inputs()),
+                "commit": (latents, actions, context, off, *cache.inputs())}
 
     # --- behaviour -----------------------------------------------------------------------------------------------
     def start_rollout(self, model, obs, seed=42) -> Rollout:

@@ -1,10 +1,11 @@
 """The CPU emulator backend: the executable specification of qwc's numerics."""
 from __future__ import annotations
 
+import torch
 from torch import nn
 
 from qwc.backend import Backend, Capabilities
-from qwc.errors import ArtifactError
+from qwc.errors import ArtifactError, CapabilityError
 from qwc.lowering import COPY_SHARED, QUANT_SUFFIXES, copy_key, decode_layer
 from qwc.plan import QuantPlan
 from qwc.plugins import registry
@@ -37,6 +38,14 @@ def build_fp_shell(plan: QuantPlan, tensors: dict) -> nn.Module:
     arch = registry().arch(plan.arch)
     model = arch.build(plan.config, device="cpu", seed=0)
     state = model.state_dict()
+    for k in check_shell_tensors(plan, state, tensors):
+        state[k].copy_(tensors[k])
+    return model
+
+
+def check_shell_tensors(plan: QuantPlan, state: dict, tensors: dict) -> set:
+    """Check the artifact's tensors against the model's state dict (shapes only: a meta-device build will do) and the
+    plan; returns the names of the model tensors to load from the artifact (every one outside the planned Linears)."""
     quantized = set(plan.layers)
     want = {k for k in state if k.rsplit(".", 1)[0] not in quantized}
     missing = sorted(want - set(tensors))
@@ -57,18 +66,29 @@ def build_fp_shell(plan: QuantPlan, tensors: dict) -> nn.Module:
         if tuple(tensors[k].shape) != tuple(state[k].shape):
             raise ArtifactError(f"weights.safetensors: {k} has shape {tuple(tensors[k].shape)}, the model expects "
                                 f"{tuple(state[k].shape)}")
-        state[k].copy_(tensors[k])
-    return model
+    return want
 
 
 class EmulatorBackend(Backend):
     name = "emulator"
-    capabilities = Capabilities(w_formats=FORMATS, a_formats=FORMATS, devices=("cpu",), low_rank=True,
+    capabilities = Capabilities(w_formats=FORMATS, a_formats=FORMATS, devices=("cpu", "cuda"), low_rank=True,
                                 activation_clipping=True, mode_copies=True,
-                                notes="fp32 matmuls on dequantized operands; defines the numerics")
+                                notes="fp32 matmuls on dequantized operands; defines the numerics (on CUDA too: "
+                                      "the reference for GPU results, same ops up to fp32 accumulation order)")
 
-    def load(self, artifact, **kwargs):
+    def load(self, artifact, device=None):
+        """The artifact as an fp32 model on ``device`` (default cpu; "cuda" to check GPU backends on the GPU)."""
+        dev = emulator_device(device)
         self.check(artifact.plan)
         tensors = artifact.tensors()
         model = build_fp_shell(artifact.plan, tensors)
-        return quantize_model(model, artifact.plan, tensors).eval()
+        return quantize_model(model, artifact.plan, tensors).to(dev).eval()
+
+
+def emulator_device(device) -> torch.device:
+    dev = torch.device("cpu" if device is None else device)
+    if dev.type == "cuda" and not torch.cuda.is_available():
+        raise CapabilityError(f"backend 'emulator': device {dev} requested but torch sees no CUDA device")
+    if dev.type not in ("cpu", "cuda"):
+        raise CapabilityError(f"backend 'emulator' runs on cpu or cuda, not {dev}")
+    return dev

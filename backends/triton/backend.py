@@ -7,6 +7,8 @@ CUDA device exists) - slow, meant for tests.
 """
 from __future__ import annotations
 
+import contextlib
+
 from torch import nn
 
 from qwc.backend import Backend, Capabilities
@@ -88,11 +90,54 @@ class TritonBackend(Backend):
                 if why:
                     raise CapabilityError(f"backend 'triton' cannot run {fqn}: {why}")
 
-    def load(self, artifact, device=None, **kwargs):
-        from qwc.backends.emulator.backend import build_fp_shell
+    def load(self, artifact, device=None):
         dev = _device(device)
         self.check(artifact.plan)
-        tensors = artifact.tensors()
-        model = build_fp_shell(artifact.plan, tensors)
-        model = quantize_model(model, artifact.plan, tensors, dev)
-        return model.to(dev).eval()
+        return build_model(artifact.plan, artifact.tensors(), dev).eval()
+
+
+@contextlib.contextmanager
+def meta_parameters():
+    """Build modules with every parameter on the meta device and every buffer real: a parameter's storage is dropped
+    as it is registered, before its initialiser runs (an uninitialised torch.empty touches no memory)."""
+    register = nn.Module.register_parameter
+
+    def on_meta(module, name, param):
+        if param is not None and param.device.type != "meta":
+            param = nn.Parameter(param.to("meta"), requires_grad=param.requires_grad)
+        register(module, name, param)
+
+    nn.Module.register_parameter = on_meta
+    try:
+        yield
+    finally:
+        nn.Module.register_parameter = register
+
+
+def build_model(plan: QuantPlan, tensors: dict, device) -> nn.Module:
+    """The quantized model on ``device`` holding only what the artifact stores: the arch's model is built with meta
+    parameters, every planned Linear becomes a TritonLinear (packed codes, scales, outlier columns, bias), every other
+    tensor is loaded from the artifact. No FP weight of a quantized Linear is ever allocated."""
+    from qwc.backends.emulator.backend import check_shell_tensors
+    from qwc.plugins import registry
+    arch = registry().arch(plan.arch)
+    with meta_parameters():
+        model = arch.build(plan.config, device="cpu", seed=0)
+    load = check_shell_tensors(plan, model.state_dict(), tensors)
+    model = quantize_model(model, plan, tensors, device)
+    for name in sorted(load):
+        owner, _, leaf = name.rpartition(".")
+        mod = model.get_submodule(owner) if owner else model
+        old = mod._parameters.get(leaf)
+        if old is not None:
+            mod._parameters[leaf] = nn.Parameter(tensors[name].to(device, old.dtype), requires_grad=False)
+        else:
+            mod._buffers[leaf] = tensors[name].to(device, mod._buffers[leaf].dtype)
+    left = [n for n, t in list(model.named_parameters()) + list(model.named_buffers()) if t.device.type == "meta"]
+    if left:
+        raise ArtifactError(f"backend 'triton': the {plan.arch} model has tensors neither the artifact nor the build "
+                            f"provides: {left[:10]}")
+    model = model.to(device)       # the non-persistent buffers (rope tables, masks) the build made on the CPU
+    for p in model.parameters():
+        p.requires_grad_(False)
+    return model

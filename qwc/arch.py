@@ -190,6 +190,18 @@ class ArchPlugin:
         return {}
 
     # --- behaviour ---------------------------------------------------------------------------------------------
+    def control_step_calls(self, model: nn.Module, batch: int = 1, seed: int = 0) -> list[StepCall]:
+        """The network calls of one control step at deployment (one policy call), in order, with fixed inputs on the
+        model's device (what ``qwc bench`` times). The sampler's host logic and its elementwise updates between calls
+        are not part of them. Default: ``modes()`` in order, ``calls_per_policy_step`` calls of each at steps 0 .. n-1
+        of its stream, all on one ``example_inputs(model, mode, batch, seed)``; override where the step indices or the
+        batch differ (e.g. classifier-free guidance doubles the batch)."""
+        out = []
+        for m in self.modes(model):
+            args = self.example_inputs(model, m.name, batch=batch, seed=seed)
+            out += [StepCall(m.name, m.stream, i, m.method, args) for i in range(m.calls_per_policy_step)]
+        return out
+
     def policy(self, model: nn.Module, obs: dict, seed: int = 42) -> torch.Tensor:
         """One policy call: the full sampler, every network call inside a step context. Returns an action chunk."""
         raise NotImplementedError

@@ -76,6 +76,19 @@ def _cmd_report(a) -> int:
     return 0
 
 
+def _cmd_bench(a) -> int:
+    from pathlib import Path
+    from .stepbench import format_table, run_bench
+    methods = [m.strip() for m in a.methods.split(",") if m.strip()]
+    res = run_bench(a.dir, device=a.device, backend=a.backend, warmup=a.warmup, reps=a.reps, dtype=a.dtype,
+                    methods=methods, graphs=not a.no_graphs, batch=a.batch)
+    print(format_table(res))
+    if a.json:
+        Path(a.json).write_text(json.dumps(res, indent=1, sort_keys=True))
+        print(f"wrote {a.json}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="qwc", description="Post-training quantization compiler for World Action Models")
     sub = p.add_subparsers(dest="cmd", required=True)
@@ -111,6 +124,21 @@ def build_parser() -> argparse.ArgumentParser:
     rp.add_argument("dir")
     rp.add_argument("--out", default=None, help="output folder (default: DIR-report)")
     rp.set_defaults(fn=_cmd_report)
+    b = sub.add_parser("bench", help="time one control step of an artifact's policy beside BF16 and FP8 row-wise")
+    b.add_argument("dir", help="artifact directory")
+    b.add_argument("--device", choices=["cuda", "cpu"], default=None, help="default: cuda when present, else cpu")
+    b.add_argument("--backend", default=None, help="backend of the qwc model (default: triton on cuda, emulator "
+                                                   "on cpu)")
+    b.add_argument("--json", default=None, help="write the full results as JSON here")
+    b.add_argument("--warmup", type=int, default=3, help="control steps run before timing (per path)")
+    b.add_argument("--reps", type=int, default=20, help="timed control steps (the median is reported)")
+    b.add_argument("--dtype", choices=["bf16", "fp32"], default=None,
+                   help="the qwc model's non-quantized Linears / Convs (default: bf16 on cuda, fp32 on cpu)")
+    b.add_argument("--methods", default="qwc,bf16,fp8_rowwise", help="comma-separated subset of "
+                                                                       "qwc,bf16,fp8_rowwise")
+    b.add_argument("--batch", type=int, default=1, help="policy batch (LingBot-VA doubles it under CFG)")
+    b.add_argument("--no-graphs", action="store_true", help="eager only, no CUDA graphs")
+    b.set_defaults(fn=_cmd_bench)
     from .evaluate import register_cli as register_eval
     from .onnx import register_cli as register_onnx
     register_eval(sub)

@@ -192,6 +192,12 @@ class TritonLinear(nn.Module):
         return y
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if torch.is_autocast_enabled(x.device.type):   # the plan fixes this Linear's numerics: no outer autocast
+            with torch.autocast(x.device.type, enabled=False):
+                return self._forward(x)
+        return self._forward(x)
+
+    def _forward(self, x: torch.Tensor) -> torch.Tensor:
         fmt = self.a_format()
         lead = x.shape[:-1]
         x2 = x.reshape(-1, self.in_features)

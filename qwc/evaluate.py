@@ -41,10 +41,27 @@ def success_summary(per_seed: Sequence[dict]) -> dict:
             "steps_to_success_std": _sample_std(st) if st else None}
 
 
-def load_model(model_or_artifact, plugin=None, config: Optional[str] = None):
-    """(model, plugin, description) from an nn.Module, an Artifact, an artifact directory or an FP checkpoint file."""
+def eval_device(device: Optional[str]) -> torch.device:
+    """The evaluation device (default cpu); cuda without a CUDA device is an error, not a fallback."""
+    from .errors import QwcError
+    dev = torch.device("cpu" if device is None else device)
+    if dev.type == "cuda" and not torch.cuda.is_available():
+        raise QwcError(f"--device {device}: torch {torch.__version__} sees no CUDA device "
+                       f"({'a CPU-only build' if torch.version.cuda is None else 'no GPU visible'}); use --device cpu")
+    if dev.type not in ("cpu", "cuda"):
+        raise QwcError(f"--device {device}: qwc eval runs on cpu or cuda")
+    return dev
+
+
+def load_model(model_or_artifact, plugin=None, config: Optional[str] = None, backend: str = "emulator",
+               device: Optional[str] = None):
+    """(model, plugin, description) from an nn.Module, an Artifact, an artifact directory or an FP checkpoint file.
+
+    Artifacts are loaded with ``backend`` onto ``device`` (default cpu), FP checkpoints are moved there; a given
+    nn.Module is used as it is."""
     from .plugins import registry
     obj = model_or_artifact
+    dev = eval_device(device) if not isinstance(obj, torch.nn.Module) else None
     if isinstance(obj, torch.nn.Module):
         if plugin is None:
             art = getattr(obj, "qwc_artifact", None)
@@ -55,26 +72,27 @@ def load_model(model_or_artifact, plugin=None, config: Optional[str] = None):
         return obj, plugin, {"kind": "artifact" if art is not None else "model",
                              "path": str(art.path) if art is not None else None}
     from .artifact import Artifact
+    where = {"backend": backend, "device": str(dev)}
     if isinstance(obj, Artifact):
         from . import load
-        model = load(obj, backend="emulator")
+        model = load(obj, backend=backend, device=dev)
         return model, plugin or registry().arch(obj.plan.arch), {"kind": "artifact", "path": str(obj.path),
-                                                                   "recipe": obj.manifest.get("recipe")}
+                                                                   "recipe": obj.manifest.get("recipe"), **where}
     path = Path(obj)
     if path.is_dir() and not (path / "manifest.json").is_file() and (path / "transformer" / "config.json").is_file():
         plugin = plugin or registry().arch("lingbot_va")     # the diffusers folder layout of LingBot-VA
-        model = plugin.load(str(path), config)
-        return model, plugin, {"kind": "checkpoint", "path": str(path), "recipe": "fp32"}
+        model = plugin.load(str(path), config).to(dev)
+        return model, plugin, {"kind": "checkpoint", "path": str(path), "recipe": "fp32", "device": str(dev)}
     if path.is_dir():
         from . import load
-        model = load(path, backend="emulator")
+        model = load(path, backend=backend, device=dev)
         art = model.qwc_artifact
         return model, plugin or registry().arch(art.plan.arch), {"kind": "artifact", "path": str(path),
-                                                                   "recipe": art.manifest.get("recipe")}
+                                                                   "recipe": art.manifest.get("recipe"), **where}
     if path.is_file():
         plugin = plugin or registry().arch("fastwam")
-        model = plugin.load(str(path), config)
-        return model, plugin, {"kind": "checkpoint", "path": str(path), "recipe": "fp32"}
+        model = plugin.load(str(path), config).to(dev)
+        return model, plugin, {"kind": "checkpoint", "path": str(path), "recipe": "fp32", "device": str(dev)}
     from .errors import QwcError
     raise QwcError(f"qwc eval: {obj} is neither an artifact directory nor a checkpoint (a Fast-WAM .pt file or a "
                    f"LingBot-VA folder with transformer/config.json)")
@@ -150,7 +168,8 @@ def open_loop_error(plugin, model, reference, task: str, protocol_seed: int = 42
 def evaluate(model_or_artifact, plugin=None, task: str = "push_short", episodes: int = 256,
              protocol_seeds: Sequence[int] = DEFAULT_SEEDS, execute_steps: int = 8, progress: bool = True,
              reference=None, noise_seed: int = 42, open_loop_trajectories: int = 32,
-             keep_outcomes: bool = True, max_steps: Optional[int] = None, expert_error: bool = True) -> dict:
+             keep_outcomes: bool = True, max_steps: Optional[int] = None, expert_error: bool = True,
+             backend: str = "emulator", device: Optional[str] = None) -> dict:
     """Closed-loop push2d evaluation of one task under the paper's protocol; returns a JSON-able dict.
 
     ``model_or_artifact``: an FP or loaded quantized model (with ``plugin``), an Artifact, an artifact directory
@@ -158,15 +177,16 @@ def evaluate(model_or_artifact, plugin=None, task: str = "push_short", episodes:
     enables the open-loop action-chunk error. Keys: success_mean, success_std (sample std over protocol seeds),
     success_per_seed, per_seed (success, final_dist, steps_to_success, outcomes per seed), final_dist_mean/std,
     steps_to_success_mean/std (over successful episodes), open_loop (or None) and the protocol settings.
-    ``max_steps`` cuts episodes before the task's horizon (smoke tests only; not the protocol).
+    ``max_steps`` cuts episodes before the task's horizon (smoke tests only; not the protocol). ``backend`` and
+    ``device`` place what is loaded here (artifacts, checkpoints; the reference too); a given model runs where it is.
     """
     from .bench.push2d import data_roles, get_task
     t0 = time.time()
     spec = get_task(task)
-    model, plugin, desc = load_model(model_or_artifact, plugin)
+    model, plugin, desc = load_model(model_or_artifact, plugin, backend=backend, device=device)
     ref = None
     if reference is not None:
-        ref, ref_plugin, ref_desc = load_model(reference, plugin)
+        ref, ref_plugin, ref_desc = load_model(reference, plugin, device=device)
     model.eval()
     bar = None
     seeds = [int(s) for s in protocol_seeds]
@@ -263,12 +283,13 @@ def _cmd_eval(a) -> int:
     for t in tasks:
         if t not in TASKS:
             raise QwcError(f"unknown push2d task {t!r}; known: {sorted(TASKS)}")
-    model, plugin, desc = load_model(a.dir, None, a.config)
-    ref = load_model(a.reference, None, a.config)[0] if a.reference else None
+    model, plugin, desc = load_model(a.dir, None, a.config, backend=a.backend, device=a.device)
+    ref = load_model(a.reference, None, a.config, device=a.device)[0] if a.reference else None
     results = [evaluate(model, plugin, t, a.episodes, _parse_seeds(a.seeds), a.execute_steps, not a.quiet, ref,
                         a.noise_seed, max_steps=a.max_steps) for t in tasks]
     for r in results:
-        r["model"] = {"kind": desc["kind"], "path": str(a.dir)}
+        r["model"] = {"kind": desc["kind"], "path": str(a.dir), "backend": desc.get("backend"),
+                      "device": desc["device"]}
         if a.reference:
             r["reference"] = {"path": str(a.reference)}
     return _report(a, results)
@@ -294,7 +315,8 @@ def _cmd_eval_metaworld(a) -> int:
             raise QwcError(f"unknown Meta-World task {t!r}; known: {list(M.TASKS)}")
     if a.reference:
         raise QwcError("qwc eval --benchmark metaworld: --reference (the open-loop chunk error) is push2d-only")
-    model, plugin, desc = load_model(a.dir, None, a.config or (None if Path(a.dir).is_dir() else M.CONFIG))
+    model, plugin, desc = load_model(a.dir, None, a.config or (None if Path(a.dir).is_dir() else M.CONFIG),
+                                     backend=a.backend, device=a.device)
     if plugin.name != "fastwam":
         raise QwcError(f"qwc eval --benchmark metaworld: runs Fast-WAM ({M.CONFIG!r} config) models, got {plugin.name}")
     try:
@@ -316,7 +338,7 @@ def register_cli(subparsers) -> None:
     """Add ``qwc eval DIR --benchmark push2d [--task T] [--episodes N] [--seeds 42,43,44] [--json PATH]
     [--reference FP_DIR]`` to a ``qwc`` argparse subparsers object."""
     e = subparsers.add_parser("eval", help="closed-loop evaluation of an artifact under the paper's protocol")
-    e.add_argument("dir", help="artifact directory (loaded with the emulator backend) or an FP checkpoint .pt")
+    e.add_argument("dir", help="artifact directory (loaded with --backend) or an FP checkpoint .pt")
     e.add_argument("--benchmark", default="push2d", choices=BENCHMARKS)
     e.add_argument("--task", default=None, help="push2d: push_short, push_long or all (default: all); metaworld: an "
                                                  "MT1 task such as reach-v3 (the default) or all")
@@ -328,6 +350,9 @@ def register_cli(subparsers) -> None:
     e.add_argument("--reference", default=None, help="FP artifact or checkpoint: adds the open-loop chunk error")
     e.add_argument("--config", default=None, help="arch config when DIR is a checkpoint file")
     e.add_argument("--json", default=None, help="write the results as JSON here")
+    e.add_argument("--device", choices=["cpu", "cuda"], default="cpu",
+                   help="where the model runs (default cpu; cuda needs a CUDA device)")
+    e.add_argument("--backend", default="emulator", help="backend that loads an artifact DIR (emulator, triton)")
     e.add_argument("--max-steps", type=int, default=None, help=argparse_suppress())
     e.add_argument("--quiet", action="store_true", help="no progress bars")
     e.set_defaults(fn=_cmd_eval)

@@ -77,7 +77,7 @@ def wide_artifact(request, tmp_path_factory):
         del plugin.configs[name]
 
 
-def test_triton_holds_only_stored_tensors_and_matches_emulator(wide_artifact):
+def test_wide_triton_holds_only_stored_tensors_and_matches_emulator(wide_artifact):
     from qwc.backends.triton import TritonLinear
     art = wide_artifact
     plugin = registry().arch(art.plan.arch)

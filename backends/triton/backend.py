@@ -123,9 +123,9 @@ def build_model(plan: QuantPlan, tensors: dict, device) -> nn.Module:
     arch = registry().arch(plan.arch)
     with meta_parameters():
         model = arch.build(plan.config, device="cpu", seed=0)
-    load = check_shell_tensors(plan, model.state_dict(), tensors)
+    names = check_shell_tensors(plan, model.state_dict(), tensors)
     model = quantize_model(model, plan, tensors, device)
-    for name in sorted(load):
+    for name in sorted(names):
         owner, _, leaf = name.rpartition(".")
         mod = model.get_submodule(owner) if owner else model
         old = mod._parameters.get(leaf)

@@ -83,19 +83,20 @@ if [[ -f "$ART/manifest.json" ]]; then
   if [[ "$DEVICE" == cuda ]]; then
     step bench-triton 180 "${QWC[@]}" bench "$ART" --device cuda --backend triton --warmup 3 --reps 20 \
       --json "$OUT/bench-triton.json"
+    # the emulator (the reference, not a fast path) syncs with the host in its checks: eager only
     step bench-emulator 150 "${QWC[@]}" bench "$ART" --device cuda --backend emulator --methods qwc,bf16 \
-      --warmup 2 --reps 10 --json "$OUT/bench-emulator.json"
+      --no-graphs --warmup 2 --reps 10 --json "$OUT/bench-emulator.json"
   else   # the dry run: the emulator on the CPU, the Triton kernels in Triton's interpreter (slow: one step)
     step bench-emulator 150 "${QWC[@]}" bench "$ART" --device cpu --backend emulator --warmup 1 --reps 3 \
       --json "$OUT/bench-emulator.json"
-    step bench-triton 300 env TRITON_INTERPRET=1 "${QWC[@]}" bench "$ART" --device cpu --backend triton \
+    step bench-triton 420 env TRITON_INTERPRET=1 "${QWC[@]}" bench "$ART" --device cpu --backend triton \
       --methods qwc --warmup 0 --reps 1 --json "$OUT/bench-triton.json"
   fi
   for b in triton emulator; do [[ -f "$OUT/bench-$b.log" ]] && cp "$OUT/bench-$b.log" "$OUT/bench-$b.txt"; done
 fi
 TINY="$([[ -f "$ART/manifest.json" ]] && echo "$ART" || true)"   # empty: the tests compile their own
 PYTEST=(env QWC_TINY_ARTIFACT="$TINY" "$PY" -m pytest -q -rA -s -p no:cacheprovider "$REPO/tests/test_gpu_e2e.py")
-step gpu-tests-tiny 150 "${PYTEST[@]}" -k "not wide" --junitxml "$OUT/gpu-tests-tiny.xml"
+step gpu-tests-tiny 200 "${PYTEST[@]}" -k "not wide" --junitxml "$OUT/gpu-tests-tiny.xml"
 step gpu-tests-wide 300 "${PYTEST[@]}" -k wide --junitxml "$OUT/gpu-tests-wide.xml"
 
 log "done in $(( $(date +%s) - START ))s; outputs in $OUT"

@@ -7,7 +7,8 @@
 A fast backend matches the emulator up to fp32 accumulation order in every GEMM (the Triton tests bound it at
 1e-5 relative per layer). Here every quantized Linear of the emulator gets a seeded relative perturbation of its
 output of that size (y * (1 + eps * n), n ~ N(0, 1) per element, the stream of noise fixed per eps), and the
-per-seed push2d success and the flipped episode outcomes are printed against the unperturbed emulator on both tasks.
+per-seed push2d success and the flipped episode outcomes are printed against the unperturbed emulator on both tasks,
+after the relative error of one policy call's action chunks on 32 held-out states.
 A quantizer's rounding can flip on such a change, so chunks and then whole episodes may diverge: this measures how
 much. CPU only, as the emulator runs here.
 """
@@ -17,11 +18,13 @@ import argparse
 import json
 import time
 
+import numpy as np
 import torch
 
 import qwc
 from qwc.backends.emulator.linear import EmulatedLinear
-from qwc.evaluate import evaluate
+from qwc.bench.wam_adapter import make_policy_fn
+from qwc.evaluate import _held_out_obs, evaluate
 from qwc.plugins import registry
 
 
@@ -51,8 +54,19 @@ def main(argv=None) -> int:
     seeds = [int(s) for s in a.seeds.split(",")]
     model = qwc.load(a.artifact, backend="emulator")
     plugin = registry().arch(model.qwc_artifact.plan.arch)
-    out = {"artifact": a.artifact, "episodes": a.episodes, "seeds": seeds, "tasks": {}}
-    for task in a.tasks.split(","):
+    out = {"artifact": a.artifact, "episodes": a.episodes, "seeds": seeds, "tasks": {}, "open_loop": {}}
+    # open loop: one policy call on 32 held-out states (8 clean expert demos of seed 42's D_val, 4 points each)
+    obs, _ = _held_out_obs("push_short", seeds[0], 8)
+    base_chunks = make_policy_fn(plugin, model)(obs)
+    for eps in [float(e) for e in a.eps.split(",")]:
+        undo = perturbed(eps)
+        try:
+            c = make_policy_fn(plugin, model)(obs)
+        finally:
+            undo()
+        out["open_loop"][f"eps={eps:g}"] = e = float(np.linalg.norm(c - base_chunks) / np.linalg.norm(base_chunks))
+        print(f"open-loop chunk relative error at eps={eps:g}: {e:.4f} (32 held-out states)")
+    for task in [t for t in a.tasks.split(",") if t]:      # --tasks "": the open-loop figure only
         t0 = time.time()
         base = evaluate(model, plugin, task, a.episodes, seeds, progress=False, expert_error=False)
         rows = {"emulator": base["success_per_seed"]}

@@ -5,15 +5,17 @@
   the GPU holds nothing but the model's tensors (packed codes, scales, outlier columns, the non-quantized rest), the
   load never allocated more, and every mode matches the emulator run on the GPU on the same artifact;
 - `qwc eval --device cuda --backend triton` on the tiny push2d Fast-WAM (QWC_TINY_ARTIFACT, else an rtn-w4a4 compile
-  of the bundled checkpoint): open-loop chunks equal the GPU emulator's within 1e-3, and per-seed success within the
+  of the bundled checkpoint): open-loop chunks close to the GPU emulator's and per-seed success within the
   closed-loop tolerance (below);
 - `qwc bench` on CUDA, and the FP8 row-wise baseline's numerics.
 
-Closed-loop tolerance: a relative change of 1e-5 in every quantized Linear's output (the size of the fp32
-accumulation-order differences the Triton kernel tests allow) flips 11 of 32 push_short episodes of the tiny rtn-w4a4
-artifact on the CPU emulator (benchmarks/push2d_backend_tolerance.py; docs/benchmarks.md): two correct backends' closed
-loops are close to independent draws, so per-seed success may differ by sampling noise. The bound is three standard
-errors of a difference of two binomial rates, 3 sqrt(2 p (1 - p) / N) at the pooled success p, at least 1 / N.
+Tolerances (benchmarks/push2d_backend_tolerance.py, docs/benchmarks.md): a seeded relative change of 1e-7 in every
+quantized Linear's output of the CPU emulator (the size of fp32 accumulation-order differences; 1e-5 is the Triton
+kernel tests' layer bound) leaves one call's outputs within 2e-7, but moves one policy call's action chunks (10 chained
+denoising steps, 32 held-out states) by 4.4% relative (10.6% at 1e-5) and flips a quarter of the push_short episodes,
+while success moves by at most 3 of 64. So: one call within 1e-3 (the model-level bound of test_triton_backend.py),
+chunks within 0.2, and per-seed success within three standard errors of a difference of two binomial rates,
+3 sqrt(2 p (1 - p) / N) at the pooled success p (at least 1 / N).
 """
 import math
 import os
@@ -149,7 +151,7 @@ def test_eval_triton_matches_emulator_on_gpu(tiny_push2d):
     chunks = {b: make_policy_fn(plugin, m)(obs) for b, m in models.items()}
     e = float(np.linalg.norm(chunks["triton"] - chunks["emulator"]) / np.linalg.norm(chunks["emulator"]))
     print("open-loop chunk relative error, triton vs emulator on the GPU:", e)
-    assert e < 1e-3
+    assert e < 0.2
     for task in ("push_short", "push_long"):
         res = {b: evaluate(m, plugin, task, EPISODES, SEEDS, progress=False, expert_error=False)
                for b, m in models.items()}

@@ -11,9 +11,8 @@
 
 Tolerances (benchmarks/push2d_backend_tolerance.py, docs/benchmarks.md): a seeded relative change of 1e-7 in every
 quantized Linear's output of the CPU emulator (the size of fp32 accumulation-order differences; 1e-5 is the Triton
-kernel tests' layer bound) leaves one call's outputs within 2e-7, but moves one policy call's action chunks (10 chained
-denoising steps, 32 held-out states) by 4.4% relative (10.6% at 1e-5) and flips a quarter of the push_short episodes,
-while success moves by at most 3 of 64. So: one call within 1e-3 (the model-level bound of test_triton_backend.py),
+kernel tests' layer bound) moves one policy call's action chunks (10 chained denoising steps, 32 held-out states) by
+4.4% relative (10.6% at 1e-5) and flips a quarter of the push_short episodes, while success moves by at most 3 of 64. So: one call within 1e-3 (the model-level bound of test_triton_backend.py),
 chunks within 0.2, and per-seed success within three standard errors of a difference of two binomial rates,
 3 sqrt(2 p (1 - p) / N) at the pooled success p (at least 1 / N).
 """

@@ -172,7 +172,7 @@ def _by_mode(calls, call_s) -> dict:
     return out
 
 
-def bench_method(name: str, build: Callable[[], tuple], plugin, device: torch.device, autocast: bool, warmup: int,
+def bench_method(build: Callable[[], tuple], plugin, device: torch.device, autocast: bool, warmup: int,
                  reps: int, graphs: bool, batch: int, seed: int) -> dict:
     """Build one method's model (``build() -> (model, description)``), measure its memory and its control step."""
     cuda = device.type == "cuda"
@@ -191,7 +191,7 @@ def bench_method(name: str, build: Callable[[], tuple], plugin, device: torch.de
     with torch.no_grad(), ac:
         calls = plugin.control_step_calls(model, batch=batch, seed=seed)
     step = ControlStep(model, calls, device, autocast)
-    for _ in range(max(1, warmup)):     # the first run compiles the Triton kernels
+    for _ in range(warmup):             # the first run compiles the Triton kernels
         for i in range(len(calls)):
             step.run(i)
     _sync(device)
@@ -204,7 +204,7 @@ def bench_method(name: str, build: Callable[[], tuple], plugin, device: torch.de
     paths = {"eager": time_step(step, step.run, reps)}
     if cuda and graphs:
         step.capture()
-        for _ in range(max(1, warmup)):
+        for _ in range(warmup):
             for i in range(len(calls)):
                 step.replay(i)
         p = time_step(step, step.replay, reps)
@@ -302,7 +302,7 @@ def run_bench(artifact_dir, device: Optional[str] = None, backend: Optional[str]
             out["methods"][name] = {"available": False, "reason": why}
             continue
         build, autocast = builders[name]
-        out["methods"][name] = bench_method(name, build, plugin, dev, autocast, warmup, reps, graphs, batch, seed)
+        out["methods"][name] = bench_method(build, plugin, dev, autocast, warmup, reps, graphs, batch, seed)
     first = next((m for m in out["methods"].values() if m["available"]), None)
     if first is None:
         why = "; ".join(f"{k}: {m['reason']}" for k, m in out["methods"].items())
@@ -321,7 +321,7 @@ def run_bench(artifact_dir, device: Optional[str] = None, backend: Optional[str]
 def format_table(r: dict) -> str:
     """The human-readable report of :func:`run_bench`'s result."""
     cpu = r["device"] == "cpu"
-    where = (f"CPU figures: {r['device_name']}, {r.get('torch_threads')} torch threads" if cpu else
+    where = (f"CPU figures: {r['device_name']}, torch threads: {r.get('torch_threads')}" if cpu else
              f"{r['device_name']} ({r.get('capability')}, CUDA {r.get('cuda')})")
     cs = r["control_step"]
     lines = [f"qwc bench {r['artifact']}: {r['arch']}/{r['config']}, recipe {r['recipe']}, backend {r['backend']}, "

@@ -25,6 +25,17 @@ class ModeSpec:
 
 
 @dataclass(frozen=True)
+class StepCall:
+    """One network call of a control step with fixed inputs (what ``qwc bench`` times): ``method`` of the model,
+    run with ``args`` inside ``step_context(mode, stream, step)``."""
+    mode: str
+    stream: str
+    step: int
+    method: str
+    args: tuple
+
+
+@dataclass(frozen=True)
 class LinearSpec:
     """A candidate Linear: a quantization target with the contexts it runs in."""
     fqn: str
@@ -179,6 +190,18 @@ class ArchPlugin:
         return {}
 
     # --- behaviour ---------------------------------------------------------------------------------------------
+    def control_step_calls(self, model: nn.Module, batch: int = 1, seed: int = 0) -> list[StepCall]:
+        """The network calls of one control step at deployment (one policy call), in order, with fixed inputs on the
+        model's device (what ``qwc bench`` times). The sampler's host logic and its elementwise updates between calls
+        are not part of them. Default: ``modes()`` in order, ``calls_per_policy_step`` calls of each at steps 0 .. n-1
+        of its stream, all on one ``example_inputs(model, mode, batch, seed)``; override where the step indices or the
+        batch differ (e.g. classifier-free guidance doubles the batch)."""
+        out = []
+        for m in self.modes(model):
+            args = self.example_inputs(model, m.name, batch=batch, seed=seed)
+            out += [StepCall(m.name, m.stream, i, m.method, args) for i in range(m.calls_per_policy_step)]
+        return out
+
     def policy(self, model: nn.Module, obs: dict, seed: int = 42) -> torch.Tensor:
         """One policy call: the full sampler, every network call inside a step context. Returns an action chunk."""
         raise NotImplementedError
@@ -201,6 +224,16 @@ class ArchPlugin:
     def restore(self, snap: Any) -> Any:
         import copy
         return copy.deepcopy(snap)
+
+
+def model_placement(model: nn.Module) -> tuple[torch.device, torch.dtype]:
+    """(device, floating dtype) of a model's parameters (buffers where it has none): where its inputs must live."""
+    device, dtype = None, None
+    for t in list(model.parameters()) + list(model.buffers()):
+        device = device or t.device
+        if t.is_floating_point():
+            return device, t.dtype
+    return device or torch.device("cpu"), dtype or torch.float32
 
 
 def mode_method(model: nn.Module, mode: ModeSpec) -> Callable:

@@ -1,14 +1,15 @@
 """qwc: a post-training quantization compiler for World Action Models (the QuantWAMs method)."""
 __version__ = "0.1.0"
 
-
-def compile(*args, **kwargs):
-    """Compile a WAM into an artifact directory; see qwc.compiler.compile."""
-    from .compiler import compile as _compile
-    return _compile(*args, **kwargs)
+__all__ = ["compile", "load", "__version__"]
 
 
-def load(path, backend: str = "emulator", **kwargs):
-    """Load a compiled artifact; returns a module with the FP model's call API (see qwc.compiler.load)."""
-    from .compiler import load as _load
-    return _load(path, backend=backend, **kwargs)
+def __getattr__(name):
+    # qwc.compile / qwc.load are qwc.compiler's own functions (real signatures and docstrings for help() and
+    # inspect), imported on first use so that `import qwc` stays cheap
+    if name in ("compile", "load"):
+        from . import compiler
+        fn = getattr(compiler, name)
+        globals()[name] = fn
+        return fn
+    raise AttributeError(f"module 'qwc' has no attribute {name!r}")

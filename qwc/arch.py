@@ -65,7 +65,16 @@ COUPLINGS = ("same_linear", "shared_value_pathway", "same_role_across_depth", "s
 
 def validate_groups(groups: list[GroupDecl], linears: dict[str, LinearSpec],
                     value_pathways: dict[str, str]) -> None:
-    """Strict admissibility check of group declarations (paper eq. shared-coordinate).
+    """Strict admissibility check of group declarations (paper eq. shared-coordinate): raises the first violation of
+    ``group_violations`` as an AdmissibilityError."""
+    for _, message in group_violations(groups, linears, value_pathways):
+        raise AdmissibilityError(message)
+
+
+def group_violations(groups: list[GroupDecl], linears: dict[str, LinearSpec],
+                     value_pathways: dict[str, str]):
+    """Every admissibility violation of the group declarations, as (hook, message) pairs; hook is "groups", or
+    "value_pathways" where the plugin declares no coordinate system for a member of a shared_value_pathway group.
 
     ``value_pathways`` maps an fqn to the name of the coordinate system its input lives in, as declared by the plugin
     (e.g. the attention-output space of block 3). Members must agree on input dim and, for cross-Linear groups, on the
@@ -74,47 +83,61 @@ def validate_groups(groups: list[GroupDecl], linears: dict[str, LinearSpec],
     owner: dict[tuple[str, str], str] = {}
     for g in groups:
         if g.coupling not in COUPLINGS:
-            raise AdmissibilityError(f"group {g.id!r}: unknown coupling {g.coupling!r} (known: {', '.join(COUPLINGS)})")
+            yield "groups", f"group {g.id!r}: unknown coupling {g.coupling!r} (known: {', '.join(COUPLINGS)})"
+            continue
         if not g.members:
-            raise AdmissibilityError(f"group {g.id!r} has no members")
+            yield "groups", f"group {g.id!r} has no members"
+            continue
+        unknown = False
         for fqn, mode in g.members:
             if fqn not in linears:
-                raise AdmissibilityError(f"group {g.id!r}: member {fqn!r} is not a candidate Linear")
+                yield "groups", f"group {g.id!r}: member {fqn!r} is not a candidate Linear"
+                unknown = True
+                continue
             if mode not in linears[fqn].modes:
-                raise AdmissibilityError(f"group {g.id!r}: {fqn!r} does not run in mode {mode!r} "
-                                         f"(it runs in {', '.join(linears[fqn].modes)})")
+                yield "groups", (f"group {g.id!r}: {fqn!r} does not run in mode {mode!r} "
+                                 f"(it runs in {', '.join(linears[fqn].modes)})")
             if (fqn, mode) in owner:
-                raise AdmissibilityError(f"context ({fqn}, {mode}) is in two groups: {owner[(fqn, mode)]!r} and {g.id!r}")
+                yield "groups", f"context ({fqn}, {mode}) is in two groups: {owner[(fqn, mode)]!r} and {g.id!r}"
             owner[(fqn, mode)] = g.id
+        if unknown:
+            continue
         dims = {linears[f].in_features for f in g.fqns}
         if len(dims) != 1:
             detail = ", ".join(f"{f} (in {linears[f].in_features})" for f in g.fqns)
-            raise AdmissibilityError(f"group {g.id!r} mixes input dims: {detail}")
+            yield "groups", f"group {g.id!r} mixes input dims: {detail}"
         if g.coupling == "same_linear" and len(g.fqns) != 1:
-            raise AdmissibilityError(f"group {g.id!r} is declared same_linear but has members {list(g.fqns)}")
+            yield "groups", f"group {g.id!r} is declared same_linear but has members {list(g.fqns)}"
         if g.coupling == "single" and len(g.members) != 1:
-            raise AdmissibilityError(f"group {g.id!r} is declared single but has {len(g.members)} members")
+            yield "groups", f"group {g.id!r} is declared single but has {len(g.members)} members"
         if g.coupling == "same_role_across_depth":
             roles = {(linears[f].stream, linears[f].role) for f in g.fqns}
             if len(roles) != 1 or not g.exchangeable_depth:
-                raise AdmissibilityError(f"group {g.id!r} pools across depth over roles {sorted(roles)}; it needs one "
-                                         f"role of one stream and the explicit exchangeable_depth option")
+                yield "groups", (f"group {g.id!r} pools across depth over roles {sorted(roles)}; it needs one "
+                                 f"role of one stream and the explicit exchangeable_depth option")
         if g.coupling == "shared_value_pathway":
             spaces = {f: value_pathways.get(f) for f in g.fqns}
+            undeclared = [f for f, sp in spaces.items() if sp is None]
             by_depth: dict = {}
             for f, sp in spaces.items():  # with exchangeable_depth each depth's members must share one basis
                 by_depth.setdefault(linears[f].depth if g.exchangeable_depth else None, set()).add(sp)
-            if None in spaces.values() or any(len(v) != 1 for v in by_depth.values()):
+            if undeclared and not value_pathways:
+                yield "value_pathways", (f"returns no input coordinate system, but {', '.join(undeclared)} "
+                                         f"{'are members' if len(undeclared) > 1 else 'is a member'} of the "
+                                         f"shared_value_pathway group {g.id!r}: implement value_pathways() (fqn -> "
+                                         f"the coordinate system its input lives in)")
+            elif undeclared or any(len(v) != 1 for v in by_depth.values()):
                 detail = ", ".join(f"{f} -> {s}" for f, s in spaces.items())
-                raise AdmissibilityError(f"group {g.id!r}: members do not read one declared coordinate system "
-                                         f"({detail}); a non-coordinate-preserving op separates them")
+                yield "groups", (f"group {g.id!r}: members do not read one declared coordinate system "
+                                 f"({detail}); a non-coordinate-preserving op separates them"
+                                 + (" (or value_pathways() misses them)" if undeclared else ""))
         depths = {linears[f].depth for f in g.fqns}
         if len(depths) > 1 and not g.exchangeable_depth:
-            raise AdmissibilityError(f"group {g.id!r} pools across depths {sorted(map(str, depths))} without the "
-                                     f"explicit exchangeable_depth option: members {list(g.fqns)}")
+            yield "groups", (f"group {g.id!r} pools across depths {sorted(map(str, depths))} without the "
+                             f"explicit exchangeable_depth option: members {list(g.fqns)}")
     missing = [(f, m) for f, spec in linears.items() for m in spec.modes if (f, m) not in owner]
     if missing:
-        raise AdmissibilityError(f"{len(missing)} contexts belong to no group, e.g. {missing[:3]}")
+        yield "groups", f"{len(missing)} contexts belong to no group, e.g. {missing[:3]}"
 
 
 class ArchPlugin:
@@ -191,6 +214,11 @@ class ArchPlugin:
 
     def calibration_set(self, model: nn.Module, n: int, seed: int) -> list[dict]:
         """n calibration trajectories: observations that ``policy`` consumes (and ``loss`` batches, for saliency)."""
+        raise NotImplementedError
+
+    def trajectory_obs(self, traj: dict) -> dict:
+        """The ``obs`` that ``policy`` takes for one calibration trajectory (the calibrator and the schedule pass run
+        ``policy(model, trajectory_obs(traj))``)."""
         raise NotImplementedError
 
     def snapshot(self, state: Any) -> Any:

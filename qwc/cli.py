@@ -3,7 +3,9 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
+import traceback
 
 from .errors import QwcError
 
@@ -42,11 +44,12 @@ def _cmd_plugins(a) -> int:
     if a.json:
         print(json.dumps(data, indent=1, sort_keys=True))
         return 0
-    for kind in ("archs", "passs", "backends", "recipes"):
-        label = "passes" if kind == "passs" else kind
-        print(f"{label}:")
+    for kind in ("archs", "passes", "backends", "recipes"):
+        print(f"{kind}:")
         for e in data[kind]:
             print(f"  {e['name']:<24} {e['package']:<16} {e['module']}")
+            if e.get("pipeline"):
+                print(f"  {'':<24} pipeline: {e['pipeline']}")
     if data["failures"]:
         print("failed to load:")
         for f in data["failures"]:
@@ -69,6 +72,35 @@ def _cmd_archs(a) -> int:
     return 0
 
 
+def _cmd_check(a) -> int:
+    """Exit 0: the contract holds; 1: violations (each printed with its hook); 2: bad input or a crash of qwc."""
+    from .contract import check_contract
+    from .plugins import registry
+    plugin = registry().arch(a.arch)
+    config = a.config or getattr(plugin, "default_config", "tiny")
+    plugin.get_config(config)
+    try:
+        model = plugin.build(config, seed=a.seed)
+    except Exception as exc:   # nothing to check without a model: bad input, not a contract verdict
+        print(f"qwc: error: arch {a.arch!r} cannot build config {config!r}: {type(exc).__name__}: {exc}",
+              file=sys.stderr)
+        return 2
+    try:
+        report = check_contract(plugin, model)
+    except Exception:   # the checker itself failed (hook errors are violations, not crashes)
+        traceback.print_exc()
+        print("qwc: error: qwc check crashed (a bug in qwc, please report it)", file=sys.stderr)
+        return 2
+    if a.json:
+        print(json.dumps({"arch": report.arch, "config": report.config, "ok": report.ok, "checked": report.checked,
+                          "not_checked": report.not_checked,
+                          "violations": [{"hook": v.hook, "message": v.message} for v in report.violations]},
+                         indent=1, sort_keys=True))
+    else:
+        print(report.text())
+    return 0 if report.ok else 1
+
+
 def _cmd_report(a) -> int:
     from .report import report
     for p in report(a.dir, a.out):
@@ -83,7 +115,8 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--arch", default="fastwam")
     c.add_argument("--config", default=None)
     c.add_argument("--checkpoint", default=None)
-    c.add_argument("--recipe", default=None, help="recipe name (default: the best registered: quantwams, else rtn-w4a4)")
+    c.add_argument("--recipe", default=None, help="recipe name (default: quantwams for an arch config with a closed-loop "
+                   "benchmark, e.g. fastwam tiny; quantwams-synthetic for any other; the manifest records the choice)")
     c.add_argument("--pipeline", default=None, help="explicit pass pipeline, overriding the recipe's")
     c.add_argument("--calib", default=None, help="calibration set (.pt list of trajectories); default: the arch's")
     c.add_argument("--calib-size", type=int, default=32)
@@ -107,6 +140,15 @@ def build_parser() -> argparse.ArgumentParser:
     ar.add_argument("--config", default="tiny")
     ar.add_argument("--json", action="store_true")
     ar.set_defaults(fn=_cmd_archs)
+    ck = sub.add_parser("check", help="run every hook of an arch plugin's contract and report every violation",
+                        description="Run every hook of the arch plugin contract on a seeded build of CONFIG and "
+                                    "report every violation, each naming its hook. Exit status: 0 the contract "
+                                    "holds, 1 violations, 2 bad input (unknown arch or config) or a crash.")
+    ck.add_argument("--arch", required=True)
+    ck.add_argument("--config", default=None, help="default: the arch's default config")
+    ck.add_argument("--seed", type=int, default=0, help="seed of the random build")
+    ck.add_argument("--json", action="store_true")
+    ck.set_defaults(fn=_cmd_check)
     rp = sub.add_parser("report", help="plot the plan's evidence (pooling curves, IoU, schedule profiles)")
     rp.add_argument("dir")
     rp.add_argument("--out", default=None, help="output folder (default: DIR-report)")
@@ -121,10 +163,17 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
-        return args.fn(args)
+        rc = args.fn(args)
+        sys.stdout.flush()   # inside the try: a reader that closed the pipe (`qwc ... | head`) is handled below
+        return rc
     except QwcError as exc:
         print(f"qwc: error: {exc}", file=sys.stderr)
         return 2
+    except BrokenPipeError:
+        # the reader went away: send what is left to /dev/null so the interpreter's final flush does not raise again
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+        return 141    # 128 + SIGPIPE, what a shell reports for a writer whose pipe closed
     except KeyboardInterrupt:
         print("qwc: interrupted", file=sys.stderr)
         return 130

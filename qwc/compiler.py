@@ -8,6 +8,7 @@ from pathlib import Path
 import torch
 
 from .arch import validate_groups
+from .contract import require_contract
 from .artifact import Artifact, check_output, read_artifact, sha256_file, weights_bytes, write_artifact
 from .errors import CalibrationError, QwcError
 from .graph import graph_text, trace_mode
@@ -15,6 +16,7 @@ from .lowering import lower
 from .pipeline import CompileState, LayerWeights, PassManager, build_passes
 from .plan import GroupPlan, LayerPlan, QuantPlan, StreamSchedule
 from .plugins import registry
+from .provenance import arch_for_artifact, plugin_provenance
 
 DEFAULT_RECIPE = "rtn-w4a4"
 DEFAULT_CALIB_SIZE = 32
@@ -179,6 +181,7 @@ def compile(arch: str = "fastwam", config: str | None = None, checkpoint: str | 
     calibration = _load_calibration(calib) if calib else plugin.calibration_set(model, calib_size, seed)
     check_calibration(calibration)
     check_data_roles(plugin, model, calibration, seed)
+    require_contract(plugin, model, calibration)   # every hook of the plugin contract, before any pass runs
     state = init_state(plugin, model, recipe_name, [p.spec() for p in passes], calibration, seed, progress)
     PassManager(passes).run(state)
     state.plan.descriptors = {**state.plan.descriptors, **descriptors(state.plan)}
@@ -186,7 +189,7 @@ def compile(arch: str = "fastwam", config: str | None = None, checkpoint: str | 
     tensors = lower(state)
     files = {"plan.json": state.plan.to_json().encode(), "weights.safetensors": weights_bytes(tensors)}
     files.update(lowered_graphs(plugin, state.plan, tensors))
-    manifest = {"arch": plugin.name, "config": model.qwc_config, "recipe": recipe_name,
+    manifest = {"arch": plugin.name, "arch_plugin": plugin_provenance(plugin.name, reg), "config": model.qwc_config, "recipe": recipe_name,
                 "pipeline": state.plan.pipeline, "backend": backend_obj.name, "seed": seed, "checkpoint": ckpt_id,
                 "calibration": {"source": str(calib) if calib else f"{plugin.name}.calibration_set(n={calib_size}, "
                                 f"seed={seed})", "trajectories": len(calibration),
@@ -239,9 +242,13 @@ def _load_calibration(path) -> list[dict]:
     return data
 
 
-def load(path, backend: str = "emulator", **kwargs):
-    """Load an artifact (a directory or an Artifact) with ``backend``; returns the quantized model."""
+def load(path, backend: str = "emulator", strict: bool | None = None, **kwargs):
+    """Load an artifact (a directory or an Artifact) with ``backend``; returns a module with the FP model's call API.
+
+    The arch plugin that compiled it must be installed; if its package, version or model source changed since, a
+    PluginChangedWarning names what changed, and ``strict=True`` (default: the CLI's --strict) refuses instead."""
     art = path if isinstance(path, Artifact) else read_artifact(path)
+    arch_for_artifact(art.manifest, strict)
     be = registry().backend(backend)
     be.check(art.plan)   # an unsupported plan is a hard error naming the layer, whatever the backend's load does
     model = be.load(art, **kwargs)

@@ -19,6 +19,7 @@ hookspec = pluggy.HookspecMarker(GROUP)
 hookimpl = pluggy.HookimplMarker(GROUP)
 
 KINDS = ("arch", "pass", "backend", "recipe")
+PLURAL = {"arch": "archs", "pass": "passes", "backend": "backends", "recipe": "recipes"}   # `qwc plugins --json` keys
 
 
 class Hooks:
@@ -94,8 +95,10 @@ class Registry:
         return self.get("recipe", name)
 
     def as_json(self) -> dict:
-        out = {k + "s": [{"name": e.name, "package": e.package, "module": e.module}
-                         for _, e in sorted(self.entries[k].items())] for k in KINDS}
+        out = {PLURAL[k]: [{"name": e.name, "package": e.package, "module": e.module}
+                           for _, e in sorted(self.entries[k].items())] for k in KINDS}
+        for row in out["recipes"]:     # a recipe's pipeline is what it runs: show it with the name
+            row["pipeline"] = getattr(self.entries["recipe"][row["name"]].obj, "pipeline", None)
         out["failures"] = list(self.failures)
         return out
 

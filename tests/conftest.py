@@ -25,7 +25,5 @@ settings.register_profile(
 settings.register_profile("long", max_examples=2000, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "ci"))
 
-
-def pytest_addoption(parser):
-    parser.addoption("--update-goldens", action="store_true", default=False,
-                     help="rewrite tests/golden/* from the current compiler output (review the diff!)")
+# --update-goldens and the golden_plan / golden_graph fixtures come from qwc's own pytest plugin (qwc.testing, entry
+# point pytest11), the one plugin authors use.

@@ -18,18 +18,11 @@ BOUNDS = {("fastwam", "fp16"): 1e-6, ("fastwam", "rtn-w4a4"): 0.10,
 
 
 @pytest.mark.parametrize("arch, recipe", sorted(BOUNDS))
-def test_golden(arch, recipe, tmp_path, request):
+def test_golden(arch, recipe, tmp_path, golden_plan, golden_graph):
     art = compile_tiny(tmp_path, recipe, arch=arch, calib_size=2)
     p = registry().arch(arch)
     fp = p.load(str(tiny_checkpoint(tmp_path, arch=arch)), "tiny")
-    files = ["plan.json"] + [f"graphs/{m.name}.txt" for m in p.modes(fp)]
-    for rel in files:
-        got = (art.path / rel).read_text()
-        ref = GOLDEN / f"{arch}_tiny" / recipe / rel
-        if request.config.getoption("--update-goldens"):
-            ref.parent.mkdir(parents=True, exist_ok=True)
-            ref.write_text(got)
-        assert ref.exists(), f"missing golden {ref}; run pytest --update-goldens"
-        assert got == ref.read_text(), f"{rel} of {arch}/{recipe} differs from {ref} (intended? --update-goldens)"
+    golden_plan(art, GOLDEN / f"{arch}_tiny" / recipe)     # the fixtures of qwc's pytest plugin (qwc.testing)
+    golden_graph(art, GOLDEN / f"{arch}_tiny" / recipe, modes=[m.name for m in p.modes(fp)])
     obs = p.trajectory_obs(p.calibration_set(fp, 1, 11)[0])
     assert rel_err(p.policy(qwc.load(art.path), obs), p.policy(fp, obs)) <= BOUNDS[(arch, recipe)]

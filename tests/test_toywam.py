@@ -111,7 +111,7 @@ def _plugins(cwd) -> dict:
 
 def _by_package(data: dict, package: str) -> dict:
     return {kind: sorted(e["name"] for e in data[kind] if e["package"] == package)
-            for kind in ("archs", "passs", "backends", "recipes")}
+            for kind in ("archs", "passes", "backends", "recipes")}
 
 
 def test_install_compile_uninstall(tmp_path):
@@ -134,7 +134,7 @@ def test_install_compile_uninstall(tmp_path):
             _pip("install", *flags, "--no-deps", str(src), cwd=tmp_path)
 
             data = _plugins(tmp_path)
-            assert _by_package(data, DIST) == {"archs": ["toywam"], "passs": ["toywam_role_formats"], "backends": [],
+            assert _by_package(data, DIST) == {"archs": ["toywam"], "passes": ["toywam_role_formats"], "backends": [],
                                                 "recipes": ["toywam-mixed", "toywam-quantwams"]}, data
             assert {"name": "toywam", "package": DIST, "module": "qwc_toywam.plugin"} in data["archs"]
             assert not [f for f in data["failures"] if f["package"] == DIST], data["failures"]
@@ -156,7 +156,7 @@ def test_install_compile_uninstall(tmp_path):
 
             _pip("uninstall", "-y", DIST, cwd=tmp_path)
             data = _plugins(tmp_path)
-            assert _by_package(data, DIST) == {"archs": [], "passs": [], "backends": [], "recipes": []}, data
+            assert _by_package(data, DIST) == {"archs": [], "passes": [], "backends": [], "recipes": []}, data
             assert "toywam" not in {e["name"] for e in data["archs"]}
             p = _run([QWC, "compile", "--arch", "toywam", "--out", tmp_path / "gone", "--quiet"], tmp_path, check=False)
             assert p.returncode != 0

@@ -122,7 +122,7 @@ def export_onnx(artifact_dir, mode: str | None = None, opset: int = 23, out=None
     onnx = _onnx()
     from ..artifact import Artifact, read_artifact
     from ..graph import linear_calls, trace_mode
-    from ..plugins import registry
+    from ..provenance import arch_for_artifact
     from ..runtime import step_context
     from qwc.backends.emulator.backend import build_fp_shell, quantize_model
 
@@ -133,7 +133,7 @@ def export_onnx(artifact_dir, mode: str | None = None, opset: int = 23, out=None
                           f"{onnx.defs.onnx_opset_version()}, the installed onnx's newest)")
     if not isinstance(batch, int) or batch < 1:
         raise ExportError(f"batch must be a positive int, got {batch!r}")
-    plugin = registry().arch(plan.arch)
+    plugin = arch_for_artifact(art.manifest)   # unknown or changed since the compile: named
     tensors = art.tensors()
     model = quantize_model(build_fp_shell(plan, tensors), plan, tensors).eval()
     all_modes = plugin.modes(model)

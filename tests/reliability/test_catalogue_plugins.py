@@ -77,7 +77,7 @@ def test_a_broken_plugin_is_reported_and_the_rest_load(with_eps, capsys, tmp_pat
     assert [(f["package"], f["entry_point"]) for f in data["failures"]] == [("broken-pkg", "broken")]
     assert error in data["failures"][0]["error"]
     assert {"fastwam", "lingbot_va"} <= {a["name"] for a in data["archs"]}       # the rest still load
-    assert "assign_formats" in {p["name"] for p in data["passs"]}
+    assert "assign_formats" in {p["name"] for p in data["passes"]}
     code, out, _ = cli_out(capsys, "plugins")
     assert code == 0 and "failed to load:" in out and "broken-pkg" in out
     # asking for what the broken plugin would have provided names it

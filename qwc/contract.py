@@ -1,0 +1,609 @@
+"""The arch-plugin contract, checked: run every hook of an ArchPlugin on small inputs and report every violation.
+
+``check_contract(plugin, model)`` returns a ContractReport that lists each violation with the hook it concerns and
+the offending value; it never stops at the first one. What it checks:
+
+- ``modes``: ModeSpecs with unique names whose methods exist (and trace with torch.fx);
+- ``streams``: stream name -> a positive step count, and equal to the steps one policy call actually runs;
+- ``candidate_linears``: every fqn resolves to an ``nn.Linear`` with the declared in/out features, modes are declared
+  modes; every candidate runs in exactly the modes it declares, recorded with forward hooks on a real call of each
+  mode (``example_inputs``) and on one policy call;
+- ``groups`` (with and without ``exchangeable_depth``) admissible, ``value_pathways`` declared for every member of a
+  shared_value_pathway group;
+- ``policy``: every mode call runs inside the step context of its own mode and stream, and returns finite values;
+- ``trajectory_obs``, ``loss``, ``calibration_set``: what the contract says they return (loss terms keyed by the
+  plugin's own stream names as declared in ``loss_weights``, plus "total" = their weighted sum);
+- ``snapshot`` / ``restore``: a round trip is bit-identical and a restored copy shares no tensor with the snapshot.
+
+``qwc check`` and ``qwc.testing.check_arch_plugin`` run all of it; ``qwc compile`` runs it before any pass, on the
+model and calibration set it compiles (``require_contract``).
+"""
+from __future__ import annotations
+
+import contextlib
+import copy
+import dataclasses
+import difflib
+import math
+from dataclasses import dataclass, field
+
+import torch
+from torch import nn
+
+from . import runtime
+from .arch import ArchPlugin, GroupDecl, LinearSpec, ModeSpec, group_violations
+from .errors import PluginError
+
+
+@dataclass(frozen=True)
+class Violation:
+    hook: str        # the ArchPlugin hook (or attribute) at fault, e.g. "candidate_linears"
+    message: str     # what is wrong, naming the offending value
+
+    def __str__(self) -> str:
+        return f"{self.hook}: {self.message}"
+
+
+@dataclass
+class ContractReport:
+    arch: str
+    config: str
+    violations: list[Violation] = field(default_factory=list)
+    checked: list[str] = field(default_factory=list)       # the checks that ran, in order
+    not_checked: list[str] = field(default_factory=list)   # checks that could not run, with the reason
+
+    @property
+    def ok(self) -> bool:
+        return not self.violations
+
+    def add(self, hook: str, message: str) -> None:
+        v = Violation(hook, message)
+        if v not in self.violations:
+            self.violations.append(v)
+
+    def text(self) -> str:
+        head = f"arch {self.arch!r} config {self.config!r}: "
+        if self.ok:
+            lines = [head + f"the plugin contract holds ({len(self.checked)} checks: {', '.join(self.checked)})"]
+        else:
+            lines = [head + f"{len(self.violations)} contract violation{'s' if len(self.violations) > 1 else ''}:"]
+            lines += [f"  - {v}" for v in self.violations]
+        lines += [f"  not checked: {n}" for n in self.not_checked]
+        return "\n".join(lines)
+
+
+class ContractError(PluginError):
+    """An arch plugin that violates its contract; ``report`` holds every violation."""
+
+    def __init__(self, report: ContractReport):
+        self.report = report
+        super().__init__(report.text())
+
+
+class _Check:
+    """One check: an exception raised by a hook becomes a violation of that hook instead of stopping the run."""
+
+    def __init__(self, report: ContractReport, name: str):
+        self.report, self.name, self.failed = report, name, False
+
+    @contextlib.contextmanager
+    def hook(self, hook: str, what: str = ""):
+        try:
+            yield
+        except NotImplementedError:
+            self.failed = True
+            self.report.add(hook, "is not implemented (required by the ArchPlugin contract)")
+        except torch.OutOfMemoryError:
+            raise
+        except Exception as exc:   # a plugin's own bug, reported against the hook that raised it
+            self.failed = True
+            self.report.add(hook, f"raised {type(exc).__name__}{' ' + what if what else ''}: {exc}")
+
+
+def _overrides(plugin, name: str) -> bool:
+    return getattr(type(plugin), name, None) is not getattr(ArchPlugin, name, None)
+
+
+def _close(name: str, options) -> str:
+    near = difflib.get_close_matches(name, list(options), n=3, cutoff=0.6)
+    return f" (close matches: {', '.join(near)})" if near else ""
+
+
+# --- structure: what the hooks declare --------------------------------------------------------------------------
+
+def _check_modes(plugin, model, report: ContractReport, trace: bool) -> list[ModeSpec]:
+    c = _Check(report, "modes")
+    modes: list[ModeSpec] = []
+    with c.hook("modes"):
+        modes = list(plugin.modes(model))
+    good = []
+    for m in modes:
+        if not isinstance(m, ModeSpec):
+            report.add("modes", f"returned {m!r}, not a qwc.arch.ModeSpec")
+            continue
+        if any(g.name == m.name for g in good):
+            report.add("modes", f"mode name {m.name!r} appears twice")
+            continue
+        if not callable(getattr(type(model), m.method, None)):
+            report.add("modes", f"mode {m.name!r}: {type(model).__name__} has no method {m.method!r}"
+                       f"{_close(m.method, [n for n in dir(type(model)) if not n.startswith('_')])}")
+            continue
+        if not isinstance(m.calls_per_policy_step, int) or m.calls_per_policy_step < 1:
+            report.add("modes", f"mode {m.name!r}: calls_per_policy_step must be a positive int, got "
+                       f"{m.calls_per_policy_step!r}")
+        good.append(m)
+    if trace:
+        from .graph import trace_mode
+        for m in good:
+            try:
+                trace_mode(model, m)
+            except PluginError as exc:
+                report.add("modes", str(exc))
+    report.checked.append("modes")
+    return good
+
+
+def _check_streams(plugin, model, report: ContractReport) -> dict[str, int]:
+    c = _Check(report, "streams")
+    streams: dict = {}
+    with c.hook("streams"):
+        streams = dict(plugin.streams(model))
+    good = {}
+    for s, n in streams.items():
+        if not isinstance(s, str) or not s:
+            report.add("streams", f"stream name {s!r} is not a non-empty string")
+        elif not isinstance(n, int) or isinstance(n, bool) or n < 1:
+            report.add("streams", f"stream {s!r}: step count must be a positive int, got {n!r}")
+        else:
+            good[s] = n
+    if not streams and not c.failed:
+        report.add("streams", "declares no stream")
+    report.checked.append("streams")
+    return good
+
+
+def _check_linears(plugin, model, modes: list[ModeSpec], report: ContractReport) -> dict[str, LinearSpec]:
+    c = _Check(report, "candidate_linears")
+    specs: list = []
+    with c.hook("candidate_linears"):
+        specs = list(plugin.candidate_linears(model))
+    mode_names = {m.name for m in modes}
+    all_linears = [n for n, mod in model.named_modules() if isinstance(mod, nn.Linear)]
+    good: dict[str, LinearSpec] = {}
+    for s in specs:
+        if not isinstance(s, LinearSpec):
+            report.add("candidate_linears", f"returned {s!r}, not a qwc.arch.LinearSpec")
+            continue
+        if s.fqn in good:
+            report.add("candidate_linears", f"{s.fqn!r} is listed twice")
+            continue
+        try:
+            mod = model.get_submodule(s.fqn)
+        except AttributeError:
+            report.add("candidate_linears", f"{s.fqn!r} is not a submodule of {type(model).__name__}"
+                       f"{_close(s.fqn, all_linears)}")
+            continue
+        if not isinstance(mod, nn.Linear):
+            report.add("candidate_linears", f"{s.fqn!r} is a {type(mod).__name__}, not an nn.Linear")
+            continue
+        if (s.in_features, s.out_features) != (mod.in_features, mod.out_features):
+            report.add("candidate_linears", f"{s.fqn!r}: declared in/out features {s.in_features}/{s.out_features}, "
+                       f"the module has {mod.in_features}/{mod.out_features}")
+        bad_modes = [m for m in s.modes if m not in mode_names]
+        if bad_modes:
+            report.add("candidate_linears", f"{s.fqn!r} declares modes {bad_modes} that modes() does not declare "
+                       f"(modes: {', '.join(sorted(mode_names))})")
+        if not s.modes:
+            report.add("candidate_linears", f"{s.fqn!r} declares no mode")
+        good[s.fqn] = s
+    if not specs and not c.failed:
+        report.add("candidate_linears", "declares no candidate Linear")
+    report.checked.append("candidate_linears")
+    return good
+
+
+def _check_groups(plugin, model, linears: dict[str, LinearSpec], report: ContractReport, both: bool) -> None:
+    c = _Check(report, "value_pathways")
+    paths: dict = {}
+    with c.hook("value_pathways"):
+        paths = dict(plugin.value_pathways(model))
+    for fqn in paths:
+        if fqn not in linears:
+            report.add("value_pathways", f"names {fqn!r}, which is not a candidate Linear{_close(fqn, linears)}")
+    for exch in ((False, True) if both else (False,)):
+        gc = _Check(report, "groups")
+        groups: list = []
+        with gc.hook("groups", f"with exchangeable_depth={exch}"):
+            groups = list(plugin.groups(model, exchangeable_depth=exch))
+        if gc.failed:
+            continue
+        bad = [g for g in groups if not isinstance(g, GroupDecl)]
+        for g in bad:
+            report.add("groups", f"returned {g!r}, not a qwc.arch.GroupDecl")
+        groups = [g for g in groups if isinstance(g, GroupDecl)]
+        if not _overrides(plugin, "value_pathways"):
+            needing = [g.id for g in groups if g.coupling == "shared_value_pathway"]
+            if needing:
+                report.add("value_pathways", f"is not implemented, but the shared_value_pathway groups "
+                           f"{', '.join(repr(i) for i in needing[:4])}{' ...' if len(needing) > 4 else ''} need the "
+                           f"coordinate system of each member's input (fqn -> its name)")
+                continue
+        suffix = " (exchangeable_depth=True)" if exch else ""
+        for hook, msg in group_violations(groups, linears, paths):
+            report.add(hook, msg + suffix)
+    report.checked.append("groups")
+
+
+# --- behaviour: what the hooks do on a real call ---------------------------------------------------------------
+
+class _Recorder:
+    """Wraps each mode method of the model (an instance attribute shadowing the class's method) and hooks every
+    nn.Linear: records which candidate ran inside which mode call, and the step context of each mode call."""
+
+    def __init__(self, model: nn.Module, modes: list[ModeSpec]):
+        self.model, self.modes = model, modes
+        self.stack: list[ModeSpec] = []
+        self.ran: dict[str, set[str]] = {}        # fqn -> modes it ran in
+        self.outside: set[str] = set()            # Linears that ran outside every mode call
+        self.calls: list[tuple[ModeSpec, runtime.StepContext | None]] = []
+        self.recording_calls = False
+
+    def _wrap(self, spec: ModeSpec):
+        fn = getattr(self.model, spec.method)
+
+        def call(*args, **kwargs):
+            if self.recording_calls:
+                self.calls.append((spec, runtime.current()))
+            self.stack.append(spec)
+            try:
+                return fn(*args, **kwargs)
+            finally:
+                self.stack.pop()
+        return call
+
+    def _hook(self, fqn: str):
+        def hook(mod, inputs):
+            if self.stack:
+                self.ran.setdefault(fqn, set()).add(self.stack[-1].name)
+            else:
+                self.outside.add(fqn)
+        return hook
+
+    def __enter__(self):
+        self.handles = [m.register_forward_pre_hook(self._hook(n)) for n, m in self.model.named_modules()
+                        if isinstance(m, nn.Linear)]
+        self.shadowed = []
+        for m in self.modes:
+            if m.method not in self.model.__dict__:
+                object.__setattr__(self.model, m.method, self._wrap(m))
+                self.shadowed.append(m.method)
+        return self
+
+    def __exit__(self, *exc):
+        for h in self.handles:
+            h.remove()
+        for name in self.shadowed:
+            object.__delattr__(self.model, name)
+        return False
+
+
+def _tensors(x):
+    if isinstance(x, torch.Tensor):
+        yield x
+    elif isinstance(x, dict):
+        for v in x.values():
+            yield from _tensors(v)
+    elif isinstance(x, (list, tuple)):
+        for v in x:
+            yield from _tensors(v)
+
+
+def _finite(x) -> bool:
+    return all(bool(torch.isfinite(t).all()) for t in _tensors(x) if t.is_floating_point())
+
+
+def _run_modes(plugin, model, modes: list[ModeSpec], rec: _Recorder, report: ContractReport) -> None:
+    c = _Check(report, "modes")
+    for m in modes:
+        with c.hook("example_inputs", f"for mode {m.name!r}"):
+            args = plugin.example_inputs(model, m.name, batch=1, seed=0)
+        if c.failed:
+            c.failed = False
+            continue
+        with c.hook("modes", f"when mode {m.name!r} ({type(model).__name__}.{m.method}) ran on example_inputs"):
+            with torch.no_grad(), runtime.step_context(m.name, m.stream, 0):
+                out = getattr(model, m.method)(*args)
+            if not _finite(out):
+                report.add("modes", f"mode {m.name!r} returned NaN or Inf on example_inputs")
+    report.checked.append("mode calls")
+
+
+def _stream_steps(rec: _Recorder) -> dict[str, set[int]]:
+    steps: dict[str, set[int]] = {}
+    for spec, ctx in rec.calls:
+        if ctx is not None:
+            steps.setdefault(ctx.stream, set()).add(ctx.step)
+    return steps
+
+
+def _fmt_steps(s: set[int]) -> str:
+    s = sorted(s)
+    if s == list(range(s[0], s[-1] + 1)):
+        return f"steps {s[0]}..{s[-1]} ({len(s)} steps)" if len(s) > 1 else f"step {s[0]} (1 step)"
+    return f"steps {s} ({len(s)} steps)"
+
+
+def _check_policy(plugin, model, obs, modes, streams, rec: _Recorder, report: ContractReport) -> None:
+    c = _Check(report, "policy")
+    rec.recording_calls = True
+    try:
+        with c.hook("policy", "on trajectory_obs(calibration trajectory)"):
+            out = plugin.policy(model, obs)
+            if not isinstance(out, torch.Tensor):
+                report.add("policy", f"returned a {type(out).__name__}, not an action-chunk tensor")
+            elif not _finite(out):
+                report.add("policy", "returned NaN or Inf")
+    finally:
+        rec.recording_calls = False
+    if c.failed:
+        return
+    if not rec.calls:
+        report.add("policy", f"called no mode method ({', '.join(m.method for m in modes)}) of the model")
+    for spec, ctx in rec.calls:
+        where = f"a call of mode {spec.name!r} ({type(model).__name__}.{spec.method})"
+        if ctx is None:
+            report.add("policy", f"{where} ran outside a step context (wrap it in "
+                       f"qwc.runtime.step_context({spec.name!r}, {spec.stream!r}, step))")
+        elif (ctx.mode, ctx.stream) != (spec.name, spec.stream):
+            report.add("policy", f"{where} ran inside the step context of mode {ctx.mode!r} stream {ctx.stream!r}, "
+                       f"not its own (mode {spec.name!r}, stream {spec.stream!r})")
+    recorded = _stream_steps(rec)
+    for s, n in streams.items():
+        got = recorded.get(s)
+        if not got:
+            report.add("streams", f"declares stream {s!r} ({n} steps), but one policy call ran no step of it")
+        elif got != set(range(n)):
+            report.add("streams", f"declares {n} steps for stream {s!r}, but one policy call ran {_fmt_steps(got)}")
+    for s in sorted(set(recorded) - set(streams)):
+        if any(m.stream == s for m in modes):
+            continue   # a mode's own stream outside the sampled ones (e.g. a cache commit) has no schedule
+        report.add("streams", f"does not declare stream {s!r}, which the policy's step contexts use "
+                   f"({_fmt_steps(recorded[s])})")
+    report.checked.append("policy")
+
+
+def _check_mode_membership(model, linears: dict[str, LinearSpec], rec: _Recorder, report: ContractReport,
+                           ran_policy: bool) -> None:
+    where = "a call of each mode" + (" and one policy call" if ran_policy else "")
+    for fqn, spec in linears.items():
+        ran = rec.ran.get(fqn, set())
+        for m in spec.modes:
+            if m not in ran:
+                report.add("candidate_linears", f"{fqn!r} is declared for mode {m!r} but never runs in it "
+                           f"(recorded on {where}; it ran in: {', '.join(sorted(ran)) or 'no mode'})")
+        for m in sorted(ran - set(spec.modes)):
+            report.add("candidate_linears", f"{fqn!r} runs in mode {m!r}, which its LinearSpec does not declare "
+                       f"(declared: {', '.join(spec.modes)})")
+        if fqn in rec.outside:
+            report.add("policy", f"candidate Linear {fqn!r} ran outside every mode method "
+                       f"({', '.join(sorted({m.method for m in rec.modes}))}): its calls have no mode to be "
+                       f"quantized for")
+    report.checked.append("mode membership")
+
+
+def _check_obs(plugin, traj: dict, report: ContractReport):
+    c = _Check(report, "trajectory_obs")
+    obs = None
+    with c.hook("trajectory_obs", f"on calibration trajectory {traj.get('id')!r}"):
+        obs = plugin.trajectory_obs(traj)
+    if c.failed:
+        return None
+    if not isinstance(obs, dict):
+        report.add("trajectory_obs", f"returned a {type(obs).__name__}, not a dict of policy inputs")
+        return None
+    if not _finite(obs):
+        report.add("trajectory_obs", f"returned NaN or Inf for trajectory {traj.get('id')!r}")
+    report.checked.append("trajectory_obs")
+    return obs
+
+
+def loss_terms(plugin) -> dict[str, float]:
+    """The co-training loss terms the plugin declares (``loss_weights``: term -> its training-time weight). Each term
+    is named by one of the plugin's streams; ``loss`` returns these keys plus "total"."""
+    lw = getattr(plugin, "loss_weights", None)
+    return dict(lw) if isinstance(lw, dict) else {}
+
+
+def _check_loss(plugin, model, traj: dict, streams: dict[str, int], report: ContractReport) -> None:
+    weights = loss_terms(plugin)
+    if not weights:
+        report.add("loss_weights", f"must be a dict of loss term (a stream name) -> weight, got "
+                   f"{getattr(plugin, 'loss_weights', None)!r}")
+        return
+    for k, w in weights.items():
+        if streams and k not in streams:
+            report.add("loss_weights", f"term {k!r} is not a stream of streams() ({', '.join(streams)}): loss "
+                       f"terms are named by the plugin's own streams")
+        if not isinstance(w, (int, float)) or isinstance(w, bool) or not math.isfinite(w) or w <= 0:
+            report.add("loss_weights", f"weight of {k!r} must be a positive finite number, got {w!r}")
+    c = _Check(report, "loss")
+    losses = None
+    with c.hook("loss", f"on calibration trajectory {traj.get('id')!r}"):
+        with torch.no_grad():
+            losses = plugin.loss(model, traj, generator=torch.Generator().manual_seed(0))
+    if c.failed:
+        return
+    if not isinstance(losses, dict):
+        report.add("loss", f"returned a {type(losses).__name__}, not a dict of loss terms")
+        return
+    want = set(weights) | {"total"}
+    if set(losses) != want:
+        report.add("loss", f"returned keys {sorted(losses)}, expected {sorted(want)} (the loss_weights terms and "
+                   f"'total')")
+    vals = {}
+    for k in want & set(losses):
+        v = losses[k]
+        if not isinstance(v, torch.Tensor) or v.numel() != 1:
+            report.add("loss", f"term {k!r} is {type(v).__name__}{'' if not isinstance(v, torch.Tensor) else ' of shape ' + str(tuple(v.shape))}, not a scalar tensor")
+        elif not torch.isfinite(v).all():
+            report.add("loss", f"term {k!r} is NaN or Inf")
+        else:
+            vals[k] = float(v)
+    if set(vals) == want:
+        mix = sum(float(w) * vals[k] for k, w in weights.items())
+        if not math.isclose(vals["total"], mix, rel_tol=1e-4, abs_tol=1e-6):
+            report.add("loss", f"'total' ({vals['total']:.6g}) is not the loss_weights combination "
+                       f"({' + '.join(f'{w}*{vals[k]:.6g}' for k, w in weights.items())} = {mix:.6g})")
+    report.checked.append("loss")
+
+
+def check_calibration_set(plugin, model, report: ContractReport, n: int = 2, seed: int = 0) -> list[dict]:
+    """calibration_set(model, n, seed): n dicts with unique int ids, finite tensors, the same for the same seed."""
+    c = _Check(report, "calibration_set")
+    cal = None
+    with c.hook("calibration_set", f"for n={n}, seed={seed}"):
+        cal = plugin.calibration_set(model, n, seed)
+        again = plugin.calibration_set(model, n, seed)
+    if c.failed:
+        return []
+    if not isinstance(cal, list) or not all(isinstance(t, dict) for t in cal):
+        report.add("calibration_set", f"returned a {type(cal).__name__}, not a list of trajectory dicts")
+        return []
+    if len(cal) != n:
+        report.add("calibration_set", f"returned {len(cal)} trajectories for n={n}")
+    ids = [t.get("id") for t in cal]
+    if not all(isinstance(i, int) and not isinstance(i, bool) for i in ids) or len(set(ids)) != len(ids):
+        report.add("calibration_set", f"trajectory ids must be unique ints, got {ids}")
+    for t in cal:
+        if not _finite(t):
+            report.add("calibration_set", f"trajectory {t.get('id')!r} holds NaN or Inf")
+    if not _equal(cal, again):
+        report.add("calibration_set", f"two calls with seed={seed} returned different trajectories (draw every "
+                   f"random number from a generator seeded by the seed)")
+    report.checked.append("calibration_set")
+    return cal
+
+
+def _equal(a, b, seen=None) -> bool:
+    """Bit-identical structural equality of tensors, containers, dataclasses and plain objects."""
+    if type(a) is not type(b):
+        return False
+    if isinstance(a, torch.Tensor):
+        return (a.dtype == b.dtype and a.shape == b.shape and a.device == b.device
+                and bool(torch.equal(a.view(torch.uint8) if a.numel() else a, b.view(torch.uint8) if b.numel() else b)))
+    if isinstance(a, torch.Generator):
+        return torch.equal(a.get_state(), b.get_state())
+    if isinstance(a, dict):
+        return a.keys() == b.keys() and all(_equal(a[k], b[k]) for k in a)
+    if isinstance(a, (list, tuple)):
+        return len(a) == len(b) and all(_equal(x, y) for x, y in zip(a, b))
+    if dataclasses.is_dataclass(a) and not isinstance(a, type):
+        return all(_equal(getattr(a, f.name), getattr(b, f.name)) for f in dataclasses.fields(a))
+    if isinstance(a, (int, float, str, bool, bytes, type(None))) or not hasattr(a, "__dict__"):
+        return a == b or (isinstance(a, float) and math.isnan(a) and math.isnan(b))
+    return _equal(vars(a), vars(b))
+
+
+def _check_snapshot(plugin, model, obs, report: ContractReport) -> None:
+    c = _Check(report, "snapshot")
+    state = None
+    start = getattr(plugin, "start_rollout", None)
+    with c.hook("start_rollout" if callable(start) else "trajectory_obs"):
+        state = start(model, obs) if callable(start) else copy.deepcopy(obs)
+    if c.failed:
+        return
+    with c.hook("snapshot"):
+        snap = plugin.snapshot(state)
+    if c.failed:
+        return
+    with c.hook("restore"):
+        back = plugin.restore(snap)
+        if not _equal(back, state):
+            report.add("restore", "restore(snapshot(state)) differs from state (the round trip must be "
+                       "bit-identical)")
+        ptrs = {t.data_ptr() for t in _tensors_deep(snap) if t.numel()}
+        shared = [t for t in _tensors_deep(back) if t.numel() and t.data_ptr() in ptrs]
+        if shared:
+            report.add("restore", f"the restored state shares {len(shared)} tensor(s) with the snapshot: a replayed "
+                       f"branch would mutate the recording")
+        for t in _tensors_deep(back):       # mutate the restored copy: the snapshot must not see it
+            if t.is_floating_point() and t.numel():
+                t.add_(1.0)
+        if not _equal(plugin.restore(snap), state):
+            report.add("snapshot", "a snapshot changed when a state restored from it was mutated (snapshot() must "
+                       "be an immutable deep copy)")
+    report.checked.append("snapshot/restore")
+
+
+def _tensors_deep(x, seen=None):
+    seen = set() if seen is None else seen
+    if id(x) in seen:
+        return
+    seen.add(id(x))
+    if isinstance(x, torch.Tensor):
+        yield x
+    elif isinstance(x, dict):
+        for v in x.values():
+            yield from _tensors_deep(v, seen)
+    elif isinstance(x, (list, tuple)):
+        for v in x:
+            yield from _tensors_deep(v, seen)
+    elif dataclasses.is_dataclass(x) and not isinstance(x, type):
+        for f in dataclasses.fields(x):
+            yield from _tensors_deep(getattr(x, f.name), seen)
+    elif hasattr(x, "__dict__") and not isinstance(x, (type, nn.Module)):
+        yield from _tensors_deep(vars(x), seen)
+
+
+# --- entry points ------------------------------------------------------------------------------------------------
+
+def check_contract(plugin, model: nn.Module, calibration: list[dict] | None = None, *, report: ContractReport | None
+                   = None, thorough: bool = True) -> ContractReport:
+    """Check ``plugin`` on ``model`` (a real, non-meta build). ``calibration``: the trajectories to run policy and
+    loss on (default: ``calibration_set(model, 2, 0)``, which is then checked too). ``thorough`` also checks the
+    exchangeable-depth groups and that every mode traces with torch.fx."""
+    report = report or ContractReport(getattr(plugin, "name", type(plugin).__name__),
+                                      str(getattr(model, "qwc_config", "?")))
+    modes = _check_modes(plugin, model, report, trace=thorough)
+    streams = _check_streams(plugin, model, report)
+    linears = _check_linears(plugin, model, modes, report)
+    _check_groups(plugin, model, linears, report, both=thorough)
+    if calibration is None:
+        calibration = check_calibration_set(plugin, model, report)
+    ran_policy = False
+    with _Recorder(model, modes) as rec:
+        _run_modes(plugin, model, modes, rec, report)
+        obs = _check_obs(plugin, calibration[0], report) if calibration else None
+        if obs is not None:
+            _check_policy(plugin, model, obs, modes, streams, rec, report)
+            ran_policy = "policy" in report.checked
+        else:
+            report.not_checked.append("policy, step contexts and streams() against the sampler (needs "
+                                      "trajectory_obs of a calibration trajectory)")
+    _check_mode_membership(model, linears, rec, report, ran_policy)
+    if calibration:
+        _check_loss(plugin, model, calibration[0], streams, report)
+    else:
+        report.not_checked.append("loss (needs a calibration trajectory)")
+    if obs is not None:
+        _check_snapshot(plugin, model, obs, report)
+    return report
+
+
+def check_structure(plugin, model: nn.Module, report: ContractReport | None = None) -> ContractReport:
+    """The declarations alone (modes, streams, candidate Linears, groups, value pathways): runs on a meta build."""
+    report = report or ContractReport(plugin.name, str(getattr(model, "qwc_config", "?")))
+    modes = _check_modes(plugin, model, report, trace=False)
+    _check_streams(plugin, model, report)
+    linears = _check_linears(plugin, model, modes, report)
+    _check_groups(plugin, model, linears, report, both=True)
+    return report
+
+
+def require_contract(plugin, model: nn.Module, calibration: list[dict]) -> ContractReport:
+    """The pre-compile check (``qwc compile`` runs it before any pass): raises ContractError listing every
+    violation."""
+    report = check_contract(plugin, model, calibration, thorough=False)
+    if not report.ok:
+        raise ContractError(report)
+    return report

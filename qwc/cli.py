@@ -58,7 +58,16 @@ def _cmd_plugins(a) -> int:
 
 
 def _cmd_archs(a) -> int:
+    """Exit 1 where the declarations (candidate Linears, groups, value pathways) violate the plugin contract."""
+    from .contract import check_structure
     from .inspect import arch_summary
+    from .plugins import registry
+    arch = registry().arch(a.name)
+    arch.get_config(a.config)
+    report = check_structure(arch, arch.build(a.config, device="meta"))
+    if not report.ok:
+        print(report.text())
+        return 1
     info = arch_summary(a.name, a.config)
     if a.json:
         print(json.dumps(info, indent=1, sort_keys=True))

@@ -77,7 +77,10 @@ class ContractError(PluginError):
 
     def __init__(self, report: ContractReport):
         self.report = report
-        super().__init__(report.text())
+        n = len(report.violations)
+        super().__init__(f"arch {report.arch!r} config {report.config!r} violates the plugin contract "
+                         f"({n} violation{'s' if n > 1 else ''}; `qwc check --arch {report.arch}` lists them): "
+                         + "; ".join(str(v) for v in report.violations))
 
 
 class _Check:
@@ -221,16 +224,18 @@ def _check_groups(plugin, model, linears: dict[str, LinearSpec], report: Contrac
         for g in bad:
             report.add("groups", f"returned {g!r}, not a qwc.arch.GroupDecl")
         groups = [g for g in groups if isinstance(g, GroupDecl)]
+        suffix = " (exchangeable_depth=True)" if exch else ""
+        missing_hook = False
         if not _overrides(plugin, "value_pathways"):
             needing = [g.id for g in groups if g.coupling == "shared_value_pathway"]
             if needing:
+                missing_hook = True
                 report.add("value_pathways", f"is not implemented, but the shared_value_pathway groups "
                            f"{', '.join(repr(i) for i in needing[:4])}{' ...' if len(needing) > 4 else ''} need the "
-                           f"coordinate system of each member's input (fqn -> its name)")
-                continue
-        suffix = " (exchangeable_depth=True)" if exch else ""
+                           f"coordinate system of each member's input (fqn -> its name){suffix}")
         for hook, msg in group_violations(groups, linears, paths):
-            report.add(hook, msg + suffix)
+            if not (missing_hook and hook == "value_pathways"):   # said once above, naming the missing hook
+                report.add(hook, msg + suffix)
     report.checked.append("groups")
 
 
@@ -512,13 +517,14 @@ def _check_snapshot(plugin, model, obs, report: ContractReport) -> None:
         state = start(model, obs) if callable(start) else copy.deepcopy(obs)
     if c.failed:
         return
+    ref = copy.deepcopy(state)
     with c.hook("snapshot"):
         snap = plugin.snapshot(state)
     if c.failed:
         return
     with c.hook("restore"):
         back = plugin.restore(snap)
-        if not _equal(back, state):
+        if not _equal(back, ref):
             report.add("restore", "restore(snapshot(state)) differs from state (the round trip must be "
                        "bit-identical)")
         ptrs = {t.data_ptr() for t in _tensors_deep(snap) if t.numel()}
@@ -529,7 +535,7 @@ def _check_snapshot(plugin, model, obs, report: ContractReport) -> None:
         for t in _tensors_deep(back):       # mutate the restored copy: the snapshot must not see it
             if t.is_floating_point() and t.numel():
                 t.add_(1.0)
-        if not _equal(plugin.restore(snap), state):
+        if not _equal(plugin.restore(snap), ref):
             report.add("snapshot", "a snapshot changed when a state restored from it was mutated (snapshot() must "
                        "be an immutable deep copy)")
     report.checked.append("snapshot/restore")

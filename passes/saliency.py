@@ -68,11 +68,16 @@ class SaliencyPass(Pass):
             raise PipelineError(f"saliency: source must be {', '.join(SOURCES)} or a loss term of the arch, got "
                                 f"{self.source!r}")
 
-    def run(self, state: CompileState) -> None:
-        terms = tuple(getattr(state.arch, "loss_weights", None) or ())
+    def check_arch(self, arch) -> None:
+        """A source is joint, fusion, activation or one of the arch's loss terms (its streams' names); compile calls
+        this before any pass runs."""
+        terms = tuple(getattr(arch, "loss_weights", None) or ())
         if self.source not in SOURCES and self.source not in terms:
             raise PipelineError(f"saliency: unknown source {self.source!r} (known: {', '.join(SOURCES)}, and the "
-                                f"loss terms of arch {state.arch.name!r}: {', '.join(terms) or 'none'})")
+                                f"loss terms of arch {arch.name!r}: {', '.join(terms) or 'none'})")
+
+    def run(self, state: CompileState) -> None:
+        self.check_arch(state.arch)
         stats = gradient_stats(state, gradients=self.source != "activation")
         sal = Saliency(self.source, stats)
         for fqn in state.linears:

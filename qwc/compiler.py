@@ -182,6 +182,9 @@ def compile(arch: str = "fastwam", config: str | None = None, checkpoint: str | 
     check_calibration(calibration)
     check_data_roles(plugin, model, calibration, seed)
     require_contract(plugin, model, calibration)   # every hook of the plugin contract, before any pass runs
+    for p in passes:        # options that depend on the arch (e.g. a saliency source named by a loss term)
+        if callable(getattr(p, "check_arch", None)):
+            p.check_arch(plugin)
     state = init_state(plugin, model, recipe_name, [p.spec() for p in passes], calibration, seed, progress)
     PassManager(passes).run(state)
     state.plan.descriptors = {**state.plan.descriptors, **descriptors(state.plan)}

@@ -176,7 +176,8 @@ def test_saliency_pass_sources(setup):
     for src in ("fusion", "video", "action"):
         st = _state(p, model, cal[:2], f"assign_formats,saliency{{source={src}}}")
         assert st.plan.layers[fqns[0]].evidence["saliency"]["source"] == src
-    with pytest.raises(PipelineError, match="unknown source"):
-        build_passes(registry(), "assign_formats,saliency{source=hessian}")
+    bad = build_passes(registry(), "assign_formats,saliency{source=hessian}")[1]   # sources are the arch's terms
+    with pytest.raises(PipelineError, match="unknown source 'hessian'.*loss terms of arch 'fastwam': video, action"):
+        bad.check_arch(p)
     with pytest.raises(PipelineError, match="requires"):
         build_passes(registry(), "saliency,assign_formats")

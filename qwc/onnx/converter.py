@@ -251,6 +251,11 @@ class _Converter:
         if isinstance(mod, (nn.ReLU, nn.Sigmoid, nn.Tanh)):
             return b.op({nn.ReLU: "Relu", nn.Sigmoid: "Sigmoid", nn.Tanh: "Tanh"}[type(mod)],
                         [self.tensor(n.args[0])])
+        if isinstance(mod, nn.Embedding):   # token / position embeddings of a vision-language backbone
+            if mod.max_norm is not None:
+                self.fail(n, f"nn.Embedding with max_norm (renormalises its weight in place) at {fqn}")
+            w = b.init(f"{fqn}.weight", mod.weight.detach())
+            return b.op("Gather", [w, self.tensor(n.args[0], torch.int64)], axis=0)
         if isinstance(mod, (nn.Conv1d, nn.Conv2d, nn.Conv3d)):
             if mod.padding_mode != "zeros" or isinstance(mod.padding, str) and mod.padding != "valid":
                 self.fail(n, f"convolution padding {mod.padding!r} / mode {mod.padding_mode!r}")
@@ -322,6 +327,12 @@ class _Converter:
             items = items + [slice(None)] * (len(s.shape) - n_spec)
         b = self.b
         x = self.tensor(src)
+        kinds = [("t" if isinstance(it, (fx.Node, torch.Tensor, list)) else "i" if isinstance(it, int) and
+                  not isinstance(it, bool) else "s") for it in items if it is not None]
+        adv = [k for k, kind in enumerate(kinds) if kind != "s"]
+        if "t" in kinds and adv and adv[-1] - adv[0] + 1 != len(adv):
+            # numpy rules move the indexed dims to the front when advanced indices are split by a slice
+            self.fail(n, "a tensor index and an integer index separated by a slice")
         starts, ends, axes, steps, squeeze, unsq, gathers = [], [], [], [], [], [], []
         dim = out = 0
         for it in items:
@@ -344,18 +355,20 @@ class _Converter:
                     starts.append(st), ends.append(en), axes.append(dim), steps.append(sp)
                 out += 1
             else:
+                rank = len(self.spec(it).shape) if isinstance(it, fx.Node) else torch.as_tensor(it).dim()
                 gathers.append((dim, out, it))
-                out += 1
+                out += rank
             dim += 1
         if starts:
             x = b.op("Slice", [x, b.ints(starts), b.ints(ends), b.ints(axes), b.ints(steps)])
-        for d, o, it in gathers:
+        for d, o, it in gathers:   # Gather: x.shape[:d] + index.shape + x.shape[d+1:], torch's single-index rule
+            ishape = self.spec(it).shape if isinstance(it, fx.Node) else tuple(torch.as_tensor(it).shape)
+            if (self.spec(it).dtype if isinstance(it, fx.Node) else torch.as_tensor(it).dtype) == torch.bool:
+                self.fail(n, "boolean mask index (data-dependent output shape)")
             ind = self.tensor(it, torch.int64) if isinstance(it, fx.Node) else \
                 b.init(b.uniq_init(f"const.{n.name}.index"), torch.as_tensor(it, dtype=torch.int64))
-            ishape = self.spec(it).shape if isinstance(it, fx.Node) else tuple(torch.as_tensor(it).shape)
-            if len(ishape) != 1:
-                self.fail(n, "indexing with a tensor of rank != 1")
             x = b.op("Gather", [x, ind], axis=d)
+            squeeze = [q + len(ishape) - 1 if q > d else q for q in squeeze]   # dims after d moved
         if squeeze:
             x = b.op("Squeeze", [x, b.ints(squeeze)])
         if unsq:

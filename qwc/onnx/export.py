@@ -148,8 +148,6 @@ def export_onnx(artifact_dir, mode: str | None = None, opset: int = 23, out=None
                           f"choose another --out")
     if out.exists() and not out.is_dir():
         raise ExportError(f"output path {out} exists and is not a directory")
-    out.mkdir(parents=True, exist_ok=True)
-    _remove_previous_export(out)
     streams = plugin.streams(model)
     param_names = _param_storage_names(model)
     built: list = []       # (file, model proto)
@@ -190,6 +188,8 @@ def export_onnx(artifact_dir, mode: str | None = None, opset: int = 23, out=None
                 entry["baked_arguments"] = conv.baked
             built.append((fname, proto))
         manifest_modes[m.name] = entry
+    out.mkdir(parents=True, exist_ok=True)   # only now that every graph converted: a failed export leaves nothing
+    _remove_previous_export(out)
     ext = _externalize([p for _, p in built], out, external_data)
     paths = []
     for fname, proto in built:

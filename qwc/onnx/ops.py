@@ -260,6 +260,26 @@ def _h_sdpa(c: _Converter, n):
     return b.op("MatMul", [p, c.tensor(v, dt)])
 
 
+def _h_embedding(c: _Converter, n):
+    if c.arg(n, 3, "max_norm") is not None:
+        c.fail(n, "F.embedding with max_norm (renormalises the weight in place)")
+    return c.b.op("Gather", [c.tensor(c.arg(n, 1, "weight")), c.tensor(n.args[0], torch.int64)], axis=0)
+
+
+def _h_index_select(c: _Converter, n):
+    r = len(c.spec(n.args[0]).shape)
+    dim = c.pyval(c.arg(n, 1, "dim")) % r
+    return c.b.op("Gather", [c.tensor(n.args[0]), c.tensor(c.arg(n, 2, "index"), torch.int64)], axis=dim)
+
+
+def _h_gather(c: _Converter, n):
+    if c.arg(n, 3, "sparse_grad", False):
+        c.fail(n, "gather with sparse_grad")
+    r = len(c.spec(n.args[0]).shape)
+    dim = c.pyval(c.arg(n, 1, "dim")) % r
+    return c.b.op("GatherElements", [c.tensor(n.args[0]), c.tensor(c.arg(n, 2, "index"), torch.int64)], axis=dim)
+
+
 def _h_size(c: _Converter, n):   # only reached for non-constant (never: sizes are static)
     c.fail(n, "dynamic size")
 
@@ -285,6 +305,8 @@ _HANDLERS.update({
     torch.where: _h_where, "masked_fill": _h_masked_fill, torch.clamp: _h_clamp, "clamp": _h_clamp,
     torch.clip: _h_clamp, "clip": _h_clamp, F.scaled_dot_product_attention: _h_sdpa,
     "size": _h_size,
+    F.embedding: _h_embedding, torch.index_select: _h_index_select, "index_select": _h_index_select,
+    torch.gather: _h_gather, "gather": _h_gather,
 })
 for _k, _dt in _CAST_METHODS.items():
     _HANDLERS[_k] = _h_cast

@@ -110,6 +110,12 @@ def _cmd_check(a) -> int:
     return 0 if report.ok else 1
 
 
+def _cmd_explain(a) -> int:
+    from .explain import explain
+    print(explain(a.dir, fqn=a.fqn, group=a.group, step=a.step))
+    return 0
+
+
 def _cmd_report(a) -> int:
     from .report import report
     for p in report(a.dir, a.out):
@@ -158,6 +164,15 @@ def build_parser() -> argparse.ArgumentParser:
     ck.add_argument("--seed", type=int, default=0, help="seed of the random build")
     ck.add_argument("--json", action="store_true")
     ck.set_defaults(fn=_cmd_check)
+    ex = sub.add_parser("explain", help="the decisions behind a Linear, group or step, with their evidence",
+                        description="Explain, from plan.json, why a Linear (or a group, or a denoising step) got its "
+                                    "precision: group and admissibility, outlier screen (N* vs N_cal), saliency "
+                                    "rank, GPTQ vs RTN error, the step schedule's profile.")
+    ex.add_argument("dir")
+    ex.add_argument("fqn", nargs="?", default=None, help="a candidate Linear's fully qualified name")
+    ex.add_argument("--group", default=None)
+    ex.add_argument("--step", type=int, default=None)
+    ex.set_defaults(fn=_cmd_explain)
     rp = sub.add_parser("report", help="plot the plan's evidence (pooling curves, IoU, schedule profiles)")
     rp.add_argument("dir")
     rp.add_argument("--out", default=None, help="output folder (default: DIR-report)")

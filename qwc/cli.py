@@ -181,13 +181,20 @@ def build_parser() -> argparse.ArgumentParser:
     from .onnx import register_cli as register_onnx
     register_eval(sub)
     register_onnx(sub)
+    for name, sp in sub.choices.items():    # the commands that run an artifact with the installed arch code
+        if name.startswith("eval") or name == "export-onnx":
+            sp.add_argument("--strict", action="store_true",
+                            help="refuse an artifact whose arch plugin (package, version or model source) changed "
+                                 "since it was compiled (default: a warning naming what changed)")
     return p
 
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    from .provenance import strict_loading
     try:
-        rc = args.fn(args)
+        with strict_loading(getattr(args, "strict", False)):
+            rc = args.fn(args)
         sys.stdout.flush()   # inside the try: a reader that closed the pipe (`qwc ... | head`) is handled below
         return rc
     except QwcError as exc:

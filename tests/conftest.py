@@ -25,5 +25,7 @@ settings.register_profile(
 settings.register_profile("long", max_examples=2000, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "ci"))
 
-# --update-goldens and the golden_plan / golden_graph fixtures come from qwc's own pytest plugin (qwc.testing, entry
-# point pytest11), the one plugin authors use.
+# --update-goldens and the golden_plan / golden_graph fixtures come from qwc's own pytest plugin, the one plugin authors
+# use. Its pytest11 entry point is named "qwc.testing" like the module, so listing it here too loads it once (and still
+# loads it in an environment whose qwc install predates the entry point).
+pytest_plugins = ["qwc.testing"]

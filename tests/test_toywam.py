@@ -2,7 +2,8 @@
 
 ``test_install_compile_uninstall`` installs the package into the running environment with pip (from a scratch copy, so
 the source tree stays clean), checks through fresh interpreters (entry points are read at start-up) that
-`qwc plugins` lists it, that `qwc compile --arch toywam` works and that the artifact runs via qwc.load, then
+`qwc plugins` lists it, that `qwc compile --arch toywam` works and that the artifact runs via qwc.load, that the
+package's own test file (contract check and goldens through qwc's pytest plugin) and `qwc check` pass, then
 uninstalls it and checks that it is gone. The pip calls need no network: setuptools (a dependency of torch) builds the
 package without build isolation.
 
@@ -153,6 +154,14 @@ def test_install_compile_uninstall(tmp_path):
             assert res["graphs"] == ["action_denoise.txt", "video_denoise.txt"]
             assert res["shape"] == [2, 8, 2] and res["finite"]
             assert 0.0 < res["rel_err"] < 0.25, res    # quantized (not the FP model), and close to it
+
+            # the plugin's own test file (docs/plugins.md): qwc's pytest plugin (pytest11) gives the contract check
+            # and the golden fixtures to an installed third-party package
+            p = _run([sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", "tests/test_qwc_plugin.py"],
+                     src)
+            assert "2 passed" in p.stdout, p.stdout
+            p = _run([QWC, "check", "--arch", "toywam"], tmp_path)
+            assert "the plugin contract holds" in p.stdout, p.stdout
 
             _pip("uninstall", "-y", DIST, cwd=tmp_path)
             data = _plugins(tmp_path)

@@ -181,7 +181,8 @@ def compile(arch: str = "fastwam", config: str | None = None, checkpoint: str | 
     calibration = _load_calibration(calib) if calib else plugin.calibration_set(model, calib_size, seed)
     check_calibration(calibration)
     check_data_roles(plugin, model, calibration, seed)
-    require_contract(plugin, model, calibration)   # every hook of the plugin contract, before any pass runs
+    # every hook of the plugin contract, before any pass runs (on the user's data, if given: its errors name it)
+    require_contract(plugin, model, calibration, data_source=str(calib) if calib else None)
     for p in passes:        # options that depend on the arch (e.g. a saliency source named by a loss term)
         if callable(getattr(p, "check_arch", None)):
             p.check_arch(plugin)

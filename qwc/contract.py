@@ -39,6 +39,7 @@ from .errors import PluginError
 class Violation:
     hook: str        # the ArchPlugin hook (or attribute) at fault, e.g. "candidate_linears"
     message: str     # what is wrong, naming the offending value
+    raised: str = ""   # the exception the hook raised, "Type: message" (empty for a wrong return value)
 
     def __str__(self) -> str:
         return f"{self.hook}: {self.message}"
@@ -56,8 +57,8 @@ class ContractReport:
     def ok(self) -> bool:
         return not self.violations
 
-    def add(self, hook: str, message: str) -> None:
-        v = Violation(hook, message)
+    def add(self, hook: str, message: str, raised: str = "") -> None:
+        v = Violation(hook, message, raised)
         if v not in self.violations:
             self.violations.append(v)
 
@@ -100,7 +101,8 @@ class _Check:
             raise
         except Exception as exc:   # a plugin's own bug, reported against the hook that raised it
             self.failed = True
-            self.report.add(hook, f"raised {type(exc).__name__}{' ' + what if what else ''}: {exc}")
+            self.report.add(hook, f"raised {type(exc).__name__}{' ' + what if what else ''}: {exc}",
+                            f"{type(exc).__name__}: {exc}")
 
 
 def _overrides(plugin, name: str) -> bool:
@@ -489,7 +491,7 @@ def check_calibration_set(plugin, model, report: ContractReport, n: int = 2, see
     return cal
 
 
-def _equal(a, b, seen=None) -> bool:
+def _equal(a, b) -> bool:
     """Bit-identical structural equality of tensors, containers, dataclasses and plain objects."""
     if type(a) is not type(b):
         return False
@@ -606,10 +608,23 @@ def check_structure(plugin, model: nn.Module, report: ContractReport | None = No
     return report
 
 
-def require_contract(plugin, model: nn.Module, calibration: list[dict]) -> ContractReport:
+DATA_HOOKS = ("trajectory_obs", "policy", "loss")   # hooks that read a calibration trajectory
+
+
+def require_contract(plugin, model: nn.Module, calibration: list[dict], data_source: str | None = None
+                     ) -> ContractReport:
     """The pre-compile check (``qwc compile`` runs it before any pass): raises ContractError listing every
-    violation."""
+    violation. With ``data_source`` (a user's calibration file), a data hook that raises on its first trajectory
+    (a missing key, a wrong shape) is a CalibrationError about the data instead."""
     report = check_contract(plugin, model, calibration, thorough=False)
-    if not report.ok:
-        raise ContractError(report)
-    return report
+    if report.ok:
+        return report
+    data = [v for v in report.violations if v.hook in DATA_HOOKS and v.raised]
+    if data_source and len(data) == len(report.violations):
+        from .errors import CalibrationError
+        v = data[0]
+        tid = calibration[0].get("id") if calibration else None
+        through = "policy" if v.hook in ("trajectory_obs", "policy") else v.hook
+        raise CalibrationError(f"calibration trajectory {tid} cannot run through {report.arch}.{through} (missing "
+                               f"keys or wrong shapes in {data_source}?): {v.hook} raised {v.raised}")
+    raise ContractError(report)

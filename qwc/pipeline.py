@@ -17,7 +17,7 @@ import torch
 from tqdm.auto import tqdm
 
 from .arch import ArchPlugin, GroupDecl, LinearSpec
-from .errors import PipelineError, QwcError
+from .errors import CalibrationError, PipelineError, QwcError
 from .plan import QuantPlan
 
 INITIAL_FACTS = frozenset({"model", "calibration"})
@@ -85,7 +85,13 @@ class CompileState:
             per_mode = {f for f in hessian_for or () if self.plan.layers[f].mode_copies}
             cal = Calibrator(self.model, list(self.linears), self.input_transform, set(hessian_for or ()),
                              self.progress, mode_hessian_for=per_mode)
-            self.cache[key] = cal.run(self.arch, self.calibration)
+            stats = cal.run(self.arch, self.calibration)
+            missing = [(f, m) for f, spec in self.linears.items() for m in spec.modes if (f, m) not in stats.energy]
+            if missing:   # a pass would otherwise meet a KeyError on the context it expects
+                raise CalibrationError(f"{len(missing)} declared contexts (Linear, mode) never ran during calibration, "
+                                       f"e.g. {missing[:3]}: the LinearSpec lists a mode the policy never runs it "
+                                       f"in (`qwc check` names each)")
+            self.cache[key] = stats
         return self.cache[key]
 
     def emulated_model(self, protect=None):

@@ -8,13 +8,12 @@ from __future__ import annotations
 
 import importlib
 import json
-import sys
 import types
 from pathlib import Path
 
 import pytest
-import torch
 
+import qwc
 import qwc.plugins
 from qwc.arch import ArchPlugin, GroupDecl, LinearSpec
 from qwc.cli import main
@@ -200,11 +199,22 @@ def test_stream_names_are_the_plugins_own(toy, monkeypatch, tmp_path):
     assert ev["lambda_imagine"] == 0.5 and ev["fisher_trace_act"] > 0 and "lambda_video" not in ev
 
 
-import qwc  # noqa: E402  (qwc.compile is resolved lazily; imported after the module-level names above)
-
-
 def test_qwc_compile_shows_its_signature():
     import inspect
     params = inspect.signature(qwc.compile).parameters
     assert {"arch", "recipe", "calib", "out", "seed"} <= set(params) and "args" not in params
     assert "strict" in inspect.signature(qwc.load).parameters
+
+
+def test_a_context_that_never_runs_is_a_calibration_error_even_past_the_contract(toy, monkeypatch, tmp_path):
+    """Defence in depth behind the pre-compile check: the calibration names the (Linear, mode) context that never ran
+    (sbc-w4a4 met a raw KeyError in passes/outliers.py before)."""
+    import qwc.compiler
+    from qwc.errors import CalibrationError
+    plugin = _variant(toy, "wrongmode2", candidate_linears=_extra_mode, groups=_extra_mode_groups)
+    _register(monkeypatch, plugin)
+    monkeypatch.setattr(qwc.compiler, "require_contract", lambda *a, **k: None)
+    with pytest.raises(CalibrationError, match=r"never ran during calibration, e\.g\. \[\('blocks\.0\.ffn_video\.0', "
+                                                r"'action_denoise'\)\]"):
+        qwc.compile(arch=plugin.name, recipe="sbc-w4a4", out=tmp_path / "o", progress=False, calib_size=2)
+    assert not (tmp_path / "o").exists()

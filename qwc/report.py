@@ -49,24 +49,29 @@ def report(artifact_dir, out=None) -> list[Path]:
         for a in (a1, a2):
             a.legend(fontsize=6)
         save(fig, "outlier_pooling.png")
-        # video x action Top-K IoU across depth (paired o groups)
-        vid, act = {}, {}
+        # Top-K mask IoU across depth between the two streams of cross-stream groups (Fast-WAM's paired o), the
+        # streams named as the plugin names them, in the order of the group declaration's members
+        by_stream: dict = {}
         for g in groups:
-            for key, chans in g.evidence["outliers"].get("context_masks", {}).items():
-                fqn = key.split("|")[0]
+            masks = g.evidence["outliers"].get("context_masks", {})
+            for fqn, mode in g.members:
+                if f"{fqn}|{mode}" not in masks:
+                    continue
                 depth = plan.layers[fqn].evidence.get("depth")
                 depth = depth if depth is not None else _depth(fqn)
-                (vid if plan.layers[fqn].stream == "video" else act)[depth] = set(chans)
-        if vid and act:
+                by_stream.setdefault(plan.layers[fqn].stream, {})[depth] = set(masks[f"{fqn}|{mode}"])
+        order = list(by_stream)
+        if len(order) == 2:
             import numpy as np
+            (s0, vid), (s1, act) = ((s, by_stream[s]) for s in order)
             dv, da = sorted(vid), sorted(act)
             mat = np.array([[len(vid[i] & act[j]) / max(len(vid[i] | act[j]), 1) for j in da] for i in dv])
             fig, ax = plt.subplots(figsize=(5, 4))
             im = ax.imshow(mat, vmin=0, vmax=1, cmap="viridis")
-            ax.set(xlabel="action self_attn.o depth", ylabel="video self_attn.o depth", title="Top-K mask IoU",
+            ax.set(xlabel=f"{s1} self_attn.o depth", ylabel=f"{s0} self_attn.o depth", title="Top-K mask IoU",
                    xticks=range(len(da)), yticks=range(len(dv)), xticklabels=da, yticklabels=dv)
             fig.colorbar(im)
-            save(fig, "outlier_iou_video_action.png")
+            save(fig, f"outlier_iou_{s0}_{s1}.png")
     scheds = [s for s in plan.schedules.values() if s.evidence]
     if scheds:
         fig, axes = plt.subplots(1, len(scheds), figsize=(5.5 * len(scheds), 4), squeeze=False)

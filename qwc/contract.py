@@ -87,8 +87,8 @@ class ContractError(PluginError):
 class _Check:
     """One check: an exception raised by a hook becomes a violation of that hook instead of stopping the run."""
 
-    def __init__(self, report: ContractReport, name: str):
-        self.report, self.name, self.failed = report, name, False
+    def __init__(self, report: ContractReport):
+        self.report, self.failed = report, False
 
     @contextlib.contextmanager
     def hook(self, hook: str, what: str = ""):
@@ -117,7 +117,7 @@ def _close(name: str, options) -> str:
 # --- structure: what the hooks declare --------------------------------------------------------------------------
 
 def _check_modes(plugin, model, report: ContractReport, trace: bool) -> list[ModeSpec]:
-    c = _Check(report, "modes")
+    c = _Check(report)
     modes: list[ModeSpec] = []
     with c.hook("modes"):
         modes = list(plugin.modes(model))
@@ -149,7 +149,7 @@ def _check_modes(plugin, model, report: ContractReport, trace: bool) -> list[Mod
 
 
 def _check_streams(plugin, model, report: ContractReport) -> dict[str, int]:
-    c = _Check(report, "streams")
+    c = _Check(report)
     streams: dict = {}
     with c.hook("streams"):
         streams = dict(plugin.streams(model))
@@ -168,7 +168,7 @@ def _check_streams(plugin, model, report: ContractReport) -> dict[str, int]:
 
 
 def _check_linears(plugin, model, modes: list[ModeSpec], report: ContractReport) -> dict[str, LinearSpec]:
-    c = _Check(report, "candidate_linears")
+    c = _Check(report)
     specs: list = []
     with c.hook("candidate_linears"):
         specs = list(plugin.candidate_linears(model))
@@ -208,7 +208,7 @@ def _check_linears(plugin, model, modes: list[ModeSpec], report: ContractReport)
 
 
 def _check_groups(plugin, model, linears: dict[str, LinearSpec], report: ContractReport, both: bool) -> None:
-    c = _Check(report, "value_pathways")
+    c = _Check(report)
     paths: dict = {}
     with c.hook("value_pathways"):
         paths = dict(plugin.value_pathways(model))
@@ -216,7 +216,7 @@ def _check_groups(plugin, model, linears: dict[str, LinearSpec], report: Contrac
         if fqn not in linears:
             report.add("value_pathways", f"names {fqn!r}, which is not a candidate Linear{_close(fqn, linears)}")
     for exch in ((False, True) if both else (False,)):
-        gc = _Check(report, "groups")
+        gc = _Check(report)
         groups: list = []
         with gc.hook("groups", f"with exchangeable_depth={exch}"):
             groups = list(plugin.groups(model, exchangeable_depth=exch))
@@ -294,23 +294,12 @@ class _Recorder:
         return False
 
 
-def _tensors(x):
-    if isinstance(x, torch.Tensor):
-        yield x
-    elif isinstance(x, dict):
-        for v in x.values():
-            yield from _tensors(v)
-    elif isinstance(x, (list, tuple)):
-        for v in x:
-            yield from _tensors(v)
-
-
 def _finite(x) -> bool:
-    return all(bool(torch.isfinite(t).all()) for t in _tensors(x) if t.is_floating_point())
+    return all(bool(torch.isfinite(t).all()) for t in _tensors_deep(x) if t.is_floating_point())
 
 
-def _run_modes(plugin, model, modes: list[ModeSpec], rec: _Recorder, report: ContractReport) -> None:
-    c = _Check(report, "modes")
+def _run_modes(plugin, model, modes: list[ModeSpec], report: ContractReport) -> None:
+    c = _Check(report)
     for m in modes:
         with c.hook("example_inputs", f"for mode {m.name!r}"):
             args = plugin.example_inputs(model, m.name, batch=1, seed=0)
@@ -341,7 +330,7 @@ def _fmt_steps(s: set[int]) -> str:
 
 
 def _check_policy(plugin, model, obs, modes, streams, rec: _Recorder, report: ContractReport) -> None:
-    c = _Check(report, "policy")
+    c = _Check(report)
     rec.recording_calls = True
     try:
         with c.hook("policy", "on trajectory_obs(calibration trajectory)"):
@@ -379,7 +368,7 @@ def _check_policy(plugin, model, obs, modes, streams, rec: _Recorder, report: Co
     report.checked.append("policy")
 
 
-def _check_mode_membership(model, linears: dict[str, LinearSpec], rec: _Recorder, report: ContractReport,
+def _check_mode_membership(linears: dict[str, LinearSpec], rec: _Recorder, report: ContractReport,
                            ran_policy: bool) -> None:
     where = "a call of each mode" + (" and one policy call" if ran_policy else "")
     for fqn, spec in linears.items():
@@ -399,7 +388,7 @@ def _check_mode_membership(model, linears: dict[str, LinearSpec], rec: _Recorder
 
 
 def _check_obs(plugin, traj: dict, report: ContractReport):
-    c = _Check(report, "trajectory_obs")
+    c = _Check(report)
     obs = None
     with c.hook("trajectory_obs", f"on calibration trajectory {traj.get('id')!r}"):
         obs = plugin.trajectory_obs(traj)
@@ -433,7 +422,7 @@ def _check_loss(plugin, model, traj: dict, streams: dict[str, int], report: Cont
                        f"terms are named by the plugin's own streams")
         if not isinstance(w, (int, float)) or isinstance(w, bool) or not math.isfinite(w) or w <= 0:
             report.add("loss_weights", f"weight of {k!r} must be a positive finite number, got {w!r}")
-    c = _Check(report, "loss")
+    c = _Check(report)
     losses = None
     with c.hook("loss", f"on calibration trajectory {traj.get('id')!r}"):
         with torch.no_grad():
@@ -466,7 +455,7 @@ def _check_loss(plugin, model, traj: dict, streams: dict[str, int], report: Cont
 
 def check_calibration_set(plugin, model, report: ContractReport, n: int = 2, seed: int = 0) -> list[dict]:
     """calibration_set(model, n, seed): n dicts with unique int ids, finite tensors, the same for the same seed."""
-    c = _Check(report, "calibration_set")
+    c = _Check(report)
     cal = None
     with c.hook("calibration_set", f"for n={n}, seed={seed}"):
         cal = plugin.calibration_set(model, n, seed)
@@ -512,7 +501,7 @@ def _equal(a, b) -> bool:
 
 
 def _check_snapshot(plugin, model, obs, report: ContractReport) -> None:
-    c = _Check(report, "snapshot")
+    c = _Check(report)
     state = None
     start = getattr(plugin, "start_rollout", None)
     with c.hook("start_rollout" if callable(start) else "trajectory_obs"):
@@ -534,9 +523,11 @@ def _check_snapshot(plugin, model, obs, report: ContractReport) -> None:
         if shared:
             report.add("restore", f"the restored state shares {len(shared)} tensor(s) with the snapshot: a replayed "
                        f"branch would mutate the recording")
-        for t in _tensors_deep(back):       # mutate the restored copy: the snapshot must not see it
-            if t.is_floating_point() and t.numel():
-                t.add_(1.0)
+        weights = {t.untyped_storage().data_ptr() for t in list(model.parameters()) + list(model.buffers())}
+        with torch.no_grad():
+            for t in _tensors_deep(back):   # mutate the restored copy (never the model's own tensors): the
+                if t.is_floating_point() and t.numel() and t.untyped_storage().data_ptr() not in weights:
+                    t.add_(1.0)             # snapshot must not see it
         if not _equal(plugin.restore(snap), ref):
             report.add("snapshot", "a snapshot changed when a state restored from it was mutated (snapshot() must "
                        "be an immutable deep copy)")
@@ -580,7 +571,7 @@ def check_contract(plugin, model: nn.Module, calibration: list[dict] | None = No
         calibration = check_calibration_set(plugin, model, report)
     ran_policy = False
     with _Recorder(model, modes) as rec:
-        _run_modes(plugin, model, modes, rec, report)
+        _run_modes(plugin, model, modes, report)
         obs = _check_obs(plugin, calibration[0], report) if calibration else None
         if obs is not None:
             _check_policy(plugin, model, obs, modes, streams, rec, report)
@@ -588,7 +579,7 @@ def check_contract(plugin, model: nn.Module, calibration: list[dict] | None = No
         else:
             report.not_checked.append("policy, step contexts and streams() against the sampler (needs "
                                       "trajectory_obs of a calibration trajectory)")
-    _check_mode_membership(model, linears, rec, report, ran_policy)
+    _check_mode_membership(linears, rec, report, ran_policy)
     if calibration:
         _check_loss(plugin, model, calibration[0], streams, report)
     else:

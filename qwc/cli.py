@@ -130,8 +130,9 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--arch", default="fastwam")
     c.add_argument("--config", default=None)
     c.add_argument("--checkpoint", default=None)
-    c.add_argument("--recipe", default=None, help="recipe name (default: quantwams for an arch config with a closed-loop "
-                   "benchmark, e.g. fastwam tiny; quantwams-synthetic for any other; the manifest records the choice)")
+    c.add_argument("--recipe", default=None,
+                   help="recipe name (default: quantwams for an arch config with a closed-loop benchmark, e.g. "
+                        "fastwam tiny; quantwams-synthetic for any other; the manifest records the choice)")
     c.add_argument("--pipeline", default=None, help="explicit pass pipeline, overriding the recipe's")
     c.add_argument("--calib", default=None, help="calibration set (.pt list of trajectories); default: the arch's")
     c.add_argument("--calib-size", type=int, default=32)

@@ -8,8 +8,8 @@ from pathlib import Path
 import torch
 
 from .arch import validate_groups
-from .contract import require_contract
 from .artifact import Artifact, check_output, read_artifact, sha256_file, weights_bytes, write_artifact
+from .contract import require_contract
 from .errors import CalibrationError, QwcError
 from .graph import graph_text, trace_mode
 from .lowering import lower
@@ -193,7 +193,8 @@ def compile(arch: str = "fastwam", config: str | None = None, checkpoint: str | 
     tensors = lower(state)
     files = {"plan.json": state.plan.to_json().encode(), "weights.safetensors": weights_bytes(tensors)}
     files.update(lowered_graphs(plugin, state.plan, tensors))
-    manifest = {"arch": plugin.name, "arch_plugin": plugin_provenance(plugin.name, reg), "config": model.qwc_config, "recipe": recipe_name,
+    manifest = {"arch": plugin.name, "arch_plugin": plugin_provenance(plugin.name, reg),   # checked on load
+                "config": model.qwc_config, "recipe": recipe_name,
                 "pipeline": state.plan.pipeline, "backend": backend_obj.name, "seed": seed, "checkpoint": ckpt_id,
                 "calibration": {"source": str(calib) if calib else f"{plugin.name}.calibration_set(n={calib_size}, "
                                 f"seed={seed})", "trajectories": len(calibration),

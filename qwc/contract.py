@@ -437,10 +437,11 @@ def _check_loss(plugin, model, traj: dict, streams: dict[str, int], report: Cont
         report.add("loss", f"returned keys {sorted(losses)}, expected {sorted(want)} (the loss_weights terms and "
                    f"'total')")
     vals = {}
-    for k in want & set(losses):
+    for k in sorted(want & set(losses)):
         v = losses[k]
         if not isinstance(v, torch.Tensor) or v.numel() != 1:
-            report.add("loss", f"term {k!r} is {type(v).__name__}{'' if not isinstance(v, torch.Tensor) else ' of shape ' + str(tuple(v.shape))}, not a scalar tensor")
+            what = f"a tensor of shape {tuple(v.shape)}" if isinstance(v, torch.Tensor) else type(v).__name__
+            report.add("loss", f"term {k!r} is {what}, not a scalar tensor")
         elif not torch.isfinite(v).all():
             report.add("loss", f"term {k!r} is NaN or Inf")
         else:

@@ -138,9 +138,13 @@ def test_every_violation_is_reported_at_once(toy):
 
 
 def test_static_checks_in_qwc_archs(toy, monkeypatch, capsys):
-    _register(monkeypatch, _variant(toy, "misspelled", candidate_linears=_misspelled))
+    _register(monkeypatch, _variant(toy, "misspelled", candidate_linears=_misspelled), _variant(toy, "badgroup",
+                                                                                               groups=_bad_group))
     assert main(["archs", "toy-misspelled"]) == 1
     assert "candidate_linears: 'blocks.1.atn.qkv' is not a submodule" in capsys.readouterr().out
+    assert main(["archs", "toy-badgroup"]) == 1
+    assert "groups: group 'down' mixes input dims" in capsys.readouterr().out
+    assert main(["archs", "fastwam"]) == 0 and "arch: fastwam" in capsys.readouterr().out
 
 
 def test_snapshot_that_aliases_the_state_is_reported(toy):
@@ -173,7 +177,8 @@ def test_stream_names_are_the_plugins_own(toy, monkeypatch, tmp_path):
         loss_weights = {"imagine": 0.5, "act": 1.0}
 
         def modes(self, model):
-            return [type(m)(m.name, m.method, rename[m.stream], m.calls_per_policy_step) for m in base.modes(self, model)]
+            return [type(m)(m.name, m.method, rename[m.stream], m.calls_per_policy_step)
+                    for m in base.modes(self, model)]
 
         def streams(self, model):
             return {rename[k]: v for k, v in base.streams(self, model).items()}

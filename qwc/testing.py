@@ -15,7 +15,10 @@ from __future__ import annotations
 
 from pathlib import Path
 
-import pytest
+try:
+    import pytest
+except ImportError:   # check_arch_plugin works without pytest; contract_test and the fixtures need it
+    pytest = None
 
 
 def check_arch_plugin(plugin, config: str | None = None, seed: int = 0):
@@ -37,21 +40,17 @@ def check_arch_plugin(plugin, config: str | None = None, seed: int = 0):
 def contract_test(arch, configs=("tiny",)):
     """A test function (assign it to a ``test_*`` name) that runs ``check_arch_plugin(arch, config)`` for each
     config, one parametrized case each."""
+    if pytest is None:
+        raise ImportError("qwc.testing.contract_test needs pytest")
+
     @pytest.mark.parametrize("qwc_config", list(configs))
     def test_arch_contract(qwc_config):
         check_arch_plugin(arch, qwc_config)
     return test_arch_contract
 
 
-def pytest_addoption(parser):
-    parser.getgroup("qwc").addoption(
-        "--update-goldens", action="store_true", default=False,
-        help="qwc golden fixtures: rewrite the golden files from the current output instead of comparing (review "
-             "the diff!)")
-
-
 class Goldens:
-    """Compares text with golden files under a folder; with --update-goldens writes them instead."""
+    """Compares text with golden files; with ``update`` (pytest --update-goldens) writes them instead."""
 
     def __init__(self, update: bool):
         self.update = update
@@ -64,38 +63,47 @@ class Goldens:
         assert golden.exists(), f"missing golden {golden}; run pytest --update-goldens"
         assert got == golden.read_text(), f"output differs from the golden {golden} (intended? --update-goldens)"
 
+    def plan(self, art, golden_dir) -> None:
+        """The artifact's plan.json must equal golden_dir/plan.json."""
+        art = _artifact(art)
+        self.check_text((art.path / "plan.json").read_text(), Path(golden_dir) / "plan.json")
+
+    def graphs(self, art, golden_dir, modes=None) -> None:
+        """Each graphs/<mode>.txt (every mode of the artifact unless ``modes`` names some) must equal
+        golden_dir/graphs/<mode>.txt."""
+        art = _artifact(art)
+        names = sorted(p.stem for p in (art.path / "graphs").glob("*.txt")) if modes is None else list(modes)
+        assert names, f"artifact {art.path} has no graphs"
+        for m in names:
+            self.check_text(art.graph(m), Path(golden_dir) / "graphs" / f"{m}.txt")
+
 
 def _artifact(art):
     from .artifact import Artifact, read_artifact
     return art if isinstance(art, Artifact) else read_artifact(art)
 
 
-@pytest.fixture
-def update_goldens(request) -> bool:
-    return bool(request.config.getoption("--update-goldens"))
+# --- the pytest plugin proper (pytest11 entry point "qwc.testing") ---------------------------------------------------
+
+def pytest_addoption(parser):
+    parser.getgroup("qwc").addoption(
+        "--update-goldens", action="store_true", default=False,
+        help="qwc golden fixtures: rewrite the golden files from the current output instead of comparing (review "
+             "the diff!)")
 
 
-@pytest.fixture
-def golden_plan(update_goldens):
-    """``golden_plan(artifact_or_dir, golden_dir)``: its plan.json must equal golden_dir/plan.json."""
-    g = Goldens(update_goldens)
+if pytest is not None:
+    @pytest.fixture
+    def update_goldens(request) -> bool:
+        return bool(request.config.getoption("--update-goldens"))
 
-    def check(art, golden_dir) -> None:
-        art = _artifact(art)
-        g.check_text((art.path / "plan.json").read_text(), Path(golden_dir) / "plan.json")
-    return check
+    @pytest.fixture
+    def golden_plan(update_goldens):
+        """``golden_plan(artifact_or_dir, golden_dir)``: its plan.json must equal golden_dir/plan.json."""
+        return Goldens(update_goldens).plan
 
-
-@pytest.fixture
-def golden_graph(update_goldens):
-    """``golden_graph(artifact_or_dir, golden_dir, modes=None)``: each graphs/<mode>.txt (every mode of the artifact
-    unless ``modes`` names some) must equal golden_dir/graphs/<mode>.txt."""
-    g = Goldens(update_goldens)
-
-    def check(art, golden_dir, modes=None) -> None:
-        art = _artifact(art)
-        names = sorted(p.stem for p in (art.path / "graphs").glob("*.txt")) if modes is None else list(modes)
-        assert names, f"artifact {art.path} has no graphs"
-        for m in names:
-            g.check_text(art.graph(m), Path(golden_dir) / "graphs" / f"{m}.txt")
-    return check
+    @pytest.fixture
+    def golden_graph(update_goldens):
+        """``golden_graph(artifact_or_dir, golden_dir, modes=None)``: each graphs/<mode>.txt must equal
+        golden_dir/graphs/<mode>.txt."""
+        return Goldens(update_goldens).graphs

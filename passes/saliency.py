@@ -5,8 +5,8 @@ plugin's training-time loss weights, the diagonal output factor G_L and the inpu
 
     joint       diag E[(lambda_v g_v + lambda_a g_a)^2]          (default; the empirical Fisher of l_co)
     fusion      lambda_v^2 diag E[g_v^2] + lambda_a^2 diag E[g_a^2]   (post-hoc fusion, no cross-objective term)
-    <term>      lambda_k^2 diag E[g_k^2] for one loss term, named as the plugin names it (one of its streams, e.g.
-                video: lambda_v^2 diag E[g_v^2], action: lambda_a^2 diag E[g_a^2])
+    <term>      one loss term alone, named as the plugin names it in loss_weights (e.g. video: lambda_v^2 diag
+                E[g_v^2], action: lambda_a^2 diag E[g_a^2])
     activation  G = I (gradient-free, activation-only score; a forward pass only)
 
 The factors stay in ``state.cache["saliency"]`` (a Saliency object) for ``allocate_bits`` and ``gptq{order=column}``;
@@ -21,7 +21,7 @@ from dataclasses import dataclass
 import torch
 
 from qwc.errors import PipelineError
-from qwc.gradients import SOURCES, GradStats, cross_stat, gradient_stats, sq_stat
+from qwc.gradients import SOURCES, GradStats, gradient_stats, loss_terms
 from qwc.pipeline import CompileState, Pass
 
 
@@ -71,7 +71,7 @@ class SaliencyPass(Pass):
     def check_arch(self, arch) -> None:
         """A source is joint, fusion, activation or one of the arch's loss terms (its streams' names); compile calls
         this before any pass runs."""
-        terms = tuple(getattr(arch, "loss_weights", None) or ())
+        terms = loss_terms(arch)
         if self.source not in SOURCES and self.source not in terms:
             raise PipelineError(f"saliency: unknown source {self.source!r} (known: {', '.join(SOURCES)}, and the "
                                 f"loss terms of arch {arch.name!r}: {', '.join(terms) or 'none'})")
@@ -80,20 +80,19 @@ class SaliencyPass(Pass):
         self.check_arch(state.arch)
         stats = gradient_stats(state, gradients=self.source != "activation")
         sal = Saliency(self.source, stats)
+        lv, la = stats.lambda_v, stats.lambda_a
+        tv, ta = stats.terms
         for fqn in state.linears:
             g, s = sal.factors(fqn)
             if not (torch.isfinite(g).all() and torch.isfinite(s).all()):
                 raise PipelineError(f"saliency: non-finite factors for {fqn}")
-            ev = {"source": self.source, "trajectories": stats.n,
-                  **{f"lambda_{k}": w for k, w in stats.weights.items()},
+            ev = {"source": self.source, "trajectories": stats.n, f"lambda_{tv}": lv, f"lambda_{ta}": la,
                   "fisher_trace": float(g.sum()), "sigma_trace": float(s.sum()),
                   "sensitivity": 0.5 * float(g.sum()) * float(s.sum())}
-            if stats.with_gradients:   # the loss terms' own names (the plugin's streams) key the evidence
-                cross = [2 * stats.weights[a] * stats.weights[b] * float(stats.stat(cross_stat(a, b), fqn).sum())
-                         for a, b in stats.pairs()]
-                ev["cross_term"] = sum(cross[1:], cross[0]) if cross else 0.0
-                for k in stats.terms:
-                    ev[f"fisher_trace_{k}"] = float(stats.stat(sq_stat(k), fqn).sum())
+            if stats.with_gradients:   # keyed by the loss terms' own names (the plugin's streams)
+                ev["cross_term"] = 2 * lv * la * float(stats.stat("gva", fqn).sum())
+                ev[f"fisher_trace_{tv}"] = float(stats.stat("gv2", fqn).sum())
+                ev[f"fisher_trace_{ta}"] = float(stats.stat("ga2", fqn).sum())
             state.plan.layers[fqn].evidence["saliency"] = ev
         state.cache["saliency"] = (state.cache.get("transform_version", 0), sal)
 

@@ -403,18 +403,12 @@ def _check_obs(plugin, traj: dict, report: ContractReport):
     return obs
 
 
-def loss_terms(plugin) -> dict[str, float]:
-    """The co-training loss terms the plugin declares (``loss_weights``: term -> its training-time weight). Each term
-    is named by one of the plugin's streams; ``loss`` returns these keys plus "total"."""
-    lw = getattr(plugin, "loss_weights", None)
-    return dict(lw) if isinstance(lw, dict) else {}
-
-
 def _check_loss(plugin, model, traj: dict, streams: dict[str, int], report: ContractReport) -> None:
-    weights = loss_terms(plugin)
-    if not weights:
-        report.add("loss_weights", f"must be a dict of loss term (a stream name) -> weight, got "
-                   f"{getattr(plugin, 'loss_weights', None)!r}")
+    weights = getattr(plugin, "loss_weights", None)
+    if not isinstance(weights, dict) or len(weights) != 2:
+        report.add("loss_weights", f"must map the two co-training loss terms (the world-model and the action "
+                   f"objective, each named by one of the arch's streams) to their training-time weights, got "
+                   f"{weights!r}")
         return
     for k, w in weights.items():
         if streams and k not in streams:

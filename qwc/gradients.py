@@ -1,14 +1,12 @@
 """Output-gradient statistics of the co-training objective (paper section 3.2, eqs. weight-factors / joint-vs-fusion).
 
 One training forward per calibration trajectory (a trajectory dict is also a loss batch of ``arch.loss``), at the
-plugin's training-time loss weights ``arch.loss_weights``, then one backward per objective:
-``autograd.grad(l_k, outputs)`` for every loss term k w.r.t. the captured outputs y_L of every candidate Linear. The
-terms are the plugin's own: the keys of ``loss_weights``, each named by one of its streams (the paper's two: a video
-term l_v with lambda_v and an action term l_a with lambda_a; below with those names). The gradients are kept apart, so
-that every saliency source can be formed from the same pass:
+plugin's training-time loss weights ``arch.loss_weights`` (lambda_v, lambda_a), then one backward per objective:
+``autograd.grad(l_v, outputs)`` and ``autograd.grad(l_a, outputs)`` w.r.t. the captured outputs y_L of every candidate
+Linear. Both gradients are kept apart, so that every saliency source can be formed from the same pass:
 
     joint   G_ii = E[(lambda_v g_v + lambda_a g_a)_i^2]        (accumulated directly from the combined gradient)
-    <term>  lambda_k^2 E[g_k,i^2] (source named by the term, e.g. video, action),  cross  E[g_v,i g_a,i] per pair
+    video   E[g_v,i^2],  action  E[g_a,i^2],  cross  E[g_v,i g_a,i]
     fusion  = lambda_v^2 E[g_v^2] + lambda_a^2 E[g_a^2]          (so diag(joint - fusion) = 2 lambda_v lambda_a cross)
 
 plus Sigma_jj = E[x_j^2], the input second-moment diagonal of the same training forward, in the quantizer coordinates
@@ -41,50 +39,35 @@ from tqdm.auto import tqdm
 
 from .errors import CalibrationError
 
-SOURCES = ("joint", "fusion", "activation")   # plus one source per loss term, named by the term (its stream)
-
-
-def sq_stat(term: str) -> str:
-    """The GradStats key of E[g_term^2]."""
-    return f"sq.{term}"
-
-
-def cross_stat(a: str, b: str) -> str:
-    """The GradStats key of E[g_a g_b] (a before b in the loss_weights order)."""
-    return f"cross.{a}.{b}"
+SOURCES = ("joint", "fusion", "activation")   # and one source per loss term, named as the plugin names it
+_STATS = ("gv2", "ga2", "gva", "joint")
 
 
 @dataclass
 class GradStats:
     """Per-trajectory sums of the output-gradient and input statistics of every candidate Linear.
 
-    ``traj[stat][fqn]`` is [N_traj, N_out]: per-trajectory sums over tokens of g_k^2 (stat ``sq_stat(k)``) for every
-    loss term k, of g_a g_b for every pair of terms (``cross_stat(a, b)``) and of (sum_k lambda_k g_k)^2 ("joint");
-    ``sumsq[fqn]`` [N_traj, K] and ``tokens[fqn]`` [N_traj] give Sigma. ``weights`` maps each loss term to its
-    lambda, in the plugin's order. ``with_gradients`` is False for a forward-only collection (the activation-only
-    source).
+    ``traj[stat][fqn]`` is [N_traj, N_out] (stat in gv2, ga2, gva, joint: per-trajectory sums over tokens of
+    g_v^2, g_a^2, g_v g_a and (lv g_v + la g_a)^2); ``sumsq[fqn]`` [N_traj, K] and ``tokens[fqn]`` [N_traj] give
+    Sigma. ``with_gradients`` is False for a forward-only collection (the activation-only source). ``terms``: the
+    plugin's names of the two loss terms, in its ``loss_weights`` order (v = the first, a = the second; the paper's
+    video and action objectives), which are also the names of their saliency sources.
     """
     fqns: list[str]
     trajectories: list[int]
-    weights: dict[str, float]
+    lambda_v: float
+    lambda_a: float
     with_gradients: bool
     traj: dict[str, dict[str, torch.Tensor]] = field(default_factory=dict)
     sumsq: dict[str, torch.Tensor] = field(default_factory=dict)
     tokens: dict[str, torch.Tensor] = field(default_factory=dict)
     losses: list[dict[str, float]] = field(default_factory=list)
     out_features: dict[str, int] = field(default_factory=dict)
+    terms: tuple[str, str] = ("video", "action")
 
     @property
     def n(self) -> int:
         return len(self.trajectories)
-
-    @property
-    def terms(self) -> tuple[str, ...]:
-        return tuple(self.weights)
-
-    def pairs(self) -> list[tuple[str, str]]:
-        t = self.terms
-        return [(a, b) for i, a in enumerate(t) for b in t[i + 1:]]
 
     def _mean_over(self, t: torch.Tensor, idx: torch.Tensor | None) -> torch.Tensor:
         t = t.double()
@@ -98,9 +81,10 @@ class GradStats:
 
     def fisher_traj(self, fqn: str, source: str = "joint") -> torch.Tensor:
         """Per-trajectory sums [N_traj, N_out] of a saliency source's diag G (float64); ``activation``: ones."""
+        lv, la = self.lambda_v, self.lambda_a
         if source == "activation":
             return torch.ones(self.n, self.out_features[fqn], dtype=torch.float64)
-        if source not in SOURCES and source not in self.weights:
+        if source not in SOURCES and source not in self.terms:
             raise ValueError(f"unknown saliency source {source!r} (known: {', '.join(SOURCES + self.terms)})")
         if not self.with_gradients:
             raise CalibrationError("these statistics were collected without gradients (activation-only source)")
@@ -108,13 +92,10 @@ class GradStats:
         if source == "joint":
             return t["joint"]
         if source == "fusion":
-            parts = [w * w * t[sq_stat(k)] for k, w in self.weights.items()]
-            out = parts[0]
-            for x in parts[1:]:
-                out = out + x
-            return out
-        w = self.weights[source]
-        return w * w * t[sq_stat(source)]
+            return lv * lv * t["gv2"] + la * la * t["ga2"]
+        if source == self.terms[0]:
+            return lv * lv * t["gv2"]
+        return la * la * t["ga2"]
 
     def fisher_diag(self, fqn: str, source: str = "joint", idx: torch.Tensor | None = None) -> torch.Tensor:
         """diag(G_L) [N_out] for a saliency source (float64): the mean of ``fisher_traj`` over the trajectories (or
@@ -136,16 +117,13 @@ def collect(arch, model: torch.nn.Module, calibration: list[dict], fqns: list[st
     ``transform(fqn)`` returns the input transform of a Linear (or None); ``gradients=False`` is a forward-only pass
     (Sigma only) under ``torch.no_grad``.
     """
-    lw = getattr(arch, "loss_weights", None)
-    if not isinstance(lw, dict) or not lw:
-        raise CalibrationError(f"arch {arch.name!r}: loss_weights must map each loss term (a stream name) to its "
-                               f"training-time weight, got {lw!r}")
-    weights = {str(k): float(v) for k, v in lw.items()}
+    terms = loss_terms(arch)
+    lam_v, lam_a = (float(arch.loss_weights[k]) for k in terms)
     ids = [int(t["id"]) for t in calibration]
     if not ids:
         raise CalibrationError("the calibration set is empty: no trajectory for the co-training gradients")
-    stats = GradStats(fqns=list(fqns), trajectories=ids, weights=weights, with_gradients=gradients)
-    stat_names = [sq_stat(k) for k in weights] + [cross_stat(a, b) for a, b in stats.pairs()] + ["joint"]
+    stats = GradStats(fqns=list(fqns), trajectories=ids, lambda_v=lam_v, lambda_a=lam_a, with_gradients=gradients,
+                      terms=terms)
     mods = {f: model.get_submodule(f) for f in fqns}
     transforms = {f: (transform(f) if transform is not None else None) for f in fqns}
     n = len(ids)
@@ -154,7 +132,7 @@ def collect(arch, model: torch.nn.Module, calibration: list[dict], fqns: list[st
         stats.sumsq[f] = torch.zeros(n, m.in_features, dtype=dtype)
         stats.tokens[f] = torch.zeros(n, dtype=torch.float64)
         if gradients:
-            for s in stat_names:
+            for s in _STATS:
                 stats.traj.setdefault(s, {})[f] = torch.zeros(n, m.out_features, dtype=dtype)
 
     captured: dict[str, list[torch.Tensor]] = {}
@@ -188,8 +166,8 @@ def collect(arch, model: torch.nn.Module, calibration: list[dict], fqns: list[st
             gen = torch.Generator().manual_seed(seed * 1000003 + ids[i])
             with torch.set_grad_enabled(gradients):
                 losses = arch.loss(model, traj, generator=gen)
-            _check_losses(losses, weights, ids[i])
-            stats.losses.append({k: float(losses[k].detach()) for k in (*weights, "total")})
+            _check_losses(losses, lam_v, lam_a, ids[i], terms)
+            stats.losses.append({k: float(losses[k].detach()) for k in (*terms, "total")})
             missing = [f for f in fqns if stats.tokens[f][i] == 0]
             if missing:
                 raise CalibrationError(f"{len(missing)} candidate Linears never ran in the training forward of "
@@ -207,24 +185,27 @@ def collect(arch, model: torch.nn.Module, calibration: list[dict], fqns: list[st
     return stats
 
 
-def _check_losses(losses, weights: dict[str, float], tid):
-    if not isinstance(losses, dict):
-        raise CalibrationError(f"arch.loss returned a {type(losses).__name__}, not a dict of loss terms")
-    for k in (*weights, "total"):
+def loss_terms(arch) -> tuple[str, str]:
+    """The plugin's names of its two co-training loss terms: the keys of ``loss_weights``, in order (the paper's
+    video and action objectives, named by the plugin's own streams)."""
+    lw = getattr(arch, "loss_weights", None)
+    if not isinstance(lw, dict) or len(lw) != 2:
+        raise CalibrationError(f"arch {arch.name!r}: loss_weights must map the two co-training loss terms (named by "
+                               f"the arch's streams, e.g. video and action) to their training-time weights, got {lw!r}")
+    return tuple(str(k) for k in lw)
+
+
+def _check_losses(losses, lam_v, lam_a, tid, terms=("video", "action")):
+    tv, ta = terms
+    for k in (tv, ta, "total"):
         if k not in losses:
-            raise CalibrationError(f"arch.loss returned no {k!r} term (got {sorted(losses)}; the terms are the "
-                                   f"loss_weights keys {sorted(weights)} and 'total')")
+            raise CalibrationError(f"arch.loss returned no {k!r} term (got {sorted(losses)})")
         if not torch.isfinite(losses[k]).all():
             raise CalibrationError(f"the co-training loss term {k!r} is NaN or Inf on calibration trajectory {tid}")
-    tot = float(losses["total"].detach())
-    vals = {k: float(losses[k].detach()) for k in weights}
-    mix = 0.0
-    for k, w in weights.items():
-        mix += w * vals[k]
-    if not math.isclose(tot, mix, rel_tol=1e-4, abs_tol=1e-6):
-        formula = " + ".join(f"loss_weights[{k!r}]*{k}" for k in weights)
-        values = " + ".join(f"{w}*{vals[k]:.6g}" for k, w in weights.items())
-        raise CalibrationError(f"arch.loss 'total' ({tot:.6g}) is not {formula} ({values}) on trajectory "
+    tot, lv, la = (float(losses[k].detach()) for k in ("total", tv, ta))
+    if not math.isclose(tot, lam_v * lv + lam_a * la, rel_tol=1e-4, abs_tol=1e-6):
+        raise CalibrationError(f"arch.loss 'total' ({tot:.6g}) is not loss_weights[{tv!r}]*{tv} + "
+                               f"loss_weights[{ta!r}]*{ta} ({lam_v}*{lv:.6g} + {lam_a}*{la:.6g}) on trajectory "
                                f"{tid}: the loss_weights are not the training-time weights the loss uses")
 
 
@@ -233,27 +214,25 @@ def _backward(stats: GradStats, captured, losses, i: int, tid: int, dtype) -> No
     outs = [captured[f][j] for f, j in order]
     if not outs:
         raise CalibrationError("no candidate Linear output joined the autograd graph of the co-training loss")
-    terms = stats.terms
-    grads = [torch.autograd.grad(losses[k], outs, retain_graph=n < len(terms) - 1, allow_unused=True)
-             for n, k in enumerate(terms)]
-    w = stats.weights
-    t = stats.traj
-    for idx, ((f, _), y) in enumerate(zip(order, outs)):
+    tv, ta = stats.terms
+    gv = torch.autograd.grad(losses[tv], outs, retain_graph=True, allow_unused=True)
+    ga = torch.autograd.grad(losses[ta], outs, retain_graph=False, allow_unused=True)
+    lv, la = stats.lambda_v, stats.lambda_a
+    for (f, _), y, a, b in zip(order, outs, gv, ga):
         nout = y.shape[-1]
-        gs = {}
-        for k, g in zip(terms, grads):
-            g = torch.zeros_like(y) if g[idx] is None else g[idx]
+        a = torch.zeros_like(y) if a is None else a
+        b = torch.zeros_like(y) if b is None else b
+        for name, g in ((tv, a), (ta, b)):
             if not torch.isfinite(g).all():
-                raise CalibrationError(f"NaN or Inf in the {k} output gradient of Linear {f} on calibration "
+                raise CalibrationError(f"NaN or Inf in the {name} output gradient of Linear {f} on calibration "
                                        f"trajectory {tid}")
-            gs[k] = g.detach().reshape(-1, nout).double()
-        joint = w[terms[0]] * gs[terms[0]]
-        for k in terms[1:]:
-            joint = joint + w[k] * gs[k]
-        for k in terms:
-            t[sq_stat(k)][f][i] += gs[k].pow(2).sum(0).to(dtype)
-        for a, b in stats.pairs():
-            t[cross_stat(a, b)][f][i] += (gs[a] * gs[b]).sum(0).to(dtype)
+        a = a.detach().reshape(-1, nout).double()
+        b = b.detach().reshape(-1, nout).double()
+        joint = lv * a + la * b
+        t = stats.traj
+        t["gv2"][f][i] += a.pow(2).sum(0).to(dtype)
+        t["ga2"][f][i] += b.pow(2).sum(0).to(dtype)
+        t["gva"][f][i] += (a * b).sum(0).to(dtype)
         t["joint"][f][i] += joint.pow(2).sum(0).to(dtype)
 
 

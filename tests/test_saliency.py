@@ -34,18 +34,18 @@ def test_joint_minus_fusion_is_twice_the_cross_term(setup):
     the joint factor accumulated from the combined gradient and the fusion one from the separate marginals."""
     p, _, _, fqns, _, st = setup
     lv, la = 0.7, 1.3
-    assert st.weights == {"video": lv, "action": la} and st.pairs() == [("video", "action")]
+    assert (st.lambda_v, st.lambda_a) == (lv, la)
     rel_cross = []
     for f in fqns:
         joint, fusion = st.fisher_diag(f, "joint"), st.fisher_diag(f, "fusion")
-        cross = 2 * lv * la * st.stat(gradients.cross_stat("video", "action"), f)
+        cross = 2 * lv * la * st.stat("gva", f)
         scale = float(joint.abs().max())
         assert scale > 0, f
         torch.testing.assert_close(joint - fusion, cross, rtol=0, atol=1e-9 * scale)
         # per trajectory too (what the bootstrap resamples)
         jt = st.fisher_traj(f, "joint")
         ft = st.fisher_traj(f, "fusion")
-        torch.testing.assert_close(jt - ft, 2 * lv * la * st.traj[gradients.cross_stat("video", "action")][f], rtol=0, atol=1e-9 * scale)
+        torch.testing.assert_close(jt - ft, 2 * lv * la * st.traj["gva"][f], rtol=0, atol=1e-9 * scale)
         rel_cross.append(float(cross.abs().max()) / scale)
     # not 0 = 0: the video Linears whose keys/values the action stream reads carry a real cross term
     assert max(rel_cross) > 1e-3
@@ -57,12 +57,12 @@ def test_action_linears_get_no_video_gradient(setup):
     _, _, _, fqns, _, st = setup
     for f in fqns:
         if ".action." in f:
-            assert float(st.stat(gradients.sq_stat("video"), f).abs().max()) == 0.0, f
+            assert float(st.stat("gv2", f).abs().max()) == 0.0, f
             torch.testing.assert_close(st.fisher_diag(f, "joint"), st.fisher_diag(f, "action"), rtol=1e-12, atol=0)
         else:
-            assert float(st.stat(gradients.sq_stat("video"), f).sum()) > 0, f
+            assert float(st.stat("gv2", f).sum()) > 0, f
     kv = [f for f in fqns if ".video." in f and f.endswith(("self_attn.k", "self_attn.v"))]
-    assert all(float(st.stat(gradients.sq_stat("action"), f).sum()) > 0 for f in kv)
+    assert all(float(st.stat("ga2", f).sum()) > 0 for f in kv)
 
 
 def test_joint_equals_gradient_of_the_total_loss(setup):
@@ -98,7 +98,7 @@ def test_deterministic(setup):
     p, model, cal, fqns, _, st = setup
     again = gradients.collect(p, model, cal[:2], fqns[:6], seed=0, progress=False)
     for f in fqns[:6]:   # per-trajectory statistics do not depend on which other trajectories are collected
-        for s in ("sq.video", "sq.action", "cross.video.action", "joint"):
+        for s in ("gv2", "ga2", "gva", "joint"):
             assert torch.equal(again.traj[s][f], st.traj[s][f][:2])
         assert torch.equal(again.sumsq[f], st.sumsq[f][:2])
     other = gradients.collect(p, model, cal[:1], fqns[:2], seed=1, progress=False)

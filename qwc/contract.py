@@ -255,12 +255,14 @@ class _Recorder:
         self.calls: list[tuple[ModeSpec, runtime.StepContext | None]] = []
         self.recording_calls = False
 
-    def _wrap(self, spec: ModeSpec):
-        fn = getattr(self.model, spec.method)
+    def _wrap(self, specs: list[ModeSpec]):
+        fn = getattr(self.model, specs[0].method)
 
         def call(*args, **kwargs):
+            ctx = runtime.current()   # modes that share one method: the step context says which one runs
+            spec = next((m for m in specs if ctx is not None and m.name == ctx.mode), specs[0])
             if self.recording_calls:
-                self.calls.append((spec, runtime.current()))
+                self.calls.append((spec, ctx))
             self.stack.append(spec)
             try:
                 return fn(*args, **kwargs)
@@ -280,10 +282,13 @@ class _Recorder:
         self.handles = [m.register_forward_pre_hook(self._hook(n)) for n, m in self.model.named_modules()
                         if isinstance(m, nn.Linear)]
         self.shadowed = []
+        by_method: dict[str, list[ModeSpec]] = {}
         for m in self.modes:
-            if m.method not in self.model.__dict__:
-                object.__setattr__(self.model, m.method, self._wrap(m))
-                self.shadowed.append(m.method)
+            by_method.setdefault(m.method, []).append(m)
+        for method, specs in by_method.items():
+            if method not in self.model.__dict__:
+                object.__setattr__(self.model, method, self._wrap(specs))
+                self.shadowed.append(method)
         return self
 
     def __exit__(self, *exc):

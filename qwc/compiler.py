@@ -9,12 +9,14 @@ import torch
 
 from .arch import validate_groups
 from .artifact import Artifact, check_output, read_artifact, sha256_file, weights_bytes, write_artifact
+from .contract import require_contract
 from .errors import CalibrationError, QwcError
 from .graph import graph_text, trace_mode
 from .lowering import lower
 from .pipeline import CompileState, LayerWeights, PassManager, build_passes
 from .plan import GroupPlan, LayerPlan, QuantPlan, StreamSchedule
 from .plugins import registry
+from .provenance import arch_for_artifact, plugin_provenance
 
 DEFAULT_RECIPE = "rtn-w4a4"
 DEFAULT_CALIB_SIZE = 32
@@ -179,6 +181,11 @@ def compile(arch: str = "fastwam", config: str | None = None, checkpoint: str | 
     calibration = _load_calibration(calib) if calib else plugin.calibration_set(model, calib_size, seed)
     check_calibration(calibration)
     check_data_roles(plugin, model, calibration, seed)
+    # every hook of the plugin contract, before any pass runs (on the user's data, if given: its errors name it)
+    require_contract(plugin, model, calibration, data_source=str(calib) if calib else None)
+    for p in passes:        # options that depend on the arch (e.g. a saliency source named by a loss term)
+        if callable(getattr(p, "check_arch", None)):
+            p.check_arch(plugin)
     state = init_state(plugin, model, recipe_name, [p.spec() for p in passes], calibration, seed, progress)
     PassManager(passes).run(state)
     state.plan.descriptors = {**state.plan.descriptors, **descriptors(state.plan)}
@@ -186,7 +193,8 @@ def compile(arch: str = "fastwam", config: str | None = None, checkpoint: str | 
     tensors = lower(state)
     files = {"plan.json": state.plan.to_json().encode(), "weights.safetensors": weights_bytes(tensors)}
     files.update(lowered_graphs(plugin, state.plan, tensors))
-    manifest = {"arch": plugin.name, "config": model.qwc_config, "recipe": recipe_name,
+    manifest = {"arch": plugin.name, "arch_plugin": plugin_provenance(plugin.name, reg),   # checked on load
+                "config": model.qwc_config, "recipe": recipe_name,
                 "pipeline": state.plan.pipeline, "backend": backend_obj.name, "seed": seed, "checkpoint": ckpt_id,
                 "calibration": {"source": str(calib) if calib else f"{plugin.name}.calibration_set(n={calib_size}, "
                                 f"seed={seed})", "trajectories": len(calibration),
@@ -239,9 +247,13 @@ def _load_calibration(path) -> list[dict]:
     return data
 
 
-def load(path, backend: str = "emulator", **kwargs):
-    """Load an artifact (a directory or an Artifact) with ``backend``; returns the quantized model."""
+def load(path, backend: str = "emulator", strict: bool | None = None, **kwargs):
+    """Load an artifact (a directory or an Artifact) with ``backend``; returns a module with the FP model's call API.
+
+    The arch plugin that compiled it must be installed; if its package, version or model source changed since, a
+    PluginChangedWarning names what changed, and ``strict=True`` (default: the CLI's --strict) refuses instead."""
     art = path if isinstance(path, Artifact) else read_artifact(path)
+    arch_for_artifact(art.manifest, strict)
     be = registry().backend(backend)
     be.check(art.plan)   # an unsupported plan is a hard error naming the layer, whatever the backend's load does
     model = be.load(art, **kwargs)

@@ -2,7 +2,8 @@
 
 ``test_install_compile_uninstall`` installs the package into the running environment with pip (from a scratch copy, so
 the source tree stays clean), checks through fresh interpreters (entry points are read at start-up) that
-`qwc plugins` lists it, that `qwc compile --arch toywam` works and that the artifact runs via qwc.load, then
+`qwc plugins` lists it, that `qwc compile --arch toywam` works and that the artifact runs via qwc.load, that the
+package's own test file (contract check and goldens through qwc's pytest plugin) and `qwc check` pass, then
 uninstalls it and checks that it is gone. The pip calls need no network: setuptools (a dependency of torch) builds the
 package without build isolation.
 
@@ -111,7 +112,7 @@ def _plugins(cwd) -> dict:
 
 def _by_package(data: dict, package: str) -> dict:
     return {kind: sorted(e["name"] for e in data[kind] if e["package"] == package)
-            for kind in ("archs", "passs", "backends", "recipes")}
+            for kind in ("archs", "passes", "backends", "recipes")}
 
 
 def test_install_compile_uninstall(tmp_path):
@@ -134,7 +135,7 @@ def test_install_compile_uninstall(tmp_path):
             _pip("install", *flags, "--no-deps", str(src), cwd=tmp_path)
 
             data = _plugins(tmp_path)
-            assert _by_package(data, DIST) == {"archs": ["toywam"], "passs": ["toywam_role_formats"], "backends": [],
+            assert _by_package(data, DIST) == {"archs": ["toywam"], "passes": ["toywam_role_formats"], "backends": [],
                                                 "recipes": ["toywam-mixed", "toywam-quantwams"]}, data
             assert {"name": "toywam", "package": DIST, "module": "qwc_toywam.plugin"} in data["archs"]
             assert not [f for f in data["failures"] if f["package"] == DIST], data["failures"]
@@ -154,9 +155,17 @@ def test_install_compile_uninstall(tmp_path):
             assert res["shape"] == [2, 8, 2] and res["finite"]
             assert 0.0 < res["rel_err"] < 0.25, res    # quantized (not the FP model), and close to it
 
+            # the plugin's own test file (docs/plugins.md): qwc's pytest plugin (pytest11) gives the contract check
+            # and the golden fixtures to an installed third-party package
+            p = _run([sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", "tests/test_qwc_plugin.py"],
+                     src)
+            assert "2 passed" in p.stdout, p.stdout
+            p = _run([QWC, "check", "--arch", "toywam"], tmp_path)
+            assert "the plugin contract holds" in p.stdout, p.stdout
+
             _pip("uninstall", "-y", DIST, cwd=tmp_path)
             data = _plugins(tmp_path)
-            assert _by_package(data, DIST) == {"archs": [], "passs": [], "backends": [], "recipes": []}, data
+            assert _by_package(data, DIST) == {"archs": [], "passes": [], "backends": [], "recipes": []}, data
             assert "toywam" not in {e["name"] for e in data["archs"]}
             p = _run([QWC, "compile", "--arch", "toywam", "--out", tmp_path / "gone", "--quiet"], tmp_path, check=False)
             assert p.returncode != 0

@@ -5,8 +5,9 @@ Tolerances asserted here (measured values in docs/onnx.md):
   on adversarial rows (exact ties of E2M1 / E4M3, zero rows, tiny and huge values), in the ReferenceEvaluator and,
   for FP8, in onnxruntime;
 * each quantized Linear of an exported graph, fed the emulator's input of that layer (teacher forcing), reproduces
-  its online transform (the rotation is a dense fp32 GEMM, as in the emulator) to rel 1e-6 and, fed the emulator's
-  transformed input, its quantized activations bit for bit and its output to rel 1e-6 (fp32 GEMM summation order);
+  its online transform (the rotation is a dense fp32 GEMM, as in the emulator) and, fed the emulator's transformed
+  input, its quantized activations bit for bit and its output, each element within the worst-case fp32 rounding
+  bound of its dot products (``_dot_bound``: holds for any summation order, i.e. any BLAS kernel on any CPU);
 * end to end (whole graph vs emulator): FP32 / BF16 graphs rel <= 1e-5 and FP8 graphs rel <= 1e-3 (measured ~2e-7
   for both); NVFP4 graphs rel <= 2e-2 (measured 1e-7 .. 4e-4: an fp32-rounding difference upstream, e.g. in the
   attention softmax, can move a value across an E2M1 / E4M3 rounding boundary, which then changes that element by
@@ -48,7 +49,28 @@ from helpers import compile_tiny, fastwam  # noqa: E402
 TOL_FP = 1e-5       # fp32 / bf16 graphs, whole graph
 TOL_FP8 = 1e-3      # FP8 graphs, whole graph
 TOL_NVFP4 = 2e-2    # NVFP4 graphs, whole graph (see the module docstring)
-TOL_LAYER = 1e-6    # one layer, teacher-forced
+U32 = 2.0 ** -24    # the unit roundoff of fp32 (round to nearest)
+
+
+def _gamma(n: int) -> float:
+    """Higham's gamma_n = n u / (1 - n u): a sum of n fp32 products, accumulated in ANY order and blocking, with or
+    without FMA, differs from the exact sum by at most gamma_n * sum |terms| (Accuracy and Stability of Numerical
+    Algorithms, 2nd ed., section 3.1). Two BLAS (torch's vs numpy's, AVX2 vs AVX-512 kernels) differ by at most twice
+    that; a relative bound like 1e-6 does not hold when the terms cancel."""
+    return n * U32 / (1 - n * U32)
+
+
+def _dot_bound(n: int, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Elementwise bound on |one fp32 evaluation of a @ b - another| (n terms per dot product): 2 gamma_n |a| |b|,
+    computed in float64."""
+    return 2 * _gamma(n) * (np.abs(a.astype(np.float64)) @ np.abs(b.astype(np.float64)))
+
+
+def _assert_within(got: np.ndarray, ref: np.ndarray, bound: np.ndarray, what: str) -> None:
+    err = np.abs(got.astype(np.float64) - ref.astype(np.float64))
+    worst = np.unravel_index(np.argmax(err - bound), err.shape)
+    assert (err <= bound).all(), (f"{what}: |diff| {err[worst]:.3g} above its fp32 rounding bound "
+                                  f"{bound[worst]:.3g} at {tuple(int(i) for i in worst)}")
 
 
 def _edit_plan(art, out: Path, edit) -> qwc.artifact.Artifact:
@@ -208,24 +230,90 @@ def _capture_layer_inputs(art, mode):
     return model, caps
 
 
+def _transform_bound(mod, x2: torch.Tensor) -> np.ndarray:
+    """Elementwise bound on |ONNX - emulator| of the online transform ((x H) / s)[:, perm] of EmulatedLinear ``mod``
+    fed the same x2. Each side computes fl(fl(x H) / s) with the same fp32 H (dense up to DENSE_MAX_N, the path of
+    every size tested here): fl(x H) is within gamma_K |x| |H| of x H and the Div adds one rounding, so each side is
+    within gamma_{K+1} (|x| |H|) / s of (x H) / s and the two within twice that; the Gather is exact. Without a
+    rotation the Div and Gather are correctly rounded on both sides: bound 0."""
+    from qwc import hadamard
+    lp = mod.lp
+    if not lp.rotation:
+        return np.zeros((x2.shape[0], lp.in_features))
+    K = lp.in_features
+    assert K <= hadamard.DENSE_MAX_N, "the bound is derived for the dense rotation GEMM"
+    H = hadamard._rotation_matrix_cached(K, lp.rotation == "hadamard_blockdiag").numpy()
+    bound = _dot_bound(K + 1, x2.numpy(), H)
+    if mod.smooth is not None:
+        bound = bound / mod.smooth.double().numpy()
+    if mod.perm is not None:
+        bound = bound[:, mod.perm.numpy()]
+    return bound
+
+
+def _rounding_spread(x: np.ndarray, delta: np.ndarray, cast) -> np.ndarray:
+    """max |cast(a) - cast(b)| over fp32 a, b within ``delta`` of ``x``: rounding is monotone, so it is
+    cast(hi) - cast(lo) of the interval's ends widened outward to fp32 (0 where no rounding boundary lies inside)."""
+    lo = np.nextafter((x - delta).astype(np.float32), np.float32(-np.inf))
+    hi = np.nextafter((x + delta).astype(np.float32), np.float32(np.inf))
+    c = lambda v: cast(torch.from_numpy(v)).double().numpy()  # noqa: E731
+    return c(hi) - c(lo)
+
+
+def _layer_end_to_end_bound(mod, x2: torch.Tensor) -> np.ndarray:
+    """Elementwise bound on |ONNX - emulator| of a whole EmulatedLinear with fp32 or bf16 activations fed the same
+    x2: the transform's bound, carried through the (monotone, elementwise) activation rounding and the BF16 outlier
+    cast, then through the output dot products, plus their own fp32 rounding in any order."""
+    lp = mod.lp
+    xt = mod.transform_input(x2).double().numpy()
+    dt = _transform_bound(mod, x2)
+    to_bf16 = lambda v: v.bfloat16().float()  # noqa: E731
+    cast = {"fp32": lambda v: v, "bf16": to_bf16}[lp.a_format]
+    main, dmain = xt[:, :mod.k_main], dt[:, :mod.k_main]
+    dq = _rounding_spread(main, dmain, cast) if lp.a_format == "bf16" else dmain
+    pad = ((0, 0), (0, mod.k_pad - mod.k_main))
+    q, dq = np.pad(np.abs(main) + dq, pad), np.pad(dq, pad)
+    terms = [(q, dq, mod.weight_main.numpy())]
+    if mod.k_out:
+        xo, dxo = xt[:, mod.k_main:], dt[:, mod.k_main:]
+        do = _rounding_spread(xo, dxo, to_bf16)
+        terms.append((np.abs(xo) + do, do, mod.weight_outlier.numpy()))
+    n = sum(a.shape[1] for a, _, _ in terms) + (mod.bias is not None)
+    bound = sum(d @ np.abs(w.T.astype(np.float64)) + _dot_bound(n, a, w.T) for a, d, w in terms)
+    if mod.bias is not None:
+        bound = bound + 2 * _gamma(n) * np.abs(mod.bias.double().numpy())
+    return bound
+
+
 def _check_layer_taps(m, fqn, t, mod, x2, y, ext=None):
-    """One quantized Linear of model ``m`` against its EmulatedLinear ``mod`` on input x2 (emulator output y):
-    the online transform (rotation / smoothing / permutation) to fp32 GEMM rounding; fed the emulator's transformed
-    input, the quantized activations bit for bit and the layer output to TOL_LAYER."""
+    """One quantized Linear of model ``m`` against its EmulatedLinear ``mod`` on input x2 (emulator output y): the
+    online transform (rotation / smoothing / permutation), and, fed the emulator's transformed input, the quantized
+    activations bit for bit and the layer output. Where a GEMM is involved, each element must lie within the
+    worst-case fp32 rounding bound of its dot product for any summation order (``_dot_bound``); everything else
+    (Div, Gather, the quantizers) is an exact IEEE op and must match bit for bit."""
     ext = ext or onnx.utils.Extractor(onnx.shape_inference.infer_shapes(m))
     lp = mod.lp
     xt = mod.transform_input(x2)
     if t["transformed"] != t["input"]:
         sub = ext.extract_model([t["input"]], [t["transformed"]])
         (got_t,) = ReferenceEvaluator(sub).run(None, {t["input"]: x2.numpy()})
-        assert np.linalg.norm(got_t - xt.numpy()) <= TOL_LAYER * np.linalg.norm(xt.numpy()), fqn
+        _assert_within(got_t, xt.numpy(), _transform_bound(mod, x2), f"{fqn} transformed input")
     sub = ext.extract_model([t["transformed"]], [t["quantized"], t["output"]])
     q, got = ReferenceEvaluator(sub).run(None, {t["transformed"]: xt.numpy()})
     main = torch.nn.functional.pad(xt[:, :mod.k_main], (0, mod.k_pad - mod.k_main))
     q_ref = activation.fake_quant(main, lp.a_format).numpy()
     assert np.array_equal(q.view(np.uint32), q_ref.view(np.uint32)), fqn
-    ref = y.reshape(-1, lp.out_features).numpy()
-    assert np.linalg.norm(got - ref) <= TOL_LAYER * np.linalg.norm(ref), fqn
+    # the output: one dot product over [quantized main | bf16 outliers | 1] . [W_main | W_outlier | bias] per
+    # element, summed in any order on each side (the decoded weights are elementwise IEEE products: identical)
+    terms = [(q_ref, mod.weight_main.numpy())]
+    if mod.k_out:
+        xo = xt[:, mod.k_main:].bfloat16().float().numpy()
+        terms.append((xo, mod.weight_outlier.numpy()))
+    if mod.bias is not None:
+        terms.append((np.ones((q_ref.shape[0], 1), np.float32), mod.bias.numpy()[:, None]))
+    n = sum(a.shape[1] for a, _ in terms)
+    bound = sum(_dot_bound(n, a, w.T) for a, w in terms)
+    _assert_within(got, y.reshape(-1, lp.out_features).numpy(), bound, f"{fqn} output")
 
 
 @pytest.mark.parametrize("name", ["rtn-w4a4", "sbc-w4a4", "quantwams-synthetic"])
@@ -336,7 +424,10 @@ def test_transformed_layer_matches_emulator(K, w, a, k_out, rotation, runtimes):
     onnx.checker.check_model(m, full_check=True)
     (t,) = layer_taps(m).values()
     _check_layer_taps(m, "lin", t, mod.lin, x.reshape(-1, K), torch.from_numpy(ref))
-    tol = TOL_LAYER if a in ("fp32", "bf16") else TOL_FP8 if a == "fp8_e4m3" else TOL_NVFP4
+    # fp32 / bf16 activations: each element within the derived bound; FP8 / NVFP4 (per-token scales): a relative
+    # tolerance, as a rounding difference can move a value across a grid boundary (see the module docstring)
+    bound = _layer_end_to_end_bound(mod.lin, x.reshape(-1, K)) if a in ("fp32", "bf16") else None
+    tol = TOL_FP8 if a == "fp8_e4m3" else TOL_NVFP4
     for rt in runtimes:
         if rt == "reference":
             got = ReferenceEvaluator(m).run(None, {"x": x.numpy()})[0]
@@ -344,7 +435,10 @@ def test_transformed_layer_matches_emulator(K, w, a, k_out, rotation, runtimes):
             got = ort.InferenceSession(m.SerializeToString(), providers=["CPUExecutionProvider"]).run(
                 None, {"x": x.numpy()})[0]
         assert got.shape == ref.shape
-        assert np.linalg.norm(got - ref) <= tol * np.linalg.norm(ref), (rt, np.abs(got - ref).max())
+        if bound is not None:
+            _assert_within(got.reshape(bound.shape), ref.reshape(bound.shape), bound, f"{rt} layer output")
+        else:
+            assert np.linalg.norm(got - ref) <= tol * np.linalg.norm(ref), (rt, np.abs(got - ref).max())
 
 
 # --- errors ---------------------------------------------------------------------------------------------------------

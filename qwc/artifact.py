@@ -5,10 +5,10 @@ checkpoint, of the calibration set and of every file), plan.json, weights.safete
 """
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
 import os
-import shutil
 import uuid
 from dataclasses import dataclass
 from pathlib import Path
@@ -19,6 +19,8 @@ from safetensors.torch import save as st_save
 
 from . import __version__
 from .errors import ArtifactError
+from .outdir import (ALL_KINDS, ARTIFACT, MARKER, OutputLock, is_plain_relative, publish, recover,
+                     remove_owned, validate_output, walk_files)
 from .plan import SCHEMA_VERSION, QuantPlan
 
 FORMAT_NAME = "qwc-artifact"
@@ -47,68 +49,74 @@ def manifest_digest(man: dict) -> str:
     return sha256_bytes(json.dumps(body, sort_keys=True, separators=(",", ":"), ensure_ascii=True).encode())
 
 
-def check_output(out: Path, force: bool) -> Path:
-    """Refuse an output path that exists (unless ``force``; never a non-directory) or has no parent; returns the
-    parent. Called before a compile does any work, and again when writing."""
-    if out.exists() and not force:
-        raise ArtifactError(f"output directory {out} exists (pass --force to replace it)")
-    if out.exists() and not out.is_dir():
-        raise ArtifactError(f"output path {out} exists and is not a directory; refusing to replace it")
-    parent = out.parent if str(out.parent) else Path(".")
-    if not parent.is_dir():
-        raise ArtifactError(f"parent directory {parent} of the output does not exist")
-    return parent
+def check_output(out: Path, force: bool, inputs=()) -> Path:
+    """Refuse an output path qwc must not write (``qwc.outdir.validate_output``: a name too long, a missing or
+    unwritable parent, inside or holding an input of the run, inside a directory qwc wrote, an existing non-directory,
+    an existing directory without ``force`` or that is no qwc artifact); returns the parent. Called before a compile
+    does any work, and again when writing."""
+    return validate_output(Path(out), ARTIFACT, force=force, inputs=inputs, all_kinds=ALL_KINDS)
 
 
-def write_artifact(out: str | Path, files: dict[str, bytes], manifest: dict, force: bool = False) -> Path:
+@contextlib.contextmanager
+def claimed_output(out: Path, force: bool, inputs=(), kind=ARTIFACT, **kw):
+    """Validate ``out``, lock it (a concurrent writer fails at once), recover what an interrupted replacement left,
+    validate again (a recovered directory now exists), and hold the lock for the ``with`` body."""
+    out = Path(out)
+    validate_output(out, kind, force=force, inputs=inputs, all_kinds=ALL_KINDS, **kw)
+    with OutputLock(out, kind.label):
+        recover(out, kind)
+        validate_output(out, kind, force=force, inputs=inputs, all_kinds=ALL_KINDS, **kw)
+        yield out
+
+
+def write_artifact(out: str | Path, files: dict[str, bytes], manifest: dict, force: bool = False,
+                   inputs=()) -> Path:
     """Write ``files`` (relative path -> bytes) plus manifest.json atomically into ``out``.
 
-    Everything goes to a temporary sibling first; an existing ``out`` (only with ``force``) is moved aside, the new
-    directory renamed into place and the old one deleted. Any failure (an OSError such as a read-only parent or a full
-    disk, or an interrupt) removes the temporary directory and leaves a previous artifact where it was.
+    Everything goes to a temporary sibling first (with the marker ``.qwc-incomplete`` until complete); an existing
+    ``out`` (only with ``force``, and only a qwc artifact) is moved aside, the new directory renamed into place and the
+    old one deleted file by file. Any failure (an OSError such as a read-only parent or a full disk, or an interrupt)
+    removes the temporary directory and leaves a previous artifact where it was.
     """
     out = Path(out)
-    parent = check_output(out, force)
-    tmp = parent / f".{out.name}.tmp-{uuid.uuid4().hex[:8]}"
-    old = None
-    try:
-        tmp.mkdir()
-        digests = {}
-        for rel in sorted(files):
-            p = tmp / rel
-            p.parent.mkdir(parents=True, exist_ok=True)
-            with open(p, "wb") as f:
-                f.write(files[rel])
+    with claimed_output(out, force, inputs):
+        parent = out.parent if str(out.parent) else Path(".")
+        tmp = parent / f".{out.name}.tmp-{uuid.uuid4().hex[:8]}"
+        written: set[str] = set()
+        try:
+            tmp.mkdir()
+            with open(tmp / MARKER, "wb"):
+                pass
+            digests = {}
+            for rel in sorted(files):
+                if not is_plain_relative(rel) or not ARTIFACT.layout(rel):
+                    raise ArtifactError(f"artifact file name {rel!r} is not part of the artifact layout")
+                p = tmp / rel
+                p.parent.mkdir(parents=True, exist_ok=True)
+                written.add(rel)
+                with open(p, "wb") as f:
+                    f.write(files[rel])
+                    f.flush()
+                    os.fsync(f.fileno())
+                digests[rel] = sha256_bytes(files[rel])
+            man = dict(manifest, format=FORMAT_NAME, schema_version=SCHEMA_VERSION, qwc_version=__version__,
+                       files=digests)
+            man["manifest_sha256"] = manifest_digest(man)
+            written.add(MANIFEST)
+            with open(tmp / MANIFEST, "w") as f:
+                json.dump(man, f, indent=1, sort_keys=True)
+                f.write("\n")
                 f.flush()
                 os.fsync(f.fileno())
-            digests[rel] = sha256_bytes(files[rel])
-        man = dict(manifest, format=FORMAT_NAME, schema_version=SCHEMA_VERSION, qwc_version=__version__,
-                   files=digests)
-        man["manifest_sha256"] = manifest_digest(man)
-        with open(tmp / MANIFEST, "w") as f:
-            json.dump(man, f, indent=1, sort_keys=True)
-            f.write("\n")
-            f.flush()
-            os.fsync(f.fileno())
-        if out.exists():
-            old = parent / f".{out.name}.old-{uuid.uuid4().hex[:8]}"
-            os.rename(out, old)
-            try:
-                os.rename(tmp, out)
-            except BaseException:
-                os.rename(old, out)   # put the previous artifact back where it was
-                old = None
-                raise
-            shutil.rmtree(old, ignore_errors=True)
-        else:
-            os.rename(tmp, out)
-    except BaseException as exc:  # includes KeyboardInterrupt: never leave a partial artifact behind
-        shutil.rmtree(tmp, ignore_errors=True)
-        if isinstance(exc, OSError):
-            raise ArtifactError(f"cannot write artifact {out}: {exc.strerror or exc} "
-                                f"({type(exc).__name__}{f' errno {exc.errno}' if exc.errno else ''}); "
-                                f"nothing was written") from exc
-        raise
+            publish(tmp, out, ARTIFACT)
+        except BaseException as exc:  # includes KeyboardInterrupt: never leave a partial artifact behind
+            if tmp.is_dir() and not tmp.is_symlink():
+                remove_owned(tmp, written, MANIFEST)
+            if isinstance(exc, OSError):
+                raise ArtifactError(f"cannot write artifact {out}: {exc.strerror or exc} "
+                                    f"({type(exc).__name__}{f' errno {exc.errno}' if exc.errno else ''}); "
+                                    f"nothing was written") from exc
+            raise
     return out
 
 
@@ -129,8 +137,28 @@ class Artifact:
         return load(self, backend=backend, **kw)
 
 
+def recover_artifact(path: Path) -> None:
+    """Restore or remove what an interrupted replacement of ``path`` left beside it (``qwc.outdir.recover``), when
+    no other qwc is writing it (the lock is free) and the parent is writable; a read never waits."""
+    from .outdir import siblings
+    sib = siblings(path)
+    if not (sib["tmp"] or sib["old"]) or not os.access(path.parent, os.W_OK | os.X_OK):
+        return
+    lock = OutputLock(path, ARTIFACT.label)
+    try:
+        if not lock.acquire(blocking_error=False):
+            return
+    except ArtifactError:
+        return
+    try:
+        recover(path, ARTIFACT)
+    finally:
+        lock.release()
+
+
 def read_artifact(path: str | Path) -> Artifact:
     path = Path(path)
+    recover_artifact(path)
     mpath = path / MANIFEST
     if not mpath.is_file():
         raise ArtifactError(f"{path} is not a qwc artifact: {MANIFEST} is missing")
@@ -149,18 +177,20 @@ def read_artifact(path: str | Path) -> Artifact:
     files = man.get("files")
     if not isinstance(files, dict) or "plan.json" not in files or "weights.safetensors" not in files:
         raise ArtifactError(f"{mpath}: the file list must name plan.json and weights.safetensors")
+    if mpath.is_symlink():
+        raise ArtifactError(f"artifact {path}: {MANIFEST} is a symlink (refused: it can point outside)")
+    present = walk_files(path)      # refuses a symlink anywhere inside (a graphs folder, the weights, an extra entry)
     for rel, digest in sorted(files.items()):
-        if not isinstance(rel, str) or Path(rel).is_absolute() or ".." in Path(rel).parts:
+        if not isinstance(rel, str) or not is_plain_relative(rel):
             raise ArtifactError(f"{mpath}: file entry {rel!r} is not a path inside the artifact")
         p = path / rel
-        if not p.is_file():
+        if rel not in present:
             raise ArtifactError(f"artifact {path}: file {rel} is missing")
         if sha256_file(p) != digest:
             raise ArtifactError(f"artifact {path}: file {rel} does not match its sha256 in the manifest "
                                 f"(changed or corrupt)")
     listed = set(files) | {MANIFEST}
-    extra = sorted(str(p.relative_to(path)) for p in path.rglob("*") if p.is_file()
-                   and str(p.relative_to(path)) not in listed)
+    extra = sorted(present - listed)
     if extra:
         raise ArtifactError(f"artifact {path}: files not in the manifest: {extra}")
     plan = QuantPlan.from_json((path / "plan.json").read_bytes())

@@ -8,7 +8,7 @@ from pathlib import Path
 import torch
 
 from .arch import validate_groups
-from .artifact import Artifact, check_output, read_artifact, sha256_file, weights_bytes, write_artifact
+from .artifact import Artifact, claimed_output, read_artifact, sha256_file, weights_bytes, write_artifact
 from .errors import CalibrationError, QwcError
 from .graph import graph_text, trace_mode
 from .lowering import lower
@@ -159,19 +159,26 @@ def compile(arch: str = "fastwam", config: str | None = None, checkpoint: str | 
     if not calib and (not isinstance(calib_size, int) or calib_size < 1):
         raise CalibrationError(f"calib_size must be a positive number of trajectories, got {calib_size!r}")
     out = Path(out)
-    check_output(out, force)
+    config = config if checkpoint else (config or getattr(plugin, "default_config", "tiny"))
+    bundled = None if checkpoint else getattr(plugin, "bundled_checkpoint", lambda c: None)(config)
+    inputs = [p for p in (checkpoint, bundled, calib) if p]
+    # validated, locked (a concurrent compile to the same --out fails now) and recovered before any work
+    with claimed_output(out, force, inputs):
+        return _compile_into(out, force, inputs, plugin, reg, backend_obj, config, checkpoint, bundled, recipe,
+                             recipe_name, pipeline, passes, calib, calib_size, seed, progress)
+
+
+def _compile_into(out, force, inputs, plugin, reg, backend_obj, config, checkpoint, bundled, recipe, recipe_name,
+                  pipeline, passes, calib, calib_size, seed, progress) -> Artifact:
     if checkpoint:
         model = plugin.load(checkpoint, config)
         ckpt_id = {"path": str(checkpoint), "sha256": _checkpoint_sha(checkpoint)}
+    elif bundled:
+        model = plugin.load(bundled, config)
+        ckpt_id = {"path": f"bundled:{Path(bundled).name}", "sha256": _checkpoint_sha(bundled)}
     else:
-        config = config or getattr(plugin, "default_config", "tiny")
-        bundled = getattr(plugin, "bundled_checkpoint", lambda c: None)(config)
-        if bundled:
-            model = plugin.load(bundled, config)
-            ckpt_id = {"path": f"bundled:{Path(bundled).name}", "sha256": _checkpoint_sha(bundled)}
-        else:
-            model = plugin.build(config, seed=seed)
-            ckpt_id = {"path": None, "seeded_random_init": seed}
+        model = plugin.build(config, seed=seed)
+        ckpt_id = {"path": None, "seeded_random_init": seed}
     model.requires_grad_(False)
     if not pipeline and not recipe and default_recipe(reg, plugin, model.qwc_config) != recipe_name:
         recipe_name = default_recipe(reg, plugin, model.qwc_config)    # this config has no closed-loop benchmark
@@ -191,7 +198,7 @@ def compile(arch: str = "fastwam", config: str | None = None, checkpoint: str | 
                 "calibration": {"source": str(calib) if calib else f"{plugin.name}.calibration_set(n={calib_size}, "
                                 f"seed={seed})", "trajectories": len(calibration),
                                 "sha256": calibration_digest(calibration)}}
-    path = write_artifact(out, files, manifest, force=force)
+    path = write_artifact(out, files, manifest, force=force, inputs=inputs)
     return read_artifact(path)
 
 

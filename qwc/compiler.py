@@ -9,7 +9,7 @@ import torch
 
 from .arch import validate_groups
 from .artifact import Artifact, claimed_output, read_artifact, sha256_file, weights_bytes, write_artifact
-from .errors import CalibrationError, QwcError
+from .errors import CalibrationError, CheckpointError, QwcError
 from .graph import graph_text, trace_mode
 from .lowering import lower
 from .pipeline import CompileState, LayerWeights, PassManager, build_passes
@@ -224,14 +224,27 @@ def default_recipe(reg, plugin=None, config: str | None = None) -> str:
 
 
 def _checkpoint_sha(path) -> str:
+    """sha256 of a checkpoint file, or of a folder: every file under it (relative name and content digest, in name
+    order), so it covers every byte an arch's loader reads there (the loaders read nothing outside their folder).
+    A symlink that leaves the folder is refused: the digest would not name what it points at."""
+    import os
     p = Path(path)
-    if p.is_dir():
-        h = hashlib.sha256()
-        for f in sorted(q for q in p.rglob("*") if q.is_file()):
-            h.update(str(f.relative_to(p)).encode())
-            h.update(sha256_file(f).encode())
-        return h.hexdigest()
-    return sha256_file(p)
+    if not p.is_dir():
+        return sha256_file(p)
+    real = os.path.realpath(p)
+    found = []
+    for root, dirs, names in os.walk(p, followlinks=False):
+        for name in dirs + names:
+            q = Path(root) / name
+            if q.is_symlink() and os.path.commonpath([real, os.path.realpath(q)]) != real:
+                raise CheckpointError(f"checkpoint {p}: {q.relative_to(p)} is a symlink to {os.path.realpath(q)}, "
+                                      f"outside the checkpoint folder (refused: its digest would not cover it)")
+        found += [Path(root) / n for n in names if (Path(root) / n).is_file()]
+    h = hashlib.sha256()
+    for f in sorted(found):     # the order (and so the digest) of earlier qwc versions
+        h.update(str(f.relative_to(p)).encode())
+        h.update(sha256_file(f).encode())
+    return h.hexdigest()
 
 
 def _load_calibration(path) -> list[dict]:

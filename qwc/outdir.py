@@ -9,6 +9,7 @@ sha256), the marker and, in an incomplete temporary, the names the format writes
 """
 from __future__ import annotations
 
+import contextlib
 import errno
 import fcntl
 import json
@@ -288,6 +289,27 @@ def publish(tmp: Path, out: Path, kind: Kind) -> None:
     left = remove_owned(old, files, kind.manifest if files else None)
     if left:
         notice(f"left {old}: it held files not listed in its manifest: {left[:5]}")
+
+
+@contextlib.contextmanager
+def staging(out: Path, kind: Kind, error=ArtifactError):
+    """A temporary sibling of ``out`` (marked incomplete) to write into: yields (dir, set of names written), and on
+    success publishes it over ``out``; on any failure, an interrupt included, removes what was written and raises
+    (an OSError as ``error`` naming ``out``)."""
+    parent = out.parent if str(out.parent) else Path(".")
+    tmp = parent / f".{out.name}.tmp-{os.urandom(4).hex()}"
+    written: set[str] = set()
+    try:
+        tmp.mkdir()
+        (tmp / MARKER).touch()
+        yield tmp, written
+        publish(tmp, out, kind)
+    except BaseException as exc:
+        if tmp.is_dir() and not tmp.is_symlink():
+            remove_owned(tmp, written, kind.manifest)
+        if isinstance(exc, OSError):
+            raise error(f"cannot write {kind.label} {out}: {exc.strerror or exc}; nothing was written") from exc
+        raise
 
 
 def _name_max(parent: Path) -> int:

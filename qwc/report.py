@@ -1,10 +1,12 @@
 """`qwc report DIR`: plots of the evidence in an artifact's plan (matplotlib, PNG files)."""
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
-from .artifact import read_artifact
+from .artifact import claimed_output, manifest_digest, read_artifact, sha256_file
 from .errors import QwcError
+from .outdir import REPORT, staging
 
 
 def _plt():
@@ -18,19 +20,33 @@ def _plt():
 
 
 def report(artifact_dir, out=None) -> list[Path]:
+    """Plot the plan's evidence into ``out`` (default ``<artifact>-report``): written to a temporary sibling and
+    renamed into place with ``qwc_report.json`` (the PNGs' sha256); an existing ``out`` is replaced only when it is
+    such a report or empty. Returns the PNG paths."""
     art = read_artifact(artifact_dir)
-    plan = art.plan
     out = Path(out) if out else Path(str(art.path).rstrip("/") + "-report")
-    out.mkdir(parents=True, exist_ok=True)
     plt = _plt()
-    written = []
+    with claimed_output(out, False, [art.path], kind=REPORT, replace_without_force=True):
+        with staging(out, REPORT) as (tmp, written):
+            names = _plot(art, plt, tmp, written)
+            man = {"format": REPORT.format, "artifact": str(art.path),
+                   "files": {n: sha256_file(tmp / n) for n in sorted(names)}}
+            man["manifest_sha256"] = manifest_digest(man)
+            written.add(REPORT.manifest)
+            (tmp / REPORT.manifest).write_text(json.dumps(man, indent=1, sort_keys=True) + "\n")
+    return [out / n for n in names]
+
+
+def _plot(art, plt, out: Path, written: set) -> list[str]:
+    plan = art.plan
+    names = []
 
     def save(fig, name):
-        p = out / name
+        written.add(name)
         fig.tight_layout()
-        fig.savefig(p, dpi=110)
+        fig.savefig(out / name, dpi=110)
         plt.close(fig)
-        written.append(p)
+        names.append(name)
 
     groups = [g for g in plan.groups.values() if "curves" in g.evidence.get("outliers", {})]
     if groups:
@@ -89,9 +105,9 @@ def report(artifact_dir, out=None) -> list[Path]:
                color=["tab:red" if plan.layers[f].w_format != "nvfp4" else "tab:blue" for f, _ in benefit])
         ax.set(yscale="log", xlabel="candidate Linear", ylabel="benefit B_L", title="weight-bit allocation (red: W8)")
         save(fig, "allocation.png")
-    if not written:
+    if not names:
         raise QwcError(f"{art.path}: the plan holds no diagnostics to plot (recipe {plan.recipe})")
-    return written
+    return names
 
 
 def _depth(fqn: str):

@@ -488,7 +488,13 @@ def test_cli_and_external_data(exported, tmp_path, capsys):
     onnx.checker.check_model(str(out / "video_prefill.onnx"), full_check=True)
     for r in compare_with_emulator(arts["rtn-w8a8"].path, out, runtime=("reference", "onnxruntime")):
         assert r["status"] == "ok" and r["rel"] <= TOL_FP8, r
-    # exporting again into the same directory replaces the previous export (inline weights now)
-    (out / "notes.txt").write_text("kept")
+    # exporting again into the same directory replaces the previous export (inline weights now) ...
     export_onnx(arts["rtn-w8a8"].path, mode="action_denoise", out=out)
-    assert sorted(p.name for p in out.iterdir()) == ["action_denoise.onnx", "notes.txt", "onnx_manifest.json"]
+    assert sorted(p.name for p in out.iterdir()) == ["action_denoise.onnx", "onnx_manifest.json"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["ext"]       # no temporary, old or lock sibling left
+    # ... but never a directory holding a file the export did not write: refused, nothing touched
+    (out / "notes.txt").write_text("kept")
+    before = {p.name: p.read_bytes() for p in out.iterdir()}
+    with pytest.raises(qwc.errors.QwcError, match=r"holds files its onnx_manifest.json does not list: \['notes.txt'\]"):
+        export_onnx(arts["rtn-w8a8"].path, mode="video_prefill", out=out)
+    assert {p.name: p.read_bytes() for p in out.iterdir()} == before

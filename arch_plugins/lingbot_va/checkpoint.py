@@ -91,6 +91,7 @@ def read_config(tdir: str) -> dict:
     p = os.path.join(tdir, "config.json")
     if not os.path.isfile(p):
         raise CheckpointError(f"LingBot-VA checkpoint {tdir}: no config.json")
+    _confined(tdir, "config.json", "the config")
     try:
         with open(p) as f:
             conf = json.load(f)
@@ -169,9 +170,24 @@ def _header(path: str) -> dict[str, torch.Tensor]:
     return out  # safe_open already refused a file whose data section does not cover the header's offsets
 
 
+def _confined(tdir: str, name: str, what: str) -> str:
+    """``tdir/name`` for a file the checkpoint names, refused unless it stays in the folder: a bare file name (no
+    directory part, no ``..``, not absolute) whose real path, symlinks resolved, is still inside ``tdir``. Everything
+    read is then covered by the checkpoint digest the manifest records (qwc.compiler._checkpoint_sha)."""
+    if not name or os.path.basename(name) != name or name in (".", "..") or os.path.isabs(name) or "\\" in name:
+        raise CheckpointError(f"LingBot-VA checkpoint {tdir}: {what} {name!r} is not a file name inside the folder "
+                              f"(a path that leaves the checkpoint is refused)")
+    path = os.path.join(tdir, name)
+    if os.path.islink(path) and os.path.dirname(os.path.realpath(path)) != os.path.realpath(tdir):
+        raise CheckpointError(f"LingBot-VA checkpoint {tdir}: {what} {name!r} is a symlink to "
+                              f"{os.path.realpath(path)}, outside the folder (refused: copy the file in)")
+    return path
+
+
 def _shard_files(tdir: str) -> tuple[list[str], dict[str, str] | None]:
     idx_path = os.path.join(tdir, INDEX)
     if os.path.isfile(idx_path):
+        _confined(tdir, INDEX, "the shard index")
         try:
             with open(idx_path) as f:
                 index = json.load(f)
@@ -181,12 +197,15 @@ def _shard_files(tdir: str) -> tuple[list[str], dict[str, str] | None]:
         if not isinstance(wm, dict) or not all(isinstance(v, str) for v in wm.values()):
             raise CheckpointError(f"LingBot-VA index {idx_path}: no weight_map of key -> shard file")
         files = sorted(set(wm.values()))
+        for k, shard in sorted(wm.items()):
+            _confined(tdir, shard, f"the index entry {k!r} ->")
         missing = [s for s in files if not os.path.isfile(os.path.join(tdir, s))]
         if missing:
             raise CheckpointError(f"LingBot-VA checkpoint {tdir}: shard(s) listed in the index are missing: "
                                   f"{', '.join(missing)}")
         return files, wm
     if os.path.isfile(os.path.join(tdir, SINGLE)):
+        _confined(tdir, SINGLE, "the weights file")
         return [SINGLE], None
     raise CheckpointError(f"LingBot-VA checkpoint {tdir}: neither {SINGLE} nor {INDEX}")
 

@@ -9,7 +9,9 @@ from pathlib import Path
 from .builder import MIN_OPSET, NVFP4_OPSET, _qwc_version
 from .converter import _param_storage_names, convert_graph_module
 from .errors import ExportError, _onnx
-from .manifest import MANIFEST_FORMAT, MANIFEST_NAME, MANIFEST_VERSION, WEIGHTS_FILE, _remove_previous_export
+from ..artifact import claimed_output, manifest_digest, sha256_file
+from ..outdir import ONNX_EXPORT, staging
+from .manifest import MANIFEST_FORMAT, MANIFEST_NAME, MANIFEST_VERSION, WEIGHTS_FILE
 from .quant import EXPORT_A_FORMATS, EXPORT_W_FORMATS
 
 EXTERNAL_THRESHOLD = int(1.8 * 2 ** 30)   # total initializer bytes above which weights go to external data
@@ -121,9 +123,7 @@ def export_onnx(artifact_dir, mode: str | None = None, opset: int = 23, out=None
     the .onnx files. Raises ExportError naming the layer or node that cannot be expressed."""
     onnx = _onnx()
     from ..artifact import Artifact, read_artifact
-    from ..graph import linear_calls, trace_mode
     from ..plugins import registry
-    from ..runtime import step_context
     from qwc.backends.emulator.backend import build_fp_shell, quantize_model
 
     art = artifact_dir if isinstance(artifact_dir, Artifact) else read_artifact(artifact_dir)
@@ -146,10 +146,16 @@ def export_onnx(artifact_dir, mode: str | None = None, opset: int = 23, out=None
     if out.resolve() == art.path.resolve() or art.path.resolve() in out.resolve().parents:
         raise ExportError(f"output directory {out} is inside the artifact {art.path} (its files are hash-checked); "
                           f"choose another --out")
-    if out.exists() and not out.is_dir():
-        raise ExportError(f"output path {out} exists and is not a directory")
-    out.mkdir(parents=True, exist_ok=True)
-    _remove_previous_export(out)
+    # validated, locked and recovered before any work; an existing --out is replaced only when it is a qwc export
+    # whose manifest lists (with sha256) every file in it, or an empty directory
+    with claimed_output(out, False, [art.path], kind=ONNX_EXPORT, replace_without_force=True):
+        return _export_into(out, art, plan, plugin, model, modes, opset, batch, tensors, external_data)
+
+
+def _export_into(out: Path, art, plan, plugin, model, modes, opset, batch, tensors, external_data) -> list[Path]:
+    onnx = _onnx()
+    from ..graph import linear_calls, trace_mode
+    from ..runtime import step_context
     streams = plugin.streams(model)
     param_names = _param_storage_names(model)
     built: list = []       # (file, model proto)
@@ -190,21 +196,22 @@ def export_onnx(artifact_dir, mode: str | None = None, opset: int = 23, out=None
                 entry["baked_arguments"] = conv.baked
             built.append((fname, proto))
         manifest_modes[m.name] = entry
-    ext = _externalize([p for _, p in built], out, external_data)
-    paths = []
-    for fname, proto in built:
-        path = out / fname
-        onnx.save_model(proto, str(path))
-        paths.append(path)
-    if not ext and (out / WEIGHTS_FILE).exists():
-        (out / WEIGHTS_FILE).unlink()
-    manifest = {
-        "format": MANIFEST_FORMAT, "version": MANIFEST_VERSION, "qwc_version": _qwc_version(),
-        "artifact": str(art.path), "artifact_files_sha256": art.manifest.get("files", {}),
-        "arch": plan.arch, "config": plan.config, "recipe": plan.recipe, "opset": opset, "batch": batch,
-        "external_data": WEIGHTS_FILE if ext else None, "modes": manifest_modes,
-        "schedule": [{"mode": mn, "stream": e["stream"], "step": int(t), "graph": g}
-                     for mn, e in manifest_modes.items() for t, g in sorted(e["schedule"].items(),
-                                                                           key=lambda kv: int(kv[0]))]}
-    (out / MANIFEST_NAME).write_text(json.dumps(manifest, indent=1, sort_keys=True) + "\n")
-    return paths
+    with staging(out, ONNX_EXPORT, ExportError) as (tmp, written):
+        written.add(WEIGHTS_FILE)
+        ext = _externalize([p for _, p in built], tmp, external_data)
+        for fname, proto in built:
+            written.add(fname)
+            onnx.save_model(proto, str(tmp / fname))
+        files = {f: sha256_file(tmp / f) for f in sorted(written) if (tmp / f).is_file()}
+        manifest = {
+            "format": MANIFEST_FORMAT, "version": MANIFEST_VERSION, "qwc_version": _qwc_version(),
+            "artifact": str(art.path), "artifact_files_sha256": art.manifest.get("files", {}),
+            "arch": plan.arch, "config": plan.config, "recipe": plan.recipe, "opset": opset, "batch": batch,
+            "external_data": WEIGHTS_FILE if ext else None, "modes": manifest_modes, "files": files,
+            "schedule": [{"mode": mn, "stream": e["stream"], "step": int(t), "graph": g}
+                         for mn, e in manifest_modes.items() for t, g in sorted(e["schedule"].items(),
+                                                                               key=lambda kv: int(kv[0]))]}
+        manifest["manifest_sha256"] = manifest_digest(manifest)   # what a later export verifies before replacing
+        written.add(MANIFEST_NAME)
+        (tmp / MANIFEST_NAME).write_text(json.dumps(manifest, indent=1, sort_keys=True) + "\n")
+    return [out / fname for fname, _ in built]

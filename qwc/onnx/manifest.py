@@ -24,27 +24,6 @@ def layer_taps(model) -> dict:
     return {}
 
 
-def _remove_previous_export(out: Path) -> None:
-    """Delete the graphs, weights and manifest of an earlier export into ``out`` (nothing else)."""
-    p = out / MANIFEST_NAME
-    if not p.is_file():
-        return
-    try:
-        man = json.loads(p.read_text())
-    except (json.JSONDecodeError, UnicodeDecodeError):
-        return
-    if not isinstance(man, dict) or man.get("format") != MANIFEST_FORMAT:
-        return
-    names = {f for e in man.get("modes", {}).values() for f in e.get("graphs", {})}
-    if man.get("external_data"):
-        names.add(man["external_data"])
-    for name in names:
-        q = out / name
-        if q.parent == out and q.is_file():
-            q.unlink()
-    p.unlink()
-
-
 def read_manifest(onnx_dir) -> dict:
     p = Path(onnx_dir) / MANIFEST_NAME
     if not p.is_file():

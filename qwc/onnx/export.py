@@ -133,15 +133,6 @@ def export_onnx(artifact_dir, mode: str | None = None, opset: int = 23, out=None
                           f"{onnx.defs.onnx_opset_version()}, the installed onnx's newest)")
     if not isinstance(batch, int) or batch < 1:
         raise ExportError(f"batch must be a positive int, got {batch!r}")
-    plugin = registry().arch(plan.arch)
-    tensors = art.tensors()
-    model = quantize_model(build_fp_shell(plan, tensors), plan, tensors).eval()
-    all_modes = plugin.modes(model)
-    names = [m.name for m in all_modes]
-    if mode is not None and mode not in names:
-        raise ExportError(f"artifact {art.path} ({plan.arch}) has no mode {mode!r} (modes: {', '.join(names)})")
-    modes = [m for m in all_modes if mode is None or m.name == mode]
-    _check_plan(plan, opset, {m.name for m in modes})
     out = Path(out) if out is not None else art.path.parent / f"{art.path.name}-onnx"
     if out.resolve() == art.path.resolve() or art.path.resolve() in out.resolve().parents:
         raise ExportError(f"output directory {out} is inside the artifact {art.path} (its files are hash-checked); "
@@ -149,6 +140,15 @@ def export_onnx(artifact_dir, mode: str | None = None, opset: int = 23, out=None
     # validated, locked and recovered before any work; an existing --out is replaced only when it is a qwc export
     # whose manifest lists (with sha256) every file in it, or an empty directory
     with claimed_output(out, False, [art.path], kind=ONNX_EXPORT, replace_without_force=True):
+        plugin = registry().arch(plan.arch)
+        tensors = art.tensors()
+        model = quantize_model(build_fp_shell(plan, tensors), plan, tensors).eval()
+        all_modes = plugin.modes(model)
+        names = [m.name for m in all_modes]
+        if mode is not None and mode not in names:
+            raise ExportError(f"artifact {art.path} ({plan.arch}) has no mode {mode!r} (modes: {', '.join(names)})")
+        modes = [m for m in all_modes if mode is None or m.name == mode]
+        _check_plan(plan, opset, {m.name for m in modes})
         return _export_into(out, art, plan, plugin, model, modes, opset, batch, tensors, external_data)
 
 

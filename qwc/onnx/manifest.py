@@ -24,13 +24,44 @@ def layer_taps(model) -> dict:
     return {}
 
 
+def _plain_name(p: Path, name, what: str) -> None:
+    """A file the manifest names must be a bare file name in the export folder, and not a symlink."""
+    d = p.parent
+    if not isinstance(name, str) or not name or "/" in name or "\\" in name or name in (".", ".."):
+        raise ExportError(f"{p}: {what} {name!r} is not a file name inside {d} (refused)")
+    if (d / name).is_symlink():
+        raise ExportError(f"{p}: {what} {name} is a symlink (refused: it can point outside {d})")
+
+
 def read_manifest(onnx_dir) -> dict:
+    """The export's manifest, checked: its format and version, a digest that matches (when it has one: exports of
+    this qwc do), and every file it names confined to the folder (no path, no symlink)."""
+    from ..artifact import manifest_digest
     p = Path(onnx_dir) / MANIFEST_NAME
-    if not p.is_file():
+    if p.is_symlink() or not p.is_file():
         raise ExportError(f"{onnx_dir} holds no {MANIFEST_NAME} (not a qwc ONNX export)")
-    man = json.loads(p.read_text())
-    if man.get("format") != MANIFEST_FORMAT or man.get("version", 0) > MANIFEST_VERSION:
-        raise ExportError(f"{p}: format {man.get('format')!r} version {man.get('version')!r} is not readable")
+    try:
+        man = json.loads(p.read_text())
+    except (OSError, ValueError, RecursionError) as exc:
+        raise ExportError(f"{p}: not valid JSON ({type(exc).__name__})") from None
+    if not isinstance(man, dict) or man.get("format") != MANIFEST_FORMAT or \
+            not isinstance(man.get("version", 0), int) or man.get("version", 0) > MANIFEST_VERSION:
+        raise ExportError(f"{p}: format {man.get('format') if isinstance(man, dict) else man!r} version "
+                          f"{man.get('version') if isinstance(man, dict) else None!r} is not readable")
+    if "manifest_sha256" in man and man["manifest_sha256"] != manifest_digest(man):
+        raise ExportError(f"{p}: the manifest does not match its manifest_sha256 (changed or corrupt)")
+    modes = man.get("modes")
+    if not isinstance(modes, dict) or not all(isinstance(e, dict) for e in modes.values()):
+        raise ExportError(f"{p}: 'modes' must map each mode to its graphs and schedule")
+    for mname, e in modes.items():
+        for f in e.get("graphs", {}):
+            _plain_name(p, f, f"mode {mname!r} graph")
+        for t, f in dict(e.get("schedule", {})).items():
+            _plain_name(p, f, f"mode {mname!r} step {t} graph")
+    if man.get("external_data") is not None:
+        _plain_name(p, man["external_data"], "external data file")
+    for f in man.get("files", {}) or {}:
+        _plain_name(p, f, "file")
     return man
 
 

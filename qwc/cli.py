@@ -10,6 +10,13 @@ from .errors import QwcError
 
 def _cmd_compile(a) -> int:
     from .compiler import compile
+    if "onnx" in a.emit:    # the export's folder is checked before the compile's work, not after it
+        from pathlib import Path
+
+        from .outdir import ALL_KINDS, ONNX_EXPORT, validate_output
+        out = Path(a.out)
+        validate_output(out.parent / f"{out.name}-onnx", ONNX_EXPORT, force=False, replace_without_force=True,
+                        all_kinds=ALL_KINDS, inputs=[a.checkpoint, a.calib, out])
     art = compile(arch=a.arch, config=a.config, checkpoint=a.checkpoint, recipe=a.recipe, calib=a.calib,
                   backend=a.backend, out=a.out, seed=a.seed, force=a.force, progress=not a.quiet,
                   calib_size=a.calib_size, pipeline=a.pipeline)

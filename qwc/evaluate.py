@@ -255,6 +255,9 @@ def _cmd_eval(a) -> int:
     from .errors import QwcError
     if a.benchmark not in BENCHMARKS:
         raise QwcError(f"unknown benchmark {a.benchmark!r}; known: {list(BENCHMARKS)}")
+    if a.json:      # checked before the (long) evaluation: never a file qwc did not write, never inside an input
+        from .outdir import check_result_file
+        check_result_file(a.json, EVAL_FORMAT, inputs=[a.dir, a.reference])
     if a.benchmark == "metaworld":
         return _cmd_eval_metaworld(a)
     a.episodes = 256 if a.episodes is None else a.episodes
@@ -274,12 +277,16 @@ def _cmd_eval(a) -> int:
     return _report(a, results)
 
 
+EVAL_FORMAT = "qwc-eval"     # the "format" of a `qwc eval --json` file: the only kind of file --json overwrites
+
+
 def _report(a, results) -> int:
     """Print the table of ``qwc eval``'s results and write them as JSON where asked."""
     print(format_table(results))
     if a.json:
+        from .outdir import write_result_file
         payload = results[0] if len(results) == 1 else {"benchmark": a.benchmark, "results": results}
-        Path(a.json).write_text(json.dumps(payload, indent=1, sort_keys=True))
+        write_result_file(Path(a.json), json.dumps(dict(payload, format=EVAL_FORMAT), indent=1, sort_keys=True))
         print(f"wrote {a.json}")
     return 0
 

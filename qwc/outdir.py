@@ -312,6 +312,59 @@ def staging(out: Path, kind: Kind, error=ArtifactError):
         raise
 
 
+def check_result_file(path, fmt: str, inputs=()) -> Path:
+    """Refuse, before any work, a result file (``qwc eval --json PATH``) qwc must not write: a missing or unwritable
+    parent, a name too long for its temporary sibling, an input of the run, a path inside a directory qwc wrote, a
+    directory or symlink, and an existing file that is not an earlier result of this ``fmt`` (qwc never overwrites a
+    file it did not write)."""
+    p = Path(path)
+    parent = p.parent if str(p.parent) else Path(".")
+    if not p.name or p.name in (".", ".."):
+        raise ArtifactError(f"result path {str(p)!r} names no file")
+    if not parent.is_dir():
+        raise ArtifactError(f"parent directory {parent} of {p} does not exist")
+    if len(p.name.encode()) + 1 + _SUFFIX_LEN > _name_max(parent):
+        raise ArtifactError(f"result file name {p.name[:40]}... is too long for this file system")
+    if not os.access(parent, os.W_OK | os.X_OK):
+        raise ArtifactError(f"parent directory {parent} of {p} is not writable (Permission denied)")
+    target = p.resolve()
+    for inp in inputs:
+        if inp is not None and (Path(inp).resolve() == target or Path(inp).resolve() in target.parents):
+            raise ArtifactError(f"result file {p} is (inside) the input {inp} of this run; refusing to write there")
+    owner = _owning_ancestor(target, ALL_KINDS)
+    if owner:
+        raise ArtifactError(f"result file {p} is inside the {owner[1].label} {owner[0]}; choose a path outside it")
+    if p.is_symlink() or (p.exists() and not p.is_file()):
+        raise ArtifactError(f"result path {p} exists and is not a regular file; refusing to replace it")
+    if p.exists():
+        try:
+            ok = json.loads(p.read_text()).get("format") == fmt
+        except (OSError, ValueError, AttributeError, RecursionError):
+            ok = False
+        if not ok:
+            raise ArtifactError(f"{p} exists and is not a {fmt!r} result qwc wrote; qwc does not overwrite it: move "
+                                f"it or choose another path")
+    return p
+
+
+def write_result_file(path: Path, text: str) -> None:
+    """Write ``text`` to a temporary sibling and rename it over ``path`` (a reader never sees half a file)."""
+    path = Path(path)
+    parent = path.parent if str(path.parent) else Path(".")
+    tmp = parent / f".{path.name}.tmp-{os.urandom(4).hex()}"
+    try:
+        with open(tmp, "x") as f:
+            f.write(text)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException as exc:
+        tmp.unlink(missing_ok=True)
+        if isinstance(exc, OSError):
+            raise ArtifactError(f"cannot write {path}: {exc.strerror or exc}") from exc
+        raise
+
+
 def _name_max(parent: Path) -> int:
     try:
         return os.pathconf(parent, "PC_NAME_MAX")

@@ -62,8 +62,14 @@ def claimed_output(out: Path, force: bool, inputs=(), kind=ARTIFACT, **kw):
     """Validate ``out``, lock it (a concurrent writer fails at once), recover what an interrupted replacement left,
     validate again (a recovered directory now exists), and hold the lock for the ``with`` body."""
     out = Path(out)
-    validate_output(out, kind, force=force, inputs=inputs, all_kinds=ALL_KINDS, **kw)
-    with OutputLock(out, kind.label):
+    lock = OutputLock(out, kind.label)
+    if lock.held_here():        # nested (compile -> write_artifact): the outer claim validated and recovered
+        with lock:
+            yield out
+        return
+    # the path's own checks first (no lock file is created for a bad path); the existing directory under the lock
+    validate_output(out, kind, force=force, inputs=inputs, all_kinds=ALL_KINDS, check_existing=False, **kw)
+    with lock:
         recover(out, kind)
         validate_output(out, kind, force=force, inputs=inputs, all_kinds=ALL_KINDS, **kw)
         yield out

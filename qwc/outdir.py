@@ -201,6 +201,9 @@ class OutputLock:
         self.key = str(self.path.resolve())
         self.what = what
 
+    def held_here(self) -> bool:
+        return self.key in self._held
+
     def acquire(self, blocking_error: bool = True) -> bool:
         held = self._held.get(self.key)
         if held:
@@ -388,12 +391,13 @@ def _owning_ancestor(p: Path, kinds: tuple[Kind, ...]) -> tuple[Path, Kind] | No
 
 
 def validate_output(out: Path, kind: Kind, *, force: bool, inputs=(), all_kinds: tuple[Kind, ...] = (),
-                    replace_without_force: bool = False) -> Path:
+                    replace_without_force: bool = False, check_existing: bool = True) -> Path:
     """Refuse, before any work, an output path that qwc must not write: a name too long for its temporary siblings,
     a missing or unwritable parent, a path that is, holds or lies inside an input of the run, a path inside a
     directory qwc wrote (an artifact, an export), an existing path that is not a directory, and an existing directory
     that is not verifiably a ``kind`` qwc wrote (or, without ``force``, any existing one unless
-    ``replace_without_force``; an empty directory is always fine). Returns the parent."""
+    ``replace_without_force``; an empty directory is always fine; skipped without ``check_existing``). Returns the
+    parent."""
     out = Path(out)
     if not out.name or out.name in (".", ".."):
         raise ArtifactError(f"output path {str(out)!r} names no directory")
@@ -421,7 +425,7 @@ def validate_output(out: Path, kind: Kind, *, force: bool, inputs=(), all_kinds:
                             f"load); choose a path outside it")
     if out.is_symlink() or (out.exists() and not out.is_dir()):
         raise ArtifactError(f"output path {out} exists and is not a directory; refusing to replace it")
-    if out.is_dir() and any(out.iterdir()):
+    if check_existing and out.is_dir() and any(out.iterdir()):
         if not force and not replace_without_force:
             raise ArtifactError(f"output directory {out} exists (pass --force to replace it)")
         try:

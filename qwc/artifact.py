@@ -20,7 +20,7 @@ from safetensors.torch import save as st_save
 from . import __version__
 from .errors import ArtifactError
 from .outdir import (ALL_KINDS, ARTIFACT, MARKER, OutputLock, is_plain_relative, publish, recover,
-                     remove_owned, validate_output, walk_files)
+                     remove_owned, siblings, validate_output, walk_files)
 from .plan import SCHEMA_VERSION, QuantPlan
 
 FORMAT_NAME = "qwc-artifact"
@@ -52,8 +52,8 @@ def manifest_digest(man: dict) -> str:
 def check_output(out: Path, force: bool, inputs=()) -> Path:
     """Refuse an output path qwc must not write (``qwc.outdir.validate_output``: a name too long, a missing or
     unwritable parent, inside or holding an input of the run, inside a directory qwc wrote, an existing non-directory,
-    an existing directory without ``force`` or that is no qwc artifact); returns the parent. Called before a compile
-    does any work, and again when writing."""
+    an existing directory without ``force`` or that is no qwc artifact); returns the parent. ``claimed_output`` makes
+    these checks (and takes the lock) for every writer; this is the check alone."""
     return validate_output(Path(out), ARTIFACT, force=force, inputs=inputs, all_kinds=ALL_KINDS)
 
 
@@ -146,11 +146,10 @@ class Artifact:
 def recover_artifact(path: Path) -> None:
     """Restore or remove what an interrupted replacement of ``path`` left beside it (``qwc.outdir.recover``), when
     no other qwc is writing it (the lock is free) and the parent is writable; a read never waits."""
-    from .outdir import siblings
     sib = siblings(path)
-    if not (sib["tmp"] or sib["old"]) or not os.access(path.parent, os.W_OK | os.X_OK):
+    lock = OutputLock(path, ARTIFACT.label)     # a lock file a killed writer left is free: taken and removed here
+    if not (sib["tmp"] or sib["old"] or lock.path.exists()) or not os.access(path.parent, os.W_OK | os.X_OK):
         return
-    lock = OutputLock(path, ARTIFACT.label)
     try:
         if not lock.acquire(blocking_error=False):
             return
@@ -166,6 +165,8 @@ def read_artifact(path: str | Path) -> Artifact:
     path = Path(path)
     recover_artifact(path)
     mpath = path / MANIFEST
+    if mpath.is_symlink():
+        raise ArtifactError(f"artifact {path}: {MANIFEST} is a symlink (refused: it can point outside)")
     if not mpath.is_file():
         raise ArtifactError(f"{path} is not a qwc artifact: {MANIFEST} is missing")
     try:
@@ -183,8 +184,6 @@ def read_artifact(path: str | Path) -> Artifact:
     files = man.get("files")
     if not isinstance(files, dict) or "plan.json" not in files or "weights.safetensors" not in files:
         raise ArtifactError(f"{mpath}: the file list must name plan.json and weights.safetensors")
-    if mpath.is_symlink():
-        raise ArtifactError(f"artifact {path}: {MANIFEST} is a symlink (refused: it can point outside)")
     present = walk_files(path)      # refuses a symlink anywhere inside (a graphs folder, the weights, an extra entry)
     for rel, digest in sorted(files.items()):
         if not isinstance(rel, str) or not is_plain_relative(rel):

@@ -145,7 +145,7 @@ def siblings(out: Path) -> dict[str, list[Path]]:
 
 def _discard(p: Path, kind: Kind) -> bool:
     """Remove a stranded sibling if it is verifiably qwc's: a complete one by its manifest, an incomplete temporary by
-    its marker and names qwc writes. Returns whether it is gone."""
+    its marker and names qwc writes, one holding no file at all. Returns whether it is gone."""
     try:
         files = kind.verify(p, require_complete=False)
         left = remove_owned(p, files, kind.manifest)
@@ -154,7 +154,8 @@ def _discard(p: Path, kind: Kind) -> bool:
             present = walk_files(p)
         except ArtifactError:
             return False
-        if MARKER not in present or not all(rel == MARKER or kind.layout(rel) for rel in present):
+        # no file at all (a deletion that got as far as the manifest) or an incomplete temporary of qwc's names
+        if present and (MARKER not in present or not all(rel == MARKER or kind.layout(rel) for rel in present)):
             return False
         left = remove_owned(p, present, None)
     return not left

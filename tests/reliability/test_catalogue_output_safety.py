@@ -160,13 +160,15 @@ def test_stranded_temporaries_are_removed_and_foreign_ones_kept(env, tmp_path, c
     (partial / "plan.json").write_bytes(b"{\"half")
     (partial / "graphs" / "video_prefill.txt").write_bytes(b"graph")
     done = shutil.copytree(art, tmp_path / ".out.old-0000cccc")              # SIGKILL before the old was deleted
+    emptied = tmp_path / ".out.old-0000eeee"                                 # SIGKILL after its last file went
+    (emptied / "graphs").mkdir(parents=True)
     foreign = tmp_path / ".out.tmp-0000dddd"                                 # not qwc's: a user file in it
     foreign.mkdir()
     (foreign / MARKER).touch()
     (foreign / "thesis.tex").write_text("mine")
     code, err = cli(capsys, "inspect", art)
     assert code == 0, err
-    for p in (complete, partial, done):
+    for p in (complete, partial, done, emptied):
         assert not p.exists() and f"removed the stranded temporary qwc artifact {p}" in err.replace(
             "moved-aside", "temporary")
     assert (foreign / "thesis.tex").read_text() == "mine"

@@ -424,7 +424,10 @@ def validate_output(out: Path, kind: Kind, *, force: bool, inputs=(), all_kinds:
     if owner:
         raise ArtifactError(f"output {out} is inside the {owner[1].label} {owner[0]} (its files are verified on "
                             f"load); choose a path outside it")
-    if out.is_symlink() or (out.exists() and not out.is_dir()):
+    if out.is_symlink():
+        raise ArtifactError(f"output path {out} is a symlink (to {os.path.realpath(out)}); qwc replaces only a real "
+                            f"directory: pass the target path instead")
+    if out.exists() and not out.is_dir():
         raise ArtifactError(f"output path {out} exists and is not a directory; refusing to replace it")
     if check_existing and out.is_dir() and any(out.iterdir()):
         if not force and not replace_without_force:

@@ -91,6 +91,16 @@ def test_output_that_contains_or_is_inside_an_input(env, tmp_path, capsys):
     assert not inside.exists()
 
 
+def test_output_that_is_a_symlink(env, tmp_path, capsys):
+    target = _copy(env, tmp_path / "real")
+    link = tmp_path / "link"
+    link.symlink_to(target)
+    before = tree(target)
+    assert_fails(capsys, _args(env, link, "--force"), f"output path {link} is a symlink (to {target})",
+                 "pass the target path instead")
+    assert link.is_symlink() and tree(target) == before
+
+
 def test_output_inside_an_existing_artifact(env, tmp_path, capsys):
     art = _copy(env, tmp_path / "art")
     before = tree(art)

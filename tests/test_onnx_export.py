@@ -271,13 +271,14 @@ def _layer_end_to_end_bound(mod, x2: torch.Tensor) -> np.ndarray:
     cast = {"fp32": lambda v: v, "bf16": to_bf16}[lp.a_format]
     main, dmain = xt[:, :mod.k_main], dt[:, :mod.k_main]
     dq = _rounding_spread(main, dmain, cast) if lp.a_format == "bf16" else dmain
+    grow = 1 + 2.0 ** -8        # bf16 rounding can grow a magnitude by its unit roundoff
     pad = ((0, 0), (0, mod.k_pad - mod.k_main))
-    q, dq = np.pad(np.abs(main) + dq, pad), np.pad(dq, pad)
+    q, dq = np.pad((np.abs(main) + dmain) * grow, pad), np.pad(dq, pad)   # |q| of either side, and their spread
     terms = [(q, dq, mod.weight_main.numpy())]
     if mod.k_out:
         xo, dxo = xt[:, mod.k_main:], dt[:, mod.k_main:]
         do = _rounding_spread(xo, dxo, to_bf16)
-        terms.append((np.abs(xo) + do, do, mod.weight_outlier.numpy()))
+        terms.append(((np.abs(xo) + dxo) * grow, do, mod.weight_outlier.numpy()))
     n = sum(a.shape[1] for a, _, _ in terms) + (mod.bias is not None)
     bound = sum(d @ np.abs(w.T.astype(np.float64)) + _dot_bound(n, a, w.T) for a, d, w in terms)
     if mod.bias is not None:

@@ -306,8 +306,13 @@ def test_export_onnx_never_deletes_what_a_foreign_or_tampered_manifest_lists(env
 def test_export_onnx_replaces_its_own_export_whole(env, onnx_export, tmp_path, capsys):
     d = tmp_path / "again"
     shutil.copytree(onnx_export, d)
+    stranded = tmp_path / ".again.tmp-0000abcd"          # an export SIGKILLed mid-write
+    stranded.mkdir()
+    (stranded / MARKER).touch()
+    (stranded / "video_prefill.onnx").write_bytes(b"half a graph")
     code, err = cli(capsys, "export-onnx", env[2], "--mode", "action_denoise", "--out", d)
     assert code == 0, err
+    assert f"removed the stranded temporary qwc ONNX export {stranded}" in err and not stranded.exists()
     assert sorted(p.name for p in d.iterdir()) == ["action_denoise.onnx", "onnx_manifest.json"]
     assert leftovers(d) == []
     man = json.loads((d / "onnx_manifest.json").read_text())

@@ -49,7 +49,7 @@ import torch
 from qwc.errors import PipelineError
 from qwc.formats import bf16, fp8, intq, nvfp4
 from qwc.lowering import padded
-from qwc.pipeline import CompileState, Pass
+from qwc.pipeline import MAX_REPEATS, CompileState, Pass, check_range
 from qwc.plan import ACTIVATION_FORMATS
 
 from . import saliency as saliency_mod
@@ -281,6 +281,7 @@ class AllocateBits(Pass):
                                 f"format, so {self.granularity}s can only upgrade weights")
         if self.bootstrap < 0 or self.max_elements < 1:
             raise PipelineError("allocate_bits: bootstrap must be >= 0 and max_elements >= 1")
+        check_range("allocate_bits", "bootstrap", self.bootstrap, 0, MAX_REPEATS)
 
     def run(self, state: CompileState) -> None:
         sal = saliency_mod.get(state)

@@ -44,7 +44,8 @@ Lazy batches of ``block`` columns (a multiple of 16, whole scale blocks). Dampin
 columns the calibration never excited (H_jj = 0) get H_jj = 1 (they are then rounded to nearest, untouched by the
 updates). Ill-conditioned Hessians: when the Cholesky factorisation of H or of H^-1 fails, or the result is not
 finite, damp is multiplied by 10 and the layer redone, up to ``max_damp``; beyond that the pass raises a
-PipelineError naming the layer. NaN weights are never produced.
+PipelineError naming the layer. damp and max_damp must be finite, and max_damp / damp <= 1e12 (MAX_ESCALATIONS = 12
+retries at most). NaN weights are never produced.
 
 Memory: the full Hessians of ``hessian_batch`` Linears are collected per calibration pass (0: all at once, one pass;
 each costs K^2 float64) and dropped from the compile-state cache once their layers are done.
@@ -72,6 +73,7 @@ GPTQ_FORMATS = ("nvfp4", "fp8_e4m3", "int4_g128", "int8")
 GROUP = {"nvfp4": nvfp4.BLOCK, "int4_g128": INT_GROUP}   # grids with dynamic per-group scales
 ORDERS = ("act", "natural", "column")
 NOT_QUANTIZED = ("fp32", "bf16")
+MAX_ESCALATIONS = 12      # tenfold damping retries per layer at most (max_damp / damp <= 1e12)
 
 
 class _Retry(Exception):
@@ -139,17 +141,19 @@ def gptq_quantize(w: torch.Tensor, h: torch.Tensor, fmt: str, damp: float = 0.01
         key = torch.diagonal(h).clone()
     perm = processing_order(key, fmt, order)
     mean_diag = float(torch.diagonal(h).mean())
-    d, escalations = damp, 0
-    while True:
+    d = damp
+    for escalations in range(MAX_ESCALATIONS + 1):   # bounded: damp grows tenfold per retry, never past max_damp
         try:
             deq, lowered = _run(w, h, fmt, d * mean_diag, block, perm, name, clip if fmt == "int4_g128" else 1.0)
             return GPTQResult(lowered, deq, d, escalations, int(dead.sum()))
         except _Retry as exc:
             reason = str(exc)
-        if d * 10 > max_damp * (1 + 1e-9):
+        if d * 10 > max_damp * (1 + 1e-9) or not math.isfinite(d * 10):
             raise PipelineError(f"gptq: {name}: the Hessian stays ill-conditioned up to damp={d:g} (max_damp="
                                 f"{max_damp:g}): {reason}; raise max_damp or check the calibration inputs")
-        d, escalations = d * 10, escalations + 1
+        d *= 10
+    raise PipelineError(f"gptq: {name}: the Hessian stays ill-conditioned after {MAX_ESCALATIONS} damping "
+                        f"escalations (damp={d:g}): {reason}; check the calibration inputs")
 
 
 def _run(w, h, fmt, damp_abs, block, perm, name, clip=1.0):
@@ -291,8 +295,13 @@ class GPTQ(Pass):
             raise PipelineError(f"gptq: clip={self.clip} must be in (0, 1] (the int4_g128 scale's absmax ratio)")
         if self.hessian_batch < 0:
             raise PipelineError(f"gptq: hessian_batch={self.hessian_batch} must be >= 0 (0: all layers at once)")
-        if not self.damp > 0 or not self.max_damp >= self.damp:
-            raise PipelineError(f"gptq: need 0 < damp <= max_damp, got damp={self.damp}, max_damp={self.max_damp}")
+        if not (math.isfinite(self.damp) and math.isfinite(self.max_damp)) or not self.damp > 0 \
+                or not self.max_damp >= self.damp:
+            raise PipelineError(f"gptq: need finite 0 < damp <= max_damp, got damp={self.damp}, "
+                                f"max_damp={self.max_damp}")
+        if self.max_damp > self.damp * 10 ** MAX_ESCALATIONS:
+            raise PipelineError(f"gptq: max_damp={self.max_damp:g} is more than {MAX_ESCALATIONS} tenfold escalations "
+                                f"above damp={self.damp:g}; the retries are bounded at {MAX_ESCALATIONS}")
         if self.block < 16 or self.block % 16:
             raise PipelineError(f"gptq: block={self.block} must be a positive multiple of 16 (whole NVFP4 scale "
                                 f"blocks per lazy batch)")

@@ -21,7 +21,7 @@ from dataclasses import dataclass
 import torch
 
 from qwc.errors import CalibrationError, PipelineError
-from qwc.pipeline import CompileState, Pass
+from qwc.pipeline import MAX_REPEATS, CompileState, Pass, check_range
 
 GROUPINGS = ("screened", "per_context", "paired_o", "global")
 
@@ -146,6 +146,9 @@ class Outliers(Pass):
         if self.h < 0 or self.bootstrap < 1:
             raise PipelineError(f"outliers: h must be >= 0 and bootstrap >= 1 (got h={self.h}, "
                                 f"bootstrap={self.bootstrap})")
+        check_range("outliers", "bootstrap", self.bootstrap, 1, MAX_REPEATS)
+        check_range("outliers", "eps", self.eps, 0.0, 1e-3, lo_open=True,
+                    why="the floor of the between-trajectory variance in N*")
 
     def run(self, state: CompileState) -> None:
         stats = state.calibrate()

@@ -18,7 +18,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 from qwc.errors import PipelineError
-from qwc.pipeline import CompileState, Pass
+from qwc.pipeline import MAX_REPEATS, CompileState, Pass, check_range
 from qwc.replay import record_calls, replay
 
 METHODS = ("synthetic", "observational", "replay")
@@ -49,6 +49,9 @@ class Schedule(Pass):
             raise PipelineError(f"schedule: unknown method {self.method!r} (known: {', '.join(METHODS)})")
         if self.k < 0:
             raise PipelineError(f"schedule: k={self.k} must be positive (0 = the arch's default)")
+        check_range("schedule", "rollouts", self.rollouts, 1, MAX_REPEATS)
+        check_range("schedule", "val_episodes", self.val_episodes, 1, MAX_REPEATS)
+        check_range("schedule", "protocol_seed", self.protocol_seed, 0)
         from qwc.plan import ACTIVATION_FORMATS
         if self.protected not in ACTIVATION_FORMATS:
             raise PipelineError(f"schedule: protected={self.protected!r} is not an activation format (known: "

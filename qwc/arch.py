@@ -60,6 +60,25 @@ class GroupDecl:
         return tuple(seen)
 
 
+@dataclass(frozen=True)
+class CalibField:
+    """One field of a calibration trajectory (ArchPlugin.calibration_schema).
+
+    ``kind`` "tensor": a torch.Tensor of ``dtype`` whose ``shape`` lists ints, symbols ("P": any size >= 1, the same
+    in every field of one trajectory) or multiples ("k*4": 4 times a symbol k >= 1); "int" / "str": a Python int /
+    str, equal to ``value`` where that is given. ``required`` False: the field may be absent."""
+    kind: str = "tensor"
+    shape: tuple = ()
+    dtype: torch.dtype = torch.float32
+    value: Any = None
+    required: bool = True
+
+    def describe(self) -> str:
+        if self.kind != "tensor":
+            return self.kind + (f" == {self.value!r}" if self.value is not None else "")
+        return f"{self.dtype} ({', '.join(map(str, self.shape))})"
+
+
 COUPLINGS = ("same_linear", "shared_value_pathway", "same_role_across_depth", "single")
 
 
@@ -192,6 +211,12 @@ class ArchPlugin:
     def calibration_set(self, model: nn.Module, n: int, seed: int) -> list[dict]:
         """n calibration trajectories: observations that ``policy`` consumes (and ``loss`` batches, for saliency)."""
         raise NotImplementedError
+
+    def calibration_schema(self, model: nn.Module) -> dict[str, CalibField] | None:
+        """Field name -> CalibField of one calibration trajectory of ``model`` (shapes with symbolic dims). Every
+        compile checks its calibration data against it before any pass, whatever the recipe. None (the default):
+        no declared schema; the compile then runs one policy call per distinct field signature instead."""
+        return None
 
     def snapshot(self, state: Any) -> Any:
         """An immutable deep copy of rollout state (caches, RNG), so replayed branches never mutate it."""

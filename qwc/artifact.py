@@ -10,10 +10,11 @@ import json
 import os
 import shutil
 import uuid
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import torch
+from safetensors import SafetensorError
 from safetensors.torch import load as st_load
 from safetensors.torch import save as st_save
 
@@ -23,6 +24,11 @@ from .plan import SCHEMA_VERSION, QuantPlan
 
 FORMAT_NAME = "qwc-artifact"
 MANIFEST = "manifest.json"
+MIN_SCHEMA_VERSION = 1      # the first schema; 0 (or below) was never written
+# plan.descriptors entries every compile writes (qwc.compiler.descriptors) and `qwc inspect` / `qwc compile` print
+REQUIRED_DESCRIPTORS = ("linears", "avg_weight_bits_by_count", "avg_activation_bits_by_count",
+                        "avg_weight_bits_by_params_incl_outliers", "candidate_params", "weight_bytes_quantized",
+                        "weight_bytes_bf16")
 
 
 def sha256_bytes(b: bytes) -> str:
@@ -117,12 +123,21 @@ class Artifact:
     path: Path
     manifest: dict
     plan: QuantPlan
+    # the bytes of every listed file exactly as read_artifact hashed them: what is used is what was verified (a file
+    # swapped on disk after the check is never read)
+    blobs: dict[str, bytes] = field(default_factory=dict, repr=False)
+
+    def _blob(self, rel: str) -> bytes:
+        return self.blobs[rel] if rel in self.blobs else (self.path / rel).read_bytes()
 
     def tensors(self) -> dict[str, torch.Tensor]:
-        return st_load((self.path / "weights.safetensors").read_bytes())
+        try:
+            return st_load(self._blob("weights.safetensors"))
+        except (SafetensorError, ValueError, OverflowError) as exc:   # e.g. a header claiming more bytes than held
+            raise ArtifactError(f"artifact {self.path}: weights.safetensors cannot be parsed: {exc}") from None
 
     def graph(self, mode: str) -> str:
-        return (self.path / "graphs" / f"{mode}.txt").read_text()
+        return self._blob(f"graphs/{mode}.txt").decode()
 
     def load(self, backend: str = "emulator", **kw):
         from .compiler import load
@@ -142,26 +157,40 @@ def read_artifact(path: str | Path) -> Artifact:
         raise ArtifactError(f"{mpath}: format is {man.get('format') if isinstance(man, dict) else man!r}, "
                             f"expected {FORMAT_NAME!r}")
     ver = man.get("schema_version")
-    if not isinstance(ver, int) or ver > SCHEMA_VERSION:
-        raise ArtifactError(f"{mpath}: schema_version {ver!r} is not readable by this qwc ({SCHEMA_VERSION})")
+    if not isinstance(ver, int) or isinstance(ver, bool) or not MIN_SCHEMA_VERSION <= ver <= SCHEMA_VERSION:
+        low = isinstance(ver, int) and ver < MIN_SCHEMA_VERSION
+        raise ArtifactError(f"{mpath}: schema_version {ver!r} is not readable by this qwc ({SCHEMA_VERSION})"
+                            + (f": below the first schema version {MIN_SCHEMA_VERSION}" if low else ""))
     if man.get("manifest_sha256") != manifest_digest(man):
         raise ArtifactError(f"{mpath}: the manifest does not match its manifest_sha256 (changed or corrupt)")
     files = man.get("files")
     if not isinstance(files, dict) or "plan.json" not in files or "weights.safetensors" not in files:
         raise ArtifactError(f"{mpath}: the file list must name plan.json and weights.safetensors")
+    blobs = {}
     for rel, digest in sorted(files.items()):
         if not isinstance(rel, str) or Path(rel).is_absolute() or ".." in Path(rel).parts:
             raise ArtifactError(f"{mpath}: file entry {rel!r} is not a path inside the artifact")
         p = path / rel
         if not p.is_file():
             raise ArtifactError(f"artifact {path}: file {rel} is missing")
-        if sha256_file(p) != digest:
+        data = p.read_bytes()     # read once: the bytes hashed are the bytes used
+        if sha256_bytes(data) != digest:
             raise ArtifactError(f"artifact {path}: file {rel} does not match its sha256 in the manifest "
                                 f"(changed or corrupt)")
+        blobs[rel] = data
     listed = set(files) | {MANIFEST}
     extra = sorted(str(p.relative_to(path)) for p in path.rglob("*") if p.is_file()
                    and str(p.relative_to(path)) not in listed)
     if extra:
         raise ArtifactError(f"artifact {path}: files not in the manifest: {extra}")
-    plan = QuantPlan.from_json((path / "plan.json").read_bytes())
-    return Artifact(path, man, plan)
+    plan = QuantPlan.from_json(blobs["plan.json"])
+    missing = [k for k in REQUIRED_DESCRIPTORS if not isinstance(plan.descriptors.get(k), (int, float))
+               or isinstance(plan.descriptors.get(k), bool)]
+    if missing:
+        raise ArtifactError(f"artifact {path}: plan.json descriptors lack {', '.join(missing)} (qwc compile always "
+                            f"writes them)")
+    for key in ("arch", "config"):
+        if man.get(key) != getattr(plan, key):
+            raise ArtifactError(f"artifact {path}: manifest {key} {man.get(key)!r} differs from plan.json's "
+                                f"{getattr(plan, key)!r}")
+    return Artifact(path, man, plan, blobs)

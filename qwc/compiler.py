@@ -51,6 +51,72 @@ def check_calibration(calibration: list[dict]) -> None:
                 raise CalibrationError(f"calibration trajectory {t.get('id')}: input {k!r} holds NaN or Inf")
 
 
+def check_calibration_schema(plugin, model, calibration: list[dict]) -> None:
+    """Every trajectory against the arch's declared input schema (ArchPlugin.calibration_schema): the field names
+    (none missing, none unexpected), each tensor's dtype and shape with its symbolic dims bound consistently, each
+    scalar's type and value. Runs before any pass, for every recipe (one that never calibrates would otherwise
+    record wrong-shaped data in the manifest). An arch without a schema gets one policy call per distinct signature
+    of field names, dtypes and shapes."""
+    schema = plugin.calibration_schema(model)
+    if schema is None:
+        _dry_run_signatures(plugin, model, calibration)
+        return
+    for t in calibration:
+        who = f"calibration trajectory {t.get('id')}"
+        missing = sorted(k for k, f in schema.items() if f.required and k not in t)
+        extra = sorted(set(t) - set(schema))
+        if missing or extra:
+            raise CalibrationError(f"{who}: fields missing {missing}, unexpected {extra} (the {plugin.name} schema: "
+                                   f"{', '.join(sorted(schema))})")
+        bound: dict[str, int] = {}
+        for key in sorted(schema, key=lambda k: (schema[k].kind != "tensor", k)):
+            if key not in t:
+                continue
+            f, v = schema[key], t[key]
+            if f.kind == "tensor":
+                _check_field_tensor(who, key, f, v, bound)
+            else:
+                tp = {"int": int, "str": str}[f.kind]
+                if not isinstance(v, tp) or isinstance(v, bool) or (f.value is not None and v != f.value):
+                    raise CalibrationError(f"{who}: field {key!r} is {v!r:.60}, expected {f.describe()}")
+
+
+def _check_field_tensor(who: str, key: str, f, v, bound: dict) -> None:
+    want = f"{f.dtype} of shape ({', '.join(map(str, f.shape))})"
+    if not isinstance(v, torch.Tensor):
+        raise CalibrationError(f"{who}: field {key!r} is a {type(v).__name__}, expected a tensor {want}")
+    if v.dtype != f.dtype or v.dim() != len(f.shape):
+        raise CalibrationError(f"{who}: field {key!r} is {v.dtype} of shape {tuple(v.shape)}, expected {want}")
+    for axis, (d, size) in enumerate(zip(f.shape, v.shape)):
+        if isinstance(d, int):
+            ok, sym, val = size == d, None, None
+        else:
+            sym, _, mult = d.partition("*")
+            m = int(mult) if mult else 1
+            val = size // m
+            ok = size >= m and size % m == 0 and bound.setdefault(sym, val) == val
+        if not ok:
+            got = ", ".join(f"{s}={n}" for s, n in sorted(bound.items()))
+            raise CalibrationError(f"{who}: field {key!r} has shape {tuple(v.shape)}, expected ({', '.join(map(str, f.shape))})"
+                                   f" (dim {axis} is {size}" + (f"; bound so far: {got}" if got else "") + ")")
+
+
+def _dry_run_signatures(plugin, model, calibration: list[dict]) -> None:
+    seen = set()
+    for t in calibration:
+        sig = tuple(sorted((k, (str(v.dtype), tuple(v.shape)) if isinstance(v, torch.Tensor) else type(v).__name__)
+                           for k, v in t.items() if k != "id"))
+        if sig in seen:
+            continue
+        seen.add(sig)
+        try:
+            with torch.no_grad():
+                plugin.policy(model, plugin.trajectory_obs(t))
+        except (KeyError, IndexError, TypeError, ValueError, RuntimeError) as exc:
+            raise CalibrationError(f"calibration trajectory {t.get('id')} cannot run through {plugin.name}.policy "
+                                   f"(missing keys or wrong shapes?): {type(exc).__name__}: {exc}") from None
+
+
 def check_data_roles(plugin, model, calibration: list[dict], seed: int) -> None:
     """D_cal must be disjoint from the other data roles of the protocol seed (D_prof, D_val, D_test): a calibration
     trajectory whose initial-state seed is an evaluation episode would leak it into the compile."""
@@ -178,6 +244,7 @@ def compile(arch: str = "fastwam", config: str | None = None, checkpoint: str | 
         passes = build_passes(reg, reg.recipe(recipe_name).pipeline)
     calibration = _load_calibration(calib) if calib else plugin.calibration_set(model, calib_size, seed)
     check_calibration(calibration)
+    check_calibration_schema(plugin, model, calibration)
     check_data_roles(plugin, model, calibration, seed)
     state = init_state(plugin, model, recipe_name, [p.spec() for p in passes], calibration, seed, progress)
     PassManager(passes).run(state)
@@ -243,7 +310,21 @@ def load(path, backend: str = "emulator", **kwargs):
     """Load an artifact (a directory or an Artifact) with ``backend``; returns the quantized model."""
     art = path if isinstance(path, Artifact) else read_artifact(path)
     be = registry().backend(backend)
+    _check_load_kwargs(be, kwargs)
     be.check(art.plan)   # an unsupported plan is a hard error naming the layer, whatever the backend's load does
     model = be.load(art, **kwargs)
     model.qwc_artifact = art
     return model
+
+
+def _check_load_kwargs(be, kwargs: dict) -> None:
+    """A keyword the backend's load does not take is an error naming it, never silently ignored."""
+    import inspect
+    params = inspect.signature(be.load).parameters
+    if any(p.kind is p.VAR_KEYWORD for p in params.values()):
+        return
+    bad = sorted(k for k in kwargs if k not in params or params[k].kind is inspect.Parameter.POSITIONAL_ONLY)
+    if bad:
+        takes = [n for n, p in params.items() if n != "artifact" and p.kind is not p.VAR_POSITIONAL]
+        raise QwcError(f"qwc.load: backend {be.name!r} takes no keyword argument(s) {', '.join(map(repr, bad))} "
+                       f"(it takes: {', '.join(takes) or 'none'})")

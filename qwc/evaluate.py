@@ -162,6 +162,7 @@ def evaluate(model_or_artifact, plugin=None, task: str = "push_short", episodes:
     """
     from .bench.push2d import data_roles, get_task
     t0 = time.time()
+    check_protocol(episodes, protocol_seeds, execute_steps, max_steps, noise_seed)
     spec = get_task(task)
     model, plugin, desc = load_model(model_or_artifact, plugin)
     ref = None
@@ -244,20 +245,54 @@ def format_table(results: Sequence[dict]) -> str:
 # --------------------------------------------------------------------------------------------------------------------
 
 def _parse_seeds(s: str) -> list:
+    from .errors import QwcError
     try:
-        return [int(x) for x in s.split(",") if x.strip()]
+        seeds = [int(x) for x in s.split(",") if x.strip()]
     except ValueError:
-        from .errors import QwcError
         raise QwcError(f"--seeds must be comma-separated integers, got {s!r}") from None
+    if not seeds:
+        raise QwcError(f"--seeds names no protocol seed (got {s!r}); give e.g. --seeds 42,43,44")
+    return seeds
+
+
+def check_protocol(episodes, protocol_seeds, execute_steps, max_steps=None, noise_seed=42) -> None:
+    """The evaluation protocol's numbers, checked before any model is loaded: a positive episode count, one or
+    more distinct non-negative protocol seeds (a repeated seed would count its episodes twice in the mean and the
+    std), a positive execute_steps (0 would replan forever without moving), a positive max_steps where given and a
+    non-negative noise seed."""
+    import numbers
+    from .errors import QwcError
+
+    def is_int(v):
+        return isinstance(v, numbers.Integral) and not isinstance(v, bool)
+    if not is_int(episodes) or episodes < 1:
+        raise QwcError(f"episodes must be a positive number of test episodes per protocol seed, got {episodes!r}")
+    seeds = list(protocol_seeds)
+    if not seeds:
+        raise QwcError("no protocol seed given: the protocol's mean and std need one or more seeds")
+    bad = [s for s in seeds if not is_int(s) or s < 0]
+    if bad:
+        raise QwcError(f"protocol seeds must be non-negative integers, got {bad}")
+    dup = sorted({s for s in seeds if seeds.count(s) > 1})
+    if dup:
+        raise QwcError(f"protocol seeds repeat: {dup} (each seed's episodes would count twice)")
+    if not is_int(execute_steps) or execute_steps < 1:
+        raise QwcError(f"execute_steps must be a positive number of actions per chunk, got {execute_steps!r}")
+    if max_steps is not None and (not is_int(max_steps) or max_steps < 1):
+        raise QwcError(f"max_steps must be a positive number of environment steps, got {max_steps!r}")
+    if not is_int(noise_seed) or noise_seed < 0:
+        raise QwcError(f"noise_seed must be a non-negative integer, got {noise_seed!r}")
 
 
 def _cmd_eval(a) -> int:
     from .errors import QwcError
     if a.benchmark not in BENCHMARKS:
         raise QwcError(f"unknown benchmark {a.benchmark!r}; known: {list(BENCHMARKS)}")
+    default_episodes = 50 if a.benchmark == "metaworld" else 256
+    a.episodes = default_episodes if a.episodes is None else a.episodes
+    check_protocol(a.episodes, _parse_seeds(a.seeds), a.execute_steps, a.max_steps, a.noise_seed)
     if a.benchmark == "metaworld":
         return _cmd_eval_metaworld(a)
-    a.episodes = 256 if a.episodes is None else a.episodes
     from .bench.push2d import TASKS
     tasks = sorted(TASKS) if a.task in (None, "all") else [a.task]
     for t in tasks:
@@ -298,7 +333,7 @@ def _cmd_eval_metaworld(a) -> int:
     if plugin.name != "fastwam":
         raise QwcError(f"qwc eval --benchmark metaworld: runs Fast-WAM ({M.CONFIG!r} config) models, got {plugin.name}")
     try:
-        results = [M.evaluate(model, plugin, t, 50 if a.episodes is None else a.episodes, _parse_seeds(a.seeds),
+        results = [M.evaluate(model, plugin, t, a.episodes, _parse_seeds(a.seeds),
                               a.execute_steps, a.max_steps or 200, a.noise_seed, not a.quiet) for t in tasks]
     except ValueError as e:
         raise QwcError(f"qwc eval --benchmark metaworld: {e}") from None

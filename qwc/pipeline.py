@@ -8,6 +8,7 @@ the plan is verified after every pass.
 from __future__ import annotations
 
 import dataclasses
+import math
 import re
 import typing
 from dataclasses import dataclass, field
@@ -184,7 +185,10 @@ def _convert(pass_name: str, fld: dataclasses.Field, raw: str, hint: Any) -> Any
         if tp is int:
             return int(raw)
         if tp is float:
-            return float(raw)
+            v = float(raw)
+            if not math.isfinite(v):
+                raise PipelineError(f"pass {pass_name!r}: option {fld.name}={raw!r} must be a finite number")
+            return v
         if tp is str:
             return raw
     except ValueError:
@@ -215,9 +219,49 @@ def build_passes(registry, pipeline: str) -> list[Pass]:
     return passes
 
 
+MAX_REPEATS = 100_000     # the largest repeat count (bootstrap resamples, rollouts) an option may ask for
+
+
+def check_options(p: Pass) -> None:
+    """The checks every pass gets, whatever its own ``__post_init__`` does: each float option finite (NaN and +-Inf
+    never pass a range check by accident), each int option a true int, each bool a bool. Called for pipeline
+    strings and for passes built in Python alike (PassManager)."""
+    hints = typing.get_type_hints(type(p))
+    for f in dataclasses.fields(p):
+        v, tp = getattr(p, f.name), hints.get(f.name)
+        if typing.get_origin(tp) is typing.Union and v is None:
+            continue
+        if typing.get_origin(tp) is typing.Union:
+            tp = next(a for a in typing.get_args(tp) if a is not type(None))
+        if tp is float:
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+                raise PipelineError(f"pass {p.name!r}: option {f.name}={v!r} must be a finite number")
+        elif tp is int:
+            if isinstance(v, bool) or not isinstance(v, int):
+                raise PipelineError(f"pass {p.name!r}: option {f.name}={v!r} must be an integer")
+        elif tp is bool and not isinstance(v, bool):
+            raise PipelineError(f"pass {p.name!r}: option {f.name}={v!r} must be true or false")
+
+
+def check_range(pass_name: str, option: str, value, lo=None, hi=None, lo_open=False, hi_open=False,
+                why: str = "") -> None:
+    """Raise a PipelineError unless lo <= value <= hi (open ends with ``lo_open`` / ``hi_open``); NaN never passes."""
+    ok = isinstance(value, (int, float)) and not isinstance(value, bool) and value == value
+    if ok and lo is not None:
+        ok = value > lo if lo_open else value >= lo
+    if ok and hi is not None:
+        ok = value < hi if hi_open else value <= hi
+    if not ok:
+        lo_s = "-inf" if lo is None else f"{lo:g}"
+        hi_s = "inf" if hi is None else f"{hi:g}"
+        rng = f"{'(' if lo_open or lo is None else '['}{lo_s}, {hi_s}{')' if hi_open or hi is None else ']'}"
+        raise PipelineError(f"{pass_name}: {option}={value!r} must be in {rng}" + (f" ({why})" if why else ""))
+
+
 def check_requirements(passes: list[Pass]) -> None:
     facts = set(INITIAL_FACTS)
     for i, p in enumerate(passes):
+        check_options(p)
         missing = [r for r in p.requires if r not in facts]
         if missing:
             providers = [q.name for q in passes[i + 1:] if set(missing) & set(q.provides)]

@@ -5,7 +5,7 @@ import pickle
 
 import torch
 
-from qwc.arch import ArchPlugin, GroupDecl, LinearSpec, ModeSpec
+from qwc.arch import ArchPlugin, CalibField, GroupDecl, LinearSpec, ModeSpec
 from qwc.checkpoint import load_into, verify_zip_crcs
 from qwc.errors import CheckpointError
 from qwc.plugins import hookimpl
@@ -232,6 +232,15 @@ class FastWAMPlugin(ArchPlugin):
                 "proprio": torch.randn(points, cfg.proprio_dim, generator=g),
             })
         return out
+
+    def calibration_schema(self, model):
+        """P observation points per trajectory (the leading dim of every tensor)."""
+        cfg = model.cfg
+        return {"id": CalibField("int"), "seed": CalibField("int", required=False),
+                "video": CalibField(shape=("P", cfg.latent_channels, cfg.latent_frames, cfg.latent_h, cfg.latent_w)),
+                "actions": CalibField(shape=("P", cfg.chunk, cfg.action_size)),
+                "context": CalibField(shape=("P", cfg.text_len, cfg.text_dim)),
+                "proprio": CalibField(shape=("P", cfg.proprio_dim))}
 
     def trajectory_obs(self, traj):
         """The policy inputs of a calibration trajectory (all its observation points as one batch)."""

@@ -21,7 +21,7 @@ from typing import Optional
 
 import torch
 
-from qwc.arch import ArchPlugin, GroupDecl, LinearSpec, ModeSpec
+from qwc.arch import ArchPlugin, CalibField, GroupDecl, LinearSpec, ModeSpec
 from qwc.arch_plugins.fastwam.plugin import flow_sigmas
 from qwc.plugins import hookimpl
 from qwc.runtime import step_context
@@ -471,6 +471,18 @@ class LingBotVAPlugin(ArchPlugin):
                 "neg_context": torch.randn(points, cfg.text_len, cfg.text_dim, generator=g) * 0.1,
             })
         return out
+
+    def calibration_schema(self, model):
+        """P observation points, k chunks of frame_chunk latent frames and action_tokens actions each."""
+        cfg = model.cfg
+        text = ("P", cfg.text_len, cfg.text_dim)
+        return {"id": CalibField("int"), "seed": CalibField("int", required=False),
+                "task": CalibField("str", required=False),
+                "frame_chunk": CalibField("int", value=cfg.frame_chunk),
+                "action_tokens": CalibField("int", value=cfg.action_tokens),
+                "video": CalibField(shape=("P", cfg.in_channels, f"k*{cfg.frame_chunk}", cfg.latent_h, cfg.latent_w)),
+                "actions": CalibField(shape=("P", f"k*{cfg.action_tokens}", len(cfg.used_action_channels))),
+                "context": CalibField(shape=text), "neg_context": CalibField(shape=text)}
 
     def trajectory_obs(self, traj):
         """Policy inputs of a trajectory: all chunks but the last are history (infer + commit each), the policy then

@@ -5,9 +5,10 @@ from torch import nn
 
 from qwc.backend import Backend, Capabilities
 from qwc.errors import ArtifactError
-from qwc.lowering import COPY_SHARED, QUANT_SUFFIXES, copy_key, decode_layer
+from qwc.lowering import decode_layer
 from qwc.plan import QuantPlan
 from qwc.plugins import registry
+from qwc.tensor_check import check_structure, check_tensors
 
 from .linear import EmulatedLinear, ModeCopies
 
@@ -33,31 +34,19 @@ def quantize_model(model: nn.Module, plan: QuantPlan, tensors: dict) -> nn.Modul
 
 
 def build_fp_shell(plan: QuantPlan, tensors: dict) -> nn.Module:
-    """The arch's model with every non-quantized tensor loaded from the artifact (strictly)."""
+    """The arch's model with every non-quantized tensor loaded from the artifact (strictly). Every stored tensor is
+    validated against the plan and a meta-device build first (qwc.tensor_check), so nothing large is allocated for
+    a plan or weights file that does not fit."""
     arch = registry().arch(plan.arch)
+    shape_only = arch.build(plan.config, device="meta", seed=0)
+    check_structure(plan, arch, shape_only)
+    check_tensors(plan, tensors, shape_only)
     model = arch.build(plan.config, device="cpu", seed=0)
     state = model.state_dict()
     quantized = set(plan.layers)
-    want = {k for k in state if k.rsplit(".", 1)[0] not in quantized}
-    missing = sorted(want - set(tensors))
-    if missing:
-        raise ArtifactError(f"weights.safetensors lacks model tensors: {missing[:10]}")
-    # a planned Linear's bias is optional in the layout, but not for a Linear that has one: never drop it silently
-    no_bias = sorted(f for f in quantized if f"{f}.bias" in state and f"{f}.bias" not in tensors)
-    if no_bias:
-        raise ArtifactError(f"weights.safetensors lacks the bias of planned Linears: "
-                            f"{', '.join(f + '.bias' for f in no_bias[:10])}")
-    known = want | {f"{f}.{s}" for f, lp in plan.layers.items() for s in QUANT_SUFFIXES
-                    if not lp.mode_copies or s in COPY_SHARED}
-    known |= {copy_key(f, m, s) for f, lp in plan.layers.items() for m in lp.mode_copies for s in QUANT_SUFFIXES}
-    extra = sorted(set(tensors) - known)
-    if extra:
-        raise ArtifactError(f"weights.safetensors holds tensors neither the plan nor the model has: {extra[:10]}")
-    for k in want:
-        if tuple(tensors[k].shape) != tuple(state[k].shape):
-            raise ArtifactError(f"weights.safetensors: {k} has shape {tuple(tensors[k].shape)}, the model expects "
-                                f"{tuple(state[k].shape)}")
-        state[k].copy_(tensors[k])
+    for k, t in state.items():
+        if k.rsplit(".", 1)[0] not in quantized:
+            t.copy_(tensors[k])
     return model
 
 
@@ -67,7 +56,7 @@ class EmulatorBackend(Backend):
                                 activation_clipping=True, mode_copies=True,
                                 notes="fp32 matmuls on dequantized operands; defines the numerics")
 
-    def load(self, artifact, **kwargs):
+    def load(self, artifact):
         self.check(artifact.plan)
         tensors = artifact.tensors()
         model = build_fp_shell(artifact.plan, tensors)

@@ -88,7 +88,7 @@ class TritonBackend(Backend):
                 if why:
                     raise CapabilityError(f"backend 'triton' cannot run {fqn}: {why}")
 
-    def load(self, artifact, device=None, **kwargs):
+    def load(self, artifact, device=None):
         from qwc.backends.emulator.backend import build_fp_shell
         dev = _device(device)
         self.check(artifact.plan)

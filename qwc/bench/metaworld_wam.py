@@ -136,6 +136,8 @@ def rollout_wam(policy_fn, task: str, seeds: Sequence[int], execute_steps: int =
     An episode ends at its first success or the horizon (500, or ``max_steps``). Returns success [B],
     steps_to_success [B] (-1 when failed), policy_calls, frames (rendered)."""
     from .metaworld_adapter import MetaWorldBatch
+    if not isinstance(execute_steps, int) or isinstance(execute_steps, bool) or execute_steps < 1:
+        raise ValueError(f"execute_steps must be a positive integer, got {execute_steps!r}")
     own = batch is None
     if own:
         batch = MetaWorldBatch(task, len(seeds), render=True, max_steps=max_steps)

@@ -49,6 +49,9 @@ def _check_plan(plan, opset: int, modes: set | None) -> None:
                 raise ExportError(f"{who}: no Hadamard construction of size {lp.in_features}")
 
 
+MAX_UNROLLED_STEPS = 10_000   # steps of one stream the step -> graph map may list (a sampler runs tens)
+
+
 def _variants(plan, mode, fqns: list[str], steps: int) -> list[tuple[list[int], dict]]:
     """Distinct precision configurations of ``mode`` over its stream's steps: [(steps, {fqn: a_format})]."""
     groups: dict = {}
@@ -159,6 +162,9 @@ def export_onnx(artifact_dir, mode: str | None = None, opset: int = 23, out=None
         gm = trace_mode(model, m)
         fqns = [f for f in linear_calls(gm) if f in plan.layers]
         steps = plan.schedules[m.stream].steps if m.stream in plan.schedules else int(streams.get(m.stream, 1))
+        if not 1 <= steps <= MAX_UNROLLED_STEPS:
+            raise ExportError(f"{where}: stream {m.stream!r} has {steps} steps; the exporter maps at most "
+                              f"{MAX_UNROLLED_STEPS} steps to graphs")
         variants = _variants(plan, m, fqns, steps)
         base = {f: plan.layers[f].a_format for f in fqns}
         inputs = plugin.example_inputs(model, m.name, batch=batch, seed=0)

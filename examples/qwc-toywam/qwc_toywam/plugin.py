@@ -12,7 +12,7 @@ import torch
 from safetensors import SafetensorError, safe_open
 from safetensors.torch import save_file
 
-from qwc.arch import ArchPlugin, GroupDecl, LinearSpec, ModeSpec
+from qwc.arch import ArchPlugin, CalibField, GroupDecl, LinearSpec, ModeSpec
 from qwc.checkpoint import load_into
 from qwc.errors import CheckpointError
 from qwc.plugins import hookimpl
@@ -241,6 +241,14 @@ class ToyWAMPlugin(ArchPlugin):
             proprio = torch.randn(points, cfg.proprio_dim, generator=g)
             out.append({"id": i, "seed": s, "frame": frame, "future": future, "actions": actions, "proprio": proprio})
         return out
+
+    def calibration_schema(self, model):
+        """P observation points per trajectory (the leading dim of every tensor)."""
+        cfg = model.cfg
+        frame = CalibField(shape=("P", cfg.channels, cfg.height, cfg.width))
+        return {"id": CalibField("int"), "seed": CalibField("int", required=False), "frame": frame, "future": frame,
+                "actions": CalibField(shape=("P", cfg.chunk, cfg.action_dim)),
+                "proprio": CalibField(shape=("P", cfg.proprio_dim))}
 
     def trajectory_obs(self, traj):
         """The policy inputs of a calibration trajectory (its observation points as one batch)."""

@@ -28,6 +28,9 @@ def rollout(policy_fn: Callable[[Dict[str, np.ndarray]], np.ndarray], task, seed
     policy_calls (int) and, if ``record_frames``, frames [T+1, B, 64, 64, 3].
     """
     spec = get_task(task)
+    if not isinstance(execute_steps, int) or isinstance(execute_steps, bool) or execute_steps < 1:
+        raise ValueError(f"execute_steps must be a positive integer, got {execute_steps!r} (each policy call must "
+                         f"advance the episode)")
     horizon = spec.max_steps if max_steps is None else int(max_steps)
     env = Push2DEnv(spec, len(seeds))
     obs = env.reset(seeds)
@@ -51,6 +54,8 @@ def rollout(policy_fn: Callable[[Dict[str, np.ndarray]], np.ndarray], task, seed
         calls += 1
         if chunk.ndim != 3 or chunk.shape[0] != B or chunk.shape[2] != 2:
             raise ValueError(f"policy_fn must return [B, H, 2], got {chunk.shape}")
+        if chunk.shape[1] < 1:
+            raise ValueError(f"policy_fn returned an empty chunk {chunk.shape}: the episode would never advance")
         n_exec = min(execute_steps, chunk.shape[1], horizon - t)
         for i in range(n_exec):
             obs, _, done, _ = env.step(chunk[:, i])

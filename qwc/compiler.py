@@ -11,6 +11,7 @@ from .arch import validate_groups
 from .artifact import Artifact, check_output, read_artifact, sha256_file, weights_bytes, write_artifact
 from .errors import CalibrationError, QwcError
 from .graph import graph_text, trace_mode
+from .extremes import check_weights
 from .lowering import lower
 from .pipeline import CompileState, LayerWeights, PassManager, build_passes
 from .plan import GroupPlan, LayerPlan, QuantPlan, StreamSchedule
@@ -251,6 +252,7 @@ def compile(arch: str = "fastwam", config: str | None = None, checkpoint: str | 
     state.plan.descriptors = {**state.plan.descriptors, **descriptors(state.plan)}
     backend_obj.check(state.plan)
     tensors = lower(state)
+    check_weights(state.plan, state.weights, tensors)   # rows a format flushes to zero or that overflow
     files = {"plan.json": state.plan.to_json().encode(), "weights.safetensors": weights_bytes(tensors)}
     files.update(lowered_graphs(plugin, state.plan, tensors))
     manifest = {"arch": plugin.name, "config": model.qwc_config, "recipe": recipe_name,

@@ -134,7 +134,7 @@ def check_tensors(plan: QuantPlan, tensors: dict[str, torch.Tensor], model: nn.M
             f = t.float()
             if not bool(torch.isfinite(f).all()):
                 raise ArtifactError(f"{where} holds NaN or Inf")
-            suffix = key.rsplit(".", 1)[1]
+            suffix = key.rsplit(".", 1)[-1]
             if key in owner and (suffix in SCALE_SUFFIXES or suffix == "smooth") and not bool((f > 0).all()):
                 raise ArtifactError(f"{where}: {'scales' if suffix != 'smooth' else 'smoothing divisors'} must be "
                                     f"positive, found {float(f.min()):g}")

@@ -141,7 +141,8 @@ def check_tensors(plan: QuantPlan, tensors: dict[str, torch.Tensor], model: nn.M
         if key in owner and key.endswith(".perm"):
             n = t.shape[0]
             if not torch.equal(torch.sort(t).values, torch.arange(n, dtype=t.dtype)):
-                dup = int(torch.bincount(t.clamp(0, n - 1), minlength=n).gt(1).sum()) if n else 0
-                out_of_range = int(((t < 0) | (t >= n)).sum())
+                inside = (t >= 0) & (t < n)
+                dup = int(torch.bincount(t[inside], minlength=n).gt(1).sum())
+                out_of_range = int((~inside).sum())
                 raise ArtifactError(f"{where} is not a permutation of [0, {n}): {out_of_range} index(es) out of range, "
                                     f"{dup} repeated")

@@ -145,6 +145,12 @@ def export_onnx(artifact_dir, mode: str | None = None, opset: int = 23, out=None
         raise ExportError(f"artifact {art.path} ({plan.arch}) has no mode {mode!r} (modes: {', '.join(names)})")
     modes = [m for m in all_modes if mode is None or m.name == mode]
     _check_plan(plan, opset, {m.name for m in modes})
+    streams = plugin.streams(model)
+    for m in modes:      # the step -> graph map is unrolled per step: bounded, checked before anything is written
+        steps = plan.schedules[m.stream].steps if m.stream in plan.schedules else int(streams.get(m.stream, 1))
+        if not 1 <= steps <= MAX_UNROLLED_STEPS:
+            raise ExportError(f"mode {m.name!r}: stream {m.stream!r} has {steps} steps; the exporter maps at most "
+                              f"{MAX_UNROLLED_STEPS} steps to graphs")
     out = Path(out) if out is not None else art.path.parent / f"{art.path.name}-onnx"
     if out.resolve() == art.path.resolve() or art.path.resolve() in out.resolve().parents:
         raise ExportError(f"output directory {out} is inside the artifact {art.path} (its files are hash-checked); "
@@ -153,7 +159,6 @@ def export_onnx(artifact_dir, mode: str | None = None, opset: int = 23, out=None
         raise ExportError(f"output path {out} exists and is not a directory")
     out.mkdir(parents=True, exist_ok=True)
     _remove_previous_export(out)
-    streams = plugin.streams(model)
     param_names = _param_storage_names(model)
     built: list = []       # (file, model proto)
     manifest_modes: dict = {}
@@ -162,9 +167,6 @@ def export_onnx(artifact_dir, mode: str | None = None, opset: int = 23, out=None
         gm = trace_mode(model, m)
         fqns = [f for f in linear_calls(gm) if f in plan.layers]
         steps = plan.schedules[m.stream].steps if m.stream in plan.schedules else int(streams.get(m.stream, 1))
-        if not 1 <= steps <= MAX_UNROLLED_STEPS:
-            raise ExportError(f"{where}: stream {m.stream!r} has {steps} steps; the exporter maps at most "
-                              f"{MAX_UNROLLED_STEPS} steps to graphs")
         variants = _variants(plan, m, fqns, steps)
         base = {f: plan.layers[f].a_format for f in fqns}
         inputs = plugin.example_inputs(model, m.name, batch=batch, seed=0)

@@ -115,7 +115,7 @@ def test_data_roles_refuse_a_pool_that_repeats_a_trajectory():
 @pytest.mark.parametrize("case, needle", [
     ("garbage", "cannot be read"),
     ("not-a-list", "expected a list of trajectory dicts"),
-    ("missing-key", "calibration trajectory 0 cannot run through fastwam.policy"),
+    ("missing-key", "calibration trajectory 0: fields missing ['proprio'], unexpected []"),
     ("bad-id", "calibration trajectory #0: 'id' must be an integer, got 'zero'"),
 ])
 def test_malformed_calibration_file(ckpt, tmp_path, capsys, case, needle):

@@ -19,6 +19,7 @@ from .plugins import registry
 
 DEFAULT_RECIPE = "rtn-w4a4"
 DEFAULT_CALIB_SIZE = 32
+MAX_CALIB_SIZE = 100_000     # trajectories a compile draws from the arch's calibration_set at most
 
 
 def calibration_digest(calibration: list[dict]) -> str:
@@ -223,8 +224,11 @@ def compile(arch: str = "fastwam", config: str | None = None, checkpoint: str | 
         passes = build_passes(reg, reg.recipe(recipe_name).pipeline)   # unknown names/options fail before any work
     if not isinstance(seed, int) or isinstance(seed, bool) or seed < 0:
         raise QwcError(f"seed must be a non-negative integer, got {seed!r}")
-    if not calib and (not isinstance(calib_size, int) or calib_size < 1):
+    if not calib and (not isinstance(calib_size, int) or isinstance(calib_size, bool) or calib_size < 1):
         raise CalibrationError(f"calib_size must be a positive number of trajectories, got {calib_size!r}")
+    if not calib and calib_size > MAX_CALIB_SIZE:
+        raise CalibrationError(f"calib_size {calib_size} is above {MAX_CALIB_SIZE} trajectories (pass a calibration "
+                               f"file with --calib for a larger set)")
     out = Path(out)
     check_output(out, force)
     if checkpoint:
@@ -243,7 +247,7 @@ def compile(arch: str = "fastwam", config: str | None = None, checkpoint: str | 
     if not pipeline and not recipe and default_recipe(reg, plugin, model.qwc_config) != recipe_name:
         recipe_name = default_recipe(reg, plugin, model.qwc_config)    # this config has no closed-loop benchmark
         passes = build_passes(reg, reg.recipe(recipe_name).pipeline)
-    calibration = _load_calibration(calib) if calib else plugin.calibration_set(model, calib_size, seed)
+    calibration = _load_calibration(calib) if calib else _drawn_calibration(plugin, model, calib_size, seed)
     check_calibration(calibration)
     check_calibration_schema(plugin, model, calibration)
     check_data_roles(plugin, model, calibration, seed)
@@ -294,6 +298,14 @@ def _checkpoint_sha(path) -> str:
             h.update(sha256_file(f).encode())
         return h.hexdigest()
     return sha256_file(p)
+
+
+def _drawn_calibration(plugin, model, n: int, seed: int) -> list[dict]:
+    """The arch's own D_cal; a request it cannot serve (e.g. more trajectories than its seed pool) is named."""
+    try:
+        return plugin.calibration_set(model, n, seed)
+    except ValueError as exc:
+        raise CalibrationError(f"{plugin.name}.calibration_set(n={n}, seed={seed}) cannot be drawn: {exc}") from None
 
 
 def _load_calibration(path) -> list[dict]:

@@ -56,8 +56,9 @@ def _accumulate(sums: dict, counts: dict, key, xtx: torch.Tensor, tokens: int) -
 class Calibrator:
     def __init__(self, model: torch.nn.Module, fqns: list[str], transform: Callable[[str], Transform | None],
                  hessian_for: set[str] | None = None, progress: bool = True,
-                 mode_hessian_for: set[str] | None = None):
+                 mode_hessian_for: set[str] | None = None, screen: Callable | None = None):
         self.model, self.fqns, self.transform = model, fqns, transform
+        self.screen = screen      # screen(fqn, raw input [T, K], mode, where): extreme-value checks (qwc.extremes)
         self.hessian_for = hessian_for or set()
         self.mode_hessian_for = mode_hessian_for or set()
         self.progress = progress
@@ -80,6 +81,8 @@ class Calibrator:
                 if not torch.isfinite(x).all():
                     raise CalibrationError(f"NaN or Inf in the input of {fqn} (mode {ctx.mode}, step {ctx.step}) on "
                                            f"calibration trajectory {tid}")
+                if self.screen is not None:
+                    self.screen(fqn, x, ctx.mode, f"calibration trajectory {tid} (mode {ctx.mode}, step {ctx.step})")
                 t = transforms[fqn]
                 if t is not None:
                     x = t(x)

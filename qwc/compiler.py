@@ -253,6 +253,8 @@ def compile(arch: str = "fastwam", config: str | None = None, checkpoint: str | 
     check_data_roles(plugin, model, calibration, seed)
     state = init_state(plugin, model, recipe_name, [p.spec() for p in passes], calibration, seed, progress)
     PassManager(passes).run(state)
+    if "activation_screen" in state.cache:   # calibration inputs that flush or overflow under the final plan
+        state.cache["activation_screen"].recheck()
     state.plan.descriptors = {**state.plan.descriptors, **descriptors(state.plan)}
     backend_obj.check(state.plan)
     tensors = lower(state)

@@ -85,9 +85,14 @@ class CompileState:
         if key not in self.cache:
             per_mode = {f for f in hessian_for or () if self.plan.layers[f].mode_copies}
             cal = Calibrator(self.model, list(self.linears), self.input_transform, set(hessian_for or ()),
-                             self.progress, mode_hessian_for=per_mode)
+                             self.progress, mode_hessian_for=per_mode, screen=self.activation_screen())
             self.cache[key] = cal.run(self.arch, self.calibration)
         return self.cache[key]
+
+    def activation_screen(self):
+        """The compile's one screen of calibration inputs for flushing / overflowing tokens (qwc.extremes)."""
+        from .extremes import ActivationScreen
+        return self.cache.setdefault("activation_screen", ActivationScreen(self))
 
     def emulated_model(self, protect=None):
         """The emulator's model of the plan and weights so far; ``protect`` = (stream, steps, format, fqns) applies a

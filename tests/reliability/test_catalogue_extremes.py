@@ -12,7 +12,7 @@ import torch
 
 from reliability_util import FAST, assert_fails, assert_no_partial, calib_file, cli, fastwam_trajectory
 
-from qwc.extremes import bad_rows
+from qwc.extremes import find_bad
 from qwc.plugins import registry
 
 FQN = "mot.mixtures.action.blocks.0.ffn.0"
@@ -33,8 +33,8 @@ def test_a_dominating_row_that_flushes_the_others_to_zero(tmp_path, capsys):
     out = tmp_path / "out"
     assert_fails(capsys, ["compile", "--quiet", "--checkpoint", ck, "--pipeline", "assign_formats{w=nvfp4,a=nvfp4}",
                           "--calib-size", "2", "--out", out],
-                 f"{FQN}: weight format nvfp4: row 0 (largest |value| ", "quantizes to all zeros: the tensor's "
-                 "largest |value| 1e+30 leaves no scale for it")
+                 f"{FQN}: weight format nvfp4: row 0, columns [0, 16) (largest |value| ", "quantize to all zeros: "
+                 "the tensor's largest |value| 1e+30 leaves no scale for them")
     assert_no_partial(out)
     # the same row at full precision is carried exactly: no error
     rc, err = cli(capsys, "compile", *FAST, "--checkpoint", ck, "--calib-size", "2", "--out", tmp_path / "fp")
@@ -50,12 +50,45 @@ def test_a_layer_that_overflows_when_applied(tmp_path, capsys):
 
 
 def test_the_definitions_of_flush_and_overflow():
-    src = torch.tensor([[1.0, 0.0], [0.0, 0.0], [2.0, 3.0]])
-    assert bad_rows(src, src) is None
-    assert bad_rows(src, torch.tensor([[1.0, 0.0], [0.0, 0.0], [0.0, 0.0]])) == ("flush", 2)   # nonzero -> all 0
-    assert bad_rows(src, torch.tensor([[0.0, 0.0], [0.0, 0.0], [2.0, 3.0]])) == ("flush", 0)
-    assert bad_rows(src, torch.tensor([[1.0, 0.0], [0.0, 0.0], [3e38, 3e38]])) == ("overflow", 2)   # sum is inf
-    assert bad_rows(src, torch.tensor([[1.0, float("nan")], [0.0, 0.0], [2.0, 3.0]])) == ("overflow", 0)
+    src = torch.tensor([[1.0, 0.0, 0.0, 5.0], [0.0, 0.0, 0.0, 0.0], [2.0, 3.0, 1e-9, 0.0]])
+    assert find_bad(src, src, 2) is None
+    assert find_bad(src, src * torch.tensor([1.0, 1.0, 0.0, 1.0]), 2) == ("flush", 2, (2, 4))   # 1e-9 -> [0, 0]
+    assert find_bad(src, src * torch.tensor([1.0, 1.0, 0.0, 1.0]), None) is None    # per-row: row 2 keeps 2, 3
+    assert find_bad(src, torch.zeros(3, 4).index_fill(1, torch.tensor([3]), 5.0), 2) == ("flush", 0, (0, 2))
+    assert find_bad(src, torch.zeros(3, 4), None) == ("flush", 0, (0, 4))          # an all-zero row never flushes
+    huge = src.clone()
+    huge[2] = 3e38
+    assert find_bad(src, huge, 2) == ("overflow", 2, None)                          # |values| sum to inf
+    assert find_bad(src, src.index_fill(1, torch.tensor([1]), float("nan")), 2) == ("overflow", 0, None)
+    # a wider decode (NVFP4's zero-padded last block) is compared on the source's columns
+    assert find_bad(src[:, :3], torch.nn.functional.pad(src[:, :3], (0, 13)), 16) is None
+
+
+def _activation_checkpoint(tmp_path):
+    """One channel of the action expert's text embedding output biased to 1e7: every context token reaching the action
+    cross-attention k / v carries a channel 10^6 times its neighbours."""
+    p = registry().arch("fastwam")
+    m = p.build("tiny", seed=0)
+    with torch.no_grad():
+        m.get_submodule("mot.mixtures.action.text_embedding.2").bias[5] = 1e7
+    path = tmp_path / "act.pt"
+    p.save(m, path)
+    return path
+
+
+def test_calibration_activations_that_flush_under_the_final_plan(tmp_path, capsys):
+    ck = _activation_checkpoint(tmp_path)
+    out = tmp_path / "out"
+    assert_fails(capsys, ["compile", "--quiet", "--checkpoint", ck, "--calib-size", "2", "--out", out,
+                          "--pipeline", "assign_formats{w=nvfp4,a=nvfp4},smooth{alpha=0}"],
+                 "mot.mixtures.action.blocks.0.cross_attn.k: activation format nvfp4 on calibration trajectory 0 "
+                 "(mode action_denoise, step 0): the token, columns [16, 32) (largest |value| ",
+                 "quantize to all zeros: the token's largest |value| 1.25e+06 leaves no scale for them")
+    assert_no_partial(out)
+    # the same tokens with the dominating channel moved to the BF16 outlier path by a later decision: no error
+    rc, err = cli(capsys, "compile", "--quiet", "--checkpoint", ck, "--calib-size", "2", "--out", tmp_path / "ok",
+                  "--pipeline", "assign_formats{w=nvfp4,a=nvfp4},reorder{channels=1}")
+    assert rc == 0, err
 
 
 # ------------------------------------------------------------------------------------------ calibration schema

@@ -10,8 +10,8 @@ import torch
 from .arch import validate_groups
 from .artifact import Artifact, check_output, read_artifact, sha256_file, weights_bytes, write_artifact
 from .errors import CalibrationError, QwcError
-from .graph import graph_text, trace_mode
 from .extremes import check_weights
+from .graph import graph_text, trace_mode
 from .lowering import lower
 from .pipeline import CompileState, LayerWeights, PassManager, build_passes
 from .plan import GroupPlan, LayerPlan, QuantPlan, StreamSchedule
@@ -91,16 +91,16 @@ def _check_field_tensor(who: str, key: str, f, v, bound: dict) -> None:
         raise CalibrationError(f"{who}: field {key!r} is {v.dtype} of shape {tuple(v.shape)}, expected {want}")
     for axis, (d, size) in enumerate(zip(f.shape, v.shape)):
         if isinstance(d, int):
-            ok, sym, val = size == d, None, None
-        else:
+            ok = size == d
+        else:                       # "P": any size >= 1; "k*4": 4 k with k >= 1; one value per symbol per trajectory
             sym, _, mult = d.partition("*")
             m = int(mult) if mult else 1
-            val = size // m
-            ok = size >= m and size % m == 0 and bound.setdefault(sym, val) == val
+            ok = size >= m and size % m == 0 and bound.setdefault(sym, size // m) == size // m
         if not ok:
             got = ", ".join(f"{s}={n}" for s, n in sorted(bound.items()))
-            raise CalibrationError(f"{who}: field {key!r} has shape {tuple(v.shape)}, expected ({', '.join(map(str, f.shape))})"
-                                   f" (dim {axis} is {size}" + (f"; bound so far: {got}" if got else "") + ")")
+            raise CalibrationError(f"{who}: field {key!r} has shape {tuple(v.shape)}, expected "
+                                   f"({', '.join(map(str, f.shape))}) (dim {axis} is {size}"
+                                   + (f"; bound so far: {got}" if got else "") + ")")
 
 
 def _dry_run_signatures(plugin, model, calibration: list[dict]) -> None:

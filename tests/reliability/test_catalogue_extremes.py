@@ -130,8 +130,8 @@ def test_lingbot_schema_binds_the_chunk_count(tmp_path):
     good = p.synthetic_calibration_set(m, 1, 0)
     check_calibration_schema(p, m, good)
     t = dict(good[0], actions=good[0]["actions"][:, :good[0]["action_tokens"]])     # one chunk of actions, k of video
-    with pytest.raises(CalibrationError, match=r"field 'video' has shape \(2, 48, 4, 4, 4\), expected \(P, 48, k\*2, 4, 4\) "
-                                               r"\(dim 2 is 4; bound so far: P=2, k=1\)"):
+    with pytest.raises(CalibrationError, match=r"field 'video' has shape \(2, 48, 4, 4, 4\), expected "
+                                               r"\(P, 48, k\*2, 4, 4\) \(dim 2 is 4; bound so far: P=2, k=1\)"):
         check_calibration_schema(p, m, [t])
     with pytest.raises(CalibrationError, match=r"field 'frame_chunk' is 3, expected int == 2"):
         check_calibration_schema(p, m, [dict(good[0], frame_chunk=3)])

@@ -24,6 +24,7 @@ from .plan import SCHEMA_VERSION, QuantPlan
 
 FORMAT_NAME = "qwc-artifact"
 MANIFEST = "manifest.json"
+WEIGHTS = "weights.safetensors"
 MIN_SCHEMA_VERSION = 1      # the first schema; 0 (or below) was never written
 # plan.descriptors entries every compile writes (qwc.compiler.descriptors) and `qwc inspect` / `qwc compile` print
 REQUIRED_DESCRIPTORS = ("linears", "avg_weight_bits_by_count", "avg_activation_bits_by_count",
@@ -123,16 +124,22 @@ class Artifact:
     path: Path
     manifest: dict
     plan: QuantPlan
-    # the bytes of every listed file exactly as read_artifact hashed them: what is used is what was verified (a file
-    # swapped on disk after the check is never read)
+    # the bytes of the small listed files exactly as read_artifact hashed them; weights.safetensors is not held (it
+    # can be gigabytes) but hashed again on every read, so the bytes used are always bytes that were verified
     blobs: dict[str, bytes] = field(default_factory=dict, repr=False)
 
     def _blob(self, rel: str) -> bytes:
-        return self.blobs[rel] if rel in self.blobs else (self.path / rel).read_bytes()
+        if rel in self.blobs:
+            return self.blobs[rel]
+        data = (self.path / rel).read_bytes()
+        if sha256_bytes(data) != self.manifest.get("files", {}).get(rel):
+            raise ArtifactError(f"artifact {self.path}: file {rel} changed after the artifact was read (its sha256 "
+                                f"no longer matches the manifest)")
+        return data
 
     def tensors(self) -> dict[str, torch.Tensor]:
         try:
-            return st_load(self._blob("weights.safetensors"))
+            return st_load(self._blob(WEIGHTS))
         except (SafetensorError, ValueError, OverflowError) as exc:   # e.g. a header claiming more bytes than held
             raise ArtifactError(f"artifact {self.path}: weights.safetensors cannot be parsed: {exc}") from None
 
@@ -173,11 +180,13 @@ def read_artifact(path: str | Path) -> Artifact:
         p = path / rel
         if not p.is_file():
             raise ArtifactError(f"artifact {path}: file {rel} is missing")
-        data = p.read_bytes()     # read once: the bytes hashed are the bytes used
-        if sha256_bytes(data) != digest:
+        big = rel == WEIGHTS       # hashed streaming here, and hashed again when read (Artifact._blob)
+        data = None if big else p.read_bytes()    # small files: read once, the bytes hashed are the bytes used
+        if (sha256_file(p) if big else sha256_bytes(data)) != digest:
             raise ArtifactError(f"artifact {path}: file {rel} does not match its sha256 in the manifest "
                                 f"(changed or corrupt)")
-        blobs[rel] = data
+        if not big:
+            blobs[rel] = data
     listed = set(files) | {MANIFEST}
     extra = sorted(str(p.relative_to(path)) for p in path.rglob("*") if p.is_file()
                    and str(p.relative_to(path)) not in listed)

@@ -112,6 +112,10 @@ def check_tensors(plan: QuantPlan, tensors: dict[str, torch.Tensor], model: nn.M
     owner = {}
     for fqn, lp in plan.layers.items():
         lay = layer_layout(lp, f"{fqn}.bias" in state)
+        clash = sorted(set(lay) & set(expected))
+        if clash:   # two owners for one stored name (a module literally named like a layout suffix)
+            raise ArtifactError(f"stored tensor name(s) {clash[:3]} of Linear {fqn} collide with another tensor's; "
+                                f"the artifact layout cannot hold this model")
         expected.update(lay)
         owner.update(dict.fromkeys(lay, fqn))
     missing = sorted(set(expected) - set(tensors))

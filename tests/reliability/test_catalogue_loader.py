@@ -169,13 +169,18 @@ def test_safetensors_header_claiming_more_bytes_than_the_file(copy):
 
 
 def test_the_bytes_hashed_are_the_bytes_used(copy):
-    """Swapping weights.safetensors between the hash check and the load cannot feed unverified bytes: the reader
-    hashes the bytes it then parses (read once)."""
+    """Swapping a file between the hash check and its use cannot feed unverified bytes: plan.json and the graphs are
+    read once (the bytes hashed are the bytes parsed); weights.safetensors is hashed again on the read it is parsed
+    from, against the manifest that was verified."""
     art = read_artifact(copy)
-    good = art.tensors()
-    _edit_tensors(copy, lambda t: t.__setitem__(f"{FQN}.bias", torch.full_like(t[f"{FQN}.bias"], 7.0)))
-    model = qwc.load(art)
-    assert torch.equal(model.get_submodule(FQN).bias, good[f"{FQN}.bias"])
+    w = copy / "weights.safetensors"
+    t = st_load(w.read_bytes())
+    t[f"{FQN}.bias"] = torch.full_like(t[f"{FQN}.bias"], 7.0)
+    w.write_bytes(st_save(t))                 # swapped on disk, the manifest left as verified
+    with pytest.raises(ArtifactError, match="file weights.safetensors changed after the artifact was read"):
+        qwc.load(art)
+    (copy / "graphs" / "action_denoise.txt").write_text("swapped")
+    assert art.graph("action_denoise") != "swapped" and art.plan.layers[FQN].fqn == FQN
 
 
 def test_an_unknown_keyword_is_refused(art):

@@ -180,6 +180,8 @@ def evaluate(model, plugin, task: str = "reach-v3", episodes: int = 50, protocol
     method), in lockstep, noise seed fixed per call. Returns the push2d evaluation's keys that apply (success_mean,
     success_std = sample std over seeds, success_per_seed, per_seed with outcomes, steps_to_success_mean)."""
     import time
+    from ..evaluate import check_protocol
+    check_protocol(episodes, protocol_seeds, execute_steps, max_steps, noise_seed)
     if task not in TASKS:
         raise ValueError(f"unknown Meta-World task {task!r}; qwc's MT1 tasks: {list(TASKS)}")
     if model.qwc_config != CONFIG and getattr(model, "qwc_artifact", None) is None:

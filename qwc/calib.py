@@ -58,7 +58,7 @@ class Calibrator:
                  hessian_for: set[str] | None = None, progress: bool = True,
                  mode_hessian_for: set[str] | None = None, screen: Callable | None = None):
         self.model, self.fqns, self.transform = model, fqns, transform
-        self.screen = screen      # screen(fqn, raw input [T, K], mode, where): extreme-value checks (qwc.extremes)
+        self.screen = screen      # screen(fqn, raw [T, K], transformed [T, K], mode, where): qwc.extremes
         self.hessian_for = hessian_for or set()
         self.mode_hessian_for = mode_hessian_for or set()
         self.progress = progress
@@ -81,11 +81,13 @@ class Calibrator:
                 if not torch.isfinite(x).all():
                     raise CalibrationError(f"NaN or Inf in the input of {fqn} (mode {ctx.mode}, step {ctx.step}) on "
                                            f"calibration trajectory {tid}")
-                if self.screen is not None:
-                    self.screen(fqn, x, ctx.mode, f"calibration trajectory {tid} (mode {ctx.mode}, step {ctx.step})")
+                raw = x
                 t = transforms[fqn]
                 if t is not None:
                     x = t(x)
+                if self.screen is not None:
+                    self.screen(fqn, raw, x, ctx.mode, f"calibration trajectory {tid} (mode {ctx.mode}, step "
+                                                      f"{ctx.step})")
                 key = (fqn, ctx.mode)
                 k = x.shape[1]
                 if key not in stats.energy:

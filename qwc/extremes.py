@@ -29,6 +29,14 @@ from .lowering import PAD_BLOCK, decode_layer, padded
 from .plan import QuantPlan
 
 KEEP_TOKENS = 8          # screened calibration tokens kept per Linear for the final re-check
+# cheap necessary conditions, checked on every calibration input before the exact (fake-quantizing) check: an NVFP4
+# block flushes only if its largest |value| is below 0.25 * 2**-6 / 2688 = 1.45e-6 of its token's (a nonzero value
+# under 2e-6 of the token's largest must exist); a bf16 row only if all of it is below the bf16 subnormal range; an
+# overflow only if the row's |values| sum beyond 1e37. The other formats scale each row (int4_g128: each group) by its
+# own largest value, which survives, so they flush no block.
+NVFP4_PREFILTER = 2e-6
+BF16_PREFILTER = 1e-37
+OVERFLOW_PREFILTER = 1e37
 
 
 def find_bad(source: torch.Tensor, decoded: torch.Tensor, block: int | None) -> tuple | None:
@@ -119,15 +127,28 @@ class ActivationScreen:
         self.state = state
         self.kept: dict[str, list[tuple[str, str, torch.Tensor]]] = {}
 
-    def __call__(self, fqn: str, x: torch.Tensor, mode: str, where: str) -> None:
+    def __call__(self, fqn: str, x: torch.Tensor, xt: torch.Tensor, mode: str, where: str) -> None:
+        """``x``: the raw input [T, K]; ``xt``: the same after the current rotation / smoothing (no permutation)."""
         lp = self.state.plan.layers.get(fqn)
         kept = self.kept.setdefault(fqn, [])
-        if lp is None or len(kept) >= KEEP_TOKENS or {lp.a_format, lp.a_format_protected} <= {"fp32", None}:
+        fmts = {lp.a_format, lp.a_format_protected} - {None, "fp32"} if lp is not None else set()
+        if not fmts or len(kept) >= KEEP_TOKENS:
             return
-        found = activation_hits(self.state, fqn, x, mode)
+        a = xt.abs()
+        ra = a.amax(dim=1, keepdim=True)
+        total = a.sum(dim=1)
+        suspect = ~torch.isfinite(total) | (total > OVERFLOW_PREFILTER)
+        if "nvfp4" in fmts:
+            suspect |= ((a > 0) & (a < NVFP4_PREFILTER * ra)).any(dim=1)
+        if "bf16" in fmts:
+            suspect |= (ra[:, 0] > 0) & (ra[:, 0] < BF16_PREFILTER)
+        rows = suspect.nonzero()[:, 0]
+        if not len(rows):
+            return
+        found = activation_hits(self.state, fqn, x[rows], mode)
         if found is None:
             return
-        row = found[1][1]
+        row = int(rows[found[1][1]])
         kept.append((mode, where, x[row:row + 1].detach().cpu().clone()))
 
     def recheck(self) -> None:

@@ -55,7 +55,7 @@ def test_the_definitions_of_flush_and_overflow():
     assert find_bad(src, src * torch.tensor([1.0, 1.0, 0.0, 1.0]), 2) == ("flush", 2, (2, 4))   # 1e-9 -> [0, 0]
     assert find_bad(src, src * torch.tensor([1.0, 1.0, 0.0, 1.0]), None) is None    # per-row: row 2 keeps 2, 3
     assert find_bad(src, torch.zeros(3, 4).index_fill(1, torch.tensor([3]), 5.0), 2) == ("flush", 0, (0, 2))
-    assert find_bad(src, torch.zeros(3, 4), None) == ("flush", 0, (0, 4))          # an all-zero row never flushes
+    assert find_bad(src, torch.zeros(3, 4), None) == ("flush", 0, (0, 4))    # row 1 (all zero) never flushes
     huge = src.clone()
     huge[2] = 3e38
     assert find_bad(src, huge, 2) == ("overflow", 2, None)                          # |values| sum to inf

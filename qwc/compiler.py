@@ -11,6 +11,7 @@ from .arch import validate_groups
 from .artifact import Artifact, claimed_output, read_artifact, sha256_file, weights_bytes, write_artifact
 from .contract import require_contract
 from .errors import CalibrationError, CheckpointError, QwcError
+from .extremes import check_weights
 from .graph import graph_text, trace_mode
 from .lowering import lower
 from .pipeline import CompileState, LayerWeights, PassManager, build_passes
@@ -20,6 +21,7 @@ from .provenance import arch_for_artifact, plugin_provenance
 
 DEFAULT_RECIPE = "rtn-w4a4"
 DEFAULT_CALIB_SIZE = 32
+MAX_CALIB_SIZE = 100_000     # trajectories a compile draws from the arch's calibration_set at most
 
 
 def calibration_digest(calibration: list[dict]) -> str:
@@ -51,6 +53,72 @@ def check_calibration(calibration: list[dict]) -> None:
         for k, v in t.items():
             if isinstance(v, torch.Tensor) and v.is_floating_point() and not torch.isfinite(v).all():
                 raise CalibrationError(f"calibration trajectory {t.get('id')}: input {k!r} holds NaN or Inf")
+
+
+def check_calibration_schema(plugin, model, calibration: list[dict]) -> None:
+    """Every trajectory against the arch's declared input schema (ArchPlugin.calibration_schema): the field names
+    (none missing, none unexpected), each tensor's dtype and shape with its symbolic dims bound consistently, each
+    scalar's type and value. Runs before any pass, for every recipe (one that never calibrates would otherwise
+    record wrong-shaped data in the manifest). An arch without a schema gets one policy call per distinct signature
+    of field names, dtypes and shapes."""
+    schema = plugin.calibration_schema(model)
+    if schema is None:
+        _dry_run_signatures(plugin, model, calibration)
+        return
+    for t in calibration:
+        who = f"calibration trajectory {t.get('id')}"
+        missing = sorted(k for k, f in schema.items() if f.required and k not in t)
+        extra = sorted(set(t) - set(schema))
+        if missing or extra:
+            raise CalibrationError(f"{who}: fields missing {missing}, unexpected {extra} (the {plugin.name} schema: "
+                                   f"{', '.join(sorted(schema))})")
+        bound: dict[str, int] = {}
+        for key in sorted(schema, key=lambda k: (schema[k].kind != "tensor", k)):
+            if key not in t:
+                continue
+            f, v = schema[key], t[key]
+            if f.kind == "tensor":
+                _check_field_tensor(who, key, f, v, bound)
+            else:
+                tp = {"int": int, "str": str}[f.kind]
+                if not isinstance(v, tp) or isinstance(v, bool) or (f.value is not None and v != f.value):
+                    raise CalibrationError(f"{who}: field {key!r} is {v!r:.60}, expected {f.describe()}")
+
+
+def _check_field_tensor(who: str, key: str, f, v, bound: dict) -> None:
+    want = f"{f.dtype} of shape ({', '.join(map(str, f.shape))})"
+    if not isinstance(v, torch.Tensor):
+        raise CalibrationError(f"{who}: field {key!r} is a {type(v).__name__}, expected a tensor {want}")
+    if v.dtype != f.dtype or v.dim() != len(f.shape):
+        raise CalibrationError(f"{who}: field {key!r} is {v.dtype} of shape {tuple(v.shape)}, expected {want}")
+    for axis, (d, size) in enumerate(zip(f.shape, v.shape)):
+        if isinstance(d, int):
+            ok = size == d
+        else:                       # "P": any size >= 1; "k*4": 4 k with k >= 1; one value per symbol per trajectory
+            sym, _, mult = d.partition("*")
+            m = int(mult) if mult else 1
+            ok = size >= m and size % m == 0 and bound.setdefault(sym, size // m) == size // m
+        if not ok:
+            got = ", ".join(f"{s}={n}" for s, n in sorted(bound.items()))
+            raise CalibrationError(f"{who}: field {key!r} has shape {tuple(v.shape)}, expected "
+                                   f"({', '.join(map(str, f.shape))}) (dim {axis} is {size}"
+                                   + (f"; bound so far: {got}" if got else "") + ")")
+
+
+def _dry_run_signatures(plugin, model, calibration: list[dict]) -> None:
+    seen = set()
+    for t in calibration:
+        sig = tuple(sorted((k, (str(v.dtype), tuple(v.shape)) if isinstance(v, torch.Tensor) else type(v).__name__)
+                           for k, v in t.items() if k != "id"))
+        if sig in seen:
+            continue
+        seen.add(sig)
+        try:
+            with torch.no_grad():
+                plugin.policy(model, plugin.trajectory_obs(t))
+        except (KeyError, IndexError, TypeError, ValueError, RuntimeError) as exc:
+            raise CalibrationError(f"calibration trajectory {t.get('id')} cannot run through {plugin.name}.policy "
+                                   f"(missing keys or wrong shapes?): {type(exc).__name__}: {exc}") from None
 
 
 def check_data_roles(plugin, model, calibration: list[dict], seed: int) -> None:
@@ -158,8 +226,11 @@ def compile(arch: str = "fastwam", config: str | None = None, checkpoint: str | 
         passes = build_passes(reg, reg.recipe(recipe_name).pipeline)   # unknown names/options fail before any work
     if not isinstance(seed, int) or isinstance(seed, bool) or seed < 0:
         raise QwcError(f"seed must be a non-negative integer, got {seed!r}")
-    if not calib and (not isinstance(calib_size, int) or calib_size < 1):
+    if not calib and (not isinstance(calib_size, int) or isinstance(calib_size, bool) or calib_size < 1):
         raise CalibrationError(f"calib_size must be a positive number of trajectories, got {calib_size!r}")
+    if not calib and calib_size > MAX_CALIB_SIZE:
+        raise CalibrationError(f"calib_size {calib_size} is above {MAX_CALIB_SIZE} trajectories (pass a calibration "
+                               f"file with --calib for a larger set)")
     out = Path(out)
     config = config if checkpoint else (config or getattr(plugin, "default_config", "tiny"))
     bundled = None if checkpoint else getattr(plugin, "bundled_checkpoint", lambda c: None)(config)
@@ -185,8 +256,9 @@ def _compile_into(out, force, inputs, plugin, reg, backend_obj, config, checkpoi
     if not pipeline and not recipe and default_recipe(reg, plugin, model.qwc_config) != recipe_name:
         recipe_name = default_recipe(reg, plugin, model.qwc_config)    # this config has no closed-loop benchmark
         passes = build_passes(reg, reg.recipe(recipe_name).pipeline)
-    calibration = _load_calibration(calib) if calib else plugin.calibration_set(model, calib_size, seed)
+    calibration = _load_calibration(calib) if calib else _drawn_calibration(plugin, model, calib_size, seed)
     check_calibration(calibration)
+    check_calibration_schema(plugin, model, calibration)
     check_data_roles(plugin, model, calibration, seed)
     # every hook of the plugin contract, before any pass runs (on the user's data, if given: its errors name it)
     require_contract(plugin, model, calibration, data_source=str(calib) if calib else None)
@@ -195,9 +267,12 @@ def _compile_into(out, force, inputs, plugin, reg, backend_obj, config, checkpoi
             p.check_arch(plugin)
     state = init_state(plugin, model, recipe_name, [p.spec() for p in passes], calibration, seed, progress)
     PassManager(passes).run(state)
+    if "activation_screen" in state.cache:   # calibration inputs that flush or overflow under the final plan
+        state.cache["activation_screen"].recheck()
     state.plan.descriptors = {**state.plan.descriptors, **descriptors(state.plan)}
     backend_obj.check(state.plan)
     tensors = lower(state)
+    check_weights(state.plan, state.weights, tensors)   # rows a format flushes to zero or that overflow
     files = {"plan.json": state.plan.to_json().encode(), "weights.safetensors": weights_bytes(tensors)}
     files.update(lowered_graphs(plugin, state.plan, tensors))
     manifest = {"arch": plugin.name, "arch_plugin": plugin_provenance(plugin.name, reg),   # checked on load
@@ -255,6 +330,14 @@ def _checkpoint_sha(path) -> str:
     return h.hexdigest()
 
 
+def _drawn_calibration(plugin, model, n: int, seed: int) -> list[dict]:
+    """The arch's own D_cal; a request it cannot serve (e.g. more trajectories than its seed pool) is named."""
+    try:
+        return plugin.calibration_set(model, n, seed)
+    except ValueError as exc:
+        raise CalibrationError(f"{plugin.name}.calibration_set(n={n}, seed={seed}) cannot be drawn: {exc}") from None
+
+
 def _load_calibration(path) -> list[dict]:
     from .checkpoint import verify_zip_crcs
     verify_zip_crcs(path, f"calibration set {path}", CalibrationError)
@@ -275,7 +358,21 @@ def load(path, backend: str = "emulator", strict: bool | None = None, **kwargs):
     art = path if isinstance(path, Artifact) else read_artifact(path)
     arch_for_artifact(art.manifest, strict)
     be = registry().backend(backend)
+    _check_load_kwargs(be, kwargs)
     be.check(art.plan)   # an unsupported plan is a hard error naming the layer, whatever the backend's load does
     model = be.load(art, **kwargs)
     model.qwc_artifact = art
     return model
+
+
+def _check_load_kwargs(be, kwargs: dict) -> None:
+    """A keyword the backend's load does not take is an error naming it, never silently ignored."""
+    import inspect
+    params = inspect.signature(be.load).parameters
+    if any(p.kind is p.VAR_KEYWORD for p in params.values()):
+        return
+    bad = sorted(k for k in kwargs if k not in params or params[k].kind is inspect.Parameter.POSITIONAL_ONLY)
+    if bad:
+        takes = [n for n, p in params.items() if n != "artifact" and p.kind is not p.VAR_POSITIONAL]
+        raise QwcError(f"qwc.load: backend {be.name!r} takes no keyword argument(s) {', '.join(map(repr, bad))} "
+                       f"(it takes: {', '.join(takes) or 'none'})")

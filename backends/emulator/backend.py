@@ -6,9 +6,10 @@ from torch import nn
 
 from qwc.backend import Backend, Capabilities
 from qwc.errors import ArtifactError, CapabilityError
-from qwc.lowering import COPY_SHARED, QUANT_SUFFIXES, copy_key, decode_layer
+from qwc.lowering import decode_layer
 from qwc.plan import QuantPlan
 from qwc.plugins import registry
+from qwc.tensor_check import check_structure, check_tensors
 
 from .linear import EmulatedLinear, ModeCopies
 
@@ -34,39 +35,26 @@ def quantize_model(model: nn.Module, plan: QuantPlan, tensors: dict) -> nn.Modul
 
 
 def build_fp_shell(plan: QuantPlan, tensors: dict) -> nn.Module:
-    """The arch's model with every non-quantized tensor loaded from the artifact (strictly)."""
+    """The arch's model with every non-quantized tensor loaded from the artifact (strictly). Every stored tensor is
+    validated against the plan and a meta-device build first (qwc.tensor_check), so nothing large is allocated for
+    a plan or weights file that does not fit."""
     arch = registry().arch(plan.arch)
+    names = check_shell_tensors(plan, arch.build(plan.config, device="meta", seed=0), tensors)
     model = arch.build(plan.config, device="cpu", seed=0)
     state = model.state_dict()
-    for k in check_shell_tensors(plan, state, tensors):
+    for k in names:
         state[k].copy_(tensors[k])
     return model
 
 
-def check_shell_tensors(plan: QuantPlan, state: dict, tensors: dict) -> set:
-    """Check the artifact's tensors against the model's state dict (shapes only: a meta-device build will do) and the
-    plan; returns the names of the model tensors to load from the artifact (every one outside the planned Linears)."""
+def check_shell_tensors(plan: QuantPlan, model: nn.Module, tensors: dict) -> set:
+    """Validate the artifact's tensors against the plan and ``model`` (shapes only: a meta-device build, or one with
+    meta parameters, will do; qwc.tensor_check); returns the names of the model tensors to load from the artifact
+    (every one outside the planned Linears)."""
+    check_structure(plan, registry().arch(plan.arch), model)
+    check_tensors(plan, tensors, model)
     quantized = set(plan.layers)
-    want = {k for k in state if k.rsplit(".", 1)[0] not in quantized}
-    missing = sorted(want - set(tensors))
-    if missing:
-        raise ArtifactError(f"weights.safetensors lacks model tensors: {missing[:10]}")
-    # a planned Linear's bias is optional in the layout, but not for a Linear that has one: never drop it silently
-    no_bias = sorted(f for f in quantized if f"{f}.bias" in state and f"{f}.bias" not in tensors)
-    if no_bias:
-        raise ArtifactError(f"weights.safetensors lacks the bias of planned Linears: "
-                            f"{', '.join(f + '.bias' for f in no_bias[:10])}")
-    known = want | {f"{f}.{s}" for f, lp in plan.layers.items() for s in QUANT_SUFFIXES
-                    if not lp.mode_copies or s in COPY_SHARED}
-    known |= {copy_key(f, m, s) for f, lp in plan.layers.items() for m in lp.mode_copies for s in QUANT_SUFFIXES}
-    extra = sorted(set(tensors) - known)
-    if extra:
-        raise ArtifactError(f"weights.safetensors holds tensors neither the plan nor the model has: {extra[:10]}")
-    for k in want:
-        if tuple(tensors[k].shape) != tuple(state[k].shape):
-            raise ArtifactError(f"weights.safetensors: {k} has shape {tuple(tensors[k].shape)}, the model expects "
-                                f"{tuple(state[k].shape)}")
-    return want
+    return {k for k in model.state_dict() if k.rsplit(".", 1)[0] not in quantized}
 
 
 class EmulatorBackend(Backend):

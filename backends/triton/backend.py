@@ -123,7 +123,7 @@ def build_model(plan: QuantPlan, tensors: dict, device) -> nn.Module:
     arch = registry().arch(plan.arch)
     with meta_parameters():
         model = arch.build(plan.config, device="cpu", seed=0)
-    names = check_shell_tensors(plan, model.state_dict(), tensors)
+    names = check_shell_tensors(plan, model, tensors)
     model = quantize_model(model, plan, tensors, device)
     for name in sorted(names):
         owner, _, leaf = name.rpartition(".")

@@ -136,6 +136,8 @@ def rollout_wam(policy_fn, task: str, seeds: Sequence[int], execute_steps: int =
     An episode ends at its first success or the horizon (500, or ``max_steps``). Returns success [B],
     steps_to_success [B] (-1 when failed), policy_calls, frames (rendered)."""
     from .metaworld_adapter import MetaWorldBatch
+    if not isinstance(execute_steps, int) or isinstance(execute_steps, bool) or execute_steps < 1:
+        raise ValueError(f"execute_steps must be a positive integer, got {execute_steps!r}")
     own = batch is None
     if own:
         batch = MetaWorldBatch(task, len(seeds), render=True, max_steps=max_steps)
@@ -178,6 +180,8 @@ def evaluate(model, plugin, task: str = "reach-v3", episodes: int = 50, protocol
     method), in lockstep, noise seed fixed per call. Returns the push2d evaluation's keys that apply (success_mean,
     success_std = sample std over seeds, success_per_seed, per_seed with outcomes, steps_to_success_mean)."""
     import time
+    from ..evaluate import check_protocol
+    check_protocol(episodes, protocol_seeds, execute_steps, max_steps, noise_seed)
     if task not in TASKS:
         raise ValueError(f"unknown Meta-World task {task!r}; qwc's MT1 tasks: {list(TASKS)}")
     if model.qwc_config != CONFIG and getattr(model, "qwc_artifact", None) is None:

@@ -51,6 +51,9 @@ def _check_plan(plan, opset: int, modes: set | None) -> None:
                 raise ExportError(f"{who}: no Hadamard construction of size {lp.in_features}")
 
 
+MAX_UNROLLED_STEPS = 10_000   # steps of one stream the step -> graph map may list (a sampler runs tens)
+
+
 def _variants(plan, mode, fqns: list[str], steps: int) -> list[tuple[list[int], dict]]:
     """Distinct precision configurations of ``mode`` over its stream's steps: [(steps, {fqn: a_format})]."""
     groups: dict = {}
@@ -149,6 +152,12 @@ def export_onnx(artifact_dir, mode: str | None = None, opset: int = 23, out=None
             raise ExportError(f"artifact {art.path} ({plan.arch}) has no mode {mode!r} (modes: {', '.join(names)})")
         modes = [m for m in all_modes if mode is None or m.name == mode]
         _check_plan(plan, opset, {m.name for m in modes})
+        streams = plugin.streams(model)
+        for m in modes:      # the step -> graph map is unrolled per step: bounded, checked before anything is written
+            steps = plan.schedules[m.stream].steps if m.stream in plan.schedules else int(streams.get(m.stream, 1))
+            if not 1 <= steps <= MAX_UNROLLED_STEPS:
+                raise ExportError(f"mode {m.name!r}: stream {m.stream!r} has {steps} steps; the exporter maps at "
+                                  f"most {MAX_UNROLLED_STEPS} steps to graphs")
         return _export_into(out, art, plan, plugin, model, modes, opset, batch, tensors, external_data)
 
 

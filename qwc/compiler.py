@@ -8,16 +8,20 @@ from pathlib import Path
 import torch
 
 from .arch import compile_units, validate_blocks, validate_groups
-from .artifact import Artifact, check_output, read_artifact, sha256_file, weights_bytes, write_artifact
-from .errors import CalibrationError, QwcError
+from .artifact import Artifact, claimed_output, read_artifact, sha256_file, weights_bytes, write_artifact
+from .contract import require_contract
+from .errors import CalibrationError, CheckpointError, QwcError
+from .extremes import check_weights
 from .graph import graph_text, trace_mode
 from .lowering import lower
 from .pipeline import BLOCK_INPUTS, CompileState, LayerWeights, PassManager, build_passes
 from .plan import GroupPlan, LayerPlan, QuantPlan, StreamSchedule
 from .plugins import registry
+from .provenance import arch_for_artifact, plugin_provenance
 
 DEFAULT_RECIPE = "rtn-w4a4"
 DEFAULT_CALIB_SIZE = 32
+MAX_CALIB_SIZE = 100_000     # trajectories a compile draws from the arch's calibration_set at most
 
 
 def calibration_digest(calibration: list[dict]) -> str:
@@ -49,6 +53,72 @@ def check_calibration(calibration: list[dict]) -> None:
         for k, v in t.items():
             if isinstance(v, torch.Tensor) and v.is_floating_point() and not torch.isfinite(v).all():
                 raise CalibrationError(f"calibration trajectory {t.get('id')}: input {k!r} holds NaN or Inf")
+
+
+def check_calibration_schema(plugin, model, calibration: list[dict]) -> None:
+    """Every trajectory against the arch's declared input schema (ArchPlugin.calibration_schema): the field names
+    (none missing, none unexpected), each tensor's dtype and shape with its symbolic dims bound consistently, each
+    scalar's type and value. Runs before any pass, for every recipe (one that never calibrates would otherwise
+    record wrong-shaped data in the manifest). An arch without a schema gets one policy call per distinct signature
+    of field names, dtypes and shapes."""
+    schema = plugin.calibration_schema(model)
+    if schema is None:
+        _dry_run_signatures(plugin, model, calibration)
+        return
+    for t in calibration:
+        who = f"calibration trajectory {t.get('id')}"
+        missing = sorted(k for k, f in schema.items() if f.required and k not in t)
+        extra = sorted(set(t) - set(schema))
+        if missing or extra:
+            raise CalibrationError(f"{who}: fields missing {missing}, unexpected {extra} (the {plugin.name} schema: "
+                                   f"{', '.join(sorted(schema))})")
+        bound: dict[str, int] = {}
+        for key in sorted(schema, key=lambda k: (schema[k].kind != "tensor", k)):
+            if key not in t:
+                continue
+            f, v = schema[key], t[key]
+            if f.kind == "tensor":
+                _check_field_tensor(who, key, f, v, bound)
+            else:
+                tp = {"int": int, "str": str}[f.kind]
+                if not isinstance(v, tp) or isinstance(v, bool) or (f.value is not None and v != f.value):
+                    raise CalibrationError(f"{who}: field {key!r} is {v!r:.60}, expected {f.describe()}")
+
+
+def _check_field_tensor(who: str, key: str, f, v, bound: dict) -> None:
+    want = f"{f.dtype} of shape ({', '.join(map(str, f.shape))})"
+    if not isinstance(v, torch.Tensor):
+        raise CalibrationError(f"{who}: field {key!r} is a {type(v).__name__}, expected a tensor {want}")
+    if v.dtype != f.dtype or v.dim() != len(f.shape):
+        raise CalibrationError(f"{who}: field {key!r} is {v.dtype} of shape {tuple(v.shape)}, expected {want}")
+    for axis, (d, size) in enumerate(zip(f.shape, v.shape)):
+        if isinstance(d, int):
+            ok = size == d
+        else:                       # "P": any size >= 1; "k*4": 4 k with k >= 1; one value per symbol per trajectory
+            sym, _, mult = d.partition("*")
+            m = int(mult) if mult else 1
+            ok = size >= m and size % m == 0 and bound.setdefault(sym, size // m) == size // m
+        if not ok:
+            got = ", ".join(f"{s}={n}" for s, n in sorted(bound.items()))
+            raise CalibrationError(f"{who}: field {key!r} has shape {tuple(v.shape)}, expected "
+                                   f"({', '.join(map(str, f.shape))}) (dim {axis} is {size}"
+                                   + (f"; bound so far: {got}" if got else "") + ")")
+
+
+def _dry_run_signatures(plugin, model, calibration: list[dict]) -> None:
+    seen = set()
+    for t in calibration:
+        sig = tuple(sorted((k, (str(v.dtype), tuple(v.shape)) if isinstance(v, torch.Tensor) else type(v).__name__)
+                           for k, v in t.items() if k != "id"))
+        if sig in seen:
+            continue
+        seen.add(sig)
+        try:
+            with torch.no_grad():
+                plugin.policy(model, plugin.trajectory_obs(t))
+        except (KeyError, IndexError, TypeError, ValueError, RuntimeError) as exc:
+            raise CalibrationError(f"calibration trajectory {t.get('id')} cannot run through {plugin.name}.policy "
+                                   f"(missing keys or wrong shapes?): {type(exc).__name__}: {exc}") from None
 
 
 def check_data_roles(plugin, model, calibration: list[dict], seed: int) -> None:
@@ -168,46 +238,66 @@ def compile(arch: str = "fastwam", config: str | None = None, checkpoint: str | 
         raise QwcError(f"seed must be a non-negative integer, got {seed!r}")
     if block_inputs not in BLOCK_INPUTS:
         raise QwcError(f"block_inputs must be one of {', '.join(BLOCK_INPUTS)}, got {block_inputs!r}")
-    if not calib and (not isinstance(calib_size, int) or calib_size < 1):
+    if not calib and (not isinstance(calib_size, int) or isinstance(calib_size, bool) or calib_size < 1):
         raise CalibrationError(f"calib_size must be a positive number of trajectories, got {calib_size!r}")
+    if not calib and calib_size > MAX_CALIB_SIZE:
+        raise CalibrationError(f"calib_size {calib_size} is above {MAX_CALIB_SIZE} trajectories (pass a calibration "
+                               f"file with --calib for a larger set)")
     out = Path(out)
-    check_output(out, force)
+    config = config if checkpoint else (config or getattr(plugin, "default_config", "tiny"))
+    bundled = None if checkpoint else getattr(plugin, "bundled_checkpoint", lambda c: None)(config)
+    inputs = [p for p in (checkpoint, bundled, calib) if p]
+    # validated, locked (a concurrent compile to the same --out fails now) and recovered before any work
+    with claimed_output(out, force, inputs):
+        return _compile_into(out, force, inputs, plugin, reg, backend_obj, config, checkpoint, bundled, recipe,
+                             recipe_name, pipeline, passes, calib, calib_size, seed, progress)
+
+
+def _compile_into(out, force, inputs, plugin, reg, backend_obj, config, checkpoint, bundled, recipe, recipe_name,
+                  pipeline, passes, calib, calib_size, seed, progress) -> Artifact:
     if checkpoint:
         model = plugin.load(checkpoint, config)
         ckpt_id = {"path": str(checkpoint), "sha256": _checkpoint_sha(checkpoint)}
+    elif bundled:
+        model = plugin.load(bundled, config)
+        ckpt_id = {"path": f"bundled:{Path(bundled).name}", "sha256": _checkpoint_sha(bundled)}
     else:
-        config = config or getattr(plugin, "default_config", "tiny")
-        bundled = getattr(plugin, "bundled_checkpoint", lambda c: None)(config)
-        if bundled:
-            model = plugin.load(bundled, config)
-            ckpt_id = {"path": f"bundled:{Path(bundled).name}", "sha256": _checkpoint_sha(bundled)}
-        else:
-            model = plugin.build(config, seed=seed)
-            ckpt_id = {"path": None, "seeded_random_init": seed}
+        model = plugin.build(config, seed=seed)
+        ckpt_id = {"path": None, "seeded_random_init": seed}
     model.requires_grad_(False)
     if not pipeline and not recipe and default_recipe(reg, plugin, model.qwc_config) != recipe_name:
         recipe_name = default_recipe(reg, plugin, model.qwc_config)    # this config has no closed-loop benchmark
         passes = build_passes(reg, reg.recipe(recipe_name).pipeline)
-    calibration = _load_calibration(calib) if calib else plugin.calibration_set(model, calib_size, seed)
+    calibration = _load_calibration(calib) if calib else _drawn_calibration(plugin, model, calib_size, seed)
     check_calibration(calibration)
+    check_calibration_schema(plugin, model, calibration)
     check_data_roles(plugin, model, calibration, seed)
+    # every hook of the plugin contract, before any pass runs (on the user's data, if given: its errors name it)
+    require_contract(plugin, model, calibration, data_source=str(calib) if calib else None)
+    for p in passes:        # options that depend on the arch (e.g. a saliency source named by a loss term)
+        if callable(getattr(p, "check_arch", None)):
+            p.check_arch(plugin)
     state = init_state(plugin, model, recipe_name, [p.spec() for p in passes], calibration, seed, progress,
                        block_inputs=block_inputs, sequential=sequential)
     PassManager(passes).run(state)
+    if "activation_screen" in state.cache:   # calibration inputs that flush or overflow under the final plan
+        state.cache["activation_screen"].recheck()
     state.plan.descriptors = {**state.plan.descriptors, **descriptors(state.plan)}
     backend_obj.check(state.plan)
     tensors = lower(state)
+    check_weights(state.plan, state.weights, tensors)   # rows a format flushes to zero or that overflow
     files = {"plan.json": state.plan.to_json().encode(), "weights.safetensors": weights_bytes(tensors)}
     graphs, traced_on = lowered_graphs(plugin, state.plan, tensors)
     files.update(graphs)
-    manifest = {"arch": plugin.name, "config": model.qwc_config, "recipe": recipe_name,
+    manifest = {"arch": plugin.name, "arch_plugin": plugin_provenance(plugin.name, reg),   # checked on load
+                "config": model.qwc_config, "recipe": recipe_name,
                 "pipeline": state.plan.pipeline, "backend": backend_obj.name, "seed": seed, "checkpoint": ckpt_id,
                 "calibration": {"source": str(calib) if calib else f"{plugin.name}.calibration_set(n={calib_size}, "
                                 f"seed={seed})", "trajectories": len(calibration),
                                 "sha256": calibration_digest(calibration)},
                 "compilation": {"sequential": sequential, "block_inputs": block_inputs,
                                 "units": [u.name for u in state.units], "graphs_traced_on": traced_on}}
-    path = write_artifact(out, files, manifest, force=force)
+    path = write_artifact(out, files, manifest, force=force, inputs=inputs)
     return read_artifact(path)
 
 
@@ -237,14 +327,35 @@ def default_recipe(reg, plugin=None, config: str | None = None) -> str:
 
 
 def _checkpoint_sha(path) -> str:
+    """sha256 of a checkpoint file, or of a folder: every file under it (relative name and content digest, in name
+    order), so it covers every byte an arch's loader reads there (the loaders read nothing outside their folder).
+    A symlink that leaves the folder is refused: the digest would not name what it points at."""
+    import os
     p = Path(path)
-    if p.is_dir():
-        h = hashlib.sha256()
-        for f in sorted(q for q in p.rglob("*") if q.is_file()):
-            h.update(str(f.relative_to(p)).encode())
-            h.update(sha256_file(f).encode())
-        return h.hexdigest()
-    return sha256_file(p)
+    if not p.is_dir():
+        return sha256_file(p)
+    real = os.path.realpath(p)
+    found = []
+    for root, dirs, names in os.walk(p, followlinks=False):
+        for name in dirs + names:
+            q = Path(root) / name
+            if q.is_symlink() and os.path.commonpath([real, os.path.realpath(q)]) != real:
+                raise CheckpointError(f"checkpoint {p}: {q.relative_to(p)} is a symlink to {os.path.realpath(q)}, "
+                                      f"outside the checkpoint folder (refused: its digest would not cover it)")
+        found += [Path(root) / n for n in names if (Path(root) / n).is_file()]
+    h = hashlib.sha256()
+    for f in sorted(found):     # the order (and so the digest) of earlier qwc versions
+        h.update(str(f.relative_to(p)).encode())
+        h.update(sha256_file(f).encode())
+    return h.hexdigest()
+
+
+def _drawn_calibration(plugin, model, n: int, seed: int) -> list[dict]:
+    """The arch's own D_cal; a request it cannot serve (e.g. more trajectories than its seed pool) is named."""
+    try:
+        return plugin.calibration_set(model, n, seed)
+    except ValueError as exc:
+        raise CalibrationError(f"{plugin.name}.calibration_set(n={n}, seed={seed}) cannot be drawn: {exc}") from None
 
 
 def _load_calibration(path) -> list[dict]:
@@ -259,11 +370,29 @@ def _load_calibration(path) -> list[dict]:
     return data
 
 
-def load(path, backend: str = "emulator", **kwargs):
-    """Load an artifact (a directory or an Artifact) with ``backend``; returns the quantized model."""
+def load(path, backend: str = "emulator", strict: bool | None = None, **kwargs):
+    """Load an artifact (a directory or an Artifact) with ``backend``; returns a module with the FP model's call API.
+
+    The arch plugin that compiled it must be installed; if its package, version or model source changed since, a
+    PluginChangedWarning names what changed, and ``strict=True`` (default: the CLI's --strict) refuses instead."""
     art = path if isinstance(path, Artifact) else read_artifact(path)
+    arch_for_artifact(art.manifest, strict)
     be = registry().backend(backend)
+    _check_load_kwargs(be, kwargs)
     be.check(art.plan)   # an unsupported plan is a hard error naming the layer, whatever the backend's load does
     model = be.load(art, **kwargs)
     model.qwc_artifact = art
     return model
+
+
+def _check_load_kwargs(be, kwargs: dict) -> None:
+    """A keyword the backend's load does not take is an error naming it, never silently ignored."""
+    import inspect
+    params = inspect.signature(be.load).parameters
+    if any(p.kind is p.VAR_KEYWORD for p in params.values()):
+        return
+    bad = sorted(k for k in kwargs if k not in params or params[k].kind is inspect.Parameter.POSITIONAL_ONLY)
+    if bad:
+        takes = [n for n, p in params.items() if n != "artifact" and p.kind is not p.VAR_POSITIONAL]
+        raise QwcError(f"qwc.load: backend {be.name!r} takes no keyword argument(s) {', '.join(map(repr, bad))} "
+                       f"(it takes: {', '.join(takes) or 'none'})")

@@ -39,7 +39,7 @@ from tqdm.auto import tqdm
 
 from .errors import CalibrationError
 
-SOURCES = ("joint", "fusion", "video", "action", "activation")
+SOURCES = ("joint", "fusion", "activation")   # and one source per loss term, named as the plugin names it
 _STATS = ("gv2", "ga2", "gva", "joint")
 
 
@@ -49,7 +49,9 @@ class GradStats:
 
     ``traj[stat][fqn]`` is [N_traj, N_out] (stat in gv2, ga2, gva, joint: per-trajectory sums over tokens of
     g_v^2, g_a^2, g_v g_a and (lv g_v + la g_a)^2); ``sumsq[fqn]`` [N_traj, K] and ``tokens[fqn]`` [N_traj] give
-    Sigma. ``with_gradients`` is False for a forward-only collection (the activation-only source).
+    Sigma. ``with_gradients`` is False for a forward-only collection (the activation-only source). ``terms``: the
+    plugin's names of the two loss terms, in its ``loss_weights`` order (v = the first, a = the second; the paper's
+    video and action objectives), which are also the names of their saliency sources.
     """
     fqns: list[str]
     trajectories: list[int]
@@ -61,6 +63,7 @@ class GradStats:
     tokens: dict[str, torch.Tensor] = field(default_factory=dict)
     losses: list[dict[str, float]] = field(default_factory=list)
     out_features: dict[str, int] = field(default_factory=dict)
+    terms: tuple[str, str] = ("video", "action")
 
     @property
     def n(self) -> int:
@@ -81,8 +84,8 @@ class GradStats:
         lv, la = self.lambda_v, self.lambda_a
         if source == "activation":
             return torch.ones(self.n, self.out_features[fqn], dtype=torch.float64)
-        if source not in SOURCES:
-            raise ValueError(f"unknown saliency source {source!r} (known: {', '.join(SOURCES)})")
+        if source not in SOURCES and source not in self.terms:
+            raise ValueError(f"unknown saliency source {source!r} (known: {', '.join(SOURCES + self.terms)})")
         if not self.with_gradients:
             raise CalibrationError("these statistics were collected without gradients (activation-only source)")
         t = {k: v[fqn].double() for k, v in self.traj.items()}
@@ -90,7 +93,7 @@ class GradStats:
             return t["joint"]
         if source == "fusion":
             return lv * lv * t["gv2"] + la * la * t["ga2"]
-        if source == "video":
+        if source == self.terms[0]:
             return lv * lv * t["gv2"]
         return la * la * t["ga2"]
 
@@ -114,14 +117,13 @@ def collect(arch, model: torch.nn.Module, calibration: list[dict], fqns: list[st
     ``transform(fqn)`` returns the input transform of a Linear (or None); ``gradients=False`` is a forward-only pass
     (Sigma only) under ``torch.no_grad``.
     """
-    lw = getattr(arch, "loss_weights", None) or {}
-    if "video" not in lw or "action" not in lw:
-        raise CalibrationError(f"arch {arch.name!r}: loss_weights must give 'video' and 'action' weights, got {lw!r}")
-    lam_v, lam_a = float(lw["video"]), float(lw["action"])
+    terms = loss_terms(arch)
+    lam_v, lam_a = (float(arch.loss_weights[k]) for k in terms)
     ids = [int(t["id"]) for t in calibration]
     if not ids:
         raise CalibrationError("the calibration set is empty: no trajectory for the co-training gradients")
-    stats = GradStats(fqns=list(fqns), trajectories=ids, lambda_v=lam_v, lambda_a=lam_a, with_gradients=gradients)
+    stats = GradStats(fqns=list(fqns), trajectories=ids, lambda_v=lam_v, lambda_a=lam_a, with_gradients=gradients,
+                      terms=terms)
     mods = {f: model.get_submodule(f) for f in fqns}
     transforms = {f: (transform(f) if transform is not None else None) for f in fqns}
     n = len(ids)
@@ -164,8 +166,8 @@ def collect(arch, model: torch.nn.Module, calibration: list[dict], fqns: list[st
             gen = torch.Generator().manual_seed(seed * 1000003 + ids[i])
             with torch.set_grad_enabled(gradients):
                 losses = arch.loss(model, traj, generator=gen)
-            _check_losses(losses, lam_v, lam_a, ids[i])
-            stats.losses.append({k: float(losses[k].detach()) for k in ("video", "action", "total")})
+            _check_losses(losses, lam_v, lam_a, ids[i], terms)
+            stats.losses.append({k: float(losses[k].detach()) for k in (*terms, "total")})
             missing = [f for f in fqns if stats.tokens[f][i] == 0]
             if missing:
                 raise CalibrationError(f"{len(missing)} candidate Linears never ran in the training forward of "
@@ -183,16 +185,27 @@ def collect(arch, model: torch.nn.Module, calibration: list[dict], fqns: list[st
     return stats
 
 
-def _check_losses(losses, lam_v, lam_a, tid):
-    for k in ("video", "action", "total"):
+def loss_terms(arch) -> tuple[str, str]:
+    """The plugin's names of its two co-training loss terms: the keys of ``loss_weights``, in order (the paper's
+    video and action objectives, named by the plugin's own streams)."""
+    lw = getattr(arch, "loss_weights", None)
+    if not isinstance(lw, dict) or len(lw) != 2:
+        raise CalibrationError(f"arch {arch.name!r}: loss_weights must map the two co-training loss terms (named by "
+                               f"the arch's streams, e.g. video and action) to their training-time weights, got {lw!r}")
+    return tuple(str(k) for k in lw)
+
+
+def _check_losses(losses, lam_v, lam_a, tid, terms=("video", "action")):
+    tv, ta = terms
+    for k in (tv, ta, "total"):
         if k not in losses:
             raise CalibrationError(f"arch.loss returned no {k!r} term (got {sorted(losses)})")
         if not torch.isfinite(losses[k]).all():
             raise CalibrationError(f"the co-training loss term {k!r} is NaN or Inf on calibration trajectory {tid}")
-    tot, lv, la = (float(losses[k].detach()) for k in ("total", "video", "action"))
+    tot, lv, la = (float(losses[k].detach()) for k in ("total", tv, ta))
     if not math.isclose(tot, lam_v * lv + lam_a * la, rel_tol=1e-4, abs_tol=1e-6):
-        raise CalibrationError(f"arch.loss 'total' ({tot:.6g}) is not loss_weights['video']*video + "
-                               f"loss_weights['action']*action ({lam_v}*{lv:.6g} + {lam_a}*{la:.6g}) on trajectory "
+        raise CalibrationError(f"arch.loss 'total' ({tot:.6g}) is not loss_weights[{tv!r}]*{tv} + "
+                               f"loss_weights[{ta!r}]*{ta} ({lam_v}*{lv:.6g} + {lam_a}*{la:.6g}) on trajectory "
                                f"{tid}: the loss_weights are not the training-time weights the loss uses")
 
 
@@ -201,14 +214,15 @@ def _backward(stats: GradStats, captured, losses, i: int, tid: int, dtype) -> No
     outs = [captured[f][j] for f, j in order]
     if not outs:
         raise CalibrationError("no candidate Linear output joined the autograd graph of the co-training loss")
-    gv = torch.autograd.grad(losses["video"], outs, retain_graph=True, allow_unused=True)
-    ga = torch.autograd.grad(losses["action"], outs, retain_graph=False, allow_unused=True)
+    tv, ta = stats.terms
+    gv = torch.autograd.grad(losses[tv], outs, retain_graph=True, allow_unused=True)
+    ga = torch.autograd.grad(losses[ta], outs, retain_graph=False, allow_unused=True)
     lv, la = stats.lambda_v, stats.lambda_a
     for (f, _), y, a, b in zip(order, outs, gv, ga):
         nout = y.shape[-1]
         a = torch.zeros_like(y) if a is None else a
         b = torch.zeros_like(y) if b is None else b
-        for name, g in (("video", a), ("action", b)):
+        for name, g in ((tv, a), (ta, b)):
             if not torch.isfinite(g).all():
                 raise CalibrationError(f"NaN or Inf in the {name} output gradient of Linear {f} on calibration "
                                        f"trajectory {tid}")

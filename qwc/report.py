@@ -1,10 +1,12 @@
 """`qwc report DIR`: plots of the evidence in an artifact's plan (matplotlib, PNG files)."""
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
-from .artifact import read_artifact
+from .artifact import claimed_output, manifest_digest, read_artifact, sha256_file
 from .errors import QwcError
+from .outdir import REPORT, staging
 
 
 def _plt():
@@ -18,19 +20,33 @@ def _plt():
 
 
 def report(artifact_dir, out=None) -> list[Path]:
+    """Plot the plan's evidence into ``out`` (default ``<artifact>-report``): written to a temporary sibling and
+    renamed into place with ``qwc_report.json`` (the PNGs' sha256); an existing ``out`` is replaced only when it is
+    such a report or empty. Returns the PNG paths."""
     art = read_artifact(artifact_dir)
-    plan = art.plan
     out = Path(out) if out else Path(str(art.path).rstrip("/") + "-report")
-    out.mkdir(parents=True, exist_ok=True)
     plt = _plt()
-    written = []
+    with claimed_output(out, False, [art.path], kind=REPORT, replace_without_force=True):
+        with staging(out, REPORT) as (tmp, written):
+            names = _plot(art, plt, tmp, written)
+            man = {"format": REPORT.format, "artifact": str(art.path),
+                   "files": {n: sha256_file(tmp / n) for n in sorted(names)}}
+            man["manifest_sha256"] = manifest_digest(man)
+            written.add(REPORT.manifest)
+            (tmp / REPORT.manifest).write_text(json.dumps(man, indent=1, sort_keys=True) + "\n")
+    return [out / n for n in names]
+
+
+def _plot(art, plt, out: Path, written: set) -> list[str]:
+    plan = art.plan
+    names = []
 
     def save(fig, name):
-        p = out / name
+        written.add(name)
         fig.tight_layout()
-        fig.savefig(p, dpi=110)
+        fig.savefig(out / name, dpi=110)
         plt.close(fig)
-        written.append(p)
+        names.append(name)
 
     groups = [g for g in plan.groups.values() if "curves" in g.evidence.get("outliers", {})]
     if groups:
@@ -49,24 +65,29 @@ def report(artifact_dir, out=None) -> list[Path]:
         for a in (a1, a2):
             a.legend(fontsize=6)
         save(fig, "outlier_pooling.png")
-        # video x action Top-K IoU across depth (paired o groups)
-        vid, act = {}, {}
+        # Top-K mask IoU across depth between the two streams of cross-stream groups (Fast-WAM's paired o), the
+        # streams named as the plugin names them, in the order of the group declaration's members
+        by_stream: dict = {}
         for g in groups:
-            for key, chans in g.evidence["outliers"].get("context_masks", {}).items():
-                fqn = key.split("|")[0]
+            masks = g.evidence["outliers"].get("context_masks", {})
+            for fqn, mode in g.members:
+                if f"{fqn}|{mode}" not in masks:
+                    continue
                 depth = plan.layers[fqn].evidence.get("depth")
                 depth = depth if depth is not None else _depth(fqn)
-                (vid if plan.layers[fqn].stream == "video" else act)[depth] = set(chans)
-        if vid and act:
+                by_stream.setdefault(plan.layers[fqn].stream, {})[depth] = set(masks[f"{fqn}|{mode}"])
+        order = list(by_stream)
+        if len(order) == 2:
             import numpy as np
+            (s0, vid), (s1, act) = ((s, by_stream[s]) for s in order)
             dv, da = sorted(vid), sorted(act)
             mat = np.array([[len(vid[i] & act[j]) / max(len(vid[i] | act[j]), 1) for j in da] for i in dv])
             fig, ax = plt.subplots(figsize=(5, 4))
             im = ax.imshow(mat, vmin=0, vmax=1, cmap="viridis")
-            ax.set(xlabel="action self_attn.o depth", ylabel="video self_attn.o depth", title="Top-K mask IoU",
+            ax.set(xlabel=f"{s1} self_attn.o depth", ylabel=f"{s0} self_attn.o depth", title="Top-K mask IoU",
                    xticks=range(len(da)), yticks=range(len(dv)), xticklabels=da, yticklabels=dv)
             fig.colorbar(im)
-            save(fig, "outlier_iou_video_action.png")
+            save(fig, f"outlier_iou_{s0}_{s1}.png")
     scheds = [s for s in plan.schedules.values() if s.evidence]
     if scheds:
         fig, axes = plt.subplots(1, len(scheds), figsize=(5.5 * len(scheds), 4), squeeze=False)
@@ -89,9 +110,9 @@ def report(artifact_dir, out=None) -> list[Path]:
                color=["tab:red" if plan.layers[f].w_format != "nvfp4" else "tab:blue" for f, _ in benefit])
         ax.set(yscale="log", xlabel="candidate Linear", ylabel="benefit B_L", title="weight-bit allocation (red: W8)")
         save(fig, "allocation.png")
-    if not written:
+    if not names:
         raise QwcError(f"{art.path}: the plan holds no diagnostics to plot (recipe {plan.recipe})")
-    return written
+    return names
 
 
 def _depth(fqn: str):

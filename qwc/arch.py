@@ -144,6 +144,12 @@ class ArchPlugin:
         model.qwc_config = config
         return model.eval()
 
+    def activation_bytes(self, model: nn.Module, trajectory: dict) -> int | None:
+        """Bytes one policy call on ``trajectory`` holds at its peak (state kept across network calls, such as K/V,
+        plus the largest block's transients); shapes only, ``model`` may be on the meta device. None: not declared
+        (qwc.memory's estimate then counts no activations)."""
+        return None
+
     def load(self, path: str, config: str | None = None) -> nn.Module:
         """Load a checkpoint in the released layout with strict key, shape and dtype checks."""
         raise NotImplementedError

@@ -41,9 +41,25 @@ def load_into(module: nn.Module, state: dict[str, torch.Tensor], where: str) -> 
     module.load_state_dict({k: v.to(expected[k].dtype) for k, v in state.items()}, strict=True)
 
 
+def assign_into(module: nn.Module, state: dict[str, torch.Tensor], where: str, dtype: torch.dtype | None = None) -> None:
+    """Strictly check ``state`` against ``module`` (which may live on the meta device) and make its tensors the module's
+    own (``load_state_dict(assign=True)``): nothing is initialised or copied; memory-mapped tensors stay mapped. The
+    stored dtype is kept unless ``dtype`` is given (then each tensor is cast on its own). Every floating tensor must
+    be finite (checked tensor by tensor, no fp32 copy of the model)."""
+    expected = module.state_dict()
+    check_state_dict(expected, state, where)
+    for k, v in state.items():
+        if not torch.isfinite(v).all():
+            raise CheckpointError(f"{where}: tensor {k} holds NaN or Inf")
+    if dtype is not None:
+        state = {k: v.to(dtype) if v.is_floating_point() else v for k, v in state.items()}
+    module.load_state_dict(state, strict=True, assign=True)
+
+
 def verify_zip_crcs(path, where: str, error: type[Exception] = CheckpointError) -> None:
     """torch.save files are zip archives whose records carry CRC-32s that torch.load never checks: verify them, so a
-    flipped byte anywhere in the pickle or the tensor data is an error instead of silently different values."""
+    flipped byte anywhere in the pickle or the tensor data is an error instead of silently different values.
+    ZipFile.testzip reads each record in 1 MiB chunks: the whole file is read once, in bounded memory."""
     import zipfile
     try:
         if not zipfile.is_zipfile(path):

@@ -15,6 +15,7 @@ data-dependent control flow, static shapes from the config).
 from __future__ import annotations
 
 import math
+from contextlib import nullcontext as _nullcontext
 from dataclasses import dataclass
 
 import torch
@@ -205,6 +206,16 @@ class FastWAM(nn.Module):
         self.cfg = cfg
         self.mot = MoT(cfg)
         self.proprio_encoder = nn.Linear(cfg.proprio_dim, cfg.text_dim)
+        self.init_buffers(None)
+
+    def init_buffers(self, device) -> None:
+        """(Re)compute the non-persistent buffers (rope tables, training mask) on ``device`` (None: the current
+        default device), e.g. after the weights of a meta-built model were assigned from a checkpoint."""
+        with torch.device(device) if device is not None else _nullcontext():
+            self._init_buffers()
+
+    def _init_buffers(self) -> None:
+        cfg = self.cfg
         ph, pw = cfg.latent_h // cfg.patch[1], cfg.latent_w // cfg.patch[2]
         f, r, c = torch.meshgrid(torch.arange(cfg.latent_frames), torch.arange(ph), torch.arange(pw), indexing="ij")
         vpos = torch.stack([f, r, c], dim=-1).reshape(-1, 3).float()

@@ -6,7 +6,7 @@ import pickle
 import torch
 
 from qwc.arch import ArchPlugin, GroupDecl, LinearSpec, ModeSpec
-from qwc.checkpoint import load_into, verify_zip_crcs
+from qwc.checkpoint import assign_into, verify_zip_crcs
 from qwc.errors import CheckpointError
 from qwc.plugins import hookimpl
 from qwc.runtime import step_context
@@ -15,6 +15,8 @@ from .model import FastWAM, FastWAMConfig
 
 CONFIGS = {
     "full": FastWAMConfig(),
+    # the full widths with 4 blocks per expert: the full model's code paths and per-Linear sizes at ~0.8B params
+    "mid": FastWAMConfig(num_layers=4),
     "tiny": FastWAMConfig(video_dim=128, action_hidden=64, num_heads=4, head_dim=32, num_layers=2, video_ffn=256,
                           action_ffn=128, text_dim=64, text_len=8, latent_channels=48, latent_frames=3, latent_h=16,
                           latent_w=16, action_size=2, proprio_dim=4, chunk=16),
@@ -54,11 +56,15 @@ class FastWAMPlugin(ArchPlugin):
         torch.save({"mot": model.mot.state_dict(), "proprio_encoder": model.proprio_encoder.state_dict(),
                     "step": 0, "torch_dtype": "float32", "qwc_config": getattr(model, "qwc_config", None)}, path)
 
-    def load(self, path, config=None):
+    def load(self, path, config=None, dtype=None):
+        """The ``.pt`` layout {"mot": ..., "proprio_encoder": ...}: CRCs verified (streaming), then memory-mapped
+        (``torch.load(mmap=True, weights_only=True)``), checked strictly and assigned into a model built on the meta
+        device: no weight is initialised or copied, the stored dtype is kept (the release is bf16) unless ``dtype``
+        asks for another."""
         where = f"Fast-WAM checkpoint {path}"
         verify_zip_crcs(path, where)
         try:
-            ckpt = torch.load(path, map_location="cpu", weights_only=True)
+            ckpt = torch.load(path, map_location="cpu", weights_only=True, mmap=True)
         except pickle.UnpicklingError as exc:
             raise CheckpointError(f"{where}: refused by weights_only loading (it needs arbitrary code to unpickle): "
                                   f"{(str(exc).splitlines() or [''])[0]}") from None
@@ -73,11 +79,11 @@ class FastWAMPlugin(ArchPlugin):
             raise CheckpointError(f"{where}: top-level keys missing {missing}, unexpected {extra}")
         config = config or ckpt.get("qwc_config") or self.default_config
         model = self.build(config, device="meta")
-        model = model.to_empty(device="cpu")
-        model.__init__(model.cfg)  # re-create the non-persistent buffers (rope tables, mask) on the CPU
+        assign_into(model.mot, ckpt["mot"], f"{where} ['mot'] (config {config!r})", dtype)
+        assign_into(model.proprio_encoder, ckpt["proprio_encoder"], f"{where} ['proprio_encoder'] (config {config!r})",
+                    dtype)
+        model.init_buffers("cpu")   # the non-persistent rope tables and mask, computed, not loaded
         model.qwc_config = config
-        load_into(model.mot, ckpt["mot"], f"{where} ['mot'] (config {config!r})")
-        load_into(model.proprio_encoder, ckpt["proprio_encoder"], f"{where} ['proprio_encoder'] (config {config!r})")
         return model.eval()
 
     # --- structure -----------------------------------------------------------------------------------------------

@@ -5,10 +5,10 @@
 (``{"metadata": {"total_size": ...}, "weight_map": {key: shard}}``); keys are the top-level names
 (``blocks.{i}.attn1.to_q.weight``). ``load`` accepts the root or the transformer folder itself.
 
-Loading never holds the model twice: the model is built on the meta device, materialised with ``to_empty``, every
-shard header is checked first (missing / unexpected / mis-shaped / wrong-dtype keys through qwc.checkpoint, keys in
-two shards, keys not where the index says, missing shards), then tensors are copied one at a time from the memory-mapped
-shards. A truncated or corrupt file is a CheckpointError naming it.
+Loading never holds the model twice: the model is built on the meta device, every shard header is checked first
+(missing / unexpected / mis-shaped / wrong-dtype keys through qwc.checkpoint, keys in two shards, keys not where the
+index says, missing shards), then the memory-mapped shard tensors are assigned to the model one at a time, in their
+stored dtype. A truncated or corrupt file is a CheckpointError naming it.
 """
 from __future__ import annotations
 
@@ -191,10 +191,12 @@ def _shard_files(tdir: str) -> tuple[list[str], dict[str, str] | None]:
     raise CheckpointError(f"LingBot-VA checkpoint {tdir}: neither {SINGLE} nor {INDEX}")
 
 
-def load(path: str, config: str | None = None, plugin=None, dtype: torch.dtype = torch.float32, device="cpu"):
-    """Load ``path`` (root or transformer folder) into a fresh model of ``config`` (default: the one config.json
-    matches; a checkpoint saved by qwc names it in config.json's ``qwc_config``), materialised in ``dtype`` on
-    ``device`` (stored tensors are cast). Strict: every mismatch is a CheckpointError naming the key or file."""
+def load(path: str, config: str | None = None, plugin=None, dtype: torch.dtype | None = None, device="cpu"):
+    """Load ``path`` (root or transformer folder) into a model of ``config`` (default: the one config.json matches; a
+    checkpoint saved by qwc names it in config.json's ``qwc_config``) built on the meta device. On the CPU the
+    memory-mapped shard tensors become the model's parameters (copy-on-write: nothing is initialised or copied);
+    the stored dtype is kept (the release is bf16) unless ``dtype`` is given; another ``device`` gets a copy per
+    tensor. Strict: every mismatch is a CheckpointError naming the key or file."""
     if plugin is None:
         from .plugin import LingBotVAPlugin
         plugin = LingBotVAPlugin()
@@ -227,12 +229,8 @@ def load(path: str, config: str | None = None, plugin=None, dtype: torch.dtype =
     expected = model.state_dict()
     check_state_dict(expected, got, f"{where} (config {config!r})")
 
-    # 2. data, shard by shard, one tensor at a time into the materialised model
-    model = model.to(dtype).to_empty(device=device)   # meta -> dtype is free; one allocation of the weights
-    model.init_buffers(device)
-    model.qwc_config = config
-    params = dict(model.named_parameters())
-    params.update(dict(model.named_buffers()))
+    # 2. data, shard by shard, one tensor at a time: memory-mapped (copy-on-write) tensors become the model's own
+    state = {}
     for name in files:
         fpath = os.path.join(tdir, name)
         f = _open(fpath)
@@ -244,7 +242,10 @@ def load(path: str, config: str | None = None, plugin=None, dtype: torch.dtype =
                                       f"corrupt?): {type(exc).__name__}: {exc}") from None
             if not torch.isfinite(t).all():
                 raise CheckpointError(f"{where}: tensor {k} (shard {name}) holds NaN or Inf")
-            with torch.no_grad():
-                params[k].copy_(t)
-            del t
+            if (dtype is not None and t.dtype != dtype and t.is_floating_point()) or torch.device(device).type != "cpu":
+                t = t.to(device=device, dtype=dtype if dtype is not None and t.is_floating_point() else t.dtype)
+            state[k] = t
+    model.load_state_dict(state, strict=True, assign=True)
+    model.init_buffers(device)
+    model.qwc_config = config
     return model.eval()

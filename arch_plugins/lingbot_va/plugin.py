@@ -214,8 +214,21 @@ class LingBotVAPlugin(ArchPlugin):
     def save(self, model, path, max_shard_bytes=None):
         ckpt.save(model, path, max_shard_bytes=max_shard_bytes)
 
-    def load(self, path, config=None, dtype=torch.float32, device="cpu"):
+    def load(self, path, config=None, dtype=None, device="cpu"):
         return ckpt.load(path, config=config, plugin=self, dtype=dtype, device=device)
+
+    def activation_bytes(self, model, trajectory):
+        """The K/V slot pool of the rollout (batch doubled under CFG, the model's dtype) plus one block's transients
+        (qwc.memory.block_transient_bytes) on the largest call against a full pool, fp32."""
+        from qwc.memory import block_transient_bytes, tensor_bytes
+        cfg = model.cfg
+        b = int(trajectory["video"].shape[0]) * (2 if cfg.use_cfg else 1)
+        dtype = next(model.parameters()).dtype
+        cache = KVCache.empty(cfg, b, device="meta", dtype=dtype)
+        q = max(cfg.video_tokens, cfg.action_tokens, cfg.chunk_tokens)
+        dim = cfg.num_heads * cfg.head_dim
+        return tensor_bytes((cache.k, cache.v)) + block_transient_bytes(
+            b, q, max(cfg.cache_capacity + q, cfg.text_len), dim, dim, cfg.ffn_dim, cfg.num_heads)
 
     # --- structure -----------------------------------------------------------------------------------------------
     def modes(self, model):

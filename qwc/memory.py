@@ -1,0 +1,273 @@
+"""Up-front memory check of a compile: what it needs against what the chosen device has, before anything large is
+allocated; and the same message for an allocation that fails anyway.
+
+Available on the CPU = the smallest of
+  - MemAvailable of /proc/meminfo (what the kernel can hand out without swapping),
+  - the address space left under RLIMIT_AS (``ulimit -v``): the soft limit minus this process's VmSize,
+  - the cgroup's memory.max minus memory.current (v2; v1: memory.limit_in_bytes minus memory.usage_in_bytes),
+    for this process's cgroup and each of its ancestors;
+on CUDA the free memory torch.cuda.mem_get_info reports for the device (the host part of a CUDA compile is checked
+against the CPU's availability).
+
+Needed (``estimate_compile``; every term is bytes, listed in the error message and in ``MemoryEstimate.parts``):
+  model          the model's parameters and buffers in their storage dtype (the checkpoint's, fp32 for random init)
+  working        the transformed weights the passes work on: fp32 copies of the candidate Linears that are
+                 resident at once (all of them, or the largest block's when ``resident="block"``)
+  hessians       for a pipeline with GPTQ: K x K float64 per resident candidate Linear, plus the calibration hook's
+                 two K x K float64 transients (x^T x and the running sum's update) of the widest input
+  lowered        the artifact's packed tensors, held twice (the tensors and their serialised safetensors bytes):
+                 2 x (candidate params x (4.5 bits + 4 bytes per bias row) + 2 bytes per bypass param)
+  activations    the arch plugin's ``activation_bytes(model, trajectory)`` for the first calibration trajectory (the
+                 state a policy call keeps across its network calls, e.g. K/V, plus the largest block's transients),
+                 x 2 for the calibration hooks' fp32 / float64 copies of each Linear input; 0 for a plugin that does
+                 not declare it
+  calibration    the calibration set's tensors
+The estimate is a lower bound of the peak of the code as it is (python, torch and allocator overheads are not in it);
+benchmarks/bench_compile.py prints it next to the measured peak RSS.
+"""
+from __future__ import annotations
+
+import os
+import resource
+from dataclasses import dataclass, field
+
+import torch
+
+from .errors import QwcError
+
+GIB = 1024 ** 3
+
+
+class MemoryBudgetError(QwcError):
+    """A compile that needs more memory than the device (or the process's limits) can give."""
+
+
+def gib(n: float) -> str:
+    return f"{n / GIB:.2f} GiB"
+
+
+# --- what is available ------------------------------------------------------------------------------------------
+
+def _meminfo(key: str) -> int | None:
+    try:
+        with open("/proc/meminfo") as f:
+            for line in f:
+                if line.startswith(key + ":"):
+                    return int(line.split()[1]) * 1024
+    except OSError:
+        pass
+    return None
+
+
+def _proc_status(key: str) -> int | None:
+    try:
+        with open("/proc/self/status") as f:
+            for line in f:
+                if line.startswith(key + ":"):
+                    return int(line.split()[1]) * 1024
+    except OSError:
+        pass
+    return None
+
+
+def _read_int(path: str) -> int | None:
+    try:
+        with open(path) as f:
+            s = f.read().strip()
+    except OSError:
+        return None
+    if not s or s == "max":
+        return None
+    try:
+        return int(s)
+    except ValueError:
+        return None
+
+
+def _cgroup_room(root: str = "/sys/fs/cgroup", proc_cgroup: str = "/proc/self/cgroup") -> tuple[int, str] | None:
+    """(bytes left, where) under the tightest cgroup memory limit of this process, or None without a limit."""
+    try:
+        with open(proc_cgroup) as f:
+            lines = f.read().splitlines()
+    except OSError:
+        return None
+    best = None
+    for line in lines:
+        parts = line.split(":", 2)
+        if len(parts) != 3:
+            continue
+        _, controllers, path = parts
+        if controllers == "":       # cgroup v2: check the group and every ancestor
+            rel = path.strip("/")
+            chain = [rel]
+            while rel:
+                rel = os.path.dirname(rel)
+                chain.append(rel)
+            for c in chain:
+                d = os.path.join(root, c)
+                lim, cur = _read_int(os.path.join(d, "memory.max")), _read_int(os.path.join(d, "memory.current"))
+                if lim is not None:
+                    room = lim - (cur or 0)
+                    if best is None or room < best[0]:
+                        best = (room, f"cgroup {d}/memory.max {gib(lim)}, {gib(cur or 0)} in use")
+        elif "memory" in controllers.split(","):   # cgroup v1
+            for d in (os.path.join(root, "memory", path.strip("/")), os.path.join(root, "memory")):
+                lim = _read_int(os.path.join(d, "memory.limit_in_bytes"))
+                cur = _read_int(os.path.join(d, "memory.usage_in_bytes"))
+                if lim is not None and lim < 1 << 60:     # v1 writes a huge number for "no limit"
+                    room = lim - (cur or 0)
+                    if best is None or room < best[0]:
+                        best = (room, f"cgroup {d}/memory.limit_in_bytes {gib(lim)}, {gib(cur or 0)} in use")
+                    break
+    return best
+
+
+def host_available() -> tuple[int, list[str]]:
+    """(bytes this process can still allocate on the host, the limits that were considered)."""
+    limits: list[tuple[int, str]] = []
+    avail = _meminfo("MemAvailable")
+    if avail is not None:
+        limits.append((avail, f"MemAvailable {gib(avail)}"))
+    soft, _ = resource.getrlimit(resource.RLIMIT_AS)
+    if soft != resource.RLIM_INFINITY:
+        used = _proc_status("VmSize") or 0
+        limits.append((soft - used, f"RLIMIT_AS {gib(soft)} with {gib(used)} of address space in use"))
+    cg = _cgroup_room()
+    if cg is not None:
+        limits.append(cg)
+    if not limits:
+        raise MemoryBudgetError("cannot tell how much host memory is available (no /proc/meminfo, no limits)")
+    return max(0, min(b for b, _ in limits)), [w for _, w in limits]
+
+
+def available(device: str | torch.device) -> tuple[int, list[str]]:
+    """(bytes available on ``device``, the limits considered, for the message)."""
+    dev = torch.device(device)
+    if dev.type == "cpu":
+        return host_available()
+    if dev.type == "cuda":
+        free, total = torch.cuda.mem_get_info(dev)
+        return int(free), [f"torch.cuda.mem_get_info: {gib(free)} free of {gib(total)}"]
+    raise MemoryBudgetError(f"no memory check for device type {dev.type!r}")
+
+
+# --- what is needed ---------------------------------------------------------------------------------------------
+
+@dataclass
+class MemoryEstimate:
+    device: str
+    parts: dict[str, int] = field(default_factory=dict)          # on ``device``
+    host_parts: dict[str, int] = field(default_factory=dict)     # on the host, when ``device`` is not the CPU
+
+    @property
+    def total(self) -> int:
+        return sum(self.parts.values())
+
+    @property
+    def host_total(self) -> int:
+        return sum(self.host_parts.values())
+
+    def describe(self, parts: dict[str, int]) -> str:
+        return " + ".join(f"{k} {gib(v)}" for k, v in parts.items() if v)
+
+    def as_json(self) -> dict:
+        return {"device": self.device, "parts": dict(self.parts), "host_parts": dict(self.host_parts),
+                "total": self.total, "host_total": self.host_total}
+
+
+def tensor_bytes(tensors) -> int:
+    return sum(t.numel() * t.element_size() for t in tensors)
+
+
+def model_bytes(model: torch.nn.Module, dtype: torch.dtype | None = None) -> int:
+    """Parameters and buffers, in ``dtype`` for the floating ones where given (a meta model prices a load)."""
+    n = 0
+    for t in list(model.parameters()) + list(model.buffers()):
+        size = torch.empty((), dtype=dtype).element_size() if dtype is not None and t.is_floating_point() \
+            else t.element_size()
+        n += t.numel() * size
+    return n
+
+
+def calibration_bytes(calibration: list[dict]) -> int:
+    return sum(tensor_bytes(v for v in t.values() if isinstance(v, torch.Tensor)) for t in calibration)
+
+
+def estimate_compile(arch, meta_model: torch.nn.Module, passes, calibration: list[dict], device="cpu",
+                     storage_dtype: torch.dtype | None = None, resident: str = "all") -> MemoryEstimate:
+    """The bytes a compile of ``meta_model`` (built on the meta device) with ``passes`` needs on ``device``; see the
+    module docstring for the formula. ``resident``: "all" (every candidate Linear's working copy at once) or "block"
+    (the largest block's, for a block-sequential pipeline)."""
+    if resident not in ("all", "block"):
+        raise ValueError(f"resident must be 'all' or 'block', got {resident!r}")
+    specs = arch.candidate_linears(meta_model)
+    if resident == "block":
+        by_block: dict[tuple, list] = {}
+        for s in specs:
+            by_block.setdefault((s.stream, s.block), []).append(s)
+        work = max(by_block.values(), key=lambda ss: sum(s.in_features * s.out_features for s in ss))
+    else:
+        work = specs
+    cand = sum(s.in_features * s.out_features for s in specs)
+    names = {s.fqn for s in specs}
+    bypass = sum(m.weight.numel() for n, m in meta_model.named_modules()
+                 if isinstance(m, torch.nn.Linear) and n not in names)
+    rows = sum(s.out_features for s in specs)
+    gptq = any(getattr(p, "name", "") == "gptq" for p in passes)
+    widest = max(s.in_features for s in specs)
+    parts = {
+        "model": model_bytes(meta_model, storage_dtype),
+        "working": 4 * sum(s.in_features * s.out_features + s.out_features for s in work),
+        "hessians": 8 * (sum(s.in_features ** 2 for s in work) + 2 * widest ** 2) if gptq else 0,
+        "lowered": 2 * int(cand * 4.5 / 8 + 4 * rows + 2 * bypass),
+        "activations": 2 * int(arch.activation_bytes(meta_model, calibration[0]) or 0),
+        "calibration": calibration_bytes(calibration),
+    }
+    dev = torch.device(device)
+    if dev.type == "cpu":
+        return MemoryEstimate(str(dev), parts)
+    host = {"model": parts.pop("model"), "calibration": parts["calibration"], "lowered": parts.pop("lowered")}
+    return MemoryEstimate(str(dev), parts, host)
+
+
+def check_fits(est: MemoryEstimate, what: str) -> None:
+    """Raise MemoryBudgetError when ``est`` does not fit its device (and the host, for a CUDA compile)."""
+    checks = [(est.device, est.total, est.parts)]
+    if est.host_parts:
+        checks.append(("cpu", est.host_total, est.host_parts))
+    for device, need, parts in checks:
+        have, limits = available(device)
+        if need > have:
+            raise MemoryBudgetError(f"{what} needs {gib(need)}, {gib(have)} available on {device} "
+                                    f"({'; '.join(limits)}); needed: {est.describe(parts)}")
+
+
+# --- an allocation that fails anyway ----------------------------------------------------------------------------
+
+_ALLOC_MARKERS = ("out of memory", "DefaultCPUAllocator", "can't allocate memory", "Cannot allocate memory",
+                  "CUDA error: out of memory", "not enough memory")
+
+
+def is_allocation_failure(exc: BaseException) -> bool:
+    if isinstance(exc, MemoryError) or exc.__class__.__name__ == "OutOfMemoryError":
+        return True
+    return isinstance(exc, RuntimeError) and any(m in str(exc) for m in _ALLOC_MARKERS)
+
+
+def allocation_failure_message(exc: BaseException, device: str | torch.device = "cpu") -> str:
+    """The one-line report of an allocation failure: what failed and what the device has now."""
+    first = (str(exc).strip().splitlines() or [type(exc).__name__])[0]
+    try:
+        have, limits = available(device)
+        now = f"{gib(have)} available on {torch.device(device)} now ({'; '.join(limits)})"
+    except QwcError as e:
+        now = str(e)
+    return f"out of memory: {type(exc).__name__}: {first[:300]}; {now}"
+
+
+def block_transient_bytes(batch: int, q_tokens: int, k_tokens: int, dim: int, attn_dim: int, ffn: int,
+                          heads: int, itemsize: int = 4) -> int:
+    """A transformer block's live intermediates on ``q_tokens`` queries against ``k_tokens`` keys: the FFN hidden and
+    its activation (2 F), the six modulation tensors and their sum (12 D), q / k / v and their rotated copies (6 A)
+    per token, and the attention scores (H Lq Lk)."""
+    return itemsize * batch * (q_tokens * (2 * ffn + 12 * dim + 6 * attn_dim) + heads * q_tokens * k_tokens)

@@ -12,7 +12,7 @@ def _cmd_compile(a) -> int:
     from .compiler import compile
     art = compile(arch=a.arch, config=a.config, checkpoint=a.checkpoint, recipe=a.recipe, calib=a.calib,
                   backend=a.backend, out=a.out, seed=a.seed, force=a.force, progress=not a.quiet,
-                  calib_size=a.calib_size, pipeline=a.pipeline)
+                  calib_size=a.calib_size, pipeline=a.pipeline, threads=a.threads)
     d = art.plan.descriptors
     print(f"wrote {art.path}: {art.manifest['arch']}/{art.manifest['config']} recipe {art.manifest['recipe']} "
           f"({d['linears']} Linears, {d['avg_weight_bits_by_count']:.2f} avg weight bits, "
@@ -88,6 +88,8 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--calib", default=None, help="calibration set (.pt list of trajectories); default: the arch's")
     c.add_argument("--calib-size", type=int, default=32)
     c.add_argument("--backend", default="emulator")
+    c.add_argument("--threads", type=int, default=None,
+                   help="torch threads for the compile (default: idle physical cores, 1 to 4; see qwc/threads.py)")
     c.add_argument("--out", default="qwc-out")
     c.add_argument("--seed", type=int, default=42, help="protocol seed: draws D_cal, seeds random init and bootstraps")
     c.add_argument("--force", action="store_true", help="replace an existing output directory")
@@ -128,6 +130,13 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("qwc: interrupted", file=sys.stderr)
         return 130
+    except (MemoryError, RuntimeError) as exc:   # torch.OutOfMemoryError is a RuntimeError
+        from .memory import allocation_failure_message, is_allocation_failure
+        if not is_allocation_failure(exc):
+            raise
+        print(f"qwc: error: {allocation_failure_message(exc, getattr(args, 'device', None) or 'cpu')}",
+              file=sys.stderr)
+        return 2
 
 
 if __name__ == "__main__":

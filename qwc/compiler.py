@@ -12,6 +12,8 @@ from .artifact import Artifact, check_output, read_artifact, sha256_file, weight
 from .errors import CalibrationError, QwcError
 from .graph import graph_text, trace_mode
 from .lowering import lower
+from .memory import check_compile, check_random_init
+from .threads import check_threads, default_threads, torch_threads
 from .pipeline import CompileState, LayerWeights, PassManager, build_passes
 from .plan import GroupPlan, LayerPlan, QuantPlan, StreamSchedule
 from .plugins import registry
@@ -143,8 +145,17 @@ def descriptors(plan: QuantPlan) -> dict:
 def compile(arch: str = "fastwam", config: str | None = None, checkpoint: str | None = None,
             recipe: str | None = None, calib: str | None = None, backend: str = "emulator",
             out: str | Path = "qwc-out", seed: int = 42, force: bool = False, progress: bool = True,
-            calib_size: int = DEFAULT_CALIB_SIZE, pipeline: str | None = None) -> Artifact:
-    """Compile a WAM to an artifact directory and return it (the same object `qwc compile` writes)."""
+            calib_size: int = DEFAULT_CALIB_SIZE, pipeline: str | None = None, threads: int | None = None) -> Artifact:
+    """Compile a WAM to an artifact directory and return it (the same object `qwc compile` writes). ``threads``:
+    torch's intra-op threads for the compile (default qwc.threads.default_threads()), recorded in the manifest."""
+    n = default_threads() if threads is None else check_threads(threads)
+    with torch_threads(n):
+        return _compile(arch, config, checkpoint, recipe, calib, backend, out, seed, force, progress, calib_size,
+                        pipeline, n)
+
+
+def _compile(arch, config, checkpoint, recipe, calib, backend, out, seed, force, progress, calib_size, pipeline,
+             threads) -> Artifact:
     reg = registry()
     plugin = reg.arch(arch)
     backend_obj = reg.backend(backend)
@@ -170,8 +181,11 @@ def compile(arch: str = "fastwam", config: str | None = None, checkpoint: str | 
             model = plugin.load(bundled, config)
             ckpt_id = {"path": f"bundled:{Path(bundled).name}", "sha256": _checkpoint_sha(bundled)}
         else:
+            check_random_init(plugin.build(config, device="meta"), "cpu",
+                              f"random initialisation of {plugin.name}/{config} (no checkpoint)")
             model = plugin.build(config, seed=seed)
             ckpt_id = {"path": None, "seeded_random_init": seed}
+    model = compute_dtype(model, plugin)
     model.requires_grad_(False)
     if not pipeline and not recipe and default_recipe(reg, plugin, model.qwc_config) != recipe_name:
         recipe_name = default_recipe(reg, plugin, model.qwc_config)    # this config has no closed-loop benchmark
@@ -179,6 +193,8 @@ def compile(arch: str = "fastwam", config: str | None = None, checkpoint: str | 
     calibration = _load_calibration(calib) if calib else plugin.calibration_set(model, calib_size, seed)
     check_calibration(calibration)
     check_data_roles(plugin, model, calibration, seed)
+    estimate = check_compile(plugin, model, passes, calibration, "cpu",
+                             f"compiling {plugin.name}/{model.qwc_config} with {recipe_name}")
     state = init_state(plugin, model, recipe_name, [p.spec() for p in passes], calibration, seed, progress)
     PassManager(passes).run(state)
     state.plan.descriptors = {**state.plan.descriptors, **descriptors(state.plan)}
@@ -190,9 +206,19 @@ def compile(arch: str = "fastwam", config: str | None = None, checkpoint: str | 
                 "pipeline": state.plan.pipeline, "backend": backend_obj.name, "seed": seed, "checkpoint": ckpt_id,
                 "calibration": {"source": str(calib) if calib else f"{plugin.name}.calibration_set(n={calib_size}, "
                                 f"seed={seed})", "trajectories": len(calibration),
-                                "sha256": calibration_digest(calibration)}}
+                                "sha256": calibration_digest(calibration)},
+                "threads": threads, "memory_estimate": estimate.as_json()}
     path = write_artifact(out, files, manifest, force=force)
     return read_artifact(path)
+
+
+def compute_dtype(model, plugin):
+    """The passes run the model in fp32 (their inputs are fp32): a checkpoint loaded in another dtype (the released
+    bf16) is cast tensor by tensor, after checking that the fp32 copy fits."""
+    if all(t.dtype == torch.float32 for t in model.parameters()):
+        return model
+    check_random_init(model, "cpu", f"the fp32 copy of {plugin.name}/{model.qwc_config} the passes run on")
+    return model.float()
 
 
 def lowered_graphs(plugin, plan: QuantPlan, tensors: dict) -> dict[str, bytes]:

@@ -18,9 +18,9 @@ Needed (``estimate_compile``; every term is bytes, listed in the error message a
   lowered        the artifact's packed tensors, held twice (the tensors and their serialised safetensors bytes):
                  2 x (candidate params x (4.5 bits + 4 bytes per bias row) + 2 bytes per bypass param)
   activations    the arch plugin's ``activation_bytes(model, trajectory)`` for the first calibration trajectory (the
-                 state a policy call keeps across its network calls, e.g. K/V, plus the largest block's transients),
-                 x 2 for the calibration hooks' fp32 / float64 copies of each Linear input; 0 for a plugin that does
-                 not declare it
+                 state a policy call keeps across its network calls, e.g. K/V, plus the largest block's transients
+                 with the calibration hooks' copies, qwc.memory.block_transient_bytes); 0 for a plugin that does not
+                 declare it
   calibration    the calibration set's tensors
 The estimate is a lower bound of the peak of the code as it is (python, torch and allocator overheads are not in it);
 benchmarks/bench_compile.py prints it next to the measured peak RSS.
@@ -180,13 +180,10 @@ def tensor_bytes(tensors) -> int:
 
 
 def model_bytes(model: torch.nn.Module, dtype: torch.dtype | None = None) -> int:
-    """Parameters and buffers, in ``dtype`` for the floating ones where given (a meta model prices a load)."""
-    n = 0
-    for t in list(model.parameters()) + list(model.buffers()):
-        size = torch.empty((), dtype=dtype).element_size() if dtype is not None and t.is_floating_point() \
-            else t.element_size()
-        n += t.numel() * size
-    return n
+    """Parameters (in ``dtype`` where given: a meta model prices a load) and buffers (in their own dtype)."""
+    size = None if dtype is None else torch.empty((), dtype=dtype).element_size()
+    return (sum(t.numel() * (size or t.element_size()) for t in model.parameters())
+            + tensor_bytes(model.buffers()))
 
 
 def calibration_bytes(calibration: list[dict]) -> int:
@@ -204,7 +201,7 @@ def estimate_compile(arch, meta_model: torch.nn.Module, passes, calibration: lis
     if resident == "block":
         by_block: dict[tuple, list] = {}
         for s in specs:
-            by_block.setdefault((s.stream, s.block), []).append(s)
+            by_block.setdefault((s.stream, s.depth), []).append(s)
         work = max(by_block.values(), key=lambda ss: sum(s.in_features * s.out_features for s in ss))
     else:
         work = specs
@@ -220,7 +217,7 @@ def estimate_compile(arch, meta_model: torch.nn.Module, passes, calibration: lis
         "working": 4 * sum(s.in_features * s.out_features + s.out_features for s in work),
         "hessians": 8 * (sum(s.in_features ** 2 for s in work) + 2 * widest ** 2) if gptq else 0,
         "lowered": 2 * int(cand * 4.5 / 8 + 4 * rows + 2 * bypass),
-        "activations": 2 * int(arch.activation_bytes(meta_model, calibration[0]) or 0),
+        "activations": int(arch.activation_bytes(meta_model, calibration[0]) or 0),
         "calibration": calibration_bytes(calibration),
     }
     dev = torch.device(device)
@@ -257,6 +254,8 @@ def is_allocation_failure(exc: BaseException) -> bool:
 def allocation_failure_message(exc: BaseException, device: str | torch.device = "cpu") -> str:
     """The one-line report of an allocation failure: what failed and what the device has now."""
     first = (str(exc).strip().splitlines() or [type(exc).__name__])[0]
+    if str(device) == "auto":
+        device = "cuda" if torch.cuda.is_available() else "cpu"
     try:
         have, limits = available(device)
         now = f"{gib(have)} available on {torch.device(device)} now ({'; '.join(limits)})"
@@ -268,6 +267,22 @@ def allocation_failure_message(exc: BaseException, device: str | torch.device = 
 def block_transient_bytes(batch: int, q_tokens: int, k_tokens: int, dim: int, attn_dim: int, ffn: int,
                           heads: int, itemsize: int = 4) -> int:
     """A transformer block's live intermediates on ``q_tokens`` queries against ``k_tokens`` keys: the FFN hidden and
-    its activation (2 F), the six modulation tensors and their sum (12 D), q / k / v and their rotated copies (6 A)
-    per token, and the attention scores (H Lq Lk)."""
-    return itemsize * batch * (q_tokens * (2 * ffn + 12 * dim + 6 * attn_dim) + heads * q_tokens * k_tokens)
+    its activation (2 F) plus the calibration hook's fp32 and float64 copies of that input (3 F), the six modulation
+    tensors and their sum (12 D), q / k / v and their rotated copies (6 A) per token, and the attention scores
+    (H Lq Lk)."""
+    return itemsize * batch * (q_tokens * (5 * ffn + 12 * dim + 6 * attn_dim) + heads * q_tokens * k_tokens)
+
+
+def check_compile(arch, model: torch.nn.Module, passes, calibration: list[dict], device="cpu", what="the compile",
+                  resident: str = "all") -> MemoryEstimate:
+    """Estimate a compile of ``model`` (any device, meta included: only shapes and dtypes are read) and refuse it
+    with MemoryBudgetError when it does not fit ``device``; returns the estimate (recorded in the manifest)."""
+    est = estimate_compile(arch, model, passes, calibration, device, resident=resident)
+    check_fits(est, what)
+    return est
+
+
+def check_random_init(model: torch.nn.Module, device="cpu", what="random initialisation") -> None:
+    """Refuse to materialise ``model`` (built on the meta device, or memory-mapped in another dtype) in fp32 when its
+    parameters and buffers would not fit ``device``."""
+    check_fits(MemoryEstimate(str(torch.device(device)), {"model": model_bytes(model, torch.float32)}), what)

@@ -91,13 +91,16 @@ def test_cli_compile_default_and_bad_inputs(tmp_path, capsys):
     # tests/reliability's determinism test, this one checks the CLI's paths on a quick recipe
     assert main(["compile", "--out", str(out), "--quiet", "--calib-size", "2", "--recipe", "rtn-w4a4"]) == 0
     assert (out / "manifest.json").exists()
+    man = json.loads((out / "manifest.json").read_text())
+    assert 1 <= man["threads"] <= 4 and man["memory_estimate"]["total"] > 0
     # an existing output directory is refused without --force, and left untouched
     before = (out / "manifest.json").read_bytes()
     assert main(["compile", "--out", str(out), "--quiet"]) == 2
     assert "exists" in capsys.readouterr().err and (out / "manifest.json").read_bytes() == before
     for args, msg in [(["--arch", "nope"], "unknown arch 'nope'"), (["--recipe", "nope"], "unknown recipe 'nope'"),
                       (["--backend", "nope"], "unknown backend 'nope'"), (["--config", "huge"], "no config 'huge'"),
-                      (["--pipeline", "assign_formats{w=int3}"], "unknown format 'int3'")]:
+                      (["--pipeline", "assign_formats{w=int3}"], "unknown format 'int3'"),
+                      (["--threads", "0"], "threads must be an integer from 1")]:
         bad = tmp_path / "bad"
         assert main(["compile", "--out", str(bad), "--quiet", *args]) == 2
         assert msg in capsys.readouterr().err

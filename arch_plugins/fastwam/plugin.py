@@ -86,6 +86,20 @@ class FastWAMPlugin(ArchPlugin):
         model.qwc_config = config
         return model.eval()
 
+    def activation_bytes(self, model, trajectory):
+        """The video K/V of every layer (kept from prefill through the action loop) plus the larger of one video
+        block's and one action block's transients (qwc.memory.block_transient_bytes), fp32, for the trajectory's
+        batch of observation points."""
+        from qwc.memory import block_transient_bytes
+        cfg = model.cfg
+        b, n0, ctx = int(trajectory["video"].shape[0]), cfg.tokens_per_frame, cfg.text_len + 1
+        kv = 4 * cfg.num_layers * 2 * b * n0 * cfg.attn_dim
+        context = 4 * b * ctx * (cfg.text_dim + cfg.video_dim + cfg.action_hidden)
+        video = block_transient_bytes(b, n0, max(n0, ctx), cfg.video_dim, cfg.attn_dim, cfg.video_ffn, cfg.num_heads)
+        action = block_transient_bytes(b, cfg.chunk, max(n0 + cfg.chunk, ctx), cfg.action_hidden, cfg.attn_dim,
+                                       cfg.action_ffn, cfg.num_heads)
+        return kv + context + max(video, action)
+
     # --- structure -----------------------------------------------------------------------------------------------
     def modes(self, model):
         return [ModeSpec("video_prefill", "video_prefill", "video", 1),

@@ -66,6 +66,7 @@ def _assert_identical(a, b):
 
 
 def _twice(tmp_path, capsys, args):
+    args = [*args, "--threads", "1"]   # the manifest records the thread count (whose default follows the load)
     code, err = cli(capsys, *args, "--out", tmp_path / "a")
     assert code == 0, err
     _subprocess_compile([*args, "--out", tmp_path / "b"], hashseed=12345)

@@ -1,0 +1,170 @@
+"""Issue 23 (loaders, memory, threads, synthetic checkpoints): the memory check refuses before anything large is
+allocated, an allocation failure is one line, the thread default follows the load, and the synthetic checkpoints load
+strictly through the real loaders with their planted heavy channels visible to calibration."""
+import importlib.util
+import os
+import resource
+from pathlib import Path
+
+import pytest
+import torch
+
+from qwc import memory, threads
+from qwc.calib import Calibrator
+from qwc.cli import main
+from qwc.errors import CheckpointError, QwcError
+from qwc.plugins import registry
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _script():
+    spec = importlib.util.spec_from_file_location("make_synthetic_checkpoint",
+                                                  ROOT / "scripts" / "make_synthetic_checkpoint.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def _small_rlimit(monkeypatch, room: int):
+    """RLIMIT_AS set to this process's address space plus ``room`` bytes (as ``ulimit -v`` would)."""
+    used = memory._proc_status("VmSize")
+    monkeypatch.setattr(memory.resource, "getrlimit",
+                        lambda which: (used + room, resource.RLIM_INFINITY) if which == resource.RLIMIT_AS
+                        else resource.getrlimit(which))
+
+
+def test_compile_refused_up_front_under_a_small_limit(tmp_path, monkeypatch, capsys):
+    _small_rlimit(monkeypatch, 1 << 20)
+    out = tmp_path / "art"
+    assert main(["compile", "--quiet", "--recipe", "rtn-w4a4", "--calib-size", "2", "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert "compiling fastwam/tiny with rtn-w4a4 needs" in err and "available on cpu" in err and "RLIMIT_AS" in err
+    assert "model " in err and "working " in err and "Traceback" not in err
+    assert not out.exists()
+
+
+def test_full_random_init_refused_before_allocating(tmp_path, monkeypatch, capsys):
+    _small_rlimit(monkeypatch, 1 << 30)
+    rss = memory._proc_status("VmRSS")
+    assert main(["compile", "--quiet", "--config", "full", "--recipe", "rtn-w4a4", "--out", str(tmp_path / "a")]) == 2
+    err = capsys.readouterr().err
+    assert "random initialisation of fastwam/full (no checkpoint) needs 22.43 GiB" in err, err
+    assert memory._proc_status("VmRSS") - rss < 1 << 30        # nothing of the 22 GiB was allocated
+
+
+def test_estimate_terms():
+    """The formula, term by term, on the full Fast-WAM (shapes only, meta device)."""
+    p = registry().arch("fastwam")
+    m = p.build("full", device="meta")
+    cal = p.calibration_set(m, 2, 0)
+    from qwc.pipeline import build_passes
+    reg = registry()
+    rtn = memory.estimate_compile(p, m, build_passes(reg, reg.recipe("rtn-w4a4").pipeline), cal,
+                                  storage_dtype=torch.bfloat16)
+    gptq = memory.estimate_compile(p, m, build_passes(reg, reg.recipe("quantwams-synthetic").pipeline), cal)
+    specs = p.candidate_linears(m)
+    params = sum(t.numel() for t in m.parameters())
+    buffers = sum(b.numel() * b.element_size() for b in m.buffers())
+    assert rtn.parts["model"] == 2 * params + buffers and gptq.parts["model"] == 4 * params + buffers
+    assert rtn.parts["working"] == 4 * sum(s.in_features * s.out_features + s.out_features for s in specs)
+    assert rtn.parts["hessians"] == 0 and gptq.parts["hessians"] > 8 * sum(s.in_features ** 2 for s in specs)
+    block = memory.estimate_compile(p, m, [], cal, resident="block")
+    assert block.parts["working"] < rtn.parts["working"] / 20
+
+
+def test_cgroup_v2_limit_is_the_tightest_ancestor(tmp_path):
+    (tmp_path / "a" / "b").mkdir(parents=True)
+    (tmp_path / "a" / "memory.max").write_text(str(8 << 30))
+    (tmp_path / "a" / "memory.current").write_text(str(1 << 30))
+    (tmp_path / "a" / "b" / "memory.max").write_text("max")
+    (tmp_path / "a" / "b" / "memory.current").write_text(str(1 << 30))
+    proc = tmp_path / "cgroup"
+    proc.write_text("0::/a/b\n")
+    room, where = memory._cgroup_room(str(tmp_path), str(proc))
+    assert room == 7 << 30 and "memory.max 8.00 GiB" in where
+
+
+def test_allocation_failure_is_one_line(tmp_path, monkeypatch, capsys):
+    import qwc.compiler
+
+    def boom(*a, **k):
+        raise RuntimeError("[enforce fail at alloc_cpu.cpp:117] data. DefaultCPUAllocator: not enough memory: you "
+                           "tried to allocate 88080384000 bytes.")
+    monkeypatch.setattr(qwc.compiler, "init_state", boom)
+    assert main(["compile", "--quiet", "--recipe", "rtn-w4a4", "--calib-size", "2", "--out", str(tmp_path / "a")]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("qwc: error: out of memory: RuntimeError:") and "available on cpu now" in err
+    assert len(err.strip().splitlines()) == 1
+    # any other RuntimeError is not disguised as memory
+    assert not memory.is_allocation_failure(RuntimeError("mat1 and mat2 shapes cannot be multiplied"))
+
+
+def test_thread_default_and_range():
+    assert threads.default_threads(cores=2, load=8.7) == 1      # this CI machine, shared by ~8 agents
+    assert threads.default_threads(cores=2, load=0.1) == 2
+    assert threads.default_threads(cores=32, load=2.0) == 4
+    assert threads.default_threads(cores=6, load=3.4) == 3
+    for bad in (0, -1, 10 ** 6, 1.5, True, "2"):
+        with pytest.raises(QwcError, match="threads must be an integer"):
+            threads.check_threads(bad)
+    before = torch.get_num_threads()
+    with threads.torch_threads(1):
+        assert torch.get_num_threads() == 1
+    assert torch.get_num_threads() == before
+
+
+def _gaussian_trajectory(p, cfg, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    if p.name == "fastwam":
+        return {"id": 0, "seed": seed,
+                "video": torch.randn(1, cfg.latent_channels, cfg.latent_frames, cfg.latent_h, cfg.latent_w, generator=g),
+                "actions": torch.randn(1, cfg.chunk, cfg.action_size, generator=g),
+                "context": torch.randn(1, cfg.text_len, cfg.text_dim, generator=g),
+                "proprio": torch.randn(1, cfg.proprio_dim, generator=g)}
+    return dict(p.synthetic_calibration_set(p.build("tiny", device="meta"), 1, seed)[0])
+
+
+@pytest.mark.parametrize("arch", ["fastwam", "lingbot_va"])
+def test_synthetic_checkpoint_loads_strictly_with_visible_heavy_channels(arch, tmp_path):
+    mk = _script()
+    out = str(tmp_path / ("ck.pt" if arch == "fastwam" else "ck"))
+    heavy = mk.make(arch, "tiny", out, seed=3, heavy_channels=3, heavy_scale=12.0, shard_gib=1e-4)
+    assert os.path.exists(out)
+    with pytest.raises(QwcError, match="exists"):
+        mk.make(arch, "tiny", out)
+    p = registry().arch(arch)
+    model = p.load(out, "tiny")
+    assert {t.dtype for t in model.parameters()} == {torch.bfloat16}        # the stored dtype is kept
+    if arch == "lingbot_va":
+        assert len(list((tmp_path / "ck" / "transformer").glob("*.safetensors"))) > 1   # sharded + index
+    other = str(tmp_path / ("b.pt" if arch == "fastwam" else "b"))         # deterministic from the seed
+    mk.make(arch, "tiny", other, seed=3, heavy_channels=3, heavy_scale=12.0, shard_gib=1e-4)
+    again = p.load(other, "tiny")
+    assert all(torch.equal(a, b) for a, b in zip(model.state_dict().values(), again.state_dict().values()))
+    model = model.float()
+    specs = {s.fqn: s for s in p.candidate_linears(model)}
+    stats = Calibrator(model, list(specs), lambda f: None, progress=False).run(p, [_gaussian_trajectory(p, model.cfg)])
+    roles = ("self_attn.q", "self_attn.k", "self_attn.v", "ffn.0", "cross_attn.q")
+    checked = 0
+    for prefix, chans in heavy.items():
+        for fqn, s in specs.items():
+            if not fqn.startswith(prefix) or s.role not in roles:
+                continue
+            e = torch.stack([stats.energy[c] for c in stats.contexts(fqn)]).sum(0).sum(0)
+            top = set(torch.topk(e, len(chans)).indices.tolist())
+            assert top == set(chans), (fqn, sorted(top), chans)
+            checked += 1
+    assert checked == len(heavy) * len(roles)
+
+
+def test_fastwam_loader_maps_and_refuses_a_flipped_byte(tmp_path):
+    mk = _script()
+    out = tmp_path / "ck.pt"
+    mk.make("fastwam", "tiny", str(out), seed=1)
+    data = bytearray(out.read_bytes())
+    data[len(data) // 2] ^= 0xFF
+    bad = tmp_path / "bad.pt"
+    bad.write_bytes(bytes(data))
+    with pytest.raises(CheckpointError, match="CRC|corrupt"):
+        registry().arch("fastwam").load(str(bad), "tiny")

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import dataclasses
 import re
+import time
 import typing
 from dataclasses import dataclass, field
 from typing import Any, ClassVar
@@ -56,6 +57,7 @@ class CompileState:
     weights: dict[str, LayerWeights] = field(default_factory=dict)
     facts: set[str] = field(default_factory=lambda: set(INITIAL_FACTS))
     cache: dict[str, Any] = field(default_factory=dict)   # shared intermediate results (e.g. calibration stats)
+    pass_seconds: list[tuple[str, float]] = field(default_factory=list)  # wall time of each pass run (benchmarks)
 
     def input_transform(self, fqn: str, permute: bool = False):
         """The online transform of ``fqn``'s input the plan defines so far: x -> (x R) / s [-> [:, perm]]."""
@@ -236,7 +238,9 @@ class PassManager:
         bar = tqdm(self.passes, disable=not state.progress, desc="passes", leave=False)
         for p in bar:
             bar.set_postfix_str(p.name)
+            t0 = time.perf_counter()
             p.run(state)
+            state.pass_seconds.append((p.name, time.perf_counter() - t0))
             state.facts.update(p.provides)
             try:
                 state.plan.validate()

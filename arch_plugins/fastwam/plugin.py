@@ -15,7 +15,7 @@ from .model import FastWAM, FastWAMConfig
 
 CONFIGS = {
     "full": FastWAMConfig(),
-    # the full widths with 4 blocks per expert: the full model's code paths and per-Linear sizes at ~0.8B params
+    # the full widths with 4 blocks per expert: the full model's code paths and per-Linear sizes at 0.89B params
     "mid": FastWAMConfig(num_layers=4),
     "tiny": FastWAMConfig(video_dim=128, action_hidden=64, num_heads=4, head_dim=32, num_layers=2, video_ffn=256,
                           action_ffn=128, text_dim=64, text_len=8, latent_channels=48, latent_frames=3, latent_h=16,

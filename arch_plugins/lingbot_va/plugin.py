@@ -32,6 +32,8 @@ from .model import KVCache, LingBotVAConfig, WanTransformer3DModel
 FULL = LingBotVAConfig()
 CONFIGS = {
     "full": FULL,
+    # the full widths with 4 blocks: the full model's code paths and per-Linear sizes at 0.83B params
+    "mid": replace(FULL, num_layers=4),
     # RoboTwin post-train: same transformer; 2 latent frames / chunk, 16 actions / frame, 120 tokens / frame
     # (T-shaped three-camera canvas 24 x 20 latents), attn_window 72, 16 used action channels, 25 / 50 steps.
     "robotwin": replace(FULL, latent_h=24, latent_w=20, frame_chunk=2, action_per_frame=16,

@@ -1,0 +1,213 @@
+#!/usr/bin/env python
+"""Compile cost at scale: wall time per phase and per pass, peak host memory and peak GPU memory of ``qwc.compile``
+for the tiny, mid (full widths, 4 blocks) and full configs and the recipes rtn-w4a4, quantwams-synthetic, quantwams.
+
+Each (config, recipe) runs in a fresh subprocess, so its peaks are its own:
+  - peak RSS: VmHWM of /proc/self/status at the end (includes file-backed pages of memory-mapped checkpoints), and
+    the peak of RssAnon (anonymous memory: what the compile allocated) sampled every 50 ms by a thread;
+  - peak GPU memory: torch.cuda.max_memory_allocated (when CUDA is in use);
+  - CPU time of the compile process (user + system), next to the wall time (which a loaded machine stretches);
+  - phases: checkpoint load, calibration set, the memory check, each pass (CompileState.pass_seconds), lowering,
+    the lowered graphs, writing the artifact; total = the whole qwc.compile call;
+  - the up-front estimate (qwc.memory) next to the measured peak.
+Configs without a bundled checkpoint compile from a synthetic bf16 checkpoint (scripts/make_synthetic_checkpoint.py,
+written once into --ckpt-dir and reused; its writing time is reported apart). A run that fails (e.g. refused by the
+memory check) is reported with its error, the others go on. quantwams needs a closed-loop benchmark (tiny only).
+
+Usage: python benchmarks/bench_compile.py --configs tiny,mid --recipes rtn-w4a4 --threads 1 --out bench-compile
+Writes OUT/bench_compile.json and prints a table.
+"""
+from __future__ import annotations
+
+import argparse
+import inspect
+import json
+import os
+import resource
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+
+ROOT = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..")
+sys.path.insert(0, ROOT)
+
+
+def _status(key: str) -> int:
+    with open("/proc/self/status") as f:
+        for line in f:
+            if line.startswith(key + ":"):
+                return int(line.split()[1]) * 1024
+    return 0
+
+
+class Sampler(threading.Thread):
+    def __init__(self, period=0.05):
+        super().__init__(daemon=True)
+        self.period, self.peak_anon, self.stop = period, 0, threading.Event()
+
+    def run(self):
+        while not self.stop.is_set():
+            self.peak_anon = max(self.peak_anon, _status("RssAnon"))
+            self.stop.wait(self.period)
+
+
+def child(spec: dict) -> dict:
+    """One compile in this process, instrumented; returns the measurements."""
+    import torch
+    import qwc
+    import qwc.compiler as C
+
+    sampler = Sampler()
+    sampler.start()
+    phases: dict[str, float] = {}
+    captured = {}
+
+    def timed(name, fn):
+        def wrapper(*a, **k):
+            t0 = time.perf_counter()
+            try:
+                return fn(*a, **k)
+            finally:
+                phases[name] = phases.get(name, 0.0) + time.perf_counter() - t0
+        return wrapper
+
+    def grab_state(*a, **k):
+        captured["state"] = st = orig_init(*a, **k)
+        return st
+
+    orig_init = C.init_state
+    C.init_state = timed("init_state", grab_state)
+    C.check_compile = timed("memory_check", C.check_compile)
+    C.lower = timed("lower", C.lower)
+    C.lowered_graphs = timed("lowered_graphs", C.lowered_graphs)
+    C.write_artifact = timed("write_artifact", C.write_artifact)
+    plugin = C.registry().arch(spec["arch"])
+    for name in ("load", "calibration_set", "build"):   # load builds on the meta device: "build" times random init
+        setattr(plugin, name, timed(name, getattr(plugin, name)))
+    kwargs = dict(arch=spec["arch"], config=spec["config"], checkpoint=spec.get("checkpoint"), recipe=spec["recipe"],
+                  out=spec["out"], force=True, progress=False, calib_size=spec["calib_size"], seed=spec["seed"],
+                  threads=spec["threads"])
+    if spec.get("device") and "device" in inspect.signature(qwc.compile).parameters:
+        kwargs["device"] = spec["device"]
+    cuda = torch.cuda.is_available()
+    if cuda:
+        torch.cuda.reset_peak_memory_stats()
+    t0 = time.perf_counter()
+    result = {"ok": True}
+    try:
+        art = qwc.compile(**kwargs)
+        result["manifest"] = {k: art.manifest.get(k) for k in ("threads", "memory_estimate", "recipe", "config")}
+    except Exception as exc:      # reported, not raised: the other runs go on
+        result = {"ok": False, "error": f"{type(exc).__name__}: {str(exc).splitlines()[0][:400] if str(exc) else ''}"}
+    result["total_s"] = time.perf_counter() - t0
+    ru = resource.getrusage(resource.RUSAGE_SELF)
+    result["cpu_s"] = ru.ru_utime + ru.ru_stime      # on a loaded machine the CPU time says more than the wall time
+    sampler.stop.set()
+    sampler.join()
+    st = captured.get("state")
+    result.update({"phases_s": phases, "passes_s": list(st.pass_seconds) if st is not None else [],
+                   "peak_rss_bytes": _status("VmHWM"), "peak_anon_bytes": max(sampler.peak_anon, _status("RssAnon")),
+                   "peak_gpu_bytes": torch.cuda.max_memory_allocated() if cuda else None,
+                   "torch": torch.__version__, "torch_threads": torch.get_num_threads()})
+    return result
+
+
+def synthetic_checkpoint(arch: str, config: str, ckpt_dir: str, seed: int) -> tuple[str, float | None]:
+    path = os.path.join(ckpt_dir, f"{arch}_{config}_seed{seed}" + (".pt" if arch == "fastwam" else ""))
+    if os.path.exists(path):
+        return path, None
+    t0 = time.perf_counter()
+    subprocess.run([sys.executable, os.path.join(ROOT, "scripts", "make_synthetic_checkpoint.py"), "--arch", arch,
+                    "--config", config, "--out", path, "--seed", str(seed)], check=True)
+    return path, time.perf_counter() - t0
+
+
+def gib(n):
+    return "-" if n is None else f"{n / 1024 ** 3:.2f}"
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--arch", default="fastwam")
+    ap.add_argument("--configs", default="tiny,mid")
+    ap.add_argument("--recipes", default="rtn-w4a4")
+    ap.add_argument("--calib-size", type=int, default=2)
+    ap.add_argument("--threads", type=int, default=None, help="qwc compile --threads (default: qwc's own)")
+    ap.add_argument("--device", default=None, help="qwc compile --device, where qwc.compile has it")
+    ap.add_argument("--seed", type=int, default=42)
+    ap.add_argument("--ckpt-dir", default=None, help="where synthetic checkpoints are written / reused")
+    ap.add_argument("--timeout-s", type=int, default=3600, help="per compile")
+    ap.add_argument("--deadline-s", type=float, default=None,
+                    help="the whole benchmark: later runs get the time left, and none starts after it")
+    ap.add_argument("--out", default="bench-compile")
+    ap.add_argument("--child", default=None, help=argparse.SUPPRESS)
+    a = ap.parse_args(argv)
+    if a.child:
+        spec = json.loads(a.child)
+        res = child(spec)
+        with open(spec["result"], "w") as f:
+            json.dump(res, f)
+        return 0
+    import torch
+    from qwc.plugins import registry
+    os.makedirs(a.out, exist_ok=True)
+    ckpt_dir = a.ckpt_dir or os.path.join(a.out, "checkpoints")
+    os.makedirs(ckpt_dir, exist_ok=True)
+    plugin = registry().arch(a.arch)
+    rows = []
+    start = time.perf_counter()
+    left = lambda: float("inf") if a.deadline_s is None else a.deadline_s - (time.perf_counter() - start)
+    for config in a.configs.split(","):
+        if left() <= 0:
+            rows.append({"arch": a.arch, "config": config, "recipe": "*", "ok": False, "error": "not run: deadline"})
+            continue
+        ckpt, write_s = None, None
+        if not getattr(plugin, "bundled_checkpoint", lambda c: None)(config):
+            ckpt, write_s = synthetic_checkpoint(a.arch, config, ckpt_dir, 0)
+        for recipe in a.recipes.split(","):
+            if recipe == "quantwams" and config not in getattr(plugin, "benchmark_configs", ()):
+                continue      # no closed-loop environment to replay schedules in
+            if left() <= 1:
+                rows.append({"arch": a.arch, "config": config, "recipe": recipe, "ok": False,
+                             "error": "not run: deadline"})
+                continue
+            with tempfile.TemporaryDirectory(dir=a.out) as tmp:
+                spec = {"arch": a.arch, "config": config, "recipe": recipe, "checkpoint": ckpt,
+                        "calib_size": a.calib_size, "seed": a.seed, "threads": a.threads, "device": a.device,
+                        "out": os.path.join(tmp, "art"), "result": os.path.join(tmp, "result.json")}
+                t0 = time.perf_counter()
+                try:
+                    proc = subprocess.run([sys.executable, os.path.abspath(__file__), "--child", json.dumps(spec)],
+                                          timeout=min(a.timeout_s, left()))
+                    res = json.load(open(spec["result"])) if proc.returncode == 0 else \
+                        {"ok": False, "error": f"child exited {proc.returncode}"}
+                except subprocess.TimeoutExpired:
+                    res = {"ok": False, "error": f"timed out after {min(a.timeout_s, left() + (time.perf_counter() - t0)):.0f} s"}
+                res["wall_s"] = time.perf_counter() - t0
+            res.update({"arch": a.arch, "config": config, "recipe": recipe, "checkpoint": ckpt,
+                        "checkpoint_write_s": write_s, "calib_size": a.calib_size})
+            rows.append(res)
+            print(json.dumps({k: res.get(k) for k in ("config", "recipe", "ok", "total_s", "peak_rss_bytes",
+                                                      "error")}), flush=True)
+    machine = {"cpus": os.cpu_count(), "loadavg": os.getloadavg(), "torch": torch.__version__,
+               "cuda": torch.cuda.get_device_name(0) if torch.cuda.is_available() else None}
+    with open(os.path.join(a.out, "bench_compile.json"), "w") as f:
+        json.dump({"machine": machine, "args": vars(a), "runs": rows}, f, indent=1)
+    print(f"\nmachine: {machine}")
+    print(f"| config | recipe | ok | total s | CPU s | passes (s) | other phases (s) | peak RSS GiB | peak anon GiB | "
+          f"peak GPU GiB | estimate GiB |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|")
+    for r in rows:
+        passes = ", ".join(f"{n} {s:.1f}" for n, s in r.get("passes_s", []))
+        other = ", ".join(f"{n} {s:.1f}" for n, s in r.get("phases_s", {}).items())
+        est = ((r.get("manifest") or {}).get("memory_estimate") or {}).get("total")
+        print(f"| {r['config']} | {r['recipe']} | {'yes' if r['ok'] else r.get('error', 'no')[:80]} | "
+              f"{r.get('total_s', 0):.1f} | {r.get('cpu_s', 0):.1f} | {passes} | {other} | {gib(r.get('peak_rss_bytes'))} | "
+              f"{gib(r.get('peak_anon_bytes'))} | {gib(r.get('peak_gpu_bytes'))} | {gib(est)} |")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -74,7 +74,8 @@ def child(spec: dict) -> dict:
         return wrapper
 
     def grab_state(*a, **k):
-        captured["state"] = st = orig_init(*a, **k)
+        st = orig_init(*a, **k)
+        captured["pass_seconds"] = st.pass_seconds    # not the state: the compile frees it after lowering
         return st
 
     orig_init = C.init_state
@@ -106,8 +107,7 @@ def child(spec: dict) -> dict:
     result["cpu_s"] = ru.ru_utime + ru.ru_stime      # on a loaded machine the CPU time says more than the wall time
     sampler.stop.set()
     sampler.join()
-    st = captured.get("state")
-    result.update({"phases_s": phases, "passes_s": list(st.pass_seconds) if st is not None else [],
+    result.update({"phases_s": phases, "passes_s": list(captured.get("pass_seconds", [])),
                    "peak_rss_bytes": _status("VmHWM"), "peak_anon_bytes": max(sampler.peak_anon, _status("RssAnon")),
                    "peak_gpu_bytes": torch.cuda.max_memory_allocated() if cuda else None,
                    "torch": torch.__version__, "torch_threads": torch.get_num_threads()})
@@ -182,7 +182,8 @@ def main(argv=None) -> int:
                     proc = subprocess.run([sys.executable, os.path.abspath(__file__), "--child", json.dumps(spec)],
                                           timeout=min(a.timeout_s, left()))
                     res = json.load(open(spec["result"])) if proc.returncode == 0 else \
-                        {"ok": False, "error": f"child exited {proc.returncode}"}
+                        {"ok": False, "error": f"child exited {proc.returncode}" + (
+                            " (SIGKILL: the kernel's OOM killer?)" if proc.returncode == -9 else "")}
                 except subprocess.TimeoutExpired:
                     res = {"ok": False, "error": f"timed out after {min(a.timeout_s, left() + (time.perf_counter() - t0)):.0f} s"}
                 res["wall_s"] = time.perf_counter() - t0

@@ -200,10 +200,12 @@ def _compile(arch, config, checkpoint, recipe, calib, backend, out, seed, force,
     state.plan.descriptors = {**state.plan.descriptors, **descriptors(state.plan)}
     backend_obj.check(state.plan)
     tensors = lower(state)
-    files = {"plan.json": state.plan.to_json().encode(), "weights.safetensors": weights_bytes(tensors)}
-    files.update(lowered_graphs(plugin, state.plan, tensors))
-    manifest = {"arch": plugin.name, "config": model.qwc_config, "recipe": recipe_name,
-                "pipeline": state.plan.pipeline, "backend": backend_obj.name, "seed": seed, "checkpoint": ckpt_id,
+    plan, config = state.plan, model.qwc_config
+    del state, model   # past lowering the FP model and the working weights are dead: free them before the graphs
+    files = {"plan.json": plan.to_json().encode(), "weights.safetensors": weights_bytes(tensors)}
+    files.update(lowered_graphs(plugin, plan, tensors))
+    manifest = {"arch": plugin.name, "config": config, "recipe": recipe_name,
+                "pipeline": plan.pipeline, "backend": backend_obj.name, "seed": seed, "checkpoint": ckpt_id,
                 "calibration": {"source": str(calib) if calib else f"{plugin.name}.calibration_set(n={calib_size}, "
                                 f"seed={seed})", "trajectories": len(calibration),
                                 "sha256": calibration_digest(calibration)},

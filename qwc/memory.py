@@ -17,11 +17,15 @@ Needed (``estimate_compile``; every term is bytes, listed in the error message a
                  two K x K float64 transients (x^T x and the running sum's update) of the widest input
   lowered        the artifact's packed tensors, held twice (the tensors and their serialised safetensors bytes):
                  2 x (candidate params x (4.5 bits + 4 bytes per bias row) + 2 bytes per bypass param)
+  graphs         the emulated model that graphs/<mode>.txt is traced from (compiler.lowered_graphs): the model
+                 built in fp32, its planned Linears swapped for their decoded fp32 weights one at a time
   activations    the arch plugin's ``activation_bytes(model, trajectory)`` for the first calibration trajectory (the
                  state a policy call keeps across its network calls, e.g. K/V, plus the largest block's transients
                  with the calibration hooks' copies, qwc.memory.block_transient_bytes); 0 for a plugin that does not
                  declare it
   calibration    the calibration set's tensors
+Needed = the larger of the two phases: passes (model + working + hessians + lowered + activations + calibration)
+and graphs (lowered + graphs + calibration), since the compile frees the model and the working weights in between.
 The estimate is a lower bound of the peak of the code as it is (python, torch and allocator overheads are not in it);
 benchmarks/bench_compile.py prints it next to the measured peak RSS.
 """
@@ -161,11 +165,11 @@ class MemoryEstimate:
 
     @property
     def total(self) -> int:
-        return sum(self.parts.values())
+        return _peak(self.parts)
 
     @property
     def host_total(self) -> int:
-        return sum(self.host_parts.values())
+        return _peak(self.host_parts)
 
     def describe(self, parts: dict[str, int]) -> str:
         return " + ".join(f"{k} {gib(v)}" for k, v in parts.items() if v)
@@ -173,6 +177,16 @@ class MemoryEstimate:
     def as_json(self) -> dict:
         return {"device": self.device, "parts": dict(self.parts), "host_parts": dict(self.host_parts),
                 "total": self.total, "host_total": self.host_total}
+
+
+# the compile frees the model and the working weights after lowering (qwc.compiler), before it builds the emulated
+# model of the graphs: the peak is the larger of the two phases
+PASSES_PHASE = ("model", "working", "hessians", "lowered", "activations", "calibration")
+GRAPHS_PHASE = ("lowered", "graphs", "calibration")
+
+
+def _peak(parts: dict[str, int]) -> int:
+    return max(sum(parts.get(k, 0) for k in phase) for phase in (PASSES_PHASE, GRAPHS_PHASE))
 
 
 def tensor_bytes(tensors) -> int:
@@ -217,13 +231,15 @@ def estimate_compile(arch, meta_model: torch.nn.Module, passes, calibration: lis
         "working": 4 * sum(s.in_features * s.out_features + s.out_features for s in work),
         "hessians": 8 * (sum(s.in_features ** 2 for s in work) + 2 * widest ** 2) if gptq else 0,
         "lowered": 2 * int(cand * 4.5 / 8 + 4 * rows + 2 * bypass),
+        "graphs": model_bytes(meta_model, torch.float32),
         "activations": int(arch.activation_bytes(meta_model, calibration[0]) or 0),
         "calibration": calibration_bytes(calibration),
     }
     dev = torch.device(device)
     if dev.type == "cpu":
         return MemoryEstimate(str(dev), parts)
-    host = {"model": parts.pop("model"), "calibration": parts["calibration"], "lowered": parts.pop("lowered")}
+    host = {"model": parts.pop("model"), "calibration": parts["calibration"], "lowered": parts.pop("lowered"),
+            "graphs": parts.pop("graphs")}
     return MemoryEstimate(str(dev), parts, host)
 
 
@@ -235,8 +251,11 @@ def check_fits(est: MemoryEstimate, what: str) -> None:
     for device, need, parts in checks:
         have, limits = available(device)
         if need > have:
+            phases = "; ".join(f"{name}: {est.describe({k: parts[k] for k in keys if k in parts})}"
+                               for name, keys in (("passes", PASSES_PHASE), ("graphs", GRAPHS_PHASE))
+                               if any(k in parts for k in keys)) if len(parts) > 1 else est.describe(parts)
             raise MemoryBudgetError(f"{what} needs {gib(need)}, {gib(have)} available on {device} "
-                                    f"({'; '.join(limits)}); needed: {est.describe(parts)}")
+                                    f"({'; '.join(limits)}); needed, the larger of the two phases: {phases}")
 
 
 # --- an allocation that fails anyway ----------------------------------------------------------------------------

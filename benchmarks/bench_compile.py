@@ -114,6 +114,22 @@ def child(spec: dict) -> dict:
     return result
 
 
+def threads_probe(n: int | None) -> float:
+    """Seconds of GPTQ on one random 1024 x 3072 Linear (NVFP4, a random SPD Hessian) at ``n`` torch threads (None:
+    torch's default), in this process."""
+    import torch
+    from qwc.passes.gptq import gptq_quantize
+    if n is not None:
+        torch.set_num_threads(n)
+    g = torch.Generator().manual_seed(0)
+    w = torch.randn(1024, 3072, generator=g)
+    x = torch.randn(4096, 3072, generator=g)
+    h = (x.T @ x / x.shape[0]).double()
+    t0 = time.perf_counter()
+    gptq_quantize(w, h, "nvfp4")
+    return time.perf_counter() - t0
+
+
 def synthetic_checkpoint(arch: str, config: str, ckpt_dir: str, seed: int) -> tuple[str, float | None]:
     path = os.path.join(ckpt_dir, f"{arch}_{config}_seed{seed}" + (".pt" if arch == "fastwam" else ""))
     if os.path.exists(path):
@@ -142,8 +158,27 @@ def main(argv=None) -> int:
     ap.add_argument("--deadline-s", type=float, default=None,
                     help="the whole benchmark: later runs get the time left, and none starts after it")
     ap.add_argument("--out", default="bench-compile")
+    ap.add_argument("--threads-probe", action="store_true",
+                    help="only time GPTQ of one 1024 x 3072 Linear at 1 thread and at torch's default, and exit")
     ap.add_argument("--child", default=None, help=argparse.SUPPRESS)
+    ap.add_argument("--probe-child", default=None, help=argparse.SUPPRESS)
     a = ap.parse_args(argv)
+    if a.probe_child:
+        import torch
+        secs = threads_probe(None if a.probe_child == "default" else int(a.probe_child))
+        print(json.dumps({"seconds": secs, "threads": torch.get_num_threads()}))
+        return 0
+    if a.threads_probe:
+        import torch
+        out = {}
+        for n in ("1", "default"):
+            env = {k: v for k, v in os.environ.items() if k not in ("OMP_NUM_THREADS", "MKL_NUM_THREADS")}
+            r = subprocess.run([sys.executable, os.path.abspath(__file__), "--probe-child", n], capture_output=True,
+                               text=True, check=True, env=env)
+            res = json.loads(r.stdout.strip().splitlines()[-1])
+            out[f"{n} ({res['threads']} threads)"] = res["seconds"]
+        print(json.dumps({"gptq_1024x3072_s": out, "loadavg": os.getloadavg(), "torch": torch.__version__}))
+        return 0
     if a.child:
         spec = json.loads(a.child)
         res = child(spec)

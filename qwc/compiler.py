@@ -13,10 +13,10 @@ from .errors import CalibrationError, QwcError
 from .graph import graph_text, trace_mode
 from .lowering import lower
 from .memory import check_compile, check_random_init
-from .threads import check_threads, default_threads, torch_threads
 from .pipeline import CompileState, LayerWeights, PassManager, build_passes
 from .plan import GroupPlan, LayerPlan, QuantPlan, StreamSchedule
 from .plugins import registry
+from .threads import check_threads, default_threads, torch_threads
 
 DEFAULT_RECIPE = "rtn-w4a4"
 DEFAULT_CALIB_SIZE = 32

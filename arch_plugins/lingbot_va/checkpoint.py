@@ -242,8 +242,9 @@ def load(path: str, config: str | None = None, plugin=None, dtype: torch.dtype |
                                       f"corrupt?): {type(exc).__name__}: {exc}") from None
             if not torch.isfinite(t).all():
                 raise CheckpointError(f"{where}: tensor {k} (shard {name}) holds NaN or Inf")
-            if (dtype is not None and t.dtype != dtype and t.is_floating_point()) or torch.device(device).type != "cpu":
-                t = t.to(device=device, dtype=dtype if dtype is not None and t.is_floating_point() else t.dtype)
+            want = dtype if dtype is not None and t.is_floating_point() else t.dtype
+            if want != t.dtype or torch.device(device).type != "cpu":
+                t = t.to(device=device, dtype=want)      # a copy, one tensor at a time
             state[k] = t
     model.load_state_dict(state, strict=True, assign=True)
     model.init_buffers(device)

@@ -185,7 +185,7 @@ def _compile(arch, config, checkpoint, recipe, calib, backend, out, seed, force,
                               f"random initialisation of {plugin.name}/{config} (no checkpoint)")
             model = plugin.build(config, seed=seed)
             ckpt_id = {"path": None, "seeded_random_init": seed}
-    model = compute_dtype(model, plugin)
+    model = compute_dtype(model, plugin, "cpu")
     model.requires_grad_(False)
     if not pipeline and not recipe and default_recipe(reg, plugin, model.qwc_config) != recipe_name:
         recipe_name = default_recipe(reg, plugin, model.qwc_config)    # this config has no closed-loop benchmark
@@ -214,10 +214,11 @@ def _compile(arch, config, checkpoint, recipe, calib, backend, out, seed, force,
     return read_artifact(path)
 
 
-def compute_dtype(model, plugin):
-    """The passes run the model in fp32 (their inputs are fp32): a checkpoint loaded in another dtype (the released
-    bf16) is cast tensor by tensor, after checking that the fp32 copy fits."""
-    if all(t.dtype == torch.float32 for t in model.parameters()):
+def compute_dtype(model, plugin, device="cpu"):
+    """On the CPU the passes run the model in its own dtype with fp32 inputs: a checkpoint loaded in another dtype
+    (the released bf16) is cast to fp32 tensor by tensor, after checking that the fp32 copy fits. (A GPU compile's
+    forwards run under bf16 autocast and keep the stored dtype.)"""
+    if torch.device(device).type != "cpu" or all(t.dtype == torch.float32 for t in model.parameters()):
         return model
     check_random_init(model, "cpu", f"the fp32 copy of {plugin.name}/{model.qwc_config} the passes run on")
     return model.float()

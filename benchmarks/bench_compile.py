@@ -130,13 +130,15 @@ def threads_probe(n: int | None) -> float:
     return time.perf_counter() - t0
 
 
-def synthetic_checkpoint(arch: str, config: str, ckpt_dir: str, seed: int) -> tuple[str, float | None]:
+def synthetic_checkpoint(arch: str, config: str, ckpt_dir: str, seed: int, threads: int,
+                         timeout: float) -> tuple[str, float | None]:
     path = os.path.join(ckpt_dir, f"{arch}_{config}_seed{seed}" + (".pt" if arch == "fastwam" else ""))
     if os.path.exists(path):
         return path, None
     t0 = time.perf_counter()
     subprocess.run([sys.executable, os.path.join(ROOT, "scripts", "make_synthetic_checkpoint.py"), "--arch", arch,
-                    "--config", config, "--out", path, "--seed", str(seed)], check=True)
+                    "--config", config, "--out", path, "--seed", str(seed), "--threads", str(threads)], check=True,
+                   timeout=timeout)
     return path, time.perf_counter() - t0
 
 
@@ -200,7 +202,12 @@ def main(argv=None) -> int:
             continue
         ckpt, write_s = None, None
         if not getattr(plugin, "bundled_checkpoint", lambda c: None)(config):
-            ckpt, write_s = synthetic_checkpoint(a.arch, config, ckpt_dir, 0)
+            try:
+                ckpt, write_s = synthetic_checkpoint(a.arch, config, ckpt_dir, 0, a.threads or 1, max(1.0, left()))
+            except (subprocess.TimeoutExpired, subprocess.CalledProcessError) as exc:
+                rows.append({"arch": a.arch, "config": config, "recipe": "*", "ok": False,
+                             "error": f"synthetic checkpoint not written: {type(exc).__name__}"})
+                continue
         for recipe in a.recipes.split(","):
             if recipe == "quantwams" and config not in getattr(plugin, "benchmark_configs", ()):
                 continue      # no closed-loop environment to replay schedules in

@@ -3,13 +3,14 @@
 # Fast-WAM tiny, mid (full widths, 4 blocks) and full with rtn-w4a4 and quantwams-synthetic (quantwams on tiny),
 # from synthetic bf16 checkpoints for mid and full (scripts/make_synthetic_checkpoint.py, written first, timed).
 #
-#   bash scripts/gpu_bench_compile.sh [DEADLINE_S]      # default 500 s of compiles after the checkpoints
+#   bash scripts/gpu_bench_compile.sh [DEADLINE_S]      # default 480 s for the benchmark, checkpoint writing included
 #
 # Writes bench_compile.json (and the log) into $OUT when set (the device tool's folder), else runs/bench_compile;
-# prints the table. Runs that do not fit the deadline are listed as "not run: deadline".
+# prints the table. No run starts after the deadline (listed as "not run: deadline"), a running one is stopped at it;
+# with pip and start-up the script ends inside 9 minutes.
 set -u
 cd "$(dirname "$0")/.."
-deadline=${1:-500}
+deadline=${1:-480}
 out=${OUT:-runs/bench_compile}; mkdir -p "$out"
 ckpt=${CKPT_DIR:-/tmp/qwc_bench_ckpt}; mkdir -p "$ckpt"
 python -m pip install -q --no-deps --no-build-isolation -e . > "$out/pip.log" 2>&1 || { tail -5 "$out/pip.log"; exit 1; }

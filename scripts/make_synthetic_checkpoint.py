@@ -162,7 +162,7 @@ def write_lingbot(plugin, config: str, out: str, seed: int, heavy, scale: float,
 
 
 def make(arch: str, config: str, out: str, seed: int = 0, heavy_channels: int = 4, heavy_scale: float = 10.0,
-         shard_gib: float = 2.0) -> dict[str, list[int]]:
+         shard_gib: float = 2.0, threads: int = 1) -> dict[str, list[int]]:
     """Write the checkpoint; returns the planted channels (block prefix -> channels). Refuses an existing ``out``."""
     if os.path.exists(out):
         raise QwcError(f"{out} exists; refusing to overwrite it")
@@ -171,7 +171,9 @@ def make(arch: str, config: str, out: str, seed: int = 0, heavy_channels: int = 
     plugin = registry().arch(arch)
     cfg = plugin.get_config(config)
     heavy = planted_channels(arch, cfg, seed, heavy_channels)
-    torch.set_num_threads(1)
+    if threads < 1:
+        raise QwcError(f"--threads must be >= 1, got {threads}")
+    torch.set_num_threads(threads)     # the values do not depend on it: each tensor has its own CPU generator
     if arch == "fastwam":
         write_fastwam(plugin, config, out, seed, heavy, heavy_scale)
     elif arch == "lingbot_va":
@@ -197,9 +199,10 @@ def main(argv=None) -> int:
     ap.add_argument("--heavy-channels", type=int, default=4, help="planted heavy residual channels per block")
     ap.add_argument("--heavy-scale", type=float, default=10.0, help="their gain over the other channels")
     ap.add_argument("--shard-gib", type=float, default=2.0, help="LingBot-VA: the largest shard")
+    ap.add_argument("--threads", type=int, default=1, help="torch threads for drawing the weights")
     a = ap.parse_args(argv)
     try:
-        heavy = make(a.arch, a.config, a.out, a.seed, a.heavy_channels, a.heavy_scale, a.shard_gib)
+        heavy = make(a.arch, a.config, a.out, a.seed, a.heavy_channels, a.heavy_scale, a.shard_gib, a.threads)
     except QwcError as exc:
         print(f"make_synthetic_checkpoint: error: {exc}", file=sys.stderr)
         return 2

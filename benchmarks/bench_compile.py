@@ -131,7 +131,7 @@ def threads_probe(n: int | None) -> float:
 
 
 def synthetic_checkpoint(arch: str, config: str, ckpt_dir: str, seed: int, threads: int,
-                         timeout: float) -> tuple[str, float | None]:
+                         timeout: float | None) -> tuple[str, float | None]:
     path = os.path.join(ckpt_dir, f"{arch}_{config}_seed{seed}" + (".pt" if arch == "fastwam" else ""))
     if os.path.exists(path):
         return path, None
@@ -203,7 +203,8 @@ def main(argv=None) -> int:
         ckpt, write_s = None, None
         if not getattr(plugin, "bundled_checkpoint", lambda c: None)(config):
             try:
-                ckpt, write_s = synthetic_checkpoint(a.arch, config, ckpt_dir, 0, a.threads or 1, max(1.0, left()))
+                ckpt, write_s = synthetic_checkpoint(a.arch, config, ckpt_dir, 0, a.threads or 1,
+                                                     None if a.deadline_s is None else max(1.0, left()))
             except (subprocess.TimeoutExpired, subprocess.CalledProcessError) as exc:
                 rows.append({"arch": a.arch, "config": config, "recipe": "*", "ok": False,
                              "error": f"synthetic checkpoint not written: {type(exc).__name__}"})

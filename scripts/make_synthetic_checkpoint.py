@@ -18,9 +18,10 @@ the cross-attention query input (norm3 / norm2 weight). So q, k, v share heavy i
 group; ``planted_channels`` returns them.
 
 Memory: one tensor at a time. Fast-WAM tensors are written into file-backed scratch storages under OUT's folder
-(torch.from_file, shared) that torch.save then streams into the zip; LingBot-VA holds one shard at a time. Never the
-model in fp32: the full Fast-WAM (6.0B parameters) needs about 12 GB of disk for the .pt plus 12 GB of scratch
-while writing, and a few hundred MB of memory.
+(torch.from_file, shared) that torch.save then streams into the zip: the anonymous memory is one tensor's fp32 draw,
+the scratch pages are page cache (counted in RSS while mapped, reclaimable); the full Fast-WAM (6.0B parameters)
+needs about 12 GB of disk for the .pt plus 12 GB of scratch while writing. LingBot-VA holds one shard
+(--shard-gib) at a time. Never the model in fp32. Measured figures: docs/performance.md.
 
 Usage: python scripts/make_synthetic_checkpoint.py --arch fastwam --config mid --out /tmp/fastwam_mid.pt
        python scripts/make_synthetic_checkpoint.py --arch lingbot_va --config mid --out /tmp/lingbot_mid

@@ -251,11 +251,14 @@ def check_fits(est: MemoryEstimate, what: str) -> None:
     for device, need, parts in checks:
         have, limits = available(device)
         if need > have:
-            phases = "; ".join(f"{name}: {est.describe({k: parts[k] for k in keys if k in parts})}"
-                               for name, keys in (("passes", PASSES_PHASE), ("graphs", GRAPHS_PHASE))
-                               if any(k in parts for k in keys)) if len(parts) > 1 else est.describe(parts)
+            if len(parts) > 1:
+                detail = "needed, the larger of the two phases: " + "; ".join(
+                    f"{name}: {est.describe({k: parts[k] for k in keys if k in parts})}"
+                    for name, keys in (("passes", PASSES_PHASE), ("graphs", GRAPHS_PHASE)))
+            else:
+                detail = f"needed: {est.describe(parts)}"
             raise MemoryBudgetError(f"{what} needs {gib(need)}, {gib(have)} available on {device} "
-                                    f"({'; '.join(limits)}); needed, the larger of the two phases: {phases}")
+                                    f"({'; '.join(limits)}); {detail}")
 
 
 # --- an allocation that fails anyway ----------------------------------------------------------------------------

@@ -1,13 +1,15 @@
 """The CPU emulator backend: the executable specification of qwc's numerics."""
 from __future__ import annotations
 
+import torch
 from torch import nn
 
 from qwc.backend import Backend, Capabilities
-from qwc.errors import ArtifactError
-from qwc.lowering import COPY_SHARED, QUANT_SUFFIXES, copy_key, decode_layer
+from qwc.errors import ArtifactError, CapabilityError
+from qwc.lowering import decode_layer
 from qwc.plan import QuantPlan
 from qwc.plugins import registry
+from qwc.tensor_check import check_structure, check_tensors
 
 from .linear import EmulatedLinear, ModeCopies
 
@@ -33,42 +35,48 @@ def quantize_model(model: nn.Module, plan: QuantPlan, tensors: dict) -> nn.Modul
 
 
 def build_fp_shell(plan: QuantPlan, tensors: dict) -> nn.Module:
-    """The arch's model with every non-quantized tensor loaded from the artifact (strictly)."""
+    """The arch's model with every non-quantized tensor loaded from the artifact (strictly). Every stored tensor is
+    validated against the plan and a meta-device build first (qwc.tensor_check), so nothing large is allocated for
+    a plan or weights file that does not fit."""
     arch = registry().arch(plan.arch)
+    names = check_shell_tensors(plan, arch.build(plan.config, device="meta", seed=0), tensors)
     model = arch.build(plan.config, device="cpu", seed=0)
     state = model.state_dict()
-    quantized = set(plan.layers)
-    want = {k for k in state if k.rsplit(".", 1)[0] not in quantized}
-    missing = sorted(want - set(tensors))
-    if missing:
-        raise ArtifactError(f"weights.safetensors lacks model tensors: {missing[:10]}")
-    # a planned Linear's bias is optional in the layout, but not for a Linear that has one: never drop it silently
-    no_bias = sorted(f for f in quantized if f"{f}.bias" in state and f"{f}.bias" not in tensors)
-    if no_bias:
-        raise ArtifactError(f"weights.safetensors lacks the bias of planned Linears: "
-                            f"{', '.join(f + '.bias' for f in no_bias[:10])}")
-    known = want | {f"{f}.{s}" for f, lp in plan.layers.items() for s in QUANT_SUFFIXES
-                    if not lp.mode_copies or s in COPY_SHARED}
-    known |= {copy_key(f, m, s) for f, lp in plan.layers.items() for m in lp.mode_copies for s in QUANT_SUFFIXES}
-    extra = sorted(set(tensors) - known)
-    if extra:
-        raise ArtifactError(f"weights.safetensors holds tensors neither the plan nor the model has: {extra[:10]}")
-    for k in want:
-        if tuple(tensors[k].shape) != tuple(state[k].shape):
-            raise ArtifactError(f"weights.safetensors: {k} has shape {tuple(tensors[k].shape)}, the model expects "
-                                f"{tuple(state[k].shape)}")
+    for k in names:
         state[k].copy_(tensors[k])
     return model
 
 
+def check_shell_tensors(plan: QuantPlan, model: nn.Module, tensors: dict) -> set:
+    """Validate the artifact's tensors against the plan and ``model`` (shapes only: a meta-device build, or one with
+    meta parameters, will do; qwc.tensor_check); returns the names of the model tensors to load from the artifact
+    (every one outside the planned Linears)."""
+    check_structure(plan, registry().arch(plan.arch), model)
+    check_tensors(plan, tensors, model)
+    quantized = set(plan.layers)
+    return {k for k in model.state_dict() if k.rsplit(".", 1)[0] not in quantized}
+
+
 class EmulatorBackend(Backend):
     name = "emulator"
-    capabilities = Capabilities(w_formats=FORMATS, a_formats=FORMATS, devices=("cpu",), low_rank=True,
+    capabilities = Capabilities(w_formats=FORMATS, a_formats=FORMATS, devices=("cpu", "cuda"), low_rank=True,
                                 activation_clipping=True, mode_copies=True,
-                                notes="fp32 matmuls on dequantized operands; defines the numerics")
+                                notes="fp32 matmuls on dequantized operands; defines the numerics (on CUDA too: "
+                                      "the reference for GPU results, same ops up to fp32 accumulation order)")
 
-    def load(self, artifact, **kwargs):
+    def load(self, artifact, device=None):
+        """The artifact as an fp32 model on ``device`` (default cpu; "cuda" to check GPU backends on the GPU)."""
+        dev = emulator_device(device)
         self.check(artifact.plan)
         tensors = artifact.tensors()
         model = build_fp_shell(artifact.plan, tensors)
-        return quantize_model(model, artifact.plan, tensors).eval()
+        return quantize_model(model, artifact.plan, tensors).to(dev).eval()
+
+
+def emulator_device(device) -> torch.device:
+    dev = torch.device("cpu" if device is None else device)
+    if dev.type == "cuda" and not torch.cuda.is_available():
+        raise CapabilityError(f"backend 'emulator': device {dev} requested but torch sees no CUDA device")
+    if dev.type not in ("cpu", "cuda"):
+        raise CapabilityError(f"backend 'emulator' runs on cpu or cuda, not {dev}")
+    return dev

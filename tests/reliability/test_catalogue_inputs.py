@@ -139,7 +139,7 @@ def test_malformed_calibration_file(ckpt, tmp_path, capsys, case, needle):
 
 @pytest.mark.parametrize("args, needle", [
     (["--arch", "nope"], "unknown arch 'nope' (known: fastwam, lingbot_va"),
-    (["--config", "huge"], "arch 'fastwam' has no config 'huge' (known: full, metaworld, tiny)"),
+    (["--config", "huge"], "arch 'fastwam' has no config 'huge' (known: full, metaworld, mid, tiny)"),
     (["--recipe", "nope"], "unknown recipe 'nope'"),
     (["--backend", "nope"], "unknown backend 'nope' (known: emulator"),
     (["--pipeline", "assign_formats,nope"], "unknown pass 'nope'"),

@@ -3,9 +3,11 @@
 torch's default is one thread per logical CPU, whatever else runs. On a machine that other processes already load,
 that oversubscribes the cores: on the 2-core CI machine with ~8 other busy processes, one thread was 6-12x faster than
 the default for calibration and GPTQ (issue 23: GPTQ of one 3072x1024 Linear 4.1 s at 1 thread, 49.9 s at the
-default; benchmarks/bench_compile.py --threads measures it). So the default is the physical cores this process may
-run on that the 1-minute load average leaves idle, at least 1 and at most 4 (past 4 the compile's small per-Linear
-matmuls and Python loops stop scaling). ``--threads N`` overrides it; the count used is in the manifest.
+default; benchmarks/bench_compile.py --threads-probe measures it). So the default is the physical cores this process
+may run on that the 1-minute load average leaves idle, at least 1 and at most 4 (past 4 the compile's small
+per-Linear matmuls and Python loops stop scaling), and never more than the process's torch thread count (an
+OMP_NUM_THREADS or torch.set_num_threads the caller chose). ``--threads N`` overrides it; the count used is in the
+manifest.
 """
 from __future__ import annotations
 
@@ -43,15 +45,18 @@ def physical_cores(cpus: list[int] | None = None, sysfs: str = "/sys/devices/sys
     return max(1, len(cores))
 
 
-def default_threads(cores: int | None = None, load: float | None = None) -> int:
-    """max(1, min(4, physical cores, round(physical cores - 1-minute load average)))."""
+def default_threads(cores: int | None = None, load: float | None = None, current: int | None = None) -> int:
+    """max(1, min(4, physical cores, round(physical cores - 1-minute load average), current)), where ``current`` is
+    the process's torch thread count (default torch.get_num_threads()): an OMP_NUM_THREADS or torch.set_num_threads
+    the caller chose is never exceeded."""
     cores = physical_cores() if cores is None else cores
+    current = torch.get_num_threads() if current is None else current
     if load is None:
         try:
             load = os.getloadavg()[0]
         except OSError:
             load = 0.0
-    return max(1, min(MAX_DEFAULT_THREADS, cores, round(cores - load)))
+    return max(1, min(MAX_DEFAULT_THREADS, cores, round(cores - load), current))
 
 
 def check_threads(n) -> int:

@@ -101,10 +101,11 @@ def test_allocation_failure_is_one_line(tmp_path, monkeypatch, capsys):
 
 
 def test_thread_default_and_range():
-    assert threads.default_threads(cores=2, load=8.7) == 1      # this CI machine, shared by ~8 agents
-    assert threads.default_threads(cores=2, load=0.1) == 2
-    assert threads.default_threads(cores=32, load=2.0) == 4
-    assert threads.default_threads(cores=6, load=3.4) == 3
+    assert threads.default_threads(cores=2, load=8.7, current=2) == 1      # this machine, shared by ~8 agents
+    assert threads.default_threads(cores=2, load=0.1, current=2) == 2
+    assert threads.default_threads(cores=32, load=2.0, current=32) == 4
+    assert threads.default_threads(cores=6, load=3.4, current=6) == 3
+    assert threads.default_threads(cores=8, load=0.0, current=1) == 1      # OMP_NUM_THREADS=1 is kept
     for bad in (0, -1, 10 ** 6, 1.5, True, "2"):
         with pytest.raises(QwcError, match="threads must be an integer"):
             threads.check_threads(bad)

@@ -1,11 +1,11 @@
 """The torch intra-op thread count of a compile.
 
 torch's default is one thread per logical CPU, whatever else runs. On a machine that other processes already load,
-that oversubscribes the cores: on the 2-core CI machine with ~8 other busy processes, one thread was 6-12x faster than
+that oversubscribes the cores: on the 2-core development machine with ~8 other busy processes, one thread was 6-12x faster than
 the default for calibration and GPTQ (issue 23: GPTQ of one 3072x1024 Linear 4.1 s at 1 thread, 49.9 s at the
 default; benchmarks/bench_compile.py --threads-probe measures it). So the default is the physical cores this process
-may run on that the 1-minute load average leaves idle, at least 1 and at most 4 (past 4 the compile's small
-per-Linear matmuls and Python loops stop scaling), and never more than the process's torch thread count (an
+may run on that the 1-minute load average leaves idle, at least 1 and at most 4 (a cap, not a measured optimum: the
+compile's per-Linear work is small and a shared host's other processes need cores too), and never more than the process's torch thread count (an
 OMP_NUM_THREADS or torch.set_num_threads the caller chose). ``--threads N`` overrides it; the count used is in the
 manifest.
 """

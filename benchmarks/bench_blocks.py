@@ -46,12 +46,7 @@ import torch
 import torch.nn.functional as F
 
 ROOT = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..")
-sys.path.insert(0, ROOT)
-try:
-    import qwc.backends  # noqa: F401  (installed: pip install -e .)
-except ImportError:      # a bare checkout: qwc.backends / qwc.passes / qwc.arch_plugins live at the repo root
-    import qwc
-    qwc.__path__.append(ROOT)
+sys.path.insert(0, ROOT)   # a checkout runs as is (qwc/__init__.py finds qwc.backends at the repository root)
 
 from qwc.backends.triton import kernels as K  # noqa: E402
 from qwc.backends.triton.kernels import GemmConfig, QWeight, Rotation, act_quant, qgemm  # noqa: E402

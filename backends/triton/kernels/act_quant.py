@@ -1,6 +1,7 @@
 """Fused per-token activation quantizer: (online Hadamard) -> / smoothing -> permutation -> main / outlier split ->
 NVFP4 (packed codes + e4m3 block scales + per-token fp32 scale) or FP8 E4M3 per token or BF16, plus the BF16 outlier
-columns. One program per token row (ROWS rows in the interpreter); no host synchronisation (CUDA-graph capturable).
+columns. A 2-D grid (token rows x column chunks, so that even 32 tokens fill the GPU); the online Hadamard, when
+planned, is a separate one-program-per-row kernel before it. No host synchronisation (CUDA-graph capturable).
 
 Bit-identity with qwc (``backends/emulator/linear.py`` + ``qwc.formats.activation``):
 
@@ -62,110 +63,111 @@ def _xt(base_ptr, row_off, rmask, smooth_ptr, perm_ptr, j, jmask, APPLY_SMOOTH: 
 
 
 @triton.jit
+def _rotate_rows_kernel(x_ptr, stride_x, out_ptr, hbt_ptr, smooth_ptr, K, inv_sqrt_n,
+                        HM: tl.constexpr, M_PAD: tl.constexpr, P: tl.constexpr, LOGP: tl.constexpr,
+                        HAS_SMOOTH: tl.constexpr):
+    """Online Hadamard (x @ H_n) and smoothing of one token row into an fp32 row of out [T, K] (the quantizer's
+    input; one program per row: the whole m x p tile is held in registers)."""
+    row = tl.program_id(0).to(tl.int64)
+    i = tl.arange(0, M_PAD)[:, None]
+    jj = tl.arange(0, P)[None, :]
+    idx = i * P + jj
+    hmask = (i < HM) & (jj < P)
+    hv = tl.load(x_ptr + row * stride_x + idx, mask=hmask, other=0.0).to(tl.float32)
+    hv = _fwht_rows(hv, M_PAD, P, LOGP)
+    if HM > 1:
+        ii = tl.arange(0, M_PAD)
+        hbt = tl.load(hbt_ptr + ii[:, None] * M_PAD + ii[None, :])
+        hv = tl.dot(hbt, hv, input_precision="ieee")
+    hv = hv * inv_sqrt_n
+    if HAS_SMOOTH:
+        s = tl.load(smooth_ptr + idx, mask=hmask, other=1.0)
+        hv = tl.math.div_rn(hv, s)
+    tl.store(out_ptr + row * K + idx, hv, mask=hmask)
+
+
+@triton.jit
 def _act_quant_kernel(
-    x_ptr, stride_x, scratch_ptr, hbt_ptr, smooth_ptr, perm_ptr,
+    x_ptr, stride_x, smooth_ptr, perm_ptr,
     q_ptr, stride_q, sc_ptr, stride_sc, g_ptr, stride_g, rs_ptr, xo_ptr, stride_xo, dbg_ptr,
-    T, K, KM, KP, inv_sqrt_n,
-    FMT: tl.constexpr, ROT: tl.constexpr, HM: tl.constexpr, M_PAD: tl.constexpr, P: tl.constexpr,
-    LOGP: tl.constexpr, HAS_SMOOTH: tl.constexpr, HAS_PERM: tl.constexpr, HAS_OUT: tl.constexpr,
-    WRITE_PACKED: tl.constexpr, WRITE_GRID: tl.constexpr, DEBUG: tl.constexpr, CHUNK: tl.constexpr,
-    ROWS: tl.constexpr,
+    T, K, KM, KP,
+    FMT: tl.constexpr, HAS_SMOOTH: tl.constexpr, HAS_PERM: tl.constexpr, HAS_OUT: tl.constexpr,
+    WRITE_PACKED: tl.constexpr, WRITE_GRID: tl.constexpr, DEBUG: tl.constexpr,
+    AMAX_BLOCK: tl.constexpr, CHUNK: tl.constexpr, ROWS: tl.constexpr,
 ):
+    """2-D grid: program (r, c) quantizes columns [c * CHUNK, (c + 1) * CHUNK) of rows [r * ROWS, (r + 1) * ROWS).
+    Per-token formats need the row's amax over the whole main part first: each program computes it itself from the
+    row (AMAX_BLOCK >= KM in the usual case: one wide load, no dependent chunk loop), a redundant read served by L1/L2
+    that keeps the kernel a single launch with T x (KP / CHUNK) independent programs. The program with c equal to the
+    last main chunk + 1 writes the BF16 outlier columns [KM, K)."""
     rows = tl.program_id(0).to(tl.int64) * ROWS + tl.arange(0, ROWS)
     rmask = rows < T
+    pid_c = tl.program_id(1)
+    row_off = rows * stride_x
+    n_main = tl.cdiv(KP, CHUNK)
 
-    # ---- stage A (ROWS == 1): online Hadamard (x @ H_n) and smoothing into an fp32 scratch row -------------------
-    if ROT:
-        row = tl.program_id(0).to(tl.int64)
-        i = tl.arange(0, M_PAD)[:, None]
-        jj = tl.arange(0, P)[None, :]
-        idx = i * P + jj
-        hmask = (i < HM) & (jj < P)
-        hv = tl.load(x_ptr + row * stride_x + idx, mask=hmask, other=0.0).to(tl.float32)
-        hv = _fwht_rows(hv, M_PAD, P, LOGP)
-        if HM > 1:
-            ii = tl.arange(0, M_PAD)
-            hbt = tl.load(hbt_ptr + ii[:, None] * M_PAD + ii[None, :])
-            hv = tl.dot(hbt, hv, input_precision="ieee")
-        hv = hv * inv_sqrt_n
-        if HAS_SMOOTH:
-            s = tl.load(smooth_ptr + idx, mask=hmask, other=1.0)
-            hv = tl.math.div_rn(hv, s)
-        tl.store(scratch_ptr + row * K + idx, hv, mask=hmask)
-        tl.debug_barrier()
-        base = scratch_ptr
-        row_off = rows * K
-    else:
-        base = x_ptr
-        row_off = rows * stride_x
-    APPLY_SMOOTH: tl.constexpr = HAS_SMOOTH and not ROT
-
-    # ---- pass 1: per-token amax of the main part ----------------------------------------------------------------
-    amax = tl.zeros((ROWS, CHUNK), dtype=tl.float32)
-    for c0 in range(0, KM, CHUNK):
+    if pid_c < n_main:
+        c0 = pid_c * CHUNK
         j = c0 + tl.arange(0, CHUNK)
-        v = _xt(base, row_off, rmask, smooth_ptr, perm_ptr, j, j < KM, APPLY_SMOOTH, HAS_PERM)
-        amax = tl.maximum(amax, tl.abs(v))
-    amax_r = tl.max(amax, axis=1)                                                   # [ROWS]
-
-    # ---- pass 2: quantize -------------------------------------------------------------------------------------------
-    if FMT == 0:
-        pts = tl.maximum(tl.math.div_rn(amax_r, 2688.0), 7.52316384526264e-37)   # 2**-120 = nvfp4.PTS_MIN
-        pts = tl.where(amax_r == 0.0, 1.0, pts)
-        inv_pts = tl.math.div_rn(tl.full((ROWS,), 1.0, tl.float32), pts)
-        tl.store(rs_ptr + rows, pts, mask=rmask)
-        for c0 in range(0, KP, CHUNK):
-            j = c0 + tl.arange(0, CHUNK)
-            v = _xt(base, row_off, rmask, smooth_ptr, perm_ptr, j, j < KM, APPLY_SMOOTH, HAS_PERM)
-            if DEBUG:
-                tl.store(dbg_ptr + rows[:, None] * KP + j[None, :], v, mask=rmask[:, None] & (j[None, :] < KP))
-            blk = tl.reshape(v, (ROWS, CHUNK // 16, 16))
-            bamax = tl.max(tl.abs(blk), axis=2)                                      # [ROWS, CHUNK/16]
-            sc = tl.math.div_rn(tl.math.div_rn(bamax, 6.0), pts[:, None])
-            sc = tl.minimum(tl.maximum(sc, 0.015625), 448.0)
-            s8v, s8b = e4m3_round(sc)
-            recip = tl.math.div_rn(inv_pts[:, None] + tl.zeros_like(s8v), s8v)
-            d = blk * recip[:, :, None]
-            d = tl.minimum(tl.maximum(d, -6.0), 6.0)
-            val, code = e2m1_round(d)
-            if WRITE_PACKED:
-                lo, hi = tl.split(tl.reshape(code, (ROWS, CHUNK // 2, 2)))
-                packed = (lo | (hi << 4)).to(tl.uint8)
-                jp = c0 // 2 + tl.arange(0, CHUNK // 2)
-                tl.store(q_ptr + rows[:, None] * stride_q + jp[None, :], packed,
-                         mask=rmask[:, None] & (jp[None, :] < KP // 2))
-                js = c0 // 16 + tl.arange(0, CHUNK // 16)
-                tl.store(sc_ptr + rows[:, None] * stride_sc + js[None, :], s8b,
-                         mask=rmask[:, None] & (js[None, :] < KP // 16))
-            if WRITE_GRID:
-                g = tl.reshape(val * s8v[:, :, None], (ROWS, CHUNK)).to(tl.float16)   # exact: <= 6 significant bits
-                tl.store(g_ptr + rows[:, None] * stride_g + j[None, :], g, mask=rmask[:, None] & (j[None, :] < KP))
-    elif FMT == 1:
-        scale = tl.math.div_rn(amax_r, 448.0)
-        scale = tl.where(scale == 0.0, 1.0, scale)
-        tl.store(rs_ptr + rows, scale, mask=rmask)
-        for c0 in range(0, KM, CHUNK):
-            j = c0 + tl.arange(0, CHUNK)
-            v = _xt(base, row_off, rmask, smooth_ptr, perm_ptr, j, j < KM, APPLY_SMOOTH, HAS_PERM)
-            if DEBUG:
-                tl.store(dbg_ptr + rows[:, None] * KP + j[None, :], v, mask=rmask[:, None] & (j[None, :] < KM))
-            d = tl.minimum(tl.maximum(tl.math.div_rn(v, scale[:, None]), -448.0), 448.0)
-            _, bits = e4m3_round(d)
-            tl.store(q_ptr + rows[:, None] * stride_q + j[None, :], bits, mask=rmask[:, None] & (j[None, :] < KM))
-    else:
-        for c0 in range(0, KM, CHUNK):
-            j = c0 + tl.arange(0, CHUNK)
-            v = _xt(base, row_off, rmask, smooth_ptr, perm_ptr, j, j < KM, APPLY_SMOOTH, HAS_PERM)
+        if FMT == 2:
+            v = _xt(x_ptr, row_off, rmask, smooth_ptr, perm_ptr, j, j < KM, HAS_SMOOTH, HAS_PERM)
             if DEBUG:
                 tl.store(dbg_ptr + rows[:, None] * KP + j[None, :], v, mask=rmask[:, None] & (j[None, :] < KM))
             tl.store(q_ptr + rows[:, None] * stride_q + j[None, :], f32_to_bf16_rne(v),
                      mask=rmask[:, None] & (j[None, :] < KM))
-
-    # ---- the BF16 outlier channels [KM, K) ----------------------------------------------------------------------
-    if HAS_OUT:
+        else:
+            # ---- the row's amax over the main part (every program of the row computes the same value)
+            amax = tl.zeros((ROWS, AMAX_BLOCK), dtype=tl.float32)
+            for a0 in range(0, KM, AMAX_BLOCK):
+                ja = a0 + tl.arange(0, AMAX_BLOCK)
+                va = _xt(x_ptr, row_off, rmask, smooth_ptr, perm_ptr, ja, ja < KM, HAS_SMOOTH, HAS_PERM)
+                amax = tl.maximum(amax, tl.abs(va))
+            amax_r = tl.max(amax, axis=1)                                               # [ROWS]
+            v = _xt(x_ptr, row_off, rmask, smooth_ptr, perm_ptr, j, j < KM, HAS_SMOOTH, HAS_PERM)
+            if DEBUG:
+                tl.store(dbg_ptr + rows[:, None] * KP + j[None, :], v, mask=rmask[:, None] & (j[None, :] < KP))
+            if FMT == 0:
+                pts = tl.maximum(tl.math.div_rn(amax_r, 2688.0), 7.52316384526264e-37)   # 2**-120 = nvfp4.PTS_MIN
+                pts = tl.where(amax_r == 0.0, 1.0, pts)
+                inv_pts = tl.math.div_rn(tl.full((ROWS,), 1.0, tl.float32), pts)
+                if pid_c == 0:
+                    tl.store(rs_ptr + rows, pts, mask=rmask)
+                blk = tl.reshape(v, (ROWS, CHUNK // 16, 16))
+                bamax = tl.max(tl.abs(blk), axis=2)                                      # [ROWS, CHUNK/16]
+                sc = tl.math.div_rn(tl.math.div_rn(bamax, 6.0), pts[:, None])
+                sc = tl.minimum(tl.maximum(sc, 0.015625), 448.0)
+                s8v, s8b = e4m3_round(sc)
+                recip = tl.math.div_rn(inv_pts[:, None] + tl.zeros_like(s8v), s8v)
+                d = blk * recip[:, :, None]
+                d = tl.minimum(tl.maximum(d, -6.0), 6.0)
+                val, code = e2m1_round(d)
+                if WRITE_PACKED:
+                    lo, hi = tl.split(tl.reshape(code, (ROWS, CHUNK // 2, 2)))
+                    packed = (lo | (hi << 4)).to(tl.uint8)
+                    jp = c0 // 2 + tl.arange(0, CHUNK // 2)
+                    tl.store(q_ptr + rows[:, None] * stride_q + jp[None, :], packed,
+                             mask=rmask[:, None] & (jp[None, :] < KP // 2))
+                    js = c0 // 16 + tl.arange(0, CHUNK // 16)
+                    tl.store(sc_ptr + rows[:, None] * stride_sc + js[None, :], s8b,
+                             mask=rmask[:, None] & (js[None, :] < KP // 16))
+                if WRITE_GRID:
+                    g = tl.reshape(val * s8v[:, :, None], (ROWS, CHUNK)).to(tl.float16)   # exact: <= 6 significant bits
+                    tl.store(g_ptr + rows[:, None] * stride_g + j[None, :], g,
+                             mask=rmask[:, None] & (j[None, :] < KP))
+            else:
+                scale = tl.math.div_rn(amax_r, 448.0)
+                scale = tl.where(scale == 0.0, 1.0, scale)
+                if pid_c == 0:
+                    tl.store(rs_ptr + rows, scale, mask=rmask)
+                d = tl.minimum(tl.maximum(tl.math.div_rn(v, scale[:, None]), -448.0), 448.0)
+                _, bits = e4m3_round(d)
+                tl.store(q_ptr + rows[:, None] * stride_q + j[None, :], bits,
+                         mask=rmask[:, None] & (j[None, :] < KM))
+    elif HAS_OUT:
+        # ---- the BF16 outlier channels [KM, K)
         for c0 in range(KM, K, CHUNK):
             j = c0 + tl.arange(0, CHUNK)
-            v = _xt(base, row_off, rmask, smooth_ptr, perm_ptr, j, j < K, APPLY_SMOOTH, HAS_PERM)
+            v = _xt(x_ptr, row_off, rmask, smooth_ptr, perm_ptr, j, j < K, HAS_SMOOTH, HAS_PERM)
             tl.store(xo_ptr + rows[:, None] * stride_xo + (j[None, :] - KM), f32_to_bf16_rne(v),
                      mask=rmask[:, None] & (j[None, :] < K))
 
@@ -253,28 +255,52 @@ def act_quant(x2: torch.Tensor, fmt: str, *, km: int, smooth: Optional[torch.Ten
         M_PAD, P, HM = rotation.m_pad, rotation.p, rotation.m
     else:
         M_PAD, P, HM = 1, 1, 1
-    if chunk is None:
-        chunk = 512 if KM >= 2048 else (256 if KM >= 256 else 64)
-    if rows is None:
-        rows = 1 if (rot or not _INTERP) else 16       # the interpreter pays per program: batch rows there
-    assert rows == 1 or not rot
-    if num_warps is None:
-        num_warps = 8 if (K >= 4096 or (rot and M_PAD * P >= 4096)) else 4
     if T == 0:
         return QAct(fmt, T, KM, KP, data, scales, rowscale, grid, outl, dbg)
+    if rot:
+        _rotate_rows_kernel[(T,)](x2, x2.stride(0), scratch, rotation.hbt, smooth if smooth is not None else scratch,
+                                  K, rotation.inv_sqrt_n, HM=HM, M_PAD=M_PAD, P=P, LOGP=max(P.bit_length() - 1, 0),
+                                  HAS_SMOOTH=smooth is not None, num_warps=8 if M_PAD * P >= 4096 else 4)
+        src, smooth = scratch, None           # the quantizer reads the rotated, smoothed rows
+    else:
+        src = x2
+    if rows is None:
+        rows = 1 if not _INTERP else 16       # the interpreter pays per program: batch rows there
+    chunk, amax_block, num_warps = _act_tiles(T, KP, rows, chunk, num_warps)
+    n_main = triton.cdiv(KP, chunk)
     dummy = rowscale if rowscale is not None else data
-    _act_quant_kernel[(triton.cdiv(T, rows),)](
-        x2, x2.stride(0), scratch if rot else dummy, rotation.hbt if rot else dummy,
-        smooth if smooth is not None else dummy, perm if perm is not None else dummy,
+    _act_quant_kernel[(triton.cdiv(T, rows), n_main + (1 if k_out else 0))](
+        src, src.stride(0), smooth if smooth is not None else dummy, perm if perm is not None else dummy,
         data if data is not None else dummy, data.stride(0) if data is not None else 0,
         scales if scales is not None else dummy, scales.stride(0) if scales is not None else 0,
         grid if grid is not None else dummy, grid.stride(0) if grid is not None else 0,
         rowscale if rowscale is not None else dummy,
         outl if outl is not None else dummy, outl.stride(0) if outl is not None else 0,
         dbg if dbg is not None else dummy,
-        T, K, KM, KP, rotation.inv_sqrt_n if rot else 1.0,
-        FMT=fc, ROT=rot, HM=HM, M_PAD=M_PAD, P=P, LOGP=max(P.bit_length() - 1, 0),
-        HAS_SMOOTH=smooth is not None, HAS_PERM=perm is not None, HAS_OUT=k_out > 0,
-        WRITE_PACKED=write_packed, WRITE_GRID=write_grid, DEBUG=debug, CHUNK=chunk, ROWS=rows, num_warps=num_warps,
+        T, K, KM, KP,
+        FMT=fc, HAS_SMOOTH=smooth is not None, HAS_PERM=perm is not None, HAS_OUT=k_out > 0,
+        WRITE_PACKED=write_packed, WRITE_GRID=write_grid, DEBUG=debug, AMAX_BLOCK=amax_block, CHUNK=chunk,
+        ROWS=rows, num_warps=num_warps,
     )
     return QAct(fmt, T, KM, KP, data, scales, rowscale, grid, outl, dbg)
+
+
+TARGET_PROGRAMS = 264      # ~2 programs per SM on a 132-SM H100: enough to fill the GPU with independent rows / chunks
+MAX_CHUNK = 4096
+MAX_AMAX_BLOCK = 16384
+
+
+def _act_tiles(T: int, KP: int, rows: int, chunk: Optional[int], num_warps: Optional[int]):
+    """(chunk, amax_block, num_warps): the column chunk of one program, chosen so that T x (KP / chunk) programs
+    fill the GPU (few tokens: several chunks per row; many tokens: one chunk per row), a power of two >= 16; the amax
+    load width (the whole main part in one load up to 16384 columns)."""
+    kp2 = triton.next_power_of_2(max(KP, 16))
+    if chunk is None:
+        want = max(1, min(-(-TARGET_PROGRAMS // max(T // rows, 1)), KP // 256 if KP >= 512 else 1))
+        chunk = min(MAX_CHUNK, max(16, triton.next_power_of_2(-(-KP // want))))
+        if _INTERP:
+            chunk = min(kp2, 512)
+    amax_block = min(kp2, MAX_AMAX_BLOCK)
+    if num_warps is None:
+        num_warps = 8 if max(chunk, amax_block) * rows >= 8192 else 4
+    return chunk, amax_block, num_warps

@@ -283,39 +283,48 @@ def graph_time(fns, reps, per=1):
 
 
 def candidates(T, N, KQ, w_fmt, a_fmt):
-    """The heuristic's config first, then a few neighbours (tile shape, split-K, MMA orientation, activation operand
-    as packed codes or fp16 grid values, inline-PTX decoder on/off)."""
+    """The heuristic's config first, then neighbours: weight-tile height (BN 64 / 128 / 256), K step, pipeline depth,
+    split-K (re-fitted to one wave for each tile shape, and half of it), activation operand as packed codes or fp16
+    grid values, MMA orientation."""
     h = K.default_config(T, N, KQ, w_fmt, a_fmt, DEV)
     out = [h]
     fp8n = w_fmt == a_fmt == "fp8_e4m3"
+    sms = K.device_sms(DEV)
 
-    def add(**kw):
+    def add(refit=True, **kw):
         d = dict(BN=h.BN, BT=h.BT, BK=h.BK, split_k=h.split_k, num_warps=h.num_warps, num_stages=h.num_stages,
                  use_grid=h.use_grid, swap=h.swap, fast=h.fast)
         d.update(kw)
+        if refit and "split_k" not in kw:
+            d["split_k"] = K.auto_split(N, T, KQ, d["BN"], d["BT"], d["BK"], sms)
         c = GemmConfig(**d)
         if c.key() not in [o.key() for o in out]:
             out.append(c)
-    s = h.split_k
-    if not fp8n:
-        add(fast=False)                     # portable decoder: what the inline-PTX one saves
-    add(split_k=s * 2)
-    if s > 1:
-        add(split_k=s // 2)
-    if T <= 32:
-        add(BN=64, split_k=max(1, s // 2), num_stages=4)
-    elif not fp8n:
-        add(use_grid=not h.use_grid)
-        add(BK=128, num_warps=8)
-        add(swap=True, BT=32 if T <= 64 else 64, BK=128, num_warps=4)
+    if T <= 128:
+        add(BN=64)
+        add(BK=256, num_stages=3)
+        add(num_stages=3)
+        if not fp8n:
+            add(use_grid=not h.use_grid)
+            add(BN=256, num_warps=8, BK=64, num_stages=3)
+        add(split_k=max(1, h.split_k // 2))
+        add(BN=64, BK=256, num_stages=3)
+        add(swap=False, BT=min(128, max(64, h.BT)), BN=128, BK=64, num_warps=8, num_stages=3)
     else:
-        add(BT=64, num_warps=4)
+        add(BT=64, swap=True, num_warps=4, BK=128, num_stages=4)
+        add(BK=128)
+        add(num_stages=4)
+        if not fp8n:
+            add(use_grid=not h.use_grid)
+        add(split_k=max(1, h.split_k * 2))
+        add(BN=64, BT=128, swap=True, num_warps=4, BK=128, num_stages=3)
     return out[:MAX_CANDS]
 
 
 def tune_role(qls, reps, deadline):
     """Pick the fastest config for one GEMM shape (over the L copies); returns (best cfg, best time, table).
-    Every candidate's fp32 output on layer 0 must match the portable-decoder heuristic config (rel. err <= 1e-5),
+    Every candidate's fp32 output on layer 0 must match the portable-decoder heuristic config (rel. err <= twice the
+    bound vs the emulator),
     otherwise it is rejected, so a broken variant can never be the one that is timed."""
     import dataclasses
     q0 = qls[0]
@@ -333,7 +342,7 @@ def tune_role(qls, reps, deadline):
         try:
             y = qgemm(qs, q0.w, out_dtype=torch.float32, config=c)
             err = float((y - y_ref).norm() / y_ref.norm())
-            if not (err <= 1e-5):
+            if not (err <= 2 * gemm_rtol(q0.fmt)):
                 table.append((c.key(), f"REJECTED: rel err {err:.2e} vs the portable decoder"))
                 continue
             for ql in qls:
@@ -364,6 +373,13 @@ def ref_act(x, smooth, perm, rot):
     if perm is not None:
         x2 = x2.index_select(-1, perm.cpu().long())
     return x2
+
+
+def gemm_rtol(fmt):
+    """fp32 relative error bound vs the emulator (tests/test_triton_kernels.py derives both): exact products, so only
+    the fp32 accumulation order differs (1e-5), except W8A8 on the FP8 tensor cores, whose 32-deep k-steps accumulate
+    with ~13-14 significant bits before the fp32 promotion (2**-12)."""
+    return 2.0 ** -12 if (fmt == "fp8_e4m3" and not SMOKE and torch.cuda.get_device_capability() >= (8, 9)) else 1e-5
 
 
 def check_layer(ql: QLayer):
@@ -405,7 +421,7 @@ def check_layer(ql: QLayer):
         res[f"relerr_{str(dt)[6:]}"] = float((y.float() - ref).norm() / ref.norm())
     res["ok"] = (res["codes_bitwise"] and res["pts_bitwise"] and res.get("scales_bitwise", True)
                  and (res["input_bitwise"] or not exact_in) and res["finite_float32"] and res["finite_bfloat16"]
-                 and res["relerr_float32"] < 1e-5 and res["relerr_bfloat16"] < 4e-3)
+                 and res["relerr_float32"] < gemm_rtol(ql.fmt) and res["relerr_bfloat16"] < 4e-3)
     return res
 
 
@@ -542,15 +558,23 @@ def main():
                                                                    flop_floor=fl[2], shape=(T, N, Kd),
                                                                    cfg=q0.cfg.key())
                 fns = [f for calls in layers for f in calls]
+                # the split-K workspace is one buffer per device, grown to the largest GEMM run so far in this
+                # process (earlier blocks, tuning candidates): start it afresh so that it holds what THIS block's
+                # timed configs need (it was counted at an earlier, larger block's size before: the action block's
+                # w4a4 memory read 112% of BF16)
+                K._SCRATCH.clear()
+                torch.cuda.empty_cache() if not SMOKE else None
                 t, sd = graph_time(fns, args.reps, per=len(layers))
                 mem = block_memory(layers[0], wbytes)
+                ws_bytes = 0
                 if not m.startswith(("bf16", "fp8_")):
-                    for ws in K._SCRATCH.values():      # split-K workspace + tile counters (shared, persistent)
-                        mem += ws.ws.numel() * 4 + ws.cnt.numel() * 4
-                br["methods"][m] = dict(t_block=t, sd=sd, mem=mem, weight_bytes=wbytes,
-                                        build_and_tune_s=time.time() - t_start)
+                    for ws in K._SCRATCH.values():      # split-K workspace + tile counters (one per device)
+                        ws_bytes += ws.ws.numel() * 4 + ws.cnt.numel() * 4
+                br["methods"][m] = dict(t_block=t, sd=sd, mem=mem + ws_bytes, mem_block=mem, ws_bytes=ws_bytes,
+                                        weight_bytes=wbytes, build_and_tune_s=time.time() - t_start)
                 log(f"[{bname}] {m}: {t * 1e6:.1f} us/block (sd {sd * 1e6:.1f}), peak w+a memory "
-                    f"{mem / 2**20:.1f} MiB ({time.time() - t_start:.0f} s)")
+                    f"{mem / 2**20:.1f} MiB + split-K workspace {ws_bytes / 2**20:.1f} MiB "
+                    f"({time.time() - t_start:.0f} s)")
                 del layers, by_role, fns
                 torch.cuda.empty_cache()
             except Exception as exc:
@@ -583,19 +607,22 @@ def markdown(res):
             else:
                 row.append("-" if v is None else str(v)[:40])
         out.append("| " + " | ".join(row) + " |")
-    out += ["", "Peak weight + activation memory of one block (MiB; % of BF16):", "",
-            "| block | " + " | ".join(names) + " |", "| --- |" + " --- |" * len(names)]
-    for bn, br in res["blocks"].items():
-        base = br["methods"].get("bf16")
-        row = [bn]
-        for n in names:
-            v = br["methods"].get(n)
-            if isinstance(v, dict):
-                pct = f" ({100 * v['mem'] / base['mem']:.1f}%)" if isinstance(base, dict) else ""
-                row.append(f"{v['mem'] / 2**20:.1f}{pct}")
-            else:
-                row.append("-")
-        out.append("| " + " | ".join(row) + " |")
+    for key, title in (("mem_block", "Peak weight + activation memory of one block (MiB; % of BF16's)"),
+                       ("mem", "The same plus qwc's split-K workspace (one buffer per device, shared by every layer "
+                               "of a model; here sized for this block alone)")):
+        out += ["", title + ":", "", "| block | " + " | ".join(names) + " |", "| --- |" + " --- |" * len(names)]
+        for bn, br in res["blocks"].items():
+            base = br["methods"].get("bf16")
+            row = [bn]
+            for n in names:
+                v = br["methods"].get(n)
+                if isinstance(v, dict):
+                    mv = v.get(key, v["mem"])
+                    pct = f" ({100 * mv / base['mem']:.1f}%)" if isinstance(base, dict) else ""
+                    row.append(f"{mv / 2**20:.1f}{pct}")
+                else:
+                    row.append("-")
+            out.append("| " + " | ".join(row) + " |")
     out += ["", "Per GEMM (median us over the stack; floor = max(bytes / copy BW, FLOPs / peak); act = our activation "
             "kernel):", "", "| block | method | GEMM (T x N x K) | time | floor | time/floor | act kernel | config |",
             "| --- | --- | --- | --- | --- | --- | --- | --- |"]

@@ -18,6 +18,14 @@ from qwc.plan import LayerPlan, QuantPlan, StreamSchedule
 CUDA = torch.cuda.is_available() and not K.INTERPRET
 DEV = "cuda" if CUDA else "cpu"
 RTOL = 1e-5     # layer level: only the fp32 accumulation order differs from the emulator
+# ... except W8A8 on the FP8 tensor cores (sm_89+): they accumulate each 32-deep k-step with ~13-14 significant bits
+# before the fp32 promotion (tests/test_triton_kernels.py derives and measures it: 7-9e-5 on an H100)
+FP8_MMA_RTOL = 2.0 ** -12
+
+
+def rtol_for(w_fmt, a_fmt):
+    fp8_mma = CUDA and w_fmt == a_fmt == "fp8_e4m3" and torch.cuda.get_device_capability() >= (8, 9)
+    return FP8_MMA_RTOL if fp8_mma else RTOL
 
 _gen = torch.Generator().manual_seed(99)
 
@@ -70,7 +78,8 @@ def test_layer_matches_emulator_per_step(w, a, prot, rot, k):
             y = tri(x.to(DEV))
         assert y.shape == ref.shape and y.dtype == x.dtype
         assert torch.isfinite(y).all()
-        assert rel(y, ref) <= RTOL, (step, rel(y, ref))
+        a_step = prot if step == 0 else a          # make_plan protects step 0
+        assert rel(y, ref) <= rtol_for(w, a_step), (step, rel(y, ref))
     with pytest.raises(QwcError, match="outside a step context"):
         tri(torch.randn(3, 256).to(DEV))
 

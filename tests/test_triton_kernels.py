@@ -9,10 +9,18 @@ What is asserted:
   BF16 values and BF16 outlier columns (compared as bytes), the transformed quantizer input bitwise equal to the
   emulator's (for Hadamard sizes with a base factor m > 1: within 1e-6, with the kernel's codes equal to qwc's
   quantization of the kernel's own transformed input);
-* GEMMs (every weight x activation format pair, outliers, bias, split-K): fp32 output within a relative Frobenius error
-  of GEMM_RTOL = 1e-5 of the emulator's fp32 result (only the fp32 accumulation order differs; measured ~1e-7), bf16
-  output within one bf16 rounding of it; outputs are NaN-poisoned before each run so an unwritten element fails;
-  fresh random inputs for every check; split-K bitwise deterministic, its tile counters reset.
+* GEMMs (every weight x activation format pair, outliers, bias, split-K) against the emulator's fp32 result, with
+  bounds derived from what may differ (check_gemm). Both operands are decoded exactly (an E2M1 value times its E4M3
+  block scale has <= 6 significant bits, fp8 / bf16 values <= 8), every product is exact in fp32, and only the fp32
+  accumulation ORDER differs: per element |y - ref| <= 2 * K * 2**-24 * (|a| @ |w|) (the classical gamma_K bound, once
+  for each of the two summation orders), a bound that a wrong scale or a lost block exceeds by orders of magnitude.
+  The fp32 output's relative Frobenius error must in addition be <= GEMM_RTOL = 1e-5 (measured ~1e-7 up to K = 14336).
+  The exception is Hopper's FP8 tensor-core MMA (W8A8 on sm_89+): it accumulates each 32-deep k-step with ~13-14
+  significant bits before Triton promotes the partial sum to fp32 (max_num_imprecise_acc = 32; DeepSeek-V3 sec. 3.3.2
+  describes the same limit), measured 7-9e-5 relative on an H100 at every block shape: FP8_MMA_RTOL = 2**-12 and per
+  element 2**-10 * (|a| @ |w|). bf16 outputs add one bf16 rounding (2**-8 relative covers it with the rounding of
+  ref's own neighbourhood). Outputs are NaN-poisoned before each run so an unwritten element fails; fresh random inputs
+  for every check; split-K bitwise deterministic, its tile counters reset.
 """
 import os
 
@@ -31,6 +39,7 @@ DEV = "cuda" if CUDA else "cpu"
 needs_cuda = pytest.mark.skipif(not CUDA, reason="needs a CUDA GPU (TRITON_INTERPRET unset)")
 needs_interp = pytest.mark.skipif(not K.INTERPRET, reason="CPU-interpreter test (TRITON_INTERPRET=1)")
 GEMM_RTOL = 1e-5
+FP8_MMA_RTOL = 2.0 ** -12
 
 _gen = torch.Generator().manual_seed(1234)
 
@@ -165,6 +174,18 @@ def make_weight(fmt, N, Kd, k, bias=True):
     return QWeight.from_artifact(fmt, parts, km, DEV), main, parts
 
 
+class Ref:
+    """The emulator's fp32 result, the magnitude |a| @ |w| + |x_o| @ |w_o| (+ |bias|) that bounds its rounding, K, and
+    whether the kernel that runs uses the FP8 tensor-core MMA (reduced-precision internal accumulation)."""
+
+    def __init__(self, y, mag, K, fp8_mma):
+        self.y, self.mag, self.K, self.fp8_mma = y, mag, K, fp8_mma
+
+
+def fp8_mma_used(w_fmt, a_fmt):
+    return CUDA and w_fmt == a_fmt == "fp8_e4m3" and torch.cuda.get_device_capability() >= (8, 9)
+
+
 def ref_gemm(x, w_fmt, a_fmt, main, parts, k):
     """The emulator's forward (EmulatedLinear.forward without transforms): fp32."""
     x = x.cpu().float()
@@ -172,24 +193,38 @@ def ref_gemm(x, w_fmt, a_fmt, main, parts, k):
     m = x[:, :km]
     if main.shape[1] != km:
         m = F.pad(m, (0, main.shape[1] - km))
-    y = activation.fake_quant(m, a_fmt) @ main.T
+    a = activation.fake_quant(m, a_fmt)
+    y = a @ main.T
+    mag = a.abs() @ main.abs().T
     if k:
-        y = y + bf16.quantize_dequantize(x[:, km:]) @ parts["weight_outlier"].float().T
+        xo = bf16.quantize_dequantize(x[:, km:])
+        wo = parts["weight_outlier"].float()
+        y = y + xo @ wo.T
+        mag = mag + xo.abs() @ wo.abs().T
     if "bias" in parts:
         y = y + parts["bias"]
-    return y
+        mag = mag + parts["bias"].abs()
+    return Ref(y, mag, x.shape[1], fp8_mma_used(w_fmt, a_fmt))
 
 
-def check_gemm(y, ref):
+def check_gemm(y, r: Ref):
+    """y within the bounds derived in the module docstring of the emulator's r.y; returns the relative error."""
     assert torch.isfinite(y).all(), "unwritten (NaN-poisoned) or non-finite outputs"
-    y = y.cpu()
-    if y.dtype == torch.float32:
-        err = ((y - ref).norm() / ref.norm()).item()
-        assert err <= GEMM_RTOL, f"relative error {err:.2e} > {GEMM_RTOL}"
-    else:
-        lim = ref.abs() * 2.0 ** -8 + 1e-30
-        bad = (y.float() - ref).abs() > lim
-        assert not bad.any(), f"bf16 output off by more than one rounding at {bad.nonzero()[:5].tolist()}"
+    is_bf16 = y.dtype == torch.bfloat16
+    y = y.cpu().float()
+    ref = r.y
+    err = ((y - ref).norm() / ref.norm()).item()
+    rtol = FP8_MMA_RTOL if r.fp8_mma else GEMM_RTOL
+    if is_bf16:
+        rtol += 2.0 ** -8
+    assert err <= rtol, f"relative error {err:.2e} > {rtol:.2e}"
+    el = 2.0 ** -10 if r.fp8_mma else 2 * r.K * 2.0 ** -24     # per element, relative to |a| @ |w|
+    lim = r.mag * el + (ref.abs() * 2.0 ** -8 if is_bf16 else 0.0) + 1e-30
+    dev = (y - ref).abs()
+    bad = dev > lim
+    assert not bad.any(), (f"error beyond the accumulation bound at {bad.nonzero()[:5].tolist()}: worst "
+                           f"{(dev / (r.mag + 1e-30)).max():.2e} x |a|@|w| (bound {el:.1e}); rel. Frobenius {err:.2e}")
+    return err
 
 
 def poisoned(T, N, dtype):
@@ -374,14 +409,18 @@ def test_kernels_compile_for_sm90():
 import sys
 sys.path.insert(0, {os.path.dirname(os.path.abspath(__file__))!r})
 from test_triton_kernels import _compile_sm90
-from qwc.backends.triton.kernels.act_quant import _act_quant_kernel
+from qwc.backends.triton.kernels.act_quant import _act_quant_kernel, _rotate_rows_kernel
 from qwc.backends.triton.kernels.gemm_nvfp4 import _qgemm_kernel
 from qwc.backends.triton.kernels.gemm_fp8 import _fp8_gemm_kernel
-act_t = dict(x_ptr="*bf16", scratch_ptr="*fp32", hbt_ptr="*fp32", smooth_ptr="*fp32", perm_ptr="*i32", q_ptr="*u8",
-             sc_ptr="*u8", g_ptr="*fp16", rs_ptr="*fp32", xo_ptr="*bf16", dbg_ptr="*fp32", inv_sqrt_n="fp32")
-base = dict(FMT=0, ROT=True, HM=12, M_PAD=16, P=256, LOGP=8, HAS_SMOOTH=True, HAS_PERM=True, HAS_OUT=True,
-            WRITE_PACKED=True, WRITE_GRID=True, DEBUG=False, CHUNK=512, ROWS=1)
-ptx = _compile_sm90(_act_quant_kernel, act_t, base, 8)
+act_t = dict(x_ptr="*bf16", smooth_ptr="*fp32", perm_ptr="*i32", q_ptr="*u8", sc_ptr="*u8", g_ptr="*fp16",
+             rs_ptr="*fp32", xo_ptr="*bf16", dbg_ptr="*fp32")
+for fmt in (0, 1, 2):
+    base = dict(FMT=fmt, HAS_SMOOTH=True, HAS_PERM=True, HAS_OUT=True, WRITE_PACKED=True, WRITE_GRID=True,
+                DEBUG=False, AMAX_BLOCK=4096, CHUNK=1024, ROWS=1)
+    ptx = _compile_sm90(_act_quant_kernel, act_t, base, 4)
+    assert fmt == 2 or "div.rn.f32" in ptx
+rot_t = dict(x_ptr="*bf16", out_ptr="*fp32", hbt_ptr="*fp32", smooth_ptr="*fp32", inv_sqrt_n="fp32")
+ptx = _compile_sm90(_rotate_rows_kernel, rot_t, dict(HM=12, M_PAD=16, P=256, LOGP=8, HAS_SMOOTH=True), 8)
 assert "div.rn.f32" in ptx
 g_t = dict(w_ptr="*u8", wsc_ptr="*u8", colscale_ptr="*fp32", asc_ptr="*u8", rowscale_ptr="*fp32", xo_ptr="*bf16",
            wo_ptr="*bf16", bias_ptr="*fp32", ws_ptr="*fp32", cnt_ptr="*i32", y_ptr="*bf16")

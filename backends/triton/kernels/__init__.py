@@ -143,27 +143,49 @@ def _fp8_mma_ok(device) -> bool:
     return torch.cuda.get_device_capability(device) >= (8, 9)
 
 
+def auto_split(N: int, T: int, KQ: int, BN: int, BT: int, BK: int, sms: int = 132) -> int:
+    """Split-K factor: the largest s such that the grid (N/BN x T/BT x s) still fits in ONE wave of the GPU's SMs and
+    every split keeps at least 2 K-iterations (the pipeline needs them). Split-K is what lets a small-token GEMM use
+    every SM's share of the memory bandwidth; a second wave would cost more than the partial-sum round trip saves."""
+    tiles = triton.cdiv(N, BN) * triton.cdiv(T, BT)
+    iters = triton.cdiv(KQ, BK)
+    best = 1
+    for s in range(1, 17):
+        if tiles * s > sms or iters < 2 * s:
+            break
+        best = s
+    return best
+
+
+def device_sms(device) -> int:
+    if device is not None and torch.device(device).type == "cuda":
+        d = torch.device(device)
+        return _sm_count(d.index if d.index is not None else torch.cuda.current_device())
+    return 132
+
+
 def default_config(T: int, N: int, KQ: int, w_fmt: str, a_fmt: str, device=None) -> GemmConfig:
-    """Tile heuristic (tuned on H100 by benchmarks/bench_blocks.py; see docs/benchmarks.md)."""
+    """Tile heuristic (chosen on an H100 by benchmarks/bench_blocks.py's tuner; docs/kernel-notes.md).
+
+    Up to 128 tokens: weight rows are the MMA M dimension ("swap AB"; the decoded weight stays in registers as the
+    wgmma A operand) and all tokens one MMA N tile; NVFP4 activations as the pre-decoded fp16 grid, which the
+    pipeliner copies straight into shared memory (the wgmma B operand, no decode per N tile); split-K fills one wave.
+    More tokens: 128-token tiles, the decoded weight tile through shared memory."""
     if INTERPRET:
         BT = min(64, max(16, triton.next_power_of_2(T)))   # the interpreter pays per program: few, large tiles
         return GemmConfig(BN=64, BT=BT, BK=128, split_k=1, num_warps=4, num_stages=1)
-    BT = min(128, max(16, triton.next_power_of_2(T)))
-    fp8_native = w_fmt == "fp8_e4m3" and a_fmt == "fp8_e4m3"
-    if BT >= 64:   # tokens are the MMA M dimension; the decoded weight tile goes through shared memory
-        BN, BK, warps = (128, 128, 8) if (fp8_native or BT == 64) else (128, 64, 8)
-    else:          # few tokens: weight rows are the MMA M dimension ("swap AB"), tokens its N
-        BN, BK, warps = (128, 128, 4)
-    sms = _sm_count(device.index if device.index is not None else torch.cuda.current_device()) \
-        if (device is not None and device.type == "cuda") else 132
-    tiles = triton.cdiv(N, BN) * triton.cdiv(T, BT)
-    iters = triton.cdiv(KQ, BK)
-    split = 1
-    while tiles * split < sms and iters // (split * 2) >= 4:
-        split *= 2
+    sms = device_sms(device)
     native = w_fmt == a_fmt == "nvfp4" and device is not None and native_supported(device)
-    return GemmConfig(BN=BN, BT=BT, BK=BK, split_k=split, num_warps=warps, num_stages=3,
-                      use_grid=(a_fmt == "nvfp4" and BT >= 64 and not native))
+    fp8_native = w_fmt == "fp8_e4m3" and a_fmt == "fp8_e4m3"
+    if T <= 128:
+        BT = max(16, triton.next_power_of_2(T))
+        BN, BK, warps, stages, swap = 128, 128, 4, 4, True
+    else:
+        BT = 128
+        BN, BK, warps, stages, swap = (128, 128, 8, 3, False) if fp8_native else (128, 64, 8, 3, False)
+    split = auto_split(N, T, KQ, BN, BT, BK, sms)
+    return GemmConfig(BN=BN, BT=BT, BK=BK, split_k=split, num_warps=warps, num_stages=stages,
+                      use_grid=(a_fmt == "nvfp4" and not native), swap=swap)
 
 
 def qgemm(act: QAct, w: QWeight, out_dtype=torch.float32, config: Optional[GemmConfig] = None,

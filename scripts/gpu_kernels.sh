@@ -1,0 +1,47 @@
+#!/usr/bin/env bash
+# Everything of qwc's Triton kernels that needs a GPU, in one call of at most 9 minutes on one H100, every table and
+# log into one folder:
+#
+#   bash scripts/gpu_kernels.sh OUTDIR [BENCH_BUDGET_S]      # default budget 270 s for the block benchmark
+#
+#   OUTDIR/env.txt          GPU, driver, torch / Triton versions, qwc import check from an installed copy
+#   OUTDIR/gpu-tests.log    pytest of the kernel / backend / device-consistency tests (compiled, not interpreted)
+#   OUTDIR/bench/bench.md   benchmarks/bench_blocks.py tables (also bench.json, bench.log)
+#   OUTDIR/bench-run.log    the benchmark's console output
+#   OUTDIR/ncu.txt          with NCU=1: Nsight Compute launch / occupancy / throughput of the video block's kernels
+#
+# qwc is installed (not editable, no dependencies) into a temporary folder and imported from there, from outside
+# the checkout, as a user would; the tests and benchmarks then run from the checkout (qwc/__init__.py finds the
+# sub-packages at the repository root). Exit status: non-zero if the install, a test or the benchmark failed.
+set -u -o pipefail
+cd "$(dirname "$0")/.."
+out=${1:?usage: scripts/gpu_kernels.sh OUTDIR [BENCH_BUDGET_S]}
+budget=${2:-270}
+mkdir -p "$out"
+export PYTHONUNBUFFERED=1
+unset TRITON_INTERPRET
+status=0
+site=$(mktemp -d)
+{
+  nvidia-smi --query-gpu=name,driver_version,memory.total,clocks.max.sm --format=csv,noheader
+  python -m pip install -q --no-deps --no-build-isolation --target "$site" . || exit 1
+  (cd "$site" && PYTHONPATH="$site" python -c '
+import torch, triton, qwc, qwc.passes, qwc.arch_plugins, qwc.backends.triton.kernels as K
+print("torch", torch.__version__, "triton", triton.__version__, "qwc", qwc.__version__, "from", qwc.__file__)
+print("device", torch.cuda.get_device_name(), "sm", torch.cuda.get_device_capability(), "interpreter", K.INTERPRET)
+') || exit 1
+} 2>&1 | tee "$out/env.txt" || { echo "install / import FAILED"; exit 1; }
+
+timeout 240 python -m pytest -q -p no:cacheprovider tests/test_triton_kernels.py tests/test_triton_backend.py \
+  tests/test_device_consistency.py 2>&1 | tee "$out/gpu-tests.log" || status=1
+
+timeout $((budget + 90)) python benchmarks/bench_blocks.py --out "$out/bench" --budget-s "$budget" 2>&1 \
+  | tee "$out/bench-run.log" || status=1
+
+if [ "${NCU:-0}" = 1 ] && command -v ncu > /dev/null; then
+  timeout 120 ncu -k 'regex:_qgemm_kernel|_act_quant_kernel|_fp8_gemm_kernel' -c 6 --section SpeedOfLight \
+    --section LaunchStats --section Occupancy python benchmarks/bench_blocks.py --out "$site/ncu-bench" \
+    --blocks fastwam_video_98 --methods w4a4,w8a8 --layers 2 --reps 3 --tune 0 > "$out/ncu.txt" 2>&1 || true
+fi
+rm -rf "$site"
+exit $status

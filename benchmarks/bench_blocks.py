@@ -50,6 +50,7 @@ sys.path.insert(0, ROOT)   # a checkout runs as is (qwc/__init__.py finds qwc.ba
 
 from qwc.backends.triton import kernels as K  # noqa: E402
 from qwc.backends.triton.kernels import GemmConfig, QWeight, Rotation, act_quant, qgemm  # noqa: E402
+from qwc.backends.triton.kernels.act_quant import main_source_mask  # noqa: E402
 from qwc.formats import activation, bf16 as bf16fmt, e2m1, fp8 as fp8fmt, nvfp4  # noqa: E402
 from qwc import hadamard  # noqa: E402
 
@@ -159,11 +160,12 @@ class QLayer:
         self.smooth, self.perm, self.rot = smooth, perm, rot
         self.cfg = None
         self.q = None
+        self.mm = None if perm is None else main_source_mask(perm, w.KM)   # made once, as TritonLinear does
 
     def quant(self):
         grid = self.fmt == "nvfp4" and self.cfg.use_grid
         self.q = act_quant(self.x, self.fmt, km=self.w.KM, smooth=self.smooth, perm=self.perm, rotation=self.rot,
-                           write_packed=not grid, write_grid=grid)
+                           write_packed=not grid, write_grid=grid, main_mask=self.mm)
         return self.q
 
     def gemm(self, q=None):
@@ -301,23 +303,28 @@ def candidates(T, N, KQ, w_fmt, a_fmt):
         if c.key() not in [o.key() for o in out]:
             out.append(c)
     if T <= 128:
-        add(BN=64)
-        add(BK=256, num_stages=3)
+        add(BT=min(64, h.BT), swap=True, BN=128, BK=128, num_warps=4, num_stages=4)
+        add(BT=min(64, h.BT), swap=True, BN=64, BK=128, num_warps=4, num_stages=4)
+        add(swap=True, BN=64, BK=256, num_warps=8, num_stages=3)
+        add(swap=False, BT=min(128, max(64, h.BT)), BN=128, BK=64, num_warps=8, num_stages=3)
+        add(swap=True, BN=64, BK=128, num_warps=4, num_stages=5)
+        if not fp8n:
+            add(use_grid=not h.use_grid)
+        add(split_k=max(1, h.split_k // 2))
+        add(split_k=h.split_k + 1)
+        add(num_stages=2)
+        add(swap=False, BT=min(128, max(64, h.BT)), BN=64, BK=128, num_warps=4, num_stages=3)
+        add(BT=min(32, h.BT), swap=True, BN=64, BK=256, num_warps=4, num_stages=3)
+        add(swap=True, BN=128, BK=128, num_warps=8, num_stages=3)
+    else:
+        add(BT=128, swap=True, BN=64, BK=256, num_warps=4, num_stages=3)
+        add(BT=64, swap=True, BN=64, BK=128, num_warps=4, num_stages=4)
+        add(swap=False, BT=128, BN=128, BK=64, num_warps=8, num_stages=3)
         add(num_stages=3)
         if not fp8n:
             add(use_grid=not h.use_grid)
-            add(BN=256, num_warps=8, BK=64, num_stages=3)
-        add(split_k=max(1, h.split_k // 2))
-        add(BN=64, BK=256, num_stages=3)
-        add(swap=False, BT=min(128, max(64, h.BT)), BN=128, BK=64, num_warps=8, num_stages=3)
-    else:
-        add(BT=64, swap=True, num_warps=4, BK=128, num_stages=4)
-        add(BK=128)
-        add(num_stages=4)
-        if not fp8n:
-            add(use_grid=not h.use_grid)
         add(split_k=max(1, h.split_k * 2))
-        add(BN=64, BT=128, swap=True, num_warps=4, BK=128, num_stages=3)
+        add(BT=32, swap=True, BN=128, BK=128, num_warps=4, num_stages=4)
     return out[:MAX_CANDS]
 
 

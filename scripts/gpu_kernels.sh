@@ -10,6 +10,9 @@
 #   OUTDIR/bench-run.log    the benchmark's console output
 #   OUTDIR/ncu.txt          with NCU=1: Nsight Compute launch / occupancy / throughput of the video block's kernels
 #
+# Knobs (environment): TESTS=0 skips the tests; BENCH_ARGS is appended to the benchmark's arguments (e.g.
+# "--blocks fastwam_video_98 --methods bf16,w4a4 --max-cands 16" for a tuning sweep); NCU=1 adds the profile.
+#
 # qwc is installed (not editable, no dependencies) into a temporary folder and imported from there, from outside
 # the checkout, as a user would; the tests and benchmarks then run from the checkout (qwc/__init__.py finds the
 # sub-packages at the repository root). Exit status: non-zero if the install, a test or the benchmark failed.
@@ -32,11 +35,14 @@ print("device", torch.cuda.get_device_name(), "sm", torch.cuda.get_device_capabi
 ') || exit 1
 } 2>&1 | tee "$out/env.txt" || { echo "install / import FAILED"; exit 1; }
 
-timeout 240 python -m pytest -q -p no:cacheprovider tests/test_triton_kernels.py tests/test_triton_backend.py \
-  tests/test_device_consistency.py 2>&1 | tee "$out/gpu-tests.log" || status=1
+if [ "${TESTS:-1}" != 0 ]; then
+  timeout 240 python -m pytest -q -p no:cacheprovider tests/test_triton_kernels.py tests/test_triton_backend.py \
+    tests/test_device_consistency.py 2>&1 | tee "$out/gpu-tests.log" || status=1
+fi
 
-timeout $((budget + 90)) python benchmarks/bench_blocks.py --out "$out/bench" --budget-s "$budget" 2>&1 \
-  | tee "$out/bench-run.log" || status=1
+# shellcheck disable=SC2086  # BENCH_ARGS is a list of arguments
+timeout $((budget + 90)) python benchmarks/bench_blocks.py --out "$out/bench" --budget-s "$budget" ${BENCH_ARGS:-} \
+  2>&1 | tee "$out/bench-run.log" || status=1
 
 if [ "${NCU:-0}" = 1 ] && command -v ncu > /dev/null; then
   timeout 120 ncu -k 'regex:_qgemm_kernel|_act_quant_kernel|_fp8_gemm_kernel' -c 6 --section SpeedOfLight \

@@ -412,11 +412,11 @@ from test_triton_kernels import _compile_sm90
 from qwc.backends.triton.kernels.act_quant import _act_quant_kernel, _rotate_rows_kernel
 from qwc.backends.triton.kernels.gemm_nvfp4 import _qgemm_kernel
 from qwc.backends.triton.kernels.gemm_fp8 import _fp8_gemm_kernel
-act_t = dict(x_ptr="*bf16", smooth_ptr="*fp32", perm_ptr="*i32", q_ptr="*u8", sc_ptr="*u8", g_ptr="*fp16",
+act_t = dict(x_ptr="*bf16", smooth_ptr="*fp32", perm_ptr="*i32", mm_ptr="*u8", q_ptr="*u8", sc_ptr="*u8", g_ptr="*fp16",
              rs_ptr="*fp32", xo_ptr="*bf16", dbg_ptr="*fp32")
 for fmt in (0, 1, 2):
     base = dict(FMT=fmt, HAS_SMOOTH=True, HAS_PERM=True, HAS_OUT=True, WRITE_PACKED=True, WRITE_GRID=True,
-                DEBUG=False, AMAX_BLOCK=4096, CHUNK=1024, ROWS=1)
+                DEBUG=False, AMAX_BLOCK=2048, N_AMAX=2, CHUNK=1024, ROWS=1)
     ptx = _compile_sm90(_act_quant_kernel, act_t, base, 4)
     assert fmt == 2 or "div.rn.f32" in ptx
 rot_t = dict(x_ptr="*bf16", out_ptr="*fp32", hbt_ptr="*fp32", smooth_ptr="*fp32", inv_sqrt_n="fp32")

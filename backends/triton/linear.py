@@ -25,7 +25,7 @@ from qwc.plan import LayerPlan, QuantPlan
 
 from . import kernels as K_
 from .kernels import GemmConfig, QWeight, Rotation, act_quant, default_config, qgemm
-from .kernels.act_quant import MAX_ROT_TILE
+from .kernels.act_quant import MAX_ROT_TILE, main_source_mask
 
 KERNEL_W = ("nvfp4", "fp8_e4m3", "bf16")
 KERNEL_A = ("nvfp4", "fp8_e4m3", "bf16")
@@ -171,7 +171,16 @@ class TritonLinear(nn.Module):
     def quantize_input(self, x2: torch.Tensor, fmt: str, cfg: Optional[GemmConfig] = None, debug: bool = False):
         grid = fmt == "nvfp4" and cfg is not None and cfg.use_grid
         return act_quant(x2, fmt, km=self.k_main, smooth=self.smooth, perm=self.perm, rotation=self.rotation(),
-                         write_packed=not grid, write_grid=grid, debug=debug)
+                         write_packed=not grid, write_grid=grid, debug=debug, main_mask=self._main_mask())
+
+    def _main_mask(self):
+        """The activation kernel's per-source-column main / outlier mask, made once per device from perm."""
+        if self.perm is None:
+            return None
+        m = getattr(self, "_mm", None)
+        if m is None or m.device != self.perm.device:
+            m = self._mm = main_source_mask(self.perm, self.k_main)
+        return m
 
     def _torch_fp32(self, x2: torch.Tensor) -> torch.Tensor:
         """a_format fp32 with fp32 / bf16 weights: the emulator's fp32 computation in torch."""

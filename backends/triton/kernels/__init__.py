@@ -165,12 +165,14 @@ def device_sms(device) -> int:
 
 
 def default_config(T: int, N: int, KQ: int, w_fmt: str, a_fmt: str, device=None) -> GemmConfig:
-    """Tile heuristic (chosen on an H100 by benchmarks/bench_blocks.py's tuner; docs/kernel-notes.md).
+    """Tile heuristic: the winners of benchmarks/bench_blocks.py's tuner on an H100 (docs/kernel-notes.md, run 1).
 
-    Up to 128 tokens: weight rows are the MMA M dimension ("swap AB"; the decoded weight stays in registers as the
-    wgmma A operand) and all tokens one MMA N tile; NVFP4 activations as the pre-decoded fp16 grid, which the
-    pipeliner copies straight into shared memory (the wgmma B operand, no decode per N tile); split-K fills one wave.
-    More tokens: 128-token tiles, the decoded weight tile through shared memory."""
+    Up to 128 tokens: weight rows are the MMA M dimension ("swap AB": the decoded weight stays in registers as the
+    wgmma A operand) in 64-row tiles, all tokens one MMA N tile, a 256-deep K step; NVFP4 activations as the
+    pre-decoded fp16 grid, which the pipeliner copies straight into shared memory (the wgmma B operand, no decode per
+    N tile); split-K fills one wave. Exception, wide outputs (N / 64 tiles already past the SM count, e.g. the FFN
+    up-projection) with more than 64 tokens: 128 x 128 tiles, tokens as M, 8 warps (the swapped 128-token tile needs
+    more registers than 4 warps have). More than 128 tokens: swapped 64-token tiles, 128 weight rows."""
     if INTERPRET:
         BT = min(64, max(16, triton.next_power_of_2(T)))   # the interpreter pays per program: few, large tiles
         return GemmConfig(BN=64, BT=BT, BK=128, split_k=1, num_warps=4, num_stages=1)
@@ -179,10 +181,15 @@ def default_config(T: int, N: int, KQ: int, w_fmt: str, a_fmt: str, device=None)
     fp8_native = w_fmt == "fp8_e4m3" and a_fmt == "fp8_e4m3"
     if T <= 128:
         BT = max(16, triton.next_power_of_2(T))
-        BN, BK, warps, stages, swap = 128, 128, 4, 4, True
+        if BT > 64 and triton.cdiv(N, 64) >= sms and not fp8_native:
+            BN, BK, warps, stages, swap = 128, 64, 8, 3, False
+        elif fp8_native:
+            BN, BK, warps, stages, swap = 64, 128, 4, 4, True
+        else:
+            BN, BK, warps, stages, swap = 64, 256, 4, 3, True
     else:
-        BT = 128
-        BN, BK, warps, stages, swap = (128, 128, 8, 3, False) if fp8_native else (128, 64, 8, 3, False)
+        BT = 64
+        BN, BK, warps, stages, swap = 128, 128, 4, 4, True
     split = auto_split(N, T, KQ, BN, BT, BK, sms)
     return GemmConfig(BN=BN, BT=BT, BK=BK, split_k=split, num_warps=warps, num_stages=stages,
                       use_grid=(a_fmt == "nvfp4" and not native), swap=swap)

@@ -88,17 +88,17 @@ def _rotate_rows_kernel(x_ptr, stride_x, out_ptr, hbt_ptr, smooth_ptr, K, inv_sq
 
 @triton.jit
 def _act_quant_kernel(
-    x_ptr, stride_x, smooth_ptr, perm_ptr,
+    x_ptr, stride_x, smooth_ptr, perm_ptr, mm_ptr,
     q_ptr, stride_q, sc_ptr, stride_sc, g_ptr, stride_g, rs_ptr, xo_ptr, stride_xo, dbg_ptr,
     T, K, KM, KP,
     FMT: tl.constexpr, HAS_SMOOTH: tl.constexpr, HAS_PERM: tl.constexpr, HAS_OUT: tl.constexpr,
     WRITE_PACKED: tl.constexpr, WRITE_GRID: tl.constexpr, DEBUG: tl.constexpr,
-    AMAX_BLOCK: tl.constexpr, CHUNK: tl.constexpr, ROWS: tl.constexpr,
+    AMAX_BLOCK: tl.constexpr, N_AMAX: tl.constexpr, CHUNK: tl.constexpr, ROWS: tl.constexpr,
 ):
     """2-D grid: program (r, c) quantizes columns [c * CHUNK, (c + 1) * CHUNK) of rows [r * ROWS, (r + 1) * ROWS).
     Per-token formats need the row's amax over the whole main part first: each program computes it itself from the
-    row (AMAX_BLOCK >= KM in the usual case: one wide load, no dependent chunk loop), a redundant read served by L1/L2
-    that keeps the kernel a single launch with T x (KP / CHUNK) independent programs. The program with c equal to the
+    row (N_AMAX unrolled, independent, coalesced loads), a redundant read served by L1/L2 that keeps the kernel a
+    single launch with T x (KP / CHUNK) independent programs. The program with c equal to the
     last main chunk + 1 writes the BF16 outlier columns [KM, K)."""
     rows = tl.program_id(0).to(tl.int64) * ROWS + tl.arange(0, ROWS)
     rmask = rows < T
@@ -116,11 +116,17 @@ def _act_quant_kernel(
             tl.store(q_ptr + rows[:, None] * stride_q + j[None, :], f32_to_bf16_rne(v),
                      mask=rmask[:, None] & (j[None, :] < KM))
         else:
-            # ---- the row's amax over the main part (every program of the row computes the same value)
+            # ---- the row's amax over the main part (every program of the row computes the same value), read in
+            # SOURCE column order (coalesced, no gather): main_mask[src] says whether column src feeds the main part;
+            # the same divisions give the same values, and a max does not depend on the order
             amax = tl.zeros((ROWS, AMAX_BLOCK), dtype=tl.float32)
-            for a0 in range(0, KM, AMAX_BLOCK):
-                ja = a0 + tl.arange(0, AMAX_BLOCK)
-                va = _xt(x_ptr, row_off, rmask, smooth_ptr, perm_ptr, ja, ja < KM, HAS_SMOOTH, HAS_PERM)
+            for ai in tl.static_range(N_AMAX):
+                src = ai * AMAX_BLOCK + tl.arange(0, AMAX_BLOCK)
+                if HAS_PERM:
+                    inm = tl.load(mm_ptr + src, mask=src < K, other=0) != 0
+                else:
+                    inm = src < KM
+                va = _xt(x_ptr, row_off, rmask, smooth_ptr, perm_ptr, src, inm, HAS_SMOOTH, False)
                 amax = tl.maximum(amax, tl.abs(va))
             amax_r = tl.max(amax, axis=1)                                               # [ROWS]
             v = _xt(x_ptr, row_off, rmask, smooth_ptr, perm_ptr, j, j < KM, HAS_SMOOTH, HAS_PERM)
@@ -225,9 +231,11 @@ def act_quant(x2: torch.Tensor, fmt: str, *, km: int, smooth: Optional[torch.Ten
               perm: Optional[torch.Tensor] = None, rotation: Optional[Rotation] = None,
               write_packed: bool = True, write_grid: bool = False, debug: bool = False,
               chunk: Optional[int] = None, num_warps: Optional[int] = None,
-              rows: Optional[int] = None) -> QAct:
+              rows: Optional[int] = None, main_mask: Optional[torch.Tensor] = None) -> QAct:
     """Quantize x2 [T, K] (fp32 / bf16 / fp16, rows contiguous) per token. ``km`` = K - k (outliers: the trailing k
-    transformed channels). perm: int32 [K] (src index of each transformed channel); smooth: fp32 [K] (rotated coords)."""
+    transformed channels). perm: int32 [K] (src index of each transformed channel); smooth: fp32 [K] (rotated coords).
+    main_mask: uint8 [K], main_source_mask(perm, km) (a caller with a fixed perm computes it once; else it is made
+    here, with two small device ops)."""
     assert x2.dim() == 2 and x2.stride(1) == 1
     T, K = x2.shape
     fc = FMT_CODES[fmt]
@@ -266,11 +274,14 @@ def act_quant(x2: torch.Tensor, fmt: str, *, km: int, smooth: Optional[torch.Ten
         src = x2
     if rows is None:
         rows = 1 if not _INTERP else 16       # the interpreter pays per program: batch rows there
-    chunk, amax_block, num_warps = _act_tiles(T, KP, rows, chunk, num_warps)
+    if perm is not None and main_mask is None:
+        main_mask = main_source_mask(perm, KM)
+    chunk, amax_block, num_warps = _act_tiles(T, K, KP, rows, chunk, num_warps)
     n_main = triton.cdiv(KP, chunk)
     dummy = rowscale if rowscale is not None else data
     _act_quant_kernel[(triton.cdiv(T, rows), n_main + (1 if k_out else 0))](
         src, src.stride(0), smooth if smooth is not None else dummy, perm if perm is not None else dummy,
+        main_mask if main_mask is not None else dummy,
         data if data is not None else dummy, data.stride(0) if data is not None else 0,
         scales if scales is not None else dummy, scales.stride(0) if scales is not None else 0,
         grid if grid is not None else dummy, grid.stride(0) if grid is not None else 0,
@@ -279,28 +290,35 @@ def act_quant(x2: torch.Tensor, fmt: str, *, km: int, smooth: Optional[torch.Ten
         dbg if dbg is not None else dummy,
         T, K, KM, KP,
         FMT=fc, HAS_SMOOTH=smooth is not None, HAS_PERM=perm is not None, HAS_OUT=k_out > 0,
-        WRITE_PACKED=write_packed, WRITE_GRID=write_grid, DEBUG=debug, AMAX_BLOCK=amax_block, CHUNK=chunk,
+        WRITE_PACKED=write_packed, WRITE_GRID=write_grid, DEBUG=debug, AMAX_BLOCK=amax_block,
+        N_AMAX=triton.cdiv(K, amax_block), CHUNK=chunk,
         ROWS=rows, num_warps=num_warps,
     )
     return QAct(fmt, T, KM, KP, data, scales, rowscale, grid, outl, dbg)
 
 
-TARGET_PROGRAMS = 264      # ~2 programs per SM on a 132-SM H100: enough to fill the GPU with independent rows / chunks
-MAX_CHUNK = 4096
-MAX_AMAX_BLOCK = 16384
+def main_source_mask(perm: torch.Tensor, km: int) -> torch.Tensor:
+    """uint8 [K]: 1 at the source columns perm[:km] (those that feed the quantized main part), 0 at the outliers'."""
+    m = torch.zeros(perm.shape[0], dtype=torch.uint8, device=perm.device)
+    m[perm[:km].long()] = 1
+    return m
 
 
-def _act_tiles(T: int, KP: int, rows: int, chunk: Optional[int], num_warps: Optional[int]):
+TARGET_PROGRAMS = 132      # one program per SM of an H100 at least: more chunks per row would re-read the row more
+MAX_CHUNK = 8192
+MAX_AMAX_BLOCK = 2048
+
+
+def _act_tiles(T: int, K: int, KP: int, rows: int, chunk: Optional[int], num_warps: Optional[int]):
     """(chunk, amax_block, num_warps): the column chunk of one program, chosen so that T x (KP / chunk) programs
-    fill the GPU (few tokens: several chunks per row; many tokens: one chunk per row), a power of two >= 16; the amax
-    load width (the whole main part in one load up to 16384 columns)."""
-    kp2 = triton.next_power_of_2(max(KP, 16))
+    cover the GPU's SMs (few tokens: several chunks per row; many tokens: one chunk per row; every chunk re-reads its
+    row for the amax, so no more chunks than that), a power of two >= 16; the amax load width."""
     if chunk is None:
-        want = max(1, min(-(-TARGET_PROGRAMS // max(T // rows, 1)), KP // 256 if KP >= 512 else 1))
+        want = max(1, min(-(-TARGET_PROGRAMS // max(T // rows, 1)), KP // 512))
         chunk = min(MAX_CHUNK, max(16, triton.next_power_of_2(-(-KP // want))))
         if _INTERP:
-            chunk = min(kp2, 512)
-    amax_block = min(kp2, MAX_AMAX_BLOCK)
+            chunk = min(chunk, 512)
+    amax_block = min(triton.next_power_of_2(max(K, 16)), MAX_AMAX_BLOCK)
     if num_warps is None:
-        num_warps = 8 if max(chunk, amax_block) * rows >= 8192 else 4
+        num_warps = 8 if chunk * rows >= 4096 else 4
     return chunk, amax_block, num_warps

@@ -138,7 +138,7 @@ def rand_nvfp4_weight(N, Kd, k_out, g):
     km = Kd - k_out
     kp = padded(km)
     packed = torch.randint(0, 256, (N, kp // 2), dtype=torch.uint8, device=DEV, generator=g)
-    scales = torch.randint(0x30, 0x48, (N, kp // 16), dtype=torch.uint8, device=DEV, generator=g)
+    scales = K.aligned_rows(torch.randint(0x30, 0x48, (N, kp // 16), dtype=torch.uint8, device=DEV, generator=g))
     cs = torch.full((N,), 1e-2, device=DEV)
     outl = (torch.randn(N, k_out, device=DEV, generator=g) * 0.02).to(torch.bfloat16) if k_out else None
     return QWeight("nvfp4", N, km, kp, packed, scales, cs, outl, None)
@@ -303,23 +303,21 @@ def candidates(T, N, KQ, w_fmt, a_fmt):
         if c.key() not in [o.key() for o in out]:
             out.append(c)
     if T <= 128:
+        add(swap=True, BN=64, BK=128, num_warps=8, num_stages=4)
+        add(swap=True, BN=64, BK=256, num_warps=4, num_stages=3)
+        add(swap=False, BT=min(128, max(64, h.BT)), BN=128, BK=128, num_warps=8, num_stages=3)
         add(BT=min(64, h.BT), swap=True, BN=128, BK=128, num_warps=4, num_stages=4)
         add(BT=min(64, h.BT), swap=True, BN=64, BK=128, num_warps=4, num_stages=4)
-        add(swap=True, BN=64, BK=256, num_warps=8, num_stages=3)
-        add(swap=False, BT=min(128, max(64, h.BT)), BN=128, BK=64, num_warps=8, num_stages=3)
-        add(swap=True, BN=64, BK=128, num_warps=4, num_stages=5)
         if not fp8n:
             add(use_grid=not h.use_grid)
         add(split_k=max(1, h.split_k // 2))
-        add(split_k=h.split_k + 1)
-        add(num_stages=2)
-        add(swap=False, BT=min(128, max(64, h.BT)), BN=64, BK=128, num_warps=4, num_stages=3)
-        add(BT=min(32, h.BT), swap=True, BN=64, BK=256, num_warps=4, num_stages=3)
         add(swap=True, BN=128, BK=128, num_warps=8, num_stages=3)
+        add(swap=False, BT=min(128, max(64, h.BT)), BN=128, BK=64, num_warps=8, num_stages=3)
+        add(num_stages=max(2, h.num_stages - 1))
     else:
-        add(BT=128, swap=True, BN=64, BK=256, num_warps=4, num_stages=3)
+        add(BT=128, swap=True, BN=64, BK=128, num_warps=8, num_stages=4)
         add(BT=64, swap=True, BN=64, BK=128, num_warps=4, num_stages=4)
-        add(swap=False, BT=128, BN=128, BK=64, num_warps=8, num_stages=3)
+        add(swap=False, BT=128, BN=128, BK=128, num_warps=8, num_stages=3)
         add(num_stages=3)
         if not fp8n:
             add(use_grid=not h.use_grid)

@@ -378,18 +378,37 @@ def test_gpu_config_variants(T):
 
 # ----------------------------------------------------------------------------- compile-only (no GPU needed)
 
-def _compile_sm90(kern, types, consts, num_warps):
+def _compile_sm90(kern, types, consts, num_warps, asm="ptx"):
     """Lower a kernel to sm_90a PTX with Triton's bundled CUDA backend, on any machine: catches code that the CPU
-    interpreter accepts but the compiler rejects (e.g. non-constexpr shapes). Returns the PTX text."""
+    interpreter accepts but the compiler rejects (e.g. non-constexpr shapes). Pointers, strides and k_per_split get
+    the 16-divisibility that the JIT gives such arguments at a real launch (every one the host passes is). Returns the
+    PTX (or, asm="ttgir", the TritonGPU IR) text."""
     import inspect
     import triton
     from triton.backends.compiler import GPUTarget
     from triton.compiler import ASTSource
     params = list(inspect.signature(kern.fn).parameters)
     sig = {p: ("constexpr" if p in consts else types.get(p, "i32")) for p in params}
-    src = ASTSource(kern, sig, constexprs={(params.index(k),): v for k, v in consts.items()})
+    div16 = [p for p in params if p not in consts and (sig[p].startswith("*") or p.startswith("stride")
+                                                       or p == "k_per_split")]
+    try:
+        src = ASTSource(kern, sig, constexprs={(params.index(k),): v for k, v in consts.items()},
+                        attrs={(params.index(p),): [["tt.divisibility", 16]] for p in div16})
+    except TypeError:   # a Triton without the attrs argument: compile without the hints
+        global _NO_HINTS
+        _NO_HINTS = True
+        src = ASTSource(kern, sig, constexprs={(params.index(k),): v for k, v in consts.items()})
     return triton.compile(src, target=GPUTarget("cuda", 90, 32),
-                          options={"num_warps": num_warps, "num_stages": 3}).asm["ptx"]
+                          options={"num_warps": num_warps, "num_stages": 3}).asm[asm]
+
+
+_NO_HINTS = False
+
+
+def _main_loop_sync_loads(ttgir):
+    """Synchronous global loads (tt.load) inside the kernel's first scf.for (the GEMM's main K loop)."""
+    body = ttgir.split("scf.for", 1)[1].split("scf.yield", 1)[0]
+    return body.count("tt.load ")
 
 
 def _compile_in_subprocess(code):
@@ -408,7 +427,7 @@ def test_kernels_compile_for_sm90():
     code = f"""
 import sys
 sys.path.insert(0, {os.path.dirname(os.path.abspath(__file__))!r})
-from test_triton_kernels import _compile_sm90
+from test_triton_kernels import _compile_sm90, _main_loop_sync_loads
 from qwc.backends.triton.kernels.act_quant import _act_quant_kernel, _rotate_rows_kernel
 from qwc.backends.triton.kernels.gemm_nvfp4 import _qgemm_kernel
 from qwc.backends.triton.kernels.gemm_fp8 import _fp8_gemm_kernel
@@ -430,6 +449,13 @@ for a_fmt, swap, bt in ((3, False, 128), (0, True, 32)):
              FAST=True, SWAP=swap)
     ptx = _compile_sm90(_qgemm_kernel, dict(g_t, a_ptr="*fp16" if a_fmt == 3 else "*u8"), c, 8 if not swap else 4)
     assert "wgmma.mma_async" in ptx and "cvt.rn.f16x2.e4m3x2" in ptx and "atom" in ptx
+# every load of the main K loop (codes, block scales, activations) is an async copy of the software pipeline: none
+# is awaited in the loop (a 1-2-byte scale load there, from rows of unknown alignment, stalled every K step)
+c = dict(W_FMT=0, A_FMT=3, MMA_BF16=False, HAS_ROWSCALE=True, HAS_OUT=True, HAS_BIAS=False, OUT_KIND=1,
+         SPLIT_K=2, EVEN_K=False, BN=64, BT=32, BK=256, KO_BLOCK=32, DOT_F32=False, FAST=True, SWAP=True)
+ttgir = _compile_sm90(_qgemm_kernel, dict(g_t, a_ptr="*fp16"), c, 4, asm="ttgir")
+import test_triton_kernels as tk
+assert tk._NO_HINTS or _main_loop_sync_loads(ttgir) == 0, _main_loop_sync_loads(ttgir)
 c = dict(HAS_OUT=True, HAS_BIAS=False, OUT_KIND=1, SPLIT_K=1, EVEN_K=True, BN=128, BT=32, BK=128, KO_BLOCK=32,
          DOT_F32=False, IMPRECISE=32)
 ptx = _compile_sm90(_fp8_gemm_kernel, dict(g_t, a_ptr="*u8"), c, 4)

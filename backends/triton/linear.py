@@ -75,6 +75,8 @@ class TritonLinear(nn.Module):
         buf("weight_packed", parts.get("weight_packed") if fmt == "nvfp4" else None)
         ws = parts.get("weight_scale") if fmt == "nvfp4" else None
         buf("weight_scale_bits", None if ws is None else ws.view(torch.uint8))
+        if ws is not None:
+            self.weight_scale_bits = K_.aligned_rows(self.weight_scale_bits)     # 16-byte rows (kernels.aligned_rows)
         buf("weight_fp8_bits", None if fmt != "fp8_e4m3" else parts["weight_fp8"].view(torch.uint8))
         w16 = parts.get("weight") if fmt in ("bf16", "fp32") else None
         buf("weight_dense", w16, None if w16 is None else (torch.bfloat16 if fmt == "bf16" else torch.float32))
@@ -124,6 +126,8 @@ class TritonLinear(nn.Module):
             nb = fn(b)
             if nb.dtype != b.dtype:
                 nb = b.to(nb.device)
+            if k == "weight_scale_bits":
+                nb = K_.aligned_rows(nb)          # a device copy is dense again: re-align its rows
             self._buffers[k] = nb
         self._qw = None
         return self
@@ -165,7 +169,7 @@ class TritonLinear(nn.Module):
         return f"TritonLinear {lp.in_features}->{lp.out_features} w={lp.w_format} a={a}{extra}"
 
     def weight_nbytes(self) -> int:
-        return sum(b.numel() * b.element_size() for b in self._buffers.values() if b is not None)
+        return sum(b.untyped_storage().nbytes() for b in self._buffers.values() if b is not None)   # padding included
 
     # ------------------------------------------------------------------ forward
     def quantize_input(self, x2: torch.Tensor, fmt: str, cfg: Optional[GemmConfig] = None, debug: bool = False):

@@ -27,6 +27,20 @@ from .gemm_nvfp4 import _qgemm_kernel  # noqa: E402
 from .native_blackwell import _nvfp4_dot_scaled_kernel, native_supported  # noqa: E402
 
 W_CODES = {"nvfp4": 0, "fp8_e4m3": 1, "bf16": 2}
+
+
+def aligned_rows(t: torch.Tensor, align: int = 16) -> torch.Tensor:
+    """t [R, C] as a view of an [R, ceil(C / align) * align] allocation whose rows start at 16-byte boundaries (t itself
+    if they already do). The GEMMs read NVFP4 block scales per row: with a row stride such as 190 bytes (K = 3040) each
+    thread's scale load is 1-2 bytes wide, too narrow for an async copy, and it stalls every K iteration; aligned rows
+    make it a 4-16-byte load that the pipeliner prefetches like the codes. The values are unchanged."""
+    R, C = t.shape
+    if t.stride(1) == 1 and (t.stride(0) * t.element_size()) % align == 0:
+        return t
+    per = align // t.element_size()
+    buf = torch.zeros(R, -(-C // per) * per, dtype=t.dtype, device=t.device)
+    buf[:, :C] = t
+    return buf[:, :C]
 OUT_KINDS = {torch.float32: 0, torch.bfloat16: 1, torch.float16: 2}
 COUNTERS = 1 << 16
 
@@ -56,8 +70,9 @@ class QWeight:
         return 0 if self.outlier is None else self.outlier.shape[1]
 
     def nbytes(self) -> int:
-        return sum(t.numel() * t.element_size() for t in (self.data, self.scales, self.colscale, self.outlier,
-                                                            self.bias) if t is not None)
+        """Device bytes held, row padding of the aligned scales included."""
+        return sum(t.untyped_storage().nbytes() for t in (self.data, self.scales, self.colscale, self.outlier,
+                                                           self.bias) if t is not None)
 
     @staticmethod
     def from_artifact(fmt: str, parts: dict, km: int, device) -> "QWeight":
@@ -70,7 +85,7 @@ class QWeight:
         bias = None if bias is None else bias.to(dev, torch.float32).contiguous()
         if fmt == "nvfp4":
             packed = parts["weight_packed"].to(dev).contiguous()
-            scales = parts["weight_scale"].to(dev).contiguous().view(torch.uint8)
+            scales = aligned_rows(parts["weight_scale"].to(dev).contiguous().view(torch.uint8))
             N, KP = packed.shape[0], packed.shape[1] * 2
             gs = parts["weight_global_scale"].to(dev, torch.float32).reshape(())
             return QWeight("nvfp4", N, km, KP, packed, scales, gs.expand(N).contiguous(), outl, bias)
@@ -168,11 +183,13 @@ def default_config(T: int, N: int, KQ: int, w_fmt: str, a_fmt: str, device=None)
     """Tile heuristic: the winners of benchmarks/bench_blocks.py's tuner on an H100 (docs/kernel-notes.md, run 1).
 
     Up to 128 tokens: weight rows are the MMA M dimension ("swap AB": the decoded weight stays in registers as the
-    wgmma A operand) in 64-row tiles, all tokens one MMA N tile, a 256-deep K step; NVFP4 activations as the
-    pre-decoded fp16 grid, which the pipeliner copies straight into shared memory (the wgmma B operand, no decode per
-    N tile); split-K fills one wave. Exception, wide outputs (N / 64 tiles already past the SM count, e.g. the FFN
-    up-projection) with more than 64 tokens: 128 x 128 tiles, tokens as M, 8 warps (the swapped 128-token tile needs
-    more registers than 4 warps have). More than 128 tokens: swapped 64-token tiles, 128 weight rows."""
+    wgmma A operand) in 64-row tiles, all tokens one MMA N tile; NVFP4 activations as the pre-decoded fp16 grid, which
+    the pipeliner copies straight into shared memory (the wgmma B operand, no decode per N tile); split-K fills one
+    wave. Up to 64 tokens a 256-deep K step with 4 warps; 65-128 tokens a 128-deep one with 8 warps (4 warps would
+    spill at 255 registers, compile-only check in docs/kernel-notes.md); wide outputs there (N / 64 tiles already past
+    the SM count, e.g. the FFN up-projection): 128 x 128 tiles with tokens as M. More than 128 tokens: swapped
+    64-token tiles, 128 weight rows. K steps keep every thread's block-scale load >= 4 bytes (BN * BK / 16 bytes over
+    the program's threads), the least an async copy moves, so that it is pipelined rather than awaited each step."""
     if INTERPRET:
         BT = min(64, max(16, triton.next_power_of_2(T)))   # the interpreter pays per program: few, large tiles
         return GemmConfig(BN=64, BT=BT, BK=128, split_k=1, num_warps=4, num_stages=1)
@@ -181,10 +198,12 @@ def default_config(T: int, N: int, KQ: int, w_fmt: str, a_fmt: str, device=None)
     fp8_native = w_fmt == "fp8_e4m3" and a_fmt == "fp8_e4m3"
     if T <= 128:
         BT = max(16, triton.next_power_of_2(T))
-        if BT > 64 and triton.cdiv(N, 64) >= sms and not fp8_native:
-            BN, BK, warps, stages, swap = 128, 64, 8, 3, False
-        elif fp8_native:
+        if fp8_native:
             BN, BK, warps, stages, swap = 64, 128, 4, 4, True
+        elif BT > 64 and triton.cdiv(N, 64) >= sms:
+            BN, BK, warps, stages, swap = 128, 128, 8, 3, False
+        elif BT > 64:
+            BN, BK, warps, stages, swap = 64, 128, 8, 4, True
         else:
             BN, BK, warps, stages, swap = 64, 256, 4, 3, True
     else:

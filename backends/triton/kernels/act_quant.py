@@ -246,7 +246,7 @@ def act_quant(x2: torch.Tensor, fmt: str, *, km: int, smooth: Optional[torch.Ten
     u8 = torch.uint8
     if fmt == "nvfp4":
         data = torch.empty(T, KP // 2, dtype=u8, device=dev) if write_packed else None
-        scales = torch.empty(T, KP // 16, dtype=u8, device=dev) if write_packed else None
+        scales = torch.empty(T, -(-KP // 256) * 16, dtype=u8, device=dev)[:, :KP // 16] if write_packed else None
         grid = torch.empty(T, KP, dtype=torch.float16, device=dev) if write_grid else None
         rowscale = torch.empty(T, dtype=torch.float32, device=dev)
     elif fmt == "fp8_e4m3":

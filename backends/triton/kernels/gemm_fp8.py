@@ -17,6 +17,23 @@ from .common import splitk_epilogue
 
 
 @triton.jit
+def _fp8_step(w_ptr, stride_wn, a_ptr, stride_at, offs_n, n_mask, offs_t, t_mask, k0, K, acc, BK: tl.constexpr,
+              EVEN_K: tl.constexpr, IMPRECISE: tl.constexpr):
+    kk = k0 + tl.arange(0, BK)
+    if EVEN_K:
+        wm = n_mask[:, None]
+        am = t_mask[:, None]
+    else:
+        wm = n_mask[:, None] & (kk[None, :] < K)
+        am = t_mask[:, None] & (kk[None, :] < K)
+    w = tl.load(w_ptr + offs_n[:, None] * stride_wn + kk[None, :], mask=wm, other=0)
+    a = tl.load(a_ptr + offs_t[:, None] * stride_at + kk[None, :], mask=am, other=0)
+    w = w.to(tl.float8e4nv, bitcast=True)
+    a = a.to(tl.float8e4nv, bitcast=True)
+    return tl.dot(w, tl.trans(a), acc, max_num_imprecise_acc=IMPRECISE)
+
+
+@triton.jit
 def _fp8_gemm_kernel(
     w_ptr, stride_wn, colscale_ptr, a_ptr, stride_at, rowscale_ptr,
     xo_ptr, stride_xot, wo_ptr, stride_won, bias_ptr,
@@ -34,22 +51,21 @@ def _fp8_gemm_kernel(
     offs_t = pid_t * BT + tl.arange(0, BT)
     n_mask = offs_n < N
     t_mask = offs_t < T
-    k_start = pid_k * k_per_split
+    k_start = (pid_k * (k_per_split // BK)) * BK      # (written so that the compiler knows: a multiple of BK)
     k_end = tl.minimum(k_start + k_per_split, K)
     acc = tl.zeros((BN, BT), dtype=tl.float32)
-    for k0 in range(k_start, k_end, BK):
-        kk = k0 + tl.arange(0, BK)
-        if EVEN_K:
-            wm = n_mask[:, None]
-            am = t_mask[:, None]
-        else:
-            wm = n_mask[:, None] & (kk[None, :] < K)
-            am = t_mask[:, None] & (kk[None, :] < K)
-        w = tl.load(w_ptr + offs_n[:, None] * stride_wn + kk[None, :], mask=wm, other=0)
-        a = tl.load(a_ptr + offs_t[:, None] * stride_at + kk[None, :], mask=am, other=0)
-        w = w.to(tl.float8e4nv, bitcast=True)
-        a = a.to(tl.float8e4nv, bitcast=True)
-        acc = tl.dot(w, tl.trans(a), acc, max_num_imprecise_acc=IMPRECISE)
+    # full K tiles without a K mask (vectorised, pipelined), then at most one masked tail tile
+    if EVEN_K:
+        k_full = k_end
+    else:
+        k_full = tl.maximum(tl.minimum(k_end, (K // BK) * BK), k_start)
+    for k0 in range(k_start, k_full, BK):
+        acc = _fp8_step(w_ptr, stride_wn, a_ptr, stride_at, offs_n, n_mask, offs_t, t_mask, k0, K, acc, BK, True,
+                        IMPRECISE)
+    if not EVEN_K:
+        for k0 in range(k_full, k_end, BK):
+            acc = _fp8_step(w_ptr, stride_wn, a_ptr, stride_at, offs_n, n_mask, offs_t, t_mask, k0, K, acc, BK,
+                            False, IMPRECISE)
     splitk_epilogue(acc, pid_n, pid_t, pid_k, num_t_tiles, offs_n, offs_t, N, T,
                     y_ptr, stride_yt, colscale_ptr, rowscale_ptr, xo_ptr, stride_xot, wo_ptr, stride_won, KOUT,
                     bias_ptr, ws_ptr, cnt_ptr, True, HAS_OUT, HAS_BIAS, KO_BLOCK, OUT_KIND, SPLIT_K, DOT_F32)

@@ -93,6 +93,14 @@ def _load_a_tile(a_ptr, stride_at, asc_ptr, stride_ast, offs_t, t_mask, k0, KA,
 
 
 @triton.jit
+def _mma_step(w, a, acc, SWAP: tl.constexpr, DOT_F32: tl.constexpr):
+    if SWAP:
+        return mma16(w, tl.trans(a), acc, DOT_F32)      # weight rows = MMA M, tokens = MMA N
+    else:
+        return mma16(a, tl.trans(w), acc, DOT_F32)      # tokens = MMA M; the decoded weight is the smem operand
+
+
+@triton.jit
 def _qgemm_kernel(
     w_ptr, stride_wn, wsc_ptr, stride_wsn, colscale_ptr,
     a_ptr, stride_at, asc_ptr, stride_ast, rowscale_ptr,
@@ -113,21 +121,31 @@ def _qgemm_kernel(
     offs_t = pid_t * BT + tl.arange(0, BT)
     n_mask = offs_n < N
     t_mask = offs_t < T
-    k_start = pid_k * k_per_split
+    k_start = (pid_k * (k_per_split // BK)) * BK      # (written so that the compiler knows: a multiple of BK)
     k_end = tl.minimum(k_start + k_per_split, KQ)
     if SWAP:
         acc = tl.zeros((BN, BT), dtype=tl.float32)
     else:
         acc = tl.zeros((BT, BN), dtype=tl.float32)
-    for k0 in range(k_start, k_end, BK):
-        w = _load_w_tile(w_ptr, stride_wn, wsc_ptr, stride_wsn, offs_n, n_mask, k0, KW, W_FMT, BN, BK, EVEN_K,
+    # full K tiles of both operands without a K mask (vectorised loads the pipeliner turns into async copies), then
+    # at most one masked tail tile (the padded / outlier-trimmed end of K, in the last split only)
+    if EVEN_K:
+        k_full = k_end
+    else:
+        k_full = tl.maximum(tl.minimum(k_end, (tl.minimum(KW, KA) // BK) * BK), k_start)
+    for k0 in range(k_start, k_full, BK):
+        w = _load_w_tile(w_ptr, stride_wn, wsc_ptr, stride_wsn, offs_n, n_mask, k0, KW, W_FMT, BN, BK, True,
                          MMA_BF16, FAST)
-        a = _load_a_tile(a_ptr, stride_at, asc_ptr, stride_ast, offs_t, t_mask, k0, KA, A_FMT, BT, BK, EVEN_K,
+        a = _load_a_tile(a_ptr, stride_at, asc_ptr, stride_ast, offs_t, t_mask, k0, KA, A_FMT, BT, BK, True,
                          MMA_BF16, FAST)
-        if SWAP:
-            acc = mma16(w, tl.trans(a), acc, DOT_F32)      # weight rows = MMA M, tokens = MMA N
-        else:
-            acc = mma16(a, tl.trans(w), acc, DOT_F32)      # tokens = MMA M; the decoded weight is the smem operand
+        acc = _mma_step(w, a, acc, SWAP, DOT_F32)
+    if not EVEN_K:
+        for k0 in range(k_full, k_end, BK):
+            w = _load_w_tile(w_ptr, stride_wn, wsc_ptr, stride_wsn, offs_n, n_mask, k0, KW, W_FMT, BN, BK, False,
+                             MMA_BF16, FAST)
+            a = _load_a_tile(a_ptr, stride_at, asc_ptr, stride_ast, offs_t, t_mask, k0, KA, A_FMT, BT, BK, False,
+                             MMA_BF16, FAST)
+            acc = _mma_step(w, a, acc, SWAP, DOT_F32)
     if not SWAP:
         acc = tl.trans(acc)
     splitk_epilogue(acc, pid_n, pid_t, pid_k, num_t_tiles, offs_n, offs_t, N, T,

@@ -48,7 +48,7 @@ def _nvfp4_dot_scaled_kernel(
     offs_t = pid_t * BT + tl.arange(0, BT)
     n_mask = offs_n < N
     t_mask = offs_t < T
-    k_start = pid_k * k_per_split
+    k_start = (pid_k * (k_per_split // BK)) * BK      # (written so that the compiler knows: a multiple of BK)
     k_end = tl.minimum(k_start + k_per_split, KP)
     acc = tl.zeros((BT, BN), dtype=tl.float32)
     for k0 in range(k_start, k_end, BK):

@@ -26,7 +26,7 @@ Timing: a stack of --layers copies of the block, each with its own weights (not 
 graph per method; the median over --reps replays, divided by the layer count = time per block. Per GEMM: the same over
 a graph of --layers copies of that GEMM alone, next to its roofline floor max(bytes / measured copy bandwidth,
 FLOPs / measured matmul peak). Memory: weights of one block + its inputs + the transient peak of one eager block run
-(torch.cuda.max_memory_allocated), + the split-K workspace for qwc.
+(torch.cuda.max_memory_allocated); qwc's split-K workspace (one per device, sized for this block) in a second table.
 
 Usage:  python benchmarks/bench_blocks.py [--out DIR] [--layers 30] [--reps 30] [--blocks a,b] [--budget-s 420]
 Writes DIR/bench.json and DIR/bench.md (and prints the markdown last).
@@ -293,11 +293,11 @@ def candidates(T, N, KQ, w_fmt, a_fmt):
     fp8n = w_fmt == a_fmt == "fp8_e4m3"
     sms = K.device_sms(DEV)
 
-    def add(refit=True, **kw):
+    def add(**kw):
         d = dict(BN=h.BN, BT=h.BT, BK=h.BK, split_k=h.split_k, num_warps=h.num_warps, num_stages=h.num_stages,
                  use_grid=h.use_grid, swap=h.swap, fast=h.fast)
         d.update(kw)
-        if refit and "split_k" not in kw:
+        if "split_k" not in kw:
             d["split_k"] = K.auto_split(N, T, KQ, d["BN"], d["BT"], d["BK"], sms)
         c = GemmConfig(**d)
         if c.key() not in [o.key() for o in out]:
@@ -329,8 +329,7 @@ def candidates(T, N, KQ, w_fmt, a_fmt):
 def tune_role(qls, reps, deadline):
     """Pick the fastest config for one GEMM shape (over the L copies); returns (best cfg, best time, table).
     Every candidate's fp32 output on layer 0 must match the portable-decoder heuristic config (rel. err <= twice the
-    bound vs the emulator),
-    otherwise it is rejected, so a broken variant can never be the one that is timed."""
+    bound vs the emulator), otherwise it is rejected, so a broken variant can never be the one that is timed."""
     import dataclasses
     q0 = qls[0]
     T, N = q0.x.shape[0], q0.w.N

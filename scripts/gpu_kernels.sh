@@ -25,6 +25,7 @@ export PYTHONUNBUFFERED=1
 unset TRITON_INTERPRET
 status=0
 site=$(mktemp -d)
+trap 'rm -rf "$site"' EXIT
 {
   nvidia-smi --query-gpu=name,driver_version,memory.total,clocks.max.sm --format=csv,noheader
   python -m pip install -q --no-deps --no-build-isolation --target "$site" . || exit 1
@@ -49,5 +50,4 @@ if [ "${NCU:-0}" = 1 ] && command -v ncu > /dev/null; then
     --section LaunchStats --section Occupancy python benchmarks/bench_blocks.py --out "$site/ncu-bench" \
     --blocks fastwam_video_98 --methods w4a4,w8a8 --layers 2 --reps 3 --tune 0 > "$out/ncu.txt" 2>&1 || true
 fi
-rm -rf "$site"
 exit $status

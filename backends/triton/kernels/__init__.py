@@ -41,6 +41,8 @@ def aligned_rows(t: torch.Tensor, align: int = 16) -> torch.Tensor:
     buf = torch.zeros(R, -(-C // per) * per, dtype=t.dtype, device=t.device)
     buf[:, :C] = t
     return buf[:, :C]
+
+
 OUT_KINDS = {torch.float32: 0, torch.bfloat16: 1, torch.float16: 2}
 COUNTERS = 1 << 16
 
@@ -161,7 +163,7 @@ def _fp8_mma_ok(device) -> bool:
 def auto_split(N: int, T: int, KQ: int, BN: int, BT: int, BK: int, sms: int = 132) -> int:
     """Split-K factor: the largest s such that the grid (N/BN x T/BT x s) still fits in ONE wave of the GPU's SMs and
     every split keeps at least 2 K-iterations (the pipeline needs them). Split-K is what lets a small-token GEMM use
-    every SM's share of the memory bandwidth; a second wave would cost more than the partial-sum round trip saves."""
+    every SM's share of the memory bandwidth; more programs than SMs would start a second, mostly idle wave."""
     tiles = triton.cdiv(N, BN) * triton.cdiv(T, BT)
     iters = triton.cdiv(KQ, BK)
     best = 1
@@ -180,13 +182,14 @@ def device_sms(device) -> int:
 
 
 def default_config(T: int, N: int, KQ: int, w_fmt: str, a_fmt: str, device=None) -> GemmConfig:
-    """Tile heuristic: the winners of benchmarks/bench_blocks.py's tuner on an H100 (docs/kernel-notes.md, run 1).
+    """Tile heuristic: benchmarks/bench_blocks.py's tuner winners on an H100 (docs/kernel-notes.md, run 1), except
+    where a winner spills in the current kernel (compile-only register counts, same notes).
 
     Up to 128 tokens: weight rows are the MMA M dimension ("swap AB": the decoded weight stays in registers as the
     wgmma A operand) in 64-row tiles, all tokens one MMA N tile; NVFP4 activations as the pre-decoded fp16 grid, which
     the pipeliner copies straight into shared memory (the wgmma B operand, no decode per N tile); split-K fills one
-    wave. Up to 64 tokens a 256-deep K step with 4 warps; 65-128 tokens a 128-deep one with 8 warps (4 warps would
-    spill at 255 registers, compile-only check in docs/kernel-notes.md); wide outputs there (N / 64 tiles already past
+    wave. Up to 64 tokens a 256-deep K step with 4 warps; 65-128 tokens a 128-deep one with 8 warps (run 1's 4-warp
+    256-deep winner spills at 255 registers now; not yet timed on a GPU); wide outputs there (N / 64 tiles already past
     the SM count, e.g. the FFN up-projection): 128 x 128 tiles with tokens as M. More than 128 tokens: swapped
     64-token tiles, 128 weight rows. K steps keep every thread's block-scale load >= 4 bytes (BN * BK / 16 bytes over
     the program's threads), the least an async copy moves, so that it is pipelined rather than awaited each step."""

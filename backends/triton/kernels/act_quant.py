@@ -98,8 +98,8 @@ def _act_quant_kernel(
     """2-D grid: program (r, c) quantizes columns [c * CHUNK, (c + 1) * CHUNK) of rows [r * ROWS, (r + 1) * ROWS).
     Per-token formats need the row's amax over the whole main part first: each program computes it itself from the
     row (N_AMAX unrolled, independent, coalesced loads), a redundant read served by L1/L2 that keeps the kernel a
-    single launch with T x (KP / CHUNK) independent programs. The program with c equal to the
-    last main chunk + 1 writes the BF16 outlier columns [KM, K)."""
+    single launch with T x (KP / CHUNK) independent programs. The programs of the extra last column (c = number of
+    main chunks) write the BF16 outlier columns [KM, K)."""
     rows = tl.program_id(0).to(tl.int64) * ROWS + tl.arange(0, ROWS)
     rmask = rows < T
     pid_c = tl.program_id(1)
@@ -246,6 +246,7 @@ def act_quant(x2: torch.Tensor, fmt: str, *, km: int, smooth: Optional[torch.Ten
     u8 = torch.uint8
     if fmt == "nvfp4":
         data = torch.empty(T, KP // 2, dtype=u8, device=dev) if write_packed else None
+        # block scales in 16-byte-aligned rows (kernels.aligned_rows: the GEMM's scale loads are then async copies)
         scales = torch.empty(T, -(-KP // 256) * 16, dtype=u8, device=dev)[:, :KP // 16] if write_packed else None
         grid = torch.empty(T, KP, dtype=torch.float16, device=dev) if write_grid else None
         rowscale = torch.empty(T, dtype=torch.float32, device=dev)

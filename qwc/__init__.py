@@ -3,6 +3,8 @@ __version__ = "0.1.0"
 
 import os as _os
 
+__all__ = ["compile", "load", "__version__"]
+
 # In a source checkout the sub-packages qwc.passes / qwc.arch_plugins / qwc.backends live at the repository root
 # (pyproject.toml's package-dir maps them). When this qwc/ is imported straight from the checkout (a script that puts
 # the root first on sys.path, an editable install whose finder does not honour the mapping), Python would not find
@@ -14,13 +16,12 @@ if not _os.path.isdir(_os.path.join(_here, "backends")) and all(
     __path__.append(_root)  # noqa: F821  (the package's own __path__)
 
 
-def compile(*args, **kwargs):
-    """Compile a WAM into an artifact directory; see qwc.compiler.compile."""
-    from .compiler import compile as _compile
-    return _compile(*args, **kwargs)
-
-
-def load(path, backend: str = "emulator", **kwargs):
-    """Load a compiled artifact; returns a module with the FP model's call API (see qwc.compiler.load)."""
-    from .compiler import load as _load
-    return _load(path, backend=backend, **kwargs)
+def __getattr__(name):
+    # qwc.compile / qwc.load are qwc.compiler's own functions (real signatures and docstrings for help() and
+    # inspect), imported on first use so that `import qwc` stays cheap
+    if name in ("compile", "load"):
+        from . import compiler
+        fn = getattr(compiler, name)
+        globals()[name] = fn
+        return fn
+    raise AttributeError(f"module 'qwc' has no attribute {name!r}")

@@ -3,13 +3,22 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
+import traceback
 
 from .errors import QwcError
 
 
 def _cmd_compile(a) -> int:
     from .compiler import compile
+    if "onnx" in a.emit:    # the export's folder is checked before the compile's work, not after it
+        from pathlib import Path
+
+        from .outdir import ALL_KINDS, ONNX_EXPORT, validate_output
+        out = Path(a.out)
+        validate_output(out.parent / f"{out.name}-onnx", ONNX_EXPORT, force=False, replace_without_force=True,
+                        all_kinds=ALL_KINDS, inputs=[a.checkpoint, a.calib, out])
     art = compile(arch=a.arch, config=a.config, checkpoint=a.checkpoint, recipe=a.recipe, calib=a.calib,
                   backend=a.backend, out=a.out, seed=a.seed, force=a.force, progress=not a.quiet,
                   calib_size=a.calib_size, pipeline=a.pipeline)
@@ -42,11 +51,12 @@ def _cmd_plugins(a) -> int:
     if a.json:
         print(json.dumps(data, indent=1, sort_keys=True))
         return 0
-    for kind in ("archs", "passs", "backends", "recipes"):
-        label = "passes" if kind == "passs" else kind
-        print(f"{label}:")
+    for kind in ("archs", "passes", "backends", "recipes"):
+        print(f"{kind}:")
         for e in data[kind]:
             print(f"  {e['name']:<24} {e['package']:<16} {e['module']}")
+            if e.get("pipeline"):
+                print(f"  {'':<24} pipeline: {e['pipeline']}")
     if data["failures"]:
         print("failed to load:")
         for f in data["failures"]:
@@ -55,7 +65,16 @@ def _cmd_plugins(a) -> int:
 
 
 def _cmd_archs(a) -> int:
+    """Exit 1 where the declarations (candidate Linears, groups, value pathways) violate the plugin contract."""
+    from .contract import check_structure
     from .inspect import arch_summary
+    from .plugins import registry
+    arch = registry().arch(a.name)
+    arch.get_config(a.config)
+    report = check_structure(arch, arch.build(a.config, device="meta"))
+    if not report.ok:
+        print(report.text())
+        return 1
     info = arch_summary(a.name, a.config)
     if a.json:
         print(json.dumps(info, indent=1, sort_keys=True))
@@ -69,10 +88,58 @@ def _cmd_archs(a) -> int:
     return 0
 
 
+def _cmd_check(a) -> int:
+    """Exit 0: the contract holds; 1: violations (each printed with its hook); 2: bad input or a crash of qwc."""
+    from .contract import check_contract
+    from .plugins import registry
+    plugin = registry().arch(a.arch)
+    config = a.config or getattr(plugin, "default_config", "tiny")
+    plugin.get_config(config)
+    try:
+        model = plugin.build(config, seed=a.seed)
+    except Exception as exc:   # nothing to check without a model: bad input, not a contract verdict
+        print(f"qwc: error: arch {a.arch!r} cannot build config {config!r}: {type(exc).__name__}: {exc}",
+              file=sys.stderr)
+        return 2
+    try:
+        report = check_contract(plugin, model)
+    except Exception:   # the checker itself failed (hook errors are violations, not crashes)
+        traceback.print_exc()
+        print("qwc: error: qwc check crashed (a bug in qwc, please report it)", file=sys.stderr)
+        return 2
+    if a.json:
+        print(json.dumps({"arch": report.arch, "config": report.config, "ok": report.ok, "checked": report.checked,
+                          "not_checked": report.not_checked,
+                          "violations": [{"hook": v.hook, "message": v.message} for v in report.violations]},
+                         indent=1, sort_keys=True))
+    else:
+        print(report.text())
+    return 0 if report.ok else 1
+
+
+def _cmd_explain(a) -> int:
+    from .explain import explain
+    print(explain(a.dir, fqn=a.fqn, group=a.group, step=a.step))
+    return 0
+
+
 def _cmd_report(a) -> int:
     from .report import report
     for p in report(a.dir, a.out):
         print(p)
+    return 0
+
+
+def _cmd_bench(a) -> int:
+    from pathlib import Path
+    from .stepbench import format_table, run_bench
+    methods = [m.strip() for m in a.methods.split(",") if m.strip()]
+    res = run_bench(a.dir, device=a.device, backend=a.backend, warmup=a.warmup, reps=a.reps, dtype=a.dtype,
+                    methods=methods, graphs=not a.no_graphs, batch=a.batch)
+    print(format_table(res))
+    if a.json:
+        Path(a.json).write_text(json.dumps(res, indent=1, sort_keys=True))
+        print(f"wrote {a.json}")
     return 0
 
 
@@ -83,7 +150,9 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--arch", default="fastwam")
     c.add_argument("--config", default=None)
     c.add_argument("--checkpoint", default=None)
-    c.add_argument("--recipe", default=None, help="recipe name (default: the best registered: quantwams, else rtn-w4a4)")
+    c.add_argument("--recipe", default=None,
+                   help="recipe name (default: quantwams for an arch config with a closed-loop benchmark, e.g. "
+                        "fastwam tiny; quantwams-synthetic for any other; the manifest records the choice)")
     c.add_argument("--pipeline", default=None, help="explicit pass pipeline, overriding the recipe's")
     c.add_argument("--calib", default=None, help="calibration set (.pt list of trajectories); default: the arch's")
     c.add_argument("--calib-size", type=int, default=32)
@@ -107,24 +176,71 @@ def build_parser() -> argparse.ArgumentParser:
     ar.add_argument("--config", default="tiny")
     ar.add_argument("--json", action="store_true")
     ar.set_defaults(fn=_cmd_archs)
+    ck = sub.add_parser("check", help="run every hook of an arch plugin's contract and report every violation",
+                        description="Run every hook of the arch plugin contract on a seeded build of CONFIG and "
+                                    "report every violation, each naming its hook. Exit status: 0 the contract "
+                                    "holds, 1 violations, 2 bad input (unknown arch or config) or a crash.")
+    ck.add_argument("--arch", required=True)
+    ck.add_argument("--config", default=None, help="default: the arch's default config")
+    ck.add_argument("--seed", type=int, default=0, help="seed of the random build")
+    ck.add_argument("--json", action="store_true")
+    ck.set_defaults(fn=_cmd_check)
+    ex = sub.add_parser("explain", help="the decisions behind a Linear, group or step, with their evidence",
+                        description="Explain, from plan.json, why a Linear (or a group, or a denoising step) got its "
+                                    "precision: group and admissibility, outlier screen (N* vs N_cal), saliency "
+                                    "rank, GPTQ vs RTN error, the step schedule's profile.")
+    ex.add_argument("dir")
+    ex.add_argument("fqn", nargs="?", default=None, help="a candidate Linear's fully qualified name")
+    ex.add_argument("--group", default=None)
+    ex.add_argument("--step", type=int, default=None)
+    ex.set_defaults(fn=_cmd_explain)
     rp = sub.add_parser("report", help="plot the plan's evidence (pooling curves, IoU, schedule profiles)")
     rp.add_argument("dir")
     rp.add_argument("--out", default=None, help="output folder (default: DIR-report)")
     rp.set_defaults(fn=_cmd_report)
+    b = sub.add_parser("bench", help="time one control step of an artifact's policy beside BF16 and FP8 row-wise")
+    b.add_argument("dir", help="artifact directory")
+    b.add_argument("--device", choices=["cuda", "cpu"], default=None, help="default: cuda when present, else cpu")
+    b.add_argument("--backend", default=None, help="backend of the qwc model (default: triton on cuda, emulator "
+                                                   "on cpu)")
+    b.add_argument("--json", default=None, help="write the full results as JSON here")
+    b.add_argument("--warmup", type=int, default=3, help="control steps run before timing (per path)")
+    b.add_argument("--reps", type=int, default=20, help="timed control steps (the median is reported)")
+    b.add_argument("--dtype", choices=["bf16", "fp32"], default=None,
+                   help="the qwc model's non-quantized Linears / Convs (default: bf16 on cuda, fp32 on cpu)")
+    b.add_argument("--methods", default="qwc,bf16,fp8_rowwise", help="comma-separated subset of "
+                                                                       "qwc,bf16,fp8_rowwise")
+    b.add_argument("--batch", type=int, default=1, help="policy batch (LingBot-VA doubles it under CFG)")
+    b.add_argument("--no-graphs", action="store_true", help="eager only, no CUDA graphs")
+    b.set_defaults(fn=_cmd_bench)
     from .evaluate import register_cli as register_eval
     from .onnx import register_cli as register_onnx
     register_eval(sub)
     register_onnx(sub)
+    for name, sp in sub.choices.items():    # the commands that run an artifact with the installed arch code
+        if name.startswith("eval") or name == "export-onnx":
+            sp.add_argument("--strict", action="store_true",
+                            help="refuse an artifact whose arch plugin (package, version or model source) changed "
+                                 "since it was compiled (default: a warning naming what changed)")
     return p
 
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    from .provenance import strict_loading
     try:
-        return args.fn(args)
+        with strict_loading(getattr(args, "strict", False)):
+            rc = args.fn(args)
+        sys.stdout.flush()   # inside the try: a reader that closed the pipe (`qwc ... | head`) is handled below
+        return rc
     except QwcError as exc:
         print(f"qwc: error: {exc}", file=sys.stderr)
         return 2
+    except BrokenPipeError:
+        # the reader went away: send what is left to /dev/null so the interpreter's final flush does not raise again
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+        return 141    # 128 + SIGPIPE, what a shell reports for a writer whose pipe closed
     except KeyboardInterrupt:
         print("qwc: interrupted", file=sys.stderr)
         return 130

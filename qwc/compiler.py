@@ -8,13 +8,15 @@ from pathlib import Path
 import torch
 
 from .arch import validate_groups
-from .artifact import Artifact, check_output, read_artifact, sha256_file, weights_bytes, write_artifact
-from .errors import CalibrationError, QwcError
+from .artifact import Artifact, claimed_output, read_artifact, sha256_file, weights_bytes, write_artifact
+from .contract import require_contract
+from .errors import CalibrationError, CheckpointError, QwcError
 from .graph import graph_text, trace_mode
 from .lowering import lower
 from .pipeline import CompileState, LayerWeights, PassManager, build_passes
 from .plan import GroupPlan, LayerPlan, QuantPlan, StreamSchedule
 from .plugins import registry
+from .provenance import arch_for_artifact, plugin_provenance
 
 DEFAULT_RECIPE = "rtn-w4a4"
 DEFAULT_CALIB_SIZE = 32
@@ -159,19 +161,26 @@ def compile(arch: str = "fastwam", config: str | None = None, checkpoint: str | 
     if not calib and (not isinstance(calib_size, int) or calib_size < 1):
         raise CalibrationError(f"calib_size must be a positive number of trajectories, got {calib_size!r}")
     out = Path(out)
-    check_output(out, force)
+    config = config if checkpoint else (config or getattr(plugin, "default_config", "tiny"))
+    bundled = None if checkpoint else getattr(plugin, "bundled_checkpoint", lambda c: None)(config)
+    inputs = [p for p in (checkpoint, bundled, calib) if p]
+    # validated, locked (a concurrent compile to the same --out fails now) and recovered before any work
+    with claimed_output(out, force, inputs):
+        return _compile_into(out, force, inputs, plugin, reg, backend_obj, config, checkpoint, bundled, recipe,
+                             recipe_name, pipeline, passes, calib, calib_size, seed, progress)
+
+
+def _compile_into(out, force, inputs, plugin, reg, backend_obj, config, checkpoint, bundled, recipe, recipe_name,
+                  pipeline, passes, calib, calib_size, seed, progress) -> Artifact:
     if checkpoint:
         model = plugin.load(checkpoint, config)
         ckpt_id = {"path": str(checkpoint), "sha256": _checkpoint_sha(checkpoint)}
+    elif bundled:
+        model = plugin.load(bundled, config)
+        ckpt_id = {"path": f"bundled:{Path(bundled).name}", "sha256": _checkpoint_sha(bundled)}
     else:
-        config = config or getattr(plugin, "default_config", "tiny")
-        bundled = getattr(plugin, "bundled_checkpoint", lambda c: None)(config)
-        if bundled:
-            model = plugin.load(bundled, config)
-            ckpt_id = {"path": f"bundled:{Path(bundled).name}", "sha256": _checkpoint_sha(bundled)}
-        else:
-            model = plugin.build(config, seed=seed)
-            ckpt_id = {"path": None, "seeded_random_init": seed}
+        model = plugin.build(config, seed=seed)
+        ckpt_id = {"path": None, "seeded_random_init": seed}
     model.requires_grad_(False)
     if not pipeline and not recipe and default_recipe(reg, plugin, model.qwc_config) != recipe_name:
         recipe_name = default_recipe(reg, plugin, model.qwc_config)    # this config has no closed-loop benchmark
@@ -179,6 +188,11 @@ def compile(arch: str = "fastwam", config: str | None = None, checkpoint: str | 
     calibration = _load_calibration(calib) if calib else plugin.calibration_set(model, calib_size, seed)
     check_calibration(calibration)
     check_data_roles(plugin, model, calibration, seed)
+    # every hook of the plugin contract, before any pass runs (on the user's data, if given: its errors name it)
+    require_contract(plugin, model, calibration, data_source=str(calib) if calib else None)
+    for p in passes:        # options that depend on the arch (e.g. a saliency source named by a loss term)
+        if callable(getattr(p, "check_arch", None)):
+            p.check_arch(plugin)
     state = init_state(plugin, model, recipe_name, [p.spec() for p in passes], calibration, seed, progress)
     PassManager(passes).run(state)
     state.plan.descriptors = {**state.plan.descriptors, **descriptors(state.plan)}
@@ -186,12 +200,13 @@ def compile(arch: str = "fastwam", config: str | None = None, checkpoint: str | 
     tensors = lower(state)
     files = {"plan.json": state.plan.to_json().encode(), "weights.safetensors": weights_bytes(tensors)}
     files.update(lowered_graphs(plugin, state.plan, tensors))
-    manifest = {"arch": plugin.name, "config": model.qwc_config, "recipe": recipe_name,
+    manifest = {"arch": plugin.name, "arch_plugin": plugin_provenance(plugin.name, reg),   # checked on load
+                "config": model.qwc_config, "recipe": recipe_name,
                 "pipeline": state.plan.pipeline, "backend": backend_obj.name, "seed": seed, "checkpoint": ckpt_id,
                 "calibration": {"source": str(calib) if calib else f"{plugin.name}.calibration_set(n={calib_size}, "
                                 f"seed={seed})", "trajectories": len(calibration),
                                 "sha256": calibration_digest(calibration)}}
-    path = write_artifact(out, files, manifest, force=force)
+    path = write_artifact(out, files, manifest, force=force, inputs=inputs)
     return read_artifact(path)
 
 
@@ -217,14 +232,27 @@ def default_recipe(reg, plugin=None, config: str | None = None) -> str:
 
 
 def _checkpoint_sha(path) -> str:
+    """sha256 of a checkpoint file, or of a folder: every file under it (relative name and content digest, in name
+    order), so it covers every byte an arch's loader reads there (the loaders read nothing outside their folder).
+    A symlink that leaves the folder is refused: the digest would not name what it points at."""
+    import os
     p = Path(path)
-    if p.is_dir():
-        h = hashlib.sha256()
-        for f in sorted(q for q in p.rglob("*") if q.is_file()):
-            h.update(str(f.relative_to(p)).encode())
-            h.update(sha256_file(f).encode())
-        return h.hexdigest()
-    return sha256_file(p)
+    if not p.is_dir():
+        return sha256_file(p)
+    real = os.path.realpath(p)
+    found = []
+    for root, dirs, names in os.walk(p, followlinks=False):
+        for name in dirs + names:
+            q = Path(root) / name
+            if q.is_symlink() and os.path.commonpath([real, os.path.realpath(q)]) != real:
+                raise CheckpointError(f"checkpoint {p}: {q.relative_to(p)} is a symlink to {os.path.realpath(q)}, "
+                                      f"outside the checkpoint folder (refused: its digest would not cover it)")
+        found += [Path(root) / n for n in names if (Path(root) / n).is_file()]
+    h = hashlib.sha256()
+    for f in sorted(found):     # the order (and so the digest) of earlier qwc versions
+        h.update(str(f.relative_to(p)).encode())
+        h.update(sha256_file(f).encode())
+    return h.hexdigest()
 
 
 def _load_calibration(path) -> list[dict]:
@@ -239,9 +267,13 @@ def _load_calibration(path) -> list[dict]:
     return data
 
 
-def load(path, backend: str = "emulator", **kwargs):
-    """Load an artifact (a directory or an Artifact) with ``backend``; returns the quantized model."""
+def load(path, backend: str = "emulator", strict: bool | None = None, **kwargs):
+    """Load an artifact (a directory or an Artifact) with ``backend``; returns a module with the FP model's call API.
+
+    The arch plugin that compiled it must be installed; if its package, version or model source changed since, a
+    PluginChangedWarning names what changed, and ``strict=True`` (default: the CLI's --strict) refuses instead."""
     art = path if isinstance(path, Artifact) else read_artifact(path)
+    arch_for_artifact(art.manifest, strict)
     be = registry().backend(backend)
     be.check(art.plan)   # an unsupported plan is a hard error naming the layer, whatever the backend's load does
     model = be.load(art, **kwargs)

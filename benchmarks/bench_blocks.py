@@ -26,7 +26,7 @@ Timing: a stack of --layers copies of the block, each with its own weights (not 
 graph per method; the median over --reps replays, divided by the layer count = time per block. Per GEMM: the same over
 a graph of --layers copies of that GEMM alone, next to its roofline floor max(bytes / measured copy bandwidth,
 FLOPs / measured matmul peak). Memory: weights of one block + its inputs + the transient peak of one eager block run
-(torch.cuda.max_memory_allocated), + the split-K workspace for qwc.
+(torch.cuda.max_memory_allocated); qwc's split-K workspace (one per device, sized for this block) in a second table.
 
 Usage:  python benchmarks/bench_blocks.py [--out DIR] [--layers 30] [--reps 30] [--blocks a,b] [--budget-s 420]
 Writes DIR/bench.json and DIR/bench.md (and prints the markdown last).
@@ -46,15 +46,11 @@ import torch
 import torch.nn.functional as F
 
 ROOT = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..")
-sys.path.insert(0, ROOT)
-try:
-    import qwc.backends  # noqa: F401  (installed: pip install -e .)
-except ImportError:      # a bare checkout: qwc.backends / qwc.passes / qwc.arch_plugins live at the repo root
-    import qwc
-    qwc.__path__.append(ROOT)
+sys.path.insert(0, ROOT)   # a checkout runs as is (qwc/__init__.py finds qwc.backends at the repository root)
 
 from qwc.backends.triton import kernels as K  # noqa: E402
 from qwc.backends.triton.kernels import GemmConfig, QWeight, Rotation, act_quant, qgemm  # noqa: E402
+from qwc.backends.triton.kernels.act_quant import main_source_mask  # noqa: E402
 from qwc.formats import activation, bf16 as bf16fmt, e2m1, fp8 as fp8fmt, nvfp4  # noqa: E402
 from qwc import hadamard  # noqa: E402
 
@@ -142,7 +138,7 @@ def rand_nvfp4_weight(N, Kd, k_out, g):
     km = Kd - k_out
     kp = padded(km)
     packed = torch.randint(0, 256, (N, kp // 2), dtype=torch.uint8, device=DEV, generator=g)
-    scales = torch.randint(0x30, 0x48, (N, kp // 16), dtype=torch.uint8, device=DEV, generator=g)
+    scales = K.aligned_rows(torch.randint(0x30, 0x48, (N, kp // 16), dtype=torch.uint8, device=DEV, generator=g))
     cs = torch.full((N,), 1e-2, device=DEV)
     outl = (torch.randn(N, k_out, device=DEV, generator=g) * 0.02).to(torch.bfloat16) if k_out else None
     return QWeight("nvfp4", N, km, kp, packed, scales, cs, outl, None)
@@ -164,11 +160,12 @@ class QLayer:
         self.smooth, self.perm, self.rot = smooth, perm, rot
         self.cfg = None
         self.q = None
+        self.mm = None if perm is None else main_source_mask(perm, w.KM)   # made once, as TritonLinear does
 
     def quant(self):
         grid = self.fmt == "nvfp4" and self.cfg.use_grid
         self.q = act_quant(self.x, self.fmt, km=self.w.KM, smooth=self.smooth, perm=self.perm, rotation=self.rot,
-                           write_packed=not grid, write_grid=grid)
+                           write_packed=not grid, write_grid=grid, main_mask=self.mm)
         return self.q
 
     def gemm(self, q=None):
@@ -288,40 +285,51 @@ def graph_time(fns, reps, per=1):
 
 
 def candidates(T, N, KQ, w_fmt, a_fmt):
-    """The heuristic's config first, then a few neighbours (tile shape, split-K, MMA orientation, activation operand
-    as packed codes or fp16 grid values, inline-PTX decoder on/off)."""
+    """The heuristic's config first, then neighbours: weight-tile height (BN 64 / 128 / 256), K step, pipeline depth,
+    split-K (re-fitted to one wave for each tile shape, and half of it), activation operand as packed codes or fp16
+    grid values, MMA orientation."""
     h = K.default_config(T, N, KQ, w_fmt, a_fmt, DEV)
     out = [h]
     fp8n = w_fmt == a_fmt == "fp8_e4m3"
+    sms = K.device_sms(DEV)
 
     def add(**kw):
         d = dict(BN=h.BN, BT=h.BT, BK=h.BK, split_k=h.split_k, num_warps=h.num_warps, num_stages=h.num_stages,
                  use_grid=h.use_grid, swap=h.swap, fast=h.fast)
         d.update(kw)
+        if "split_k" not in kw:
+            d["split_k"] = K.auto_split(N, T, KQ, d["BN"], d["BT"], d["BK"], sms)
         c = GemmConfig(**d)
         if c.key() not in [o.key() for o in out]:
             out.append(c)
-    s = h.split_k
-    if not fp8n:
-        add(fast=False)                     # portable decoder: what the inline-PTX one saves
-    add(split_k=s * 2)
-    if s > 1:
-        add(split_k=s // 2)
-    if T <= 32:
-        add(BN=64, split_k=max(1, s // 2), num_stages=4)
-    elif not fp8n:
-        add(use_grid=not h.use_grid)
-        add(BK=128, num_warps=8)
-        add(swap=True, BT=32 if T <= 64 else 64, BK=128, num_warps=4)
+    if T <= 128:
+        add(swap=True, BN=64, BK=128, num_warps=8, num_stages=4)
+        add(swap=True, BN=64, BK=256, num_warps=4, num_stages=3)
+        add(swap=False, BT=min(128, max(64, h.BT)), BN=128, BK=128, num_warps=8, num_stages=3)
+        add(BT=min(64, h.BT), swap=True, BN=128, BK=128, num_warps=4, num_stages=4)
+        add(BT=min(64, h.BT), swap=True, BN=64, BK=128, num_warps=4, num_stages=4)
+        if not fp8n:
+            add(use_grid=not h.use_grid)
+        add(split_k=max(1, h.split_k // 2))
+        add(swap=True, BN=128, BK=128, num_warps=8, num_stages=3)
+        add(swap=False, BT=min(128, max(64, h.BT)), BN=128, BK=64, num_warps=8, num_stages=3)
+        add(num_stages=max(2, h.num_stages - 1))
     else:
-        add(BT=64, num_warps=4)
+        add(BT=128, swap=True, BN=64, BK=128, num_warps=8, num_stages=4)
+        add(BT=64, swap=True, BN=64, BK=128, num_warps=4, num_stages=4)
+        add(swap=False, BT=128, BN=128, BK=128, num_warps=8, num_stages=3)
+        add(num_stages=3)
+        if not fp8n:
+            add(use_grid=not h.use_grid)
+        add(split_k=max(1, h.split_k * 2))
+        add(BT=32, swap=True, BN=128, BK=128, num_warps=4, num_stages=4)
     return out[:MAX_CANDS]
 
 
 def tune_role(qls, reps, deadline):
     """Pick the fastest config for one GEMM shape (over the L copies); returns (best cfg, best time, table).
-    Every candidate's fp32 output on layer 0 must match the portable-decoder heuristic config (rel. err <= 1e-5),
-    otherwise it is rejected, so a broken variant can never be the one that is timed."""
+    Every candidate's fp32 output on layer 0 must match the portable-decoder heuristic config (rel. err <= twice the
+    bound vs the emulator), otherwise it is rejected, so a broken variant can never be the one that is timed."""
     import dataclasses
     q0 = qls[0]
     T, N = q0.x.shape[0], q0.w.N
@@ -338,7 +346,7 @@ def tune_role(qls, reps, deadline):
         try:
             y = qgemm(qs, q0.w, out_dtype=torch.float32, config=c)
             err = float((y - y_ref).norm() / y_ref.norm())
-            if not (err <= 1e-5):
+            if not (err <= 2 * gemm_rtol(q0.fmt)):
                 table.append((c.key(), f"REJECTED: rel err {err:.2e} vs the portable decoder"))
                 continue
             for ql in qls:
@@ -369,6 +377,13 @@ def ref_act(x, smooth, perm, rot):
     if perm is not None:
         x2 = x2.index_select(-1, perm.cpu().long())
     return x2
+
+
+def gemm_rtol(fmt):
+    """fp32 relative error bound vs the emulator (tests/test_triton_kernels.py derives both): exact products, so only
+    the fp32 accumulation order differs (1e-5), except W8A8 on the FP8 tensor cores, whose 32-deep k-steps accumulate
+    with ~13-14 significant bits before the fp32 promotion (2**-12)."""
+    return 2.0 ** -12 if (fmt == "fp8_e4m3" and not SMOKE and torch.cuda.get_device_capability() >= (8, 9)) else 1e-5
 
 
 def check_layer(ql: QLayer):
@@ -410,7 +425,7 @@ def check_layer(ql: QLayer):
         res[f"relerr_{str(dt)[6:]}"] = float((y.float() - ref).norm() / ref.norm())
     res["ok"] = (res["codes_bitwise"] and res["pts_bitwise"] and res.get("scales_bitwise", True)
                  and (res["input_bitwise"] or not exact_in) and res["finite_float32"] and res["finite_bfloat16"]
-                 and res["relerr_float32"] < 1e-5 and res["relerr_bfloat16"] < 4e-3)
+                 and res["relerr_float32"] < gemm_rtol(ql.fmt) and res["relerr_bfloat16"] < 4e-3)
     return res
 
 
@@ -547,15 +562,23 @@ def main():
                                                                    flop_floor=fl[2], shape=(T, N, Kd),
                                                                    cfg=q0.cfg.key())
                 fns = [f for calls in layers for f in calls]
+                # the split-K workspace is one buffer per device, grown to the largest GEMM run so far in this
+                # process (earlier blocks, tuning candidates): start it afresh so that it holds what THIS block's
+                # timed configs need (it was counted at an earlier, larger block's size before: the action block's
+                # w4a4 memory read 112% of BF16)
+                K._SCRATCH.clear()
+                torch.cuda.empty_cache() if not SMOKE else None
                 t, sd = graph_time(fns, args.reps, per=len(layers))
                 mem = block_memory(layers[0], wbytes)
+                ws_bytes = 0
                 if not m.startswith(("bf16", "fp8_")):
-                    for ws in K._SCRATCH.values():      # split-K workspace + tile counters (shared, persistent)
-                        mem += ws.ws.numel() * 4 + ws.cnt.numel() * 4
-                br["methods"][m] = dict(t_block=t, sd=sd, mem=mem, weight_bytes=wbytes,
-                                        build_and_tune_s=time.time() - t_start)
+                    for ws in K._SCRATCH.values():      # split-K workspace + tile counters (one per device)
+                        ws_bytes += ws.ws.numel() * 4 + ws.cnt.numel() * 4
+                br["methods"][m] = dict(t_block=t, sd=sd, mem=mem + ws_bytes, mem_block=mem, ws_bytes=ws_bytes,
+                                        weight_bytes=wbytes, build_and_tune_s=time.time() - t_start)
                 log(f"[{bname}] {m}: {t * 1e6:.1f} us/block (sd {sd * 1e6:.1f}), peak w+a memory "
-                    f"{mem / 2**20:.1f} MiB ({time.time() - t_start:.0f} s)")
+                    f"{mem / 2**20:.1f} MiB + split-K workspace {ws_bytes / 2**20:.1f} MiB "
+                    f"({time.time() - t_start:.0f} s)")
                 del layers, by_role, fns
                 torch.cuda.empty_cache()
             except Exception as exc:
@@ -588,19 +611,22 @@ def markdown(res):
             else:
                 row.append("-" if v is None else str(v)[:40])
         out.append("| " + " | ".join(row) + " |")
-    out += ["", "Peak weight + activation memory of one block (MiB; % of BF16):", "",
-            "| block | " + " | ".join(names) + " |", "| --- |" + " --- |" * len(names)]
-    for bn, br in res["blocks"].items():
-        base = br["methods"].get("bf16")
-        row = [bn]
-        for n in names:
-            v = br["methods"].get(n)
-            if isinstance(v, dict):
-                pct = f" ({100 * v['mem'] / base['mem']:.1f}%)" if isinstance(base, dict) else ""
-                row.append(f"{v['mem'] / 2**20:.1f}{pct}")
-            else:
-                row.append("-")
-        out.append("| " + " | ".join(row) + " |")
+    for key, title in (("mem_block", "Peak weight + activation memory of one block (MiB; % of BF16's)"),
+                       ("mem", "The same plus qwc's split-K workspace (one buffer per device, shared by every layer "
+                               "of a model; here sized for this block alone)")):
+        out += ["", title + ":", "", "| block | " + " | ".join(names) + " |", "| --- |" + " --- |" * len(names)]
+        for bn, br in res["blocks"].items():
+            base = br["methods"].get("bf16")
+            row = [bn]
+            for n in names:
+                v = br["methods"].get(n)
+                if isinstance(v, dict):
+                    mv = v.get(key, v["mem"])
+                    pct = f" ({100 * mv / base['mem']:.1f}%)" if isinstance(base, dict) else ""
+                    row.append(f"{mv / 2**20:.1f}{pct}")
+                else:
+                    row.append("-")
+            out.append("| " + " | ".join(row) + " |")
     out += ["", "Per GEMM (median us over the stack; floor = max(bytes / copy BW, FLOPs / peak); act = our activation "
             "kernel):", "", "| block | method | GEMM (T x N x K) | time | floor | time/floor | act kernel | config |",
             "| --- | --- | --- | --- | --- | --- | --- | --- |"]

@@ -25,7 +25,7 @@ from qwc.plan import LayerPlan, QuantPlan
 
 from . import kernels as K_
 from .kernels import GemmConfig, QWeight, Rotation, act_quant, default_config, qgemm
-from .kernels.act_quant import MAX_ROT_TILE
+from .kernels.act_quant import MAX_ROT_TILE, main_source_mask
 
 KERNEL_W = ("nvfp4", "fp8_e4m3", "bf16")
 KERNEL_A = ("nvfp4", "fp8_e4m3", "bf16")
@@ -75,6 +75,8 @@ class TritonLinear(nn.Module):
         buf("weight_packed", parts.get("weight_packed") if fmt == "nvfp4" else None)
         ws = parts.get("weight_scale") if fmt == "nvfp4" else None
         buf("weight_scale_bits", None if ws is None else ws.view(torch.uint8))
+        if ws is not None:
+            self.weight_scale_bits = K_.aligned_rows(self.weight_scale_bits)     # 16-byte rows (kernels.aligned_rows)
         buf("weight_fp8_bits", None if fmt != "fp8_e4m3" else parts["weight_fp8"].view(torch.uint8))
         w16 = parts.get("weight") if fmt in ("bf16", "fp32") else None
         buf("weight_dense", w16, None if w16 is None else (torch.bfloat16 if fmt == "bf16" else torch.float32))
@@ -124,6 +126,8 @@ class TritonLinear(nn.Module):
             nb = fn(b)
             if nb.dtype != b.dtype:
                 nb = b.to(nb.device)
+            if k == "weight_scale_bits":
+                nb = K_.aligned_rows(nb)          # a device copy is dense again: re-align its rows
             self._buffers[k] = nb
         self._qw = None
         return self
@@ -165,13 +169,22 @@ class TritonLinear(nn.Module):
         return f"TritonLinear {lp.in_features}->{lp.out_features} w={lp.w_format} a={a}{extra}"
 
     def weight_nbytes(self) -> int:
-        return sum(b.numel() * b.element_size() for b in self._buffers.values() if b is not None)
+        return sum(b.untyped_storage().nbytes() for b in self._buffers.values() if b is not None)   # padding included
 
     # ------------------------------------------------------------------ forward
     def quantize_input(self, x2: torch.Tensor, fmt: str, cfg: Optional[GemmConfig] = None, debug: bool = False):
         grid = fmt == "nvfp4" and cfg is not None and cfg.use_grid
         return act_quant(x2, fmt, km=self.k_main, smooth=self.smooth, perm=self.perm, rotation=self.rotation(),
-                         write_packed=not grid, write_grid=grid, debug=debug)
+                         write_packed=not grid, write_grid=grid, debug=debug, main_mask=self._main_mask())
+
+    def _main_mask(self):
+        """The activation kernel's per-source-column main / outlier mask, made once per device from perm."""
+        if self.perm is None:
+            return None
+        m = getattr(self, "_mm", None)
+        if m is None or m.device != self.perm.device:
+            m = self._mm = main_source_mask(self.perm, self.k_main)
+        return m
 
     def _torch_fp32(self, x2: torch.Tensor) -> torch.Tensor:
         """a_format fp32 with fp32 / bf16 weights: the emulator's fp32 computation in torch."""

@@ -9,7 +9,7 @@ import torch
 
 from .arch import validate_groups
 from .artifact import Artifact, claimed_output, read_artifact, sha256_file, weights_bytes, write_artifact
-from .contract import require_contract
+from .contract import ContractError, require_contract
 from .errors import CalibrationError, CheckpointError, QwcError
 from .extremes import check_weights
 from .graph import graph_text, trace_mode
@@ -261,7 +261,8 @@ def _compile_into(out, force, inputs, plugin, reg, backend_obj, config, checkpoi
     check_calibration_schema(plugin, model, calibration)
     check_data_roles(plugin, model, calibration, seed)
     # every hook of the plugin contract, before any pass runs (on the user's data, if given: its errors name it)
-    require_contract(plugin, model, calibration, data_source=str(calib) if calib else None)
+    contract = require_contract(plugin, model, calibration, data_source=str(calib) if calib else None,
+                                defer_numeric=True)
     for p in passes:        # options that depend on the arch (e.g. a saliency source named by a loss term)
         if callable(getattr(p, "check_arch", None)):
             p.check_arch(plugin)
@@ -273,6 +274,12 @@ def _compile_into(out, force, inputs, plugin, reg, backend_obj, config, checkpoi
     backend_obj.check(state.plan)
     tensors = lower(state)
     check_weights(state.plan, state.weights, tensors)   # rows a format flushes to zero or that overflow
+    if not contract.ok and ckpt_id.get("path") is None:     # seeded weights: the plugin's own fault
+        raise ContractError(contract)
+    if not contract.ok:     # finite checkpoint weights whose forward overflows: refused, never a NaN artifact
+        raise CheckpointError(f"checkpoint {ckpt_id['path']}: the {plugin.name} model's outputs are NaN or Inf on "
+                              f"the plugin's example inputs ({'; '.join(map(str, contract.violations))}): its "
+                              f"weights overflow float32 in the forward pass")
     files = {"plan.json": state.plan.to_json().encode(), "weights.safetensors": weights_bytes(tensors)}
     files.update(lowered_graphs(plugin, state.plan, tensors))
     manifest = {"arch": plugin.name, "arch_plugin": plugin_provenance(plugin.name, reg),   # checked on load

@@ -40,6 +40,7 @@ class Violation:
     hook: str        # the ArchPlugin hook (or attribute) at fault, e.g. "candidate_linears"
     message: str     # what is wrong, naming the offending value
     raised: str = ""   # the exception the hook raised, "Type: message" (empty for a wrong return value)
+    numeric: bool = False   # a non-finite output: the weights may be at fault rather than the plugin
 
     def __str__(self) -> str:
         return f"{self.hook}: {self.message}"
@@ -57,8 +58,8 @@ class ContractReport:
     def ok(self) -> bool:
         return not self.violations
 
-    def add(self, hook: str, message: str, raised: str = "") -> None:
-        v = Violation(hook, message, raised)
+    def add(self, hook: str, message: str, raised: str = "", numeric: bool = False) -> None:
+        v = Violation(hook, message, raised, numeric)
         if v not in self.violations:
             self.violations.append(v)
 
@@ -315,7 +316,7 @@ def _run_modes(plugin, model, modes: list[ModeSpec], report: ContractReport) -> 
             with torch.no_grad(), runtime.step_context(m.name, m.stream, 0):
                 out = getattr(model, m.method)(*args)
             if not _finite(out):
-                report.add("modes", f"mode {m.name!r} returned NaN or Inf on example_inputs")
+                report.add("modes", f"mode {m.name!r} returned NaN or Inf on example_inputs", numeric=True)
     report.checked.append("mode calls")
 
 
@@ -343,7 +344,7 @@ def _check_policy(plugin, model, obs, modes, streams, rec: _Recorder, report: Co
             if not isinstance(out, torch.Tensor):
                 report.add("policy", f"returned a {type(out).__name__}, not an action-chunk tensor")
             elif not _finite(out):
-                report.add("policy", "returned NaN or Inf")
+                report.add("policy", "returned NaN or Inf", numeric=True)
     finally:
         rec.recording_calls = False
     if c.failed:
@@ -442,7 +443,7 @@ def _check_loss(plugin, model, traj: dict, streams: dict[str, int], report: Cont
             what = f"a tensor of shape {tuple(v.shape)}" if isinstance(v, torch.Tensor) else type(v).__name__
             report.add("loss", f"term {k!r} is {what}, not a scalar tensor")
         elif not torch.isfinite(v).all():
-            report.add("loss", f"term {k!r} is NaN or Inf")
+            report.add("loss", f"term {k!r} is NaN or Inf", numeric=True)
         else:
             vals[k] = float(v)
     if set(vals) == want:
@@ -602,13 +603,15 @@ def check_structure(plugin, model: nn.Module, report: ContractReport | None = No
 DATA_HOOKS = ("trajectory_obs", "policy", "loss")   # hooks that read a calibration trajectory
 
 
-def require_contract(plugin, model: nn.Module, calibration: list[dict], data_source: str | None = None
-                     ) -> ContractReport:
+def require_contract(plugin, model: nn.Module, calibration: list[dict], data_source: str | None = None,
+                     defer_numeric: bool = False) -> ContractReport:
     """The pre-compile check (``qwc compile`` runs it before any pass): raises ContractError listing every
     violation. With ``data_source`` (a user's calibration file), a data hook that raises on its first trajectory
-    (a missing key, a wrong shape) is a CalibrationError about the data instead."""
+    (a missing key, a wrong shape) is a CalibrationError about the data instead. With ``defer_numeric``, a report
+    whose only violations are non-finite outputs is returned instead of raised: a checkpoint's extreme weights cause
+    those, and the compile's extreme-value check names the Linear and row; the caller raises the report after it."""
     report = check_contract(plugin, model, calibration, thorough=False)
-    if report.ok:
+    if report.ok or (defer_numeric and all(v.numeric for v in report.violations)):
         return report
     data = [v for v in report.violations if v.hook in DATA_HOOKS and v.raised]
     if data_source and len(data) == len(report.violations):

@@ -36,9 +36,11 @@ def test_a_dominating_row_that_flushes_the_others_to_zero(tmp_path, capsys):
                  f"{FQN}: weight format nvfp4: row 0, columns [0, 16) (largest |value| ", "quantize to all zeros: "
                  "the tensor's largest |value| 1e+30 leaves no scale for them")
     assert_no_partial(out)
-    # the same row at full precision is carried exactly: no error
-    rc, err = cli(capsys, "compile", *FAST, "--checkpoint", ck, "--calib-size", "2", "--out", tmp_path / "fp")
-    assert rc == 0, err
+    # at full precision the row is carried exactly, but the model's forward overflows: refused as the checkpoint's
+    # fault (the plugin contract's non-finite output checks, deferred past the extreme-value check)
+    assert_fails(capsys, ["compile", *FAST, "--checkpoint", ck, "--calib-size", "2", "--out", tmp_path / "fp"],
+                 "outputs are NaN or Inf on the plugin's example inputs", "weights overflow float32")
+    assert_no_partial(tmp_path / "fp")
 
 
 def test_a_layer_that_overflows_when_applied(tmp_path, capsys):

@@ -32,6 +32,8 @@ from .model import KVCache, LingBotVAConfig, WanTransformer3DModel
 FULL = LingBotVAConfig()
 CONFIGS = {
     "full": FULL,
+    # the full widths with 4 blocks: the full model's code paths and per-Linear sizes at 0.83B params
+    "mid": replace(FULL, num_layers=4),
     # RoboTwin post-train: same transformer; 2 latent frames / chunk, 16 actions / frame, 120 tokens / frame
     # (T-shaped three-camera canvas 24 x 20 latents), attn_window 72, 16 used action channels, 25 / 50 steps.
     "robotwin": replace(FULL, latent_h=24, latent_w=20, frame_chunk=2, action_per_frame=16,
@@ -214,8 +216,21 @@ class LingBotVAPlugin(ArchPlugin):
     def save(self, model, path, max_shard_bytes=None):
         ckpt.save(model, path, max_shard_bytes=max_shard_bytes)
 
-    def load(self, path, config=None, dtype=torch.float32, device="cpu"):
+    def load(self, path, config=None, dtype=None, device="cpu"):
         return ckpt.load(path, config=config, plugin=self, dtype=dtype, device=device)
+
+    def activation_bytes(self, model, trajectory):
+        """The K/V slot pool of the rollout (batch doubled under CFG, the model's dtype) plus one block's transients
+        (qwc.memory.block_transient_bytes) on the largest call against a full pool, fp32."""
+        from qwc.memory import block_transient_bytes, tensor_bytes
+        cfg = model.cfg
+        b = int(trajectory["video"].shape[0]) * (2 if cfg.use_cfg else 1)
+        dtype = next(model.parameters()).dtype
+        cache = KVCache.empty(cfg, b, device="meta", dtype=dtype)
+        q = max(cfg.video_tokens, cfg.action_tokens, cfg.chunk_tokens)
+        dim = cfg.num_heads * cfg.head_dim
+        return tensor_bytes((cache.k, cache.v)) + block_transient_bytes(
+            b, q, max(cfg.cache_capacity + q, cfg.text_len), dim, dim, cfg.ffn_dim, cfg.num_heads)
 
     # --- structure -----------------------------------------------------------------------------------------------
     def modes(self, model):

@@ -9,15 +9,17 @@ import torch
 
 from .arch import compile_units, validate_blocks, validate_groups
 from .artifact import Artifact, claimed_output, read_artifact, sha256_file, weights_bytes, write_artifact
-from .contract import require_contract
+from .contract import ContractError, require_contract
 from .errors import CalibrationError, CheckpointError, QwcError
 from .extremes import check_weights
 from .graph import graph_text, trace_mode
 from .lowering import lower
+from .memory import check_compile, check_random_init
 from .pipeline import BLOCK_INPUTS, CompileState, LayerWeights, PassManager, build_passes
 from .plan import GroupPlan, LayerPlan, QuantPlan, StreamSchedule
 from .plugins import registry
 from .provenance import arch_for_artifact, plugin_provenance
+from .threads import check_threads, default_threads, torch_threads
 
 DEFAULT_RECIPE = "rtn-w4a4"
 DEFAULT_CALIB_SIZE = 32
@@ -218,13 +220,22 @@ def descriptors(plan: QuantPlan) -> dict:
 def compile(arch: str = "fastwam", config: str | None = None, checkpoint: str | None = None,
             recipe: str | None = None, calib: str | None = None, backend: str = "emulator",
             out: str | Path = "qwc-out", seed: int = 42, force: bool = False, progress: bool = True,
-            calib_size: int = DEFAULT_CALIB_SIZE, pipeline: str | None = None, block_inputs: str = "fp",
-            sequential: bool = True) -> Artifact:
-    """Compile a WAM to an artifact directory and return it (the same object `qwc compile` writes).
+            calib_size: int = DEFAULT_CALIB_SIZE, pipeline: str | None = None, threads: int | None = None,
+            block_inputs: str = "fp", sequential: bool = True) -> Artifact:
+    """Compile a WAM to an artifact directory and return it (the same object `qwc compile` writes). ``threads``:
+    torch's intra-op threads for the compile (default qwc.threads.default_threads()), recorded in the manifest.
 
     Block-sequential (qwc.pipeline): ``block_inputs`` "fp" calibrates each block on the FP model's activations,
     "quantized" on those of the earlier blocks quantized so far; ``sequential=False`` calibrates the whole model at
     once (every Linear's statistics alive together; the same results as "fp")."""
+    n = default_threads() if threads is None else check_threads(threads)
+    with torch_threads(n):
+        return _compile(arch, config, checkpoint, recipe, calib, backend, out, seed, force, progress, calib_size,
+                        pipeline, n, block_inputs, sequential)
+
+
+def _compile(arch, config, checkpoint, recipe, calib, backend, out, seed, force, progress, calib_size, pipeline,
+             threads, block_inputs, sequential) -> Artifact:
     reg = registry()
     plugin = reg.arch(arch)
     backend_obj = reg.backend(backend)
@@ -250,12 +261,12 @@ def compile(arch: str = "fastwam", config: str | None = None, checkpoint: str | 
     # validated, locked (a concurrent compile to the same --out fails now) and recovered before any work
     with claimed_output(out, force, inputs):
         return _compile_into(out, force, inputs, plugin, reg, backend_obj, config, checkpoint, bundled, recipe,
-                             recipe_name, pipeline, passes, calib, calib_size, seed, progress, block_inputs,
-                             sequential)
+                             recipe_name, pipeline, passes, calib, calib_size, seed, progress, threads,
+                             block_inputs, sequential)
 
 
 def _compile_into(out, force, inputs, plugin, reg, backend_obj, config, checkpoint, bundled, recipe, recipe_name,
-                  pipeline, passes, calib, calib_size, seed, progress, block_inputs, sequential) -> Artifact:
+                  pipeline, passes, calib, calib_size, seed, progress, threads, block_inputs, sequential) -> Artifact:
     if checkpoint:
         model = plugin.load(checkpoint, config)
         ckpt_id = {"path": str(checkpoint), "sha256": _checkpoint_sha(checkpoint)}
@@ -263,8 +274,11 @@ def _compile_into(out, force, inputs, plugin, reg, backend_obj, config, checkpoi
         model = plugin.load(bundled, config)
         ckpt_id = {"path": f"bundled:{Path(bundled).name}", "sha256": _checkpoint_sha(bundled)}
     else:
+        check_random_init(plugin.build(config, device="meta"), "cpu",
+                          f"random initialisation of {plugin.name}/{config} (no checkpoint)")
         model = plugin.build(config, seed=seed)
         ckpt_id = {"path": None, "seeded_random_init": seed}
+    model = compute_dtype(model, plugin, "cpu")
     model.requires_grad_(False)
     if not pipeline and not recipe and default_recipe(reg, plugin, model.qwc_config) != recipe_name:
         recipe_name = default_recipe(reg, plugin, model.qwc_config)    # this config has no closed-loop benchmark
@@ -274,10 +288,13 @@ def _compile_into(out, force, inputs, plugin, reg, backend_obj, config, checkpoi
     check_calibration_schema(plugin, model, calibration)
     check_data_roles(plugin, model, calibration, seed)
     # every hook of the plugin contract, before any pass runs (on the user's data, if given: its errors name it)
-    require_contract(plugin, model, calibration, data_source=str(calib) if calib else None)
+    contract = require_contract(plugin, model, calibration, data_source=str(calib) if calib else None,
+                                defer_numeric=True)
     for p in passes:        # options that depend on the arch (e.g. a saliency source named by a loss term)
         if callable(getattr(p, "check_arch", None)):
             p.check_arch(plugin)
+    estimate = check_compile(plugin, model, passes, calibration, "cpu",
+                             f"compiling {plugin.name}/{model.qwc_config} with {recipe_name}")
     state = init_state(plugin, model, recipe_name, [p.spec() for p in passes], calibration, seed, progress,
                        block_inputs=block_inputs, sequential=sequential)
     PassManager(passes).run(state)
@@ -287,19 +304,38 @@ def _compile_into(out, force, inputs, plugin, reg, backend_obj, config, checkpoi
     backend_obj.check(state.plan)
     tensors = lower(state)
     check_weights(state.plan, state.weights, tensors)   # rows a format flushes to zero or that overflow
-    files = {"plan.json": state.plan.to_json().encode(), "weights.safetensors": weights_bytes(tensors)}
-    graphs, traced_on = lowered_graphs(plugin, state.plan, tensors)
+    if not contract.ok and ckpt_id.get("path") is None:     # seeded weights: the plugin's own fault
+        raise ContractError(contract)
+    if not contract.ok:     # finite checkpoint weights whose forward overflows: refused, never a NaN artifact
+        raise CheckpointError(f"checkpoint {ckpt_id['path']}: the {plugin.name} model's outputs are NaN or Inf on "
+                              f"the plugin's example inputs ({'; '.join(map(str, contract.violations))}): its "
+                              f"weights overflow float32 in the forward pass")
+    plan, config, units = state.plan, model.qwc_config, [u.name for u in state.units]
+    del state, model   # past lowering the FP model and the working weights are dead: free them before the graphs
+    files = {"plan.json": plan.to_json().encode(), "weights.safetensors": weights_bytes(tensors)}
+    graphs, traced_on = lowered_graphs(plugin, plan, tensors)
     files.update(graphs)
     manifest = {"arch": plugin.name, "arch_plugin": plugin_provenance(plugin.name, reg),   # checked on load
-                "config": model.qwc_config, "recipe": recipe_name,
-                "pipeline": state.plan.pipeline, "backend": backend_obj.name, "seed": seed, "checkpoint": ckpt_id,
+                "config": config, "recipe": recipe_name,
+                "pipeline": plan.pipeline, "backend": backend_obj.name, "seed": seed, "checkpoint": ckpt_id,
                 "calibration": {"source": str(calib) if calib else f"{plugin.name}.calibration_set(n={calib_size}, "
                                 f"seed={seed})", "trajectories": len(calibration),
                                 "sha256": calibration_digest(calibration)},
-                "compilation": {"sequential": sequential, "block_inputs": block_inputs,
-                                "units": [u.name for u in state.units], "graphs_traced_on": traced_on}}
+                "threads": threads, "memory_estimate": estimate.as_json(),
+                "compilation": {"sequential": sequential, "block_inputs": block_inputs, "units": units,
+                                "graphs_traced_on": traced_on}}
     path = write_artifact(out, files, manifest, force=force, inputs=inputs)
     return read_artifact(path)
+
+
+def compute_dtype(model, plugin, device="cpu"):
+    """On the CPU the passes run the model in its own dtype with fp32 inputs: a checkpoint loaded in another dtype
+    (the released bf16) is cast to fp32 tensor by tensor, after checking that the fp32 copy fits. (A GPU compile's
+    forwards run under bf16 autocast and keep the stored dtype.)"""
+    if torch.device(device).type != "cpu" or all(t.dtype == torch.float32 for t in model.parameters()):
+        return model
+    check_random_init(model, "cpu", f"the fp32 copy of {plugin.name}/{model.qwc_config} the passes run on")
+    return model.float()
 
 
 def lowered_graphs(plugin, plan: QuantPlan, tensors: dict) -> tuple[dict[str, bytes], str]:

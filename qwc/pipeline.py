@@ -23,6 +23,7 @@ import copy
 import dataclasses
 import math
 import re
+import time
 import typing
 from dataclasses import dataclass, field
 from typing import Any, ClassVar
@@ -72,6 +73,7 @@ class CompileState:
     weights: dict[str, LayerWeights] = field(default_factory=dict)
     facts: set[str] = field(default_factory=lambda: set(INITIAL_FACTS))
     cache: dict[str, Any] = field(default_factory=dict)   # shared intermediate results (e.g. calibration stats)
+    pass_seconds: list[tuple[str, float]] = field(default_factory=list)  # wall time of each pass run (benchmarks)
     units: list[BlockDecl] = field(default_factory=list)  # compile units in block order (qwc.arch.compile_units)
     block_inputs: str = "fp"          # what a unit is calibrated on: "fp" or "quantized" outputs of earlier units
     sequential: bool = True           # False: a block sweep is one unit of every Linear (whole-model calibration)
@@ -369,11 +371,14 @@ class PassManager:
                     while j < len(self.passes) and self.passes[j].scope == "block":
                         j += 1
                     bar.set_postfix_str("+".join(p.name for p in self.passes[i:j]))
-                    self._sweep(state, self.passes[i:j])
+                    seconds = self._sweep(state, self.passes[i:j])
                 else:
                     bar.set_postfix_str(self.passes[i].name)
+                    t0 = time.perf_counter()
                     self.passes[i].run(state)
-                for p in self.passes[i:j]:
+                    seconds = [time.perf_counter() - t0]
+                for p, s in zip(self.passes[i:j], seconds):
+                    state.pass_seconds.append((p.name, s))
                     self._verify(state, p)
                 bar.update(j - i)
                 i = j
@@ -392,13 +397,20 @@ class PassManager:
             raise PipelineError(f"verification after pass {p.name!r} failed: {exc}") from exc
 
     @staticmethod
-    def _sweep(state: CompileState, passes: list[Pass]) -> None:
-        """Every pass of ``passes`` on one compile unit after the other (block order)."""
+    def _sweep(state: CompileState, passes: list[Pass]) -> list[float]:
+        """Every pass of ``passes`` on one compile unit after the other (block order); returns each pass's wall
+        time summed over the units."""
+        seconds = [0.0] * len(passes)
+
+        def run(k, p):
+            t0 = time.perf_counter()
+            p.run(state)
+            seconds[k] += time.perf_counter() - t0
         units = state.units
         if not units:                   # no candidate Linear at all: the passes still run (and check) once
-            for p in passes:
-                p.run(state)
-            return
+            for k, p in enumerate(passes):
+                run(k, p)
+            return seconds
         if not state.sequential:
             state.units = [BlockDecl("all", tuple(f for u in units for f in u.fqns))]
             state.cache.pop("calib_recording", None)
@@ -406,8 +418,8 @@ class PassManager:
         try:
             for u in range(len(state.units)):
                 state.active = u
-                for p in passes:
-                    p.run(state)
+                for k, p in enumerate(passes):
+                    run(k, p)
                 state.drop_statistics()
                 if state.block_inputs == "quantized" and u + 1 < len(state.units):
                     swapped += _swap_quantized(state, state.units[u].fqns)
@@ -419,6 +431,7 @@ class PassManager:
             if not state.sequential:
                 state.units = units
                 state.cache.pop("calib_recording", None)
+        return seconds
 
 
 def _swap_quantized(state: CompileState, fqns) -> list:

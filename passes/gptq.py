@@ -71,6 +71,7 @@ from .allocate_bits import column_scores, quant_error_sq, rtn_dequant
 GPTQ_FORMATS = ("nvfp4", "fp8_e4m3", "int4_g128", "int8")
 GROUP = {"nvfp4": nvfp4.BLOCK, "int4_g128": INT_GROUP}   # grids with dynamic per-group scales
 ORDERS = ("act", "natural", "column")
+PRECISIONS = ("auto", "float64", "float32")
 NOT_QUANTIZED = ("fp32", "bf16")
 
 
@@ -85,6 +86,8 @@ class GPTQResult:
     damp: float
     escalations: int
     dead_columns: int
+    dtype: torch.dtype = torch.float64         # the work precision
+    proxy: dict[str, float] | None = None  # losses=True: tr(E H E^T) of "rtn", "gptq" and tr(W H W^T) "weight"
 
 
 def processing_order(scores: torch.Tensor, fmt: str, order: str) -> torch.Tensor:
@@ -112,71 +115,136 @@ def _nvfp4_block_scale(cols: torch.Tensor, pts: torch.Tensor) -> torch.Tensor:
     return s8.to(torch.float8_e4m3fn)
 
 
+def work_dtype(precision: str, device) -> torch.dtype:
+    """The dtype of GPTQ's Hessian, Cholesky factors and updated weights (see the module docstring)."""
+    if precision not in PRECISIONS:
+        raise PipelineError(f"gptq: precision={precision!r} (known: {', '.join(PRECISIONS)})")
+    if precision == "auto":
+        return torch.float64 if torch.device(device).type == "cpu" else torch.float32
+    return getattr(torch, precision)
+
+
+def _symmetrize_(h: torch.Tensor, tile: int = 1024) -> None:
+    """h <- (h + h^T) / 2 in place, tile by tile (bit-identical to 0.5 * (h + h.T), without a second K x K)."""
+    k = h.shape[0]
+    for i in range(0, k, tile):
+        a = h[i:i + tile, i:i + tile]
+        a.copy_(0.5 * (a + a.T))
+        for j in range(i + tile, k, tile):
+            s = 0.5 * (h[i:i + tile, j:j + tile] + h[j:j + tile, i:i + tile].T)
+            h[i:i + tile, j:j + tile] = s
+            h[j:j + tile, i:i + tile] = s.T
+
+
 def gptq_quantize(w: torch.Tensor, h: torch.Tensor, fmt: str, damp: float = 0.01, block: int = 128,
                   order: str = "act", scores: torch.Tensor | None = None, max_damp: float = 10.0,
-                  name: str = "?", clip: float = 1.0) -> GPTQResult:
-    """GPTQ of a main weight part w [N, Km] against the Hessian h [Km, Km] in ``fmt`` (nvfp4, fp8_e4m3, int4_g128
-    or int8); ``clip`` scales the int4_g128 group absmax."""
+                  name: str = "?", clip: float = 1.0, precision: str = "auto",
+                  columns: torch.Tensor | None = None, losses: bool = False) -> GPTQResult:
+    """GPTQ of a main weight part w [N, Km] against the Hessian h in ``fmt`` (nvfp4, fp8_e4m3, int4_g128 or int8);
+    ``clip`` scales the int4_g128 group absmax. h is [Km, Km], or larger with ``columns`` [Km] the indices of w's
+    columns in it (an outlier permutation: h is gathered once, never copied whole). The work runs on h's device in
+    ``work_dtype(precision)``. ``losses``: also the proxy losses of RTN, GPTQ and the weight (``GPTQResult.proxy``)."""
     if fmt not in GPTQ_FORMATS:
         raise PipelineError(f"gptq: {name} has w_format {fmt!r}; GPTQ supports {', '.join(GPTQ_FORMATS)}")
     n, km = w.shape
-    if h.shape != (km, km):
+    dev = h.device
+    dt = work_dtype(precision, dev)
+    if columns is not None:
+        columns = columns.to(dev)
+        if columns.shape != (km,) or h.dim() != 2 or h.shape[0] != h.shape[1] or h.shape[0] < km:
+            raise PipelineError(f"gptq: {name}: Hessian {tuple(h.shape)} with {tuple(columns.shape)} column indices "
+                                f"does not match the main weight {tuple(w.shape)}")
+    elif h.shape != (km, km):
         raise PipelineError(f"gptq: {name}: Hessian {tuple(h.shape)} does not match the main weight {tuple(w.shape)}")
-    if not (torch.isfinite(w).all() and torch.isfinite(h).all()):
+    w = w.to(dev)
+    if not (bool(torch.isfinite(w).all()) and bool(torch.isfinite(h).all())):
         raise PipelineError(f"gptq: {name}: non-finite weight or Hessian")
-    h = h.double().clone()
-    h = 0.5 * (h + h.T)
-    diag = torch.diagonal(h).clone()
+    diag = (h.diagonal() if columns is None else h.diagonal()[columns]).to(dt)   # == diag of (h + h^T) / 2
     dead = diag <= 0
-    h[dead, :] = 0
-    h[:, dead] = 0
-    h[dead, dead] = 1.0
+    key = diag.clone()
+    key[dead] = 1.0
     if order == "column":
         if scores is None:
             raise PipelineError(f"gptq: {name}: order=column needs column scores")
-        key = scores.double()
+        perm = processing_order(scores.double().cpu(), fmt, order)
     else:
-        key = torch.diagonal(h).clone()
-    perm = processing_order(key, fmt, order)
-    mean_diag = float(torch.diagonal(h).mean())
+        perm = processing_order(key.cpu(), fmt, order)
+    mean_diag = float(key.mean())
+    pd = perm.to(dev)
+    g = pd if columns is None else columns[pd]
+    hp = h[g[:, None], g[None, :]].to(dt)          # the one K x K work copy, in processing order
+    del g
+    _symmetrize_(hp)
+    dead_p = dead[pd]
+    hp[dead_p, :] = 0
+    hp[:, dead_p] = 0
+    hp.diagonal()[dead_p] = 1.0
+    base = hp.diagonal().clone()
     d, escalations = damp, 0
-    while True:
+    cl = clip if fmt == "int4_g128" else 1.0
+    while True:                                     # bounded: d grows 10x per retry up to max_damp
+        hp.diagonal().copy_(base + d * mean_diag)
         try:
-            deq, lowered = _run(w, h, fmt, d * mean_diag, block, perm, name, clip if fmt == "int4_g128" else 1.0)
-            return GPTQResult(lowered, deq, d, escalations, int(dead.sum()))
+            deq, lowered = _run(w, hp, fmt, block, perm, pd, name, cl, dt)
+            break
         except _Retry as exc:
             reason = str(exc)
         if d * 10 > max_damp * (1 + 1e-9):
             raise PipelineError(f"gptq: {name}: the Hessian stays ill-conditioned up to damp={d:g} (max_damp="
                                 f"{max_damp:g}): {reason}; raise max_damp or check the calibration inputs")
         d, escalations = d * 10, escalations + 1
+    proxy = None
+    if losses:
+        base[dead_p] = diag[pd][dead_p]             # the calibration Hessian itself: undamped, dead columns as given
+        hp.diagonal().copy_(base)
+        rtn = rtn_dequant(w.float(), fmt, name, clip=cl)
+        proxy = dict(zip(("rtn", "gptq", "weight"), _proxy_losses(hp, pd, w, (rtn, deq), dt)))
+    return GPTQResult(lowered, deq, d, escalations, int(dead.sum()), dt, proxy)
 
 
-def _run(w, h, fmt, damp_abs, block, perm, name, clip=1.0):
+def _proxy_losses(hp, pd, w, quantized, dt, max_elements: int = 1 << 24) -> list[float]:
+    """tr(E H E^T) for E = q - w of each q in ``quantized``, then tr(W H W^T), with hp = H in the processing order
+    pd: one pass of row chunks through one matmul each, so H is applied once for all of them."""
+    n, k = w.shape
+    m = len(quantized) + 1
+    rows = max(1, max_elements // (m * k))
+    out = [0.0] * m
+    for r0 in range(0, n, rows):
+        wc = w[r0:r0 + rows].index_select(1, pd).to(dt)
+        e = torch.cat([q[r0:r0 + rows].index_select(1, pd).to(dt) - wc for q in quantized] + [wc])
+        prod = (e @ hp) * e
+        for i, part in enumerate(prod.split(wc.shape[0])):
+            out[i] += float(part.sum(dtype=torch.float64))
+    return out
+
+
+def _run(w, hp, fmt, block, perm, pd, name, clip, dt):
     n, km = w.shape
-    hp = h[perm][:, perm].clone()
-    hp.diagonal().add_(damp_abs)
+    dev = hp.device
     lchol, info = torch.linalg.cholesky_ex(hp)
     if int(info) != 0:
         raise _Retry(f"Cholesky of H failed at column {int(info)}")
     hinv = torch.cholesky_inverse(lchol)
+    del lchol
     u, info = torch.linalg.cholesky_ex(hinv, upper=True)
-    if int(info) != 0 or not torch.isfinite(u).all():
+    del hinv
+    if int(info) != 0 or not bool(torch.isfinite(u).all()):
         raise _Retry("Cholesky of H^-1 failed")
-    W = w.double()[:, perm].clone()
-    Q = torch.zeros(n, km, dtype=torch.float32)
     wf = w.float()
+    W = wf.index_select(1, pd).T.to(dt).contiguous()   # [Km, N]: processed column p is the contiguous row p
+    Q = torch.empty(km, n, dtype=torch.float32, device=dev)
+    plist = perm.tolist()
     if fmt in GROUP:
         gs = GROUP[fmt]
         nblk = padded(km, gs) // gs
         if fmt == "nvfp4":
             pts = nvfp4.default_per_tensor_scale(wf)
-            codes = torch.zeros(n, km, dtype=torch.uint8)
-            scales = torch.zeros(n, nblk, dtype=torch.float8_e4m3fn)
+            codes = torch.empty(km, n, dtype=torch.uint8, device=dev)
+            scales = torch.zeros(n, nblk, dtype=torch.float8_e4m3fn, device=dev)
         else:
-            codes = torch.zeros(n, km, dtype=torch.int8)
-            scales = torch.zeros(n, nblk, dtype=torch.float32)
-        blk_of = perm // gs                                 # the scale block of each processed column
+            codes = torch.empty(km, n, dtype=torch.int8, device=dev)
+            scales = torch.zeros(n, nblk, dtype=torch.float32, device=dev)
+        blk_of = [c // gs for c in plist]                   # the scale block of each processed column
         starts = [0] + [i for i in range(1, km) if blk_of[i] != blk_of[i - 1]]
         ends = starts[1:] + [km]
         bounds, cur = [], None                              # lazy batches: whole scale blocks, <= block columns
@@ -190,70 +258,86 @@ def _run(w, h, fmt, damp_abs, block, perm, name, clip=1.0):
         bounds.append(cur)
         group_end = dict(zip(starts, ends))
     elif fmt == "int8":
-        scale = int_scales(wf, 8, None, clip)             # [N, 1], static per output channel
-        data = torch.zeros(n, km, dtype=torch.int8)
+        scale = int_scales(wf, 8, None, clip)[:, 0]       # [N], static per output channel
+        data = torch.empty(km, n, dtype=torch.int8, device=dev)
         bounds = [[i, min(i + block, km)] for i in range(0, km, block)]
     else:
-        scale = fp8.compute_scale(wf, axis=-1)           # [N, 1], static per output channel
-        data = torch.zeros(n, km, dtype=torch.float8_e4m3fn)
+        scale = fp8.compute_scale(wf, axis=-1)[:, 0]     # [N], static per output channel
+        data = torch.empty(km, n, dtype=torch.float8_e4m3fn, device=dev)
         bounds = [[i, min(i + block, km)] for i in range(0, km, block)]
-    s8 = recip = hscale = None
+    recip = hscale = gscale = None
     for i1, i2 in bounds:
-        W1 = W[:, i1:i2].clone()
-        E1 = torch.zeros_like(W1)
+        W1 = W[i1:i2]                                       # a view: the block's rows, updated in place
+        if not bool(torch.isfinite(W1).all()):
+            raise _Retry(f"non-finite updated weights in the columns {plist[i1:i2][:4]}...")
+        E1 = torch.empty_like(W1)
+        G1 = torch.empty(i2 - i1, n, dtype=torch.float32, device=dev) if fmt == "nvfp4" else None
         U1 = u[i1:i2, i1:i2]
         for i in range(i2 - i1):
             p = i1 + i
-            col = W1[:, i].float()
-            if not torch.isfinite(col).all():
-                raise _Retry(f"non-finite updated weights at column {int(perm[p])}")
+            col = W1[i].float()
             if fmt == "nvfp4":
                 if p in group_end:
-                    cols = W1[:, i:group_end[p] - i1].float()
-                    s8 = _nvfp4_block_scale(cols, pts)
-                    scales[:, int(blk_of[p])] = s8
+                    s8 = _nvfp4_block_scale(W1[i:group_end[p] - i1].T.float(), pts)
+                    scales[:, blk_of[p]] = s8
                     sf = s8.to(torch.float32)
                     recip, hscale = (1.0 / pts) / sf, pts * sf
-                try:
-                    c = e2m1.encode(torch.clamp(col * recip, -nvfp4.E2M1_MAX, nvfp4.E2M1_MAX), name=name)
-                except FormatError as exc:
-                    raise _Retry(str(exc)) from None
-                codes[:, int(perm[p])] = c
-                q = e2m1.decode(c) * hscale
+                gq = e2m1.round_to_grid(torch.clamp(col * recip, -nvfp4.E2M1_MAX, nvfp4.E2M1_MAX))
+                G1[i] = gq
+                q = gq * hscale
             elif fmt == "int4_g128":
                 if p in group_end:
-                    cols = W1[:, i:group_end[p] - i1].float()
-                    gscale = int_scales(cols, 4, cols.shape[1], clip)[:, 0]     # [N]: the group's absmax scale
-                    scales[:, int(blk_of[p])] = gscale
+                    gscale = int_scales(W1[i:group_end[p] - i1].T, 4, group_end[p] - p, clip)[:, 0]
+                    scales[:, blk_of[p]] = gscale
                 c = torch.clamp(torch.round(col / gscale), -8, 7)
-                codes[:, int(perm[p])] = c.to(torch.int8)
+                codes[p] = c.to(torch.int8)
                 q = c * gscale
             elif fmt == "int8":
-                c = torch.clamp(torch.round(col / scale[:, 0]), -128, 127)
-                data[:, int(perm[p])] = c.to(torch.int8)
-                q = c * scale[:, 0]
+                c = torch.clamp(torch.round(col / scale), -128, 127)
+                data[p] = c.to(torch.int8)
+                q = c * scale
             else:
-                c = torch.clamp(col / scale[:, 0], -fp8.E4M3_MAX, fp8.E4M3_MAX).to(torch.float8_e4m3fn)
-                data[:, int(perm[p])] = c
-                q = c.to(torch.float32) * scale[:, 0]
-            Q[:, int(perm[p])] = q
-            err = (W1[:, i] - q.double()) / U1[i, i]
-            W1[:, i:] -= err[:, None] * U1[i, i:][None, :]
-            E1[:, i] = err
-        W[:, i2:] -= E1 @ u[i1:i2, i2:]
-    if not torch.isfinite(Q).all():
+                c = torch.clamp(col / scale, -fp8.E4M3_MAX, fp8.E4M3_MAX).to(torch.float8_e4m3fn)
+                data[p] = c
+                q = c.to(torch.float32) * scale
+            Q[p] = q
+            err = (W1[i] - q.to(dt)) / U1[i, i]
+            W1[i + 1:].addr_(U1[i, i + 1:], err, alpha=-1)     # rank-1 update of the block's later columns
+            E1[i] = err
+        if fmt == "nvfp4":
+            try:
+                codes[i1:i2] = e2m1.encode(G1, name=name)    # the grid values' codes (NaN/Inf: a FormatError)
+            except FormatError as exc:
+                raise _Retry(str(exc)) from None
+        if i2 < km:
+            W[i2:].addmm_(u[i1:i2, i2:].T, E1, alpha=-1)     # the lazy update of all later columns
+    if not bool(torch.isfinite(Q).all()):
         raise _Retry("non-finite quantized weights")
+    inv = torch.argsort(pd)
+
+    def back(t):    # processing rows -> the weight's [N, Km] columns (float8 moves as its bytes)
+        b = t.view(torch.uint8) if t.dtype == torch.float8_e4m3fn else t
+        b = b.index_select(0, inv).T.contiguous()
+        return b.view(t.dtype)
+    Q = back(Q)
     if fmt == "nvfp4":
-        codes = torch.nn.functional.pad(codes, (0, padded(km) - km))
+        codes = torch.nn.functional.pad(back(codes), (0, padded(km) - km))
         lowered = {"weight_packed": e2m1.pack(codes), "weight_scale": scales, "weight_global_scale": pts}
     elif fmt == "int4_g128":
-        codes = torch.nn.functional.pad(codes, (0, padded(km, INT_GROUP) - km))
+        codes = torch.nn.functional.pad(back(codes), (0, padded(km, INT_GROUP) - km))
         lowered = {"weight_int4": pack_int4(codes), "weight_scale": scales}
     elif fmt == "int8":
-        lowered = {"weight_int8": data, "weight_scale": scale}
+        lowered = {"weight_int8": back(data), "weight_scale": scale[:, None]}
     else:
-        lowered = {"weight_fp8": data, "weight_scale": scale.float()}
+        lowered = {"weight_fp8": back(data), "weight_scale": scale[:, None].float()}
     return Q, lowered
+
+
+def _main_columns(lp, perm, km: int) -> torch.Tensor | None:
+    """The indices of the main part's columns in the layer's calibration Hessian (None: its leading km x km)."""
+    if lp.permuted:
+        return perm[:km]
+    return None if km == lp.in_features else torch.arange(km)
 
 
 def decode_main(lowered: dict[str, torch.Tensor], fmt: str, km: int) -> torch.Tensor:
@@ -285,6 +369,7 @@ class GPTQ(Pass):
     max_damp: float = 10.0
     hessian_batch: int = 0
     clip: float = 1.0
+    precision: str = "auto"
 
     def __post_init__(self):
         if not 0.0 < self.clip <= 1.0:
@@ -296,6 +381,8 @@ class GPTQ(Pass):
         if self.block < 16 or self.block % 16:
             raise PipelineError(f"gptq: block={self.block} must be a positive multiple of 16 (whole NVFP4 scale "
                                 f"blocks per lazy batch)")
+        if self.precision not in PRECISIONS:
+            raise PipelineError(f"gptq: precision={self.precision!r} (known: {', '.join(PRECISIONS)})")
         if self.order not in ORDERS:
             raise PipelineError(f"gptq: order={self.order!r} (known: {', '.join(ORDERS)})")
 
@@ -338,10 +425,6 @@ class GPTQ(Pass):
         if lw.copies:
             return self._copies(state, fqn, stats, sal)
         km = lp.in_features - lp.outlier_channels
-        h = stats.hessian[fqn]
-        if lp.permuted:
-            h = h[lw.perm][:, lw.perm]
-        h = h[:km, :km].double()
         w = lw.weight.float()[:, :km]
         scores = None
         if sal is not None:
@@ -352,15 +435,14 @@ class GPTQ(Pass):
             else:
                 delta = quant_error_sq(state, fqn, lp.w_format)
             scores = column_scores(g, s, delta)
-        res = gptq_quantize(w, h, lp.w_format, self.damp, self.block, self.order, scores, self.max_damp, fqn,
-                            self.clip)
+        res = gptq_quantize(w, stats.hessian[fqn], lp.w_format, self.damp, self.block, self.order, scores,
+                            self.max_damp, fqn, self.clip, self.precision, _main_columns(lp, lw.perm, km), True)
         dec = decode_main(res.lowered, lp.w_format, km)
         if not torch.equal(dec, res.dequant):
             raise PipelineError(f"gptq: {fqn}: the lowered tensors do not decode to GPTQ's weights")
         clip = self.clip if lp.w_format == "int4_g128" else 1.0
-        before = proxy_loss(rtn_dequant(w, lp.w_format, fqn, clip=clip) - w, h)
-        after = proxy_loss(res.dequant - w, h)
-        lw.lowered = res.lowered
+        before, after = res.proxy["rtn"], res.proxy["gptq"]
+        lw.lowered = {k: v.to(lw.weight.device) for k, v in res.lowered.items()}
         lp.weight_method = "gptq"
         lp.evidence["gptq"] = {
             "format": lp.w_format, "damp": res.damp, "damp_requested": self.damp,
@@ -368,7 +450,7 @@ class GPTQ(Pass):
             "hessian_tokens": int(stats.hessian_tokens[fqn]), "dead_columns": res.dead_columns,
             "proxy_loss_rtn": before, "proxy_loss_gptq": after,
             "proxy_ratio": after / before if before > 0 else (0.0 if after == 0 else float("inf")),
-            "proxy_loss_weight": proxy_loss(w, h),
+            "proxy_loss_weight": res.proxy["weight"], "precision": str(res.dtype).removeprefix("torch."),
         }
         if lp.w_format == "int4_g128":
             lp.evidence["gptq"]["clip"] = clip
@@ -391,15 +473,13 @@ class GPTQ(Pass):
             key = (fqn, mode)
             if key not in stats.hessian_by_mode:
                 raise PipelineError(f"gptq: no calibration Hessian for {fqn} in mode {mode!r} (its copy's inputs)")
-            h = stats.hessian_by_mode[key][cw.perm][:, cw.perm][:km, :km].double()
             w = cw.weight.float()[:, :km]
-            res = gptq_quantize(w, h, lp.w_format, self.damp, self.block, self.order, None, self.max_damp,
-                                f"{fqn}[{mode}]", self.clip)
+            res = gptq_quantize(w, stats.hessian_by_mode[key], lp.w_format, self.damp, self.block, self.order, None,
+                                self.max_damp, f"{fqn}[{mode}]", self.clip, self.precision, cw.perm[:km], True)
             if not torch.equal(decode_main(res.lowered, lp.w_format, km), res.dequant):
                 raise PipelineError(f"gptq: {fqn}[{mode}]: the lowered tensors do not decode to GPTQ's weights")
-            before = proxy_loss(rtn_dequant(w, lp.w_format, fqn, clip=clip) - w, h)
-            after = proxy_loss(res.dequant - w, h)
-            cw.lowered = res.lowered
+            before, after = res.proxy["rtn"], res.proxy["gptq"]
+            cw.lowered = {k: v.to(cw.weight.device) for k, v in res.lowered.items()}
             ev[mode] = {"damp": res.damp, "damp_escalations": res.escalations, "dead_columns": res.dead_columns,
                         "hessian_tokens": int(stats.hessian_tokens_by_mode[key]), "proxy_loss_rtn": before,
                         "proxy_loss_gptq": after,

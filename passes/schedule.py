@@ -17,6 +17,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+from qwc.device import model_device, to_device
 from qwc.errors import PipelineError
 from qwc.pipeline import CompileState, Pass
 from qwc.replay import record_calls, replay
@@ -100,7 +101,7 @@ class Schedule(Pass):
         # synthetic profile: open-loop FP sampler states on D_cal
         with record_calls(fp, modes, {stream}) as calls:
             for traj in state.bar(state.calibration, desc="profile (synthetic)"):
-                state.arch.policy(fp, state.arch.trajectory_obs(traj))
+                state.arch.policy(fp, to_device(state.arch.trajectory_obs(traj), model_device(fp)))
         s_syn = replay(calls, q0, fp, stream, sched.steps)
         incumbent = topk_steps(s_syn, k)
         ev = {"targets": len(targets), "S_syn": s_syn, "incumbent": incumbent}

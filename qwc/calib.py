@@ -19,6 +19,7 @@ import torch
 from tqdm.auto import tqdm
 
 from . import runtime
+from .device import accumulation_dtype, forward_precision, model_device, to_device
 from .errors import CalibrationError
 
 Transform = Callable[[torch.Tensor], torch.Tensor]
@@ -69,6 +70,8 @@ class Calibrator:
         n_traj = len(ids)
         handles = []
         transforms = {f: self.transform(f) for f in self.fqns}
+        dev = model_device(self.model)
+        acc = accumulation_dtype(dev)     # float64 on the CPU (as always), fp32 on a GPU
 
         def hook_for(fqn):
             def hook(mod, inputs):
@@ -86,11 +89,12 @@ class Calibrator:
                 key = (fqn, ctx.mode)
                 k = x.shape[1]
                 if key not in stats.energy:
-                    stats.energy[key] = torch.zeros(n_traj, k, dtype=torch.float64)
+                    stats.energy[key] = torch.zeros(n_traj, k, dtype=acc, device=x.device)
                     stats.tokens[key] = torch.zeros(n_traj, dtype=torch.float64)
-                    stats.absmax[key] = torch.zeros(k)
+                    stats.absmax[key] = torch.zeros(k, device=x.device)
                     stats.step_energy[key], stats.step_tokens[key] = {}, {}
-                sq = x.double().pow(2).sum(0)
+                xa = x.to(acc)
+                sq = xa.pow(2).sum(0)
                 stats.energy[key][row[tid]] += sq
                 stats.tokens[key][row[tid]] += x.shape[0]
                 se = stats.step_energy[key]
@@ -98,7 +102,7 @@ class Calibrator:
                 stats.step_tokens[key][ctx.step] = stats.step_tokens[key].get(ctx.step, 0) + x.shape[0]
                 torch.maximum(stats.absmax[key], x.abs().amax(0), out=stats.absmax[key])
                 if fqn in self.hessian_for or fqn in self.mode_hessian_for:
-                    xtx = x.double().T @ x.double()
+                    xtx = xa.T @ xa
                     if fqn in self.hessian_for:
                         _accumulate(stats.hessian, stats.hessian_tokens, fqn, xtx, x.shape[0])
                     if fqn in self.mode_hessian_for:
@@ -108,11 +112,11 @@ class Calibrator:
         for fqn in self.fqns:
             handles.append(self.model.get_submodule(fqn).register_forward_pre_hook(hook_for(fqn)))
         try:
-            with torch.no_grad():
+            with torch.no_grad(), forward_precision(dev):
                 for traj in tqdm(calibration, desc="calibrate", disable=not self.progress, leave=False):
                     with runtime.trajectory_context(int(traj["id"])):
                         try:
-                            arch.policy(self.model, arch.trajectory_obs(traj))
+                            arch.policy(self.model, to_device(arch.trajectory_obs(traj), dev))
                         except torch.OutOfMemoryError:
                             raise
                         except (KeyError, IndexError, TypeError, ValueError, RuntimeError) as exc:
@@ -130,7 +134,10 @@ class Calibrator:
             if (tok == 0).any():
                 bad = [ids[i] for i in torch.nonzero(tok == 0).flatten().tolist()]
                 raise CalibrationError(f"context {key} saw no tokens on trajectories {bad[:5]}")
-            stats.energy[key] = stats.energy[key] / tok[:, None]
+            # the per-context statistics go to the CPU in float64 (what the passes read); Hessians stay on the device
+            stats.energy[key] = stats.energy[key].double().cpu() / tok[:, None]
+            stats.step_energy[key] = {s: e.double().cpu() for s, e in stats.step_energy[key].items()}
+            stats.absmax[key] = stats.absmax[key].cpu()
         for fqn in stats.hessian:
             stats.hessian[fqn] /= stats.hessian_tokens[fqn]
         for key in stats.hessian_by_mode:

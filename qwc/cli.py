@@ -12,7 +12,7 @@ def _cmd_compile(a) -> int:
     from .compiler import compile
     art = compile(arch=a.arch, config=a.config, checkpoint=a.checkpoint, recipe=a.recipe, calib=a.calib,
                   backend=a.backend, out=a.out, seed=a.seed, force=a.force, progress=not a.quiet,
-                  calib_size=a.calib_size, pipeline=a.pipeline)
+                  calib_size=a.calib_size, pipeline=a.pipeline, device=a.device)
     d = art.plan.descriptors
     print(f"wrote {art.path}: {art.manifest['arch']}/{art.manifest['config']} recipe {art.manifest['recipe']} "
           f"({d['linears']} Linears, {d['avg_weight_bits_by_count']:.2f} avg weight bits, "
@@ -88,6 +88,8 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--calib", default=None, help="calibration set (.pt list of trajectories); default: the arch's")
     c.add_argument("--calib-size", type=int, default=32)
     c.add_argument("--backend", default="emulator")
+    c.add_argument("--device", default="auto", help="where the compile runs: auto (CUDA when present), cuda[:N], cpu; "
+                   "the CPU keeps float64 statistics, a GPU runs bf16 forwards and fp32 statistics")
     c.add_argument("--out", default="qwc-out")
     c.add_argument("--seed", type=int, default=42, help="protocol seed: draws D_cal, seeds random init and bootstraps")
     c.add_argument("--force", action="store_true", help="replace an existing output directory")

@@ -8,6 +8,8 @@ from pathlib import Path
 import torch
 
 from .arch import validate_groups
+from .device import describe as describe_device
+from .device import resolve_device
 from .artifact import Artifact, check_output, read_artifact, sha256_file, weights_bytes, write_artifact
 from .errors import CalibrationError, QwcError
 from .graph import graph_text, trace_mode
@@ -90,8 +92,9 @@ def init_state(arch, model, recipe_name, pipeline, calibration, seed, progress, 
     weights = {}
     for fqn in linears:
         lin = model.get_submodule(fqn)
-        weights[fqn] = LayerWeights(lin.weight.detach().float().clone(),
-                                    None if lin.bias is None else lin.bias.detach().float().clone())
+        # the plan's tensors live on the CPU whatever device the model runs on (the passes mix them with CPU stats)
+        weights[fqn] = LayerWeights(lin.weight.detach().to("cpu", torch.float32, copy=True),
+                                    None if lin.bias is None else lin.bias.detach().to("cpu", torch.float32, copy=True))
     return CompileState(arch=arch, model=model, plan=plan, linears=linears, groups=groups, calibration=calibration,
                         seed=seed, progress=progress, weights=weights)
 
@@ -143,8 +146,10 @@ def descriptors(plan: QuantPlan) -> dict:
 def compile(arch: str = "fastwam", config: str | None = None, checkpoint: str | None = None,
             recipe: str | None = None, calib: str | None = None, backend: str = "emulator",
             out: str | Path = "qwc-out", seed: int = 42, force: bool = False, progress: bool = True,
-            calib_size: int = DEFAULT_CALIB_SIZE, pipeline: str | None = None) -> Artifact:
-    """Compile a WAM to an artifact directory and return it (the same object `qwc compile` writes)."""
+            calib_size: int = DEFAULT_CALIB_SIZE, pipeline: str | None = None, device: str = "auto") -> Artifact:
+    """Compile a WAM to an artifact directory and return it (the same object `qwc compile` writes). ``device``:
+    auto / cuda / cuda:N / cpu, where the model's forwards, statistics, gradients and GPTQ run (qwc.device)."""
+    dev = resolve_device(device)     # a CUDA request without CUDA fails before any work
     reg = registry()
     plugin = reg.arch(arch)
     backend_obj = reg.backend(backend)
@@ -173,6 +178,7 @@ def compile(arch: str = "fastwam", config: str | None = None, checkpoint: str | 
             model = plugin.build(config, seed=seed)
             ckpt_id = {"path": None, "seeded_random_init": seed}
     model.requires_grad_(False)
+    model = model.to(dev)
     if not pipeline and not recipe and default_recipe(reg, plugin, model.qwc_config) != recipe_name:
         recipe_name = default_recipe(reg, plugin, model.qwc_config)    # this config has no closed-loop benchmark
         passes = build_passes(reg, reg.recipe(recipe_name).pipeline)
@@ -188,6 +194,7 @@ def compile(arch: str = "fastwam", config: str | None = None, checkpoint: str | 
     files.update(lowered_graphs(plugin, state.plan, tensors))
     manifest = {"arch": plugin.name, "config": model.qwc_config, "recipe": recipe_name,
                 "pipeline": state.plan.pipeline, "backend": backend_obj.name, "seed": seed, "checkpoint": ckpt_id,
+                "device": describe_device(dev),
                 "calibration": {"source": str(calib) if calib else f"{plugin.name}.calibration_set(n={calib_size}, "
                                 f"seed={seed})", "trajectories": len(calibration),
                                 "sha256": calibration_digest(calibration)}}

@@ -1,12 +1,15 @@
 """Output-gradient statistics of the co-training objective (paper section 3.2, eqs. weight-factors / joint-vs-fusion).
 
 One training forward per calibration trajectory (a trajectory dict is also a loss batch of ``arch.loss``), at the
-plugin's training-time loss weights ``arch.loss_weights`` (lambda_v, lambda_a), then one backward per objective:
-``autograd.grad(l_v, outputs)`` and ``autograd.grad(l_a, outputs)`` w.r.t. the captured outputs y_L of every candidate
-Linear. Both gradients are kept apart, so that every saliency source can be formed from the same pass:
+plugin's training-time loss weights ``arch.loss_weights`` (lambda_v, lambda_a), then three backwards of its graph, of
+l_v, l_a and the plugin's total l_co = lambda_v l_v + lambda_a l_a. A tensor hook on every candidate Linear's output
+y_L folds g_i^2 into that Linear's running sum the moment the backward produces the gradient, and the gradient is
+dropped: no output is captured and no gradient buffer outlives its hook. The statistics of both objectives are
+kept apart, so that every saliency source can be formed from the same pass:
 
-    joint   G_ii = E[(lambda_v g_v + lambda_a g_a)_i^2]        (accumulated directly from the combined gradient)
-    video   E[g_v,i^2],  action  E[g_a,i^2],  cross  E[g_v,i g_a,i]
+    joint   G_ii = E[(lambda_v g_v + lambda_a g_a)_i^2]        (accumulated directly from the total's gradient)
+    video   E[g_v,i^2],  action  E[g_a,i^2],  cross  E[g_v,i g_a,i] = (joint - lambda_v^2 video - lambda_a^2 action)
+                                                                       / (2 lambda_v lambda_a)
     fusion  = lambda_v^2 E[g_v^2] + lambda_a^2 E[g_a^2]          (so diag(joint - fusion) = 2 lambda_v lambda_a cross)
 
 plus Sigma_jj = E[x_j^2], the input second-moment diagonal of the same training forward, in the quantizer coordinates
@@ -21,11 +24,15 @@ Conventions (documented because they fix the scale of D_L and of the benefits B_
   Kronecker-factored estimate of the expected increase of a trajectory's co-training loss (tokens independent).
 * The loss noise comes from ``torch.Generator().manual_seed(seed * 1000003 + trajectory id)``: deterministic, and the
   same for a trajectory whatever else is in the set (so per-trajectory statistics are resample-invariant).
-* The pretrained weights are never updated: only the candidate Linears' weights get ``requires_grad`` (so that their
-  outputs join the autograd graph), no parameter gradient is ever computed (``autograd.grad`` w.r.t. the outputs
-  only), and the flags are restored afterwards. The model's train/eval mode is not touched.
-* Memory: one trajectory's graph at a time, plus running sums: per Linear float64 totals and per-trajectory sums
-  ([N_traj, N] for each of the 4 gradient statistics, [N_traj, K] for Sigma; ``dtype`` float32 halves it).
+* The pretrained weights are never updated and never get ``requires_grad`` or a ``.grad``: each candidate output
+  joins the autograd graph as y + z with one zero scalar leaf z, and the backwards are taken w.r.t. z only, so no
+  weight gradient is ever formed. The model's train/eval mode is not touched.
+* Memory: under ``checkpoint`` the training forward keeps only the block inputs (qwc.runtime.block /
+  torch.utils.checkpoint) and recomputes each block in each backward; beside the graph, one trajectory's running sums
+  on the model's device ([N] and [K] per Linear, float64 on the CPU, fp32 on a GPU) and the per-trajectory sums on the
+  CPU ([N_traj, N] for each of the 4 gradient statistics, [N_traj, K] for Sigma; ``dtype`` float32 halves them).
+* Device: the model's. The batch moves there, the forward runs in bf16 autocast on a GPU (qwc.device), the loss
+  noise is drawn on the CPU generator either way (the same numbers on any device).
 
 A NaN or Inf loss or output gradient is a CalibrationError naming the Linear, the objective and the trajectory.
 """
@@ -37,9 +44,12 @@ from dataclasses import dataclass, field
 import torch
 from tqdm.auto import tqdm
 
+from . import runtime
+from .device import accumulation_dtype, forward_precision, model_device, to_device
 from .errors import CalibrationError
 
 SOURCES = ("joint", "fusion", "video", "action", "activation")
+CHECKPOINT_MIN_PARAMS = 50_000_000
 _STATS = ("gv2", "ga2", "gva", "joint")
 
 
@@ -108,11 +118,15 @@ class GradStats:
 
 
 def collect(arch, model: torch.nn.Module, calibration: list[dict], fqns: list[str], transform=None,
-            seed: int = 0, gradients: bool = True, progress: bool = True, dtype=torch.float64) -> GradStats:
+            seed: int = 0, gradients: bool = True, progress: bool = True, dtype=torch.float64,
+            checkpoint: bool | None = None) -> GradStats:
     """Run the co-training loss over ``calibration`` and collect GradStats for ``fqns`` (see the module docstring).
 
     ``transform(fqn)`` returns the input transform of a Linear (or None); ``gradients=False`` is a forward-only pass
-    (Sigma only) under ``torch.no_grad``.
+    (Sigma only) under ``torch.no_grad``; ``checkpoint``: the training forward's blocks run under gradient
+    checkpointing (qwc.runtime.checkpoint_blocks), recomputed in each backward instead of kept (same values, tested);
+    None: on a GPU or from CHECKPOINT_MIN_PARAMS parameters (a tiny CPU model skips the recompute and the import of
+    torch._dynamo that torch's checkpoint pulls in, seconds).
     """
     lw = getattr(arch, "loss_weights", None) or {}
     if "video" not in lw or "action" not in lw:
@@ -124,20 +138,34 @@ def collect(arch, model: torch.nn.Module, calibration: list[dict], fqns: list[st
     stats = GradStats(fqns=list(fqns), trajectories=ids, lambda_v=lam_v, lambda_a=lam_a, with_gradients=gradients)
     mods = {f: model.get_submodule(f) for f in fqns}
     transforms = {f: (transform(f) if transform is not None else None) for f in fqns}
+    dev = model_device(model)
+    acc = accumulation_dtype(dev)       # the running sums: float64 on the CPU, fp32 on a GPU
+    if checkpoint is None:
+        checkpoint = dev.type != "cpu" or sum(q.numel() for q in model.parameters()) >= CHECKPOINT_MIN_PARAMS
     n = len(ids)
     for f, m in mods.items():
         stats.out_features[f] = m.out_features
         stats.sumsq[f] = torch.zeros(n, m.in_features, dtype=dtype)
         stats.tokens[f] = torch.zeros(n, dtype=torch.float64)
         if gradients:
-            for s in _STATS:
-                stats.traj.setdefault(s, {})[f] = torch.zeros(n, m.out_features, dtype=dtype)
-
-    captured: dict[str, list[torch.Tensor]] = {}
-    row = {"i": 0, "tid": None}
+            for st in _STATS:
+                stats.traj.setdefault(st, {})[f] = torch.zeros(n, m.out_features, dtype=dtype)
+    # one trajectory's running sums on the model's device: x^2 per Linear input, g^2 per Linear output and objective
+    cur_x = {f: torch.zeros(m.in_features, dtype=acc, device=dev) for f, m in mods.items()}
+    cur_g = {f: torch.zeros(m.out_features, dtype=acc, device=dev) for f, m in mods.items()} if gradients else {}
+    cur_tokens = dict.fromkeys(fqns, 0)
+    row = {"i": 0, "tid": None, "phase": "forward"}
+    # every candidate output joins the graph through this zero leaf (y + 0): the backward then reaches each output
+    # and its tensor hook, and no weight gradient is ever formed
+    zero = torch.zeros((), device=dev, requires_grad=True) if gradients else None
 
     def hook_for(fqn):
+        def g_hook(g):      # dL/dy of the running objective, folded into the sums at once and dropped
+            cur_g[fqn] += g.detach().reshape(-1, g.shape[-1]).to(acc).pow(2).sum(0)
+
         def hook(mod, inputs, output):
+            if row["phase"] != "forward":           # a checkpointed block recomputed in the backward
+                return output + zero if gradients else None
             x = inputs[0].detach().reshape(-1, inputs[0].shape[-1]).float()
             if not torch.isfinite(x).all():
                 raise CalibrationError(f"NaN or Inf in the training-forward input of {fqn} on calibration trajectory "
@@ -145,41 +173,44 @@ def collect(arch, model: torch.nn.Module, calibration: list[dict], fqns: list[st
             t = transforms[fqn]
             if t is not None:
                 x = t(x)
-            stats.sumsq[fqn][row["i"]] += x.double().pow(2).sum(0).to(dtype)
-            stats.tokens[fqn][row["i"]] += x.shape[0]
+            cur_x[fqn] += x.to(acc).pow(2).sum(0)
+            cur_tokens[fqn] += x.shape[0]
             if gradients:
-                captured.setdefault(fqn, []).append(output)
+                y = output + zero
+                y.register_hook(g_hook)
+                return y
+            return None
         return hook
 
-    saved_flags = {f: m.weight.requires_grad for f, m in mods.items()}
     handles = [m.register_forward_hook(hook_for(f)) for f, m in mods.items()]
     try:
-        if gradients:
-            for m in mods.values():
-                m.weight.requires_grad_(True)
         for i, traj in enumerate(tqdm(calibration, desc="co-training gradients" if gradients else "training forward",
                                       disable=not progress, leave=False)):
-            row["i"], row["tid"] = i, ids[i]
-            captured.clear()
-            gen = torch.Generator().manual_seed(seed * 1000003 + ids[i])
-            with torch.set_grad_enabled(gradients):
-                losses = arch.loss(model, traj, generator=gen)
+            row["i"], row["tid"], row["phase"] = i, ids[i], "forward"
+            for f in fqns:
+                cur_x[f].zero_()
+                cur_tokens[f] = 0
+            gen = torch.Generator().manual_seed(seed * 1000003 + ids[i])     # CPU: the same noise on any device
+            with torch.set_grad_enabled(gradients), forward_precision(dev), \
+                    runtime.checkpoint_blocks(gradients and checkpoint):
+                losses = arch.loss(model, to_device(traj, dev), generator=gen)
             _check_losses(losses, lam_v, lam_a, ids[i])
             stats.losses.append({k: float(losses[k].detach()) for k in ("video", "action", "total")})
-            missing = [f for f in fqns if stats.tokens[f][i] == 0]
+            missing = [f for f in fqns if cur_tokens[f] == 0]
             if missing:
                 raise CalibrationError(f"{len(missing)} candidate Linears never ran in the training forward of "
                                        f"calibration trajectory {ids[i]}, e.g. {missing[:3]}")
+            for f in fqns:
+                stats.sumsq[f][i] = cur_x[f].to("cpu", dtype)
+                stats.tokens[f][i] = cur_tokens[f]
             if gradients:
-                _backward(stats, captured, losses, i, ids[i], dtype)
+                row["phase"] = "backward"
+                _backward(stats, losses, zero, cur_g, i, ids[i], dtype)
             del losses
-            captured.clear()
     finally:
         for h in handles:
             h.remove()
-        for f, m in mods.items():
-            m.weight.requires_grad_(saved_flags[f])
-        captured.clear()
+        row["phase"] = "forward"
     return stats
 
 
@@ -196,30 +227,28 @@ def _check_losses(losses, lam_v, lam_a, tid):
                                f"{tid}: the loss_weights are not the training-time weights the loss uses")
 
 
-def _backward(stats: GradStats, captured, losses, i: int, tid: int, dtype) -> None:
-    order = [(f, j) for f in stats.fqns for j in range(len(captured.get(f, ())))]
-    outs = [captured[f][j] for f, j in order]
-    if not outs:
-        raise CalibrationError("no candidate Linear output joined the autograd graph of the co-training loss")
-    gv = torch.autograd.grad(losses["video"], outs, retain_graph=True, allow_unused=True)
-    ga = torch.autograd.grad(losses["action"], outs, retain_graph=False, allow_unused=True)
+def _backward(stats: GradStats, losses, zero, cur_g, i: int, tid: int, dtype) -> None:
+    """Three backwards of one trajectory's graph (video, action, total): the tensor hooks fold each candidate's
+    output gradient into cur_g as it is produced; the cross term follows from the three sums."""
     lv, la = stats.lambda_v, stats.lambda_a
-    for (f, _), y, a, b in zip(order, outs, gv, ga):
-        nout = y.shape[-1]
-        a = torch.zeros_like(y) if a is None else a
-        b = torch.zeros_like(y) if b is None else b
-        for name, g in (("video", a), ("action", b)):
-            if not torch.isfinite(g).all():
-                raise CalibrationError(f"NaN or Inf in the {name} output gradient of Linear {f} on calibration "
+    t = stats.traj
+    for name, stat, last in (("video", "gv2", False), ("action", "ga2", False), ("total", "joint", True)):
+        for v in cur_g.values():
+            v.zero_()
+        (reached,) = torch.autograd.grad(losses[name], [zero], retain_graph=not last, allow_unused=True)
+        if reached is None and last:
+            raise CalibrationError("no candidate Linear output joined the autograd graph of the co-training loss")
+        for f in stats.fqns:
+            if not torch.isfinite(cur_g[f]).all():
+                what = "joint (total)" if name == "total" else name
+                raise CalibrationError(f"NaN or Inf in the {what} output gradient of Linear {f} on calibration "
                                        f"trajectory {tid}")
-        a = a.detach().reshape(-1, nout).double()
-        b = b.detach().reshape(-1, nout).double()
-        joint = lv * a + la * b
-        t = stats.traj
-        t["gv2"][f][i] += a.pow(2).sum(0).to(dtype)
-        t["ga2"][f][i] += b.pow(2).sum(0).to(dtype)
-        t["gva"][f][i] += (a * b).sum(0).to(dtype)
-        t["joint"][f][i] += joint.pow(2).sum(0).to(dtype)
+            t[stat][f][i] = cur_g[f].to("cpu", dtype)
+    for f in stats.fqns:    # joint = lv^2 gv2 + la^2 ga2 + 2 lv la gva, per channel (lv la = 0: no cross term)
+        if lv * la:
+            cross = (t["joint"][f][i].double() - lv * lv * t["gv2"][f][i].double()
+                     - la * la * t["ga2"][f][i].double()) / (2 * lv * la)
+            t["gva"][f][i] = cross.to(dtype)
 
 
 def gradient_stats(state, gradients: bool = True) -> GradStats:

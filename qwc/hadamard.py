@@ -396,8 +396,8 @@ DENSE_MAX_N = 8192
 
 
 @functools.lru_cache(maxsize=64)
-def _rotation_matrix_cached(n: int, block_diagonal: bool) -> torch.Tensor:
-    return hadamard(n, torch.float64, block_diagonal=block_diagonal).to(torch.float32)
+def _rotation_matrix_cached(n: int, block_diagonal: bool, device: str = "cpu") -> torch.Tensor:
+    return hadamard(n, torch.float64, block_diagonal=block_diagonal).to(torch.float32).to(device)
 
 
 def rotate(x: torch.Tensor, n: int, block_diagonal: bool = False) -> torch.Tensor:
@@ -405,5 +405,5 @@ def rotate(x: torch.Tensor, n: int, block_diagonal: bool = False) -> torch.Tenso
     emulator's and the compiler's online rotation), the fast transform above that. Both equal x @ hadamard(n) to
     float32 rounding."""
     if n <= DENSE_MAX_N:
-        return x.float() @ _rotation_matrix_cached(n, bool(block_diagonal))
+        return x.float() @ _rotation_matrix_cached(n, bool(block_diagonal), str(x.device))
     return apply_hadamard(x.float(), n, block_diagonal=block_diagonal)

@@ -207,7 +207,7 @@ def lower(state: CompileState) -> dict[str, torch.Tensor]:
     for key, t in state.model.state_dict().items():
         owner = key.rsplit(".", 1)[0]
         if owner not in quantized:
-            tensors[key] = t.detach().contiguous().clone()
+            tensors[key] = t.detach().to("cpu", copy=True).contiguous()     # the artifact's tensors: CPU
     for fqn, lp in state.plan.layers.items():
         tensors.update(lower_layer(lp, state.weights[fqn]))
     return tensors

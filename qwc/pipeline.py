@@ -67,13 +67,22 @@ class CompileState:
         if not (rot or smooth is not None or perm is not None):
             return None
 
+        on = {}     # smooth / perm on the activations' device (the model may run on a GPU, the plan's tensors not)
+
+        def at(t, dev):
+            if t.device == dev:
+                return t
+            if (id(t), dev) not in on:
+                on[(id(t), dev)] = t.to(dev)
+            return on[(id(t), dev)]
+
         def f(x):
             if rot:
                 x = hadamard.rotate(x, lp.in_features, block_diagonal=rot == "hadamard_blockdiag")
             if smooth is not None:
-                x = x / smooth
+                x = x / at(smooth, x.device)
             if perm is not None:
-                x = x.index_select(-1, perm)
+                x = x.index_select(-1, at(perm, x.device))
             return x
         return f
 

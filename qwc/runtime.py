@@ -10,6 +10,8 @@ import contextlib
 import contextvars
 from dataclasses import dataclass
 
+import torch
+
 from .errors import QwcError
 
 
@@ -60,3 +62,25 @@ _traj: contextvars.ContextVar[int | None] = contextvars.ContextVar("qwc_traj", d
 
 def current_trajectory() -> int | None:
     return _traj.get()
+
+
+_checkpointing: contextvars.ContextVar[bool] = contextvars.ContextVar("qwc_checkpoint_blocks", default=False)
+
+
+@contextlib.contextmanager
+def checkpoint_blocks(enabled: bool = True):
+    """Inside, ``block(...)`` calls under autograd run through torch.utils.checkpoint: a block's activations are not
+    kept for the backward but recomputed there (the co-training gradients at full size, qwc.gradients)."""
+    token = _checkpointing.set(bool(enabled))
+    try:
+        yield
+    finally:
+        _checkpointing.reset(token)
+
+
+def block(fn, *args):
+    """One transformer block of a training forward, ``fn(*args)``; checkpointed inside ``checkpoint_blocks()``."""
+    if _checkpointing.get() and torch.is_grad_enabled():
+        from torch.utils.checkpoint import checkpoint
+        return checkpoint(fn, *args, use_reentrant=False)
+    return fn(*args)

@@ -53,12 +53,13 @@ def test_joint_minus_fusion_is_twice_the_cross_term(setup):
 
 def test_action_linears_get_no_video_gradient(setup):
     """Fast-WAM's training mask: video never attends to action, so g_v = 0 on every action Linear (joint = fusion
-    there exactly), while the video Linears get gradients from both objectives."""
+    there, up to the fp32 rounding of the total loss's own backward), while the video Linears get gradients from both
+    objectives."""
     _, _, _, fqns, _, st = setup
     for f in fqns:
         if ".action." in f:
             assert float(st.stat("gv2", f).abs().max()) == 0.0, f
-            torch.testing.assert_close(st.fisher_diag(f, "joint"), st.fisher_diag(f, "action"), rtol=1e-12, atol=0)
+            torch.testing.assert_close(st.fisher_diag(f, "joint"), st.fisher_diag(f, "action"), rtol=2e-6, atol=0)
         else:
             assert float(st.stat("gv2", f).sum()) > 0, f
     kv = [f for f in fqns if ".video." in f and f.endswith(("self_attn.k", "self_attn.v"))]
@@ -180,3 +181,62 @@ def test_saliency_pass_sources(setup):
         build_passes(registry(), "assign_formats,saliency{source=hessian}")
     with pytest.raises(PipelineError, match="requires"):
         build_passes(registry(), "saliency,assign_formats")
+
+
+def _captured_output_reference(p, model, traj, fqns, seed=0):
+    """Today's-before-hooks algorithm, kept as the reference: capture every candidate output, then autograd.grad of
+    each objective w.r.t. all of them at once (full-model gradient buffers), sums in float64."""
+    outs, hs = {}, []
+    for f in fqns:
+        hs.append(model.get_submodule(f).register_forward_hook(lambda m, i, o, f=f: outs.setdefault(f, o)))
+        model.get_submodule(f).weight.requires_grad_(True)
+    try:
+        losses = p.loss(model, traj, generator=torch.Generator().manual_seed(seed * 1000003 + int(traj["id"])))
+        ys = [outs[f] for f in fqns]
+        gv = torch.autograd.grad(losses["video"], ys, retain_graph=True, allow_unused=True)
+        ga = torch.autograd.grad(losses["action"], ys, allow_unused=True)
+    finally:
+        for h in hs:
+            h.remove()
+        model.requires_grad_(False)
+    ref = {}
+    for f, y, a, b in zip(fqns, ys, gv, ga):
+        a = (torch.zeros_like(y) if a is None else a).reshape(-1, y.shape[-1]).double()
+        b = (torch.zeros_like(y) if b is None else b).reshape(-1, y.shape[-1]).double()
+        ref[f] = {"gv2": a.pow(2).sum(0), "ga2": b.pow(2).sum(0), "gva": (a * b).sum(0),
+                  "joint": (p.loss_weights["video"] * a + p.loss_weights["action"] * b).pow(2).sum(0)}
+    return ref
+
+
+def test_hooked_checkpointed_statistics_equal_the_captured_output_reference(setup):
+    """The per-Linear hooks under block checkpointing give the marginal statistics of the captured-output algorithm
+    bit for bit, and the joint / cross statistics to fp32 backward rounding; checkpointing changes nothing."""
+    p, model, cal, fqns, _, st = setup
+    ref = _captured_output_reference(p, model, cal[0], fqns)
+    ckpt = gradients.collect(p, model, cal[:1], fqns, seed=0, progress=False, checkpoint=True)
+    for f in fqns:
+        for s in ("gv2", "ga2", "joint", "gva"):
+            assert torch.equal(ckpt.traj[s][f][0], st.traj[s][f][0]), (f, s)   # checkpointing: identical values
+        assert torch.equal(st.traj["gv2"][f][0], ref[f]["gv2"]) and torch.equal(st.traj["ga2"][f][0], ref[f]["ga2"])
+        scale = float(ref[f]["joint"].max())
+        torch.testing.assert_close(st.traj["joint"][f][0], ref[f]["joint"], rtol=2e-6, atol=1e-9 * scale)
+        torch.testing.assert_close(st.traj["gva"][f][0], ref[f]["gva"], rtol=0, atol=2e-6 * scale)
+
+
+def test_blocks_are_recomputed_in_the_backward(setup):
+    """Gradient checkpointing is on: every block of the training forward runs again in each of the three backwards
+    (video, action, total), so a candidate Linear runs 4 times per trajectory (1 without checkpointing), and no
+    parameter ever gets a gradient buffer."""
+    p, model, cal, fqns, _, _ = setup
+    lin = model.get_submodule(fqns[0])
+    calls = []
+    h = lin.register_forward_pre_hook(lambda m, i: calls.append(1))
+    try:
+        gradients.collect(p, model, cal[:1], fqns, seed=0, progress=False, checkpoint=True)
+        with_ckpt = len(calls)
+        calls.clear()
+        gradients.collect(p, model, cal[:1], fqns, seed=0, progress=False, checkpoint=False)
+    finally:
+        h.remove()
+    assert (with_ckpt, len(calls)) == (4, 1)
+    assert all(q.grad is None and not q.requires_grad for q in model.parameters())

@@ -21,6 +21,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from qwc import runtime
+
 
 @dataclass(frozen=True)
 class FastWAMConfig:
@@ -304,12 +306,15 @@ class FastWAM(nn.Module):
         _, ea = self._time(act, t_action.unsqueeze(1).expand(-1, cfg.chunk))
         vctx, actx = vid.text_embedding(ctx), act.text_embedding(ctx)
         lv = xv.shape[1]
-        for vb, ab in zip(vid.blocks, act.blocks):
+
+        def joint_block(vb, ab, xv, xa):
             mv, ma = vb.mods(ev), ab.mods(ea)
             qv, kv, vv = vb.qkv(xv, mv, self.rope_video_cos, self.rope_video_sin)
             qa, ka, va = ab.qkv(xa, ma, self.rope_action_cos, self.rope_action_sin)
             out = attend(torch.cat([qv, qa], 1), torch.cat([kv, ka], 1), torch.cat([vv, va], 1), self.train_mask)
-            xv = vb.post(xv, out[:, :lv], mv, vctx)
-            xa = ab.post(xa, out[:, lv:], ma, actx)
+            return vb.post(xv, out[:, :lv], mv, vctx), ab.post(xa, out[:, lv:], ma, actx)
+
+        for vb, ab in zip(vid.blocks, act.blocks):
+            xv, xa = runtime.block(joint_block, vb, ab, xv, xa)    # checkpointed under runtime.checkpoint_blocks()
         video_v = self._unpatchify(vid.head(xv, tv_emb), cfg.latent_frames)
         return video_v, act.head(act.norm_out(xa))

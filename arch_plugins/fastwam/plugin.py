@@ -5,6 +5,7 @@ import pickle
 
 import torch
 
+from qwc import device as noise
 from qwc.arch import ArchPlugin, GroupDecl, LinearSpec, ModeSpec
 from qwc.checkpoint import load_into, verify_zip_crcs
 from qwc.errors import CheckpointError
@@ -169,11 +170,11 @@ class FastWAMPlugin(ArchPlugin):
         video, actions = batch["video"], batch["actions"]
         b = video.shape[0]
         shift = lambda s: cfg.shift * s / (1 + (cfg.shift - 1) * s)
-        dev = video.device          # noise on the batch's device (a generator, if given, must live there too)
-        sv = shift(torch.rand(b, generator=g, device=dev))
-        sa = shift(torch.rand(b, generator=g, device=dev))
-        nv = torch.randn(video.shape, generator=g, device=dev)
-        na = torch.randn(actions.shape, generator=g, device=dev)
+        dev = video.device          # noise on the batch's device, drawn on the generator's (qwc.device.rand)
+        sv = shift(noise.rand((b,), g, dev))
+        sa = shift(noise.rand((b,), g, dev))
+        nv = noise.randn(video.shape, g, dev)
+        na = noise.randn(actions.shape, g, dev)
         sv_f = torch.cat([torch.zeros(b, 1, device=dev), sv[:, None].expand(b, cfg.latent_frames - 1)], dim=1)   # [B, F]
         xv = (1 - sv_f[:, None, :, None, None]) * video + sv_f[:, None, :, None, None] * nv
         xa = (1 - sa[:, None, None]) * actions + sa[:, None, None] * na

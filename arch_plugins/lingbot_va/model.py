@@ -32,6 +32,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from qwc import runtime
 from qwc.arch_plugins.fastwam.model import RMSNorm, apply_rope, attend, rope_tables, sinusoidal
 
 
@@ -425,8 +426,8 @@ class WanTransformer3DModel(nn.Module):
         temb = torch.cat([tv_emb, tvc_emb, ta_emb, tac_emb], dim=1)
         ctx = self.embed_text(context)
         mask = self.train_mask(n).to(x.device)
-        for blk in self.blocks:
-            x, _, _ = blk(x, ctx, e, cos, sin, None, None, mask)
+        for blk in self.blocks:     # checkpointed under runtime.checkpoint_blocks()
+            x, _, _ = runtime.block(blk, x, ctx, e, cos, sin, None, None, mask)
         lv, la = xv.shape[1], xa.shape[1]
         out_v = self._head(x[:, :lv], temb[:, :lv], self.proj_out)
         out_a = self._head(x[:, 2 * lv:2 * lv + la], temb[:, 2 * lv:2 * lv + la], self.action_proj_out)

@@ -21,6 +21,7 @@ from typing import Optional
 
 import torch
 
+from qwc import device as noise
 from qwc.arch import ArchPlugin, GroupDecl, LinearSpec, ModeSpec
 from qwc.arch_plugins.fastwam.plugin import flow_sigmas
 from qwc.plugins import hookimpl
@@ -347,11 +348,11 @@ class LingBotVAPlugin(ArchPlugin):
         actions = full_actions(used)
         tv, ta = video, actions                        # what the noisy copies denoise to
         shift = lambda s, k: k * s / (1 + (k - 1) * s)
-        sv = shift(torch.rand(b, n, generator=g, device=dev), cfg.video_shift)
-        sa = shift(torch.rand(b, n, generator=g, device=dev), cfg.action_shift)
-        nv = torch.randn(video.shape, generator=g, device=dev)
-        na = torch.randn(actions.shape, generator=g, device=dev)
-        drop = torch.rand(b, generator=g, device=dev) < cfg.cfg_prob
+        sv = shift(noise.rand((b, n), g, dev), cfg.video_shift)
+        sa = shift(noise.rand((b, n), g, dev), cfg.action_shift)
+        nv = noise.randn(video.shape, g, dev)
+        na = noise.randn(actions.shape, g, dev)
+        drop = noise.rand((b,), g, dev) < cfg.cfg_prob
         sv_f = sv.repeat_interleave(cfg.frame_chunk, dim=1)                     # [B, n*F]
         sa_f = sa.repeat_interleave(cfg.frame_chunk, dim=1)                     # [B, n*F] (actions per latent frame)
         wv = torch.ones(b, n * cfg.frame_chunk, device=dev)                     # video loss weight per latent frame

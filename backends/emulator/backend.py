@@ -1,4 +1,4 @@
-"""The CPU emulator backend: the executable specification of qwc's numerics."""
+"""The emulator backend: the executable specification of qwc's numerics (on the CPU, the reference; on CUDA too)."""
 from __future__ import annotations
 
 from torch import nn
@@ -28,7 +28,7 @@ def quantize_model(model: nn.Module, plan: QuantPlan, tensors: dict) -> nn.Modul
         parent = model.get_submodule(parent_name) if parent_name else model
         dec = decode_layer(lp, tensors)
         new = ModeCopies(lp, plan, dec["copies"]) if lp.mode_copies else EmulatedLinear(lp, plan, dec)
-        setattr(parent, child, new)
+        setattr(parent, child, new.to(old.weight.device))     # the model's device (the compile's may be a GPU)
     return model
 
 
@@ -63,12 +63,15 @@ def build_fp_shell(plan: QuantPlan, tensors: dict) -> nn.Module:
 
 class EmulatorBackend(Backend):
     name = "emulator"
-    capabilities = Capabilities(w_formats=FORMATS, a_formats=FORMATS, devices=("cpu",), low_rank=True,
+    capabilities = Capabilities(w_formats=FORMATS, a_formats=FORMATS, devices=("cpu", "cuda"), low_rank=True,
                                 activation_clipping=True, mode_copies=True,
                                 notes="fp32 matmuls on dequantized operands; defines the numerics")
 
-    def load(self, artifact, **kwargs):
+    def load(self, artifact, *, device=None, **kwargs):
+        """The emulated model on ``device`` (qwc.device: auto / cuda / cpu; default the CPU, the reference)."""
+        from qwc.device import resolve_device
+        dev = resolve_device(device or "cpu")
         self.check(artifact.plan)
         tensors = artifact.tensors()
         model = build_fp_shell(artifact.plan, tensors)
-        return quantize_model(model, artifact.plan, tensors).eval()
+        return quantize_model(model, artifact.plan, tensors).eval().to(dev)

@@ -1,0 +1,96 @@
+"""Where a compile runs: the ``--device`` choice and the precisions that follow from it.
+
+* ``auto``: the first CUDA device when torch sees one, else the CPU; ``cuda`` (or ``cuda:N``) without CUDA is a
+  QwcError; ``cpu`` is today's path, unchanged bit for bit.
+* The model's forwards (calibration, the co-training gradients) run in bf16 autocast on a GPU and in the model's own
+  dtype on the CPU (the CPU results and goldens do not move).
+* Statistics and Hessians accumulate in fp32 on a GPU and in float64 on the CPU (``accumulation_dtype``); the test
+  tests/test_device_consistency.py bounds the fp32 accumulation against float64.
+"""
+from __future__ import annotations
+
+import contextlib
+
+import torch
+
+from .errors import QwcError
+
+DEVICES = ("auto", "cuda", "cpu")
+
+
+def resolve_device(spec: str | torch.device | None = "auto") -> torch.device:
+    """``auto`` / ``cuda`` / ``cuda:N`` / ``cpu`` (or a torch.device) -> the torch.device the compile runs on."""
+    if isinstance(spec, torch.device):
+        spec = str(spec)
+    spec = "auto" if spec is None else str(spec).strip().lower()
+    if spec == "auto":
+        return torch.device("cuda", torch.cuda.current_device()) if torch.cuda.is_available() else torch.device("cpu")
+    if spec == "cpu":
+        return torch.device("cpu")
+    if spec == "cuda" or spec.startswith("cuda:"):
+        if not torch.cuda.is_available():
+            raise QwcError(f"device {spec!r}: torch sees no CUDA device (torch {torch.__version__}, "
+                           f"torch.cuda.is_available() is False); use --device cpu or auto")
+        dev = torch.device(spec)
+        index = torch.cuda.current_device() if dev.index is None else dev.index
+        if index >= torch.cuda.device_count():
+            raise QwcError(f"device {spec!r}: only {torch.cuda.device_count()} CUDA device(s) are visible")
+        return torch.device("cuda", index)
+    raise QwcError(f"unknown device {spec!r} (choose from {', '.join(DEVICES)}, or cuda:N)")
+
+
+def describe(device: torch.device) -> dict:
+    """The manifest's record of the compile device."""
+    out = {"type": device.type, "name": str(device)}
+    if device.type == "cuda":
+        out["gpu"] = torch.cuda.get_device_name(device)
+    return out
+
+
+def accumulation_dtype(device: torch.device | str) -> torch.dtype:
+    """float64 on the CPU (today's statistics, bit for bit), fp32 elsewhere."""
+    return torch.float64 if torch.device(device).type == "cpu" else torch.float32
+
+
+def forward_precision(device: torch.device | str):
+    """The context the compiler runs the model's forwards in: bf16 autocast on a GPU, nothing on the CPU."""
+    dev = torch.device(device)
+    if dev.type == "cuda":
+        return torch.autocast("cuda", dtype=torch.bfloat16)
+    return contextlib.nullcontext()
+
+
+def model_device(model: torch.nn.Module) -> torch.device:
+    """The device of a model's first parameter (or buffer); the CPU for one with neither."""
+    for t in model.parameters():
+        return t.device
+    for t in model.buffers():
+        return t.device
+    return torch.device("cpu")
+
+
+def to_device(batch, device: torch.device | str):
+    """A trajectory / batch dict (nested dicts, lists, tuples) with every tensor on ``device``; the rest as is."""
+    if isinstance(batch, torch.Tensor):
+        return batch.to(device)
+    if isinstance(batch, dict):
+        return {k: to_device(v, device) for k, v in batch.items()}
+    if isinstance(batch, (list, tuple)):
+        return type(batch)(to_device(v, device) for v in batch)
+    return batch
+
+
+def _draw(fn, shape, generator, device):
+    where = device if generator is None else generator.device
+    return fn(tuple(shape), generator=generator, device=where).to(device)
+
+
+def rand(shape, generator: torch.Generator | None, device) -> torch.Tensor:
+    """U[0, 1) noise of ``shape`` on ``device``, drawn on the generator's own device (a CPU generator gives the same
+    numbers whatever device the model runs on, so CPU and GPU compiles see the same training noise)."""
+    return _draw(torch.rand, shape, generator, device)
+
+
+def randn(shape, generator: torch.Generator | None, device) -> torch.Tensor:
+    """N(0, 1) noise, as ``rand``."""
+    return _draw(torch.randn, shape, generator, device)

@@ -41,3 +41,141 @@ def test_fastwam_push2d_loss_on_meta():
           "task_id": np.zeros(b, np.int64)}
     out = p.loss(m, _meta(W.training_batch(ex, cfg)))
     assert {v.device.type for v in out.values()} == {"meta"}
+
+
+# --- the compile device (qwc.device, --device) ------------------------------------------------------------------
+import json  # noqa: E402
+
+import pytest  # noqa: E402
+
+import qwc  # noqa: E402
+from qwc import calib as calib_mod  # noqa: E402
+from qwc import gradients as grad_mod  # noqa: E402
+from qwc.compiler import init_state  # noqa: E402
+from qwc.device import resolve_device  # noqa: E402
+from qwc.errors import QwcError  # noqa: E402
+from qwc.passes.gptq import gptq_quantize  # noqa: E402
+
+from helpers import compile_tiny, rel_err, tiny_checkpoint  # noqa: E402
+
+CUDA = torch.cuda.is_available()
+
+
+def test_resolve_device():
+    assert resolve_device("cpu") == torch.device("cpu")
+    assert resolve_device("auto").type == ("cuda" if CUDA else "cpu")
+    with pytest.raises(QwcError, match="unknown device 'tpu'"):
+        resolve_device("tpu")
+    if not CUDA:
+        with pytest.raises(QwcError, match="no CUDA device"):
+            resolve_device("cuda")
+
+
+@pytest.mark.skipif(CUDA, reason="the refusal is for machines without CUDA")
+def test_cli_cuda_without_cuda_is_a_clear_error(tmp_path, capsys):
+    from qwc.cli import main
+    out = tmp_path / "never"
+    assert main(["compile", "--device", "cuda", "--out", str(out), "--quiet"]) == 2
+    assert "no CUDA device" in capsys.readouterr().err and not out.exists()
+
+
+def test_manifest_records_the_device(tmp_path):
+    art = compile_tiny(tmp_path, "rtn-w4a4", calib_size=1, device="cpu")
+    assert art.manifest["device"] == {"type": "cpu", "name": "cpu"}
+
+
+def _tiny_state(pipeline="assign_formats{w=nvfp4,a=nvfp4},rotate,smooth,outliers"):
+    from qwc.pipeline import build_passes
+    from qwc.plugins import registry
+    p = registry().arch("fastwam")
+    model = p.build("tiny", seed=0)
+    model.requires_grad_(False)
+    passes = build_passes(registry(), pipeline)
+    st = init_state(p, model, "t", [q.spec() for q in passes], p.calibration_set(model, 2, 0), 0, False)
+    for q in passes:
+        q.run(st)
+        st.facts.update(q.provides)
+    return st
+
+
+def test_fp32_accumulation_is_within_its_bound_of_float64(monkeypatch):
+    """What a GPU compile accumulates in fp32 (calibration energies, Hessians, gradient statistics), run on the CPU
+    with the GPU's accumulation dtype, against today's float64: relative errors within 2e-6 for the calibration
+    sums and 1e-5 for the gradient sums (fp32 sums of a few thousand tokens: ~sqrt(tokens) * 6e-8; measured 2e-7 on
+    the Hessians), and GPTQ in float32 on the float64 and the fp32 Hessians keeps its
+    proxy loss within 1% and at least 95% of the packed codes of the float64 result."""
+    st = _tiny_state()
+    fqns = list(st.linears)
+    ref = st.calibrate(hessian_for=fqns)
+    ref_g = grad_mod.collect(st.arch, st.model, st.calibration, fqns, seed=0, progress=False)
+    monkeypatch.setattr(calib_mod, "accumulation_dtype", lambda dev: torch.float32)
+    monkeypatch.setattr(grad_mod, "accumulation_dtype", lambda dev: torch.float32)
+    st.cache.clear()
+    got = st.calibrate(hessian_for=fqns)
+    got_g = grad_mod.collect(st.arch, st.model, st.calibration, fqns, seed=0, progress=False)
+    def rel(a, b):     # exact zeros (e.g. a Linear the action loss never reaches) must stay exact
+        d, n = float((a.double() - b.double()).norm()), float(b.double().norm())
+        return d / n if n else d
+    for f in fqns:
+        assert got.hessian[f].dtype == torch.float32 and ref.hessian[f].dtype == torch.float64
+        assert rel(got.hessian[f], ref.hessian[f]) < 2e-6, f
+        for c in ref.contexts(f):
+            assert rel(got.energy[c], ref.energy[c]) < 2e-6, c
+        for s in ("gv2", "ga2", "joint"):
+            assert rel(got_g.traj[s][f], ref_g.traj[s][f]) < 1e-5, (f, s)
+        assert rel(got_g.sumsq[f], ref_g.sumsq[f]) < 1e-5, f
+    agree, ratios = [], []
+    for f in fqns[:6]:
+        lp, lw = st.plan.layers[f], st.weights[f]
+        km = lp.in_features - lp.outlier_channels
+        w, cols = lw.weight[:, :km], lw.perm[:km]
+        r64 = gptq_quantize(w, ref.hessian[f], "nvfp4", columns=cols, losses=True)
+        r32 = gptq_quantize(w, got.hessian[f], "nvfp4", columns=cols, losses=True, precision="float32")
+        agree.append(float((r32.lowered["weight_packed"] == r64.lowered["weight_packed"]).float().mean()))
+        ratios.append(r32.proxy["gptq"] / r64.proxy["gptq"])
+        assert r64.dtype == torch.float64 and r32.dtype == torch.float32
+    assert min(agree) >= 0.95, agree
+    assert max(abs(r - 1) for r in ratios) < 0.01, ratios
+
+
+@pytest.mark.skipif(not CUDA, reason="needs a CUDA device")
+@pytest.mark.parametrize("recipe", ["rtn-w4a4", "gptq-mixed"])
+def test_cpu_and_cuda_compiles_agree(tmp_path, recipe):
+    """The tiny Fast-WAM compiled on the CPU and on CUDA. Without calibration (rtn-w4a4) the artifacts are the same
+    bytes. With it the GPU runs the forwards in bf16 and sums in fp32 (qwc.device), so only near-ties may flip: the
+    weight-format allocation is identical, and at least 95% of the packed weight bytes agree, and the two artifacts'
+    action chunks (each run by the emulator on its own device) stay within 2% of each other."""
+    cpu = compile_tiny(tmp_path, recipe, name=f"{recipe}-cpu", device="cpu")
+    gpu = compile_tiny(tmp_path, recipe, name=f"{recipe}-cuda", device="cuda")
+    assert gpu.manifest["device"]["type"] == "cuda"
+    pc, pg = json.loads((cpu.path / "plan.json").read_text()), json.loads((gpu.path / "plan.json").read_text())
+    assert {f: lp["w_format"] for f, lp in pc["layers"].items()} == {f: lp["w_format"] for f, lp in pg["layers"].items()}
+    tc, tg = cpu.tensors(), gpu.tensors()
+    assert tc.keys() == tg.keys()
+    if recipe == "rtn-w4a4":
+        assert (cpu.path / "weights.safetensors").read_bytes() == (gpu.path / "weights.safetensors").read_bytes()
+        assert pc["layers"] == pg["layers"]
+    else:
+        packed = [k for k in tc if k.endswith(("weight_packed", "weight_fp8"))]
+        same = sum(int((tc[k].view(torch.uint8) == tg[k].view(torch.uint8)).sum()) for k in packed)
+        total = sum(tc[k].numel() for k in packed)
+        assert same / total >= 0.95, same / total
+    p = registry().arch("fastwam")
+    fp = p.load(str(tiny_checkpoint(tmp_path)), "tiny")
+    obs = p.trajectory_obs(p.calibration_set(fp, 1, 11)[0])
+    a_cpu = p.policy(qwc.load(cpu.path, device="cpu"), obs)
+    a_gpu = p.policy(qwc.load(gpu.path, device="cuda"), {k: v.cuda() for k, v in obs.items()}).cpu()
+    assert rel_err(a_gpu, a_cpu) < 0.02
+
+
+@pytest.mark.skipif(not CUDA, reason="needs a CUDA device")
+def test_emulator_on_cuda_matches_the_cpu_emulator(tmp_path):
+    """The emulator (the specification) runs on CUDA: the same artifact, fp32 matmuls without TF32, within 1e-4."""
+    art = compile_tiny(tmp_path, "rtn-w4a4", device="cpu")
+    p = registry().arch("fastwam")
+    fp = p.load(str(tiny_checkpoint(tmp_path)), "tiny")
+    obs = p.trajectory_obs(p.calibration_set(fp, 1, 11)[0])
+    q = qwc.load(art.path, device="cuda")
+    assert {t.device.type for t in q.state_dict().values()} == {"cuda"}
+    got = p.policy(q, {k: v.cuda() for k, v in obs.items()}).cpu()
+    assert rel_err(got, p.policy(qwc.load(art.path), obs)) < 1e-4

@@ -10,7 +10,8 @@ e.g. the one before the lazy-batch rewrite:
     git show 35d15a9:passes/gptq.py > /tmp/gptq_before.py
     OMP_NUM_THREADS=1 python benchmarks/bench_gptq.py --shape 3072x1024 --module /tmp/gptq_before.py
 
-Figures: docs/performance.md ("GPTQ"). Prints one line per run: shape, format, device, precision, seconds, peak RSS.
+Figures: docs/performance.md ("GPTQ"). Prints one line per shape: format, device, precision, wall and process CPU
+seconds of the GPTQ call (CPU time is the steadier figure on a shared machine), peak RSS of the process.
 """
 from __future__ import annotations
 
@@ -48,9 +49,9 @@ def problem(n: int, k: int, tokens: int, device: str, seed: int = 0):
     return w.to(device), h / tokens
 
 
-def run(mod, w, h, fmt: str, precision: str) -> float:
+def run(mod, w, h, fmt: str, precision: str) -> tuple[float, float]:
     from qwc.passes.allocate_bits import rtn_dequant
-    t = time.perf_counter()
+    t, c = time.perf_counter(), time.process_time()
     if "losses" in inspect.signature(mod.gptq_quantize).parameters:
         res = mod.gptq_quantize(w, h, fmt, precision=precision, losses=True)
         losses = res.proxy
@@ -60,9 +61,9 @@ def run(mod, w, h, fmt: str, precision: str) -> float:
                   "weight": mod.proxy_loss(w, h)}
     if w.is_cuda:
         torch.cuda.synchronize()
-    dt = time.perf_counter() - t
+    dt, dc = time.perf_counter() - t, time.process_time() - c
     print(f"  proxy ratio gptq/rtn {losses['gptq'] / losses['rtn']:.4f}", flush=True)
-    return dt
+    return dt, dc
 
 
 def main() -> None:
@@ -80,10 +81,11 @@ def main() -> None:
     for shape in a.shape or ["3072x1024"]:
         n, k = (int(v) for v in shape.lower().split("x"))
         w, h = problem(n, k, a.tokens, a.device)
-        dt = run(mod, w, h, a.fmt, a.precision)
+        dt, dc = run(mod, w, h, a.fmt, a.precision)
         rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2 ** 20
         print(f"gptq {n}x{k} {a.fmt} device={a.device} precision={a.precision} threads={a.threads} "
-              f"module={a.module or 'qwc.passes.gptq'}: {dt:.1f} s, peak RSS {rss:.2f} GiB", flush=True)
+              f"module={a.module or 'qwc.passes.gptq'}: {dt:.1f} s wall, {dc:.1f} s CPU, peak RSS {rss:.2f} GiB "
+              f"(whole process)", flush=True)
 
 
 if __name__ == "__main__":

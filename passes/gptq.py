@@ -1,7 +1,7 @@
 """gptq: second-order weight rounding (GPTQ, Frantar et al. 2022) on the NVFP4, FP8 E4M3, INT4 group-128 and INT8
 grids of qwc.
 
-``gptq{damp=0.01,block=128,order=act|natural|column,max_damp=10,hessian_batch=0,clip=1.0}``
+``gptq{damp=0.01,block=128,order=act|natural|column,max_damp=10,hessian_batch=0,clip=1.0,precision=auto}``
 
 For every candidate Linear with ``w_format`` nvfp4 or fp8_e4m3, on the layer's TRANSFORMED weight
 (``LayerWeights.weight`` = W R diag(s) P) and the Hessian Sigma_L = E[x^T x] of the transformed calibration inputs
@@ -40,18 +40,31 @@ packing, so block scales always cover the 16 contiguous stored columns:
   element-benefit, lo = nvfp4, hi = fp8_e4m3) instead of diag(H); FP8 layers use their column distortion
   1/2 sum_i G_ii Sigma_jj eps_ij^2. Needs the saliency pass earlier in the pipeline.
 
-Lazy batches of ``block`` columns (a multiple of 16, whole scale blocks). Damping adds damp * mean(diag H) * I;
-columns the calibration never excited (H_jj = 0) get H_jj = 1 (they are then rounded to nearest, untouched by the
-updates). Ill-conditioned Hessians: when the Cholesky factorisation of H or of H^-1 fails, or the result is not
-finite, damp is multiplied by 10 and the layer redone, up to ``max_damp``; beyond that the pass raises a
-PipelineError naming the layer. NaN weights are never produced.
+The algorithm is GPTQ's lazy-batch form: H is gathered once into processing order (one K x K copy, symmetrised in
+place), H^-1 = U^T U by two Cholesky factorisations, then per batch of ``block`` columns (a multiple of 16, whole
+scale blocks) each column is quantized and its error propagated to the batch's later columns (a rank-1 update), and
+one matmul carries the batch's errors to every column after it. The weight is held transposed ([K, N]: a processed
+column is a contiguous row). Damping adds damp * mean(diag H) * I; columns the calibration never excited (H_jj = 0)
+get H_jj = 1 (they are then rounded to nearest, untouched by the updates). Ill-conditioned Hessians: when the
+Cholesky factorisation of H or of H^-1 fails, or the result is not finite, damp is multiplied by 10 and the layer
+redone, up to ``max_damp`` (at most log10(max_damp / damp) + 1 tries); beyond that the pass raises a PipelineError
+naming the layer. NaN weights are never produced.
 
-Memory: the full Hessians of ``hessian_batch`` Linears are collected per calibration pass (0: all at once, one pass;
-each costs K^2 float64) and dropped from the compile-state cache once their layers are done.
+``precision``: the dtype of the Hessian copy, the Cholesky factors and the updated weights. ``auto`` (default) is
+float64 on the CPU, which keeps every CPU result bit-identical to the per-column implementation this replaced, and
+float32 on a GPU (full width: a 14336-wide Hessian is 0.8 GB in fp32, and fp64 is slow there). float32 on the same
+Hessian moves a fraction of the codes across rounding boundaries: tests/test_device_consistency.py bounds it (at
+least 95% of the packed bytes equal, the proxy loss within 1%); timings in docs/performance.md ("GPTQ").
+
+Device: the Hessian's (the calibration's, so a GPU compile runs GPTQ on the GPU); the lowered tensors are returned
+to the weights' device. Memory: the full Hessians of ``hessian_batch`` Linears are collected per calibration pass (0:
+all at once, one pass; each K^2 in the calibration's accumulation dtype) and dropped from the compile-state cache once
+their layers are done; per layer at most three K x K work arrays at once (H, its Cholesky factor, H^-1).
 
 Evidence per layer (``evidence["gptq"]``): damping used and the escalations, the order, the Hessian token count, and
 the proxy loss tr(E H E^T) (the mean squared output error on the calibration inputs, E = W - Q) of round-to-nearest
-("before") and of GPTQ ("after"); ``weight_method`` becomes "gptq". Run it last among the weight passes: a pass that
+("before") and of GPTQ ("after") and tr(W H W^T), all three from one pass of row chunks over the work copy of H, and
+the precision; ``weight_method`` becomes "gptq". Run it last among the weight passes: a pass that
 changes a layer's format or transforms afterwards would leave stale lowered tensors.
 """
 from __future__ import annotations

@@ -8,9 +8,9 @@ from pathlib import Path
 import torch
 
 from .arch import validate_groups
+from .artifact import Artifact, check_output, read_artifact, sha256_file, weights_bytes, write_artifact
 from .device import describe as describe_device
 from .device import resolve_device
-from .artifact import Artifact, check_output, read_artifact, sha256_file, weights_bytes, write_artifact
 from .errors import CalibrationError, QwcError
 from .graph import graph_text, trace_mode
 from .lowering import lower

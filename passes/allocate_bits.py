@@ -173,14 +173,16 @@ def bootstrap_stability(sal, fqns: list[str], deltas: dict[str, torch.Tensor], b
 
     A resample is a vector c of trajectory multiplicities (n draws with replacement); G and Sigma are linear in c
     (G = c @ G_t / n, Sigma = c @ S_t / c @ tokens), so the per-trajectory pieces are contracted with Delta once and
-    every resample costs a few matrix-vector products plus one top-k over the element scores."""
+    every resample costs a few matrix-vector products plus one top-k over the element scores. Per layer the layer
+    level keeps [n, n] scalars and the token counts [n] scalars; only the column and element levels keep per-trajectory
+    vectors (G_t rows, the Delta-contracted columns and S_t)."""
     n = sal.n_trajectories
     gen = torch.Generator().manual_seed(seed * 7919 + 17)
     n_elem = sum(d.numel() for d in deltas.values())
     frac = min(1.0, max_elements / max(n_elem, 1))
-    lay_m, lay_t, col_p, col_s, col_t, g_rows, e_rows, e_cols, e_delta = [], [], [], [], [], [], [], [], []
+    lay_m, lay_t, col_p, col_s, col_layer, g_rows, e_rows, e_cols, e_delta = [], [], [], [], [], [], [], [], []
     row_off = col_off = 0
-    for f in fqns:
+    for li, f in enumerate(fqns):
         d = deltas[f]
         g_t, s_t, tok = sal.traj_factors(f)
         s_t = s_t[:, :d.shape[1]]
@@ -189,7 +191,7 @@ def bootstrap_stability(sal, fqns: list[str], deltas: dict[str, torch.Tensor], b
         lay_t.append(tok)
         col_p.append(p)
         col_s.append(s_t)
-        col_t.append(tok[:, None].expand(n, d.shape[1]))
+        col_layer.append(torch.full((d.shape[1],), li, dtype=torch.long))   # token counts: per layer, not column
         g_rows.append(g_t)
         if frac < 1.0:
             flat = torch.randperm(d.numel(), generator=gen)[:max(1, math.ceil(frac * d.numel()))].sort().values
@@ -201,7 +203,8 @@ def bootstrap_stability(sal, fqns: list[str], deltas: dict[str, torch.Tensor], b
         row_off += d.shape[0]
         col_off += d.shape[1]
     lay_m, lay_t = torch.stack(lay_m), torch.stack(lay_t)             # [L, n, n], [L, n]
-    col_p, col_s, col_t, g_rows = (torch.cat(x, dim=1) for x in (col_p, col_s, col_t, g_rows))
+    col_p, col_s, g_rows = (torch.cat(x, dim=1) for x in (col_p, col_s, g_rows))
+    col_layer = torch.cat(col_layer)
     e_rows, e_cols, e_delta = torch.cat(e_rows), torch.cat(e_cols), torch.cat(e_delta).float()  # fp32: ranking only
     n_sampled, n_cols = e_delta.numel(), col_off
     k_elem, k_col = math.floor(budget * n_sampled), math.floor(budget * n_cols)
@@ -214,8 +217,9 @@ def bootstrap_stability(sal, fqns: list[str], deltas: dict[str, torch.Tensor], b
 
     def selections(c):
         a = c / n
-        lay = torch.einsum("t,ltu,u->l", a, lay_m, c) / (lay_t @ c)
-        sig = (c @ col_s) / (c @ col_t)
+        tok_c = lay_t @ c                                             # [L]: integer sums, exact in float64
+        lay = torch.einsum("t,ltu,u->l", a, lay_m, c) / tok_c
+        sig = (c @ col_s) / tok_c[col_layer]
         col = 0.5 * (a @ col_p) * sig
         elem = (0.5 * (a @ g_rows)).float()[e_rows] * sig.float()[e_cols] * e_delta
         return {"layer": select(lay, costs, capacity)[0], "column": topk_mask(col, k_col),

@@ -85,6 +85,7 @@ GPTQ_FORMATS = ("nvfp4", "fp8_e4m3", "int4_g128", "int8")
 GROUP = {"nvfp4": nvfp4.BLOCK, "int4_g128": INT_GROUP}   # grids with dynamic per-group scales
 ORDERS = ("act", "natural", "column")
 PRECISIONS = ("auto", "float64", "float32")
+CANCELLATION = 0.05   # GPTQ's loss from its own errors when it is above this share of ||Err||^2 (else one more matmul)
 NOT_QUANTIZED = ("fp32", "bf16")
 
 
@@ -198,7 +199,7 @@ def gptq_quantize(w: torch.Tensor, h: torch.Tensor, fmt: str, damp: float = 0.01
     while True:                                     # bounded: d grows 10x per retry up to max_damp
         hp.diagonal().copy_(base + d * mean_diag)
         try:
-            deq, lowered = _run(w, hp, fmt, block, perm, pd, name, cl, dt)
+            deq, lowered, err_sq = _run(w, hp, fmt, block, perm, pd, name, cl, dt)
             break
         except _Retry as exc:
             reason = str(exc)
@@ -208,14 +209,25 @@ def gptq_quantize(w: torch.Tensor, h: torch.Tensor, fmt: str, damp: float = 0.01
         d, escalations = d * 10, escalations + 1
     proxy = None
     if losses:
+        # GPTQ's own loss comes free: with H_d = H + damping = U^-1 U^-T, E = Err U, so tr(E H_d E^T) = ||Err||^2
+        # (Err: the scaled errors of the column loop), and tr(E H E^T) = ||Err||^2 - the damping's share
+        e2 = torch.zeros(km, dtype=torch.float64, device=dev)          # ||E_j||^2 per column, in row chunks
+        rows = max(1, (1 << 22) // km)
+        for r0 in range(0, n, rows):
+            e2 += (deq[r0:r0 + rows].to(dt) - w[r0:r0 + rows].to(dt)).pow(2).sum(0)
+        own = err_sq - (d * mean_diag) * float(e2.sum()) - float(((1.0 - diag[dead].double()) * e2[dead]).sum())
         base[dead_p] = diag[pd][dead_p]             # the calibration Hessian itself: undamped, dead columns as given
         hp.diagonal().copy_(base)
         rtn = rtn_dequant(w.float(), fmt, name, clip=cl)
-        proxy = dict(zip(("rtn", "gptq", "weight"), _proxy_losses(hp, pd, w, (rtn, deq), dt)))
+        if own > CANCELLATION * err_sq:             # well above the damping: the identity is accurate
+            r, weight = _proxy_losses(hp, pd, w, (rtn,), dt)
+            proxy = {"rtn": r, "gptq": own, "weight": weight}
+        else:                                       # the damping dominates: the difference would cancel, so apply H
+            proxy = dict(zip(("rtn", "gptq", "weight"), _proxy_losses(hp, pd, w, (rtn, deq), dt)))
     return GPTQResult(lowered, deq, d, escalations, int(dead.sum()), dt, proxy)
 
 
-def _proxy_losses(hp, pd, w, quantized, dt, max_elements: int = 1 << 24) -> list[float]:
+def _proxy_losses(hp, pd, w, quantized, dt, max_elements: int = 1 << 22) -> list[float]:
     """tr(E H E^T) for E = q - w of each q in ``quantized``, then tr(W H W^T), with hp = H in the processing order
     pd: one pass of row chunks through one matmul each, so H is applied once for all of them."""
     n, k = w.shape
@@ -279,6 +291,7 @@ def _run(w, hp, fmt, block, perm, pd, name, clip, dt):
         data = torch.empty(km, n, dtype=torch.float8_e4m3fn, device=dev)
         bounds = [[i, min(i + block, km)] for i in range(0, km, block)]
     recip = hscale = gscale = None
+    err_sq = torch.zeros((), dtype=torch.float64, device=dev)
     for i1, i2 in bounds:
         W1 = W[i1:i2]                                       # a view: the block's rows, updated in place
         if not bool(torch.isfinite(W1).all()):
@@ -317,6 +330,7 @@ def _run(w, hp, fmt, block, perm, pd, name, clip, dt):
             err = (W1[i] - q.to(dt)) / U1[i, i]
             W1[i + 1:].addr_(U1[i, i + 1:], err, alpha=-1)     # rank-1 update of the block's later columns
             E1[i] = err
+        err_sq += E1.pow(2).sum(dtype=torch.float64)
         if fmt == "nvfp4":
             try:
                 codes[i1:i2] = e2m1.encode(G1, name=name)    # the grid values' codes (NaN/Inf: a FormatError)
@@ -343,7 +357,7 @@ def _run(w, hp, fmt, block, perm, pd, name, clip, dt):
         lowered = {"weight_int8": back(data), "weight_scale": scale[:, None]}
     else:
         lowered = {"weight_fp8": back(data), "weight_scale": scale[:, None].float()}
-    return Q, lowered
+    return Q, lowered, float(err_sq)
 
 
 def _main_columns(lp, perm, km: int) -> torch.Tensor | None:

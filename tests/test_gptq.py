@@ -258,3 +258,27 @@ def test_hessian_batches_give_identical_weights(state):
                                ref[f][k].view(torch.uint8) if ref[f][k].dtype == torch.float8_e4m3fn else ref[f][k])
                    for k in low), f
     assert not any(getattr(v, "hessian", None) for v in state.cache.values())
+
+
+@pytest.mark.parametrize("fmt", ["nvfp4", "int8"])
+def test_proxy_losses_gathered_columns_and_precisions(fmt):
+    """The evidence losses (GPTQ's own from its scaled errors, RTN's and the weight's from one pass over H) equal the
+    direct tr(E H E^T), also when the damping dominates a rank-1 Hessian (then H is applied instead); ``columns``
+    gathers a permuted main part out of a larger Hessian exactly like pre-slicing it; float32 stays within 1e-4."""
+    w, x, h = _problem(k=64)
+    v = torch.randn(64, dtype=torch.float64, generator=torch.Generator().manual_seed(3))
+    for hh in (h, torch.outer(v, v)):
+        r = gptq_quantize(w, hh, fmt, losses=True)
+        assert r.dtype == torch.float64
+        for key, e in (("gptq", r.dequant - w), ("rtn", rtn_dequant(w, fmt) - w), ("weight", w)):
+            assert r.proxy[key] == pytest.approx(proxy_loss(e.double(), hh), rel=1e-6, abs=1e-14), key
+        r32 = gptq_quantize(w, hh, fmt, losses=True, precision="float32")
+        assert r32.dtype == torch.float32
+        assert r32.proxy["gptq"] == pytest.approx(r.proxy["gptq"], rel=1e-4, abs=1e-12)
+    perm = torch.randperm(70, generator=torch.Generator().manual_seed(1))
+    big = torch.eye(70, dtype=torch.float64)
+    big[perm[:64][:, None], perm[:64][None, :]] = h
+    a, b = gptq_quantize(w, h, fmt), gptq_quantize(w, big, fmt, columns=perm[:64])
+    assert torch.equal(a.dequant, b.dequant)
+    with pytest.raises(PipelineError, match="precision='fp16'"):
+        gptq_quantize(w, h, fmt, precision="fp16")

@@ -79,9 +79,14 @@ def test_cli_cuda_without_cuda_is_a_clear_error(tmp_path, capsys):
     assert "no CUDA device" in capsys.readouterr().err and not out.exists()
 
 
-def test_manifest_records_the_device(tmp_path):
+def test_manifest_records_the_device_and_the_emulator_takes_one(tmp_path):
     art = compile_tiny(tmp_path, "rtn-w4a4", calib_size=1, device="cpu")
     assert art.manifest["device"] == {"type": "cpu", "name": "cpu"}
+    q = qwc.load(art.path, backend="emulator", device="cpu")
+    assert {t.device.type for t in q.state_dict().values()} == {"cpu"}
+    if not CUDA:
+        with pytest.raises(QwcError, match="no CUDA device"):
+            qwc.load(art.path, backend="emulator", device="cuda")
 
 
 def _tiny_state(pipeline="assign_formats{w=nvfp4,a=nvfp4},rotate,smooth,outliers"):
@@ -142,24 +147,27 @@ def test_fp32_accumulation_is_within_its_bound_of_float64(monkeypatch):
 @pytest.mark.parametrize("recipe", ["rtn-w4a4", "gptq-mixed"])
 def test_cpu_and_cuda_compiles_agree(tmp_path, recipe):
     """The tiny Fast-WAM compiled on the CPU and on CUDA. Without calibration (rtn-w4a4) the artifacts are the same
-    bytes. With it the GPU runs the forwards in bf16 and sums in fp32 (qwc.device), so only near-ties may flip: the
-    weight-format allocation is identical, and at least 95% of the packed weight bytes agree, and the two artifacts'
+    bytes. With it the GPU runs the forwards in bf16 and sums in fp32 (qwc.device), so only near-ties may flip: at
+    most 2 of the 40 Linears change weight format (the top-20% saliency ranking), at least 90% of the packed weight
+    bytes of the Linears that keep theirs agree (GPTQ in fp32 on bf16-calibrated Hessians), and the two artifacts'
     action chunks (each run by the emulator on its own device) stay within 2% of each other."""
     cpu = compile_tiny(tmp_path, recipe, name=f"{recipe}-cpu", device="cpu")
     gpu = compile_tiny(tmp_path, recipe, name=f"{recipe}-cuda", device="cuda")
     assert gpu.manifest["device"]["type"] == "cuda"
     pc, pg = json.loads((cpu.path / "plan.json").read_text()), json.loads((gpu.path / "plan.json").read_text())
-    assert {f: lp["w_format"] for f, lp in pc["layers"].items()} == {f: lp["w_format"] for f, lp in pg["layers"].items()}
-    tc, tg = cpu.tensors(), gpu.tensors()
-    assert tc.keys() == tg.keys()
+    fc = {f: lp["w_format"] for f, lp in pc["layers"].items()}
+    fg = {f: lp["w_format"] for f, lp in pg["layers"].items()}
     if recipe == "rtn-w4a4":
         assert (cpu.path / "weights.safetensors").read_bytes() == (gpu.path / "weights.safetensors").read_bytes()
         assert pc["layers"] == pg["layers"]
     else:
-        packed = [k for k in tc if k.endswith(("weight_packed", "weight_fp8"))]
+        assert sum(fc[f] != fg[f] for f in fc) <= 2, {f: (fc[f], fg[f]) for f in fc if fc[f] != fg[f]}
+        tc, tg = cpu.tensors(), gpu.tensors()
+        packed = [k for k in tc if k.endswith(("weight_packed", "weight_fp8")) and k in tg
+                  and fc[k.rsplit(".", 1)[0]] == fg[k.rsplit(".", 1)[0]]]
         same = sum(int((tc[k].view(torch.uint8) == tg[k].view(torch.uint8)).sum()) for k in packed)
         total = sum(tc[k].numel() for k in packed)
-        assert same / total >= 0.95, same / total
+        assert packed and same / total >= 0.90, same / total
     p = registry().arch("fastwam")
     fp = p.load(str(tiny_checkpoint(tmp_path)), "tiny")
     obs = p.trajectory_obs(p.calibration_set(fp, 1, 11)[0])

@@ -171,7 +171,7 @@ def gptq_quantize(w: torch.Tensor, h: torch.Tensor, fmt: str, damp: float = 0.01
     elif h.shape != (km, km):
         raise PipelineError(f"gptq: {name}: Hessian {tuple(h.shape)} does not match the main weight {tuple(w.shape)}")
     w = w.to(dev)
-    if not (bool(torch.isfinite(w).all()) and bool(torch.isfinite(h).all())):
+    if not bool(torch.isfinite(w).all()):
         raise PipelineError(f"gptq: {name}: non-finite weight or Hessian")
     diag = (h.diagonal() if columns is None else h.diagonal()[columns]).to(dt)   # == diag of (h + h^T) / 2
     dead = diag <= 0
@@ -188,6 +188,8 @@ def gptq_quantize(w: torch.Tensor, h: torch.Tensor, fmt: str, damp: float = 0.01
     g = pd if columns is None else columns[pd]
     hp = h[g[:, None], g[None, :]].to(dt)          # the one K x K work copy, in processing order
     del g
+    if not bool(torch.isfinite(hp).all()):
+        raise PipelineError(f"gptq: {name}: non-finite weight or Hessian")
     _symmetrize_(hp)
     dead_p = dead[pd]
     hp[dead_p, :] = 0

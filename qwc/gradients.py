@@ -238,11 +238,13 @@ def _backward(stats: GradStats, losses, zero, cur_g, i: int, tid: int, dtype) ->
         (reached,) = torch.autograd.grad(losses[name], [zero], retain_graph=not last, allow_unused=True)
         if reached is None and last:
             raise CalibrationError("no candidate Linear output joined the autograd graph of the co-training loss")
+        finite = torch.stack([torch.isfinite(cur_g[f]).all() for f in stats.fqns]).tolist()   # one device sync
+        if not all(finite):
+            f = stats.fqns[finite.index(False)]
+            what = "joint (total)" if name == "total" else name
+            raise CalibrationError(f"NaN or Inf in the {what} output gradient of Linear {f} on calibration "
+                                   f"trajectory {tid}")
         for f in stats.fqns:
-            if not torch.isfinite(cur_g[f]).all():
-                what = "joint (total)" if name == "total" else name
-                raise CalibrationError(f"NaN or Inf in the {what} output gradient of Linear {f} on calibration "
-                                       f"trajectory {tid}")
             t[stat][f][i] = cur_g[f].to("cpu", dtype)
     for f in stats.fqns:    # joint = lv^2 gv2 + la^2 ga2 + 2 lv la gva, per channel (lv la = 0: no cross term)
         if lv * la:

@@ -25,6 +25,17 @@ class ModeSpec:
 
 
 @dataclass(frozen=True)
+class StepCall:
+    """One network call of a control step with fixed inputs (what ``qwc bench`` times): ``method`` of the model,
+    run with ``args`` inside ``step_context(mode, stream, step)``."""
+    mode: str
+    stream: str
+    step: int
+    method: str
+    args: tuple
+
+
+@dataclass(frozen=True)
 class LinearSpec:
     """A candidate Linear: a quantization target with the contexts it runs in."""
     fqn: str
@@ -65,7 +76,16 @@ COUPLINGS = ("same_linear", "shared_value_pathway", "same_role_across_depth", "s
 
 def validate_groups(groups: list[GroupDecl], linears: dict[str, LinearSpec],
                     value_pathways: dict[str, str]) -> None:
-    """Strict admissibility check of group declarations (paper eq. shared-coordinate).
+    """Strict admissibility check of group declarations (paper eq. shared-coordinate): raises the first violation of
+    ``group_violations`` as an AdmissibilityError."""
+    for _, message in group_violations(groups, linears, value_pathways):
+        raise AdmissibilityError(message)
+
+
+def group_violations(groups: list[GroupDecl], linears: dict[str, LinearSpec],
+                     value_pathways: dict[str, str]):
+    """Every admissibility violation of the group declarations, as (hook, message) pairs; hook is "groups", or
+    "value_pathways" where the plugin declares no coordinate system for a member of a shared_value_pathway group.
 
     ``value_pathways`` maps an fqn to the name of the coordinate system its input lives in, as declared by the plugin
     (e.g. the attention-output space of block 3). Members must agree on input dim and, for cross-Linear groups, on the
@@ -74,47 +94,61 @@ def validate_groups(groups: list[GroupDecl], linears: dict[str, LinearSpec],
     owner: dict[tuple[str, str], str] = {}
     for g in groups:
         if g.coupling not in COUPLINGS:
-            raise AdmissibilityError(f"group {g.id!r}: unknown coupling {g.coupling!r} (known: {', '.join(COUPLINGS)})")
+            yield "groups", f"group {g.id!r}: unknown coupling {g.coupling!r} (known: {', '.join(COUPLINGS)})"
+            continue
         if not g.members:
-            raise AdmissibilityError(f"group {g.id!r} has no members")
+            yield "groups", f"group {g.id!r} has no members"
+            continue
+        unknown = False
         for fqn, mode in g.members:
             if fqn not in linears:
-                raise AdmissibilityError(f"group {g.id!r}: member {fqn!r} is not a candidate Linear")
+                yield "groups", f"group {g.id!r}: member {fqn!r} is not a candidate Linear"
+                unknown = True
+                continue
             if mode not in linears[fqn].modes:
-                raise AdmissibilityError(f"group {g.id!r}: {fqn!r} does not run in mode {mode!r} "
-                                         f"(it runs in {', '.join(linears[fqn].modes)})")
+                yield "groups", (f"group {g.id!r}: {fqn!r} does not run in mode {mode!r} "
+                                 f"(it runs in {', '.join(linears[fqn].modes)})")
             if (fqn, mode) in owner:
-                raise AdmissibilityError(f"context ({fqn}, {mode}) is in two groups: {owner[(fqn, mode)]!r} and {g.id!r}")
+                yield "groups", f"context ({fqn}, {mode}) is in two groups: {owner[(fqn, mode)]!r} and {g.id!r}"
             owner[(fqn, mode)] = g.id
+        if unknown:
+            continue
         dims = {linears[f].in_features for f in g.fqns}
         if len(dims) != 1:
             detail = ", ".join(f"{f} (in {linears[f].in_features})" for f in g.fqns)
-            raise AdmissibilityError(f"group {g.id!r} mixes input dims: {detail}")
+            yield "groups", f"group {g.id!r} mixes input dims: {detail}"
         if g.coupling == "same_linear" and len(g.fqns) != 1:
-            raise AdmissibilityError(f"group {g.id!r} is declared same_linear but has members {list(g.fqns)}")
+            yield "groups", f"group {g.id!r} is declared same_linear but has members {list(g.fqns)}"
         if g.coupling == "single" and len(g.members) != 1:
-            raise AdmissibilityError(f"group {g.id!r} is declared single but has {len(g.members)} members")
+            yield "groups", f"group {g.id!r} is declared single but has {len(g.members)} members"
         if g.coupling == "same_role_across_depth":
             roles = {(linears[f].stream, linears[f].role) for f in g.fqns}
             if len(roles) != 1 or not g.exchangeable_depth:
-                raise AdmissibilityError(f"group {g.id!r} pools across depth over roles {sorted(roles)}; it needs one "
-                                         f"role of one stream and the explicit exchangeable_depth option")
+                yield "groups", (f"group {g.id!r} pools across depth over roles {sorted(roles)}; it needs one "
+                                 f"role of one stream and the explicit exchangeable_depth option")
         if g.coupling == "shared_value_pathway":
             spaces = {f: value_pathways.get(f) for f in g.fqns}
+            undeclared = [f for f, sp in spaces.items() if sp is None]
             by_depth: dict = {}
             for f, sp in spaces.items():  # with exchangeable_depth each depth's members must share one basis
                 by_depth.setdefault(linears[f].depth if g.exchangeable_depth else None, set()).add(sp)
-            if None in spaces.values() or any(len(v) != 1 for v in by_depth.values()):
+            if undeclared and not value_pathways:
+                yield "value_pathways", (f"returns no input coordinate system, but {', '.join(undeclared)} "
+                                         f"{'are members' if len(undeclared) > 1 else 'is a member'} of the "
+                                         f"shared_value_pathway group {g.id!r}: implement value_pathways() (fqn -> "
+                                         f"the coordinate system its input lives in)")
+            elif undeclared or any(len(v) != 1 for v in by_depth.values()):
                 detail = ", ".join(f"{f} -> {s}" for f, s in spaces.items())
-                raise AdmissibilityError(f"group {g.id!r}: members do not read one declared coordinate system "
-                                         f"({detail}); a non-coordinate-preserving op separates them")
+                yield "groups", (f"group {g.id!r}: members do not read one declared coordinate system "
+                                 f"({detail}); a non-coordinate-preserving op separates them"
+                                 + (" (or value_pathways() misses them)" if undeclared else ""))
         depths = {linears[f].depth for f in g.fqns}
         if len(depths) > 1 and not g.exchangeable_depth:
-            raise AdmissibilityError(f"group {g.id!r} pools across depths {sorted(map(str, depths))} without the "
-                                     f"explicit exchangeable_depth option: members {list(g.fqns)}")
+            yield "groups", (f"group {g.id!r} pools across depths {sorted(map(str, depths))} without the "
+                             f"explicit exchangeable_depth option: members {list(g.fqns)}")
     missing = [(f, m) for f, spec in linears.items() for m in spec.modes if (f, m) not in owner]
     if missing:
-        raise AdmissibilityError(f"{len(missing)} contexts belong to no group, e.g. {missing[:3]}")
+        yield "groups", f"{len(missing)} contexts belong to no group, e.g. {missing[:3]}"
 
 
 class ArchPlugin:
@@ -179,6 +213,18 @@ class ArchPlugin:
         return {}
 
     # --- behaviour ---------------------------------------------------------------------------------------------
+    def control_step_calls(self, model: nn.Module, batch: int = 1, seed: int = 0) -> list[StepCall]:
+        """The network calls of one control step at deployment (one policy call), in order, with fixed inputs on the
+        model's device (what ``qwc bench`` times). The sampler's host logic and its elementwise updates between calls
+        are not part of them. Default: ``modes()`` in order, ``calls_per_policy_step`` calls of each at steps 0 .. n-1
+        of its stream, all on one ``example_inputs(model, mode, batch, seed)``; override where the step indices or the
+        batch differ (e.g. classifier-free guidance doubles the batch)."""
+        out = []
+        for m in self.modes(model):
+            args = self.example_inputs(model, m.name, batch=batch, seed=seed)
+            out += [StepCall(m.name, m.stream, i, m.method, args) for i in range(m.calls_per_policy_step)]
+        return out
+
     def policy(self, model: nn.Module, obs: dict, seed: int = 42) -> torch.Tensor:
         """One policy call: the full sampler, every network call inside a step context. Returns an action chunk."""
         raise NotImplementedError
@@ -193,6 +239,11 @@ class ArchPlugin:
         """n calibration trajectories: observations that ``policy`` consumes (and ``loss`` batches, for saliency)."""
         raise NotImplementedError
 
+    def trajectory_obs(self, traj: dict) -> dict:
+        """The ``obs`` that ``policy`` takes for one calibration trajectory (the calibrator and the schedule pass run
+        ``policy(model, trajectory_obs(traj))``)."""
+        raise NotImplementedError
+
     def snapshot(self, state: Any) -> Any:
         """An immutable deep copy of rollout state (caches, RNG), so replayed branches never mutate it."""
         import copy
@@ -201,6 +252,16 @@ class ArchPlugin:
     def restore(self, snap: Any) -> Any:
         import copy
         return copy.deepcopy(snap)
+
+
+def model_placement(model: nn.Module) -> tuple[torch.device, torch.dtype]:
+    """(device, floating dtype) of a model's parameters (buffers where it has none): where its inputs must live."""
+    device, dtype = None, None
+    for t in list(model.parameters()) + list(model.buffers()):
+        device = device or t.device
+        if t.is_floating_point():
+            return device, t.dtype
+    return device or torch.device("cpu"), dtype or torch.float32
 
 
 def mode_method(model: nn.Module, mode: ModeSpec) -> Callable:

@@ -61,12 +61,9 @@ def forward_precision(device: torch.device | str):
 
 
 def model_device(model: torch.nn.Module) -> torch.device:
-    """The device of a model's first parameter (or buffer); the CPU for one with neither."""
-    for t in model.parameters():
-        return t.device
-    for t in model.buffers():
-        return t.device
-    return torch.device("cpu")
+    """The device a model's inputs must live on (qwc.arch.model_placement's)."""
+    from .arch import model_placement
+    return model_placement(model)[0]
 
 
 def to_device(batch, device: torch.device | str):

@@ -1,7 +1,8 @@
 """Artifact directories: written to a temporary sibling and renamed into place; verified file by file on load.
 
-Layout: manifest.json (format, schema_version, qwc version, arch/config, recipe and pipeline, backend, compile device, sha256 of the
-checkpoint, of the calibration set and of every file), plan.json, weights.safetensors, graphs/<mode>.txt.
+Layout: manifest.json (format, schema_version, qwc version, arch/config, recipe and pipeline, backend, compile
+device, sha256 of the checkpoint, of the calibration set and of every file), plan.json, weights.safetensors,
+graphs/<mode>.txt.
 """
 from __future__ import annotations
 

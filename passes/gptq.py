@@ -47,8 +47,8 @@ one matmul carries the batch's errors to every column after it. The weight is he
 column is a contiguous row). Damping adds damp * mean(diag H) * I; columns the calibration never excited (H_jj = 0)
 get H_jj = 1 (they are then rounded to nearest, untouched by the updates). Ill-conditioned Hessians: when the
 Cholesky factorisation of H or of H^-1 fails, or the result is not finite, damp is multiplied by 10 and the layer
-redone, up to ``max_damp`` (at most log10(max_damp / damp) + 1 tries); beyond that the pass raises a PipelineError
-naming the layer. NaN weights are never produced.
+redone, up to ``max_damp``; beyond that the pass raises a PipelineError naming the layer. damp and max_damp must be
+finite, and max_damp / damp <= 1e12 (MAX_ESCALATIONS = 12 retries at most). NaN weights are never produced.
 
 ``precision``: the dtype of the Hessian copy, the Cholesky factors and the updated weights. ``auto`` (default) is
 float64 on the CPU, which keeps every CPU result bit-identical to the per-column implementation this replaced, and
@@ -87,6 +87,7 @@ ORDERS = ("act", "natural", "column")
 PRECISIONS = ("auto", "float64", "float32")
 CANCELLATION = 0.05   # GPTQ's loss from its own errors when it is above this share of ||Err||^2 (else one more matmul)
 NOT_QUANTIZED = ("fp32", "bf16")
+MAX_ESCALATIONS = 12      # tenfold damping retries per layer at most (max_damp / damp <= 1e12)
 
 
 class _Retry(Exception):
@@ -196,19 +197,22 @@ def gptq_quantize(w: torch.Tensor, h: torch.Tensor, fmt: str, damp: float = 0.01
     hp[:, dead_p] = 0
     hp.diagonal()[dead_p] = 1.0
     base = hp.diagonal().clone()
-    d, escalations = damp, 0
+    d = damp
     cl = clip if fmt == "int4_g128" else 1.0
-    while True:                                     # bounded: d grows 10x per retry up to max_damp
+    for escalations in range(MAX_ESCALATIONS + 1):   # bounded: damp grows tenfold per retry, never past max_damp
         hp.diagonal().copy_(base + d * mean_diag)
         try:
             deq, lowered, err_sq = _run(w, hp, fmt, block, perm, pd, name, cl, dt)
             break
         except _Retry as exc:
             reason = str(exc)
-        if d * 10 > max_damp * (1 + 1e-9):
+        if d * 10 > max_damp * (1 + 1e-9) or not math.isfinite(d * 10):
             raise PipelineError(f"gptq: {name}: the Hessian stays ill-conditioned up to damp={d:g} (max_damp="
                                 f"{max_damp:g}): {reason}; raise max_damp or check the calibration inputs")
-        d, escalations = d * 10, escalations + 1
+        d *= 10
+    else:
+        raise PipelineError(f"gptq: {name}: the Hessian stays ill-conditioned after {MAX_ESCALATIONS} damping "
+                            f"escalations (damp={d:g}): {reason}; check the calibration inputs")
     proxy = None
     if losses:
         # GPTQ's own loss comes free: with H_d = H + damping = U^-1 U^-T, E = Err U, so tr(E H_d E^T) = ||Err||^2
@@ -405,8 +409,13 @@ class GPTQ(Pass):
             raise PipelineError(f"gptq: clip={self.clip} must be in (0, 1] (the int4_g128 scale's absmax ratio)")
         if self.hessian_batch < 0:
             raise PipelineError(f"gptq: hessian_batch={self.hessian_batch} must be >= 0 (0: all layers at once)")
-        if not self.damp > 0 or not self.max_damp >= self.damp:
-            raise PipelineError(f"gptq: need 0 < damp <= max_damp, got damp={self.damp}, max_damp={self.max_damp}")
+        if not (math.isfinite(self.damp) and math.isfinite(self.max_damp)) or not self.damp > 0 \
+                or not self.max_damp >= self.damp:
+            raise PipelineError(f"gptq: need finite 0 < damp <= max_damp, got damp={self.damp}, "
+                                f"max_damp={self.max_damp}")
+        if self.max_damp > self.damp * 10 ** MAX_ESCALATIONS:
+            raise PipelineError(f"gptq: max_damp={self.max_damp:g} is more than {MAX_ESCALATIONS} tenfold escalations "
+                                f"above damp={self.damp:g}; the retries are bounded at {MAX_ESCALATIONS}")
         if self.block < 16 or self.block % 16:
             raise PipelineError(f"gptq: block={self.block} must be a positive multiple of 16 (whole NVFP4 scale "
                                 f"blocks per lazy batch)")

@@ -9,7 +9,9 @@ from pathlib import Path
 from .builder import MIN_OPSET, NVFP4_OPSET, _qwc_version
 from .converter import _param_storage_names, convert_graph_module
 from .errors import ExportError, _onnx
-from .manifest import MANIFEST_FORMAT, MANIFEST_NAME, MANIFEST_VERSION, WEIGHTS_FILE, _remove_previous_export
+from ..artifact import claimed_output, manifest_digest, sha256_file
+from ..outdir import ONNX_EXPORT, staging
+from .manifest import MANIFEST_FORMAT, MANIFEST_NAME, MANIFEST_VERSION, WEIGHTS_FILE
 from .quant import EXPORT_A_FORMATS, EXPORT_W_FORMATS
 
 EXTERNAL_THRESHOLD = int(1.8 * 2 ** 30)   # total initializer bytes above which weights go to external data
@@ -47,6 +49,9 @@ def _check_plan(plan, opset: int, modes: set | None) -> None:
             from .. import hadamard as had
             if not had.is_supported(lp.in_features):
                 raise ExportError(f"{who}: no Hadamard construction of size {lp.in_features}")
+
+
+MAX_UNROLLED_STEPS = 10_000   # steps of one stream the step -> graph map may list (a sampler runs tens)
 
 
 def _variants(plan, mode, fqns: list[str], steps: int) -> list[tuple[list[int], dict]]:
@@ -121,9 +126,7 @@ def export_onnx(artifact_dir, mode: str | None = None, opset: int = 23, out=None
     the .onnx files. Raises ExportError naming the layer or node that cannot be expressed."""
     onnx = _onnx()
     from ..artifact import Artifact, read_artifact
-    from ..graph import linear_calls, trace_mode
     from ..provenance import arch_for_artifact
-    from ..runtime import step_context
     from qwc.backends.emulator.backend import build_fp_shell, quantize_model
 
     art = artifact_dir if isinstance(artifact_dir, Artifact) else read_artifact(artifact_dir)
@@ -133,21 +136,35 @@ def export_onnx(artifact_dir, mode: str | None = None, opset: int = 23, out=None
                           f"{onnx.defs.onnx_opset_version()}, the installed onnx's newest)")
     if not isinstance(batch, int) or batch < 1:
         raise ExportError(f"batch must be a positive int, got {batch!r}")
-    plugin = arch_for_artifact(art.manifest)   # unknown or changed since the compile: named
-    tensors = art.tensors()
-    model = quantize_model(build_fp_shell(plan, tensors), plan, tensors).eval()
-    all_modes = plugin.modes(model)
-    names = [m.name for m in all_modes]
-    if mode is not None and mode not in names:
-        raise ExportError(f"artifact {art.path} ({plan.arch}) has no mode {mode!r} (modes: {', '.join(names)})")
-    modes = [m for m in all_modes if mode is None or m.name == mode]
-    _check_plan(plan, opset, {m.name for m in modes})
     out = Path(out) if out is not None else art.path.parent / f"{art.path.name}-onnx"
     if out.resolve() == art.path.resolve() or art.path.resolve() in out.resolve().parents:
         raise ExportError(f"output directory {out} is inside the artifact {art.path} (its files are hash-checked); "
                           f"choose another --out")
-    if out.exists() and not out.is_dir():
-        raise ExportError(f"output path {out} exists and is not a directory")
+    # validated, locked and recovered before any work; an existing --out is replaced only when it is a qwc export
+    # whose manifest lists (with sha256) every file in it, or an empty directory
+    with claimed_output(out, False, [art.path], kind=ONNX_EXPORT, replace_without_force=True):
+        plugin = arch_for_artifact(art.manifest)   # unknown or changed since the compile: named
+        tensors = art.tensors()
+        model = quantize_model(build_fp_shell(plan, tensors), plan, tensors).eval()
+        all_modes = plugin.modes(model)
+        names = [m.name for m in all_modes]
+        if mode is not None and mode not in names:
+            raise ExportError(f"artifact {art.path} ({plan.arch}) has no mode {mode!r} (modes: {', '.join(names)})")
+        modes = [m for m in all_modes if mode is None or m.name == mode]
+        _check_plan(plan, opset, {m.name for m in modes})
+        streams = plugin.streams(model)
+        for m in modes:      # the step -> graph map is unrolled per step: bounded, checked before anything is written
+            steps = plan.schedules[m.stream].steps if m.stream in plan.schedules else int(streams.get(m.stream, 1))
+            if not 1 <= steps <= MAX_UNROLLED_STEPS:
+                raise ExportError(f"mode {m.name!r}: stream {m.stream!r} has {steps} steps; the exporter maps at "
+                                  f"most {MAX_UNROLLED_STEPS} steps to graphs")
+        return _export_into(out, art, plan, plugin, model, modes, opset, batch, tensors, external_data)
+
+
+def _export_into(out: Path, art, plan, plugin, model, modes, opset, batch, tensors, external_data) -> list[Path]:
+    onnx = _onnx()
+    from ..graph import linear_calls, trace_mode
+    from ..runtime import step_context
     streams = plugin.streams(model)
     param_names = _param_storage_names(model)
     built: list = []       # (file, model proto)
@@ -188,23 +205,22 @@ def export_onnx(artifact_dir, mode: str | None = None, opset: int = 23, out=None
                 entry["baked_arguments"] = conv.baked
             built.append((fname, proto))
         manifest_modes[m.name] = entry
-    out.mkdir(parents=True, exist_ok=True)   # only now that every graph converted: a failed export leaves nothing
-    _remove_previous_export(out)
-    ext = _externalize([p for _, p in built], out, external_data)
-    paths = []
-    for fname, proto in built:
-        path = out / fname
-        onnx.save_model(proto, str(path))
-        paths.append(path)
-    if not ext and (out / WEIGHTS_FILE).exists():
-        (out / WEIGHTS_FILE).unlink()
-    manifest = {
-        "format": MANIFEST_FORMAT, "version": MANIFEST_VERSION, "qwc_version": _qwc_version(),
-        "artifact": str(art.path), "artifact_files_sha256": art.manifest.get("files", {}),
-        "arch": plan.arch, "config": plan.config, "recipe": plan.recipe, "opset": opset, "batch": batch,
-        "external_data": WEIGHTS_FILE if ext else None, "modes": manifest_modes,
-        "schedule": [{"mode": mn, "stream": e["stream"], "step": int(t), "graph": g}
-                     for mn, e in manifest_modes.items() for t, g in sorted(e["schedule"].items(),
-                                                                           key=lambda kv: int(kv[0]))]}
-    (out / MANIFEST_NAME).write_text(json.dumps(manifest, indent=1, sort_keys=True) + "\n")
-    return paths
+    with staging(out, ONNX_EXPORT, ExportError) as (tmp, written):
+        written.add(WEIGHTS_FILE)
+        ext = _externalize([p for _, p in built], tmp, external_data)
+        for fname, proto in built:
+            written.add(fname)
+            onnx.save_model(proto, str(tmp / fname))
+        files = {f: sha256_file(tmp / f) for f in sorted(written) if (tmp / f).is_file()}
+        manifest = {
+            "format": MANIFEST_FORMAT, "version": MANIFEST_VERSION, "qwc_version": _qwc_version(),
+            "artifact": str(art.path), "artifact_files_sha256": art.manifest.get("files", {}),
+            "arch": plan.arch, "config": plan.config, "recipe": plan.recipe, "opset": opset, "batch": batch,
+            "external_data": WEIGHTS_FILE if ext else None, "modes": manifest_modes, "files": files,
+            "schedule": [{"mode": mn, "stream": e["stream"], "step": int(t), "graph": g}
+                         for mn, e in manifest_modes.items() for t, g in sorted(e["schedule"].items(),
+                                                                               key=lambda kv: int(kv[0]))]}
+        manifest["manifest_sha256"] = manifest_digest(manifest)   # what a later export verifies before replacing
+        written.add(MANIFEST_NAME)
+        (tmp / MANIFEST_NAME).write_text(json.dumps(manifest, indent=1, sort_keys=True) + "\n")
+    return [out / fname for fname, _ in built]

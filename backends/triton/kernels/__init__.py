@@ -27,6 +27,22 @@ from .gemm_nvfp4 import _qgemm_kernel  # noqa: E402
 from .native_blackwell import _nvfp4_dot_scaled_kernel, native_supported  # noqa: E402
 
 W_CODES = {"nvfp4": 0, "fp8_e4m3": 1, "bf16": 2}
+
+
+def aligned_rows(t: torch.Tensor, align: int = 16) -> torch.Tensor:
+    """t [R, C] as a view of an [R, ceil(C / align) * align] allocation whose rows start at 16-byte boundaries (t itself
+    if they already do). The GEMMs read NVFP4 block scales per row: with a row stride such as 190 bytes (K = 3040) each
+    thread's scale load is 1-2 bytes wide, too narrow for an async copy, and it stalls every K iteration; aligned rows
+    make it a 4-16-byte load that the pipeliner prefetches like the codes. The values are unchanged."""
+    R, C = t.shape
+    if t.stride(1) == 1 and (t.stride(0) * t.element_size()) % align == 0:
+        return t
+    per = align // t.element_size()
+    buf = torch.zeros(R, -(-C // per) * per, dtype=t.dtype, device=t.device)
+    buf[:, :C] = t
+    return buf[:, :C]
+
+
 OUT_KINDS = {torch.float32: 0, torch.bfloat16: 1, torch.float16: 2}
 COUNTERS = 1 << 16
 
@@ -56,8 +72,9 @@ class QWeight:
         return 0 if self.outlier is None else self.outlier.shape[1]
 
     def nbytes(self) -> int:
-        return sum(t.numel() * t.element_size() for t in (self.data, self.scales, self.colscale, self.outlier,
-                                                            self.bias) if t is not None)
+        """Device bytes held, row padding of the aligned scales included."""
+        return sum(t.untyped_storage().nbytes() for t in (self.data, self.scales, self.colscale, self.outlier,
+                                                           self.bias) if t is not None)
 
     @staticmethod
     def from_artifact(fmt: str, parts: dict, km: int, device) -> "QWeight":
@@ -70,7 +87,7 @@ class QWeight:
         bias = None if bias is None else bias.to(dev, torch.float32).contiguous()
         if fmt == "nvfp4":
             packed = parts["weight_packed"].to(dev).contiguous()
-            scales = parts["weight_scale"].to(dev).contiguous().view(torch.uint8)
+            scales = aligned_rows(parts["weight_scale"].to(dev).contiguous().view(torch.uint8))
             N, KP = packed.shape[0], packed.shape[1] * 2
             gs = parts["weight_global_scale"].to(dev, torch.float32).reshape(())
             return QWeight("nvfp4", N, km, KP, packed, scales, gs.expand(N).contiguous(), outl, bias)
@@ -143,27 +160,61 @@ def _fp8_mma_ok(device) -> bool:
     return torch.cuda.get_device_capability(device) >= (8, 9)
 
 
+def auto_split(N: int, T: int, KQ: int, BN: int, BT: int, BK: int, sms: int = 132) -> int:
+    """Split-K factor: the largest s such that the grid (N/BN x T/BT x s) still fits in ONE wave of the GPU's SMs and
+    every split keeps at least 2 K-iterations (the pipeline needs them). Split-K is what lets a small-token GEMM use
+    every SM's share of the memory bandwidth; more programs than SMs would start a second, mostly idle wave."""
+    tiles = triton.cdiv(N, BN) * triton.cdiv(T, BT)
+    iters = triton.cdiv(KQ, BK)
+    best = 1
+    for s in range(1, 17):
+        if tiles * s > sms or iters < 2 * s:
+            break
+        best = s
+    return best
+
+
+def device_sms(device) -> int:
+    if device is not None and torch.device(device).type == "cuda":
+        d = torch.device(device)
+        return _sm_count(d.index if d.index is not None else torch.cuda.current_device())
+    return 132
+
+
 def default_config(T: int, N: int, KQ: int, w_fmt: str, a_fmt: str, device=None) -> GemmConfig:
-    """Tile heuristic (tuned on H100 by benchmarks/bench_blocks.py; see docs/benchmarks.md)."""
+    """Tile heuristic: benchmarks/bench_blocks.py's tuner winners on an H100 (docs/kernel-notes.md, run 1), except
+    where a winner spills in the current kernel (compile-only register counts, same notes).
+
+    Up to 128 tokens: weight rows are the MMA M dimension ("swap AB": the decoded weight stays in registers as the
+    wgmma A operand) in 64-row tiles, all tokens one MMA N tile; NVFP4 activations as the pre-decoded fp16 grid, which
+    the pipeliner copies straight into shared memory (the wgmma B operand, no decode per N tile); split-K fills one
+    wave. Up to 64 tokens a 256-deep K step with 4 warps; 65-128 tokens a 128-deep one with 8 warps (run 1's 4-warp
+    256-deep winner spills at 255 registers now; not yet timed on a GPU); wide outputs there (N / 64 tiles already past
+    the SM count, e.g. the FFN up-projection): 128 x 128 tiles with tokens as M. More than 128 tokens: swapped
+    64-token tiles, 128 weight rows. K steps keep every thread's block-scale load >= 4 bytes (BN * BK / 16 bytes over
+    the program's threads), the least an async copy moves, so that it is pipelined rather than awaited each step."""
     if INTERPRET:
         BT = min(64, max(16, triton.next_power_of_2(T)))   # the interpreter pays per program: few, large tiles
         return GemmConfig(BN=64, BT=BT, BK=128, split_k=1, num_warps=4, num_stages=1)
-    BT = min(128, max(16, triton.next_power_of_2(T)))
-    fp8_native = w_fmt == "fp8_e4m3" and a_fmt == "fp8_e4m3"
-    if BT >= 64:   # tokens are the MMA M dimension; the decoded weight tile goes through shared memory
-        BN, BK, warps = (128, 128, 8) if (fp8_native or BT == 64) else (128, 64, 8)
-    else:          # few tokens: weight rows are the MMA M dimension ("swap AB"), tokens its N
-        BN, BK, warps = (128, 128, 4)
-    sms = _sm_count(device.index if device.index is not None else torch.cuda.current_device()) \
-        if (device is not None and device.type == "cuda") else 132
-    tiles = triton.cdiv(N, BN) * triton.cdiv(T, BT)
-    iters = triton.cdiv(KQ, BK)
-    split = 1
-    while tiles * split < sms and iters // (split * 2) >= 4:
-        split *= 2
+    sms = device_sms(device)
     native = w_fmt == a_fmt == "nvfp4" and device is not None and native_supported(device)
-    return GemmConfig(BN=BN, BT=BT, BK=BK, split_k=split, num_warps=warps, num_stages=3,
-                      use_grid=(a_fmt == "nvfp4" and BT >= 64 and not native))
+    fp8_native = w_fmt == "fp8_e4m3" and a_fmt == "fp8_e4m3"
+    if T <= 128:
+        BT = max(16, triton.next_power_of_2(T))
+        if fp8_native:
+            BN, BK, warps, stages, swap = 64, 128, 4, 4, True
+        elif BT > 64 and triton.cdiv(N, 64) >= sms:
+            BN, BK, warps, stages, swap = 128, 128, 8, 3, False
+        elif BT > 64:
+            BN, BK, warps, stages, swap = 64, 128, 8, 4, True
+        else:
+            BN, BK, warps, stages, swap = 64, 256, 4, 3, True
+    else:
+        BT = 64
+        BN, BK, warps, stages, swap = 128, 128, 4, 4, True
+    split = auto_split(N, T, KQ, BN, BT, BK, sms)
+    return GemmConfig(BN=BN, BT=BT, BK=BK, split_k=split, num_warps=warps, num_stages=stages,
+                      use_grid=(a_fmt == "nvfp4" and not native), swap=swap)
 
 
 def qgemm(act: QAct, w: QWeight, out_dtype=torch.float32, config: Optional[GemmConfig] = None,

@@ -1,7 +1,8 @@
 """Where a compile runs: the ``--device`` choice and the precisions that follow from it.
 
 * ``auto``: the first CUDA device when torch sees one, else the CPU; ``cuda`` (or ``cuda:N``) without CUDA is a
-  QwcError; ``cpu`` is today's path, unchanged bit for bit.
+  QwcError; ``cpu`` keeps the CPU's dtypes and results (calibration statistics, Hessians and GPTQ bit for bit; the
+  joint gradient statistic within 2e-6, tests/test_saliency.py).
 * The model's forwards (calibration, the co-training gradients) run in bf16 autocast on a GPU and in the model's own
   dtype on the CPU (the CPU results and goldens do not move).
 * Statistics and Hessians accumulate in fp32 on a GPU and in float64 on the CPU (``accumulation_dtype``); the test

@@ -7,6 +7,9 @@
   dtype on the CPU (the CPU results and goldens do not move).
 * Statistics and Hessians accumulate in fp32 on a GPU and in float64 on the CPU (``accumulation_dtype``); the test
   tests/test_device_consistency.py bounds the fp32 accumulation against float64.
+* The plan's tensors (transformed weights, masks, lowered tensors) stay on the CPU; GPTQ runs where the Hessians are.
+* CPU vs GPU: a recipe without calibration gives the same bytes; a calibrated one may flip decisions at near ties
+  (bf16 forwards): test_cpu_and_cuda_compiles_agree (GPU only) states the tolerance.
 """
 from __future__ import annotations
 

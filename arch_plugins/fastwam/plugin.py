@@ -7,7 +7,7 @@ import torch
 
 from qwc import device as noise
 from qwc.arch import ArchPlugin, CalibField, GroupDecl, LinearSpec, ModeSpec, model_placement
-from qwc.checkpoint import load_into, verify_zip_crcs
+from qwc.checkpoint import assign_into, verify_zip_crcs
 from qwc.errors import CheckpointError
 from qwc.plugins import hookimpl
 from qwc.runtime import step_context
@@ -16,6 +16,8 @@ from .model import FastWAM, FastWAMConfig
 
 CONFIGS = {
     "full": FastWAMConfig(),
+    # the full widths with 4 blocks per expert: the full model's code paths and per-Linear sizes at 0.89B params
+    "mid": FastWAMConfig(num_layers=4),
     "tiny": FastWAMConfig(video_dim=128, action_hidden=64, num_heads=4, head_dim=32, num_layers=2, video_ffn=256,
                           action_ffn=128, text_dim=64, text_len=8, latent_channels=48, latent_frames=3, latent_h=16,
                           latent_w=16, action_size=2, proprio_dim=4, chunk=16),
@@ -55,11 +57,15 @@ class FastWAMPlugin(ArchPlugin):
         torch.save({"mot": model.mot.state_dict(), "proprio_encoder": model.proprio_encoder.state_dict(),
                     "step": 0, "torch_dtype": "float32", "qwc_config": getattr(model, "qwc_config", None)}, path)
 
-    def load(self, path, config=None):
+    def load(self, path, config=None, dtype=None):
+        """The ``.pt`` layout {"mot": ..., "proprio_encoder": ...}: CRCs verified (streaming), then memory-mapped
+        (``torch.load(mmap=True, weights_only=True)``), checked strictly and assigned into a model built on the meta
+        device: no weight is initialised or copied, the stored dtype is kept (the release is bf16) unless ``dtype``
+        asks for another."""
         where = f"Fast-WAM checkpoint {path}"
         verify_zip_crcs(path, where)
         try:
-            ckpt = torch.load(path, map_location="cpu", weights_only=True)
+            ckpt = torch.load(path, map_location="cpu", weights_only=True, mmap=True)
         except pickle.UnpicklingError as exc:
             raise CheckpointError(f"{where}: refused by weights_only loading (it needs arbitrary code to unpickle): "
                                   f"{(str(exc).splitlines() or [''])[0]}") from None
@@ -74,12 +80,26 @@ class FastWAMPlugin(ArchPlugin):
             raise CheckpointError(f"{where}: top-level keys missing {missing}, unexpected {extra}")
         config = config or ckpt.get("qwc_config") or self.default_config
         model = self.build(config, device="meta")
-        model = model.to_empty(device="cpu")
-        model.__init__(model.cfg)  # re-create the non-persistent buffers (rope tables, mask) on the CPU
+        assign_into(model.mot, ckpt["mot"], f"{where} ['mot'] (config {config!r})", dtype)
+        assign_into(model.proprio_encoder, ckpt["proprio_encoder"], f"{where} ['proprio_encoder'] (config {config!r})",
+                    dtype)
+        model.init_buffers("cpu")   # the non-persistent rope tables and mask, computed, not loaded
         model.qwc_config = config
-        load_into(model.mot, ckpt["mot"], f"{where} ['mot'] (config {config!r})")
-        load_into(model.proprio_encoder, ckpt["proprio_encoder"], f"{where} ['proprio_encoder'] (config {config!r})")
         return model.eval()
+
+    def activation_bytes(self, model, trajectory):
+        """The video K/V of every layer (kept from prefill through the action loop) plus the larger of one video
+        block's and one action block's transients (qwc.memory.block_transient_bytes), fp32, for the trajectory's
+        batch of observation points."""
+        from qwc.memory import block_transient_bytes
+        cfg = model.cfg
+        b, n0, ctx = int(trajectory["video"].shape[0]), cfg.tokens_per_frame, cfg.text_len + 1
+        kv = 4 * cfg.num_layers * 2 * b * n0 * cfg.attn_dim
+        context = 4 * b * ctx * (cfg.text_dim + cfg.video_dim + cfg.action_hidden)
+        video = block_transient_bytes(b, n0, max(n0, ctx), cfg.video_dim, cfg.attn_dim, cfg.video_ffn, cfg.num_heads)
+        action = block_transient_bytes(b, cfg.chunk, max(n0 + cfg.chunk, ctx), cfg.action_hidden, cfg.attn_dim,
+                                       cfg.action_ffn, cfg.num_heads)
+        return kv + context + max(video, action)
 
     # --- structure -----------------------------------------------------------------------------------------------
     def modes(self, model):

@@ -10,6 +10,8 @@ import torch
 from .arch import validate_groups
 from .artifact import Artifact, claimed_output, read_artifact, sha256_file, weights_bytes, write_artifact
 from .contract import ContractError, require_contract
+from .device import describe as describe_device
+from .device import resolve_device
 from .errors import CalibrationError, CheckpointError, QwcError
 from .extremes import check_weights
 from .graph import graph_text, trace_mode
@@ -162,8 +164,9 @@ def init_state(arch, model, recipe_name, pipeline, calibration, seed, progress, 
     weights = {}
     for fqn in linears:
         lin = model.get_submodule(fqn)
-        weights[fqn] = LayerWeights(lin.weight.detach().float().clone(),
-                                    None if lin.bias is None else lin.bias.detach().float().clone())
+        # the plan's tensors live on the CPU whatever device the model runs on (the passes mix them with CPU stats)
+        weights[fqn] = LayerWeights(lin.weight.detach().to("cpu", torch.float32, copy=True),
+                                    None if lin.bias is None else lin.bias.detach().to("cpu", torch.float32, copy=True))
     return CompileState(arch=arch, model=model, plan=plan, linears=linears, groups=groups, calibration=calibration,
                         seed=seed, progress=progress, weights=weights)
 
@@ -215,17 +218,21 @@ def descriptors(plan: QuantPlan) -> dict:
 def compile(arch: str = "fastwam", config: str | None = None, checkpoint: str | None = None,
             recipe: str | None = None, calib: str | None = None, backend: str = "emulator",
             out: str | Path = "qwc-out", seed: int = 42, force: bool = False, progress: bool = True,
-            calib_size: int = DEFAULT_CALIB_SIZE, pipeline: str | None = None, threads: int | None = None) -> Artifact:
+            calib_size: int = DEFAULT_CALIB_SIZE, pipeline: str | None = None, threads: int | None = None,
+            device: str = "auto") -> Artifact:
     """Compile a WAM to an artifact directory and return it (the same object `qwc compile` writes). ``threads``:
-    torch's intra-op threads for the compile (default qwc.threads.default_threads()), recorded in the manifest."""
+    torch's intra-op threads for the compile (default qwc.threads.default_threads()), recorded in the manifest.
+    ``device``: auto / cuda / cuda:N / cpu, where the model's forwards, statistics, gradients and GPTQ run
+    (qwc.device), recorded in the manifest."""
+    dev = resolve_device(device)     # a CUDA request without CUDA fails before any work
     n = default_threads() if threads is None else check_threads(threads)
     with torch_threads(n):
         return _compile(arch, config, checkpoint, recipe, calib, backend, out, seed, force, progress, calib_size,
-                        pipeline, n)
+                        pipeline, n, dev)
 
 
 def _compile(arch, config, checkpoint, recipe, calib, backend, out, seed, force, progress, calib_size, pipeline,
-             threads) -> Artifact:
+             threads, dev) -> Artifact:
     reg = registry()
     plugin = reg.arch(arch)
     backend_obj = reg.backend(backend)
@@ -249,11 +256,11 @@ def _compile(arch, config, checkpoint, recipe, calib, backend, out, seed, force,
     # validated, locked (a concurrent compile to the same --out fails now) and recovered before any work
     with claimed_output(out, force, inputs):
         return _compile_into(out, force, inputs, plugin, reg, backend_obj, config, checkpoint, bundled, recipe,
-                             recipe_name, pipeline, passes, calib, calib_size, seed, progress, threads)
+                             recipe_name, pipeline, passes, calib, calib_size, seed, progress, threads, dev)
 
 
 def _compile_into(out, force, inputs, plugin, reg, backend_obj, config, checkpoint, bundled, recipe, recipe_name,
-                  pipeline, passes, calib, calib_size, seed, progress, threads) -> Artifact:
+                  pipeline, passes, calib, calib_size, seed, progress, threads, dev) -> Artifact:
     if checkpoint:
         model = plugin.load(checkpoint, config)
         ckpt_id = {"path": str(checkpoint), "sha256": _checkpoint_sha(checkpoint)}
@@ -280,8 +287,9 @@ def _compile_into(out, force, inputs, plugin, reg, backend_obj, config, checkpoi
     for p in passes:        # options that depend on the arch (e.g. a saliency source named by a loss term)
         if callable(getattr(p, "check_arch", None)):
             p.check_arch(plugin)
-    estimate = check_compile(plugin, model, passes, calibration, "cpu",
+    estimate = check_compile(plugin, model, passes, calibration, dev,
                              f"compiling {plugin.name}/{model.qwc_config} with {recipe_name}")
+    model = model.to(dev)    # after the CPU-side checks (calibration draw, schema, contract): the passes run there
     state = init_state(plugin, model, recipe_name, [p.spec() for p in passes], calibration, seed, progress)
     PassManager(passes).run(state)
     if "activation_screen" in state.cache:   # calibration inputs that flush or overflow under the final plan
@@ -303,6 +311,7 @@ def _compile_into(out, force, inputs, plugin, reg, backend_obj, config, checkpoi
     manifest = {"arch": plugin.name, "arch_plugin": plugin_provenance(plugin.name, reg),   # checked on load
                 "config": config, "recipe": recipe_name,
                 "pipeline": plan.pipeline, "backend": backend_obj.name, "seed": seed, "checkpoint": ckpt_id,
+                "device": describe_device(dev),
                 "calibration": {"source": str(calib) if calib else f"{plugin.name}.calibration_set(n={calib_size}, "
                                 f"seed={seed})", "trajectories": len(calibration),
                                 "sha256": calibration_digest(calibration)},

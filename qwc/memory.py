@@ -7,7 +7,8 @@ Available on the CPU = the smallest of
   - the cgroup's memory.max minus memory.current (v2; v1: memory.limit_in_bytes minus memory.usage_in_bytes),
     for this process's cgroup and each of its ancestors;
 on CUDA the free memory torch.cuda.mem_get_info reports for the device (the host part of a CUDA compile is checked
-against the CPU's availability).
+against the CPU's availability: qwc.device keeps the plan's tensors on the host, so there working, lowered, graphs,
+the calibration set and the model as loaded; on the device the model, fp32 Hessians and activations).
 
 Needed (``estimate_compile``; every term is bytes, listed in the error message and in ``MemoryEstimate.parts``):
   model          the model's parameters and buffers in their storage dtype (the checkpoint's, fp32 for random init)
@@ -238,8 +239,11 @@ def estimate_compile(arch, meta_model: torch.nn.Module, passes, calibration: lis
     dev = torch.device(device)
     if dev.type == "cpu":
         return MemoryEstimate(str(dev), parts)
-    host = {"model": parts.pop("model"), "calibration": parts["calibration"], "lowered": parts.pop("lowered"),
-            "graphs": parts.pop("graphs")}
+    # a GPU compile (qwc.device): the model, the fp32 Hessians and the activations on the device; the model as loaded,
+    # the plan's working weights, the lowered tensors, the graphs' model and the calibration set on the host
+    parts["hessians"] //= 2
+    host = {"model": parts["model"], "working": parts.pop("working"), "calibration": parts["calibration"],
+            "lowered": parts.pop("lowered"), "graphs": parts.pop("graphs")}
     return MemoryEstimate(str(dev), parts, host)
 
 

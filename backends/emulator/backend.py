@@ -1,4 +1,4 @@
-"""The CPU emulator backend: the executable specification of qwc's numerics."""
+"""The emulator backend: the executable specification of qwc's numerics (on the CPU, the reference; on CUDA too)."""
 from __future__ import annotations
 
 import torch
@@ -30,7 +30,7 @@ def quantize_model(model: nn.Module, plan: QuantPlan, tensors: dict) -> nn.Modul
         parent = model.get_submodule(parent_name) if parent_name else model
         dec = decode_layer(lp, tensors)
         new = ModeCopies(lp, plan, dec["copies"]) if lp.mode_copies else EmulatedLinear(lp, plan, dec)
-        setattr(parent, child, new)
+        setattr(parent, child, new.to(old.weight.device))     # the model's device (the compile's may be a GPU)
     return model
 
 

@@ -27,6 +27,7 @@ import torch
 from tqdm.auto import tqdm
 
 from . import runtime
+from .device import accumulation_dtype, forward_precision, model_device, to_device
 from .errors import CalibrationError
 from .replay import RecordedCall, current_recorded_call, record_calls
 
@@ -121,11 +122,12 @@ def record_calibration(arch, model: torch.nn.Module, calibration: list[dict], un
 
 
 def _run_policy(arch, model, calibration, progress, desc):
-    with torch.no_grad():
+    dev = model_device(model)
+    with torch.no_grad(), forward_precision(dev):
         for traj in tqdm(calibration, desc=desc, disable=not progress, leave=False):
             with runtime.trajectory_context(int(traj["id"])):
                 try:
-                    arch.policy(model, arch.trajectory_obs(traj))
+                    arch.policy(model, to_device(arch.trajectory_obs(traj), dev))
                 except torch.OutOfMemoryError:
                     raise
                 except (KeyError, IndexError, TypeError, ValueError, RuntimeError) as exc:
@@ -170,7 +172,7 @@ class Calibrator:
                 raise _UnitDone
         handles += [self.model.get_submodule(f).register_forward_hook(stop) for f in self.fqns]
         try:
-            with torch.no_grad():
+            with torch.no_grad(), forward_precision(model_device(self.model)):
                 for i, c in enumerate(tqdm(rec.calls, desc="calibrate", disable=not self.progress, leave=False)):
                     left[0] = rec.runs[i].get(unit, 0)
                     if left[0] == 0:
@@ -201,6 +203,8 @@ class Calibrator:
         n_traj = len(ids)
         handles = []
         transforms = {f: self.transform(f) for f in self.fqns}
+        dev = model_device(self.model)
+        acc = accumulation_dtype(dev)     # float64 on the CPU (as always), fp32 on a GPU
 
         def hook_for(fqn):
             def hook(mod, inputs):
@@ -222,11 +226,12 @@ class Calibrator:
                 key = (fqn, ctx.mode)
                 k = x.shape[1]
                 if key not in stats.energy:
-                    stats.energy[key] = torch.zeros(n_traj, k, dtype=torch.float64)
+                    stats.energy[key] = torch.zeros(n_traj, k, dtype=acc, device=x.device)
                     stats.tokens[key] = torch.zeros(n_traj, dtype=torch.float64)
-                    stats.absmax[key] = torch.zeros(k)
+                    stats.absmax[key] = torch.zeros(k, device=x.device)
                     stats.step_energy[key], stats.step_tokens[key] = {}, {}
-                sq = x.double().pow(2).sum(0)
+                xa = x.to(acc)
+                sq = xa.pow(2).sum(0)
                 stats.energy[key][row[tid]] += sq
                 stats.tokens[key][row[tid]] += x.shape[0]
                 se = stats.step_energy[key]
@@ -234,7 +239,7 @@ class Calibrator:
                 stats.step_tokens[key][ctx.step] = stats.step_tokens[key].get(ctx.step, 0) + x.shape[0]
                 torch.maximum(stats.absmax[key], x.abs().amax(0), out=stats.absmax[key])
                 if fqn in self.hessian_for or fqn in self.mode_hessian_for:
-                    xtx = x.double().T @ x.double()
+                    xtx = xa.T @ xa
                     if fqn in self.hessian_for:
                         _accumulate(stats.hessian, stats.hessian_tokens, fqn, xtx, x.shape[0], self.tracker)
                     if fqn in self.mode_hessian_for:
@@ -255,7 +260,10 @@ class Calibrator:
             if (tok == 0).any():
                 bad = [ids[i] for i in torch.nonzero(tok == 0).flatten().tolist()]
                 raise CalibrationError(f"context {key} saw no tokens on trajectories {bad[:5]}")
-            stats.energy[key] = stats.energy[key] / tok[:, None]
+            # the per-context statistics go to the CPU in float64 (what the passes read); Hessians stay on the device
+            stats.energy[key] = stats.energy[key].double().cpu() / tok[:, None]
+            stats.step_energy[key] = {s: e.double().cpu() for s, e in stats.step_energy[key].items()}
+            stats.absmax[key] = stats.absmax[key].cpu()
         for fqn in stats.hessian:
             stats.hessian[fqn] /= stats.hessian_tokens[fqn]
         for key in stats.hessian_by_mode:

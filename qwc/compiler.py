@@ -10,6 +10,8 @@ import torch
 from .arch import compile_units, validate_blocks, validate_groups
 from .artifact import Artifact, claimed_output, read_artifact, sha256_file, weights_bytes, write_artifact
 from .contract import ContractError, require_contract
+from .device import describe as describe_device
+from .device import resolve_device
 from .errors import CalibrationError, CheckpointError, QwcError
 from .extremes import check_weights
 from .graph import graph_text, trace_mode
@@ -167,7 +169,11 @@ def init_state(arch, model, recipe_name, pipeline, calibration, seed, progress, 
     weights = {}
     for fqn in linears:
         lin = model.get_submodule(fqn)
-        weights[fqn] = LayerWeights(lin.weight.detach(), None if lin.bias is None else lin.bias.detach())
+        # no copy on the CPU: a layer's weight is the model's own tensor, in its storage dtype, until a pass transforms
+        # it (passes assign new tensors, never write into these); the plan's tensors live on the CPU whatever device
+        # the model runs on (the passes mix them with CPU statistics)
+        weights[fqn] = LayerWeights(lin.weight.detach().to("cpu"),
+                                    None if lin.bias is None else lin.bias.detach().to("cpu"))
     return CompileState(arch=arch, model=model, plan=plan, linears=linears, groups=groups, calibration=calibration,
                         seed=seed, progress=progress, weights=weights, units=compile_units(blocks, groups),
                         block_inputs=block_inputs, sequential=sequential)
@@ -221,21 +227,24 @@ def compile(arch: str = "fastwam", config: str | None = None, checkpoint: str | 
             recipe: str | None = None, calib: str | None = None, backend: str = "emulator",
             out: str | Path = "qwc-out", seed: int = 42, force: bool = False, progress: bool = True,
             calib_size: int = DEFAULT_CALIB_SIZE, pipeline: str | None = None, threads: int | None = None,
-            block_inputs: str = "fp", sequential: bool = True) -> Artifact:
+            device: str = "auto", block_inputs: str = "fp", sequential: bool = True) -> Artifact:
     """Compile a WAM to an artifact directory and return it (the same object `qwc compile` writes). ``threads``:
     torch's intra-op threads for the compile (default qwc.threads.default_threads()), recorded in the manifest.
+    ``device``: auto / cuda / cuda:N / cpu, where the model's forwards, statistics, gradients and GPTQ run
+    (qwc.device), recorded in the manifest.
 
     Block-sequential (qwc.pipeline): ``block_inputs`` "fp" calibrates each block on the FP model's activations,
     "quantized" on those of the earlier blocks quantized so far; ``sequential=False`` calibrates the whole model at
     once (every Linear's statistics alive together; the same results as "fp")."""
+    dev = resolve_device(device)     # a CUDA request without CUDA fails before any work
     n = default_threads() if threads is None else check_threads(threads)
     with torch_threads(n):
         return _compile(arch, config, checkpoint, recipe, calib, backend, out, seed, force, progress, calib_size,
-                        pipeline, n, block_inputs, sequential)
+                        pipeline, n, dev, block_inputs, sequential)
 
 
 def _compile(arch, config, checkpoint, recipe, calib, backend, out, seed, force, progress, calib_size, pipeline,
-             threads, block_inputs, sequential) -> Artifact:
+             threads, dev, block_inputs, sequential) -> Artifact:
     reg = registry()
     plugin = reg.arch(arch)
     backend_obj = reg.backend(backend)
@@ -261,12 +270,13 @@ def _compile(arch, config, checkpoint, recipe, calib, backend, out, seed, force,
     # validated, locked (a concurrent compile to the same --out fails now) and recovered before any work
     with claimed_output(out, force, inputs):
         return _compile_into(out, force, inputs, plugin, reg, backend_obj, config, checkpoint, bundled, recipe,
-                             recipe_name, pipeline, passes, calib, calib_size, seed, progress, threads,
+                             recipe_name, pipeline, passes, calib, calib_size, seed, progress, threads, dev,
                              block_inputs, sequential)
 
 
 def _compile_into(out, force, inputs, plugin, reg, backend_obj, config, checkpoint, bundled, recipe, recipe_name,
-                  pipeline, passes, calib, calib_size, seed, progress, threads, block_inputs, sequential) -> Artifact:
+                  pipeline, passes, calib, calib_size, seed, progress, threads, dev, block_inputs,
+                  sequential) -> Artifact:
     if checkpoint:
         model = plugin.load(checkpoint, config)
         ckpt_id = {"path": str(checkpoint), "sha256": _checkpoint_sha(checkpoint)}
@@ -293,8 +303,9 @@ def _compile_into(out, force, inputs, plugin, reg, backend_obj, config, checkpoi
     for p in passes:        # options that depend on the arch (e.g. a saliency source named by a loss term)
         if callable(getattr(p, "check_arch", None)):
             p.check_arch(plugin)
-    estimate = check_compile(plugin, model, passes, calibration, "cpu",
+    estimate = check_compile(plugin, model, passes, calibration, dev,
                              f"compiling {plugin.name}/{model.qwc_config} with {recipe_name}")
+    model = model.to(dev)    # after the CPU-side checks (calibration draw, schema, contract): the passes run there
     state = init_state(plugin, model, recipe_name, [p.spec() for p in passes], calibration, seed, progress,
                        block_inputs=block_inputs, sequential=sequential)
     PassManager(passes).run(state)
@@ -318,6 +329,7 @@ def _compile_into(out, force, inputs, plugin, reg, backend_obj, config, checkpoi
     manifest = {"arch": plugin.name, "arch_plugin": plugin_provenance(plugin.name, reg),   # checked on load
                 "config": config, "recipe": recipe_name,
                 "pipeline": plan.pipeline, "backend": backend_obj.name, "seed": seed, "checkpoint": ckpt_id,
+                "device": describe_device(dev),
                 "calibration": {"source": str(calib) if calib else f"{plugin.name}.calibration_set(n={calib_size}, "
                                 f"seed={seed})", "trajectories": len(calibration),
                                 "sha256": calibration_digest(calibration)},

@@ -145,7 +145,8 @@ class ActivationScreen:
         rows = suspect.nonzero()[:, 0]
         if not len(rows):
             return
-        found = activation_hits(self.state, fqn, x[rows], mode)
+        xs = x[rows].to(self.state.weights[fqn].weight.device)     # where the plan's transforms live (the CPU)
+        found = activation_hits(self.state, fqn, xs, mode)
         if found is None:
             return
         row = int(rows[found[1][1]])

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import torch
 
-from .arch import validate_groups
+from .arch import compile_units, validate_blocks, validate_groups
 from .artifact import Artifact, claimed_output, read_artifact, sha256_file, weights_bytes, write_artifact
 from .contract import ContractError, require_contract
 from .device import describe as describe_device
@@ -17,7 +17,7 @@ from .extremes import check_weights
 from .graph import graph_text, trace_mode
 from .lowering import lower
 from .memory import check_compile, check_random_init
-from .pipeline import CompileState, LayerWeights, PassManager, build_passes
+from .pipeline import BLOCK_INPUTS, CompileState, LayerWeights, PassManager, build_passes
 from .plan import GroupPlan, LayerPlan, QuantPlan, StreamSchedule
 from .plugins import registry
 from .provenance import arch_for_artifact, plugin_provenance
@@ -142,10 +142,13 @@ def check_data_roles(plugin, model, calibration: list[dict], seed: int) -> None:
                                        f"D_{role} of protocol seed {seed}: data roles must be disjoint")
 
 
-def init_state(arch, model, recipe_name, pipeline, calibration, seed, progress, exchangeable_depth=False):
+def init_state(arch, model, recipe_name, pipeline, calibration, seed, progress, exchangeable_depth=False,
+               block_inputs="fp", sequential=True):
     linears = {s.fqn: s for s in arch.candidate_linears(model)}
     groups = arch.groups(model, exchangeable_depth=exchangeable_depth)
     validate_groups(groups, linears, arch.value_pathways(model))
+    blocks = arch.blocks(model)
+    validate_blocks(blocks, linears)
     group_of = {}
     for g in groups:
         for fqn in g.fqns:
@@ -161,14 +164,19 @@ def init_state(arch, model, recipe_name, pipeline, calibration, seed, progress, 
     plan.bypass = sorted(n for n, m in model.named_modules() if isinstance(m, torch.nn.Linear) and n not in linears)
     for stream, steps in arch.streams(model).items():
         plan.schedules[stream] = StreamSchedule(stream=stream, steps=steps)
+    # no copy: a layer's weight is the model's own tensor, in its storage dtype, until a pass transforms it (passes
+    # assign new tensors, never write into these)
     weights = {}
     for fqn in linears:
         lin = model.get_submodule(fqn)
-        # the plan's tensors live on the CPU whatever device the model runs on (the passes mix them with CPU stats)
-        weights[fqn] = LayerWeights(lin.weight.detach().to("cpu", torch.float32, copy=True),
-                                    None if lin.bias is None else lin.bias.detach().to("cpu", torch.float32, copy=True))
+        # no copy on the CPU: a layer's weight is the model's own tensor, in its storage dtype, until a pass transforms
+        # it (passes assign new tensors, never write into these); the plan's tensors live on the CPU whatever device
+        # the model runs on (the passes mix them with CPU statistics)
+        weights[fqn] = LayerWeights(lin.weight.detach().to("cpu"),
+                                    None if lin.bias is None else lin.bias.detach().to("cpu"))
     return CompileState(arch=arch, model=model, plan=plan, linears=linears, groups=groups, calibration=calibration,
-                        seed=seed, progress=progress, weights=weights)
+                        seed=seed, progress=progress, weights=weights, units=compile_units(blocks, groups),
+                        block_inputs=block_inputs, sequential=sequential)
 
 
 def descriptors(plan: QuantPlan) -> dict:
@@ -219,20 +227,24 @@ def compile(arch: str = "fastwam", config: str | None = None, checkpoint: str | 
             recipe: str | None = None, calib: str | None = None, backend: str = "emulator",
             out: str | Path = "qwc-out", seed: int = 42, force: bool = False, progress: bool = True,
             calib_size: int = DEFAULT_CALIB_SIZE, pipeline: str | None = None, threads: int | None = None,
-            device: str = "auto") -> Artifact:
+            device: str = "auto", block_inputs: str = "fp", sequential: bool = True) -> Artifact:
     """Compile a WAM to an artifact directory and return it (the same object `qwc compile` writes). ``threads``:
     torch's intra-op threads for the compile (default qwc.threads.default_threads()), recorded in the manifest.
     ``device``: auto / cuda / cuda:N / cpu, where the model's forwards, statistics, gradients and GPTQ run
-    (qwc.device), recorded in the manifest."""
+    (qwc.device), recorded in the manifest.
+
+    Block-sequential (qwc.pipeline): ``block_inputs`` "fp" calibrates each block on the FP model's activations,
+    "quantized" on those of the earlier blocks quantized so far; ``sequential=False`` calibrates the whole model at
+    once (every Linear's statistics alive together; the same results as "fp")."""
     dev = resolve_device(device)     # a CUDA request without CUDA fails before any work
     n = default_threads() if threads is None else check_threads(threads)
     with torch_threads(n):
         return _compile(arch, config, checkpoint, recipe, calib, backend, out, seed, force, progress, calib_size,
-                        pipeline, n, dev)
+                        pipeline, n, dev, block_inputs, sequential)
 
 
 def _compile(arch, config, checkpoint, recipe, calib, backend, out, seed, force, progress, calib_size, pipeline,
-             threads, dev) -> Artifact:
+             threads, dev, block_inputs, sequential) -> Artifact:
     reg = registry()
     plugin = reg.arch(arch)
     backend_obj = reg.backend(backend)
@@ -244,6 +256,8 @@ def _compile(arch, config, checkpoint, recipe, calib, backend, out, seed, force,
         passes = build_passes(reg, reg.recipe(recipe_name).pipeline)   # unknown names/options fail before any work
     if not isinstance(seed, int) or isinstance(seed, bool) or seed < 0:
         raise QwcError(f"seed must be a non-negative integer, got {seed!r}")
+    if block_inputs not in BLOCK_INPUTS:
+        raise QwcError(f"block_inputs must be one of {', '.join(BLOCK_INPUTS)}, got {block_inputs!r}")
     if not calib and (not isinstance(calib_size, int) or isinstance(calib_size, bool) or calib_size < 1):
         raise CalibrationError(f"calib_size must be a positive number of trajectories, got {calib_size!r}")
     if not calib and calib_size > MAX_CALIB_SIZE:
@@ -256,11 +270,13 @@ def _compile(arch, config, checkpoint, recipe, calib, backend, out, seed, force,
     # validated, locked (a concurrent compile to the same --out fails now) and recovered before any work
     with claimed_output(out, force, inputs):
         return _compile_into(out, force, inputs, plugin, reg, backend_obj, config, checkpoint, bundled, recipe,
-                             recipe_name, pipeline, passes, calib, calib_size, seed, progress, threads, dev)
+                             recipe_name, pipeline, passes, calib, calib_size, seed, progress, threads, dev,
+                             block_inputs, sequential)
 
 
 def _compile_into(out, force, inputs, plugin, reg, backend_obj, config, checkpoint, bundled, recipe, recipe_name,
-                  pipeline, passes, calib, calib_size, seed, progress, threads, dev) -> Artifact:
+                  pipeline, passes, calib, calib_size, seed, progress, threads, dev, block_inputs,
+                  sequential) -> Artifact:
     if checkpoint:
         model = plugin.load(checkpoint, config)
         ckpt_id = {"path": str(checkpoint), "sha256": _checkpoint_sha(checkpoint)}
@@ -290,7 +306,8 @@ def _compile_into(out, force, inputs, plugin, reg, backend_obj, config, checkpoi
     estimate = check_compile(plugin, model, passes, calibration, dev,
                              f"compiling {plugin.name}/{model.qwc_config} with {recipe_name}")
     model = model.to(dev)    # after the CPU-side checks (calibration draw, schema, contract): the passes run there
-    state = init_state(plugin, model, recipe_name, [p.spec() for p in passes], calibration, seed, progress)
+    state = init_state(plugin, model, recipe_name, [p.spec() for p in passes], calibration, seed, progress,
+                       block_inputs=block_inputs, sequential=sequential)
     PassManager(passes).run(state)
     if "activation_screen" in state.cache:   # calibration inputs that flush or overflow under the final plan
         state.cache["activation_screen"].recheck()
@@ -304,10 +321,11 @@ def _compile_into(out, force, inputs, plugin, reg, backend_obj, config, checkpoi
         raise CheckpointError(f"checkpoint {ckpt_id['path']}: the {plugin.name} model's outputs are NaN or Inf on "
                               f"the plugin's example inputs ({'; '.join(map(str, contract.violations))}): its "
                               f"weights overflow float32 in the forward pass")
-    plan, config = state.plan, model.qwc_config
+    plan, config, units = state.plan, model.qwc_config, [u.name for u in state.units]
     del state, model   # past lowering the FP model and the working weights are dead: free them before the graphs
     files = {"plan.json": plan.to_json().encode(), "weights.safetensors": weights_bytes(tensors)}
-    files.update(lowered_graphs(plugin, plan, tensors))
+    graphs, traced_on = lowered_graphs(plugin, plan, tensors)
+    files.update(graphs)
     manifest = {"arch": plugin.name, "arch_plugin": plugin_provenance(plugin.name, reg),   # checked on load
                 "config": config, "recipe": recipe_name,
                 "pipeline": plan.pipeline, "backend": backend_obj.name, "seed": seed, "checkpoint": ckpt_id,
@@ -315,7 +333,9 @@ def _compile_into(out, force, inputs, plugin, reg, backend_obj, config, checkpoi
                 "calibration": {"source": str(calib) if calib else f"{plugin.name}.calibration_set(n={calib_size}, "
                                 f"seed={seed})", "trajectories": len(calibration),
                                 "sha256": calibration_digest(calibration)},
-                "threads": threads, "memory_estimate": estimate.as_json()}
+                "threads": threads, "memory_estimate": estimate.as_json(),
+                "compilation": {"sequential": sequential, "block_inputs": block_inputs, "units": units,
+                                "graphs_traced_on": traced_on}}
     path = write_artifact(out, files, manifest, force=force, inputs=inputs)
     return read_artifact(path)
 
@@ -330,11 +350,15 @@ def compute_dtype(model, plugin, device="cpu"):
     return model.float()
 
 
-def lowered_graphs(plugin, plan: QuantPlan, tensors: dict) -> dict[str, bytes]:
-    """graphs/<mode>.txt: the fx graph of each mode of the lowered (emulated) model."""
-    from qwc.backends.emulator.backend import build_fp_shell, quantize_model
-    model = quantize_model(build_fp_shell(plan, tensors), plan, tensors)
-    return {f"graphs/{m.name}.txt": graph_text(trace_mode(model, m)).encode() for m in plugin.modes(model)}
+def lowered_graphs(plugin, plan: QuantPlan, tensors: dict) -> tuple[dict[str, bytes], str]:
+    """graphs/<mode>.txt: the fx graph of each mode of the lowered (emulated) model, and the device it was traced
+    on: "meta" (no weight is materialised: the arch is built on the meta device and each emulated Linear gets meta
+    tensors of its decoded shapes), or "cpu" for an arch that cannot be built on the meta device."""
+    from qwc.backends.emulator.backend import build_fp_shell, meta_model, quantize_model
+    model, on = meta_model(plan, tensors), "meta"
+    if model is None:
+        model, on = quantize_model(build_fp_shell(plan, tensors), plan, tensors), "cpu"
+    return {f"graphs/{m.name}.txt": graph_text(trace_mode(model, m)).encode() for m in plugin.modes(model)}, on
 
 
 def default_recipe(reg, plugin=None, config: str | None = None) -> str:

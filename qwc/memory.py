@@ -13,7 +13,9 @@ the calibration set and the model as loaded; on the device the model, fp32 Hessi
 Needed (``estimate_compile``; every term is bytes, listed in the error message and in ``MemoryEstimate.parts``):
   model          the model's parameters and buffers in their storage dtype (the checkpoint's, fp32 for random init)
   working        the transformed weights the passes work on: fp32 copies of the candidate Linears that are
-                 resident at once (all of them, or the largest block's when ``resident="block"``)
+                 resident at once (all of them, or the largest compile unit's when ``resident="block"``: the arch's
+                 ``blocks()`` merged across the groups that span blocks, qwc.arch.compile_units, e.g. Fast-WAM's
+                 video and action block i joined by their paired attn.o group)
   hessians       for a pipeline with GPTQ: K x K float64 per resident candidate Linear, plus the calibration hook's
                  two K x K float64 transients (x^T x and the running sum's update) of the widest input
   lowered        the artifact's packed tensors, held twice (the tensors and their serialised safetensors bytes):
@@ -38,6 +40,7 @@ from dataclasses import dataclass, field
 
 import torch
 
+from .arch import compile_units, validate_blocks
 from .errors import QwcError
 
 GIB = 1024 ** 3
@@ -205,21 +208,28 @@ def calibration_bytes(calibration: list[dict]) -> int:
     return sum(tensor_bytes(v for v in t.values() if isinstance(v, torch.Tensor)) for t in calibration)
 
 
+def largest_unit(arch, model: torch.nn.Module, exchangeable_depth: bool = False) -> list:
+    """The LinearSpecs of the compile unit with the most candidate parameters: the units the compiler sweeps
+    (qwc.arch.compile_units over the arch's validated ``blocks()`` and ``groups()``), never a per-(stream, depth)
+    guess that a group spanning blocks would split."""
+    specs = {s.fqn: s for s in arch.candidate_linears(model)}
+    blocks = arch.blocks(model)
+    validate_blocks(blocks, specs)
+    units = compile_units(blocks, arch.groups(model, exchangeable_depth=exchangeable_depth))
+    return max(([specs[f] for f in u.fqns] for u in units),
+               key=lambda ss: sum(s.in_features * s.out_features for s in ss))
+
+
 def estimate_compile(arch, meta_model: torch.nn.Module, passes, calibration: list[dict], device="cpu",
-                     storage_dtype: torch.dtype | None = None, resident: str = "all") -> MemoryEstimate:
+                     storage_dtype: torch.dtype | None = None, resident: str = "all",
+                     exchangeable_depth: bool = False) -> MemoryEstimate:
     """The bytes a compile of ``meta_model`` (built on the meta device) with ``passes`` needs on ``device``; see the
     module docstring for the formula. ``resident``: "all" (every candidate Linear's working copy at once) or "block"
-    (the largest block's, for a block-sequential pipeline)."""
+    (the largest compile unit's, for a block-sequential pipeline; ``exchangeable_depth`` as the compile's groups)."""
     if resident not in ("all", "block"):
         raise ValueError(f"resident must be 'all' or 'block', got {resident!r}")
     specs = arch.candidate_linears(meta_model)
-    if resident == "block":
-        by_block: dict[tuple, list] = {}
-        for s in specs:
-            by_block.setdefault((s.stream, s.depth), []).append(s)
-        work = max(by_block.values(), key=lambda ss: sum(s.in_features * s.out_features for s in ss))
-    else:
-        work = specs
+    work = largest_unit(arch, meta_model, exchangeable_depth) if resident == "block" else specs
     cand = sum(s.in_features * s.out_features for s in specs)
     names = {s.fqn for s in specs}
     bypass = sum(m.weight.numel() for n, m in meta_model.named_modules()

@@ -71,6 +71,10 @@ def test_estimate_terms():
     assert rtn.parts["hessians"] == 0 and gptq.parts["hessians"] > 8 * sum(s.in_features ** 2 for s in specs)
     block = memory.estimate_compile(p, m, [], cal, resident="block")
     assert block.parts["working"] < rtn.parts["working"] / 20
+    # resident = one compile unit: the paired attn.o group joins video block i and action block i
+    unit = [s for s in specs if s.depth == 0]
+    assert {s.stream for s in unit} == {"video", "action"}
+    assert block.parts["working"] == 4 * sum(s.in_features * s.out_features + s.out_features for s in unit)
 
 
 def test_cgroup_v2_limit_is_the_tightest_ancestor(tmp_path):

@@ -21,6 +21,7 @@ from .pipeline import BLOCK_INPUTS, CompileState, LayerWeights, PassManager, bui
 from .plan import GroupPlan, LayerPlan, QuantPlan, StreamSchedule
 from .plugins import registry
 from .provenance import arch_for_artifact, plugin_provenance
+from .schema import check_calibration_schema
 from .threads import check_threads, default_threads, torch_threads
 
 DEFAULT_RECIPE = "rtn-w4a4"
@@ -57,72 +58,6 @@ def check_calibration(calibration: list[dict]) -> None:
         for k, v in t.items():
             if isinstance(v, torch.Tensor) and v.is_floating_point() and not torch.isfinite(v).all():
                 raise CalibrationError(f"calibration trajectory {t.get('id')}: input {k!r} holds NaN or Inf")
-
-
-def check_calibration_schema(plugin, model, calibration: list[dict]) -> None:
-    """Every trajectory against the arch's declared input schema (ArchPlugin.calibration_schema): the field names
-    (none missing, none unexpected), each tensor's dtype and shape with its symbolic dims bound consistently, each
-    scalar's type and value. Runs before any pass, for every recipe (one that never calibrates would otherwise
-    record wrong-shaped data in the manifest). An arch without a schema gets one policy call per distinct signature
-    of field names, dtypes and shapes."""
-    schema = plugin.calibration_schema(model)
-    if schema is None:
-        _dry_run_signatures(plugin, model, calibration)
-        return
-    for t in calibration:
-        who = f"calibration trajectory {t.get('id')}"
-        missing = sorted(k for k, f in schema.items() if f.required and k not in t)
-        extra = sorted(set(t) - set(schema))
-        if missing or extra:
-            raise CalibrationError(f"{who}: fields missing {missing}, unexpected {extra} (the {plugin.name} schema: "
-                                   f"{', '.join(sorted(schema))})")
-        bound: dict[str, int] = {}
-        for key in sorted(schema, key=lambda k: (schema[k].kind != "tensor", k)):
-            if key not in t:
-                continue
-            f, v = schema[key], t[key]
-            if f.kind == "tensor":
-                _check_field_tensor(who, key, f, v, bound)
-            else:
-                tp = {"int": int, "str": str}[f.kind]
-                if not isinstance(v, tp) or isinstance(v, bool) or (f.value is not None and v != f.value):
-                    raise CalibrationError(f"{who}: field {key!r} is {v!r:.60}, expected {f.describe()}")
-
-
-def _check_field_tensor(who: str, key: str, f, v, bound: dict) -> None:
-    want = f"{f.dtype} of shape ({', '.join(map(str, f.shape))})"
-    if not isinstance(v, torch.Tensor):
-        raise CalibrationError(f"{who}: field {key!r} is a {type(v).__name__}, expected a tensor {want}")
-    if v.dtype != f.dtype or v.dim() != len(f.shape):
-        raise CalibrationError(f"{who}: field {key!r} is {v.dtype} of shape {tuple(v.shape)}, expected {want}")
-    for axis, (d, size) in enumerate(zip(f.shape, v.shape)):
-        if isinstance(d, int):
-            ok = size == d
-        else:                       # "P": any size >= 1; "k*4": 4 k with k >= 1; one value per symbol per trajectory
-            sym, _, mult = d.partition("*")
-            m = int(mult) if mult else 1
-            ok = size >= m and size % m == 0 and bound.setdefault(sym, size // m) == size // m
-        if not ok:
-            got = ", ".join(f"{s}={n}" for s, n in sorted(bound.items()))
-            raise CalibrationError(f"{who}: field {key!r} has shape {tuple(v.shape)}, expected "
-                                   f"({', '.join(map(str, f.shape))}) (dim {axis} is {size}"
-                                   + (f"; bound so far: {got}" if got else "") + ")")
-
-
-def _dry_run_signatures(plugin, model, calibration: list[dict]) -> None:
-    seen = set()
-    for t in calibration:
-        sig = tuple(sorted((k, (str(v.dtype), tuple(v.shape)) if isinstance(v, torch.Tensor) else type(v).__name__)
-                           for k, v in t.items() if k != "id"))
-        if sig in seen:
-            continue
-        seen.add(sig)
-        try:
-            with torch.no_grad():
-                plugin.policy(model, plugin.trajectory_obs(t))
-        except (KeyError, IndexError, TypeError, ValueError, RuntimeError) as exc:
-            raise CalibrationError(f"calibration trajectory {t.get('id')} cannot run through {plugin.name}.policy "
-                                   f"(missing keys or wrong shapes?): {type(exc).__name__}: {exc}") from None
 
 
 def check_data_roles(plugin, model, calibration: list[dict], seed: int) -> None:

@@ -10,9 +10,14 @@ the offending value; it never stops at the first one. What it checks:
   mode (``example_inputs``) and on one policy call;
 - ``groups`` (with and without ``exchangeable_depth``) admissible, ``value_pathways`` declared for every member of a
   shared_value_pathway group;
+- ``blocks``: BlockDecls that hold every candidate Linear exactly once (qwc.arch.validate_blocks);
 - ``policy``: every mode call runs inside the step context of its own mode and stream, and returns finite values;
 - ``trajectory_obs``, ``loss``, ``calibration_set``: what the contract says they return (loss terms keyed by the
   plugin's own stream names as declared in ``loss_weights``, plus "total" = their weighted sum);
+- ``calibration_schema``, where declared: the plugin's own ``calibration_set`` matches it (the check every compile
+  runs on its calibration data, qwc.schema.check_calibration_schema);
+- ``control_step_calls``, where overridden: StepCalls of declared modes whose calls run inside their step context
+  and return finite values;
 - ``snapshot`` / ``restore``: a round trip is bit-identical and a restored copy shares no tensor with the snapshot.
 
 ``qwc check`` and ``qwc.testing.check_arch_plugin`` run all of it; ``qwc compile`` runs it before any pass, on the
@@ -31,8 +36,9 @@ import torch
 from torch import nn
 
 from . import runtime
-from .arch import ArchPlugin, GroupDecl, LinearSpec, ModeSpec, group_violations
-from .errors import PluginError
+from .arch import ArchPlugin, BlockDecl, GroupDecl, LinearSpec, ModeSpec, StepCall, group_violations, validate_blocks
+from .errors import CalibrationError, PluginError
+from .schema import check_calibration_schema
 
 
 @dataclass(frozen=True)
@@ -240,6 +246,26 @@ def _check_groups(plugin, model, linears: dict[str, LinearSpec], report: Contrac
             if not (missing_hook and hook == "value_pathways"):   # said once above, naming the missing hook
                 report.add(hook, msg + suffix)
     report.checked.append("groups")
+
+
+def _check_blocks(plugin, model, linears: dict[str, LinearSpec], report: ContractReport) -> None:
+    if any(v.hook == "candidate_linears" for v in report.violations):   # blocks are checked against the candidates
+        report.not_checked.append("blocks (needs a valid candidate_linears)")
+        return
+    c = _Check(report)
+    blocks: list = []
+    with c.hook("blocks"):
+        blocks = list(plugin.blocks(model))
+    if c.failed:
+        return
+    for b in blocks:
+        if not isinstance(b, BlockDecl):
+            report.add("blocks", f"returned {b!r}, not a qwc.arch.BlockDecl")
+    try:
+        validate_blocks([b for b in blocks if isinstance(b, BlockDecl)], linears)
+    except PluginError as exc:
+        report.add("blocks", str(exc))
+    report.checked.append("blocks")
 
 
 # --- behaviour: what the hooks do on a real call ---------------------------------------------------------------
@@ -478,7 +504,48 @@ def check_calibration_set(plugin, model, report: ContractReport, n: int = 2, see
         report.add("calibration_set", f"two calls with seed={seed} returned different trajectories (draw every "
                    f"random number from a generator seeded by the seed)")
     report.checked.append("calibration_set")
+    if _overrides(plugin, "calibration_schema"):
+        with c.hook("calibration_schema"):
+            try:
+                check_calibration_schema(plugin, model, cal)
+            except CalibrationError as exc:
+                report.add("calibration_schema", f"calibration_set(n={n}, seed={seed}) does not match it: {exc}")
+        report.checked.append("calibration_schema")
     return cal
+
+
+def _check_step_calls(plugin, model, modes: list[ModeSpec], report: ContractReport) -> None:
+    """control_step_calls, where the plugin overrides it: StepCalls of declared modes that run in their context."""
+    if not _overrides(plugin, "control_step_calls"):
+        return
+    c = _Check(report)
+    calls: list = []
+    with c.hook("control_step_calls", "for batch=1, seed=0"):
+        with torch.no_grad():
+            calls = list(plugin.control_step_calls(model, batch=1, seed=0))
+    if c.failed:
+        return
+    by_name = {m.name: m for m in modes}
+    if not calls:
+        report.add("control_step_calls", "returned no call")
+    for i, call in enumerate(calls):
+        if not isinstance(call, StepCall):
+            report.add("control_step_calls", f"call #{i} is {call!r:.80}, not a qwc.arch.StepCall")
+            continue
+        m = by_name.get(call.mode)
+        if m is None or (m.method, m.stream) != (call.method, call.stream):
+            want = f"mode {m.name!r} runs {m.method!r} in stream {m.stream!r}" if m else \
+                f"modes: {', '.join(by_name)}"
+            report.add("control_step_calls", f"call #{i} (mode {call.mode!r}, stream {call.stream!r}, method "
+                       f"{call.method!r}) is not a declared mode's ({want})")
+            continue
+        with c.hook("control_step_calls", f"when call #{i} ({call.mode!r} step {call.step}) ran"):
+            with torch.no_grad(), runtime.step_context(call.mode, call.stream, call.step):
+                out = getattr(model, call.method)(*call.args)
+            if not _finite(out):
+                report.add("control_step_calls", f"call #{i} ({call.mode!r} step {call.step}) returned NaN or "
+                           f"Inf", numeric=True)
+    report.checked.append("control_step_calls")
 
 
 def _equal(a, b) -> bool:
@@ -568,6 +635,7 @@ def check_contract(plugin, model: nn.Module, calibration: list[dict] | None = No
     streams = _check_streams(plugin, model, report)
     linears = _check_linears(plugin, model, modes, report)
     _check_groups(plugin, model, linears, report, both=thorough)
+    _check_blocks(plugin, model, linears, report)
     if calibration is None:
         calibration = check_calibration_set(plugin, model, report)
     ran_policy = False
@@ -581,6 +649,7 @@ def check_contract(plugin, model: nn.Module, calibration: list[dict] | None = No
             report.not_checked.append("policy, step contexts and streams() against the sampler (needs "
                                       "trajectory_obs of a calibration trajectory)")
     _check_mode_membership(linears, rec, report, ran_policy)
+    _check_step_calls(plugin, model, modes, report)
     if calibration:
         _check_loss(plugin, model, calibration[0], streams, report)
     else:
@@ -591,12 +660,14 @@ def check_contract(plugin, model: nn.Module, calibration: list[dict] | None = No
 
 
 def check_structure(plugin, model: nn.Module, report: ContractReport | None = None) -> ContractReport:
-    """The declarations alone (modes, streams, candidate Linears, groups, value pathways): runs on a meta build."""
+    """The declarations alone (modes, streams, candidate Linears, groups, value pathways, blocks): runs on a meta
+    build."""
     report = report or ContractReport(plugin.name, str(getattr(model, "qwc_config", "?")))
     modes = _check_modes(plugin, model, report, trace=False)
     _check_streams(plugin, model, report)
     linears = _check_linears(plugin, model, modes, report)
     _check_groups(plugin, model, linears, report, both=True)
+    _check_blocks(plugin, model, linears, report)
     return report
 
 

@@ -77,6 +77,16 @@ def _extra_mode_groups(self, model, exchangeable_depth=False):
     return out
 
 
+def _block_short(self, model):
+    return self.__class__.__mro__[1].blocks(self, model)[:-1]      # the last block's Linears belong to no block
+
+
+def _stray_call(self, model, batch=1, seed=0):
+    from qwc.arch import StepCall
+    calls = self.__class__.__mro__[1].control_step_calls(self, model, batch, seed)
+    return calls + [StepCall("action_denoise", "video", 0, "action_denoise", calls[-1].args)]   # wrong stream
+
+
 # (variant name, attributes, hook the violation names, a needle of its message)
 MISTAKES = [
     ("badgroup", {"groups": _bad_group}, "groups", "group 'down' mixes input dims"),
@@ -94,6 +104,10 @@ MISTAKES = [
     ("nocontext", {"policy": lambda self, model, obs, seed=42: model.action_denoise(
         *self.example_inputs(model, "action_denoise"))}, "policy",
      "a call of mode 'action_denoise' (ToyWAM.action_denoise) ran outside a step context"),
+    ("noblock", {"blocks": _block_short}, "blocks", "candidate Linears belong to no block, e.g. ['blocks.1."),
+    ("straycall", {"control_step_calls": _stray_call}, "control_step_calls",
+     "(mode 'action_denoise', stream 'video', method 'action_denoise') is not a declared mode's (mode "
+     "'action_denoise' runs 'action_denoise' in stream 'action')"),
 ]
 
 
@@ -223,3 +237,27 @@ def test_a_context_that_never_runs_is_a_calibration_error_even_past_the_contract
                                                 r"'action_denoise'\)\]"):
         qwc.compile(arch=plugin.name, recipe="sbc-w4a4", out=tmp_path / "o", progress=False, calib_size=2)
     assert not (tmp_path / "o").exists()
+
+
+def test_calibration_schema_and_step_calls_are_checked(toy):
+    """calibration_schema: the plugin's own calibration_set against it (the compile's check); control_step_calls:
+    a call that raises is reported against the hook, and the built-ins' calls run."""
+    from qwc.arch import CalibField
+    base = toy.ToyWAMPlugin
+
+    def schema(self, model):
+        return {**base.calibration_schema(self, model), "proprio": CalibField(shape=("P", 99))}
+    rep = check_contract(_variant(toy, "schema", calibration_schema=schema), base().build("tiny"))
+    assert [v.hook for v in rep.violations] == ["calibration_schema"], rep.text()
+    assert "calibration_set(n=2, seed=0) does not match it" in rep.violations[0].message
+    assert "field 'proprio' has shape (" in rep.violations[0].message
+
+    def raising(self, model, batch=1, seed=0):
+        from qwc.arch import StepCall
+        return [StepCall("action_denoise", "action", 0, "action_denoise", ())]    # no arguments: the call raises
+    rep = check_contract(_variant(toy, "nocallargs", control_step_calls=raising), base().build("tiny"))
+    assert [v.hook for v in rep.violations] == ["control_step_calls"], rep.text()
+    assert "when call #0 ('action_denoise' step 0) ran: " in rep.violations[0].message
+    assert {"blocks", "calibration_schema"} <= set(check_contract(base(), base().build("tiny")).checked)
+    lingbot = qwc.plugins.registry().arch("lingbot_va")      # overrides control_step_calls: its calls run
+    assert "control_step_calls" in check_contract(lingbot, lingbot.build("tiny"), thorough=False).checked

@@ -208,6 +208,14 @@ class Calibrator:
 
         def hook_for(fqn):
             def hook(mod, inputs):
+                # the forward may run under bf16 autocast (a GPU compile): the statistics never do, or the online
+                # rotation's GEMM and x^T x would run, and the Hessian sums accumulate, in bf16
+                if torch.is_autocast_enabled(inputs[0].device.type):
+                    with torch.autocast(inputs[0].device.type, enabled=False):
+                        return collect(mod, inputs)
+                return collect(mod, inputs)
+
+            def collect(mod, inputs):
                 ctx = runtime.current()
                 if ctx is None:
                     raise CalibrationError(f"Linear {fqn} ran outside a step context during calibration")

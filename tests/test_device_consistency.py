@@ -187,3 +187,21 @@ def test_emulator_on_cuda_matches_the_cpu_emulator(tmp_path):
     assert {t.device.type for t in q.state_dict().values()} == {"cuda"}
     got = p.policy(q, {k: v.cuda() for k, v in obs.items()}).cpu()
     assert rel_err(got, p.policy(qwc.load(art.path), obs)) < 1e-4
+
+
+def test_statistics_under_bf16_autocast_accumulate_in_their_own_dtype(monkeypatch):
+    """A GPU compile runs the forwards under bf16 autocast (qwc.device.forward_precision); the calibration hooks'
+    online rotation GEMM and x^T x must not run under it (autocast would do them in bf16 and the Hessian sums would
+    be bf16 tensors). The same autocast, here on the CPU: the GPU's fp32 sums stay fp32 and within 2e-6 of float64."""
+    monkeypatch.setattr(calib_mod, "forward_precision", lambda dev: torch.autocast("cpu", dtype=torch.bfloat16))
+    st = _tiny_state()
+    fqns = list(st.linears)
+    ref = st.calibrate(hessian_for=fqns)
+    monkeypatch.setattr(calib_mod, "accumulation_dtype", lambda dev: torch.float32)
+    st.cache.clear()
+    got = st.calibrate(hessian_for=fqns)
+    assert any(st.plan.layers[f].rotation for f in fqns)        # the online rotation's GEMM ran in the hooks
+    for f in fqns:
+        assert ref.hessian[f].dtype == torch.float64 and got.hessian[f].dtype == torch.float32, f
+        d = float((got.hessian[f].double() - ref.hessian[f]).norm()) / float(ref.hessian[f].norm())
+        assert d < 2e-6, (f, d)

@@ -223,7 +223,7 @@ def _compile_into(out, force, inputs, plugin, reg, backend_obj, config, checkpoi
                           f"random initialisation of {plugin.name}/{config} (no checkpoint)")
         model = plugin.build(config, seed=seed)
         ckpt_id = {"path": None, "seeded_random_init": seed}
-    model = compute_dtype(model, plugin, "cpu")
+    model = compute_dtype(model, plugin)
     model.requires_grad_(False)
     if not pipeline and not recipe and default_recipe(reg, plugin, model.qwc_config) != recipe_name:
         recipe_name = default_recipe(reg, plugin, model.qwc_config)    # this config has no closed-loop benchmark
@@ -275,11 +275,12 @@ def _compile_into(out, force, inputs, plugin, reg, backend_obj, config, checkpoi
     return read_artifact(path)
 
 
-def compute_dtype(model, plugin, device="cpu"):
-    """On the CPU the passes run the model in its own dtype with fp32 inputs: a checkpoint loaded in another dtype
-    (the released bf16) is cast to fp32 tensor by tensor, after checking that the fp32 copy fits. (A GPU compile's
-    forwards run under bf16 autocast and keep the stored dtype.)"""
-    if torch.device(device).type != "cpu" or all(t.dtype == torch.float32 for t in model.parameters()):
+def compute_dtype(model, plugin):
+    """The passes run the model with fp32 parameters on every compile device: a checkpoint loaded in another dtype
+    (the released bf16) is cast to fp32 tensor by tensor on the host, after checking that the fp32 copy fits there,
+    before the model moves to the compile device (a GPU compile's forwards then run under bf16 autocast and its sums
+    in fp32, qwc.device). The layer weights the passes start from are these fp32 tensors."""
+    if all(t.dtype == torch.float32 for t in model.parameters()):
         return model
     check_random_init(model, "cpu", f"the fp32 copy of {plugin.name}/{model.qwc_config} the passes run on")
     return model.float()

@@ -151,3 +151,65 @@ def test_lingbot_recording_keeps_only_valid_kv_slots():
         with torch.no_grad(), runtime.step_context(cf.mode, cf.stream, cf.step):
             a, b = getattr(model, cf.method)(*cf.snapshot()), getattr(model, cp.method)(*cp.snapshot())
         assert all(torch.equal(x, y) for x, y in zip(a, b))
+
+
+# --- weights in a bf16 storage dtype --------------------------------------------------------------------------
+
+def _bf16_exact(p):
+    model = p.build("tiny", seed=0).to(torch.bfloat16).float()     # fp32 tensors holding bf16 values
+    model.requires_grad_(False)
+    return model
+
+
+def test_a_bf16_checkpoint_compiles_to_the_artifact_of_its_fp32_values(tmp_path):
+    """A bf16 checkpoint (loaded in its stored dtype) gives the same artifact bytes as an fp32 checkpoint of the
+    same values, and the artifact loads and runs on the emulator."""
+    import qwc
+    p = registry().arch("fastwam")
+    model = _bf16_exact(p)
+    p.save(model, tmp_path / "fp32.pt")
+    p.save(model.to(torch.bfloat16), tmp_path / "bf16.pt")
+    assert p.load(tmp_path / "bf16.pt").mot.mixtures.video.blocks[0].self_attn.q.weight.dtype == torch.bfloat16
+    arts = {k: qwc.compile(arch="fastwam", checkpoint=str(tmp_path / f"{k}.pt"), recipe="rtn-w4a4",
+                           out=tmp_path / k, progress=False, calib_size=2, device="cpu") for k in ("bf16", "fp32")}
+    for f in ("weights.safetensors", "plan.json"):
+        assert (arts["bf16"].path / f).read_bytes() == (arts["fp32"].path / f).read_bytes(), f
+    obs = p.trajectory_obs(p.calibration_set(model.float(), 1, 11)[0])
+    got = p.policy(qwc.load(arts["bf16"].path), obs)
+    assert got.isfinite().all() and torch.equal(got, p.policy(qwc.load(arts["fp32"].path), obs))
+
+
+def _run_bf16_and_fp32(p, model, cal, pipeline):
+    out = []
+    for bf16 in (False, True):
+        passes = build_passes(registry(), pipeline)
+        st = init_state(p, model, "t", [q.spec() for q in passes], cal, 0, False)
+        if bf16:        # the layer weights in a bf16 storage dtype (a model not cast to fp32: init_state's no-copy)
+            for lw in st.weights.values():
+                lw.weight = lw.weight.to(torch.bfloat16)
+                lw.bias = None if lw.bias is None else lw.bias.to(torch.bfloat16)
+        PassManager(passes).run(st)
+        out.append((st, lower(st)))
+    return out
+
+
+def test_passes_on_bf16_layer_weights_compute_in_full_precision():
+    """Every pass and the lowering read a bf16 storage-dtype weight exactly: outliers, saliency, allocate_bits, gptq
+    and schedule on bf16 weights give the bytes of the same values in fp32 (no statistic, Hessian update or rounding
+    runs in bf16); rotate and smooth compute in float64 and write back in bf16, within bf16 rounding of fp32."""
+    p = registry().arch("fastwam")
+    model = _bf16_exact(p)
+    cal = p.calibration_set(model, 2, 0)      # outliers' screening needs two
+    (a, ta), (b, tb) = _run_bf16_and_fp32(p, model, cal, "assign_formats{w=nvfp4,a=nvfp4},"
+                                          "outliers{rho=0.02,grouping=screened},saliency{source=joint},"
+                                          "allocate_bits{budget=0.2,granularity=layer},gptq,schedule{method=synthetic}")
+    assert all(lw.weight.dtype == torch.bfloat16 for lw in b.weights.values())
+    assert sorted(ta) == sorted(tb) and a.plan.to_json() == b.plan.to_json()
+    assert all(ta[k].dtype == tb[k].dtype and torch.equal(ta[k], tb[k]) for k in ta)
+    assert any(lp.w_format != "nvfp4" for lp in b.plan.layers.values())          # allocate_bits upgraded some
+    (a, _), (b, _) = _run_bf16_and_fp32(p, model, cal, "assign_formats{w=nvfp4,a=nvfp4},rotate,smooth{alpha=0.5}")
+    for f, lw in b.weights.items():
+        ref = a.weights[f].weight
+        assert lw.weight.dtype == torch.bfloat16 and ref.dtype == torch.float32
+        # one bf16 rounding of the rotation, a second of the smoothing by a scale computed from the rounded weight
+        assert float((lw.weight.float() - ref).abs().max() / ref.abs().max()) < 3 * 2 ** -8, f

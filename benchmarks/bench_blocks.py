@@ -598,35 +598,28 @@ def markdown(res):
            f"Measured ceilings: copy {c['copy_bw'] / 1e12:.2f} TB/s (read + write), bf16 matmul "
            f"{c['bf16_flops'] / 1e12:.0f} TFLOP/s, fp8 matmul {c['fp8_flops'] / 1e12:.0f} TFLOP/s (8192^3).", ""]
     names = ["bf16", "bf16_qkv", "fp8_rowwise", "fp8_mm_only", "w4a4", "w4a4_qkv", "w4a4_plain", "w8a8", "w4a4_rot"]
-    out.append("| block | " + " | ".join(names) + " |")
-    out.append("| --- |" + " --- |" * len(names))
-    for bn, br in res["blocks"].items():
-        base = br["methods"].get("bf16")
-        row = [bn]
-        for n in names:
-            v = br["methods"].get(n)
-            if isinstance(v, dict):
-                sp = f" ({base['t_block'] / v['t_block']:.2f}x)" if isinstance(base, dict) else ""
-                row.append(f"{v['t_block'] * 1e6:.1f} us{sp}")
-            else:
-                row.append("-" if v is None else str(v)[:40])
-        out.append("| " + " | ".join(row) + " |")
+
+    def table(cell, missing):
+        """The block x method table: cell(result, bf16's result or None) where a method ran, missing(value) else."""
+        rows = ["| block | " + " | ".join(names) + " |", "| --- |" + " --- |" * len(names)]
+        for bn, br in res["blocks"].items():
+            base = br["methods"].get("bf16")
+            base = base if isinstance(base, dict) else None
+            vals = [br["methods"].get(n) for n in names]
+            rows.append("| " + " | ".join([bn] + [cell(v, base) if isinstance(v, dict) else missing(v)
+                                                  for v in vals]) + " |")
+        return rows
+
+    def speed(v, base):
+        return f"{v['t_block'] * 1e6:.1f} us" + (f" ({base['t_block'] / v['t_block']:.2f}x)" if base else "")
+    out += table(speed, lambda v: "-" if v is None else str(v)[:40])
     for key, title in (("mem_block", "Peak weight + activation memory of one block (MiB; % of BF16's)"),
                        ("mem", "The same plus qwc's split-K workspace (one buffer per device, shared by every layer "
                                "of a model; here sized for this block alone)")):
-        out += ["", title + ":", "", "| block | " + " | ".join(names) + " |", "| --- |" + " --- |" * len(names)]
-        for bn, br in res["blocks"].items():
-            base = br["methods"].get("bf16")
-            row = [bn]
-            for n in names:
-                v = br["methods"].get(n)
-                if isinstance(v, dict):
-                    mv = v.get(key, v["mem"])
-                    pct = f" ({100 * mv / base['mem']:.1f}%)" if isinstance(base, dict) else ""
-                    row.append(f"{mv / 2**20:.1f}{pct}")
-                else:
-                    row.append("-")
-            out.append("| " + " | ".join(row) + " |")
+        def memory(v, base, key=key):
+            mv = v.get(key, v["mem"])
+            return f"{mv / 2**20:.1f}" + (f" ({100 * mv / base['mem']:.1f}%)" if base else "")
+        out += ["", title + ":", ""] + table(memory, lambda v: "-")
     out += ["", "Per GEMM (median us over the stack; floor = max(bytes / copy BW, FLOPs / peak); act = our activation "
             "kernel):", "", "| block | method | GEMM (T x N x K) | time | floor | time/floor | act kernel | config |",
             "| --- | --- | --- | --- | --- | --- | --- | --- |"]

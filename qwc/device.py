@@ -43,6 +43,18 @@ def resolve_device(spec: str | torch.device | None = "auto") -> torch.device:
     raise QwcError(f"unknown device {spec!r} (choose from {', '.join(DEVICES)}, or cuda:N)")
 
 
+def cpu_or_cuda(device: str, tool: str) -> torch.device:
+    """A tool's ``--device`` (qwc eval, qwc bench): cpu or cuda[:N]; cuda without a CUDA device is an error naming
+    why, never a fallback."""
+    dev = torch.device(device)
+    if dev.type == "cuda" and not torch.cuda.is_available():
+        raise QwcError(f"--device {device}: torch {torch.__version__} sees no CUDA device "
+                       f"({'a CPU-only build' if torch.version.cuda is None else 'no GPU visible'}); use --device cpu")
+    if dev.type not in ("cpu", "cuda"):
+        raise QwcError(f"--device {device}: {tool} runs on cpu or cuda")
+    return dev
+
+
 def describe(device: torch.device) -> dict:
     """The manifest's record of the compile device."""
     out = {"type": device.type, "name": str(device)}

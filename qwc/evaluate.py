@@ -43,14 +43,8 @@ def success_summary(per_seed: Sequence[dict]) -> dict:
 
 def eval_device(device: Optional[str]) -> torch.device:
     """The evaluation device (default cpu); cuda without a CUDA device is an error, not a fallback."""
-    from .errors import QwcError
-    dev = torch.device("cpu" if device is None else device)
-    if dev.type == "cuda" and not torch.cuda.is_available():
-        raise QwcError(f"--device {device}: torch {torch.__version__} sees no CUDA device "
-                       f"({'a CPU-only build' if torch.version.cuda is None else 'no GPU visible'}); use --device cpu")
-    if dev.type not in ("cpu", "cuda"):
-        raise QwcError(f"--device {device}: qwc eval runs on cpu or cuda")
-    return dev
+    from .device import cpu_or_cuda
+    return cpu_or_cuda("cpu" if device is None else device, "qwc eval")
 
 
 def load_model(model_or_artifact, plugin=None, config: Optional[str] = None, backend: str = "emulator",

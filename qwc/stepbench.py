@@ -36,6 +36,7 @@ from typing import Callable, Optional, Sequence
 import torch
 from torch import nn
 
+from .device import cpu_or_cuda
 from .errors import QwcError
 from .runtime import step_context
 
@@ -48,13 +49,7 @@ def resolve_device(device: Optional[str]) -> torch.device:
     """The bench device: CUDA when present unless told; ``cuda`` without a CUDA device is an error."""
     if device is None:
         device = "cuda" if torch.cuda.is_available() else "cpu"
-    dev = torch.device(device)
-    if dev.type == "cuda" and not torch.cuda.is_available():
-        raise QwcError(f"--device {device}: torch {torch.__version__} sees no CUDA device "
-                       f"({'a CPU-only build' if torch.version.cuda is None else 'no GPU visible'}); use --device cpu")
-    if dev.type not in ("cuda", "cpu"):
-        raise QwcError(f"--device {device}: qwc bench runs on cuda or cpu")
-    return dev
+    return cpu_or_cuda(device, "qwc bench")
 
 
 def bf16_matmuls(model: nn.Module) -> nn.Module:

@@ -304,7 +304,8 @@ def _compile_into(out, force, inputs, plugin, reg, backend_obj, config, checkpoi
         if callable(getattr(p, "check_arch", None)):
             p.check_arch(plugin)
     estimate = check_compile(plugin, model, passes, calibration, dev,
-                             f"compiling {plugin.name}/{model.qwc_config} with {recipe_name}")
+                             f"compiling {plugin.name}/{model.qwc_config} with {recipe_name}",
+                             hessian_units=hessian_units(plugin, model) if sequential else None)
     model = model.to(dev)    # after the CPU-side checks (calibration draw, schema, contract): the passes run there
     state = init_state(plugin, model, recipe_name, [p.spec() for p in passes], calibration, seed, progress,
                        block_inputs=block_inputs, sequential=sequential)
@@ -338,6 +339,15 @@ def _compile_into(out, force, inputs, plugin, reg, backend_obj, config, checkpoi
                                 "graphs_traced_on": traced_on}}
     path = write_artifact(out, files, manifest, force=force, inputs=inputs)
     return read_artifact(path)
+
+
+def hessian_units(plugin, model) -> list[tuple[str, ...]]:
+    """The fqns of each compile unit (init_state's units): a block-sequential compile's Hessians are alive one unit
+    at a time, which the memory estimate counts."""
+    linears = {s.fqn: s for s in plugin.candidate_linears(model)}
+    blocks = plugin.blocks(model)
+    validate_blocks(blocks, linears)
+    return [u.fqns for u in compile_units(blocks, plugin.groups(model))]
 
 
 def compute_dtype(model, plugin, device="cpu"):

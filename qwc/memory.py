@@ -14,8 +14,10 @@ Needed (``estimate_compile``; every term is bytes, listed in the error message a
   model          the model's parameters and buffers in their storage dtype (the checkpoint's, fp32 for random init)
   working        the transformed weights the passes work on: fp32 copies of the candidate Linears that are
                  resident at once (all of them, or the largest block's when ``resident="block"``)
-  hessians       for a pipeline with GPTQ: K x K float64 per resident candidate Linear, plus the calibration hook's
-                 two K x K float64 transients (x^T x and the running sum's update) of the widest input
+  hessians       for a pipeline with GPTQ: K x K float64 per candidate Linear whose Hessian is alive at once (every
+                 one for a whole-model compile; the largest compile unit's for a block-sequential one, which frees a
+                 unit's Hessians before the next), plus the calibration hook's two K x K float64 transients (x^T x
+                 and the running sum's update) of the widest input
   lowered        the artifact's packed tensors, held twice (the tensors and their serialised safetensors bytes):
                  2 x (candidate params x (4.5 bits + 4 bytes per bias row) + 2 bytes per bypass param)
   graphs         the emulated model that graphs/<mode>.txt is traced from (compiler.lowered_graphs): the model
@@ -206,10 +208,12 @@ def calibration_bytes(calibration: list[dict]) -> int:
 
 
 def estimate_compile(arch, meta_model: torch.nn.Module, passes, calibration: list[dict], device="cpu",
-                     storage_dtype: torch.dtype | None = None, resident: str = "all") -> MemoryEstimate:
+                     storage_dtype: torch.dtype | None = None, resident: str = "all",
+                     hessian_units: list[tuple[str, ...]] | None = None) -> MemoryEstimate:
     """The bytes a compile of ``meta_model`` (built on the meta device) with ``passes`` needs on ``device``; see the
     module docstring for the formula. ``resident``: "all" (every candidate Linear's working copy at once) or "block"
-    (the largest block's, for a block-sequential pipeline)."""
+    (the largest block's). ``hessian_units``: the fqns of each compile unit of a block-sequential compile (its
+    Hessians are alive one unit at a time); None: every candidate's Hessian at once (``--whole-model``)."""
     if resident not in ("all", "block"):
         raise ValueError(f"resident must be 'all' or 'block', got {resident!r}")
     specs = arch.candidate_linears(meta_model)
@@ -227,10 +231,13 @@ def estimate_compile(arch, meta_model: torch.nn.Module, passes, calibration: lis
     rows = sum(s.out_features for s in specs)
     gptq = any(getattr(p, "name", "") == "gptq" for p in passes)
     widest = max(s.in_features for s in specs)
+    k_of = {s.fqn: s.in_features for s in specs}
+    alive = (sum(s.in_features ** 2 for s in work) if hessian_units is None
+             else max(sum(k_of[f] ** 2 for f in u if f in k_of) for u in hessian_units))
     parts = {
         "model": model_bytes(meta_model, storage_dtype),
         "working": 4 * sum(s.in_features * s.out_features + s.out_features for s in work),
-        "hessians": 8 * (sum(s.in_features ** 2 for s in work) + 2 * widest ** 2) if gptq else 0,
+        "hessians": 8 * (alive + 2 * widest ** 2) if gptq else 0,
         "lowered": 2 * int(cand * 4.5 / 8 + 4 * rows + 2 * bypass),
         "graphs": model_bytes(meta_model, torch.float32),
         "activations": int(arch.activation_bytes(meta_model, calibration[0]) or 0),
@@ -300,10 +307,10 @@ def block_transient_bytes(batch: int, q_tokens: int, k_tokens: int, dim: int, at
 
 
 def check_compile(arch, model: torch.nn.Module, passes, calibration: list[dict], device="cpu", what="the compile",
-                  resident: str = "all") -> MemoryEstimate:
+                  resident: str = "all", hessian_units: list[tuple[str, ...]] | None = None) -> MemoryEstimate:
     """Estimate a compile of ``model`` (any device, meta included: only shapes and dtypes are read) and refuse it
     with MemoryBudgetError when it does not fit ``device``; returns the estimate (recorded in the manifest)."""
-    est = estimate_compile(arch, model, passes, calibration, device, resident=resident)
+    est = estimate_compile(arch, model, passes, calibration, device, resident=resident, hessian_units=hessian_units)
     check_fits(est, what)
     return est
 

@@ -71,6 +71,35 @@ def test_estimate_terms():
     assert rtn.parts["hessians"] == 0 and gptq.parts["hessians"] > 8 * sum(s.in_features ** 2 for s in specs)
     block = memory.estimate_compile(p, m, [], cal, resident="block")
     assert block.parts["working"] < rtn.parts["working"] / 20
+    # block-sequential: one compile unit's Hessians alive at a time (Fast-WAM: video block i + action block i)
+    from qwc.compiler import hessian_units
+    units = hessian_units(p, m)
+    seq = memory.estimate_compile(p, m, build_passes(reg, reg.recipe("quantwams-synthetic").pipeline), cal,
+                                  hessian_units=units)
+    k = {s.fqn: s.in_features for s in specs}
+    assert len(units) == 30 and sorted(f for u in units for f in u) == sorted(k)
+    assert seq.parts["hessians"] == 8 * (max(sum(k[f] ** 2 for f in u) for u in units) + 2 * max(k.values()) ** 2)
+    assert seq.parts["hessians"] < gptq.parts["hessians"] / 10
+
+
+def test_compile_estimate_counts_one_unit_of_hessians(tmp_path):
+    """The manifest's estimate of a block-sequential GPTQ compile counts the largest unit's Hessians, a
+    --whole-model one every Linear's."""
+    import json
+    p = registry().arch("fastwam")
+    k = {s.fqn: s.in_features for s in p.candidate_linears(p.build("tiny", device="meta"))}
+    args = ["compile", "--quiet", "--calib-size", "2", "--recipe", "gptq-w4a16", "--threads", "1"]
+    hess = {}
+    for name, extra in (("seq", []), ("whole", ["--whole-model"])):
+        assert main(args + extra + ["--out", str(tmp_path / name)]) == 0
+        man = json.loads((tmp_path / name / "manifest.json").read_text())
+        hess[name] = man["memory_estimate"]["parts"]["hessians"]
+    from qwc.compiler import hessian_units
+    units = hessian_units(p, p.build("tiny", device="meta"))
+    assert len(units) == 2
+    widest = 2 * max(k.values()) ** 2
+    assert hess["seq"] == 8 * (max(sum(k[f] ** 2 for f in u) for u in units) + widest)
+    assert hess["whole"] == 8 * (sum(v ** 2 for v in k.values()) + widest) > hess["seq"]
 
 
 def test_cgroup_v2_limit_is_the_tightest_ancestor(tmp_path):

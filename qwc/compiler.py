@@ -16,7 +16,7 @@ from .errors import CalibrationError, CheckpointError, QwcError
 from .extremes import check_weights
 from .graph import graph_text, trace_mode
 from .lowering import lower
-from .memory import check_compile, check_random_init
+from .memory import check_compile, check_random_init, unit_fqns
 from .pipeline import BLOCK_INPUTS, CompileState, LayerWeights, PassManager, build_passes
 from .plan import GroupPlan, LayerPlan, QuantPlan, StreamSchedule
 from .plugins import registry
@@ -239,7 +239,8 @@ def _compile_into(out, force, inputs, plugin, reg, backend_obj, config, checkpoi
         if callable(getattr(p, "check_arch", None)):
             p.check_arch(plugin)
     estimate = check_compile(plugin, model, passes, calibration, dev,
-                             f"compiling {plugin.name}/{model.qwc_config} with {recipe_name}")
+                             f"compiling {plugin.name}/{model.qwc_config} with {recipe_name}",
+                             hessian_units=hessian_units(plugin, model) if sequential else None)
     model = model.to(dev)    # after the CPU-side checks (calibration draw, schema, contract): the passes run there
     state = init_state(plugin, model, recipe_name, [p.spec() for p in passes], calibration, seed, progress,
                        block_inputs=block_inputs, sequential=sequential)
@@ -273,6 +274,12 @@ def _compile_into(out, force, inputs, plugin, reg, backend_obj, config, checkpoi
                                 "graphs_traced_on": traced_on}}
     path = write_artifact(out, files, manifest, force=force, inputs=inputs)
     return read_artifact(path)
+
+
+def hessian_units(plugin, model) -> list[tuple[str, ...]]:
+    """The fqns of each compile unit (init_state's units): a block-sequential compile's Hessians are alive one unit
+    at a time, which the memory estimate counts."""
+    return unit_fqns(plugin, model)
 
 
 def compute_dtype(model, plugin):

@@ -16,8 +16,8 @@ the offending value; it never stops at the first one. What it checks:
   plugin's own stream names as declared in ``loss_weights``, plus "total" = their weighted sum);
 - ``calibration_schema``, where declared: the plugin's own ``calibration_set`` matches it (the check every compile
   runs on its calibration data, qwc.schema.check_calibration_schema);
-- ``control_step_calls``, where overridden: StepCalls of declared modes whose calls run inside their step context
-  and return finite values;
+- ``control_step_calls``, where overridden (``thorough`` only: ``qwc bench`` runs them, a compile does not): StepCalls
+  of declared modes whose calls run inside their step context and return finite values;
 - ``snapshot`` / ``restore``: a round trip is bit-identical and a restored copy shares no tensor with the snapshot.
 
 ``qwc check`` and ``qwc.testing.check_arch_plugin`` run all of it; ``qwc compile`` runs it before any pass, on the
@@ -628,7 +628,7 @@ def check_contract(plugin, model: nn.Module, calibration: list[dict] | None = No
                    = None, thorough: bool = True) -> ContractReport:
     """Check ``plugin`` on ``model`` (a real, non-meta build). ``calibration``: the trajectories to run policy and
     loss on (default: ``calibration_set(model, 2, 0)``, which is then checked too). ``thorough`` also checks the
-    exchangeable-depth groups and that every mode traces with torch.fx."""
+    exchangeable-depth groups, that every mode traces with torch.fx and an overridden ``control_step_calls``."""
     report = report or ContractReport(getattr(plugin, "name", type(plugin).__name__),
                                       str(getattr(model, "qwc_config", "?")))
     modes = _check_modes(plugin, model, report, trace=thorough)
@@ -649,7 +649,8 @@ def check_contract(plugin, model: nn.Module, calibration: list[dict] | None = No
             report.not_checked.append("policy, step contexts and streams() against the sampler (needs "
                                       "trajectory_obs of a calibration trajectory)")
     _check_mode_membership(linears, rec, report, ran_policy)
-    _check_step_calls(plugin, model, modes, report)
+    if thorough:        # qwc bench's calls, not the compile's: `qwc check` alone runs them
+        _check_step_calls(plugin, model, modes, report)
     if calibration:
         _check_loss(plugin, model, calibration[0], streams, report)
     else:

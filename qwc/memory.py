@@ -16,8 +16,10 @@ Needed (``estimate_compile``; every term is bytes, listed in the error message a
                  resident at once (all of them, or the largest compile unit's when ``resident="block"``: the arch's
                  ``blocks()`` merged across the groups that span blocks, qwc.arch.compile_units, e.g. Fast-WAM's
                  video and action block i joined by their paired attn.o group)
-  hessians       for a pipeline with GPTQ: K x K float64 per resident candidate Linear, plus the calibration hook's
-                 two K x K float64 transients (x^T x and the running sum's update) of the widest input
+  hessians       for a pipeline with GPTQ: K x K float64 per candidate Linear whose Hessian is alive at once (every
+                 one for a whole-model compile; the largest compile unit's for a block-sequential one, which frees a
+                 unit's Hessians before the next), plus the calibration hook's two K x K float64 transients (x^T x
+                 and the running sum's update) of the widest input
   lowered        the artifact's packed tensors, held twice (the tensors and their serialised safetensors bytes):
                  2 x (candidate params x (4.5 bits + 4 bytes per bias row) + 2 bytes per bypass param)
   graphs         the emulated model that graphs/<mode>.txt is traced from (compiler.lowered_graphs): the model
@@ -206,28 +208,31 @@ def calibration_bytes(calibration: list[dict]) -> int:
     return sum(tensor_bytes(v for v in t.values() if isinstance(v, torch.Tensor)) for t in calibration)
 
 
-def largest_unit(arch, model: torch.nn.Module, exchangeable_depth: bool = False) -> list:
-    """The LinearSpecs of the compile unit with the most candidate parameters: the units the compiler sweeps
-    (qwc.arch.compile_units over the arch's validated ``blocks()`` and ``groups()``), never a per-(stream, depth)
-    guess that a group spanning blocks would split."""
-    specs = {s.fqn: s for s in arch.candidate_linears(model)}
+def unit_fqns(arch, model: torch.nn.Module) -> list[tuple[str, ...]]:
+    """The fqns of each compile unit, as init_state builds them (qwc.arch.compile_units over the arch's validated
+    ``blocks()`` and its ``groups()``): Fast-WAM's video and action block i are one unit (the paired attn.o group)."""
+    linears = {s.fqn: s for s in arch.candidate_linears(model)}
     blocks = arch.blocks(model)
-    validate_blocks(blocks, specs)
-    units = compile_units(blocks, arch.groups(model, exchangeable_depth=exchangeable_depth))
-    return max(([specs[f] for f in u.fqns] for u in units),
-               key=lambda ss: sum(s.in_features * s.out_features for s in ss))
+    validate_blocks(blocks, linears)
+    return [u.fqns for u in compile_units(blocks, arch.groups(model))]
 
 
 def estimate_compile(arch, meta_model: torch.nn.Module, passes, calibration: list[dict], device="cpu",
                      storage_dtype: torch.dtype | None = None, resident: str = "all",
-                     exchangeable_depth: bool = False) -> MemoryEstimate:
+                     hessian_units: list[tuple[str, ...]] | None = None) -> MemoryEstimate:
     """The bytes a compile of ``meta_model`` (built on the meta device) with ``passes`` needs on ``device``; see the
     module docstring for the formula. ``resident``: "all" (every candidate Linear's working copy at once) or "block"
-    (the largest compile unit's, for a block-sequential pipeline; ``exchangeable_depth`` as the compile's groups)."""
+    (the largest compile unit's). ``hessian_units``: the fqns of each compile unit of a block-sequential compile
+    (``unit_fqns``; its Hessians are alive one unit at a time); None: every candidate's Hessian at once
+    (``--whole-model``)."""
     if resident not in ("all", "block"):
         raise ValueError(f"resident must be 'all' or 'block', got {resident!r}")
     specs = arch.candidate_linears(meta_model)
-    work = largest_unit(arch, meta_model, exchangeable_depth) if resident == "block" else specs
+    work = specs
+    if resident == "block":     # the largest compile unit's: the units the compiler sweeps, never a (stream, depth)
+        by_fqn = {s.fqn: s for s in specs}
+        work = max(([by_fqn[f] for f in u] for u in (hessian_units or unit_fqns(arch, meta_model))),
+                   key=lambda ss: sum(s.in_features * s.out_features for s in ss))
     cand = sum(s.in_features * s.out_features for s in specs)
     names = {s.fqn for s in specs}
     bypass = sum(m.weight.numel() for n, m in meta_model.named_modules()
@@ -235,10 +240,13 @@ def estimate_compile(arch, meta_model: torch.nn.Module, passes, calibration: lis
     rows = sum(s.out_features for s in specs)
     gptq = any(getattr(p, "name", "") == "gptq" for p in passes)
     widest = max(s.in_features for s in specs)
+    k_of = {s.fqn: s.in_features for s in specs}
+    alive = (sum(s.in_features ** 2 for s in work) if hessian_units is None
+             else max(sum(k_of[f] ** 2 for f in u if f in k_of) for u in hessian_units))
     parts = {
         "model": model_bytes(meta_model, storage_dtype),
         "working": 4 * sum(s.in_features * s.out_features + s.out_features for s in work),
-        "hessians": 8 * (sum(s.in_features ** 2 for s in work) + 2 * widest ** 2) if gptq else 0,
+        "hessians": 8 * (alive + 2 * widest ** 2) if gptq else 0,
         "lowered": 2 * int(cand * 4.5 / 8 + 4 * rows + 2 * bypass),
         "graphs": model_bytes(meta_model, torch.float32),
         "activations": int(arch.activation_bytes(meta_model, calibration[0]) or 0),
@@ -308,10 +316,10 @@ def block_transient_bytes(batch: int, q_tokens: int, k_tokens: int, dim: int, at
 
 
 def check_compile(arch, model: torch.nn.Module, passes, calibration: list[dict], device="cpu", what="the compile",
-                  resident: str = "all") -> MemoryEstimate:
+                  resident: str = "all", hessian_units: list[tuple[str, ...]] | None = None) -> MemoryEstimate:
     """Estimate a compile of ``model`` (any device, meta included: only shapes and dtypes are read) and refuse it
     with MemoryBudgetError when it does not fit ``device``; returns the estimate (recorded in the manifest)."""
-    est = estimate_compile(arch, model, passes, calibration, device, resident=resident)
+    est = estimate_compile(arch, model, passes, calibration, device, resident=resident, hessian_units=hessian_units)
     check_fits(est, what)
     return est
 

@@ -16,11 +16,12 @@ from .errors import CalibrationError, CheckpointError, QwcError
 from .extremes import check_weights
 from .graph import graph_text, trace_mode
 from .lowering import lower
-from .memory import check_compile, check_random_init
+from .memory import check_compile, check_random_init, unit_fqns
 from .pipeline import BLOCK_INPUTS, CompileState, LayerWeights, PassManager, build_passes
 from .plan import GroupPlan, LayerPlan, QuantPlan, StreamSchedule
 from .plugins import registry
 from .provenance import arch_for_artifact, plugin_provenance
+from .schema import check_calibration_schema
 from .threads import check_threads, default_threads, torch_threads
 
 DEFAULT_RECIPE = "rtn-w4a4"
@@ -57,72 +58,6 @@ def check_calibration(calibration: list[dict]) -> None:
         for k, v in t.items():
             if isinstance(v, torch.Tensor) and v.is_floating_point() and not torch.isfinite(v).all():
                 raise CalibrationError(f"calibration trajectory {t.get('id')}: input {k!r} holds NaN or Inf")
-
-
-def check_calibration_schema(plugin, model, calibration: list[dict]) -> None:
-    """Every trajectory against the arch's declared input schema (ArchPlugin.calibration_schema): the field names
-    (none missing, none unexpected), each tensor's dtype and shape with its symbolic dims bound consistently, each
-    scalar's type and value. Runs before any pass, for every recipe (one that never calibrates would otherwise
-    record wrong-shaped data in the manifest). An arch without a schema gets one policy call per distinct signature
-    of field names, dtypes and shapes."""
-    schema = plugin.calibration_schema(model)
-    if schema is None:
-        _dry_run_signatures(plugin, model, calibration)
-        return
-    for t in calibration:
-        who = f"calibration trajectory {t.get('id')}"
-        missing = sorted(k for k, f in schema.items() if f.required and k not in t)
-        extra = sorted(set(t) - set(schema))
-        if missing or extra:
-            raise CalibrationError(f"{who}: fields missing {missing}, unexpected {extra} (the {plugin.name} schema: "
-                                   f"{', '.join(sorted(schema))})")
-        bound: dict[str, int] = {}
-        for key in sorted(schema, key=lambda k: (schema[k].kind != "tensor", k)):
-            if key not in t:
-                continue
-            f, v = schema[key], t[key]
-            if f.kind == "tensor":
-                _check_field_tensor(who, key, f, v, bound)
-            else:
-                tp = {"int": int, "str": str}[f.kind]
-                if not isinstance(v, tp) or isinstance(v, bool) or (f.value is not None and v != f.value):
-                    raise CalibrationError(f"{who}: field {key!r} is {v!r:.60}, expected {f.describe()}")
-
-
-def _check_field_tensor(who: str, key: str, f, v, bound: dict) -> None:
-    want = f"{f.dtype} of shape ({', '.join(map(str, f.shape))})"
-    if not isinstance(v, torch.Tensor):
-        raise CalibrationError(f"{who}: field {key!r} is a {type(v).__name__}, expected a tensor {want}")
-    if v.dtype != f.dtype or v.dim() != len(f.shape):
-        raise CalibrationError(f"{who}: field {key!r} is {v.dtype} of shape {tuple(v.shape)}, expected {want}")
-    for axis, (d, size) in enumerate(zip(f.shape, v.shape)):
-        if isinstance(d, int):
-            ok = size == d
-        else:                       # "P": any size >= 1; "k*4": 4 k with k >= 1; one value per symbol per trajectory
-            sym, _, mult = d.partition("*")
-            m = int(mult) if mult else 1
-            ok = size >= m and size % m == 0 and bound.setdefault(sym, size // m) == size // m
-        if not ok:
-            got = ", ".join(f"{s}={n}" for s, n in sorted(bound.items()))
-            raise CalibrationError(f"{who}: field {key!r} has shape {tuple(v.shape)}, expected "
-                                   f"({', '.join(map(str, f.shape))}) (dim {axis} is {size}"
-                                   + (f"; bound so far: {got}" if got else "") + ")")
-
-
-def _dry_run_signatures(plugin, model, calibration: list[dict]) -> None:
-    seen = set()
-    for t in calibration:
-        sig = tuple(sorted((k, (str(v.dtype), tuple(v.shape)) if isinstance(v, torch.Tensor) else type(v).__name__)
-                           for k, v in t.items() if k != "id"))
-        if sig in seen:
-            continue
-        seen.add(sig)
-        try:
-            with torch.no_grad():
-                plugin.policy(model, plugin.trajectory_obs(t))
-        except (KeyError, IndexError, TypeError, ValueError, RuntimeError) as exc:
-            raise CalibrationError(f"calibration trajectory {t.get('id')} cannot run through {plugin.name}.policy "
-                                   f"(missing keys or wrong shapes?): {type(exc).__name__}: {exc}") from None
 
 
 def check_data_roles(plugin, model, calibration: list[dict], seed: int) -> None:
@@ -288,7 +223,7 @@ def _compile_into(out, force, inputs, plugin, reg, backend_obj, config, checkpoi
                           f"random initialisation of {plugin.name}/{config} (no checkpoint)")
         model = plugin.build(config, seed=seed)
         ckpt_id = {"path": None, "seeded_random_init": seed}
-    model = compute_dtype(model, plugin, "cpu")
+    model = compute_dtype(model, plugin)
     model.requires_grad_(False)
     if not pipeline and not recipe and default_recipe(reg, plugin, model.qwc_config) != recipe_name:
         recipe_name = default_recipe(reg, plugin, model.qwc_config)    # this config has no closed-loop benchmark
@@ -344,17 +279,15 @@ def _compile_into(out, force, inputs, plugin, reg, backend_obj, config, checkpoi
 def hessian_units(plugin, model) -> list[tuple[str, ...]]:
     """The fqns of each compile unit (init_state's units): a block-sequential compile's Hessians are alive one unit
     at a time, which the memory estimate counts."""
-    linears = {s.fqn: s for s in plugin.candidate_linears(model)}
-    blocks = plugin.blocks(model)
-    validate_blocks(blocks, linears)
-    return [u.fqns for u in compile_units(blocks, plugin.groups(model))]
+    return unit_fqns(plugin, model)
 
 
-def compute_dtype(model, plugin, device="cpu"):
-    """On the CPU the passes run the model in its own dtype with fp32 inputs: a checkpoint loaded in another dtype
-    (the released bf16) is cast to fp32 tensor by tensor, after checking that the fp32 copy fits. (A GPU compile's
-    forwards run under bf16 autocast and keep the stored dtype.)"""
-    if torch.device(device).type != "cpu" or all(t.dtype == torch.float32 for t in model.parameters()):
+def compute_dtype(model, plugin):
+    """The passes run the model with fp32 parameters on every compile device: a checkpoint loaded in another dtype
+    (the released bf16) is cast to fp32 tensor by tensor on the host, after checking that the fp32 copy fits there,
+    before the model moves to the compile device (a GPU compile's forwards then run under bf16 autocast and its sums
+    in fp32, qwc.device). The layer weights the passes start from are these fp32 tensors."""
+    if all(t.dtype == torch.float32 for t in model.parameters()):
         return model
     check_random_init(model, "cpu", f"the fp32 copy of {plugin.name}/{model.qwc_config} the passes run on")
     return model.float()

@@ -13,7 +13,9 @@ the calibration set and the model as loaded; on the device the model, fp32 Hessi
 Needed (``estimate_compile``; every term is bytes, listed in the error message and in ``MemoryEstimate.parts``):
   model          the model's parameters and buffers in their storage dtype (the checkpoint's, fp32 for random init)
   working        the transformed weights the passes work on: fp32 copies of the candidate Linears that are
-                 resident at once (all of them, or the largest block's when ``resident="block"``)
+                 resident at once (all of them, or the largest compile unit's when ``resident="block"``: the arch's
+                 ``blocks()`` merged across the groups that span blocks, qwc.arch.compile_units, e.g. Fast-WAM's
+                 video and action block i joined by their paired attn.o group)
   hessians       for a pipeline with GPTQ: K x K float64 per candidate Linear whose Hessian is alive at once (every
                  one for a whole-model compile; the largest compile unit's for a block-sequential one, which frees a
                  unit's Hessians before the next), plus the calibration hook's two K x K float64 transients (x^T x
@@ -40,6 +42,7 @@ from dataclasses import dataclass, field
 
 import torch
 
+from .arch import compile_units, validate_blocks
 from .errors import QwcError
 
 GIB = 1024 ** 3
@@ -55,26 +58,24 @@ def gib(n: float) -> str:
 
 # --- what is available ------------------------------------------------------------------------------------------
 
-def _meminfo(key: str) -> int | None:
+def _proc_kib(path: str, key: str) -> int | None:
+    """The ``key: N kB`` line of a /proc file, in bytes."""
     try:
-        with open("/proc/meminfo") as f:
+        with open(path) as f:
             for line in f:
                 if line.startswith(key + ":"):
                     return int(line.split()[1]) * 1024
     except OSError:
         pass
     return None
+
+
+def _meminfo(key: str) -> int | None:
+    return _proc_kib("/proc/meminfo", key)
 
 
 def _proc_status(key: str) -> int | None:
-    try:
-        with open("/proc/self/status") as f:
-            for line in f:
-                if line.startswith(key + ":"):
-                    return int(line.split()[1]) * 1024
-    except OSError:
-        pass
-    return None
+    return _proc_kib("/proc/self/status", key)
 
 
 def _read_int(path: str) -> int | None:
@@ -207,23 +208,31 @@ def calibration_bytes(calibration: list[dict]) -> int:
     return sum(tensor_bytes(v for v in t.values() if isinstance(v, torch.Tensor)) for t in calibration)
 
 
+def unit_fqns(arch, model: torch.nn.Module) -> list[tuple[str, ...]]:
+    """The fqns of each compile unit, as init_state builds them (qwc.arch.compile_units over the arch's validated
+    ``blocks()`` and its ``groups()``): Fast-WAM's video and action block i are one unit (the paired attn.o group)."""
+    linears = {s.fqn: s for s in arch.candidate_linears(model)}
+    blocks = arch.blocks(model)
+    validate_blocks(blocks, linears)
+    return [u.fqns for u in compile_units(blocks, arch.groups(model))]
+
+
 def estimate_compile(arch, meta_model: torch.nn.Module, passes, calibration: list[dict], device="cpu",
                      storage_dtype: torch.dtype | None = None, resident: str = "all",
                      hessian_units: list[tuple[str, ...]] | None = None) -> MemoryEstimate:
     """The bytes a compile of ``meta_model`` (built on the meta device) with ``passes`` needs on ``device``; see the
     module docstring for the formula. ``resident``: "all" (every candidate Linear's working copy at once) or "block"
-    (the largest block's). ``hessian_units``: the fqns of each compile unit of a block-sequential compile (its
-    Hessians are alive one unit at a time); None: every candidate's Hessian at once (``--whole-model``)."""
+    (the largest compile unit's). ``hessian_units``: the fqns of each compile unit of a block-sequential compile
+    (``unit_fqns``; its Hessians are alive one unit at a time); None: every candidate's Hessian at once
+    (``--whole-model``)."""
     if resident not in ("all", "block"):
         raise ValueError(f"resident must be 'all' or 'block', got {resident!r}")
     specs = arch.candidate_linears(meta_model)
-    if resident == "block":
-        by_block: dict[tuple, list] = {}
-        for s in specs:
-            by_block.setdefault((s.stream, s.depth), []).append(s)
-        work = max(by_block.values(), key=lambda ss: sum(s.in_features * s.out_features for s in ss))
-    else:
-        work = specs
+    work = specs
+    if resident == "block":     # the largest compile unit's: the units the compiler sweeps, never a (stream, depth)
+        by_fqn = {s.fqn: s for s in specs}
+        work = max(([by_fqn[f] for f in u] for u in (hessian_units or unit_fqns(arch, meta_model))),
+                   key=lambda ss: sum(s.in_features * s.out_features for s in ss))
     cand = sum(s.in_features * s.out_features for s in specs)
     names = {s.fqn for s in specs}
     bypass = sum(m.weight.numel() for n, m in meta_model.named_modules()

@@ -240,7 +240,7 @@ def _compile_into(out, force, inputs, plugin, reg, backend_obj, config, checkpoi
             p.check_arch(plugin)
     estimate = check_compile(plugin, model, passes, calibration, dev,
                              f"compiling {plugin.name}/{model.qwc_config} with {recipe_name}",
-                             hessian_units=hessian_units(plugin, model) if sequential else None)
+                             hessian_units=unit_fqns(plugin, model) if sequential else None)
     model = model.to(dev)    # after the CPU-side checks (calibration draw, schema, contract): the passes run there
     state = init_state(plugin, model, recipe_name, [p.spec() for p in passes], calibration, seed, progress,
                        block_inputs=block_inputs, sequential=sequential)
@@ -274,12 +274,6 @@ def _compile_into(out, force, inputs, plugin, reg, backend_obj, config, checkpoi
                                 "graphs_traced_on": traced_on}}
     path = write_artifact(out, files, manifest, force=force, inputs=inputs)
     return read_artifact(path)
-
-
-def hessian_units(plugin, model) -> list[tuple[str, ...]]:
-    """The fqns of each compile unit (init_state's units): a block-sequential compile's Hessians are alive one unit
-    at a time, which the memory estimate counts."""
-    return unit_fqns(plugin, model)
 
 
 def compute_dtype(model, plugin):

@@ -76,8 +76,8 @@ def test_estimate_terms():
     assert {s.stream for s in unit} == {"video", "action"}
     assert block.parts["working"] == 4 * sum(s.in_features * s.out_features + s.out_features for s in unit)
     # block-sequential: one compile unit's Hessians alive at a time (Fast-WAM: video block i + action block i)
-    from qwc.compiler import hessian_units
-    units = hessian_units(p, m)
+    from qwc.memory import unit_fqns
+    units = unit_fqns(p, m)
     seq = memory.estimate_compile(p, m, build_passes(reg, reg.recipe("quantwams-synthetic").pipeline), cal,
                                   hessian_units=units)
     k = {s.fqn: s.in_features for s in specs}
@@ -98,8 +98,8 @@ def test_compile_estimate_counts_one_unit_of_hessians(tmp_path):
         assert main(args + extra + ["--out", str(tmp_path / name)]) == 0
         man = json.loads((tmp_path / name / "manifest.json").read_text())
         hess[name] = man["memory_estimate"]["parts"]["hessians"]
-    from qwc.compiler import hessian_units
-    units = hessian_units(p, p.build("tiny", device="meta"))
+    from qwc.memory import unit_fqns
+    units = unit_fqns(p, p.build("tiny", device="meta"))
     assert len(units) == 2
     widest = 2 * max(k.values()) ** 2
     assert hess["seq"] == 8 * (max(sum(k[f] ** 2 for f in u) for u in units) + widest)

@@ -4,7 +4,9 @@ for the tiny, mid (full widths, 4 blocks) and full configs and the recipes rtn-w
 
 Each (config, recipe) runs in a fresh subprocess, so its peaks are its own:
   - peak RSS: VmHWM of /proc/self/status at the end (includes file-backed pages of memory-mapped checkpoints), and
-    the peak of RssAnon (anonymous memory: what the compile allocated) sampled every 50 ms by a thread;
+    sampled every 50 ms by a thread: the peaks of RssAnon (anonymous memory: what the compile allocated), of RssFile
+    (file-backed pages mapped: the memory-mapped checkpoint's pages read so far, reclaimable by the kernel) and of
+    their sum;
   - peak GPU memory: torch.cuda.max_memory_allocated (when CUDA is in use);
   - CPU time of the compile process (user + system), next to the wall time (which a loaded machine stretches);
   - phases: checkpoint load, calibration set, the memory check, each pass (CompileState.pass_seconds), lowering,
@@ -45,11 +47,17 @@ def _status(key: str) -> int:
 class Sampler(threading.Thread):
     def __init__(self, period=0.05):
         super().__init__(daemon=True)
-        self.period, self.peak_anon, self.stop = period, 0, threading.Event()
+        self.period, self.stop = period, threading.Event()
+        self.peak_anon = self.peak_file = self.peak_rss = 0
+
+    def sample(self):
+        anon, file = _status("RssAnon"), _status("RssFile")
+        self.peak_anon, self.peak_file = max(self.peak_anon, anon), max(self.peak_file, file)
+        self.peak_rss = max(self.peak_rss, anon + file + _status("RssShmem"))
 
     def run(self):
         while not self.stop.is_set():
-            self.peak_anon = max(self.peak_anon, _status("RssAnon"))
+            self.sample()
             self.stop.wait(self.period)
 
 
@@ -81,7 +89,7 @@ def child(spec: dict) -> dict:
     orig_init = C.init_state
     C.init_state = timed("init_state", grab_state)
     C.check_compile = timed("memory_check", C.check_compile)
-    C.lower = timed("lower", C.lower)
+    C.lower_into = timed("lower", C.lower_into)
     C.lowered_graphs = timed("lowered_graphs", C.lowered_graphs)
     C.write_artifact = timed("write_artifact", C.write_artifact)
     plugin = C.registry().arch(spec["arch"])
@@ -107,8 +115,10 @@ def child(spec: dict) -> dict:
     result["cpu_s"] = ru.ru_utime + ru.ru_stime      # on a loaded machine the CPU time says more than the wall time
     sampler.stop.set()
     sampler.join()
+    sampler.sample()
     result.update({"phases_s": phases, "passes_s": list(captured.get("pass_seconds", [])),
-                   "peak_rss_bytes": _status("VmHWM"), "peak_anon_bytes": max(sampler.peak_anon, _status("RssAnon")),
+                   "peak_rss_bytes": _status("VmHWM"), "peak_anon_bytes": sampler.peak_anon,
+                   "peak_file_bytes": sampler.peak_file, "peak_sampled_rss_bytes": sampler.peak_rss,
                    "peak_gpu_bytes": torch.cuda.max_memory_allocated() if cuda else None,
                    "torch": torch.__version__, "torch_threads": torch.get_num_threads()})
     return result
@@ -241,15 +251,16 @@ def main(argv=None) -> int:
         json.dump({"machine": machine, "args": vars(a), "runs": rows}, f, indent=1)
     print(f"\nmachine: {machine}")
     print(f"| config | recipe | ok | total s | CPU s | passes (s) | other phases (s) | peak RSS GiB | peak anon GiB | "
-          f"peak GPU GiB | estimate GiB |")
-    print("|---|---|---|---|---|---|---|---|---|---|---|")
+          f"peak file GiB | peak GPU GiB | estimate GiB |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|")
     for r in rows:
         passes = ", ".join(f"{n} {s:.1f}" for n, s in r.get("passes_s", []))
         other = ", ".join(f"{n} {s:.1f}" for n, s in r.get("phases_s", {}).items())
         est = ((r.get("manifest") or {}).get("memory_estimate") or {}).get("total")
         print(f"| {r['config']} | {r['recipe']} | {'yes' if r['ok'] else r.get('error', 'no')[:80]} | "
               f"{r.get('total_s', 0):.1f} | {r.get('cpu_s', 0):.1f} | {passes} | {other} | {gib(r.get('peak_rss_bytes'))} | "
-              f"{gib(r.get('peak_anon_bytes'))} | {gib(r.get('peak_gpu_bytes'))} | {gib(est)} |")
+              f"{gib(r.get('peak_anon_bytes'))} | {gib(r.get('peak_file_bytes'))} | {gib(r.get('peak_gpu_bytes'))} | "
+              f"{gib(est)} |")
     return 0
 
 

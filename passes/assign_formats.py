@@ -16,6 +16,7 @@ BLOCKED = {"nvfp4": 16}
 @dataclass(frozen=True)
 class AssignFormats(Pass):
     name = "assign_formats"
+    keeps_weights = True
     provides = ("formats",)
     w: str = "nvfp4"
     a: str = "nvfp4"

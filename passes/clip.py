@@ -17,6 +17,7 @@ from qwc.pipeline import CompileState, Pass
 @dataclass(frozen=True)
 class Clip(Pass):
     name = "clip"
+    keeps_weights = True
     requires = ("formats",)
     provides = ("clipping",)
     a: float = 0.9

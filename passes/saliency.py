@@ -59,6 +59,7 @@ def get(state: CompileState) -> Saliency:
 @dataclass(frozen=True)
 class SaliencyPass(Pass):
     name = "saliency"
+    keeps_weights = True
     requires = ("formats",)
     provides = ("saliency",)
     source: str = "joint"

@@ -33,6 +33,7 @@ def topk_steps(profile: list[float], k: int) -> list[int]:
 @dataclass(frozen=True)
 class Schedule(Pass):
     name = "schedule"
+    keeps_weights = True
     requires = ("formats",)
     provides = ("schedule",)
     stream: str = "default"   # a stream name, or "default": every stream the arch protects by default

@@ -85,7 +85,9 @@ def claimed_output(out: Path, force: bool, inputs=(), kind=ARTIFACT, **kw):
 
 def write_artifact(out: str | Path, files: dict[str, bytes], manifest: dict, force: bool = False,
                    inputs=()) -> Path:
-    """Write ``files`` (relative path -> bytes) plus manifest.json atomically into ``out``.
+    """Write ``files`` (relative path -> bytes, or a streamed file: an object whose ``write_to(f)`` writes it to the
+    open file ``f`` and returns its sha256, e.g. qwc.spool.StreamedSafetensors) plus manifest.json atomically into
+    ``out``.
 
     Everything goes to a temporary sibling first (with the marker ``.qwc-incomplete`` until complete); an existing
     ``out`` (only with ``force``, and only a qwc artifact) is moved aside, the new directory renamed into place and the
@@ -108,11 +110,15 @@ def write_artifact(out: str | Path, files: dict[str, bytes], manifest: dict, for
                 p = tmp / rel
                 p.parent.mkdir(parents=True, exist_ok=True)
                 written.add(rel)
+                data = files[rel]
                 with open(p, "wb") as f:
-                    f.write(files[rel])
+                    if isinstance(data, (bytes, bytearray)):
+                        f.write(data)
+                        digests[rel] = sha256_bytes(data)
+                    else:           # a streamed file (qwc.spool): written in bounded chunks, hashed as written
+                        digests[rel] = data.write_to(f)
                     f.flush()
                     os.fsync(f.fileno())
-                digests[rel] = sha256_bytes(files[rel])
             man = dict(manifest, format=FORMAT_NAME, schema_version=SCHEMA_VERSION, qwc_version=__version__,
                        files=digests)
             man["manifest_sha256"] = manifest_digest(man)

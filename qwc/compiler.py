@@ -8,20 +8,22 @@ from pathlib import Path
 import torch
 
 from .arch import compile_units, validate_blocks, validate_groups
-from .artifact import Artifact, claimed_output, read_artifact, sha256_file, weights_bytes, write_artifact
+from .artifact import FORMAT_NAME, Artifact, claimed_output, read_artifact, sha256_file, write_artifact
+from .compute import fp32_forwards
 from .contract import ContractError, require_contract
 from .device import describe as describe_device
 from .device import resolve_device
 from .errors import CalibrationError, CheckpointError, QwcError
 from .extremes import check_weights
 from .graph import graph_text, trace_mode
-from .lowering import lower
+from .lowering import lowered_parts
 from .memory import check_compile, check_random_init, unit_fqns
 from .pipeline import BLOCK_INPUTS, CompileState, LayerWeights, PassManager, build_passes
 from .plan import GroupPlan, LayerPlan, QuantPlan, StreamSchedule
 from .plugins import registry
 from .provenance import arch_for_artifact, plugin_provenance
 from .schema import check_calibration_schema
+from .spool import TensorSpool
 from .threads import check_threads, default_threads, torch_threads
 
 DEFAULT_RECIPE = "rtn-w4a4"
@@ -223,7 +225,7 @@ def _compile_into(out, force, inputs, plugin, reg, backend_obj, config, checkpoi
                           f"random initialisation of {plugin.name}/{config} (no checkpoint)")
         model = plugin.build(config, seed=seed)
         ckpt_id = {"path": None, "seeded_random_init": seed}
-    model = compute_dtype(model, plugin)
+    model = fp32_forwards(model)    # fp32 forwards, the weights in their storage dtype: no fp32 copy (qwc.compute)
     model.requires_grad_(False)
     if not pipeline and not recipe and default_recipe(reg, plugin, model.qwc_config) != recipe_name:
         recipe_name = default_recipe(reg, plugin, model.qwc_config)    # this config has no closed-loop benchmark
@@ -249,42 +251,42 @@ def _compile_into(out, force, inputs, plugin, reg, backend_obj, config, checkpoi
         state.cache["activation_screen"].recheck()
     state.plan.descriptors = {**state.plan.descriptors, **descriptors(state.plan)}
     backend_obj.check(state.plan)
-    tensors = lower(state)
-    check_weights(state.plan, state.weights, tensors)   # rows a format flushes to zero or that overflow
-    if not contract.ok and ckpt_id.get("path") is None:     # seeded weights: the plugin's own fault
-        raise ContractError(contract)
-    if not contract.ok:     # finite checkpoint weights whose forward overflows: refused, never a NaN artifact
-        raise CheckpointError(f"checkpoint {ckpt_id['path']}: the {plugin.name} model's outputs are NaN or Inf on "
-                              f"the plugin's example inputs ({'; '.join(map(str, contract.violations))}): its "
-                              f"weights overflow float32 in the forward pass")
-    plan, config, units = state.plan, model.qwc_config, [u.name for u in state.units]
-    del state, model   # past lowering the FP model and the working weights are dead: free them before the graphs
-    files = {"plan.json": plan.to_json().encode(), "weights.safetensors": weights_bytes(tensors)}
-    graphs, traced_on = lowered_graphs(plugin, plan, tensors)
-    files.update(graphs)
-    manifest = {"arch": plugin.name, "arch_plugin": plugin_provenance(plugin.name, reg),   # checked on load
-                "config": config, "recipe": recipe_name,
-                "pipeline": plan.pipeline, "backend": backend_obj.name, "seed": seed, "checkpoint": ckpt_id,
-                "device": describe_device(dev),
-                "calibration": {"source": str(calib) if calib else f"{plugin.name}.calibration_set(n={calib_size}, "
-                                f"seed={seed})", "trajectories": len(calibration),
-                                "sha256": calibration_digest(calibration)},
-                "threads": threads, "memory_estimate": estimate.as_json(),
-                "compilation": {"sequential": sequential, "block_inputs": block_inputs, "units": units,
-                                "graphs_traced_on": traced_on}}
-    path = write_artifact(out, files, manifest, force=force, inputs=inputs)
-    return read_artifact(path)
+    with TensorSpool(out.parent if str(out.parent) else ".") as tensors:
+        lower_into(state, tensors)
+        if not contract.ok and ckpt_id.get("path") is None:     # seeded weights: the plugin's own fault
+            raise ContractError(contract)
+        if not contract.ok:     # finite checkpoint weights whose forward overflows: refused, never a NaN artifact
+            raise CheckpointError(f"checkpoint {ckpt_id['path']}: the {plugin.name} model's outputs are NaN or Inf "
+                                  f"on the plugin's example inputs ({'; '.join(map(str, contract.violations))}): "
+                                  f"its weights overflow float32 in the forward pass")
+        plan, config, units = state.plan, model.qwc_config, [u.name for u in state.units]
+        del state, model   # past lowering the FP model and the working weights are dead: free them before the graphs
+        files = {"plan.json": plan.to_json().encode(),
+                 "weights.safetensors": tensors.safetensors(metadata={"format": FORMAT_NAME})}
+        graphs, traced_on = lowered_graphs(plugin, plan, tensors)
+        files.update(graphs)
+        manifest = {"arch": plugin.name, "arch_plugin": plugin_provenance(plugin.name, reg),   # checked on load
+                    "config": config, "recipe": recipe_name,
+                    "pipeline": plan.pipeline, "backend": backend_obj.name, "seed": seed, "checkpoint": ckpt_id,
+                    "device": describe_device(dev),
+                    "calibration": {"source": str(calib) if calib else f"{plugin.name}.calibration_set(n={calib_size}, "
+                                    f"seed={seed})", "trajectories": len(calibration),
+                                    "sha256": calibration_digest(calibration)},
+                    "threads": threads, "memory_estimate": estimate.as_json(),
+                    "compilation": {"sequential": sequential, "block_inputs": block_inputs, "units": units,
+                                    "graphs_traced_on": traced_on}}
+        path = write_artifact(out, files, manifest, force=force, inputs=inputs)
+        return read_artifact(path)
 
 
-def compute_dtype(model, plugin):
-    """The passes run the model with fp32 parameters on every compile device: a checkpoint loaded in another dtype
-    (the released bf16) is cast to fp32 tensor by tensor on the host, after checking that the fp32 copy fits there,
-    before the model moves to the compile device (a GPU compile's forwards then run under bf16 autocast and its sums
-    in fp32, qwc.device). The layer weights the passes start from are these fp32 tensors."""
-    if all(t.dtype == torch.float32 for t in model.parameters()):
-        return model
-    check_random_init(model, "cpu", f"the fp32 copy of {plugin.name}/{model.qwc_config} the passes run on")
-    return model.float()
+def lower_into(state, tensors: TensorSpool) -> None:
+    """Lower the compile state part by part into ``tensors`` (qwc.lowering.lowered_parts), checking each planned
+    Linear's decoded weight against its compile-state weight as it is lowered (rows a format flushes to zero or that
+    overflow, qwc.extremes): one Linear's lowered tensors in memory at a time."""
+    for fqn, part in lowered_parts(state):
+        if fqn is not None:
+            check_weights(state.plan, state.weights, part, [fqn])
+        tensors.update(part)
 
 
 def lowered_graphs(plugin, plan: QuantPlan, tensors: dict) -> tuple[dict[str, bytes], str]:

@@ -70,9 +70,11 @@ def _describe(hit: tuple, source: torch.Tensor, unit: str, scope: str) -> str:
             f"largest |value| {amax:.3g} leaves no scale for them")
 
 
-def check_weights(plan: QuantPlan, weights: dict, tensors: dict[str, torch.Tensor]) -> None:
-    """Every planned Linear's decoded weight (main part and outliers) against its compile-state weight."""
-    for fqn, lp in plan.layers.items():
+def check_weights(plan: QuantPlan, weights: dict, tensors: dict[str, torch.Tensor], fqns=None) -> None:
+    """Every planned Linear's (or those of ``fqns``) decoded weight (main part and outliers) against its
+    compile-state weight."""
+    for fqn in plan.layers if fqns is None else fqns:
+        lp = plan.layers[fqn]
         lw = weights[fqn]
         dec = decode_layer(lp, tensors)
         km = lp.in_features - lp.outlier_channels

@@ -197,19 +197,35 @@ def _single(lp: LayerPlan) -> LayerPlan:
     return dataclasses.replace(lp, mode_copies=[], smoothing=False)
 
 
-def lower(state: CompileState) -> dict[str, torch.Tensor]:
+def lowered_parts(state: CompileState):
+    """The artifact's tensors, one part at a time: (None, {key: tensor}) for each model tensor outside the planned
+    Linears, unchanged (a floating one in a 16-bit storage dtype, a bf16 checkpoint's bypass Linear weight that
+    qwc.compute left uncast, stored as fp32: the dtype of the model built for loading), then (fqn, that planned
+    Linear's lowered tensors) in plan order. Each part is made when asked for: the caller can write one away before
+    the next is made."""
     at = state.cache.get("low_rank_transform_version")
     if at is not None and at != state.cache.get("transform_version", 0):
         raise ArtifactError("a pass changed the input transforms (rotation, smoothing, permutation) after low_rank: "
                             "the low-rank factors no longer match; run low_rank after every transform pass")
-    tensors: dict[str, torch.Tensor] = {}
     quantized = set(state.plan.layers)
     for key, t in state.model.state_dict().items():
         owner = key.rsplit(".", 1)[0]
-        if owner not in quantized:
-            tensors[key] = t.detach().to("cpu", copy=True).contiguous()     # the artifact's tensors: CPU
+        if owner not in quantized:     # the artifact's tensors: CPU, their own (never the model's) storage
+            t = t.detach()
+            if t.is_floating_point() and t.element_size() < 4:
+                t = t.to("cpu").float().contiguous()
+            else:
+                t = t.to("cpu", copy=True).contiguous()
+            yield None, {key: t}
     for fqn, lp in state.plan.layers.items():
-        tensors.update(lower_layer(lp, state.weights[fqn]))
+        yield fqn, lower_layer(lp, state.weights[fqn])
+
+
+def lower(state: CompileState) -> dict[str, torch.Tensor]:
+    """Every lowered tensor in one dict (``lowered_parts`` gathered; the compile itself spools them, qwc.spool)."""
+    tensors: dict[str, torch.Tensor] = {}
+    for _, part in lowered_parts(state):
+        tensors.update(part)
     return tensors
 
 

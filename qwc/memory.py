@@ -11,28 +11,36 @@ against the CPU's availability: qwc.device keeps the plan's tensors on the host,
 the calibration set and the model as loaded; on the device the model, fp32 Hessians and activations).
 
 Needed (``estimate_compile``; every term is bytes, listed in the error message and in ``MemoryEstimate.parts``):
-  model          the model's parameters and buffers in their storage dtype (the checkpoint's, fp32 for random init)
-  working        the transformed weights the passes work on: fp32 copies of the candidate Linears that are
-                 resident at once (all of them, or the largest compile unit's when ``resident="block"``: the arch's
-                 ``blocks()`` merged across the groups that span blocks, qwc.arch.compile_units, e.g. Fast-WAM's
-                 video and action block i joined by their paired attn.o group)
+  model          the model as the compile holds it: the Linear weights in their storage dtype (the checkpoint's,
+                 memory-mapped: file-backed pages, counted in RSS once read; fp32 for random init), every other
+                 parameter and buffer in fp32 (qwc.compute casts those, about 0.01 GiB at full size)
+  working        the transformed weights the passes make: with a pass that assigns new weights (every pass but those
+                 with ``keeps_weights``, e.g. assign_formats), a copy in the storage dtype (the passes transform in
+                 float64 / fp32 and store the result back in it) of the candidate Linears resident at once (all of
+                 them: they stay until lowering; or the largest compile unit's when ``resident="block"``,
+                 qwc.arch.compile_units); 0 otherwise (the passes read the model's own tensors)
   hessians       for a pipeline with GPTQ: K x K float64 per candidate Linear whose Hessian is alive at once (every
                  one for a whole-model compile; the largest compile unit's for a block-sequential one, which frees a
                  unit's Hessians before the next), plus the calibration hook's two K x K float64 transients (x^T x
                  and the running sum's update) of the widest input
-  lowered        the artifact's packed tensors, held twice (the tensors and their serialised safetensors bytes):
-                 2 x (candidate params x (4.5 bits + 4 bytes per bias row) + 2 bytes per bypass param)
-  graphs         the emulated model that graphs/<mode>.txt is traced from (compiler.lowered_graphs): the model
-                 built in fp32, its planned Linears swapped for their decoded fp32 weights one at a time
+  compute        the fp32 copy of one Linear weight held in a 16-bit storage dtype (the largest Linear's), made for
+                 each call (qwc.compute)
   activations    the arch plugin's ``activation_bytes(model, trajectory)`` for the first calibration trajectory (the
                  state a policy call keeps across its network calls, e.g. K/V, plus the largest block's transients
                  with the calibration hooks' copies, qwc.memory.block_transient_bytes); 0 for a plugin that does not
                  declare it
   calibration    the calibration set's tensors
-Needed = the larger of the two phases: passes (model + working + hessians + lowered + activations + calibration)
-and graphs (lowered + graphs + calibration), since the compile frees the model and the working weights in between.
-The estimate is a lower bound of the peak of the code as it is (python, torch and allocator overheads are not in it);
-benchmarks/bench_compile.py prints it next to the measured peak RSS.
+  lowering       one Linear lowered at a time (qwc.compiler.lower_into: the tensors go to an anonymous spool file on
+                 the output's file system, qwc.spool, and weights.safetensors is streamed from it): the widest
+                 candidate's fp32 copy, its padded copy and the decoded copy the weight check compares (3 x 4 K N),
+                 its packed tensors, or the largest other tensor of the model in fp32
+  graphs         the graphs of each mode are traced on the meta device (compiler.lowered_graphs): one Linear decoded
+                 at a time (4 K N of the widest); an arch that cannot be built on the meta device: the fp32 model
+Needed = the largest of three phases: passes (model + working + hessians + compute + activations + calibration),
+lowering (model + working + lowering + calibration) and graphs (graphs + calibration): the compile frees the model
+and the working weights before it traces the graphs. The spool (the artifact's tensors, about 4.5 bits per candidate
+weight) is on disk, not in memory. The estimate is a lower bound of the peak of the code as it is (python, torch and
+allocator overheads are not in it); benchmarks/bench_compile.py prints it next to the measured peak RSS.
 """
 from __future__ import annotations
 
@@ -183,23 +191,31 @@ class MemoryEstimate:
                 "total": self.total, "host_total": self.host_total}
 
 
-# the compile frees the model and the working weights after lowering (qwc.compiler), before it builds the emulated
-# model of the graphs: the peak is the larger of the two phases
-PASSES_PHASE = ("model", "working", "hessians", "lowered", "activations", "calibration")
-GRAPHS_PHASE = ("lowered", "graphs", "calibration")
+# the compile frees the model and the working weights after lowering (qwc.compiler), before it traces the graphs on
+# the meta device: the peak is the largest of the three phases
+PASSES_PHASE = ("model", "working", "hessians", "compute", "activations", "calibration")
+LOWERING_PHASE = ("model", "working", "lowering", "calibration")
+GRAPHS_PHASE = ("graphs", "calibration")
+PHASES = (("passes", PASSES_PHASE), ("lowering", LOWERING_PHASE), ("graphs", GRAPHS_PHASE))
 
 
 def _peak(parts: dict[str, int]) -> int:
-    return max(sum(parts.get(k, 0) for k in phase) for phase in (PASSES_PHASE, GRAPHS_PHASE))
+    return max(sum(parts.get(k, 0) for k in phase) for _, phase in PHASES)
 
 
 def tensor_bytes(tensors) -> int:
     return sum(t.numel() * t.element_size() for t in tensors)
 
 
-def model_bytes(model: torch.nn.Module, dtype: torch.dtype | None = None) -> int:
-    """Parameters (in ``dtype`` where given: a meta model prices a load) and buffers (in their own dtype)."""
+def model_bytes(model: torch.nn.Module, dtype: torch.dtype | None = None, linears_only: bool = False) -> int:
+    """Parameters (in ``dtype`` where given: a meta model prices a load; with ``linears_only`` only the Linear
+    weights in ``dtype``, every other parameter in its own, as qwc.compute holds a loaded model) and buffers (in
+    their own dtype)."""
     size = None if dtype is None else torch.empty((), dtype=dtype).element_size()
+    if linears_only and size is not None:
+        lin = {id(m.weight) for m in model.modules() if isinstance(m, torch.nn.Linear)}
+        return (sum(t.numel() * (size if id(t) in lin else t.element_size()) for t in model.parameters())
+                + tensor_bytes(model.buffers()))
     return (sum(t.numel() * (size or t.element_size()) for t in model.parameters())
             + tensor_bytes(model.buffers()))
 
@@ -233,34 +249,50 @@ def estimate_compile(arch, meta_model: torch.nn.Module, passes, calibration: lis
         by_fqn = {s.fqn: s for s in specs}
         work = max(([by_fqn[f] for f in u] for u in (hessian_units or unit_fqns(arch, meta_model))),
                    key=lambda ss: sum(s.in_features * s.out_features for s in ss))
-    cand = sum(s.in_features * s.out_features for s in specs)
     names = {s.fqn for s in specs}
-    bypass = sum(m.weight.numel() for n, m in meta_model.named_modules()
-                 if isinstance(m, torch.nn.Linear) and n not in names)
-    rows = sum(s.out_features for s in specs)
+    linears = [m for m in meta_model.modules() if isinstance(m, torch.nn.Linear)]
     gptq = any(getattr(p, "name", "") == "gptq" for p in passes)
+    transforms = any(not getattr(p, "keeps_weights", False) for p in passes)
     widest = max(s.in_features for s in specs)
+    largest = max(s.in_features * s.out_features for s in specs)
     k_of = {s.fqn: s.in_features for s in specs}
     alive = (sum(s.in_features ** 2 for s in work) if hessian_units is None
              else max(sum(k_of[f] ** 2 for f in u if f in k_of) for u in hessian_units))
+    stored = storage_dtype or next((m.weight.dtype for m in linears), torch.float32)
+    size = torch.empty((), dtype=stored).element_size()
+    bypass_max = max([m.weight.numel() for n, m in meta_model.named_modules()
+                      if isinstance(m, torch.nn.Linear) and n not in names] or [0])
     parts = {
-        "model": model_bytes(meta_model, storage_dtype),
-        "working": 4 * sum(s.in_features * s.out_features + s.out_features for s in work),
+        "model": model_bytes(meta_model, storage_dtype, linears_only=storage_dtype is not None),
+        "working": size * sum(s.in_features * s.out_features for s in work) if transforms else 0,
         "hessians": 8 * (alive + 2 * widest ** 2) if gptq else 0,
-        "lowered": 2 * int(cand * 4.5 / 8 + 4 * rows + 2 * bypass),
-        "graphs": model_bytes(meta_model, torch.float32),
+        "compute": 4 * max(m.weight.numel() for m in linears) if size < 4 else 0,
         "activations": int(arch.activation_bytes(meta_model, calibration[0]) or 0),
         "calibration": calibration_bytes(calibration),
+        "lowering": max(12 * largest + int(largest * 4.5 / 8), 4 * bypass_max),
+        "graphs": 4 * largest if _meta_buildable(arch, meta_model) else model_bytes(meta_model, torch.float32),
     }
     dev = torch.device(device)
     if dev.type == "cpu":
         return MemoryEstimate(str(dev), parts)
     # a GPU compile (qwc.device): the model, the fp32 Hessians and the activations on the device; the model as loaded,
-    # the plan's working weights, the lowered tensors, the graphs' model and the calibration set on the host
+    # the plan's working weights, the lowering, the graphs and the calibration set on the host
     parts["hessians"] //= 2
     host = {"model": parts["model"], "working": parts.pop("working"), "calibration": parts["calibration"],
-            "lowered": parts.pop("lowered"), "graphs": parts.pop("graphs")}
+            "lowering": parts.pop("lowering"), "graphs": parts.pop("graphs")}
     return MemoryEstimate(str(dev), parts, host)
+
+
+def _meta_buildable(arch, model: torch.nn.Module) -> bool:
+    """Whether the arch builds ``model``'s config on the meta device (the graphs are then traced there)."""
+    config = getattr(model, "qwc_config", None)
+    if config is None:
+        return False
+    try:
+        arch.build(config, device="meta")
+    except (NotImplementedError, RuntimeError, TypeError):
+        return False
+    return True
 
 
 def check_fits(est: MemoryEstimate, what: str) -> None:
@@ -272,9 +304,9 @@ def check_fits(est: MemoryEstimate, what: str) -> None:
         have, limits = available(device)
         if need > have:
             if len(parts) > 1:
-                detail = "needed, the larger of the two phases: " + "; ".join(
+                detail = "needed, the largest of the phases: " + "; ".join(
                     f"{name}: {est.describe({k: parts[k] for k in keys if k in parts})}"
-                    for name, keys in (("passes", PASSES_PHASE), ("graphs", GRAPHS_PHASE)))
+                    for name, keys in PHASES)
             else:
                 detail = f"needed: {est.describe(parts)}"
             raise MemoryBudgetError(f"{what} needs {gib(need)}, {gib(have)} available on {device} "

@@ -210,6 +210,9 @@ class Pass:
     requires: ClassVar[tuple[str, ...]] = ()
     provides: ClassVar[tuple[str, ...]] = ()
     scope: ClassVar[str] = "model"
+    # True: the pass assigns no weight tensor (state.weights keep the model's own, in their storage dtype); the memory
+    # estimate then counts no working copies (qwc.memory). False, the default, is the safe assumption.
+    keeps_weights: ClassVar[bool] = False
 
     def run(self, state: CompileState) -> None:
         raise NotImplementedError

@@ -40,7 +40,7 @@ def test_compile_refused_up_front_under_a_small_limit(tmp_path, monkeypatch, cap
     assert main(["compile", "--quiet", "--recipe", "rtn-w4a4", "--calib-size", "2", "--out", str(out)]) == 2
     err = capsys.readouterr().err
     assert "compiling fastwam/tiny with rtn-w4a4 needs" in err and "available on cpu" in err and "RLIMIT_AS" in err
-    assert "model " in err and "working " in err and "Traceback" not in err
+    assert "model " in err and "lowering " in err and "Traceback" not in err
     assert not out.exists()
 
 
@@ -65,16 +65,28 @@ def test_estimate_terms():
     gptq = memory.estimate_compile(p, m, build_passes(reg, reg.recipe("quantwams-synthetic").pipeline), cal)
     specs = p.candidate_linears(m)
     params = sum(t.numel() for t in m.parameters())
+    lin = [mm.weight for mm in m.modules() if isinstance(mm, torch.nn.Linear)]
     buffers = sum(b.numel() * b.element_size() for b in m.buffers())
-    assert rtn.parts["model"] == 2 * params + buffers and gptq.parts["model"] == 4 * params + buffers
-    assert rtn.parts["working"] == 4 * sum(s.in_features * s.out_features + s.out_features for s in specs)
+    # the Linear weights in their storage dtype, every other parameter in fp32 (qwc.compute)
+    other = params - sum(w.numel() for w in lin)
+    assert rtn.parts["model"] == 2 * (params - other) + 4 * other + buffers
+    assert gptq.parts["model"] == 4 * params + buffers
+    largest = max(s.in_features * s.out_features for s in specs)
+    # rtn-w4a4: assign_formats keeps the model's weights (no working copies); one Linear's fp32 copy per call; one
+    # Linear lowered at a time (the spool is on disk); graphs traced on meta, one Linear decoded at a time
+    assert rtn.parts["working"] == 0 and rtn.parts["compute"] == 4 * max(w.numel() for w in lin)
+    assert rtn.parts["lowering"] == 12 * largest + int(largest * 4.5 / 8) and rtn.parts["graphs"] == 4 * largest
+    assert gptq.parts["compute"] == 0          # an fp32 model casts nothing per call
+    assert gptq.parts["working"] == 4 * sum(s.in_features * s.out_features for s in specs)
     assert rtn.parts["hessians"] == 0 and gptq.parts["hessians"] > 8 * sum(s.in_features ** 2 for s in specs)
-    block = memory.estimate_compile(p, m, [], cal, resident="block")
-    assert block.parts["working"] < rtn.parts["working"] / 20
+    assert rtn.total == sum(rtn.parts[k] for k in memory.LOWERING_PHASE) < 12 * 1024 ** 3     # was 51.3 GiB
+    block = memory.estimate_compile(p, m, build_passes(reg, reg.recipe("quantwams-synthetic").pipeline), cal,
+                                    resident="block")
+    assert block.parts["working"] < gptq.parts["working"] / 20
     # resident = one compile unit: the paired attn.o group joins video block i and action block i
     unit = [s for s in specs if s.depth == 0]
     assert {s.stream for s in unit} == {"video", "action"}
-    assert block.parts["working"] == 4 * sum(s.in_features * s.out_features + s.out_features for s in unit)
+    assert block.parts["working"] == 4 * sum(s.in_features * s.out_features for s in unit)
     # block-sequential: one compile unit's Hessians alive at a time (Fast-WAM: video block i + action block i)
     from qwc.memory import unit_fqns
     units = unit_fqns(p, m)

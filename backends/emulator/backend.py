@@ -56,7 +56,21 @@ def meta_model(plan: QuantPlan, tensors: dict) -> nn.Module | None:
         if isinstance(x, torch.Tensor):
             return torch.empty(x.shape, dtype=x.dtype, device="meta")
         return {k: meta(v) for k, v in x.items()} if isinstance(x, dict) else x
-    return quantize_layers(model, plan, tensors, list(plan.layers), decode=lambda lp, t: meta(decode_layer(lp, t)))
+
+    spec = getattr(tensors, "spec", None)       # a qwc.spool.TensorSpool: (dtype, shape) without reading the tensor
+    shells = {}
+    for k in tensors:
+        dtype, shape = spec(k) if spec else (tensors[k].dtype, tuple(tensors[k].shape))
+        shells[k] = torch.empty(shape, dtype=dtype, device="meta")
+
+    def decode(lp, t):
+        # decoded on the meta device (shapes only, nothing read or computed); a layout whose decoding reads values
+        # (the w_hi mask's count check) is decoded for real, one layer at a time
+        try:
+            return decode_layer(lp, shells)
+        except (NotImplementedError, RuntimeError):
+            return meta(decode_layer(lp, t))
+    return quantize_layers(model, plan, tensors, list(plan.layers), decode=decode)
 
 
 def build_fp_shell(plan: QuantPlan, tensors: dict) -> nn.Module:

@@ -45,6 +45,11 @@ class Schedule(Pass):
     rollouts: int = 32        # |D_prof|
     val_episodes: int = 64    # |D_val| used by the audit
 
+    def emulated_models(self) -> int:
+        # synthetic: q0; observational: q0 and q_inc; replay: q0 and an audit model, the next built while the last
+        # is alive
+        return {"synthetic": 1, "observational": 2}.get(self.method, 3)
+
     def __post_init__(self):
         if self.method not in METHODS:
             raise PipelineError(f"schedule: unknown method {self.method!r} (known: {', '.join(METHODS)})")

@@ -3,8 +3,9 @@
 * ``auto``: the first CUDA device when torch sees one, else the CPU; ``cuda`` (or ``cuda:N``) without CUDA is a
   QwcError; ``cpu`` keeps the CPU's dtypes and results (calibration statistics, Hessians and GPTQ bit for bit; the
   joint gradient statistic within 2e-6, tests/test_saliency.py).
-* The model's forwards (calibration, the co-training gradients) run in bf16 autocast on a GPU and in the model's own
-  dtype on the CPU (the CPU results and goldens do not move).
+* The model's forwards (calibration, the co-training gradients) run in bf16 autocast on a GPU and in fp32 on the CPU
+  (the CPU results and goldens do not move); a model held in bf16 (a checkpoint's storage dtype) computes in fp32 one
+  Linear at a time (qwc.compute), never through an fp32 copy of the model.
 * Statistics and Hessians accumulate in fp32 on a GPU and in float64 on the CPU (``accumulation_dtype``); the test
   tests/test_device_consistency.py bounds the fp32 accumulation against float64.
 * The plan's tensors (transformed weights, masks, lowered tensors) stay on the CPU; GPTQ runs where the Hessians are.

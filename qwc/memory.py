@@ -7,7 +7,7 @@ Available on the CPU = the smallest of
   - the cgroup's memory.max minus memory.current (v2; v1: memory.limit_in_bytes minus memory.usage_in_bytes),
     for this process's cgroup and each of its ancestors;
 on CUDA the free memory torch.cuda.mem_get_info reports for the device (the host part of a CUDA compile is checked
-against the CPU's availability: qwc.device keeps the plan's tensors on the host, so there working, lowered, graphs,
+against the CPU's availability: qwc.device keeps the plan's tensors on the host, so there working, lowering, graphs,
 the calibration set and the model as loaded; on the device the model, fp32 Hessians and activations).
 
 Needed (``estimate_compile``; every term is bytes, listed in the error message and in ``MemoryEstimate.parts``):
@@ -25,6 +25,9 @@ Needed (``estimate_compile``; every term is bytes, listed in the error message a
                  and the running sum's update) of the widest input
   compute        the fp32 copy of one Linear weight held in a 16-bit storage dtype (the largest Linear's), made for
                  each call (qwc.compute)
+  emulated       for a pass that runs the emulated model of the plan (the schedule: ``Pass.emulated_models()`` of them
+                 at once): each one's decoded fp32 candidate weights (4 K N), plus the lowered tensors it is built
+                 from (4.5 bits per candidate weight, the bypass weights in fp32)
   activations    the arch plugin's ``activation_bytes(model, trajectory)`` for the first calibration trajectory (the
                  state a policy call keeps across its network calls, e.g. K/V, plus the largest block's transients
                  with the calibration hooks' copies, qwc.memory.block_transient_bytes); 0 for a plugin that does not
@@ -36,10 +39,10 @@ Needed (``estimate_compile``; every term is bytes, listed in the error message a
                  its packed tensors, or the largest other tensor of the model in fp32
   graphs         the graphs of each mode are traced on the meta device (compiler.lowered_graphs): one Linear decoded
                  at a time (4 K N of the widest); an arch that cannot be built on the meta device: the fp32 model
-Needed = the largest of three phases: passes (model + working + hessians + compute + activations + calibration),
-lowering (model + working + lowering + calibration) and graphs (graphs + calibration): the compile frees the model
-and the working weights before it traces the graphs. The spool (the artifact's tensors, about 4.5 bits per candidate
-weight) is on disk, not in memory. The estimate is a lower bound of the peak of the code as it is (python, torch and
+Needed = the largest of three phases: passes (model + working + hessians + compute + emulated + activations +
+calibration), lowering (model + working + lowering + calibration) and graphs (graphs + calibration): the compile
+frees the model and the working weights before it traces the graphs. The spool (the artifact's tensors, about 4.5
+bits per candidate weight) is on disk, not in memory. The estimate is a lower bound of the peak of the code as it is (python, torch and
 allocator overheads are not in it); benchmarks/bench_compile.py prints it next to the measured peak RSS.
 """
 from __future__ import annotations
@@ -193,7 +196,7 @@ class MemoryEstimate:
 
 # the compile frees the model and the working weights after lowering (qwc.compiler), before it traces the graphs on
 # the meta device: the peak is the largest of the three phases
-PASSES_PHASE = ("model", "working", "hessians", "compute", "activations", "calibration")
+PASSES_PHASE = ("model", "working", "hessians", "compute", "emulated", "activations", "calibration")
 LOWERING_PHASE = ("model", "working", "lowering", "calibration")
 GRAPHS_PHASE = ("graphs", "calibration")
 PHASES = (("passes", PASSES_PHASE), ("lowering", LOWERING_PHASE), ("graphs", GRAPHS_PHASE))
@@ -252,6 +255,10 @@ def estimate_compile(arch, meta_model: torch.nn.Module, passes, calibration: lis
     names = {s.fqn for s in specs}
     linears = [m for m in meta_model.modules() if isinstance(m, torch.nn.Linear)]
     gptq = any(getattr(p, "name", "") == "gptq" for p in passes)
+    emulated = max([int(p.emulated_models()) for p in passes if callable(getattr(p, "emulated_models", None))] or [0])
+    cand = sum(s.in_features * s.out_features for s in specs)
+    bypass = sum(m.weight.numel() for n, m in meta_model.named_modules()
+                 if isinstance(m, torch.nn.Linear) and n not in names)
     transforms = any(not getattr(p, "keeps_weights", False) for p in passes)
     widest = max(s.in_features for s in specs)
     largest = max(s.in_features * s.out_features for s in specs)
@@ -267,6 +274,7 @@ def estimate_compile(arch, meta_model: torch.nn.Module, passes, calibration: lis
         "working": size * sum(s.in_features * s.out_features for s in work) if transforms else 0,
         "hessians": 8 * (alive + 2 * widest ** 2) if gptq else 0,
         "compute": 4 * max(m.weight.numel() for m in linears) if size < 4 else 0,
+        "emulated": emulated * 4 * cand + int(cand * 4.5 / 8) + 4 * bypass if emulated else 0,
         "activations": int(arch.activation_bytes(meta_model, calibration[0]) or 0),
         "calibration": calibration_bytes(calibration),
         "lowering": max(12 * largest + int(largest * 4.5 / 8), 4 * bypass_max),

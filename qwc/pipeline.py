@@ -214,6 +214,11 @@ class Pass:
     # estimate then counts no working copies (qwc.memory). False, the default, is the safe assumption.
     keeps_weights: ClassVar[bool] = False
 
+    def emulated_models(self) -> int:
+        """How many emulated models of the whole plan (CompileState.emulated_model: every candidate Linear's decoded
+        fp32 weight) the pass holds at once, for the memory estimate (qwc.memory)."""
+        return 0
+
     def run(self, state: CompileState) -> None:
         raise NotImplementedError
 

@@ -1,5 +1,5 @@
 """qwc: a post-training quantization compiler for World Action Models (the QuantWAMs method)."""
-__version__ = "0.1.0"
+from .version import __version__
 
 import os as _os
 

@@ -7,7 +7,6 @@ graphs/<mode>.txt.
 from __future__ import annotations
 
 import contextlib
-import hashlib
 import json
 import os
 import uuid
@@ -19,11 +18,12 @@ from safetensors import SafetensorError
 from safetensors.torch import load as st_load
 from safetensors.torch import save as st_save
 
-from . import __version__
+from .digest import manifest_digest, sha256_bytes, sha256_file
 from .errors import ArtifactError
 from .outdir import (ALL_KINDS, ARTIFACT, MARKER, OutputLock, is_plain_relative, publish, recover,
                      remove_owned, siblings, validate_output, walk_files)
 from .plan import SCHEMA_VERSION, QuantPlan
+from .version import __version__
 
 FORMAT_NAME = "qwc-artifact"
 MANIFEST = "manifest.json"
@@ -35,26 +35,8 @@ REQUIRED_DESCRIPTORS = ("linears", "avg_weight_bits_by_count", "avg_activation_b
                         "weight_bytes_bf16")
 
 
-def sha256_bytes(b: bytes) -> str:
-    return hashlib.sha256(b).hexdigest()
-
-
-def sha256_file(path: str | Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
-
-
 def weights_bytes(tensors: dict[str, torch.Tensor]) -> bytes:
     return st_save({k: tensors[k].contiguous() for k in sorted(tensors)}, metadata={"format": FORMAT_NAME})
-
-
-def manifest_digest(man: dict) -> str:
-    """sha256 of the manifest's canonical JSON without its own ``manifest_sha256`` field: the manifest's integrity."""
-    body = {k: v for k, v in man.items() if k != "manifest_sha256"}
-    return sha256_bytes(json.dumps(body, sort_keys=True, separators=(",", ":"), ensure_ascii=True).encode())
 
 
 def check_output(out: Path, force: bool, inputs=()) -> Path:
@@ -160,10 +142,6 @@ class Artifact:
 
     def graph(self, mode: str) -> str:
         return self._blob(f"graphs/{mode}.txt").decode()
-
-    def load(self, backend: str = "emulator", **kw):
-        from .compiler import load
-        return load(self, backend=backend, **kw)
 
 
 def recover_artifact(path: Path) -> None:

@@ -41,7 +41,7 @@ import torch
 
 from .errors import ArtifactError, CapabilityError
 from .formats import fp8, nvfp4
-from .pipeline import CompileState, LayerWeights
+from .layer_weights import LayerWeights
 from .plan import LayerPlan
 
 _MAIN_SUFFIXES = ("weight", "weight_packed", "weight_scale", "weight_global_scale", "weight_fp8", "weight_int8",
@@ -197,7 +197,7 @@ def _single(lp: LayerPlan) -> LayerPlan:
     return dataclasses.replace(lp, mode_copies=[], smoothing=False)
 
 
-def lower(state: CompileState) -> dict[str, torch.Tensor]:
+def lower(state) -> dict[str, torch.Tensor]:
     at = state.cache.get("low_rank_transform_version")
     if at is not None and at != state.cache.get("transform_version", 0):
         raise ArtifactError("a pass changed the input transforms (rotation, smoothing, permutation) after low_rank: "

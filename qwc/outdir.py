@@ -20,6 +20,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
 
+from .digest import manifest_digest, sha256_file
 from .errors import ArtifactError
 
 MARKER = ".qwc-incomplete"
@@ -45,7 +46,6 @@ class Kind:
         """The {relative path: sha256} of the files of ``d`` if it is verifiably one qwc wrote: a regular directory,
         its manifest of this format and matching its own digest, every file listed and matching its sha256, no other
         file, no symlink (missing files allowed unless ``require_complete``). Raises ArtifactError saying why not."""
-        from .artifact import manifest_digest, sha256_file
         mp = d / self.manifest
         if d.is_symlink() or not d.is_dir():
             raise ArtifactError(f"{d} is not a directory")

@@ -210,15 +210,13 @@ def _shard_files(tdir: str) -> tuple[list[str], dict[str, str] | None]:
     raise CheckpointError(f"LingBot-VA checkpoint {tdir}: neither {SINGLE} nor {INDEX}")
 
 
-def load(path: str, config: str | None = None, plugin=None, dtype: torch.dtype | None = None, device="cpu"):
+def load(path: str, config: str | None = None, *, plugin, dtype: torch.dtype | None = None, device="cpu"):
     """Load ``path`` (root or transformer folder) into a model of ``config`` (default: the one config.json matches; a
     checkpoint saved by qwc names it in config.json's ``qwc_config``) built on the meta device. On the CPU the
     memory-mapped shard tensors become the model's parameters (copy-on-write: nothing is initialised or copied);
     the stored dtype is kept (the release is bf16) unless ``dtype`` is given; another ``device`` gets a copy per
-    tensor. Strict: every mismatch is a CheckpointError naming the key or file."""
-    if plugin is None:
-        from .plugin import LingBotVAPlugin
-        plugin = LingBotVAPlugin()
+    tensor. Strict: every mismatch is a CheckpointError naming the key or file. ``plugin``: the LingBotVAPlugin
+    whose configs and meta-device build it uses (the plugin passes itself: this module imports no plugin)."""
     tdir = transformer_dir(path)
     where = f"LingBot-VA checkpoint {tdir}"
     if not os.path.isdir(tdir):

@@ -107,5 +107,5 @@ class _Builder:
 
 
 def _qwc_version() -> str:
-    from .. import __version__
+    from ..version import __version__
     return __version__

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import math
 import operator
-from typing import TYPE_CHECKING
+from typing import Any
 
 import torch
 import torch.fx as fx
@@ -12,8 +12,8 @@ import torch.nn.functional as F
 
 from .builder import _elem_type
 
-if TYPE_CHECKING:
-    from .converter import _Converter
+# the handlers' first argument: a qwc.onnx.converter._Converter (not imported here: the converter imports this module)
+_Converter = Any
 
 
 _BINARY = {operator.add: "Add", torch.add: "Add", "add": "Add", "__add__": "Add", "__radd__": "Add",

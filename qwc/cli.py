@@ -34,6 +34,23 @@ def _cmd_compile(a) -> int:
     return 0
 
 
+def _cmd_calib(a) -> int:
+    from . import calib_cli
+    if a.calib_cmd == "schema":
+        s = calib_cli.schema(a.arch, a.config)
+        print(json.dumps(s, indent=1) if a.json else calib_cli.schema_text(s))
+    elif a.calib_cmd == "check":
+        cs = calib_cli.check(a.path, a.arch, a.config)
+        print(f"ok: {cs.folder}: {len(cs)} episodes in {len(cs.header['files'])} files, valid for "
+              f"{cs.header['arch']}/{cs.header['config']}")
+    else:
+        cs = calib_cli.export(a.out, a.arch, a.config, benchmark=a.benchmark, torch_file=a.torch, n=a.n, seed=a.seed,
+                              episodes_per_file=a.episodes_per_file)
+        print(f"wrote {cs.folder}: {len(cs)} episodes in {len(cs.header['files'])} files "
+              f"({cs.header['meta']['source']})")
+    return 0
+
+
 def _cmd_inspect(a) -> int:
     from .artifact import read_artifact
     from .inspect import inspect_json, inspect_text
@@ -155,7 +172,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="recipe name (default: quantwams for an arch config with a closed-loop benchmark, e.g. "
                         "fastwam tiny; quantwams-synthetic for any other; the manifest records the choice)")
     c.add_argument("--pipeline", default=None, help="explicit pass pipeline, overriding the recipe's")
-    c.add_argument("--calib", default=None, help="calibration set (.pt list of trajectories); default: the arch's")
+    c.add_argument("--calib", default=None,
+                   help="calibration data: a calibration set folder (docs/calibration.md), a benchmark name (its "
+                        "D_cal, --calib-size trajectories), or a .pt list of trajectories; default: the arch's")
     c.add_argument("--calib-size", type=int, default=32)
     c.add_argument("--backend", default="emulator")
     c.add_argument("--device", default="auto", help="where the compile runs: auto (CUDA when present), cuda[:N], cpu; "
@@ -174,6 +193,27 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--emit", choices=["onnx"], action="append", default=[],
                    help="also export the artifact (onnx: one graph per mode next to DIR, in DIR-onnx)")
     c.set_defaults(fn=_cmd_compile)
+    cb = sub.add_parser("calib", help="calibration sets on disk: an arch's schema, check a set, export one",
+                        description="Calibration sets in qwc's on-disk format (docs/calibration.md).")
+    cbs = cb.add_subparsers(dest="calib_cmd", required=True)
+    cs = cbs.add_parser("schema", help="the fields, dtypes and shapes an arch config's calibration episodes hold")
+    cs.add_argument("--arch", required=True)
+    cs.add_argument("--config", default=None)
+    cs.add_argument("--json", action="store_true")
+    cc = cbs.add_parser("check", help="validate a calibration set against an arch config (what compile checks)")
+    cc.add_argument("path")
+    cc.add_argument("--arch", required=True)
+    cc.add_argument("--config", default=None)
+    ce = cbs.add_parser("export", help="write a benchmark's D_cal (or a .pt list of trajectories) as a set")
+    ce.add_argument("--benchmark", default=None, help="e.g. push2d: its D_cal from expert demonstrations")
+    ce.add_argument("--torch", default=None, help="a .pt list of trajectory dicts (the older --calib format)")
+    ce.add_argument("--arch", required=True)
+    ce.add_argument("--config", default=None)
+    ce.add_argument("--n", type=int, default=32, help="trajectories of the benchmark's D_cal")
+    ce.add_argument("--seed", type=int, default=42, help="protocol seed of the D_cal")
+    ce.add_argument("--episodes-per-file", type=int, default=1, help="1: a file per episode; more: shards")
+    ce.add_argument("--out", required=True)
+    cb.set_defaults(fn=_cmd_calib)
     i = sub.add_parser("inspect", help="summarise an artifact")
     i.add_argument("dir")
     i.add_argument("--json", action="store_true")

@@ -8,6 +8,7 @@ from pathlib import Path
 import torch
 
 from .arch import compile_units, validate_blocks, validate_groups
+from .calib_source import resolve as resolve_calib
 from .artifact import Artifact, claimed_output, read_artifact, sha256_file, weights_bytes, write_artifact
 from .contract import ContractError, require_contract
 from .device import describe as describe_device
@@ -193,24 +194,26 @@ def _compile(arch, config, checkpoint, recipe, calib, backend, out, seed, force,
         raise QwcError(f"seed must be a non-negative integer, got {seed!r}")
     if block_inputs not in BLOCK_INPUTS:
         raise QwcError(f"block_inputs must be one of {', '.join(BLOCK_INPUTS)}, got {block_inputs!r}")
-    if not calib and (not isinstance(calib_size, int) or isinstance(calib_size, bool) or calib_size < 1):
+    source = resolve_calib(calib) if calib else None     # a path or a benchmark's D_cal (qwc.calib_source)
+    drawn = source is None or source.kind == "benchmark"
+    if drawn and (not isinstance(calib_size, int) or isinstance(calib_size, bool) or calib_size < 1):
         raise CalibrationError(f"calib_size must be a positive number of trajectories, got {calib_size!r}")
-    if not calib and calib_size > MAX_CALIB_SIZE:
+    if drawn and calib_size > MAX_CALIB_SIZE:
         raise CalibrationError(f"calib_size {calib_size} is above {MAX_CALIB_SIZE} trajectories (pass a calibration "
                                f"file with --calib for a larger set)")
     out = Path(out)
     config = config if checkpoint else (config or getattr(plugin, "default_config", "tiny"))
     bundled = None if checkpoint else getattr(plugin, "bundled_checkpoint", lambda c: None)(config)
-    inputs = [p for p in (checkpoint, bundled, calib) if p]
+    inputs = [p for p in (checkpoint, bundled, source and source.path) if p]
     # validated, locked (a concurrent compile to the same --out fails now) and recovered before any work
     with claimed_output(out, force, inputs):
         return _compile_into(out, force, inputs, plugin, reg, backend_obj, config, checkpoint, bundled, recipe,
-                             recipe_name, pipeline, passes, calib, calib_size, seed, progress, threads, dev,
+                             recipe_name, pipeline, passes, source, calib_size, seed, progress, threads, dev,
                              block_inputs, sequential)
 
 
 def _compile_into(out, force, inputs, plugin, reg, backend_obj, config, checkpoint, bundled, recipe, recipe_name,
-                  pipeline, passes, calib, calib_size, seed, progress, threads, dev, block_inputs,
+                  pipeline, passes, source, calib_size, seed, progress, threads, dev, block_inputs,
                   sequential) -> Artifact:
     if checkpoint:
         model = plugin.load(checkpoint, config)
@@ -228,12 +231,13 @@ def _compile_into(out, force, inputs, plugin, reg, backend_obj, config, checkpoi
     if not pipeline and not recipe and default_recipe(reg, plugin, model.qwc_config) != recipe_name:
         recipe_name = default_recipe(reg, plugin, model.qwc_config)    # this config has no closed-loop benchmark
         passes = build_passes(reg, reg.recipe(recipe_name).pipeline)
-    calibration = _load_calibration(calib) if calib else _drawn_calibration(plugin, model, calib_size, seed)
+    calibration = (source.load(plugin, model, calib_size, seed) if source    # validated on load (qwc.calibset)
+                   else _drawn_calibration(plugin, model, calib_size, seed))
     check_calibration(calibration)
     check_calibration_schema(plugin, model, calibration)
     check_data_roles(plugin, model, calibration, seed)
     # every hook of the plugin contract, before any pass runs (on the user's data, if given: its errors name it)
-    contract = require_contract(plugin, model, calibration, data_source=str(calib) if calib else None,
+    contract = require_contract(plugin, model, calibration, data_source=source and str(source.path or ""),
                                 defer_numeric=True)
     for p in passes:        # options that depend on the arch (e.g. a saliency source named by a loss term)
         if callable(getattr(p, "check_arch", None)):
@@ -266,8 +270,9 @@ def _compile_into(out, force, inputs, plugin, reg, backend_obj, config, checkpoi
                 "config": config, "recipe": recipe_name,
                 "pipeline": plan.pipeline, "backend": backend_obj.name, "seed": seed, "checkpoint": ckpt_id,
                 "device": describe_device(dev),
-                "calibration": {"source": str(calib) if calib else f"{plugin.name}.calibration_set(n={calib_size}, "
-                                f"seed={seed})", "trajectories": len(calibration),
+                "calibration": {"source": source.describe(calib_size, seed) if source else
+                                f"{plugin.name}.calibration_set(n={calib_size}, seed={seed})",
+                                "trajectories": len(calibration),
                                 "sha256": calibration_digest(calibration)},
                 "threads": threads, "memory_estimate": estimate.as_json(),
                 "compilation": {"sequential": sequential, "block_inputs": block_inputs, "units": units,
@@ -342,18 +347,6 @@ def _drawn_calibration(plugin, model, n: int, seed: int) -> list[dict]:
         return plugin.calibration_set(model, n, seed)
     except ValueError as exc:
         raise CalibrationError(f"{plugin.name}.calibration_set(n={n}, seed={seed}) cannot be drawn: {exc}") from None
-
-
-def _load_calibration(path) -> list[dict]:
-    from .checkpoint import verify_zip_crcs
-    verify_zip_crcs(path, f"calibration set {path}", CalibrationError)
-    try:
-        data = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as exc:
-        raise CalibrationError(f"calibration set {path} cannot be read: {exc}") from None
-    if not isinstance(data, list) or not all(isinstance(t, dict) for t in data):
-        raise CalibrationError(f"calibration set {path}: expected a list of trajectory dicts")
-    return data
 
 
 def load(path, backend: str = "emulator", strict: bool | None = None, **kwargs):

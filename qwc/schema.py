@@ -38,23 +38,37 @@ def check_calibration_schema(plugin, model, calibration: list[dict]) -> None:
 
 
 def _check_field_tensor(who: str, key: str, f, v, bound: dict) -> None:
-    want = f"{f.dtype} of shape ({', '.join(map(str, f.shape))})"
+    want = f"{f.dtype} of shape {describe_shape(f.shape)}"
     if not isinstance(v, torch.Tensor):
         raise CalibrationError(f"{who}: field {key!r} is a {type(v).__name__}, expected a tensor {want}")
     if v.dtype != f.dtype or v.dim() != len(f.shape):
         raise CalibrationError(f"{who}: field {key!r} is {v.dtype} of shape {tuple(v.shape)}, expected {want}")
-    for axis, (d, size) in enumerate(zip(f.shape, v.shape)):
+    axis = shape_matches(f.shape, tuple(v.shape), bound)
+    if axis is not None:
+        got = ", ".join(f"{s}={n}" for s, n in sorted(bound.items()))
+        raise CalibrationError(f"{who}: field {key!r} has shape {tuple(v.shape)}, expected "
+                               f"{describe_shape(f.shape)} (dim {axis} is {v.shape[axis]}"
+                               + (f"; bound so far: {got}" if got else "") + ")")
+
+
+def shape_matches(spec: tuple, shape: tuple, bound: dict) -> int | None:
+    """The first axis of ``shape`` that ``spec`` refuses (None: it matches; same rank assumed). A spec dim is an int,
+    a symbol "P" (any size >= 1) or a multiple "k*4" (4 k, k >= 1); a symbol takes one value per trajectory, kept in
+    ``bound`` across its fields."""
+    for axis, (d, size) in enumerate(zip(spec, shape)):
         if isinstance(d, int):
             ok = size == d
-        else:                       # "P": any size >= 1; "k*4": 4 k with k >= 1; one value per symbol per trajectory
+        else:
             sym, _, mult = d.partition("*")
             m = int(mult) if mult else 1
             ok = size >= m and size % m == 0 and bound.setdefault(sym, size // m) == size // m
         if not ok:
-            got = ", ".join(f"{s}={n}" for s, n in sorted(bound.items()))
-            raise CalibrationError(f"{who}: field {key!r} has shape {tuple(v.shape)}, expected "
-                                   f"({', '.join(map(str, f.shape))}) (dim {axis} is {size}"
-                                   + (f"; bound so far: {got}" if got else "") + ")")
+            return axis
+    return None
+
+
+def describe_shape(spec) -> str:
+    return f"({', '.join(map(str, spec))})"
 
 
 def _dry_run_signatures(plugin, model, calibration: list[dict]) -> None:

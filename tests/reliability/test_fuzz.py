@@ -318,14 +318,14 @@ def test_lingbot_loader_on_damaged_safetensors(lb, damage):
 def cal(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("fuzz_cal")
     path = calib_file(tmp / "cal.pt", [fastwam_trajectory(0, points=1), fastwam_trajectory(1, points=1)])
-    from qwc.compiler import _load_calibration
+    from qwc.calib_source import load_torch as _load_calibration
     return tmp, path.read_bytes(), _load_calibration(path)
 
 
 @SLOW
 @given(_damages(300_000, hot=[(0, 3_000)]))
 def test_calibration_loader_on_damaged_files(cal, damage):
-    from qwc.compiler import _load_calibration
+    from qwc.calib_source import load_torch as _load_calibration
     tmp, raw, ref = cal
     flips, cut = damage
     assume(flips or cut is not None)

@@ -59,7 +59,7 @@ def export(out, arch: str, config: str | None = None, benchmark: str | None = No
            seed: int = 42, episodes_per_file: int = 1):
     """Write a calibration set: the D_cal of ``benchmark`` (n trajectories of protocol seed ``seed``, from its expert
     demonstrations) or the trajectories of an older torch file, for ``arch``/``config``; checked by reading it back."""
-    from . import calibset
+    from . import calibset, calibset_write
     from .calib_source import load_torch, resolve
     if (benchmark is None) == (torch_file is None):
         raise CalibrationError("qwc calib export takes one of --benchmark NAME and --torch FILE")
@@ -77,6 +77,6 @@ def export(out, arch: str, config: str | None = None, benchmark: str | None = No
     if plugin.calibration_schema(model) is not None:     # the data first: nothing is written for a bad set
         from .schema import check_calibration_schema
         check_calibration_schema(plugin, model, trajectories)
-    path = calibset.write(out, trajectories, plugin.name, str(model.qwc_config), plugin.calibration_schema(model),
-                          episodes_per_file=episodes_per_file, meta=meta)
+    path = calibset_write.write(out, trajectories, plugin.name, str(model.qwc_config),
+                                plugin.calibration_schema(model), episodes_per_file=episodes_per_file, meta=meta)
     return calibset.read(path, plugin, model)

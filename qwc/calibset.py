@@ -12,24 +12,23 @@ episodes, one per file or sharded, that a user writes from their own recordings 
 A file holds the tensors of its episodes under ``"<id>/<field>"``; an episode entry holds its ``id``, its ``file`` and
 its int / str fields. ``read`` validates all of it against the compiled arch's declared input schema
 (ArchPlugin.calibration_schema) before any pass runs: header (format, version, arch, config, fields against the
-schema: names, kinds, dtypes, shapes), file names (plain relative paths inside the folder), every file's sha256 and
-safetensors header (truncated, extra bytes, key set, dtypes, shapes against the header and the schema, symbols bound
-per episode), then every tensor's values (NaN / Inf), one file at a time. The returned ``CalibrationSet`` is a
+schema: names, kinds, dtypes, shapes), file names (plain relative paths inside the folder), every file's safetensors
+header (truncated, extra bytes, key set, dtypes, shapes against the header and the schema, symbols bound per
+episode), then one file at a time its sha256 and every tensor's values (NaN / Inf). The returned ``CalibrationSet`` is a
 sequence of trajectory dicts that reads each episode from its file when indexed: memory holds one episode at a time
 beyond what the compile keeps. Every error is a CalibrationError naming the set, the file, the episode and the field,
-with the expected shape."""
+with the expected shape. Writing: qwc.calibset_write."""
 from __future__ import annotations
 
 import json
 import math
 import os
-import uuid
 from collections.abc import Sequence
 from pathlib import Path
 
 import torch
 
-from .digest import sha256_bytes, sha256_file
+from .digest import sha256_file
 from .errors import CalibrationError
 from .schema import describe_shape, shape_matches
 
@@ -77,17 +76,20 @@ def read(path, plugin, model) -> "CalibrationSet":
     folder = hp.parent
     files = _check_files(header, folder, where)
     episodes = _check_episodes(header, fields, files, where, schema)
+    by_file: dict[str, list[dict]] = {}
+    for e in episodes:
+        by_file.setdefault(e["file"], []).append(e)
+    for name in sorted(files):      # the safetensors headers first (names, dtypes, shapes: no data read) ...
+        entries = _read_st_header(folder / name, f"{where}: file {name}")
+        _check_file_tensors(entries, by_file[name], fields, schema, f"{where}: file {name}")
     stamps = {}
-    for name in sorted(files):      # one file at a time: sha256, then its safetensors header, then its values
+    for name in sorted(files):      # ... then one file at a time: its sha256, then its values
         fp = folder / name
         st0 = os.stat(fp)
         if sha256_file(fp) != files[name]:
             raise CalibrationError(f"{where}: file {name}: sha256 differs from calibration.json's (the file was "
                                    f"changed or damaged after the set was written)")
-        entries = _read_st_header(fp, f"{where}: file {name}")
-        mine = [e for e in episodes if e["file"] == name]
-        _check_file_tensors(entries, mine, fields, schema, f"{where}: file {name}")
-        _check_values(fp, mine, fields, f"{where}: file {name}")
+        _check_values(fp, by_file[name], fields, f"{where}: file {name}")
         st1 = os.stat(fp)
         if (st0.st_size, st0.st_mtime_ns, st0.st_ino) != (st1.st_size, st1.st_mtime_ns, st1.st_ino):
             raise CalibrationError(f"{where}: file {name} changed while it was being validated")
@@ -193,8 +195,8 @@ def _field_spec(name: str, spec, who: str) -> dict:
     if not isinstance(name, str) or not name or "/" in name:
         raise CalibrationError(f"{who}: a field name is a non-empty string without '/'")
     if not isinstance(spec, dict):
-        raise CalibrationError(f"{who}: expected an object such as {{\"dtype\": \"float32\", \"shape\": [\"P\", 4]}} or "
-                               f"{{\"kind\": \"int\"}}")
+        raise CalibrationError(f"{who}: expected an object such as {{\"dtype\": \"float32\", \"shape\": [\"P\", 4]}} "
+                               f"or {{\"kind\": \"int\"}}")
     kind = spec.get("kind", "tensor")
     if kind in SCALAR_KINDS:
         if set(spec) - {"kind"}:
@@ -401,109 +403,3 @@ def _check_values(fp: Path, episodes: list[dict], fields: dict, where: str) -> N
                 t = f.get_tensor(key)
                 if t.is_floating_point() and not torch.isfinite(t).all():
                     raise CalibrationError(f"{where}: episode {e['id']}: field {k!r} holds NaN or Inf")
-
-
-# ------------------------------------------------------------------------------------------------------------ writing
-def write(out, trajectories, arch: str, config: str, schema=None, episodes_per_file: int = 1,
-          meta: dict | None = None) -> Path:
-    """Write ``trajectories`` (dicts: "id", int / str fields, tensors) as a calibration set folder ``out`` (which
-    must not exist, or be an empty folder), ``episodes_per_file`` episodes per safetensors file. The declared shapes
-    are ``schema``'s (the arch's calibration_schema) where given, else each field's size per axis where every
-    episode agrees and a symbol per field and axis where they differ. Written to a temporary sibling and renamed
-    into place: no partial set is left behind."""
-    from safetensors.torch import save as st_save
-    out = Path(out)
-    if out.exists() and not (out.is_dir() and not out.is_symlink() and not any(out.iterdir())):
-        raise CalibrationError(f"output {out} exists (a calibration set is written to a new or empty folder)")
-    if not isinstance(episodes_per_file, int) or isinstance(episodes_per_file, bool) or episodes_per_file < 1:
-        raise CalibrationError(f"episodes_per_file must be a positive integer, got {episodes_per_file!r}")
-    trajectories = list(trajectories) if not isinstance(trajectories, Sequence) else trajectories
-    if not len(trajectories):
-        raise CalibrationError("no trajectories to write (the calibration set would be empty)")
-    fields = _infer_fields(trajectories, schema)
-    tmp = out.parent / f".{out.name}.tmp-{uuid.uuid4().hex[:8]}"
-    tmp.mkdir()
-    try:
-        files, episodes = {}, []
-        width = max(5, len(str(len(trajectories) - 1)))
-        for start in range(0, len(trajectories), episodes_per_file):
-            group = [trajectories[i] for i in range(start, min(start + episodes_per_file, len(trajectories)))]
-            name = (f"episode-{start:0{width}d}.safetensors" if episodes_per_file == 1
-                    else f"shard-{start // episodes_per_file:0{width}d}.safetensors")
-            tensors = {}
-            for t in group:
-                entry = {"id": int(t["id"]), "file": name}
-                for k, spec in fields.items():
-                    if k not in t:
-                        continue
-                    if spec["kind"] == "tensor":
-                        tensors[f"{t['id']}/{k}"] = t[k].detach().cpu().contiguous()
-                    else:
-                        entry[k] = t[k]
-                episodes.append(entry)
-            data = st_save(tensors)
-            (tmp / name).write_bytes(data)
-            files[name] = sha256_bytes(data)
-        header = {"format": FORMAT, "version": VERSION, "arch": arch, "config": config,
-                  "fields": {k: ({"dtype": s["dtype"], "shape": list(s["shape"])} if s["kind"] == "tensor"
-                                 else {"kind": s["kind"]}) for k, s in fields.items()},
-                  "num_episodes": len(episodes), "files": files, "episodes": episodes}
-        if meta:
-            header["meta"] = meta
-        (tmp / HEADER).write_text(dump_header(header))
-        if out.is_dir():
-            out.rmdir()         # the empty folder checked above
-        os.rename(tmp, out)
-    except BaseException:
-        for p in tmp.iterdir():
-            p.unlink()
-        tmp.rmdir()
-        raise
-    return out
-
-
-def dump_header(header: dict) -> str:
-    """calibration.json as qwc writes it: one line per field, file and episode (any JSON layout reads the same)."""
-    def block(value, open_, close):
-        items = value.items() if isinstance(value, dict) else enumerate(value)
-        rows = [(f"{json.dumps(k)}: " if isinstance(value, dict) else "") + json.dumps(v) for k, v in items]
-        return open_ + "\n" + ",\n".join("  " + r for r in rows) + "\n " + close
-    parts = []
-    for k, v in header.items():
-        text = (block(v, "{", "}") if k in ("fields", "files") else block(v, "[", "]") if k == "episodes"
-                else json.dumps(v))
-        parts.append(f" {json.dumps(k)}: {text}")
-    return "{\n" + ",\n".join(parts) + "\n}\n"
-
-
-def _infer_fields(trajectories, schema) -> dict:
-    fields: dict[str, dict] = {}
-    shapes: dict[str, set] = {}
-    for t in trajectories:
-        for k, v in t.items():
-            if k == "id":
-                continue
-            if isinstance(v, torch.Tensor):
-                spec = {"kind": "tensor", "dtype": dtype_name(v.dtype), "shape": None}
-                shapes.setdefault(k, set()).add(tuple(v.shape))
-            elif isinstance(v, (int, str)) and not isinstance(v, bool):
-                spec = {"kind": "int" if isinstance(v, int) else "str"}
-            else:
-                raise CalibrationError(f"trajectory {t.get('id')}: field {k!r} is a {type(v).__name__}; a "
-                                       f"calibration set stores tensors, ints and strs")
-            old = fields.setdefault(k, spec)
-            if old["kind"] != spec["kind"] or old.get("dtype") != spec.get("dtype"):
-                raise CalibrationError(f"trajectory {t.get('id')}: field {k!r} changes kind or dtype between "
-                                       f"trajectories")
-    for k, spec in fields.items():
-        if spec["kind"] != "tensor":
-            continue
-        if schema is not None and k in schema:
-            spec["shape"] = tuple(schema[k].shape)
-            continue
-        ranks = {len(s) for s in shapes[k]}
-        if len(ranks) != 1:
-            raise CalibrationError(f"field {k!r} changes rank between trajectories: {sorted(shapes[k])[:3]}")
-        spec["shape"] = tuple(sizes.pop() if len(sizes) == 1 else f"{k}_{axis}"
-                              for axis, sizes in enumerate(map(set, zip(*shapes[k]))))
-    return fields

@@ -13,10 +13,11 @@ import numpy as np
 import pytest
 import torch
 
-from qwc import calib_cli, calibset
+from qwc import calib_cli, calibset, calibset_write
 from qwc.calib_source import resolve
 from qwc.cli import main
 from qwc.compiler import calibration_digest
+from qwc.digest import sha256_bytes
 from qwc.errors import CalibrationError
 from qwc.plugins import registry
 
@@ -74,7 +75,7 @@ def test_a_set_written_by_the_users_script_compiles_tiny_fastwam(script, tmp_pat
     assert man["calibration"]["source"] == str(cal) and man["calibration"]["trajectories"] == 3
     # the manifest's sha256 is the data's, whatever the files: one episode per file, written by qwc, is the same set
     plugin, model = fastwam
-    per_episode = calibset.write(tmp_path / "again", calibset.read(cal, plugin, model), "fastwam", "tiny")
+    per_episode = calibset_write.write(tmp_path / "again", calibset.read(cal, plugin, model), "fastwam", "tiny")
     again = calibset.read(per_episode, plugin, model)
     assert len(list(per_episode.glob("episode-*.safetensors"))) == 3
     assert calibration_digest(again) == man["calibration"]["sha256"]
@@ -113,7 +114,7 @@ def _resave(cal: Path, name: str, tensors: dict):
     from safetensors.torch import save
     data = save(tensors)
     (cal / name).write_bytes(data)
-    _edit(cal, lambda h: h["files"].__setitem__(name, calibset.sha256_bytes(data)))
+    _edit(cal, lambda h: h["files"].__setitem__(name, sha256_bytes(data)))
 
 
 def _tensors(cal: Path, name: str) -> dict:
@@ -152,7 +153,7 @@ CASES = {
                      b[:-1] + bytes([b[-1] ^ 1])))((c / "episode-00000.safetensors").read_bytes()),
                  ["file episode-00000.safetensors: sha256 differs"]),
     "truncated": (lambda c: (lambda b: ((c / "episode-00000.safetensors").write_bytes(b[:-100]), _edit(
-                     c, lambda h: h["files"].__setitem__("episode-00000.safetensors", calibset.sha256_bytes(
+                     c, lambda h: h["files"].__setitem__("episode-00000.safetensors", sha256_bytes(
                          b[:-100])))))((c / "episode-00000.safetensors").read_bytes()),
                   ["file episode-00000.safetensors: the safetensors header accounts for", "(truncated)"]),
     "missing tensor": (lambda c: _resave(c, "episode-00001.safetensors", {
@@ -194,7 +195,7 @@ def test_scalar_fields_against_the_schema(tmp_path):
     plugin = registry().arch("lingbot_va")
     model = plugin.build("tiny", device="meta")
     trajs = plugin.synthetic_calibration_set(model, 2, 0)
-    cal = calibset.write(tmp_path / "cal", trajs, "lingbot_va", "tiny", plugin.calibration_schema(model))
+    cal = calibset_write.write(tmp_path / "cal", trajs, "lingbot_va", "tiny", plugin.calibration_schema(model))
     back = calibset.read(cal, plugin, model)
     assert calibration_digest(back) == calibration_digest(trajs)
     assert back[0]["frame_chunk"] == model.cfg.frame_chunk
@@ -263,3 +264,17 @@ def test_the_push2d_converter_writes_the_benchmarks_dcal(tmp_path, capsys, fastw
     assert rc == 2 and f"output {cal} exists" in err
     rc, text, err = _run(capsys, "calib", "check", cal, "--arch", "fastwam", stdout=True)
     assert rc == 0 and "2 episodes in 1 files, valid for fastwam/tiny" in text, err
+
+
+def test_the_torch_file_converter_keeps_the_data(script, tmp_path, capsys, fastwam):
+    trajs = [{"id": i, "seed": 10 ** 6 + i, **{k: torch.from_numpy(a) for k, a in arrays.items()}}
+             for i, arrays in script.my_episodes(2, points=1)]
+    torch.save(trajs, tmp_path / "old.pt")
+    rc, err = _run(capsys, "calib", "export", "--torch", tmp_path / "old.pt", "--arch", "fastwam", "--out",
+                   tmp_path / "new")
+    assert rc == 0, err
+    back = calibset.read(tmp_path / "new", *fastwam)
+    assert calibration_digest(back) == calibration_digest(trajs) and back[1]["seed"] == 10 ** 6 + 1
+    rc, err = _run(capsys, "calib", "export", "--torch", tmp_path / "old.pt", "--benchmark", "push2d", "--arch",
+                   "fastwam", "--out", tmp_path / "x")
+    assert rc == 2 and "takes one of --benchmark NAME and --torch FILE" in err and not (tmp_path / "x").exists()

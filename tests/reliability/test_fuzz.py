@@ -342,6 +342,64 @@ def test_calibration_loader_on_damaged_files(cal, damage):
 
 
 @pytest.fixture(scope="module")
+def calset(tmp_path_factory):
+    """A two-episode calibration set on disk (qwc.calibset) sharded into one file, its bytes and its data."""
+    from qwc.calibset import read
+    from qwc.calibset_write import write
+    tmp = tmp_path_factory.mktemp("fuzz_calset")
+    p = registry().arch("fastwam")
+    model = p.build("tiny", device="meta")
+    src = write(tmp / "src", [fastwam_trajectory(0, points=1), fastwam_trajectory(1, points=1)], "fastwam", "tiny",
+                p.calibration_schema(model), episodes_per_file=2)
+    raw = {f.name: f.read_bytes() for f in src.iterdir()}
+    return tmp, raw, p, model, [dict(t) for t in read(src, p, model)]
+
+
+@SLOW
+@given(st.data())
+def test_calibration_set_reader_on_damaged_files(calset, data):
+    """A flipped byte or a truncation in calibration.json (checksums as written) or in the episodes' file (its sha256
+    in calibration.json updated, so the safetensors parser and the shape checks see the damage): a CalibrationError,
+    or a set whose every tensor has the schema's dtype and shape and finite values (identical to the original where
+    calibration.json was damaged: its checksums still hold)."""
+    import shutil
+
+    from qwc.calibset import read
+    from qwc.digest import sha256_bytes
+    tmp, raw, plugin, model, ref = calset
+    name = data.draw(st.sampled_from(sorted(raw)))
+    b = raw[name]
+    hot = [(0, 200)] if name.endswith(".safetensors") else [(0, len(b))]
+    flips, cut = data.draw(_damages(len(b), hot=hot))
+    assume(flips or cut is not None)
+    d = tmp / "damaged"
+    shutil.rmtree(d, ignore_errors=True)
+    d.mkdir()
+    files = dict(raw, **{name: _damage(b, flips, None if cut is None else min(cut, len(b)))})
+    if name.endswith(".safetensors"):
+        h = json.loads(files["calibration.json"])
+        h["files"][name] = sha256_bytes(files[name])
+        files["calibration.json"] = json.dumps(h).encode()
+    for n, content in files.items():
+        (d / n).write_bytes(content)
+    try:
+        got = [dict(t) for t in read(d, plugin, model)]
+    except CalibrationError:
+        return
+    schema = plugin.calibration_schema(model)
+    for t in got:
+        for k, v in t.items():
+            if isinstance(v, torch.Tensor):
+                assert v.dtype == schema[k].dtype and v.dim() == len(schema[k].shape)
+                assert bool(torch.isfinite(v).all())
+    if name == "calibration.json":
+        assert len(got) == len(ref)
+        for a, r in zip(got, ref):
+            assert a.keys() == r.keys()
+            assert all(torch.equal(a[k], r[k]) if isinstance(r[k], torch.Tensor) else a[k] == r[k] for k in r)
+
+
+@pytest.fixture(scope="module")
 def art(tmp_path_factory):
     a = compile_tiny(tmp_path_factory.mktemp("fuzz_art"), "fp16", calib_size=2)
     files = ["manifest.json"] + sorted(a.manifest["files"])

@@ -8,8 +8,8 @@ from pathlib import Path
 import torch
 
 from .arch import compile_units, validate_blocks, validate_groups
-from .calib_source import resolve as resolve_calib
 from .artifact import Artifact, claimed_output, read_artifact, sha256_file, weights_bytes, write_artifact
+from .calib_source import resolve as resolve_calib
 from .contract import ContractError, require_contract
 from .device import describe as describe_device
 from .device import resolve_device
@@ -237,8 +237,8 @@ def _compile_into(out, force, inputs, plugin, reg, backend_obj, config, checkpoi
     check_calibration_schema(plugin, model, calibration)
     check_data_roles(plugin, model, calibration, seed)
     # every hook of the plugin contract, before any pass runs (on the user's data, if given: its errors name it)
-    contract = require_contract(plugin, model, calibration, data_source=source and str(source.path or ""),
-                                defer_numeric=True)
+    user_data = str(source.path) if source and source.path else None
+    contract = require_contract(plugin, model, calibration, data_source=user_data, defer_numeric=True)
     for p in passes:        # options that depend on the arch (e.g. a saliency source named by a loss term)
         if callable(getattr(p, "check_arch", None)):
             p.check_arch(plugin)

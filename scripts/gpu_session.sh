@@ -41,7 +41,8 @@ step() {
   if (( limit < 20 )); then log "SKIPPED $name: ${left}s of the ${budget}s budget left"; failed=1; return 0; fi
   log "start $name (limit ${limit}s)"
   local rc=0
-  timeout --kill-after=10 "$limit" "$@" > "$logs/$name.log" 2>&1 || rc=$?
+  # timeout runs programs, not shell functions: the step's function runs in a child bash that inherits it (export -f)
+  timeout --kill-after=10 "$limit" bash -c "$*" > "$logs/$name.log" 2>&1 || rc=$?
   if (( rc == 0 )); then log "ok $name"; else
     log "FAILED $name: exit $rc$( (( rc == 124 || rc == 137 )) && echo " (time limit ${limit}s)")"
     tail -n 25 "$logs/$name.log" | sed 's/^/    /' | tee -a "$out/steps.log"
@@ -83,6 +84,8 @@ compile_mid() {
     --timeout-s 200 --out "$logs/compile-mid"
 }
 
+export REPO site work logs start budget
+export -f install gpu_tests compile_cuda blocks compile_mid
 step install 90 install
 if ! grep -q "^device" "$logs/install.log"; then log "install / import failed: nothing else runs"; failed=1; else
   step gpu-tests 190 gpu_tests

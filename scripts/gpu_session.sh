@@ -52,7 +52,9 @@ step() {
 
 install() {
   nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv,noheader
-  python -m pip install -q --no-deps --no-build-isolation --target "$site" "$REPO" || return 1
+  # the plain install (what worked on the lent machines); without isolation where its build backend is missing
+  python -m pip install -q --no-deps --target "$site" "$REPO" ||
+    python -m pip install -q --no-deps --no-build-isolation --target "$site" "$REPO" || return 1
   cd "$work" && PYTHONPATH="$site" python -c '
 import torch, triton, qwc, qwc.passes, qwc.arch_plugins, qwc.backends.triton.kernels as K
 print("torch", torch.__version__, "triton", triton.__version__, "qwc", qwc.__version__, "from", qwc.__file__)

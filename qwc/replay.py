@@ -135,10 +135,28 @@ def _sqdist(a, b) -> float:
     raise QwcError(f"cannot compare call outputs of type {type(a).__name__}")
 
 
+def _in_dtype(x, dtype: torch.dtype):
+    """A call's inputs with every floating tensor in the model's dtype: a GPU compile records its calibration calls
+    under bf16 autocast (qwc.device.forward_precision), while the replay runs both models in their own dtype."""
+    if isinstance(x, torch.Tensor):
+        return x.to(dtype) if x.is_floating_point() and x.dtype != dtype else x
+    if isinstance(x, (tuple, list)):
+        return type(x)(_in_dtype(v, dtype) for v in x)
+    if isinstance(x, dict):
+        return {k: _in_dtype(v, dtype) for k, v in x.items()}
+    return x
+
+
+def _param_dtype(model) -> torch.dtype:
+    p = next(iter(model.parameters()), None)
+    return torch.float32 if p is None else p.dtype
+
+
 @torch.no_grad()
 def replay(calls: list[RecordedCall], model_q, model_fp, stream: str, steps: int) -> list[float]:
     """S(t): mean over recorded calls at step t of ||f_q(x_t) - f_fp(x_t)||^2 (per sample), for t < steps."""
     sums, counts = [0.0] * steps, [0] * steps
+    dtype = _param_dtype(model_fp)
     for c in calls:
         if c.stream != stream:
             continue
@@ -146,7 +164,7 @@ def replay(calls: list[RecordedCall], model_q, model_fp, stream: str, steps: int
             raise QwcError(f"recorded call at step {c.step} outside the {stream} stream's {steps} steps")
         outs = []
         for m in (model_q, model_fp):
-            args = c.snapshot()   # restore the complete snapshot before each branch
+            args = _in_dtype(c.snapshot(), dtype)   # restore the complete snapshot before each branch
             with runtime.step_context(c.mode, c.stream, c.step):
                 outs.append(getattr(m, c.method)(*args))
         sums[c.step] += _sqdist(outs[0], outs[1]) / c.batch()

@@ -205,3 +205,14 @@ def test_statistics_under_bf16_autocast_accumulate_in_their_own_dtype(monkeypatc
         assert ref.hessian[f].dtype == torch.float64 and got.hessian[f].dtype == torch.float32, f
         d = float((got.hessian[f].double() - ref.hessian[f]).norm()) / float(ref.hessian[f].norm())
         assert d < 2e-6, (f, d)
+
+
+def test_schedule_replays_calls_recorded_under_bf16_autocast(tmp_path, monkeypatch):
+    """A GPU compile records the schedule's calibration calls under bf16 autocast (their K/V caches are bf16) and
+    replays them on the models in their own dtype: the replay casts the recorded inputs, instead of failing in the
+    attention on mixed dtypes (the first H100 `qwc compile --device cuda`, 2026-12-22). Here the same autocast on
+    the CPU."""
+    monkeypatch.setattr(calib_mod, "forward_precision", lambda dev: torch.autocast("cpu", dtype=torch.bfloat16))
+    art = qwc.compile(arch="fastwam", recipe="sched-synthetic", out=tmp_path / "a", calib_size=2, progress=False,
+                      device="cpu")
+    assert set(art.plan.schedules) == {"video", "action"}, art.plan.schedules

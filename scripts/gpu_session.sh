@@ -62,7 +62,7 @@ print("device", torch.cuda.get_device_name(), "sm", torch.cuda.get_device_capabi
 }
 
 gpu_tests() {
-  # one line per test (-rA) so a time limit still shows which tests ran and failed; the device and end-to-end
+  # one line per test (-v) so a time limit still shows which tests ran and failed; the device and end-to-end
   # tests first (short), the kernel sweep last
   python -m pytest -p no:cacheprovider -rfE -v --durations=15 tests/test_device_consistency.py tests/test_gpu_e2e.py \
     tests/test_stepbench.py tests/test_triton_backend.py tests/test_triton_kernels.py

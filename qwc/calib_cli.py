@@ -47,11 +47,20 @@ def schema_text(s: dict) -> str:
     return "\n".join(lines)
 
 
-def check(path, arch: str, config: str | None = None):
+def check(path, arch: str | None = None, config: str | None = None):
+    """The set at ``path`` read with every check, for ``arch`` / ``config`` (default: those its header names)."""
     from . import calibset
-    plugin, model = _meta_model(arch, config)
     if not calibset.is_calibration_set(path):
         raise CalibrationError(f"{path}: no {calibset.HEADER} there (docs/calibration.md)")
+    if arch is None:
+        import json
+        try:
+            h = json.loads(calibset.header_path(path).read_text())
+            arch, config = str(h["arch"]), config or str(h["config"])
+        except (OSError, ValueError, KeyError, TypeError) as exc:
+            raise CalibrationError(f"calibration set {path}: its header names no arch / config "
+                                   f"({type(exc).__name__}: {exc}); pass --arch and --config") from None
+    plugin, model = _meta_model(arch, config)
     return calibset.read(path, plugin, model)
 
 

@@ -262,7 +262,7 @@ def test_the_push2d_converter_writes_the_benchmarks_dcal(tmp_path, capsys, fastw
     assert man["calibration"]["sha256"] == calibration_digest(dcal)
     rc, err = _run(capsys, "calib", "export", "--benchmark", "push2d", "--arch", "fastwam", "--n", "2", "--out", cal)
     assert rc == 2 and f"output {cal} exists" in err
-    rc, text, err = _run(capsys, "calib", "check", cal, "--arch", "fastwam", stdout=True)
+    rc, text, err = _run(capsys, "calib", "check", cal, stdout=True)
     assert rc == 0 and "2 episodes in 1 files, valid for fastwam/tiny" in text, err
 
 

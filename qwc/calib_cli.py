@@ -73,6 +73,7 @@ def export(out, arch: str, config: str | None = None, benchmark: str | None = No
     if (benchmark is None) == (torch_file is None):
         raise CalibrationError("qwc calib export takes one of --benchmark NAME and --torch FILE")
     plugin, model = _meta_model(arch, config)
+    calibset_write.check_output(out)        # before any drawing
     if benchmark is not None:
         src = resolve(benchmark)
         if src.kind != "benchmark":

@@ -15,6 +15,16 @@ from .digest import sha256_bytes
 from .errors import CalibrationError
 
 
+def check_output(out) -> Path:
+    """``out`` may receive a new set: it does not exist (or is an empty folder) and its parent is writable."""
+    out = Path(out)
+    if out.exists() and not (out.is_dir() and not out.is_symlink() and not any(out.iterdir())):
+        raise CalibrationError(f"output {out} exists (a calibration set is written to a new or empty folder)")
+    if not out.parent.is_dir() or not os.access(out.parent, os.W_OK | os.X_OK):
+        raise CalibrationError(f"output {out}: its parent folder does not exist or is not writable")
+    return out
+
+
 def write(out, trajectories, arch: str, config: str, schema=None, episodes_per_file: int = 1,
           meta: dict | None = None) -> Path:
     """Write ``trajectories`` (dicts: "id", int / str fields, tensors) as a calibration set folder ``out`` (which
@@ -23,9 +33,7 @@ def write(out, trajectories, arch: str, config: str, schema=None, episodes_per_f
     episode agrees and a symbol per field and axis where they differ. Written to a temporary sibling and renamed
     into place: no partial set is left behind."""
     from safetensors.torch import save as st_save
-    out = Path(out)
-    if out.exists() and not (out.is_dir() and not out.is_symlink() and not any(out.iterdir())):
-        raise CalibrationError(f"output {out} exists (a calibration set is written to a new or empty folder)")
+    out = check_output(out)
     if not isinstance(episodes_per_file, int) or isinstance(episodes_per_file, bool) or episodes_per_file < 1:
         raise CalibrationError(f"episodes_per_file must be a positive integer, got {episodes_per_file!r}")
     trajectories = list(trajectories) if not isinstance(trajectories, Sequence) else trajectories

@@ -41,7 +41,7 @@ import torch
 
 from .errors import ArtifactError, CapabilityError
 from .formats import fp8, nvfp4
-from .pipeline import CompileState, LayerWeights
+from .layer_weights import LayerWeights
 from .plan import LayerPlan
 
 _MAIN_SUFFIXES = ("weight", "weight_packed", "weight_scale", "weight_global_scale", "weight_fp8", "weight_int8",
@@ -197,7 +197,7 @@ def _single(lp: LayerPlan) -> LayerPlan:
     return dataclasses.replace(lp, mode_copies=[], smoothing=False)
 
 
-def lowered_parts(state: CompileState):
+def lowered_parts(state):
     """The artifact's tensors, one part at a time: (None, {key: tensor}) for each model tensor outside the planned
     Linears, unchanged (a floating one in a 16-bit storage dtype, a bf16 checkpoint's bypass Linear weight that
     qwc.compute left uncast, stored as fp32: the dtype of the model built for loading), then (fqn, that planned
@@ -221,7 +221,7 @@ def lowered_parts(state: CompileState):
         yield fqn, lower_layer(lp, state.weights[fqn])
 
 
-def lower(state: CompileState) -> dict[str, torch.Tensor]:
+def lower(state) -> dict[str, torch.Tensor]:
     """Every lowered tensor in one dict (``lowered_parts`` gathered; the compile itself spools them, qwc.spool)."""
     tensors: dict[str, torch.Tensor] = {}
     for _, part in lowered_parts(state):

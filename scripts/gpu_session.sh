@@ -41,7 +41,8 @@ step() {
   if (( limit < 20 )); then log "SKIPPED $name: ${left}s of the ${budget}s budget left"; failed=1; return 0; fi
   log "start $name (limit ${limit}s)"
   local rc=0
-  timeout --kill-after=10 "$limit" "$@" > "$logs/$name.log" 2>&1 || rc=$?
+  # timeout runs programs, not shell functions: the step's function runs in a child bash that inherits it (export -f)
+  timeout --kill-after=10 "$limit" bash -c "$*" > "$logs/$name.log" 2>&1 || rc=$?
   if (( rc == 0 )); then log "ok $name"; else
     log "FAILED $name: exit $rc$( (( rc == 124 || rc == 137 )) && echo " (time limit ${limit}s)")"
     tail -n 25 "$logs/$name.log" | sed 's/^/    /' | tee -a "$out/steps.log"
@@ -51,7 +52,9 @@ step() {
 
 install() {
   nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv,noheader
-  python -m pip install -q --no-deps --no-build-isolation --target "$site" "$REPO" || return 1
+  # the plain install (what worked on the lent machines); without isolation where its build backend is missing
+  python -m pip install -q --no-deps --target "$site" "$REPO" ||
+    python -m pip install -q --no-deps --no-build-isolation --target "$site" "$REPO" || return 1
   cd "$work" && PYTHONPATH="$site" python -c '
 import torch, triton, qwc, qwc.passes, qwc.arch_plugins, qwc.backends.triton.kernels as K
 print("torch", torch.__version__, "triton", triton.__version__, "qwc", qwc.__version__, "from", qwc.__file__)
@@ -59,8 +62,10 @@ print("device", torch.cuda.get_device_name(), "sm", torch.cuda.get_device_capabi
 }
 
 gpu_tests() {
-  python -m pytest -q -p no:cacheprovider -rfE tests/test_triton_kernels.py tests/test_triton_backend.py \
-    tests/test_device_consistency.py tests/test_gpu_e2e.py tests/test_stepbench.py
+  # one line per test (-v) so a time limit still shows which tests ran and failed; the device and end-to-end
+  # tests first (short), the kernel sweep last
+  python -m pytest -p no:cacheprovider -rfE -v --durations=15 tests/test_device_consistency.py tests/test_gpu_e2e.py \
+    tests/test_stepbench.py tests/test_triton_backend.py tests/test_triton_kernels.py
 }
 
 compile_cuda() {
@@ -83,6 +88,8 @@ compile_mid() {
     --timeout-s 200 --out "$logs/compile-mid"
 }
 
+export REPO site work logs start budget
+export -f install gpu_tests compile_cuda blocks compile_mid
 step install 90 install
 if ! grep -q "^device" "$logs/install.log"; then log "install / import failed: nothing else runs"; failed=1; else
   step gpu-tests 190 gpu_tests

@@ -34,9 +34,10 @@ Needed (``estimate_compile``; every term is bytes, listed in the error message a
                  declare it
   calibration    the calibration set's tensors
   lowering       one Linear lowered at a time (qwc.compiler.lower_into: the tensors go to an anonymous spool file on
-                 the output's file system, qwc.spool, and weights.safetensors is streamed from it): the widest
-                 candidate's fp32 copy, its padded copy and the decoded copy the weight check compares (3 x 4 K N),
-                 its packed tensors, or the largest other tensor of the model in fp32
+                 the output's file system, qwc.spool, and weights.safetensors is streamed from it): the transients of
+                 the widest candidate (its fp32 and padded copies, the NVFP4 encoding's intermediates, the decoded
+                 copy and the weight check's), LOWERING_BYTES_PER_WEIGHT per weight as measured, or the largest
+                 other tensor of the model in fp32
   graphs         the graphs of each mode are traced on the meta device (compiler.lowered_graphs): one Linear decoded
                  at a time (4 K N of the widest); an arch that cannot be built on the meta device: the fp32 model
 Needed = the largest of three phases: passes (model + working + hessians + compute + emulated + activations +
@@ -200,6 +201,9 @@ PASSES_PHASE = ("model", "working", "hessians", "compute", "emulated", "activati
 LOWERING_PHASE = ("model", "working", "lowering", "calibration")
 GRAPHS_PHASE = ("graphs", "calibration")
 PHASES = (("passes", PASSES_PHASE), ("lowering", LOWERING_PHASE), ("graphs", GRAPHS_PHASE))
+# the anonymous memory lowering one NVFP4 Linear takes, per weight: 1.25-1.4 GiB above the compile's baseline for the
+# widest Fast-WAM Linear (3072 x 14336) in the mid rtn-w4a4 benchmark (docs/performance.md), about 30 bytes
+LOWERING_BYTES_PER_WEIGHT = 32
 
 
 def _peak(parts: dict[str, int]) -> int:
@@ -277,7 +281,7 @@ def estimate_compile(arch, meta_model: torch.nn.Module, passes, calibration: lis
         "emulated": emulated * 4 * cand + int(cand * 4.5 / 8) + 4 * bypass if emulated else 0,
         "activations": int(arch.activation_bytes(meta_model, calibration[0]) or 0),
         "calibration": calibration_bytes(calibration),
-        "lowering": max(12 * largest + int(largest * 4.5 / 8), 4 * bypass_max),
+        "lowering": max(LOWERING_BYTES_PER_WEIGHT * largest, 4 * bypass_max),
         "graphs": 4 * largest if _meta_buildable(arch, meta_model) else model_bytes(meta_model, torch.float32),
     }
     dev = torch.device(device)

@@ -75,11 +75,11 @@ def test_estimate_terms():
     # rtn-w4a4: assign_formats keeps the model's weights (no working copies); one Linear's fp32 copy per call; one
     # Linear lowered at a time (the spool is on disk); graphs traced on meta, one Linear decoded at a time
     assert rtn.parts["working"] == 0 and rtn.parts["compute"] == 4 * max(w.numel() for w in lin)
-    assert rtn.parts["lowering"] == 12 * largest + int(largest * 4.5 / 8) and rtn.parts["graphs"] == 4 * largest
+    assert rtn.parts["lowering"] == memory.LOWERING_BYTES_PER_WEIGHT * largest and rtn.parts["graphs"] == 4 * largest
     assert gptq.parts["compute"] == 0          # an fp32 model casts nothing per call
     assert gptq.parts["working"] == 4 * sum(s.in_features * s.out_features for s in specs)
     assert rtn.parts["hessians"] == 0 and gptq.parts["hessians"] > 8 * sum(s.in_features ** 2 for s in specs)
-    assert rtn.total == sum(rtn.parts[k] for k in memory.LOWERING_PHASE) < 12 * 1024 ** 3     # was 51.3 GiB
+    assert rtn.total == sum(rtn.parts[k] for k in memory.LOWERING_PHASE) < 13 * 1024 ** 3     # was 51.3 GiB
     block = memory.estimate_compile(p, m, build_passes(reg, reg.recipe("quantwams-synthetic").pipeline), cal,
                                     resident="block")
     assert block.parts["working"] < gptq.parts["working"] / 20

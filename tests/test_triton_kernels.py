@@ -133,6 +133,23 @@ def test_act_quant_bit_identical(T, Kd, k, rot, sm, pm):
     assert torch.equal(qb.data.cpu().view(torch.int16), src.to(torch.bfloat16).view(torch.int16))
 
 
+def test_act_quant_row_and_chunked_kernels_agree():
+    """The one-pass row kernel (the default) and the 2-D chunked kernel (an explicit chunk; rows wider than
+    act_quant.MAX_ROW) write the same bytes: codes, block scales, grid values, per-token scales, outliers, FP8, BF16."""
+    T, Kd, k = 6, 200, 8
+    x = rnd(T, Kd)
+    smooth = (torch.rand(Kd, generator=_gen) + 0.5).to(DEV)
+    perm = torch.randperm(Kd, generator=_gen).to(torch.int32).to(DEV)
+    for fmt in ("nvfp4", "fp8_e4m3", "bf16"):
+        a = act_quant(x, fmt, km=Kd - k, smooth=smooth, perm=perm, write_grid=fmt == "nvfp4")
+        b = act_quant(x, fmt, km=Kd - k, smooth=smooth, perm=perm, write_grid=fmt == "nvfp4", chunk=64)
+        for f in ("data", "scales", "rowscale", "grid", "outliers"):
+            ta, tb = getattr(a, f), getattr(b, f)
+            assert (ta is None) == (tb is None), f
+            if ta is not None:
+                assert torch.equal(ta.cpu().view(torch.uint8), tb.cpu().view(torch.uint8)), (fmt, f)
+
+
 def test_act_quant_edge_rows():
     """All-zero rows (pts 1.0, scale byte 0x08), tiny rows (pts clamped at 2**-120), -0, exact E2M1 ties, saturation."""
     Kd = 64

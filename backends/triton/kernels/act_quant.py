@@ -178,6 +178,93 @@ def _act_quant_kernel(
                      mask=rmask[:, None] & (j[None, :] < K))
 
 
+@triton.jit
+def _quant_store(v, rows, rmask, j, KM, KP, q_ptr, stride_q, sc_ptr, stride_sc, g_ptr, stride_g, rs_ptr, pid_c,
+                 amax_r, FMT: tl.constexpr, WRITE_PACKED: tl.constexpr, WRITE_GRID: tl.constexpr, ROWS: tl.constexpr,
+                 CHUNK: tl.constexpr):
+    """Quantize the transformed values v [ROWS, CHUNK] at columns j (zero at j >= KM) with the rows' amax over the
+    whole main part, and store codes / scales / grid values / the per-token scale (program column 0 only): exactly
+    activation.nvfp4_rows (FMT 0) / fp8.quantize per token (FMT 1); FMT 2 stores bf16(v)."""
+    if FMT == 2:
+        tl.store(q_ptr + rows[:, None] * stride_q + j[None, :], f32_to_bf16_rne(v),
+                 mask=rmask[:, None] & (j[None, :] < KM))
+    elif FMT == 0:
+        pts = tl.maximum(tl.math.div_rn(amax_r, 2688.0), 7.52316384526264e-37)   # 2**-120 = nvfp4.PTS_MIN
+        pts = tl.where(amax_r == 0.0, 1.0, pts)
+        inv_pts = tl.math.div_rn(tl.full((ROWS,), 1.0, tl.float32), pts)
+        if pid_c == 0:
+            tl.store(rs_ptr + rows, pts, mask=rmask)
+        blk = tl.reshape(v, (ROWS, CHUNK // 16, 16))
+        bamax = tl.max(tl.abs(blk), axis=2)                                      # [ROWS, CHUNK/16]
+        sc = tl.math.div_rn(tl.math.div_rn(bamax, 6.0), pts[:, None])
+        sc = tl.minimum(tl.maximum(sc, 0.015625), 448.0)
+        s8v, s8b = e4m3_round(sc)
+        recip = tl.math.div_rn(inv_pts[:, None] + tl.zeros_like(s8v), s8v)
+        d = blk * recip[:, :, None]
+        d = tl.minimum(tl.maximum(d, -6.0), 6.0)
+        val, code = e2m1_round(d)
+        c0 = pid_c * CHUNK
+        if WRITE_PACKED:
+            lo, hi = tl.split(tl.reshape(code, (ROWS, CHUNK // 2, 2)))
+            packed = (lo | (hi << 4)).to(tl.uint8)
+            jp = c0 // 2 + tl.arange(0, CHUNK // 2)
+            tl.store(q_ptr + rows[:, None] * stride_q + jp[None, :], packed,
+                     mask=rmask[:, None] & (jp[None, :] < KP // 2))
+            js = c0 // 16 + tl.arange(0, CHUNK // 16)
+            tl.store(sc_ptr + rows[:, None] * stride_sc + js[None, :], s8b,
+                     mask=rmask[:, None] & (js[None, :] < KP // 16))
+        if WRITE_GRID:
+            g = tl.reshape(val * s8v[:, :, None], (ROWS, CHUNK)).to(tl.float16)   # exact: <= 6 significant bits
+            tl.store(g_ptr + rows[:, None] * stride_g + j[None, :], g, mask=rmask[:, None] & (j[None, :] < KP))
+    else:
+        scale = tl.math.div_rn(amax_r, 448.0)
+        scale = tl.where(scale == 0.0, 1.0, scale)
+        if pid_c == 0:
+            tl.store(rs_ptr + rows, scale, mask=rmask)
+        d = tl.minimum(tl.maximum(tl.math.div_rn(v, scale[:, None]), -448.0), 448.0)
+        _, bits = e4m3_round(d)
+        tl.store(q_ptr + rows[:, None] * stride_q + j[None, :], bits, mask=rmask[:, None] & (j[None, :] < KM))
+
+
+@triton.jit
+def _act_row_kernel(
+    x_ptr, stride_x, smooth_ptr, perm_ptr,
+    q_ptr, stride_q, sc_ptr, stride_sc, g_ptr, stride_g, rs_ptr, xo_ptr, stride_xo, dbg_ptr,
+    T, K, KM, KP,
+    FMT: tl.constexpr, HAS_SMOOTH: tl.constexpr, HAS_PERM: tl.constexpr, HAS_OUT: tl.constexpr,
+    WRITE_PACKED: tl.constexpr, WRITE_GRID: tl.constexpr, DEBUG: tl.constexpr, KB: tl.constexpr,
+    ROWS: tl.constexpr,
+):
+    """One pass per token row (v4): program r holds rows [r * ROWS, (r + 1) * ROWS) WHOLE in registers. The row is
+    read once, coalesced, in source order (and divided by the coalesced smoothing vector); the permutation is a
+    register / shared-memory gather (tl.gather) instead of a global gather per element; the amax of the main part
+    is a reduction over the values already held (the main part is exactly the columns perm[:KM], so the max is the
+    same); then the same quantizer as the 2-D kernel. No global re-read, no amax pass, no L1 gather."""
+    rows = tl.program_id(0).to(tl.int64) * ROWS + tl.arange(0, ROWS)
+    rmask = rows < T
+    s = tl.arange(0, KB)
+    smask = s < K
+    xs = tl.load(x_ptr + rows[:, None] * stride_x + s[None, :], mask=rmask[:, None] & smask[None, :],
+                 other=0.0).to(tl.float32)
+    if HAS_SMOOTH:
+        sm = tl.load(smooth_ptr + s, mask=smask, other=1.0)
+        xs = tl.math.div_rn(xs, sm[None, :])
+    if HAS_PERM:
+        pj = tl.load(perm_ptr + s, mask=smask, other=0)
+        xt = tl.gather(xs, tl.broadcast_to(pj[None, :], (ROWS, KB)), 1)     # xt[:, j] = xs[:, perm[j]]
+    else:
+        xt = xs
+    v = tl.where(s[None, :] < KM, xt, 0.0)           # main part, zero-padded to KP (and to KB)
+    if DEBUG:
+        tl.store(dbg_ptr + rows[:, None] * KP + s[None, :], v, mask=rmask[:, None] & (s[None, :] < KP))
+    amax_r = tl.max(tl.abs(v), axis=1)
+    _quant_store(v, rows, rmask, s, KM, KP, q_ptr, stride_q, sc_ptr, stride_sc, g_ptr, stride_g, rs_ptr, 0,
+                 amax_r, FMT, WRITE_PACKED, WRITE_GRID, ROWS, KB)
+    if HAS_OUT:
+        tl.store(xo_ptr + rows[:, None] * stride_xo + (s[None, :] - KM), f32_to_bf16_rne(xt),
+                 mask=rmask[:, None] & (s[None, :] >= KM) & smask[None, :])
+
+
 # ------------------------------------------------------------------------------------------------ host side
 
 
@@ -275,6 +362,23 @@ def act_quant(x2: torch.Tensor, fmt: str, *, km: int, smooth: Optional[torch.Ten
         src = x2
     if rows is None:
         rows = 1 if not _INTERP else 16       # the interpreter pays per program: batch rows there
+    KB = triton.next_power_of_2(max(K, KP, 16))
+    if chunk is None and KB <= MAX_ROW:
+        # v4: one program per row, the whole row in registers, one coalesced read (see _act_row_kernel)
+        dummy = rowscale if rowscale is not None else data
+        _act_row_kernel[(triton.cdiv(T, rows),)](
+            src, src.stride(0), smooth if smooth is not None else dummy, perm if perm is not None else dummy,
+            data if data is not None else dummy, data.stride(0) if data is not None else 0,
+            scales if scales is not None else dummy, scales.stride(0) if scales is not None else 0,
+            grid if grid is not None else dummy, grid.stride(0) if grid is not None else 0,
+            rowscale if rowscale is not None else dummy,
+            outl if outl is not None else dummy, outl.stride(0) if outl is not None else 0,
+            dbg if dbg is not None else dummy,
+            T, K, KM, KP,
+            FMT=fc, HAS_SMOOTH=smooth is not None, HAS_PERM=perm is not None, HAS_OUT=k_out > 0,
+            WRITE_PACKED=write_packed, WRITE_GRID=write_grid, DEBUG=debug, KB=KB, ROWS=rows,
+            num_warps=num_warps or row_warps(KB * rows))
+        return QAct(fmt, T, KM, KP, data, scales, rowscale, grid, outl, dbg)
     if perm is not None and main_mask is None:
         main_mask = main_source_mask(perm, KM)
     chunk, amax_block, num_warps = _act_tiles(T, K, KP, rows, chunk, num_warps)
@@ -303,6 +407,14 @@ def main_source_mask(perm: torch.Tensor, km: int) -> torch.Tensor:
     m = torch.zeros(perm.shape[0], dtype=torch.uint8, device=perm.device)
     m[perm[:km].long()] = 1
     return m
+
+
+MAX_ROW = 16384            # the row kernel holds this many (padded) columns of one row in registers
+
+
+def row_warps(elems: int) -> int:
+    """Warps of a row-kernel program: ~16 elements of each row tensor per thread, 4..16 warps."""
+    return max(4, min(16, elems // 512))
 
 
 TARGET_PROGRAMS = 132      # one program per SM of an H100 at least: more chunks per row would re-read the row more

@@ -205,9 +205,13 @@ def splitk_epilogue(acc, pid_n, pid_t, pid_k, num_t_tiles, offs_n, offs_t, N, T,
         tile = pid_n * num_t_tiles + pid_t
         old = tl.atomic_add(cnt_ptr + tile, 1, sem="acq_rel", scope="gpu")
         if old == SPLIT_K - 1:
+            # the partials in the fixed order 0..SPLIT_K-1; this program's own one from its registers (the same
+            # value it stored), so the reduction reads SPLIT_K - 1 partials, not SPLIT_K
             tot = tl.zeros_like(acc)
-            for s in range(SPLIT_K):
-                tot += tl.load(wptrs + s * T * N, mask=mask, other=0.0, cache_modifier=".cg")
+            for s in tl.static_range(SPLIT_K):
+                mine = pid_k == s
+                part = tl.load(wptrs + s * T * N, mask=mask & (pid_k != s), other=0.0, cache_modifier=".cg")
+                tot += tl.where(mine, acc, part)
             _finish(tot, offs_n, offs_t, N, T, y_ptr, stride_yt, colscale_ptr, rowscale_ptr,
                     xo_ptr, stride_xot, wo_ptr, stride_won, KOUT, bias_ptr,
                     HAS_ROWSCALE, HAS_OUT, HAS_BIAS, KO_BLOCK, OUT_KIND, DOT_F32)

@@ -5,10 +5,12 @@
 #   bash scripts/gpu_kernels.sh OUTDIR [BENCH_BUDGET_S]      # default budget 270 s for the block benchmark
 #
 #   OUTDIR/env.txt          GPU, driver, torch / Triton versions, qwc import check from an installed copy
-#   OUTDIR/gpu-tests.log    pytest of the kernel / backend / device-consistency tests (compiled, not interpreted)
+#   OUTDIR/gpu-tests.log    pytest -v -rfE of the kernel / backend / device-consistency tests (compiled, not
+#                           interpreted), one bounded run per file (TEST_TIMEOUT_S, default 150)
 #   OUTDIR/bench/bench.md   benchmarks/bench_blocks.py tables (also bench.json, bench.log)
 #   OUTDIR/bench-run.log    the benchmark's console output
-#   OUTDIR/ncu.txt          with NCU=1: Nsight Compute launch / occupancy / throughput of the video block's kernels
+#   OUTDIR/ncu.txt          with NCU=1: Nsight Compute launch / occupancy / throughput / warp-stall reasons / memory
+#                           traffic of the video block's kernels (activation quantizer, GEMMs)
 #
 # Knobs (environment): TESTS=0 skips the tests; BENCH_ARGS is appended to the benchmark's arguments (e.g.
 # "--blocks fastwam_video_98 --methods bf16,w4a4 --max-cands 16" for a tuning sweep); NCU=1 adds the profile.
@@ -37,8 +39,13 @@ print("device", torch.cuda.get_device_name(), "sm", torch.cuda.get_device_capabi
 } 2>&1 | tee "$out/env.txt" || { echo "install / import FAILED"; exit 1; }
 
 if [ "${TESTS:-1}" != 0 ]; then
-  timeout 240 python -m pytest -q -p no:cacheprovider tests/test_triton_kernels.py tests/test_triton_backend.py \
-    tests/test_device_consistency.py 2>&1 | tee "$out/gpu-tests.log" || status=1
+  # one pytest per file, each bounded, verbose with the failures' reasons (-rfE): a time-out names its file and the
+  # tests that did finish are listed
+  for f in tests/test_triton_kernels.py tests/test_triton_backend.py tests/test_device_consistency.py; do
+    echo "== $f" | tee -a "$out/gpu-tests.log"
+    timeout "${TEST_TIMEOUT_S:-150}" python -m pytest -v -rfE -p no:cacheprovider "$f" 2>&1 | tee -a "$out/gpu-tests.log" \
+      || { status=1; echo "== $f: FAILED or timed out (exit ${PIPESTATUS[0]})" | tee -a "$out/gpu-tests.log"; }
+  done
 fi
 
 # shellcheck disable=SC2086  # BENCH_ARGS is a list of arguments
@@ -46,8 +53,9 @@ timeout $((budget + 90)) python benchmarks/bench_blocks.py --out "$out/bench" --
   2>&1 | tee "$out/bench-run.log" || status=1
 
 if [ "${NCU:-0}" = 1 ] && command -v ncu > /dev/null; then
-  timeout 120 ncu -k 'regex:_qgemm_kernel|_act_quant_kernel|_fp8_gemm_kernel' -c 6 --section SpeedOfLight \
-    --section LaunchStats --section Occupancy python benchmarks/bench_blocks.py --out "$site/ncu-bench" \
+  timeout 150 ncu -k 'regex:_qgemm_kernel|_act_quant_kernel|_act_row_kernel|_fp8_gemm_kernel' -c 8 \
+    --section SpeedOfLight --section LaunchStats --section Occupancy --section WarpStateStats \
+    --section MemoryWorkloadAnalysis python benchmarks/bench_blocks.py --out "$site/ncu-bench" \
     --blocks fastwam_video_98 --methods w4a4,w8a8 --layers 2 --reps 3 --tune 0 > "$out/ncu.txt" 2>&1 || true
 fi
 exit $status

@@ -1,7 +1,9 @@
 """Fused per-token activation quantizer: (online Hadamard) -> / smoothing -> permutation -> main / outlier split ->
 NVFP4 (packed codes + e4m3 block scales + per-token fp32 scale) or FP8 E4M3 per token or BF16, plus the BF16 outlier
-columns. A 2-D grid (token rows x column chunks, so that even 32 tokens fill the GPU); the online Hadamard, when
-planned, is a separate one-program-per-row kernel before it. No host synchronisation (CUDA-graph capturable).
+columns. Two kernels compute the same bytes: the row kernel (the default, v4: one program per token row holding the
+whole row, one coalesced read, the permutation as an in-register gather) and the 2-D kernel (token rows x column
+chunks; rows wider than MAX_ROW, or an explicit chunk). The online Hadamard, when planned, is a separate
+one-program-per-row kernel before either. No host synchronisation (CUDA-graph capturable).
 
 Bit-identity with qwc (``backends/emulator/linear.py`` + ``qwc.formats.activation``):
 

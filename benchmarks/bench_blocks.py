@@ -50,7 +50,7 @@ sys.path.insert(0, ROOT)   # a checkout runs as is (qwc/__init__.py finds qwc.ba
 
 from qwc.backends.triton import kernels as K  # noqa: E402
 from qwc.backends.triton.kernels import GemmConfig, QWeight, Rotation, act_quant, qgemm  # noqa: E402
-from qwc.backends.triton.kernels.act_quant import main_source_mask  # noqa: E402
+from qwc.backends.triton.kernels.act_quant import main_source_mask, permuted_smooth  # noqa: E402
 from qwc.formats import activation, bf16 as bf16fmt, e2m1, fp8 as fp8fmt, nvfp4  # noqa: E402
 from qwc import hadamard  # noqa: E402
 
@@ -161,11 +161,12 @@ class QLayer:
         self.cfg = None
         self.q = None
         self.mm = None if perm is None else main_source_mask(perm, w.KM)   # made once, as TritonLinear does
+        self.sp = None if perm is None or smooth is None else permuted_smooth(smooth, perm)
 
     def quant(self):
         grid = self.fmt == "nvfp4" and self.cfg.use_grid
         self.q = act_quant(self.x, self.fmt, km=self.w.KM, smooth=self.smooth, perm=self.perm, rotation=self.rot,
-                           write_packed=not grid, write_grid=grid, main_mask=self.mm)
+                           write_packed=not grid, write_grid=grid, main_mask=self.mm, smooth_perm=self.sp)
         return self.q
 
     def gemm(self, q=None):

@@ -30,6 +30,7 @@ import torch.nn.functional as F
 
 from qwc.backends.triton import kernels as K
 from qwc.backends.triton.kernels import GemmConfig, QWeight, Rotation, act_quant, qgemm
+from qwc.backends.triton.kernels.act_quant import permuted_smooth
 from qwc.formats import activation, bf16, e2m1, fp8, nvfp4
 from qwc import hadamard
 from qwc.lowering import padded, quantize_weight
@@ -113,7 +114,9 @@ def test_act_quant_bit_identical(T, Kd, k, rot, sm, pm):
     xt = ref_transform(x, smooth, perm, rot)
     main = F.pad(xt[:, :km], (0, padded(km) - km))
     pow2 = (Kd & (Kd - 1)) == 0
-    q = run_act(x, "nvfp4", km, smooth, perm, rot, write_grid=True)
+    # the smoothing vector pre-permuted as TritonLinear passes it (with a rotation the rotation kernel smooths)
+    sp = permuted_smooth(smooth, perm) if (sm and pm) else None
+    q = run_act(x, "nvfp4", km, smooth, perm, rot, write_grid=True, smooth_perm=sp)
     if rot and not pow2:
         torch.testing.assert_close(q.debug.cpu(), main, rtol=1e-6, atol=1e-6)
         main = q.debug.cpu()          # the quantizer must still be exact on the kernel's own rotated input

@@ -25,7 +25,7 @@ from qwc.plan import LayerPlan, QuantPlan
 
 from . import kernels as K_
 from .kernels import GemmConfig, QWeight, Rotation, act_quant, default_config, qgemm
-from .kernels.act_quant import MAX_ROT_TILE, main_source_mask
+from .kernels.act_quant import MAX_ROT_TILE, main_source_mask, permuted_smooth
 
 KERNEL_W = ("nvfp4", "fp8_e4m3", "bf16")
 KERNEL_A = ("nvfp4", "fp8_e4m3", "bf16")
@@ -175,7 +175,17 @@ class TritonLinear(nn.Module):
     def quantize_input(self, x2: torch.Tensor, fmt: str, cfg: Optional[GemmConfig] = None, debug: bool = False):
         grid = fmt == "nvfp4" and cfg is not None and cfg.use_grid
         return act_quant(x2, fmt, km=self.k_main, smooth=self.smooth, perm=self.perm, rotation=self.rotation(),
-                         write_packed=not grid, write_grid=grid, debug=debug, main_mask=self._main_mask())
+                         write_packed=not grid, write_grid=grid, debug=debug, main_mask=self._main_mask(),
+                         smooth_perm=self._smooth_perm())
+
+    def _smooth_perm(self):
+        """The row quantizer's divisors in transformed order, smooth[perm], made once per device."""
+        if self.perm is None or self.smooth is None:
+            return None
+        sp = getattr(self, "_sp", None)
+        if sp is None or sp.device != self.smooth.device:
+            sp = self._sp = permuted_smooth(self.smooth, self.perm)
+        return sp
 
     def _main_mask(self):
         """The activation kernel's per-source-column main / outlier mask, made once per device from perm."""

@@ -237,34 +237,36 @@ def _act_row_kernel(
     WRITE_PACKED: tl.constexpr, WRITE_GRID: tl.constexpr, DEBUG: tl.constexpr, KB: tl.constexpr,
     ROWS: tl.constexpr,
 ):
-    """One pass per token row (v4): program r holds rows [r * ROWS, (r + 1) * ROWS) WHOLE in registers. The row is
-    read once, coalesced, in source order (and divided by the coalesced smoothing vector); the permutation is a
-    register / shared-memory gather (tl.gather) instead of a global gather per element; the amax of the main part
-    is a reduction over the values already held (the main part is exactly the columns perm[:KM], so the max is the
-    same); then the same quantizer as the 2-D kernel. No global re-read, no amax pass, no L1 gather."""
+    """One pass per token row (v4): program r holds rows [r * ROWS, (r + 1) * ROWS) WHOLE in registers, in the
+    transformed (permuted) order: xt[j] = x[perm[j]] / smooth_perm[j], where smooth_perm = smooth[perm] is made once
+    per layer (the same divisor values, so the same quotients), read coalesced; x is read once through the
+    permutation (the row's lines stay in L1). The amax of the main part is a reduction over the values held (the main
+    part is exactly the columns perm[:KM]: the same maximum as the 2-D kernel's source-order pass). Then the same
+    quantizer (_quant_store). No second read of the row, no amax pass, no gather of the smoothing vector.
+    (tl.gather would move the permutation into registers, but Triton lowers a row-wide gather to a warp-local shuffle
+    network replicated over the warps: 154 registers and 1029 shuffles at 1024 columns, compile-only sm_90a.)"""
     rows = tl.program_id(0).to(tl.int64) * ROWS + tl.arange(0, ROWS)
     rmask = rows < T
-    s = tl.arange(0, KB)
-    smask = s < K
-    xs = tl.load(x_ptr + rows[:, None] * stride_x + s[None, :], mask=rmask[:, None] & smask[None, :],
-                 other=0.0).to(tl.float32)
-    if HAS_SMOOTH:
-        sm = tl.load(smooth_ptr + s, mask=smask, other=1.0)
-        xs = tl.math.div_rn(xs, sm[None, :])
+    j = tl.arange(0, KB)
+    jmask = j < K
     if HAS_PERM:
-        pj = tl.load(perm_ptr + s, mask=smask, other=0)
-        xt = tl.gather(xs, tl.broadcast_to(pj[None, :], (ROWS, KB)), 1)     # xt[:, j] = xs[:, perm[j]]
+        src = tl.load(perm_ptr + j, mask=jmask, other=0)
     else:
-        xt = xs
-    v = tl.where(s[None, :] < KM, xt, 0.0)           # main part, zero-padded to KP (and to KB)
-    if DEBUG:
-        tl.store(dbg_ptr + rows[:, None] * KP + s[None, :], v, mask=rmask[:, None] & (s[None, :] < KP))
-    amax_r = tl.max(tl.abs(v), axis=1)
-    _quant_store(v, rows, rmask, s, KM, KP, q_ptr, stride_q, sc_ptr, stride_sc, g_ptr, stride_g, rs_ptr, 0,
-                 amax_r, FMT, WRITE_PACKED, WRITE_GRID, ROWS, KB)
+        src = j
+    m = rmask[:, None] & jmask[None, :]
+    xt = tl.load(x_ptr + rows[:, None] * stride_x + src[None, :], mask=m, other=0.0).to(tl.float32)
+    if HAS_SMOOTH:
+        sm = tl.load(smooth_ptr + j, mask=jmask, other=1.0)           # smooth[perm[j]] (pre-permuted)
+        xt = tl.math.div_rn(xt, sm[None, :])
     if HAS_OUT:
-        tl.store(xo_ptr + rows[:, None] * stride_xo + (s[None, :] - KM), f32_to_bf16_rne(xt),
-                 mask=rmask[:, None] & (s[None, :] >= KM) & smask[None, :])
+        tl.store(xo_ptr + rows[:, None] * stride_xo + (j[None, :] - KM), f32_to_bf16_rne(xt),
+                 mask=m & (j[None, :] >= KM))
+    v = tl.where(j[None, :] < KM, xt, 0.0)           # main part, zero-padded to KP (and to KB)
+    if DEBUG:
+        tl.store(dbg_ptr + rows[:, None] * KP + j[None, :], v, mask=rmask[:, None] & (j[None, :] < KP))
+    amax_r = tl.max(tl.abs(v), axis=1)
+    _quant_store(v, rows, rmask, j, KM, KP, q_ptr, stride_q, sc_ptr, stride_sc, g_ptr, stride_g, rs_ptr, 0,
+                 amax_r, FMT, WRITE_PACKED, WRITE_GRID, ROWS, KB)
 
 
 # ------------------------------------------------------------------------------------------------ host side
@@ -320,11 +322,13 @@ def act_quant(x2: torch.Tensor, fmt: str, *, km: int, smooth: Optional[torch.Ten
               perm: Optional[torch.Tensor] = None, rotation: Optional[Rotation] = None,
               write_packed: bool = True, write_grid: bool = False, debug: bool = False,
               chunk: Optional[int] = None, num_warps: Optional[int] = None,
-              rows: Optional[int] = None, main_mask: Optional[torch.Tensor] = None) -> QAct:
+              rows: Optional[int] = None, main_mask: Optional[torch.Tensor] = None,
+              smooth_perm: Optional[torch.Tensor] = None) -> QAct:
     """Quantize x2 [T, K] (fp32 / bf16 / fp16, rows contiguous) per token. ``km`` = K - k (outliers: the trailing k
     transformed channels). perm: int32 [K] (src index of each transformed channel); smooth: fp32 [K] (rotated coords).
     main_mask: uint8 [K], main_source_mask(perm, km) (a caller with a fixed perm computes it once; else it is made
-    here, with two small device ops)."""
+    here, with two small device ops). smooth_perm: fp32 [K], permuted_smooth(smooth, perm), the row kernel's divisor in
+    transformed order (likewise made here when not given)."""
     assert x2.dim() == 2 and x2.stride(1) == 1
     T, K = x2.shape
     fc = FMT_CODES[fmt]
@@ -366,10 +370,13 @@ def act_quant(x2: torch.Tensor, fmt: str, *, km: int, smooth: Optional[torch.Ten
         rows = 1 if not _INTERP else 16       # the interpreter pays per program: batch rows there
     KB = triton.next_power_of_2(max(K, KP, 16))
     if chunk is None and KB <= MAX_ROW:
-        # v4: one program per row, the whole row in registers, one coalesced read (see _act_row_kernel)
+        # v4: one program per row, the whole row in registers, one read (see _act_row_kernel)
         dummy = rowscale if rowscale is not None else data
+        if smooth is not None and perm is not None and smooth_perm is None:
+            smooth_perm = permuted_smooth(smooth, perm)
+        sp = None if smooth is None else (smooth if perm is None else smooth_perm)   # None: applied by the rotation
         _act_row_kernel[(triton.cdiv(T, rows),)](
-            src, src.stride(0), smooth if smooth is not None else dummy, perm if perm is not None else dummy,
+            src, src.stride(0), sp if sp is not None else dummy, perm if perm is not None else dummy,
             data if data is not None else dummy, data.stride(0) if data is not None else 0,
             scales if scales is not None else dummy, scales.stride(0) if scales is not None else 0,
             grid if grid is not None else dummy, grid.stride(0) if grid is not None else 0,
@@ -402,6 +409,11 @@ def act_quant(x2: torch.Tensor, fmt: str, *, km: int, smooth: Optional[torch.Ten
         ROWS=rows, num_warps=num_warps,
     )
     return QAct(fmt, T, KM, KP, data, scales, rowscale, grid, outl, dbg)
+
+
+def permuted_smooth(smooth: torch.Tensor, perm: torch.Tensor) -> torch.Tensor:
+    """fp32 [K]: smooth[perm] (the row kernel reads its divisors in the transformed order, coalesced)."""
+    return smooth.float().index_select(0, perm.long()).contiguous()
 
 
 def main_source_mask(perm: torch.Tensor, km: int) -> torch.Tensor:

@@ -303,6 +303,10 @@ def candidates(T, N, KQ, w_fmt, a_fmt):
         c = GemmConfig(**d)
         if c.key() not in [o.key() for o in out]:
             out.append(c)
+    if not fp8n:
+        # packed NVFP4 activations (0.5625 bytes / element) instead of the fp16 grid (2): the grid is 4x the weight
+        # tile's bytes per K step of a 128-row tile (run r2: no candidate list reached this variant)
+        add(use_grid=not h.use_grid)
     if T <= 128:
         add(swap=True, BN=64, BK=128, num_warps=8, num_stages=4)
         add(swap=True, BN=64, BK=256, num_warps=4, num_stages=3)

@@ -458,6 +458,11 @@ for fmt in (0, 1, 2):
                 DEBUG=False, AMAX_BLOCK=2048, N_AMAX=2, CHUNK=1024, ROWS=1)
     ptx = _compile_sm90(_act_quant_kernel, act_t, base, 4)
     assert fmt == 2 or "div.rn.f32" in ptx
+from qwc.backends.triton.kernels.act_quant import _act_row_kernel
+row_t = {{k: v for k, v in act_t.items() if k != "mm_ptr"}}
+ptx = _compile_sm90(_act_row_kernel, row_t, dict(FMT=0, HAS_SMOOTH=True, HAS_PERM=True, HAS_OUT=True,
+                    WRITE_PACKED=True, WRITE_GRID=True, DEBUG=False, KB=1024, ROWS=1), 4)
+assert "div.rn.f32" in ptx
 rot_t = dict(x_ptr="*bf16", out_ptr="*fp32", hbt_ptr="*fp32", smooth_ptr="*fp32", inv_sqrt_n="fp32")
 ptx = _compile_sm90(_rotate_rows_kernel, rot_t, dict(HM=12, M_PAD=16, P=256, LOGP=8, HAS_SMOOTH=True), 8)
 assert "div.rn.f32" in ptx

@@ -209,9 +209,10 @@ def splitk_epilogue(acc, pid_n, pid_t, pid_k, num_t_tiles, offs_n, offs_t, N, T,
             # value it stored), so the reduction reads SPLIT_K - 1 partials, not SPLIT_K
             tot = tl.zeros_like(acc)
             for s in tl.static_range(SPLIT_K):
-                mine = pid_k == s
-                part = tl.load(wptrs + s * T * N, mask=mask & (pid_k != s), other=0.0, cache_modifier=".cg")
-                tot += tl.where(mine, acc, part)
+                if pid_k == s:
+                    tot += acc
+                else:
+                    tot += tl.load(wptrs + s * T * N, mask=mask, other=0.0, cache_modifier=".cg")
             _finish(tot, offs_n, offs_t, N, T, y_ptr, stride_yt, colscale_ptr, rowscale_ptr,
                     xo_ptr, stride_xot, wo_ptr, stride_won, KOUT, bias_ptr,
                     HAS_ROWSCALE, HAS_OUT, HAS_BIAS, KO_BLOCK, OUT_KIND, DOT_F32)

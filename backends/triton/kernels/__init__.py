@@ -182,16 +182,16 @@ def device_sms(device) -> int:
 
 
 def default_config(T: int, N: int, KQ: int, w_fmt: str, a_fmt: str, device=None) -> GemmConfig:
-    """Tile heuristic: benchmarks/bench_blocks.py's tuner winners on an H100 (docs/kernel-notes.md, run 1), except
-    where a winner spills in the current kernel (compile-only register counts, same notes).
+    """Tile heuristic: benchmarks/bench_blocks.py's tuner winners on an H100 (docs/kernel-notes.md: run 1, and the
+    v3 kernels' run r2 of 2026-12-22, whose per-candidate times are quoted at each branch below).
 
-    Up to 128 tokens: weight rows are the MMA M dimension ("swap AB": the decoded weight stays in registers as the
-    wgmma A operand) in 64-row tiles, all tokens one MMA N tile; NVFP4 activations as the pre-decoded fp16 grid, which
-    the pipeliner copies straight into shared memory (the wgmma B operand, no decode per N tile); split-K fills one
-    wave. Up to 64 tokens a 256-deep K step with 4 warps; 65-128 tokens a 128-deep one with 8 warps (run 1's 4-warp
-    256-deep winner spills at 255 registers now; not yet timed on a GPU); wide outputs there (N / 64 tiles already past
-    the SM count, e.g. the FFN up-projection): 128 x 128 tiles with tokens as M. More than 128 tokens: swapped
-    64-token tiles, 128 weight rows. K steps keep every thread's block-scale load >= 4 bytes (BN * BK / 16 bytes over
+    Up to 64 tokens: weight rows are the MMA M dimension ("swap AB": the decoded weight stays in registers as the
+    wgmma A operand) in 64-row tiles, all tokens one MMA N tile, a 256-deep K step with 4 warps; NVFP4 activations as
+    the pre-decoded fp16 grid, which the pipeliner copies straight into shared memory (the wgmma B operand, no decode
+    per N tile); split-K fills one wave. 65-128 tokens: 128 x 128 tiles with tokens as M (8 warps) for up to 112
+    tokens, for wide outputs (N / 64 tiles past the SM count) and for K >= 8192; otherwise the swapped 64 x 128 x 256
+    tile. More than 128 tokens: swapped 64 x 64 x 128 tiles (4 warps), tokens as M for wide outputs. K steps keep
+    every thread's block-scale load >= 4 bytes (BN * BK / 16 bytes over
     the program's threads), the least an async copy moves, so that it is pipelined rather than awaited each step."""
     if INTERPRET:
         BT = min(64, max(16, triton.next_power_of_2(T)))   # the interpreter pays per program: few, large tiles
@@ -199,19 +199,27 @@ def default_config(T: int, N: int, KQ: int, w_fmt: str, a_fmt: str, device=None)
     sms = device_sms(device)
     native = w_fmt == a_fmt == "nvfp4" and device is not None and native_supported(device)
     fp8_native = w_fmt == "fp8_e4m3" and a_fmt == "fp8_e4m3"
+    wide = triton.cdiv(N, 64) >= sms
     if T <= 128:
         BT = max(16, triton.next_power_of_2(T))
         if fp8_native:
             BN, BK, warps, stages, swap = 64, 128, 4, 4, True
-        elif BT > 64 and triton.cdiv(N, 64) >= sms:
+        elif BT > 64 and (wide or KQ >= 8192 or T <= 112):
+            # run r2 (H100, v3): 98 tokens q/k/v/o 22.5 us vs 25.4 swapped; ffn.0 48.9 vs 56.1; ffn.2 55.7 vs 81.4
             BN, BK, warps, stages, swap = 128, 128, 8, 3, False
         elif BT > 64:
-            BN, BK, warps, stages, swap = 64, 128, 8, 4, True
+            # run r2: 128 tokens q/k/v/o 20.9 us vs 25.0 tokens-as-M and 27.1 for 64 x 128 x 128 / 8 warps
+            BN, BK, warps, stages, swap = 64, 256, 4, 3, True
         else:
             BN, BK, warps, stages, swap = 64, 256, 4, 3, True
+    elif wide:
+        # run r2: 294 tokens ffn.0 135.1 us vs 144.0 for the swapped 64 x 64 tiles
+        BT = 128
+        BN, BK, warps, stages, swap = 128, 128, 8, 3, False
     else:
+        # run r2: 294 tokens q 31.2 us (64 x 64 x 128 / 4 warps) vs 40.2 (128 x 64); ffn.2 126.6 vs 169.1
         BT = 64
-        BN, BK, warps, stages, swap = 128, 128, 4, 4, True
+        BN, BK, warps, stages, swap = 64, 128, 4, 4, True
     split = auto_split(N, T, KQ, BN, BT, BK, sms)
     return GemmConfig(BN=BN, BT=BT, BK=BK, split_k=split, num_warps=warps, num_stages=stages,
                       use_grid=(a_fmt == "nvfp4" and not native), swap=swap)

@@ -2,11 +2,11 @@
 # Everything of qwc's Triton kernels that needs a GPU, in one call of at most 9 minutes on one H100, every table and
 # log into one folder:
 #
-#   bash scripts/gpu_kernels.sh OUTDIR [BENCH_BUDGET_S]      # default budget 270 s for the block benchmark
+#   bash scripts/gpu_kernels.sh OUTDIR [BENCH_BUDGET_S]      # default budget 180 s for the block benchmark
 #
 #   OUTDIR/env.txt          GPU, driver, torch / Triton versions, qwc import check from an installed copy
 #   OUTDIR/gpu-tests.log    pytest -v -rfE of the kernel / backend / device-consistency tests (compiled, not
-#                           interpreted), one bounded run per file (TEST_TIMEOUT_S, default 150)
+#                           interpreted), one bounded run per file (120 / 90 / 60 s; TEST_TIMEOUT_S overrides)
 #   OUTDIR/bench/bench.md   benchmarks/bench_blocks.py tables (also bench.json, bench.log)
 #   OUTDIR/bench-run.log    the benchmark's console output
 #   OUTDIR/ncu.txt          with NCU=1: Nsight Compute launch / occupancy / throughput / warp-stall reasons / memory
@@ -21,7 +21,7 @@
 set -u -o pipefail
 cd "$(dirname "$0")/.."
 out=${1:?usage: scripts/gpu_kernels.sh OUTDIR [BENCH_BUDGET_S]}
-budget=${2:-270}
+budget=${2:-180}
 mkdir -p "$out"
 export PYTHONUNBUFFERED=1
 unset TRITON_INTERPRET
@@ -41,15 +41,16 @@ print("device", torch.cuda.get_device_name(), "sm", torch.cuda.get_device_capabi
 if [ "${TESTS:-1}" != 0 ]; then
   # one pytest per file, each bounded, verbose with the failures' reasons (-rfE): a time-out names its file and the
   # tests that did finish are listed
-  for f in tests/test_triton_kernels.py tests/test_triton_backend.py tests/test_device_consistency.py; do
+  for ft in tests/test_triton_kernels.py:120 tests/test_triton_backend.py:90 tests/test_device_consistency.py:60; do
+    f=${ft%%:*}
     echo "== $f" | tee -a "$out/gpu-tests.log"
-    timeout "${TEST_TIMEOUT_S:-150}" python -m pytest -v -rfE -p no:cacheprovider "$f" 2>&1 | tee -a "$out/gpu-tests.log" \
+    timeout "${TEST_TIMEOUT_S:-${ft##*:}}" python -m pytest -v -rfE -p no:cacheprovider "$f" 2>&1 | tee -a "$out/gpu-tests.log" \
       || { status=1; echo "== $f: FAILED or timed out (exit ${PIPESTATUS[0]})" | tee -a "$out/gpu-tests.log"; }
   done
 fi
 
 # shellcheck disable=SC2086  # BENCH_ARGS is a list of arguments
-timeout $((budget + 90)) python benchmarks/bench_blocks.py --out "$out/bench" --budget-s "$budget" ${BENCH_ARGS:-} \
+timeout $((budget + 60)) python benchmarks/bench_blocks.py --out "$out/bench" --budget-s "$budget" ${BENCH_ARGS:-} \
   2>&1 | tee "$out/bench-run.log" || status=1
 
 if [ "${NCU:-0}" = 1 ] && command -v ncu > /dev/null; then

@@ -78,9 +78,15 @@ class BlockDecl:
     Blocks are declared in execution order (a block's inputs are computed by the blocks before it). The compiler
     calibrates, transforms and rounds one compile unit at a time: a block, or the blocks a declared group spans
     (e.g. Fast-WAM's paired attn.o of the two experts' block i), merged (see ``compile_units``).
+
+    ``module``: the fqn of the submodule that holds the block (what a GPU compile onloads as one, qwc.offload);
+    None (the default): the longest common module prefix of ``fqns`` (e.g. ``blocks.3`` for ``blocks.3.attn1.to_q``
+    and ``blocks.3.ffn.net.2``). ``qwc check`` verifies that it exists, holds every Linear of the block and overlaps
+    no other block's module.
     """
     name: str
     fqns: tuple[str, ...]
+    module: str | None = None
 
 
 def validate_blocks(blocks: list[BlockDecl], linears: dict[str, "LinearSpec"]) -> None:

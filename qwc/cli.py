@@ -21,7 +21,7 @@ def _cmd_compile(a) -> int:
                         all_kinds=ALL_KINDS, inputs=[a.checkpoint, a.calib, out])
     art = compile(arch=a.arch, config=a.config, checkpoint=a.checkpoint, recipe=a.recipe, calib=a.calib,
                   backend=a.backend, out=a.out, seed=a.seed, force=a.force, progress=not a.quiet,
-                  calib_size=a.calib_size, pipeline=a.pipeline, threads=a.threads, device=a.device,
+                  calib_size=a.calib_size, pipeline=a.pipeline, threads=a.threads, device=a.device, offload=a.offload,
                   block_inputs=a.block_inputs, sequential=not a.whole_model)
     d = art.plan.descriptors
     print(f"wrote {art.path}: {art.manifest['arch']}/{art.manifest['config']} recipe {art.manifest['recipe']} "
@@ -179,6 +179,9 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--backend", default="emulator")
     c.add_argument("--device", default="auto", help="where the compile runs: auto (CUDA when present), cuda[:N], cpu; "
                    "the CPU keeps float64 statistics, a GPU runs bf16 forwards and fp32 statistics")
+    c.add_argument("--offload", choices=["auto", "none", "blocks"], default="auto",
+                   help="GPU compiles: 'blocks' keeps the model on the host (pinned) and onloads one block at a time "
+                        "(at most 2 resident + 1 prefetched); auto: blocks on CUDA, none on the CPU (qwc/offload.py)")
     c.add_argument("--threads", type=int, default=None,
                    help="torch threads for the compile (default: idle physical cores, 1 to 4; see qwc/threads.py)")
     c.add_argument("--block-inputs", choices=["fp", "quantized"], default="fp",

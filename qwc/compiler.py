@@ -18,6 +18,7 @@ from .extremes import check_weights
 from .graph import graph_text, trace_mode
 from .lowering import lower
 from .memory import check_compile, check_random_init, unit_fqns
+from .offload import BlockOffloader, resolve_offload
 from .pipeline import BLOCK_INPUTS, CompileState, LayerWeights, PassManager, build_passes
 from .plan import GroupPlan, LayerPlan, QuantPlan, StreamSchedule
 from .plugins import registry
@@ -163,24 +164,28 @@ def compile(arch: str = "fastwam", config: str | None = None, checkpoint: str | 
             recipe: str | None = None, calib: str | None = None, backend: str = "emulator",
             out: str | Path = "qwc-out", seed: int = 42, force: bool = False, progress: bool = True,
             calib_size: int = DEFAULT_CALIB_SIZE, pipeline: str | None = None, threads: int | None = None,
-            device: str = "auto", block_inputs: str = "fp", sequential: bool = True) -> Artifact:
+            device: str = "auto", block_inputs: str = "fp", sequential: bool = True,
+            offload: str = "auto") -> Artifact:
     """Compile a WAM to an artifact directory and return it (the same object `qwc compile` writes). ``threads``:
     torch's intra-op threads for the compile (default qwc.threads.default_threads()), recorded in the manifest.
     ``device``: auto / cuda / cuda:N / cpu, where the model's forwards, statistics, gradients and GPTQ run
-    (qwc.device), recorded in the manifest.
+    (qwc.device), recorded in the manifest. ``offload``: auto / none / blocks; ``blocks`` keeps the model on the
+    host and onloads one declared block at a time to the GPU (qwc.offload); auto: blocks on a CUDA compile, none on
+    the CPU; recorded in the manifest.
 
     Block-sequential (qwc.pipeline): ``block_inputs`` "fp" calibrates each block on the FP model's activations,
     "quantized" on those of the earlier blocks quantized so far; ``sequential=False`` calibrates the whole model at
     once (every Linear's statistics alive together; the same results as "fp")."""
     dev = resolve_device(device)     # a CUDA request without CUDA fails before any work
+    offload = resolve_offload(offload, dev)
     n = default_threads() if threads is None else check_threads(threads)
     with torch_threads(n):
         return _compile(arch, config, checkpoint, recipe, calib, backend, out, seed, force, progress, calib_size,
-                        pipeline, n, dev, block_inputs, sequential)
+                        pipeline, n, dev, block_inputs, sequential, offload)
 
 
 def _compile(arch, config, checkpoint, recipe, calib, backend, out, seed, force, progress, calib_size, pipeline,
-             threads, dev, block_inputs, sequential) -> Artifact:
+             threads, dev, block_inputs, sequential, offload="none") -> Artifact:
     reg = registry()
     plugin = reg.arch(arch)
     backend_obj = reg.backend(backend)
@@ -209,12 +214,12 @@ def _compile(arch, config, checkpoint, recipe, calib, backend, out, seed, force,
     with claimed_output(out, force, inputs):
         return _compile_into(out, force, inputs, plugin, reg, backend_obj, config, checkpoint, bundled, recipe,
                              recipe_name, pipeline, passes, source, calib_size, seed, progress, threads, dev,
-                             block_inputs, sequential)
+                             block_inputs, sequential, offload)
 
 
 def _compile_into(out, force, inputs, plugin, reg, backend_obj, config, checkpoint, bundled, recipe, recipe_name,
                   pipeline, passes, source, calib_size, seed, progress, threads, dev, block_inputs,
-                  sequential) -> Artifact:
+                  sequential, offload="none") -> Artifact:
     if checkpoint:
         model = plugin.load(checkpoint, config)
         ckpt_id = {"path": str(checkpoint), "sha256": _checkpoint_sha(checkpoint)}
@@ -244,11 +249,23 @@ def _compile_into(out, force, inputs, plugin, reg, backend_obj, config, checkpoi
             p.check_arch(plugin)
     estimate = check_compile(plugin, model, passes, calibration, dev,
                              f"compiling {plugin.name}/{model.qwc_config} with {recipe_name}",
-                             hessian_units=unit_fqns(plugin, model) if sequential else None)
-    model = model.to(dev)    # after the CPU-side checks (calibration draw, schema, contract): the passes run there
+                             hessian_units=unit_fqns(plugin, model) if sequential else None, offload=offload)
+    # after the CPU-side checks (calibration draw, schema, contract): the passes run on ``dev``, the whole model
+    # there, or (offload "blocks") the blocks' weights on the host, onloaded block by block (qwc.offload)
+    off = BlockOffloader(model, plugin.blocks(model), dev).install() if offload == "blocks" else None
+    if off is None:
+        model = model.to(dev)
     state = init_state(plugin, model, recipe_name, [p.spec() for p in passes], calibration, seed, progress,
                        block_inputs=block_inputs, sequential=sequential)
-    PassManager(passes).run(state)
+    state.offload = off
+    offload_record = {"mode": offload}
+    try:
+        PassManager(passes).run(state)
+    finally:
+        if off is not None:     # hooks stripped, device copies dropped; the masters are the model's weights
+            offload_record = off.describe()
+            off.remove()
+    state.offload = off = None
     if "activation_screen" in state.cache:   # calibration inputs that flush or overflow under the final plan
         state.cache["activation_screen"].recheck()
     state.plan.descriptors = {**state.plan.descriptors, **descriptors(state.plan)}
@@ -275,6 +292,7 @@ def _compile_into(out, force, inputs, plugin, reg, backend_obj, config, checkpoi
                                 "trajectories": len(calibration),
                                 "sha256": calibration_digest(calibration)},
                 "threads": threads, "memory_estimate": estimate.as_json(),
+                "offload": offload_record,
                 "compilation": {"sequential": sequential, "block_inputs": block_inputs, "units": units,
                                 "graphs_traced_on": traced_on}}
     path = write_artifact(out, files, manifest, force=force, inputs=inputs)

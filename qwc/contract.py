@@ -10,7 +10,8 @@ the offending value; it never stops at the first one. What it checks:
   mode (``example_inputs``) and on one policy call;
 - ``groups`` (with and without ``exchangeable_depth``) admissible, ``value_pathways`` declared for every member of a
   shared_value_pathway group;
-- ``blocks``: BlockDecls that hold every candidate Linear exactly once (qwc.arch.validate_blocks);
+- ``blocks``: BlockDecls that hold every candidate Linear exactly once (qwc.arch.validate_blocks), each in a
+  module of its own (BlockDecl.module or the common prefix of its Linears, qwc.offload.block_module_violations);
 - ``policy``: every mode call runs inside the step context of its own mode and stream, and returns finite values;
 - ``trajectory_obs``, ``loss``, ``calibration_set``: what the contract says they return (loss terms keyed by the
   plugin's own stream names as declared in ``loss_weights``, plus "total" = their weighted sum);
@@ -33,6 +34,7 @@ from .contract_calls import (_check_loss, _check_mode_membership, _check_obs, _c
                              _check_step_calls, _Recorder, _run_modes, check_calibration_set)
 from .contract_report import ContractError, ContractReport, Violation, _Check, _close, _overrides
 from .errors import CalibrationError, PluginError
+from .offload import block_module_violations
 
 __all__ = ["ContractError", "ContractReport", "Violation", "check_calibration_set", "check_contract",
            "check_structure", "require_contract"]
@@ -182,6 +184,9 @@ def _check_blocks(plugin, model, linears: dict[str, LinearSpec], report: Contrac
         validate_blocks([b for b in blocks if isinstance(b, BlockDecl)], linears)
     except PluginError as exc:
         report.add("blocks", str(exc))
+    else:       # each block's module (BlockDecl.module or the common prefix): what a GPU compile onloads as one
+        for msg in block_module_violations(model, blocks):
+            report.add("blocks", msg)
     report.checked.append("blocks")
 
 

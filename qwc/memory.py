@@ -8,7 +8,8 @@ Available on the CPU = the smallest of
     for this process's cgroup and each of its ancestors;
 on CUDA the free memory torch.cuda.mem_get_info reports for the device (the host part of a CUDA compile is checked
 against the CPU's availability: qwc.device keeps the plan's tensors on the host, so there working, lowered, graphs,
-the calibration set and the model as loaded; on the device the model, fp32 Hessians and activations).
+the calibration set and the model as loaded; on the device the model, fp32 Hessians and activations; with block
+offloading, qwc.offload, the device's model part is the tensors outside the blocks plus resident + prefetch blocks).
 
 Needed (``estimate_compile``; every term is bytes, listed in the error message and in ``MemoryEstimate.parts``):
   model          the model's parameters and buffers in their storage dtype (the checkpoint's, fp32 for random init)
@@ -219,12 +220,13 @@ def unit_fqns(arch, model: torch.nn.Module) -> list[tuple[str, ...]]:
 
 def estimate_compile(arch, meta_model: torch.nn.Module, passes, calibration: list[dict], device="cpu",
                      storage_dtype: torch.dtype | None = None, resident: str = "all",
-                     hessian_units: list[tuple[str, ...]] | None = None) -> MemoryEstimate:
+                     hessian_units: list[tuple[str, ...]] | None = None, offload: str = "none") -> MemoryEstimate:
     """The bytes a compile of ``meta_model`` (built on the meta device) with ``passes`` needs on ``device``; see the
     module docstring for the formula. ``resident``: "all" (every candidate Linear's working copy at once) or "block"
     (the largest compile unit's). ``hessian_units``: the fqns of each compile unit of a block-sequential compile
     (``unit_fqns``; its Hessians are alive one unit at a time); None: every candidate's Hessian at once
-    (``--whole-model``)."""
+    (``--whole-model``). ``offload`` "blocks" (a GPU compile, qwc.offload): the device holds the tensors outside the
+    blocks and at most resident + prefetch blocks (counted as the largest), the host the whole model."""
     if resident not in ("all", "block"):
         raise ValueError(f"resident must be 'all' or 'block', got {resident!r}")
     specs = arch.candidate_linears(meta_model)
@@ -260,6 +262,11 @@ def estimate_compile(arch, meta_model: torch.nn.Module, passes, calibration: lis
     parts["hessians"] //= 2
     host = {"model": parts["model"], "working": parts.pop("working"), "calibration": parts["calibration"],
             "lowered": parts.pop("lowered"), "graphs": parts.pop("graphs")}
+    if offload == "blocks":
+        from .offload import DEFAULT_PREFETCH, DEFAULT_RESIDENT, check_block_modules, partition_bytes
+        stay, per_block = partition_bytes(meta_model, check_block_modules(meta_model, arch.blocks(meta_model)),
+                                          storage_dtype)
+        parts["model"] = stay + (DEFAULT_RESIDENT + DEFAULT_PREFETCH) * max(per_block, default=0)
     return MemoryEstimate(str(dev), parts, host)
 
 
@@ -316,10 +323,12 @@ def block_transient_bytes(batch: int, q_tokens: int, k_tokens: int, dim: int, at
 
 
 def check_compile(arch, model: torch.nn.Module, passes, calibration: list[dict], device="cpu", what="the compile",
-                  resident: str = "all", hessian_units: list[tuple[str, ...]] | None = None) -> MemoryEstimate:
+                  resident: str = "all", hessian_units: list[tuple[str, ...]] | None = None,
+                  offload: str = "none") -> MemoryEstimate:
     """Estimate a compile of ``model`` (any device, meta included: only shapes and dtypes are read) and refuse it
     with MemoryBudgetError when it does not fit ``device``; returns the estimate (recorded in the manifest)."""
-    est = estimate_compile(arch, model, passes, calibration, device, resident=resident, hessian_units=hessian_units)
+    est = estimate_compile(arch, model, passes, calibration, device, resident=resident, hessian_units=hessian_units,
+                           offload=offload)
     check_fits(est, what)
     return est
 

@@ -193,8 +193,8 @@ class OffloadStats:
 
 class BlockOffloader:
     """Sequential onloading of ``model``'s declared blocks to ``device`` (see the module docstring). ``move``: a
-    stand-in for the host-to-device copy (tests); ``on_event(kind, block)``: called on "load", "evict",
-    "prefetch" (tests)."""
+    stand-in for the host-to-device copy (tests); ``on_event(kind, block)``: called on "load" (resident for use),
+    "evict", "prefetch" (copy in flight) and "drop" (a prefetched block never used), for tests."""
 
     def __init__(self, model: nn.Module, blocks: list[BlockDecl], device, resident: int = DEFAULT_RESIDENT,
                  prefetch: int = DEFAULT_PREFETCH, pin: bool | None = None,
@@ -296,6 +296,7 @@ class BlockOffloader:
         self.inflight.clear()
         self._masters.clear()
         self.installed = False
+        self.model = None       # the offloader no longer keeps the model alive
 
     def describe(self) -> dict:
         resident, per_block = partition_bytes(self.model, self.paths)
@@ -361,8 +362,8 @@ class BlockOffloader:
     def _prefetch(self, j: int | None, root) -> None:
         if j is None or self.prefetch_max == 0 or j in self.resident or j in self.inflight:
             return
-        while len(self.inflight) >= self.prefetch_max:
-            self.inflight.popitem(last=False)
+        while len(self.inflight) >= self.prefetch_max:     # a prediction that did not come true: dropped
+            self._event("drop", self.inflight.popitem(last=False)[0])
         entry = _Entry()
         if self.cuda:
             main = torch.cuda.current_stream(self.device)

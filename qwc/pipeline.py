@@ -60,6 +60,7 @@ class CompileState:
     sequential: bool = True           # False: a block sweep is one unit of every Linear (whole-model calibration)
     active: int | None = None         # the unit a block-scoped pass works on; None: every Linear
     hessians: HessianTracker = field(default_factory=HessianTracker)
+    offload: Any = None               # a GPU compile's qwc.offload.BlockOffloader; None: the model is where it runs
 
     def layer_names(self) -> list[str]:
         """The candidate Linears a pass works on now (plan order): the active unit's, else all."""
@@ -158,7 +159,10 @@ class CompileState:
             plan.schedules[stream].protected_format = fmt
             for f in fqns:
                 plan.layers[f].a_format_protected = fmt
-        return quantize_model(structural_copy(self.model), plan, lower(self)).eval()
+        model = quantize_model(structural_copy(self.model), plan, lower(self)).eval()
+        if self.offload is not None:    # the emulated Linears are on the host with the masters: onloaded per block
+            self.offload.attach(model)
+        return model
 
     def transforms_changed(self) -> None:
         self.cache["transform_version"] = self.cache.get("transform_version", 0) + 1
@@ -438,4 +442,6 @@ def _swap_quantized(state: CompileState, fqns) -> list:
         parent = state.model.get_submodule(parent_name) if parent_name else state.model
         out.append((parent, child, getattr(parent, child)))
     quantize_layers(state.model, state.plan, tensors, fqns)
+    if state.offload is not None:       # the swapped-in modules are on the host with the masters: hook them
+        state.offload.attach(state.model)
     return out

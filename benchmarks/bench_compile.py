@@ -29,6 +29,7 @@ import sys
 import tempfile
 import threading
 import time
+import weakref
 
 ROOT = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..")
 sys.path.insert(0, ROOT)
@@ -76,7 +77,22 @@ def child(spec: dict) -> dict:
     def grab_state(*a, **k):
         st = orig_init(*a, **k)
         captured["pass_seconds"] = st.pass_seconds    # not the state: the compile frees it after lowering
+        captured["state"] = weakref.ref(st)           # where the passes are now, for the progress file
         return st
+
+    def progress():     # every 2 s: how far the compile got, so a run the deadline kills still reports it
+        import torch as _t
+        while not sampler.stop.wait(2.0):
+            st = captured.get("state", lambda: None)()
+            rec = {"elapsed_s": time.perf_counter() - t0, "phases_s": dict(phases),
+                   "passes_s": list(captured.get("pass_seconds", [])),
+                   "unit": None if st is None or st.active is None else st.active,
+                   "units": None if st is None else len(st.units),
+                   "peak_rss_bytes": _status("VmHWM"),
+                   "peak_gpu_bytes": _t.cuda.max_memory_allocated() if cuda else None}
+            with open(spec["progress"] + ".tmp", "w") as f:
+                json.dump(rec, f)
+            os.replace(spec["progress"] + ".tmp", spec["progress"])
 
     orig_init = C.init_state
     C.init_state = timed("init_state", grab_state)
@@ -92,14 +108,19 @@ def child(spec: dict) -> dict:
                   threads=spec["threads"])
     if spec.get("device") and "device" in inspect.signature(qwc.compile).parameters:
         kwargs["device"] = spec["device"]
+    if spec.get("offload") and "offload" in inspect.signature(qwc.compile).parameters:
+        kwargs["offload"] = spec["offload"]
     cuda = torch.cuda.is_available()
     if cuda:
         torch.cuda.reset_peak_memory_stats()
     t0 = time.perf_counter()
+    if spec.get("progress"):
+        threading.Thread(target=progress, daemon=True).start()
     result = {"ok": True}
     try:
         art = qwc.compile(**kwargs)
-        result["manifest"] = {k: art.manifest.get(k) for k in ("threads", "memory_estimate", "recipe", "config")}
+        result["manifest"] = {k: art.manifest.get(k) for k in ("threads", "memory_estimate", "recipe", "config",
+                                                               "offload", "device")}
     except Exception as exc:      # reported, not raised: the other runs go on
         result = {"ok": False, "error": f"{type(exc).__name__}: {str(exc).splitlines()[0][:400] if str(exc) else ''}"}
     result["total_s"] = time.perf_counter() - t0
@@ -154,6 +175,7 @@ def main(argv=None) -> int:
     ap.add_argument("--calib-size", type=int, default=2)
     ap.add_argument("--threads", type=int, default=None, help="qwc compile --threads (default: qwc's own)")
     ap.add_argument("--device", default=None, help="qwc compile --device, where qwc.compile has it")
+    ap.add_argument("--offload", default=None, help="qwc compile --offload (auto, none, blocks), where it has it")
     ap.add_argument("--seed", type=int, default=42)
     ap.add_argument("--ckpt-dir", default=None, help="where synthetic checkpoints are written / reused")
     ap.add_argument("--timeout-s", type=int, default=3600, help="per compile")
@@ -219,6 +241,7 @@ def main(argv=None) -> int:
             with tempfile.TemporaryDirectory(dir=a.out) as tmp:
                 spec = {"arch": a.arch, "config": config, "recipe": recipe, "checkpoint": ckpt,
                         "calib_size": a.calib_size, "seed": a.seed, "threads": a.threads, "device": a.device,
+                        "offload": a.offload, "progress": os.path.join(tmp, "progress.json"),
                         "out": os.path.join(tmp, "art"), "result": os.path.join(tmp, "result.json")}
                 t0 = time.perf_counter()
                 try:
@@ -229,12 +252,17 @@ def main(argv=None) -> int:
                             " (SIGKILL: the kernel's OOM killer?)" if proc.returncode == -9 else "")}
                 except subprocess.TimeoutExpired:
                     res = {"ok": False, "error": f"timed out after {min(a.timeout_s, left() + (time.perf_counter() - t0)):.0f} s"}
+                if not res.get("ok") and os.path.exists(spec["progress"]):     # how far it got before it ended
+                    res["partial"] = json.load(open(spec["progress"]))
+                    res.setdefault("passes_s", res["partial"]["passes_s"])
+                    res.setdefault("peak_gpu_bytes", res["partial"]["peak_gpu_bytes"])
+                    res.setdefault("peak_rss_bytes", res["partial"]["peak_rss_bytes"])
                 res["wall_s"] = time.perf_counter() - t0
             res.update({"arch": a.arch, "config": config, "recipe": recipe, "checkpoint": ckpt,
                         "checkpoint_write_s": write_s, "calib_size": a.calib_size})
             rows.append(res)
             print(json.dumps({k: res.get(k) for k in ("config", "recipe", "ok", "total_s", "peak_rss_bytes",
-                                                      "error")}), flush=True)
+                                                      "peak_gpu_bytes", "error", "partial")}), flush=True)
     machine = {"cpus": os.cpu_count(), "loadavg": os.getloadavg(), "torch": torch.__version__,
                "cuda": torch.cuda.get_device_name(0) if torch.cuda.is_available() else None}
     with open(os.path.join(a.out, "bench_compile.json"), "w") as f:

@@ -12,6 +12,13 @@
 #   4. blocks: benchmarks/bench_blocks.py (the four blocks, bf16 / fp8 / w4a4 / w8a8, short tuning)
 #   5. compile-mid: benchmarks/bench_compile.py on the mid Fast-WAM (full widths, 4 blocks) from a synthetic bf16
 #      checkpoint, rtn-w4a4 then quantwams-synthetic, until the budget ends
+#   6. compile-full (only when named in STEPS, e.g. STEPS=install,compile-full: it needs the whole budget): the
+#      full Fast-WAM synthetic checkpoint (scripts/make_synthetic_checkpoint.py), then bench_compile.py --configs
+#      full --recipes quantwams-synthetic --calib-size 32 --device cuda (block offloading, qwc/offload.py) with a
+#      deadline inside the budget; the result JSON has the peak GPU memory and the per-pass times, and a run the
+#      deadline cuts reports how far it got ("partial": passes done, the unit reached, peaks so far)
+#
+# STEPS: a comma-separated list of the steps to run (default: install,gpu-tests,compile-cuda,blocks,compile-mid).
 #
 # A step with too little budget left is skipped and says so; steps.log is the summary; the exit status is non-zero
 # if any step failed or was skipped. OUTDIR ends up holding steps.log and logs.tar.gz (everything else), so the
@@ -88,14 +95,26 @@ compile_mid() {
     --timeout-s 200 --out "$logs/compile-mid"
 }
 
+compile_full() {
+  # the checkpoint is written on the host (CPU, one process), then the compile runs to the deadline
+  python benchmarks/bench_compile.py --configs full --recipes quantwams-synthetic --calib-size 32 \
+    --device cuda --offload blocks --ckpt-dir "${QWC_CKPT_DIR:-$work/ckpt}" \
+    --deadline-s $(( budget - ( $(date +%s) - start ) - 25 )) \
+    --timeout-s $(( budget - ( $(date +%s) - start ) - 30 )) --out "$logs/compile-full"
+  nvidia-smi --query-gpu=memory.used,memory.total --format=csv,noheader
+}
+
+STEPS=${STEPS:-install,gpu-tests,compile-cuda,blocks,compile-mid}
+want() { [[ ",$STEPS," == *",$1,"* ]]; }
 export REPO site work logs start budget
-export -f install gpu_tests compile_cuda blocks compile_mid
+export -f install gpu_tests compile_cuda blocks compile_mid compile_full
 step install 90 install
 if ! grep -q "^device" "$logs/install.log"; then log "install / import failed: nothing else runs"; failed=1; else
-  step gpu-tests 190 gpu_tests
-  step compile-cuda 110 compile_cuda
-  step blocks 140 blocks
-  step compile-mid 240 compile_mid
+  want gpu-tests && step gpu-tests 190 gpu_tests
+  want compile-cuda && step compile-cuda 110 compile_cuda
+  want blocks && step blocks 140 blocks
+  want compile-mid && step compile-mid 240 compile_mid
+  want compile-full && step compile-full 560 compile_full
 fi
 log "done (failed=$failed)"
 tar -czf "$out/logs.tar.gz" -C "$out" logs && rm -rf "$logs"

@@ -216,3 +216,44 @@ def test_schedule_replays_calls_recorded_under_bf16_autocast(tmp_path, monkeypat
     art = qwc.compile(arch="fastwam", recipe="sched-synthetic", out=tmp_path / "a", calib_size=2, progress=False,
                       device="cpu")
     assert set(art.plan.schedules) == {"video", "action"}, art.plan.schedules
+
+
+@pytest.mark.skipif(not CUDA, reason="needs a CUDA device")
+@pytest.mark.parametrize("recipe", ["rtn-w4a4", "gptq-mixed"])
+def test_offloaded_cuda_compile_matches_the_resident_one(tmp_path, recipe):
+    """Block offloading (qwc.offload) runs the same ops on the same device as a compile with the whole model on the
+    GPU: the plan and the packed weights are the same bytes. The manifest records the choice."""
+    res = compile_tiny(tmp_path, recipe, name=f"{recipe}-resident", device="cuda", offload="none")
+    off = compile_tiny(tmp_path, recipe, name=f"{recipe}-offloaded", device="cuda", offload="blocks")
+    assert res.manifest["offload"] == {"mode": "none"} and off.manifest["offload"]["mode"] == "blocks"
+    assert off.manifest["offload"]["stats"]["block_loads"] > 0
+    for name in ("plan.json", "weights.safetensors"):
+        assert (res.path / name).read_bytes() == (off.path / name).read_bytes(), name
+
+
+@pytest.mark.skipif(not CUDA, reason="needs a CUDA device")
+def test_offloaded_forward_peak_is_below_the_model(tmp_path):
+    """A calibration-style forward of the seeded ``mid`` Fast-WAM (full widths, 4 blocks per stream) under block
+    offloading: the GPU's peak allocation stays below the model's size (at most 2 resident + 1 prefetched blocks and
+    the non-block tensors are on the device), and the output equals the model's forward on the GPU."""
+    from qwc.offload import BlockOffloader
+    p = registry().arch("fastwam")
+    m = p.build("mid", seed=0)
+    m.requires_grad_(False)
+    size = sum(t.numel() * t.element_size() for t in list(m.parameters()) + list(m.buffers()))
+    obs = p.trajectory_obs(p.calibration_set(m, 1, 0)[0])
+    dev = torch.device("cuda")
+    torch.cuda.synchronize()
+    off = BlockOffloader(m, p.blocks(m), dev).install()
+    try:
+        torch.cuda.reset_peak_memory_stats(dev)
+        base = torch.cuda.memory_allocated(dev)
+        got = p.policy(m, {k: v.to(dev) for k, v in obs.items()})
+        torch.cuda.synchronize()
+        peak = torch.cuda.max_memory_allocated(dev)
+    finally:
+        off.remove()
+    assert peak < 0.6 * size, (peak, base, size)
+    assert off.stats.peak_blocks <= 3 and off.stats.prefetch_used > 0
+    m.to(dev)
+    assert torch.equal(got, p.policy(m, {k: v.to(dev) for k, v in obs.items()}))

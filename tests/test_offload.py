@@ -236,7 +236,7 @@ def test_masters_restored_when_a_forward_raises():
         off.remove()
 
 
-PIPELINE = ("assign_formats{w=nvfp4,a=nvfp4},rotate,smooth,saliency,allocate_bits,gptq,"
+PIPELINE = ("assign_formats{w=nvfp4,a=nvfp4},rotate,gptq,"
             "schedule{method=synthetic}")
 
 

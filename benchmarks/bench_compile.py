@@ -158,7 +158,8 @@ def synthetic_checkpoint(arch: str, config: str, ckpt_dir: str, seed: int, threa
         return path, None
     t0 = time.perf_counter()
     subprocess.run([sys.executable, os.path.join(ROOT, "scripts", "make_synthetic_checkpoint.py"), "--arch", arch,
-                    "--config", config, "--out", path, "--seed", str(seed), "--threads", str(threads)], check=True,
+                    "--config", config, "--out", path, "--seed", str(seed), "--threads", str(threads),
+                    "--workers", str(max(1, min(8, (os.cpu_count() or 1) - 1)))], check=True,
                    timeout=timeout)
     return path, time.perf_counter() - t0
 

@@ -21,7 +21,8 @@ Memory: one tensor at a time. Fast-WAM tensors are written into file-backed scra
 (torch.from_file, shared) that torch.save then streams into the zip: the anonymous memory is one tensor's fp32 draw,
 the scratch pages are page cache (counted in RSS while mapped, reclaimable); the full Fast-WAM (6.0B parameters)
 needs about 12 GB of disk for the .pt plus 12 GB of scratch while writing. LingBot-VA holds one shard
-(--shard-gib) at a time. Never the model in fp32. Measured figures: docs/performance.md.
+(--shard-gib) at a time. Never the model in fp32. Measured figures: docs/performance.md. --workers N draws N tensors
+at once in threads (each from its own generator: the same bytes for any N; 2 N tensors alive at most).
 
 Usage: python scripts/make_synthetic_checkpoint.py --arch fastwam --config mid --out /tmp/fastwam_mid.pt
        python scripts/make_synthetic_checkpoint.py --arch lingbot_va --config mid --out /tmp/lingbot_mid
@@ -101,25 +102,45 @@ def make_tensor(key: str, shape: tuple, index: int, seed: int, heavy: dict[str, 
     return t.to(DTYPE)
 
 
-def write_fastwam(plugin, config: str, out: str, seed: int, heavy, scale: float) -> None:
+def drawn(jobs: list[tuple], seed: int, heavy, arch: str, scale: float, workers: int):
+    """(key, tensor) of every (key, shape, index) job in order, ``workers`` tensors drawn at once in threads (torch's
+    RNG releases the GIL; each tensor has its own generator, so the values do not depend on ``workers``); at most
+    2 x workers tensors are alive."""
+    if workers <= 1:
+        for key, shape, index in jobs:
+            yield key, make_tensor(key, shape, index, seed, heavy, arch, scale)
+        return
+    from collections import deque
+    from concurrent.futures import ThreadPoolExecutor
+    with ThreadPoolExecutor(workers) as pool:
+        window: deque = deque()
+        for key, shape, index in jobs:
+            window.append((key, pool.submit(make_tensor, key, shape, index, seed, heavy, arch, scale)))
+            if len(window) >= 2 * workers:
+                k, f = window.popleft()
+                yield k, f.result()
+        while window:
+            k, f = window.popleft()
+            yield k, f.result()
+
+
+def write_fastwam(plugin, config: str, out: str, seed: int, heavy, scale: float, workers: int = 1) -> None:
     meta = plugin.build(config, device="meta")
     parts = {"mot": meta.mot.state_dict(), "proprio_encoder": meta.proprio_encoder.state_dict()}
     parent = os.path.dirname(os.path.abspath(out))
     scratch = tempfile.mkdtemp(prefix=".synthetic-", dir=parent)
     tmp_out = os.path.join(parent, f".{os.path.basename(out)}.tmp")
     try:
-        index, ckpt = 0, {}
-        for part, state in parts.items():
-            ckpt[part] = {}
-            for key, ref in state.items():
-                full = f"{part}.{key}"
-                t = make_tensor(full, tuple(ref.shape), index, seed, heavy, "fastwam", scale)
-                backing = torch.from_file(os.path.join(scratch, f"{index}.bin"), shared=True, size=t.numel(),
-                                          dtype=DTYPE).view(t.shape)
-                backing.copy_(t)
-                del t
-                ckpt[part][key] = backing
-                index += 1
+        jobs = [(f"{part}.{key}", tuple(ref.shape)) for part, state in parts.items() for key, ref in state.items()]
+        ckpt = {part: {} for part in parts}
+        for index, (full, t) in enumerate(drawn([(k, sh, i) for i, (k, sh) in enumerate(jobs)], seed, heavy,
+                                                 "fastwam", scale, workers)):
+            part, key = full.split(".", 1)
+            backing = torch.from_file(os.path.join(scratch, f"{index}.bin"), shared=True, size=t.numel(),
+                                      dtype=DTYPE).view(t.shape)
+            backing.copy_(t)
+            del t
+            ckpt[part][key] = backing
         ckpt.update({"step": 0, "torch_dtype": "bfloat16", "qwc_config": config})
         torch.save(ckpt, tmp_out)
         del ckpt
@@ -130,7 +151,8 @@ def write_fastwam(plugin, config: str, out: str, seed: int, heavy, scale: float)
             os.remove(tmp_out)
 
 
-def write_lingbot(plugin, config: str, out: str, seed: int, heavy, scale: float, shard_bytes: int) -> None:
+def write_lingbot(plugin, config: str, out: str, seed: int, heavy, scale: float, shard_bytes: int,
+                  workers: int = 1) -> None:
     from safetensors.torch import save_file
     from qwc.arch_plugins.lingbot_va import checkpoint as ck
     meta = plugin.build(config, device="meta")
@@ -153,7 +175,8 @@ def write_lingbot(plugin, config: str, out: str, seed: int, heavy, scale: float,
     weight_map, total = {}, 0
     for n, keys in enumerate(groups, 1):
         name = ck.SHARD.format(n, len(groups))
-        shard = {k: make_tensor(k, tuple(state[k].shape), order[k], seed, heavy, "lingbot_va", scale) for k in keys}
+        shard = dict(drawn([(k, tuple(state[k].shape), order[k]) for k in keys], seed, heavy, "lingbot_va", scale,
+                           workers))
         total += sum(t.numel() * t.element_size() for t in shard.values())
         save_file(shard, os.path.join(tdir, name), metadata={"format": "pt"})
         weight_map.update({k: name for k in keys})
@@ -163,7 +186,7 @@ def write_lingbot(plugin, config: str, out: str, seed: int, heavy, scale: float,
 
 
 def make(arch: str, config: str, out: str, seed: int = 0, heavy_channels: int = 4, heavy_scale: float = 10.0,
-         shard_gib: float = 2.0, threads: int = 1) -> dict[str, list[int]]:
+         shard_gib: float = 2.0, threads: int = 1, workers: int = 1) -> dict[str, list[int]]:
     """Write the checkpoint; returns the planted channels (block prefix -> channels). Refuses an existing ``out``."""
     if os.path.exists(out):
         raise QwcError(f"{out} exists; refusing to overwrite it")
@@ -172,17 +195,17 @@ def make(arch: str, config: str, out: str, seed: int = 0, heavy_channels: int = 
     plugin = registry().arch(arch)
     cfg = plugin.get_config(config)
     heavy = planted_channels(arch, cfg, seed, heavy_channels)
-    if threads < 1:
-        raise QwcError(f"--threads must be >= 1, got {threads}")
+    if threads < 1 or workers < 1:
+        raise QwcError(f"--threads and --workers must be >= 1, got {threads} and {workers}")
     torch.set_num_threads(threads)     # the values do not depend on it: each tensor has its own CPU generator
     if arch == "fastwam":
-        write_fastwam(plugin, config, out, seed, heavy, heavy_scale)
+        write_fastwam(plugin, config, out, seed, heavy, heavy_scale, workers)
     elif arch == "lingbot_va":
         tmp = out.rstrip("/") + ".tmp"
         if os.path.exists(tmp):
             raise QwcError(f"{tmp} exists (a failed earlier run?); remove it first")
         try:
-            write_lingbot(plugin, config, tmp, seed, heavy, heavy_scale, int(shard_gib * 1024 ** 3))
+            write_lingbot(plugin, config, tmp, seed, heavy, heavy_scale, int(shard_gib * 1024 ** 3), workers)
             os.replace(tmp, out)
         finally:
             shutil.rmtree(tmp, ignore_errors=True)
@@ -201,9 +224,12 @@ def main(argv=None) -> int:
     ap.add_argument("--heavy-scale", type=float, default=10.0, help="their gain over the other channels")
     ap.add_argument("--shard-gib", type=float, default=2.0, help="LingBot-VA: the largest shard")
     ap.add_argument("--threads", type=int, default=1, help="torch threads for drawing the weights")
+    ap.add_argument("--workers", type=int, default=1,
+                    help="tensors drawn at once, in threads (the bytes written do not depend on it)")
     a = ap.parse_args(argv)
     try:
-        heavy = make(a.arch, a.config, a.out, a.seed, a.heavy_channels, a.heavy_scale, a.shard_gib, a.threads)
+        heavy = make(a.arch, a.config, a.out, a.seed, a.heavy_channels, a.heavy_scale, a.shard_gib, a.threads,
+                     a.workers)
     except QwcError as exc:
         print(f"make_synthetic_checkpoint: error: {exc}", file=sys.stderr)
         return 2

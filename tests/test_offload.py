@@ -269,3 +269,22 @@ def test_compile_through_the_offloader_writes_the_same_bytes(tmp_path, monkeypat
     manifest = json.loads((got.path / "manifest.json").read_text())
     assert manifest["offload"]["mode"] == "blocks" and manifest["offload"]["stats"]["block_loads"] > 0
     assert json.loads((plain.path / "manifest.json").read_text())["offload"] == {"mode": "none"}
+
+
+def test_memory_estimate_counts_blocks_on_the_device():
+    """A CUDA compile with offload "blocks": the device holds the non-block tensors plus resident + prefetch of
+    the largest block, the host the whole model (full Fast-WAM, shapes only on the meta device)."""
+    from qwc.memory import estimate_compile, model_bytes
+    from qwc.offload import DEFAULT_PREFETCH, DEFAULT_RESIDENT
+    from qwc.plugins import registry as reg
+    p = reg().arch("fastwam")
+    meta = p.build("full", device="meta")
+    passes = [type("P", (), {"name": "gptq"})()]
+    cal = [{"video": torch.zeros(1, 16, 5, 8, 8)}]
+    whole = estimate_compile(p, meta, passes, cal, "cuda", resident="block")
+    off = estimate_compile(p, meta, passes, cal, "cuda", resident="block", offload="blocks")
+    stay, per_block = partition_bytes(meta, [block_module_path(b) for b in p.blocks(meta)])
+    assert whole.parts["model"] == model_bytes(meta) == stay + sum(per_block)
+    assert off.parts["model"] == stay + (DEFAULT_RESIDENT + DEFAULT_PREFETCH) * max(per_block)
+    assert off.parts["model"] < 0.2 * whole.parts["model"]
+    assert off.host_parts["model"] == whole.host_parts["model"] == model_bytes(meta)

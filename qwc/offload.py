@@ -389,10 +389,8 @@ class BlockOffloader:
                     self._copy(t, entry)
 
     def _copy(self, t: torch.Tensor, entry: _Entry) -> tuple:
-        if self.move is not None:
-            c = self.move(t)
-        else:
-            c = t.to(self.device, non_blocking=t.is_pinned())
+        with torch.inference_mode(False):    # a copy made under inference mode must still serve a later backward
+            c = self.move(t) if self.move is not None else t.to(self.device, non_blocking=t.is_pinned())
         if isinstance(t, nn.Parameter):
             c = nn.Parameter(c, requires_grad=t.requires_grad)
         got = (t, t._version, c)

@@ -233,9 +233,10 @@ def test_offloaded_cuda_compile_matches_the_resident_one(tmp_path, recipe):
 
 @pytest.mark.skipif(not CUDA, reason="needs a CUDA device")
 def test_offloaded_forward_peak_is_below_the_model(tmp_path):
-    """A calibration-style forward of the seeded ``mid`` Fast-WAM (full widths, 4 blocks per stream) under block
-    offloading: the GPU's peak allocation stays below the model's size (at most 2 resident + 1 prefetched blocks and
-    the non-block tensors are on the device), and the output equals the model's forward on the GPU."""
+    """A policy call (every mode, every step) of the seeded ``mid`` Fast-WAM (full widths, 4 blocks per stream) under
+    block offloading: the GPU's peak allocation stays below the model's size and within the non-block tensors plus
+    3 of the largest block (2 resident + 1 prefetched) plus 512 MiB of activations, and the output equals the
+    model's own on the GPU."""
     from qwc.offload import BlockOffloader
     p = registry().arch("fastwam")
     m = p.build("mid", seed=0)
@@ -251,9 +252,12 @@ def test_offloaded_forward_peak_is_below_the_model(tmp_path):
         got = p.policy(m, {k: v.to(dev) for k, v in obs.items()})
         torch.cuda.synchronize()
         peak = torch.cuda.max_memory_allocated(dev)
+        rec = off.describe()
     finally:
         off.remove()
-    assert peak < 0.6 * size, (peak, base, size)
+    bound = rec["device_resident_bytes"] + 3 * rec["largest_block_bytes"] + 512 * 2 ** 20
+    assert base <= rec["device_resident_bytes"] + 2 ** 20, (base, rec)
+    assert peak < size and peak <= bound, (peak, bound, size)
     assert off.stats.peak_blocks <= 3 and off.stats.prefetch_used > 0
     m.to(dev)
     assert torch.equal(got, p.policy(m, {k: v.to(dev) for k, v in obs.items()}))

@@ -161,7 +161,7 @@ def test_forward_bit_identical_and_bounded(arch):
             h.remove()
         off.remove()
     assert torch.equal(got, p.policy(m, obs))
-    assert {id(x) for x in seen} >= {id(x) for x in leaves if any(True for _ in x.parameters())} - set()
+    assert {id(x) for x in seen} >= {id(x) for x in leaves if any(True for _ in x.parameters())}
     # after every call the module holds its masters again
     assert {id(t) for t in list(m.parameters()) + list(m.buffers())} == masters
     assert rec.peak_resident <= 2 and rec.peak_total <= 3

@@ -245,13 +245,14 @@ def test_offloaded_forward_peak_is_below_the_model(tmp_path):
     obs = p.trajectory_obs(p.calibration_set(m, 1, 0)[0])
     dev = torch.device("cuda")
     torch.cuda.synchronize()
+    before = torch.cuda.memory_allocated(dev)     # what earlier tests left (e.g. cached rotation matrices)
     off = BlockOffloader(m, p.blocks(m), dev).install()
     try:
         torch.cuda.reset_peak_memory_stats(dev)
-        base = torch.cuda.memory_allocated(dev)
+        base = torch.cuda.memory_allocated(dev) - before
         got = p.policy(m, {k: v.to(dev) for k, v in obs.items()})
         torch.cuda.synchronize()
-        peak = torch.cuda.max_memory_allocated(dev)
+        peak = torch.cuda.max_memory_allocated(dev) - before
         rec = off.describe()
     finally:
         off.remove()

@@ -110,9 +110,9 @@ export REPO site work logs start budget
 export -f install gpu_tests compile_cuda blocks compile_mid compile_full
 step install 90 install
 if ! grep -q "^device" "$logs/install.log"; then log "install / import failed: nothing else runs"; failed=1; else
-  want gpu-tests && step gpu-tests 190 gpu_tests
-  want compile-cuda && step compile-cuda 110 compile_cuda
-  want blocks && step blocks 140 blocks
+  want gpu-tests && step gpu-tests 200 gpu_tests
+  want compile-cuda && step compile-cuda 100 compile_cuda
+  want blocks && step blocks 130 blocks
   want compile-mid && step compile-mid 240 compile_mid
   want compile-full && step compile-full 560 compile_full
 fi

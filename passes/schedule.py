@@ -67,7 +67,8 @@ class Schedule(Pass):
         return state.arch.closed_loop
 
     def _rollout_calls(self, state, model, seeds, mode_specs, stream):
-        with record_calls(model, mode_specs, {stream}, state.arch) as calls:
+        """The rollout's calls of ``stream``, each with the model's own output kept (replay's ``outputs_of``)."""
+        with record_calls(model, mode_specs, {stream}, state.arch, keep_outputs=True) as calls:
             self._env(state)(model, seeds, self.task or None)
         return calls
 
@@ -113,14 +114,14 @@ class Schedule(Pass):
             if self.method == "observational":
                 q_inc = state.emulated_model(protect=(stream, incumbent, self.protected, targets))
                 obs_calls = self._rollout_calls(state, q_inc, roles.prof, modes, stream)
-                s_obs = replay(obs_calls, q_inc, fp, stream, sched.steps)
+                s_obs = replay(obs_calls, q_inc, fp, stream, sched.steps, outputs_of="q")
                 chosen, how = topk_steps(s_obs, k), "observational"
                 ev["S_obs"] = s_obs
             else:
                 fp_calls = self._rollout_calls(state, fp, roles.prof, modes, stream)
-                s_rep = replay(fp_calls, q0, fp, stream, sched.steps)
+                s_rep = replay(fp_calls, q0, fp, stream, sched.steps, outputs_of="fp")
                 q0_calls = self._rollout_calls(state, q0, roles.prof, modes, stream)
-                s_rep_q0 = replay(q0_calls, q0, fp, stream, sched.steps)
+                s_rep_q0 = replay(q0_calls, q0, fp, stream, sched.steps, outputs_of="q")
                 t_replay = topk_steps(s_rep, k)
                 ev.update({"S_replay": s_rep, "S_replay_lowbit_states": s_rep_q0,
                            "delta_prof": [abs(a - b) for a, b in zip(s_rep, s_rep_q0)], "T_replay": t_replay,

@@ -6,12 +6,17 @@ An arch may store a call's inputs compactly (``ArchPlugin.pack_call_args``: e.g.
 slots of its K/V pool); the snapshot replay runs expands them back to the exact inputs.
 ``replay`` then scores each recorded state under a quantized model and the FP model on identical inputs, with the
 snapshot restored (copied) before each branch, so a replayed branch never mutates the recording.
+
+A recording made with ``keep_outputs=True`` also keeps each call's output (a copy): that is the recorded model's own
+output on the recorded inputs, so ``replay(..., outputs_of="q" | "fp")`` takes it for the branch of the model that
+was recorded instead of running that model again on a copy of the same inputs (the same forward, the same result).
 """
 from __future__ import annotations
 
 import contextlib
 import contextvars
 import copy
+import dataclasses
 import weakref
 from dataclasses import dataclass
 
@@ -29,6 +34,7 @@ class RecordedCall:
     method: str
     args: tuple                      # deep copies of the call's inputs (packed leaves possible): an immutable snapshot
     trajectory: int | None = None    # the calibration trajectory id, when recorded during calibration
+    output: object = None            # a copy of the call's output (record_calls(keep_outputs=True)), else None
 
     def snapshot(self) -> tuple:
         """A private copy of the call's exact inputs (packed leaves expanded)."""
@@ -95,10 +101,19 @@ def current_recorded_call() -> int | None:
     return _recording.get()
 
 
+def _detached_copy(x):
+    if isinstance(x, torch.Tensor):
+        return x.detach().clone()
+    if isinstance(x, (tuple, list)):
+        return type(x)(_detached_copy(y) for y in x)
+    raise QwcError(f"cannot keep call outputs of type {type(x).__name__}")
+
+
 @contextlib.contextmanager
-def record_calls(model, modes, streams: set[str] | None = None, arch=None):
+def record_calls(model, modes, streams: set[str] | None = None, arch=None, keep_outputs: bool = False):
     """Record every call of the given ModeSpecs' methods on ``model`` (optionally only for some streams); ``arch``'s
-    ``pack_call_args`` stores the inputs compactly, and the calibration trajectory id is kept with each call."""
+    ``pack_call_args`` stores the inputs compactly, and the calibration trajectory id is kept with each call.
+    ``keep_outputs``: each RecordedCall also keeps a copy of the call's output (``replay``'s ``outputs_of``)."""
     calls: list[RecordedCall] = []
     store = SnapshotStore()
     pack = getattr(arch, "pack_call_args", None)
@@ -115,9 +130,12 @@ def record_calls(model, modes, streams: set[str] | None = None, arch=None):
                                           runtime.current_trajectory()))
                 token = _recording.set(len(calls) - 1)
                 try:
-                    return _fn(*args)
+                    out = _fn(*args)
                 finally:
                     _recording.reset(token)
+                if keep_outputs:   # copied before the caller sees it: a sampler's in-place update cannot reach it
+                    calls[-1] = dataclasses.replace(calls[-1], output=_detached_copy(out))
+                return out
             return _fn(*args)
         setattr(model, m.method, wrapper)
     try:
@@ -136,8 +154,14 @@ def _sqdist(a, b) -> float:
 
 
 @torch.no_grad()
-def replay(calls: list[RecordedCall], model_q, model_fp, stream: str, steps: int) -> list[float]:
-    """S(t): mean over recorded calls at step t of ||f_q(x_t) - f_fp(x_t)||^2 (per sample), for t < steps."""
+def replay(calls: list[RecordedCall], model_q, model_fp, stream: str, steps: int,
+           outputs_of: str | None = None) -> list[float]:
+    """S(t): mean over recorded calls at step t of ||f_q(x_t) - f_fp(x_t)||^2 (per sample), for t < steps.
+
+    ``outputs_of`` ("q" or "fp"): the calls were recorded on that model with ``keep_outputs=True`` (in the same
+    precision context as here), so its branch is the kept output instead of a second run of the same forward."""
+    if outputs_of not in (None, "q", "fp"):
+        raise QwcError(f"replay: outputs_of={outputs_of!r} must be None, 'q' or 'fp'")
     sums, counts = [0.0] * steps, [0] * steps
     for c in calls:
         if c.stream != stream:
@@ -145,7 +169,13 @@ def replay(calls: list[RecordedCall], model_q, model_fp, stream: str, steps: int
         if not 0 <= c.step < steps:
             raise QwcError(f"recorded call at step {c.step} outside the {stream} stream's {steps} steps")
         outs = []
-        for m in (model_q, model_fp):
+        for branch, m in (("q", model_q), ("fp", model_fp)):
+            if branch == outputs_of:
+                if c.output is None:
+                    raise QwcError(f"replay: outputs_of={outputs_of!r} but a recorded {c.mode} call at step "
+                                   f"{c.step} kept no output (record_calls(keep_outputs=True))")
+                outs.append(c.output)
+                continue
             args = c.snapshot()   # restore the complete snapshot before each branch
             with runtime.step_context(c.mode, c.stream, c.step):
                 outs.append(getattr(m, c.method)(*args))

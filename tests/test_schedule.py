@@ -5,7 +5,7 @@ import pytest
 import torch
 
 import qwc
-from qwc.errors import PipelineError
+from qwc.errors import PipelineError, QwcError
 from qwc.passes.schedule import topk_steps
 from qwc.replay import record_calls, replay
 
@@ -39,6 +39,23 @@ def test_replay_is_deterministic_and_never_mutates_the_recording(models):
         assert all(torch.equal(x, y) for x, y in zip(a, b))
     # the FP model replayed against itself scores exactly zero: inputs and noise are matched
     assert replay(calls, fp, fp, "action", 10) == [0.0] * 10
+
+
+def test_replay_takes_the_recorded_models_branch_from_its_kept_outputs(models):
+    p, fp, q0, _ = models
+    seeds = [10_000_003, 10_000_004]
+    with record_calls(fp, p.modes(fp), {"action"}, keep_outputs=True) as fp_calls:
+        p.closed_loop(fp, seeds, "push_short")
+    with record_calls(q0, p.modes(q0), {"action"}, keep_outputs=True) as q0_calls:
+        p.closed_loop(q0, seeds, "push_short")
+    assert all(isinstance(c.output, torch.Tensor) for c in fp_calls + q0_calls)
+    # the kept output is the recorded model's own forward on the recorded inputs: bit for bit the rerun's
+    assert replay(fp_calls, q0, fp, "action", 10, outputs_of="fp") == replay(fp_calls, q0, fp, "action", 10)
+    assert replay(q0_calls, q0, fp, "action", 10, outputs_of="q") == replay(q0_calls, q0, fp, "action", 10)
+    with pytest.raises(QwcError, match="kept no output"):
+        replay(_record(p, fp, seeds[:1]), q0, fp, "action", 10, outputs_of="fp")
+    with pytest.raises(QwcError, match="outputs_of"):
+        replay(fp_calls, q0, fp, "action", 10, outputs_of="both")
 
 
 def test_topk_steps():

@@ -33,9 +33,17 @@ def nvfp4_rows(x2: torch.Tensor, name: str | None = None) -> torch.Tensor:
     if not bool(torch.isfinite(amax).all()):
         raise nvfp4.non_finite("activation", x2, name)
     pts = _row_scales_from_amax(amax)
-    s8, data = nvfp4._scale_and_data(xf, pts, max_abs)
-    vals = e2m1.round_to_grid(data)
-    return (vals * (pts * s8.to(torch.float32)).unsqueeze(-1)).reshape(xf.shape)
+    # nvfp4._scale_and_data and e2m1.round_to_grid inlined, op for op, minus what cannot change a bit here: the E4M3
+    # scales are widened once, the grid's saturation is skipped (the data is clamped to +-6 already), 0.5 * 2**23 is
+    # folded into one power-of-two factor (exact), and the elementwise steps run in place on the fresh data tensor
+    blocks = xf.reshape(*xf.shape[:-1], xf.shape[-1] // nvfp4.BLOCK, nvfp4.BLOCK)
+    s8f = torch.clamp(max_abs / nvfp4.E2M1_MAX / pts, min=nvfp4.E4M3_TINY,
+                      max=nvfp4.E4M3_MAX).to(torch.float8_e4m3fn).to(torch.float32)
+    data = (blocks * ((1.0 / pts) / s8f).unsqueeze(-1)).clamp_(-nvfp4.E2M1_MAX, nvfp4.E2M1_MAX)
+    mag = data.abs()
+    m = torch.clamp_min((mag.view(torch.int32) & 0x7F800000).view(torch.float32) * 4194304.0, 4194304.0)
+    vals = torch.copysign(mag.add_(m).sub_(m), data, out=data)
+    return vals.mul_((pts * s8f).unsqueeze(-1)).reshape(xf.shape)
 
 
 def fake_quant(x2: torch.Tensor, fmt: str, name: str | None = None, clip_ratio: float = 1.0) -> torch.Tensor:

@@ -341,3 +341,21 @@ def test_activation_rows_refuse_non_finite_naming_the_tensor(bad):
     for i in range(3):    # each row as its own tensor with its row scale (the documented equivalence)
         ref = nvfp4.quantize(x[i], per_tensor_scale=activation.nvfp4_row_scales(x[i:i + 1])[0, 0]).dequantize()
         assert torch.equal(y[i].view(torch.int32), ref.view(torch.int32))
+
+
+def test_activation_rows_fast_path_equals_the_composition_bit_for_bit():
+    """nvfp4_rows' inlined path (max-pool block absmax, in-place grid rounding) against the plain composition it
+    inlines (taken for inputs that require grad): zero rows, subnormal, huge, mixed-magnitude, bf16, batched, strided."""
+    from qwc.formats import activation
+    g = torch.Generator().manual_seed(3)
+    cases = [torch.randn(37, 64, generator=g), torch.randn(5, 7, 48, generator=g) * 1e30,
+             torch.randn(9, 32, generator=g) * 1e-42, torch.randn(11, 64, generator=g).to(torch.bfloat16),
+             torch.randn(6, 128, generator=g)[:, ::2], torch.zeros(0, 32)]
+    mixed = torch.randn(8, 160, generator=g) * torch.logspace(-30, 30, 160)
+    mixed[::3] = 0
+    mixed[1, :16] = 0
+    cases.append(mixed * (torch.rand(8, 160, generator=g) < 0.5))
+    for x in cases:
+        fast = activation.nvfp4_rows(x)
+        ref = activation.nvfp4_rows(x.float().clone().requires_grad_(True)).detach()
+        assert fast.shape == x.shape and torch.equal(fast.view(torch.int32), ref.view(torch.int32))

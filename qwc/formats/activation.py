@@ -22,17 +22,30 @@ def _row_scales_from_amax(amax: torch.Tensor) -> torch.Tensor:
     return torch.where(amax == 0, torch.full_like(pts, nvfp4.ZERO_TENSOR_PTS), pts)
 
 
+def _block_amax(xf: torch.Tensor) -> torch.Tensor:
+    """nvfp4.block_amax(xf) (a max is exact in any order; NaN propagates through both), as one 16-wide max pool: about
+    twice as fast on the CPU as the amax over a trailing dim of 16. Under autograd (and for no rows) the amax itself."""
+    if xf.requires_grad or xf.numel() == 0:
+        return nvfp4.block_amax(xf)
+    k = xf.shape[-1]
+    pooled = torch.max_pool1d(xf.abs().reshape(1, xf.numel() // k, k), nvfp4.BLOCK, nvfp4.BLOCK)
+    return pooled.reshape(*xf.shape[:-1], k // nvfp4.BLOCK)
+
+
 def nvfp4_rows(x2: torch.Tensor, name: str | None = None) -> torch.Tensor:
     """Fake-quant of x2 [T, K] to NVFP4 with per-row second-level scales; equals, row by row,
     nvfp4.quantize(row, per_tensor_scale=nvfp4_row_scales(row)).dequantize()."""
     xf = nvfp4._prepare(x2, name, "activation", check_finite=False)
     # the emulator's hot path: one absmax pass serves the block scales, the row scales and the NaN / Inf check (both
     # propagate through amax), instead of a separate isfinite pass over the whole input
-    max_abs = nvfp4.block_amax(xf)
+    max_abs = _block_amax(xf)
     amax = max_abs.amax(dim=-1, keepdim=True)
     if not bool(torch.isfinite(amax).all()):
         raise nvfp4.non_finite("activation", x2, name)
     pts = _row_scales_from_amax(amax)
+    if xf.requires_grad:    # the composition the fast path below inlines (no in-place steps under autograd)
+        s8, data = nvfp4._scale_and_data(xf, pts, max_abs)
+        return (e2m1.round_to_grid(data) * (pts * s8.to(torch.float32)).unsqueeze(-1)).reshape(xf.shape)
     # nvfp4._scale_and_data and e2m1.round_to_grid inlined, op for op, minus what cannot change a bit here: the E4M3
     # scales are widened once, the grid's saturation is skipped (the data is clamped to +-6 already), 0.5 * 2**23 is
     # folded into one power-of-two factor (exact), and the elementwise steps run in place on the fresh data tensor

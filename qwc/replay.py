@@ -101,6 +101,13 @@ def current_recorded_call() -> int | None:
     return _recording.get()
 
 
+def _autocast_on(out) -> bool:
+    """Whether autocast is on for the device of a call's output (its kept output would then not be a plain forward's,
+    and replay runs the branch instead)."""
+    t = out if isinstance(out, torch.Tensor) else next((v for v in _leaves(out) if isinstance(v, torch.Tensor)), None)
+    return t is not None and torch.is_autocast_enabled(t.device.type)
+
+
 def _detached_copy(x):
     if isinstance(x, torch.Tensor):
         return x.detach().clone()
@@ -133,7 +140,7 @@ def record_calls(model, modes, streams: set[str] | None = None, arch=None, keep_
                     out = _fn(*args)
                 finally:
                     _recording.reset(token)
-                if keep_outputs:   # copied before the caller sees it: a sampler's in-place update cannot reach it
+                if keep_outputs and not _autocast_on(out):   # a copy: a sampler's in-place update cannot reach it
                     calls[-1] = dataclasses.replace(calls[-1], output=_detached_copy(out))
                 return out
             return _fn(*args)
@@ -153,16 +160,48 @@ def _sqdist(a, b) -> float:
     raise QwcError(f"cannot compare call outputs of type {type(a).__name__}")
 
 
+def _in_dtype(x, dtype: torch.dtype):
+    """A call's inputs with every floating tensor in the model's dtype: a GPU compile records its calibration calls
+    under bf16 autocast (qwc.device.forward_precision), while the replay runs both models in their own dtype."""
+    if isinstance(x, torch.Tensor):
+        return x.to(dtype) if x.is_floating_point() and x.dtype != dtype else x
+    if isinstance(x, (tuple, list)):
+        return type(x)(_in_dtype(v, dtype) for v in x)
+    if isinstance(x, dict):
+        return {k: _in_dtype(v, dtype) for k, v in x.items()}
+    return x
+
+
+def _runs_as_recorded(x, dtype: torch.dtype) -> bool:
+    """Whether a recorded call's inputs ``x`` reach the model exactly as recorded in a replay (no dtype cast by
+    ``_in_dtype``, no packed leaf to expand), so that the call's kept output is what the replayed branch computes."""
+    if isinstance(x, torch.Tensor):
+        return not (x.is_floating_point() and x.dtype != dtype)
+    if isinstance(x, (tuple, list)):
+        return all(_runs_as_recorded(v, dtype) for v in x)
+    if isinstance(x, dict):
+        return all(_runs_as_recorded(v, dtype) for v in x.values())
+    return not callable(getattr(x, "unpack", None))
+
+
+def _param_dtype(model) -> torch.dtype:
+    p = next(iter(model.parameters()), None)
+    return torch.float32 if p is None else p.dtype
+
+
 @torch.no_grad()
 def replay(calls: list[RecordedCall], model_q, model_fp, stream: str, steps: int,
            outputs_of: str | None = None) -> list[float]:
     """S(t): mean over recorded calls at step t of ||f_q(x_t) - f_fp(x_t)||^2 (per sample), for t < steps.
 
-    ``outputs_of`` ("q" or "fp"): the calls were recorded on that model with ``keep_outputs=True`` (in the same
-    precision context as here), so its branch is the kept output instead of a second run of the same forward."""
+    ``outputs_of`` ("q" or "fp"): the calls were recorded on that model with ``keep_outputs=True``, so its branch is
+    the kept output instead of a second run of the same forward, wherever that forward would see exactly the
+    recorded inputs (no dtype cast, no packed leaf) with autocast off (then and now); elsewhere (and for a call
+    without a kept output) the branch runs."""
     if outputs_of not in (None, "q", "fp"):
         raise QwcError(f"replay: outputs_of={outputs_of!r} must be None, 'q' or 'fp'")
     sums, counts = [0.0] * steps, [0] * steps
+    dtype = _param_dtype(model_fp)
     for c in calls:
         if c.stream != stream:
             continue
@@ -170,13 +209,11 @@ def replay(calls: list[RecordedCall], model_q, model_fp, stream: str, steps: int
             raise QwcError(f"recorded call at step {c.step} outside the {stream} stream's {steps} steps")
         outs = []
         for branch, m in (("q", model_q), ("fp", model_fp)):
-            if branch == outputs_of:
-                if c.output is None:
-                    raise QwcError(f"replay: outputs_of={outputs_of!r} but a recorded {c.mode} call at step "
-                                   f"{c.step} kept no output (record_calls(keep_outputs=True))")
+            if branch == outputs_of and c.output is not None and _runs_as_recorded(c.args, dtype) \
+                    and not _autocast_on(c.output):
                 outs.append(c.output)
                 continue
-            args = c.snapshot()   # restore the complete snapshot before each branch
+            args = _in_dtype(c.snapshot(), dtype)   # restore the complete snapshot before each branch
             with runtime.step_context(c.mode, c.stream, c.step):
                 outs.append(getattr(m, c.method)(*args))
         sums[c.step] += _sqdist(outs[0], outs[1]) / c.batch()

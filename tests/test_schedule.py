@@ -52,8 +52,8 @@ def test_replay_takes_the_recorded_models_branch_from_its_kept_outputs(models):
     # the kept output is the recorded model's own forward on the recorded inputs: bit for bit the rerun's
     assert replay(fp_calls, q0, fp, "action", 10, outputs_of="fp") == replay(fp_calls, q0, fp, "action", 10)
     assert replay(q0_calls, q0, fp, "action", 10, outputs_of="q") == replay(q0_calls, q0, fp, "action", 10)
-    with pytest.raises(QwcError, match="kept no output"):
-        replay(_record(p, fp, seeds[:1]), q0, fp, "action", 10, outputs_of="fp")
+    plain = _record(p, fp, seeds[:1])     # no kept outputs: every branch runs
+    assert replay(plain, q0, fp, "action", 10, outputs_of="fp") == replay(plain, q0, fp, "action", 10)
     with pytest.raises(QwcError, match="outputs_of"):
         replay(fp_calls, q0, fp, "action", 10, outputs_of="both")
 

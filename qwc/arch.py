@@ -83,6 +83,26 @@ class BlockDecl:
     fqns: tuple[str, ...]
 
 
+@dataclass(frozen=True)
+class BlockProgram:
+    """How one execution mode's method runs its blocks: what block-boundary caching of calibration inputs replays
+    (qwc.blockcache). ``ArchPlugin.block_program`` returns one per mode, or None.
+
+    ``enter(*args) -> carry``: the method's work before its first block, on the call's arguments as
+    ``pack_call_args`` stores them (packed leaves as they are: the program reads its own packed forms); no candidate
+    Linear runs in it. ``step(k, carry) -> carry``: block step k (0 .. len(blocks) - 1), a pure function of the
+    carry (it writes into none of its tensors). ``blocks[k]``: the names of the declared blocks (``ArchPlugin.blocks``)
+    whose candidate Linears step k runs. Together they give every candidate Linear, in order and bit for bit, the
+    inputs the method gives it (``qwc check`` and every compile verify it on ``example_inputs``); the method's work
+    after its last block (heads) is not part of it. The carry should hold only what later steps read, compactly (the
+    compiler keeps one per recorded calibration call): its tensors are the leaves of tuples, lists and dicts; other
+    objects (e.g. a packed argument) are kept as they are.
+    """
+    enter: Callable[..., Any]
+    step: Callable[[int, Any], Any]
+    blocks: tuple[tuple[str, ...], ...]
+
+
 def validate_blocks(blocks: list[BlockDecl], linears: dict[str, "LinearSpec"]) -> None:
     """Every candidate Linear in exactly one block, block names unique, no block empty."""
     owner: dict[str, str] = {}
@@ -295,6 +315,12 @@ class ArchPlugin:
             blocks.setdefault((s.stream, s.depth), []).append(s.fqn)
         return [BlockDecl(f"{stream}.{'other' if depth is None else depth}", tuple(fqns))
                 for (stream, depth), fqns in blocks.items()]
+
+    def block_program(self, model: nn.Module, mode: str) -> "BlockProgram | None":
+        """How ``mode``'s method runs its blocks (see BlockProgram): block-sequential calibration then runs, per
+        recorded call and compile unit, only the unit's block steps on the cached inputs of its first block instead
+        of the call from its start. Default None: the calls of ``mode`` are replayed from their start."""
+        return None
 
     def pack_call_args(self, mode: str, args: tuple, store) -> tuple:
         """A compact form of one recorded network call's inputs (calibration and schedule recordings keep one per

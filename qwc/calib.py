@@ -159,16 +159,19 @@ class Calibrator:
                 h.remove()
         return self._finish(stats, ids)
 
-    def run_recorded(self, rec: Recording, unit: int) -> CalibStats:
-        """The statistics of ``fqns`` (the Linears of unit ``unit``) from replays of the recorded calls that run
-        them, each stopped after its last execution of one of them."""
+    def run_recorded(self, rec: Recording, unit: int, cursor=None) -> CalibStats:
+        """The statistics of ``fqns`` (the Linears of unit ``unit``) from the recorded calls that run them: with a
+        ``cursor`` (qwc.blockcache.BlockCursor), a call of a mode with a block program runs only its block steps
+        from its cached block boundary through the unit's last step; any other call is replayed from its start and
+        stopped after its last execution of one of the unit's Linears."""
         ids = rec.trajectories
         stats, handles = self._hooks(ids)
         left = [0]
+        stopping = [True]
 
         def stop(mod, inputs, output):
             left[0] -= 1
-            if left[0] == 0:
+            if left[0] == 0 and stopping[0]:
                 raise _UnitDone
         handles += [self.model.get_submodule(f).register_forward_hook(stop) for f in self.fqns]
         try:
@@ -179,7 +182,17 @@ class Calibrator:
                         continue
                     with runtime.trajectory_context(c.trajectory), \
                             runtime.step_context(c.mode, c.stream, c.step):
+                        stopping[0] = cursor is None or not cursor.programmed(i)
                         try:
+                            if not stopping[0]:
+                                cursor.run(i, unit)
+                                if left[0] == 0:
+                                    continue
+                                raise CalibrationError(
+                                    f"recorded call #{i} ({c.mode}, step {c.step}, trajectory {c.trajectory}) ran "
+                                    f"the unit's Linears {rec.runs[i][unit] - left[0]} times in its block program's "
+                                    f"steps, {rec.runs[i][unit]} times when recorded: the arch's block_program "
+                                    f"does not run the blocks its mode runs")
                             getattr(self.model, c.method)(*c.snapshot())
                         except _UnitDone:
                             continue

@@ -32,6 +32,7 @@ import torch
 from tqdm.auto import tqdm
 
 from .arch import ArchPlugin, BlockDecl, GroupDecl, LinearSpec
+from .blockcache import DEFAULT_BUDGET
 from .calib import HessianTracker
 from .errors import CalibrationError, PipelineError, QwcError
 from .plan import QuantPlan
@@ -79,6 +80,10 @@ class CompileState:
     sequential: bool = True           # False: a block sweep is one unit of every Linear (whole-model calibration)
     active: int | None = None         # the unit a block-scoped pass works on; None: every Linear
     hessians: HessianTracker = field(default_factory=HessianTracker)
+    cache_blocks: bool = True         # False: every calibration replays the recorded calls from their start
+    block_cache_bytes: int = DEFAULT_BUDGET    # cached block inputs kept in memory per sweep (qwc.blockcache)
+    spill_dir: str | None = None      # where cached block inputs beyond that go (None: the system's temp dir)
+    block_stats: list[dict] = field(default_factory=list)   # per sweep: block steps run, carries spilled, ...
 
     def layer_names(self) -> list[str]:
         """The candidate Linears a pass works on now (plan order): the active unit's, else all."""
@@ -102,6 +107,31 @@ class CompileState:
             self.cache["calib_recording"] = record_calibration(self.arch, self.model, self.calibration, unit_of,
                                                                self.progress)
         return self.cache["calib_recording"]
+
+    def block_cursor(self):
+        """The running sweep's cached block boundaries (qwc.blockcache.BlockCursor), made on first use; None outside
+        a sweep."""
+        if "sweep_done" not in self.cache or not self.cache_blocks:
+            return None
+        if "block_cursor" not in self.cache:
+            from .blockcache import BlockCursor, BlockInputStore, recorded_storages
+            rec = self.recording()
+            store = BlockInputStore(self.block_cache_bytes, self.spill_dir, recorded_storages(rec.calls))
+            cur = BlockCursor(self.arch, self.model, rec, self.units, self.arch.blocks(self.model), store,
+                              lookahead=self.block_inputs == "fp")
+            cur.done = self.cache["sweep_done"]
+            self.cache["block_cursor"] = cur
+        return self.cache["block_cursor"]
+
+    def _end_sweep(self) -> None:
+        cur = self.cache.pop("block_cursor", None)
+        self.cache.pop("sweep_done", None)
+        if cur is not None:
+            cur.store.close()
+            self.block_stats.append({"units": len(self.units), "calls": len(cur.calls), "enters": cur.enters,
+                                     "steps_run": cur.steps_run, "carries_spilled": cur.store.spilled,
+                                     "spilled_bytes": cur.store.spilled_bytes,
+                                     "peak_memory_bytes": cur.store.peak_bytes})
 
     def input_transform(self, fqn: str, permute: bool = False):
         """The online transform of ``fqn``'s input the plan defines so far: x -> (x R) / s [-> [:, perm]]."""
@@ -145,7 +175,7 @@ class CompileState:
             cal = Calibrator(self.model, fqns, self.input_transform, set(hessian_for or ()), self.progress,
                              mode_hessian_for=per_mode, screen=self.activation_screen(), tracker=self.hessians)
             stats = (cal.run(self.arch, self.calibration) if unit is None
-                     else cal.run_recorded(self.recording(), self.active))
+                     else cal.run_recorded(self.recording(), self.active, self.block_cursor()))
             missing = [(f, m) for f in fqns for m in self.linears[f].modes if (f, m) not in stats.energy]
             if missing:   # a pass would otherwise meet a KeyError on the context it expects
                 raise CalibrationError(f"{len(missing)} declared contexts (Linear, mode) never ran during calibration, "
@@ -424,6 +454,7 @@ class PassManager:
             state.units = [BlockDecl("all", tuple(f for u in units for f in u.fqns))]
             state.cache.pop("calib_recording", None)
         swapped: list = []
+        state.cache["sweep_done"] = done = set()     # the units done: the cached block boundaries move past them
         try:
             for u in range(len(state.units)):
                 state.active = u
@@ -432,9 +463,11 @@ class PassManager:
                 state.drop_statistics()
                 if state.block_inputs == "quantized" and u + 1 < len(state.units):
                     swapped += _swap_quantized(state, state.units[u].fqns)
+                done.add(u)
         finally:
             state.active = None
             state.drop_statistics()
+            state._end_sweep()
             for parent, child, module in reversed(swapped):
                 setattr(parent, child, module)
             if not state.sequential:

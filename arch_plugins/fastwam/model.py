@@ -273,6 +273,24 @@ class FastWAM(nn.Module):
     # --- execution modes -----------------------------------------------------------------------------------------
     def video_prefill(self, latent, context, proprio):
         """First observed latent frame at t = 0 -> (per-layer video K/V [layers, 2, B, N0, H, hd], action context)."""
+        x, e, cos, sin, vctx, ctx = self.video_prefill_enter(latent, context, proprio)
+        kvs = []
+        for i in range(len(self.video.blocks)):
+            x, kv = self.video_block(i, x, e, cos, sin, vctx)
+            kvs.append(kv)
+        return torch.stack(kvs), self.action.text_embedding(ctx)
+
+    def action_denoise(self, x_t, t, video_kv, action_ctx):
+        """One action-expert call: noisy chunk x_t [B, H, a] at timestep t [B] -> velocity [B, H, a]."""
+        act = self.action
+        x, e, cos, sin = self.action_denoise_enter(x_t, t)
+        for i in range(len(act.blocks)):
+            x = self.action_block(i, x, e, cos, sin, video_kv, action_ctx)
+        return act.head(act.norm_out(x))
+
+    # --- the modes' parts (the methods above and the plugin's block programs, qwc.arch.BlockProgram) -------------
+    def video_prefill_enter(self, latent, context, proprio):
+        """video_prefill before its first block: (x, e, cos, sin, vctx, ctx)."""
         cfg, vid = self.cfg, self.video
         ctx = self.context_tokens(context, proprio)
         x = self._patchify(latent)
@@ -280,27 +298,31 @@ class FastWAM(nn.Module):
         cos, sin = self.rope_video_cos[:n0], self.rope_video_sin[:n0]
         _, e = self._time(vid, torch.zeros_like(x[..., 0]))
         vctx = vid.text_embedding(ctx)
-        kvs = []
-        for blk in vid.blocks:
-            mods = blk.mods(e)
-            q, k, v = blk.qkv(x, mods, cos, sin)
-            kvs.append(torch.stack([k, v]))
-            x = blk.post(x, attend(q, k, v), mods, vctx)
-        return torch.stack(kvs), self.action.text_embedding(ctx)
+        return x, e, cos, sin, vctx, ctx
 
-    def action_denoise(self, x_t, t, video_kv, action_ctx):
-        """One action-expert call: noisy chunk x_t [B, H, a] at timestep t [B] -> velocity [B, H, a]."""
+    def video_block(self, i, x, e, cos, sin, vctx):
+        """Video block i of the prefill: (its output, its K/V stacked [2, B, N0, H, hd])."""
+        blk = self.video.blocks[i]
+        mods = blk.mods(e)
+        q, k, v = blk.qkv(x, mods, cos, sin)
+        kv = torch.stack([k, v])
+        return blk.post(x, attend(q, k, v), mods, vctx), kv
+
+    def action_denoise_enter(self, x_t, t):
+        """action_denoise before its first block: (x, e, cos, sin)."""
         act = self.action
         x = act.action_encoder(x_t)
         _, e = self._time(act, t.unsqueeze(1).expand(-1, self.cfg.chunk))
-        cos, sin = self.rope_action_cos, self.rope_action_sin
-        for i, blk in enumerate(act.blocks):
-            mods = blk.mods(e)
-            q, k, v = blk.qkv(x, mods, cos, sin)
-            k_all = torch.cat([video_kv[i, 0], k], dim=1)
-            v_all = torch.cat([video_kv[i, 1], v], dim=1)
-            x = blk.post(x, attend(q, k_all, v_all), mods, action_ctx)
-        return act.head(act.norm_out(x))
+        return x, e, self.rope_action_cos, self.rope_action_sin
+
+    def action_block(self, i, x, e, cos, sin, video_kv, action_ctx):
+        """Action block i of one denoising call, against the video K/V of layer i."""
+        blk = self.action.blocks[i]
+        mods = blk.mods(e)
+        q, k, v = blk.qkv(x, mods, cos, sin)
+        k_all = torch.cat([video_kv[i, 0], k], dim=1)
+        v_all = torch.cat([video_kv[i, 1], v], dim=1)
+        return blk.post(x, attend(q, k_all, v_all), mods, action_ctx)
 
     def forward_train(self, video_latents, t_video, actions_noisy, t_action, context, proprio):
         """Joint pass of both experts under the first-frame-causal mask (the co-training forward).

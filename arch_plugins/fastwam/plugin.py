@@ -6,7 +6,7 @@ import pickle
 import torch
 
 from qwc import device as noise
-from qwc.arch import ArchPlugin, BlockDecl, CalibField, GroupDecl, LinearSpec, ModeSpec, model_placement
+from qwc.arch import ArchPlugin, BlockDecl, BlockProgram, CalibField, GroupDecl, LinearSpec, ModeSpec, model_placement
 from qwc.checkpoint import assign_into, verify_zip_crcs
 from qwc.errors import CheckpointError
 from qwc.plugins import hookimpl
@@ -132,6 +132,27 @@ class FastWAMPlugin(ArchPlugin):
         block i into one compile unit (qwc.arch.compile_units)."""
         return [BlockDecl(f"{s}.blocks.{i}", tuple(f"mot.mixtures.{s}.blocks.{i}.{r}" for r in BLOCK_ROLES))
                 for s in ("video", "action") for i in range(model.cfg.num_layers)]
+
+    def block_program(self, model, mode):
+        """video_prefill: step i is video block i, its carry (x, e, cos, sin, vctx); action_denoise: step i is action
+        block i, its carry (x, e, cos, sin, the call's video K/V, action context): the methods' own parts
+        (FastWAM.video_prefill_enter / video_block, action_denoise_enter / action_block)."""
+        n = model.cfg.num_layers
+        if mode == "video_prefill":
+            def enter(latent, context, proprio):
+                return model.video_prefill_enter(latent, context, proprio)[:5]
+
+            def step(i, c):
+                return (model.video_block(i, *c)[0], *c[1:])
+            return BlockProgram(enter, step, tuple((f"video.blocks.{i}",) for i in range(n)))
+        if mode == "action_denoise":
+            def enter(x_t, t, video_kv, action_ctx):
+                return (*model.action_denoise_enter(x_t, t), video_kv, action_ctx)
+
+            def step(i, c):
+                return (model.action_block(i, *c), *c[1:])
+            return BlockProgram(enter, step, tuple((f"action.blocks.{i}",) for i in range(n)))
+        return None
 
     def value_pathways(self, model):
         # both experts' self_attn.o read the joint attention output of block i in the same head-concatenated basis

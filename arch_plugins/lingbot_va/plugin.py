@@ -22,7 +22,7 @@ from typing import Optional
 import torch
 
 from qwc import device as noise
-from qwc.arch import ArchPlugin, BlockDecl, CalibField, GroupDecl, LinearSpec, ModeSpec, StepCall
+from qwc.arch import ArchPlugin, BlockDecl, BlockProgram, CalibField, GroupDecl, LinearSpec, ModeSpec, StepCall
 from qwc.arch_plugins.fastwam.plugin import flow_sigmas
 from qwc.plugins import hookimpl
 from qwc.runtime import step_context
@@ -271,6 +271,56 @@ class LingBotVAPlugin(ArchPlugin):
         pk = store.shared((k, mask), lambda: PackedSlots(k[:, :, mask], mask.clone()))
         pv = store.shared((v, mask), lambda: PackedSlots(v[:, :, mask], mask.clone()))
         return (*head, pk, pv, mask)
+
+    def block_program(self, model, mode):
+        """Step i runs backbone block i: once in video_denoise and action_denoise, and in commit for the video pass
+        then for the action pass (which attends to the cache and the K/V block i just produced for the video
+        tokens: the same values as the method's two stacked passes). The carry keeps the per-frame time projection
+        (expanded to the tokens in each step) and the call's K/V pool arguments as recorded (packed: one layer is
+        unpacked per step)."""
+        cfg, blocks = model.cfg, tuple((f"blocks.{i}",) for i in range(model.cfg.num_layers))
+        if mode in ("video_denoise", "action_denoise"):
+            video = mode == "video_denoise"
+
+            def enter(x_in, t, context, frame_offset, cache_k, cache_v, cache_mask):
+                ctx = model.embed_text(context)
+                if video:
+                    x, emb = model.patchify_embed(x_in), model.condition_embedder
+                    grid, per, n = model.video_grid, cfg.tokens_per_frame, cfg.video_tokens
+                else:
+                    x, emb = model.action_embedder(x_in), model.condition_embedder_action
+                    grid, per, n = model.action_grid, cfg.action_per_frame, cfg.action_tokens
+                cos, sin = model._rope(grid, frame_offset)
+                return (x, ctx, emb.time(t)[1], per, cos, sin, cache_k, cache_v, model._key_mask(cache_mask, n))
+
+            def step(i, c):
+                x, ctx, e, per, cos, sin, ck, cv, mask = c
+                x, _, _ = model.blocks[i](x, ctx, e.repeat_interleave(per, dim=1), cos, sin, _pool_layer(ck, i),
+                                          _pool_layer(cv, i), mask)
+                return (x, *c[1:])
+            return BlockProgram(enter, step, blocks)
+        if mode == "commit":
+            def enter(latents, actions, context, frame_offset, cache_k, cache_v, cache_mask):
+                ctx = model.embed_text(context)
+                t0 = latents.new_zeros(latents.shape[0], cfg.frame_chunk)
+                xv, ev = model.patchify_embed(latents), model.condition_embedder.time(t0)[1]
+                xa, ea = model.action_embedder(actions), model.condition_embedder_action.time(t0)[1]
+                cos_v, sin_v = model._rope(model.video_grid, frame_offset)
+                cos_a, sin_a = model._rope(model.action_grid, frame_offset)
+                mask_v = model._key_mask(cache_mask, cfg.video_tokens)
+                mask_a = model._key_mask(mask_v[0], cfg.action_tokens)
+                return (xv, xa, ctx, ev, ea, cos_v, sin_v, cos_a, sin_a, cache_k, cache_v, mask_v, mask_a)
+
+            def step(i, c):
+                xv, xa, ctx, ev, ea, cos_v, sin_v, cos_a, sin_a, ck, cv, mask_v, mask_a = c
+                blk, k_i, v_i = model.blocks[i], _pool_layer(ck, i), _pool_layer(cv, i)
+                xv, kv, vv = blk(xv, ctx, ev.repeat_interleave(cfg.tokens_per_frame, dim=1), cos_v, sin_v, k_i, v_i,
+                                 mask_v)
+                xa, _, _ = blk(xa, ctx, ea.repeat_interleave(cfg.action_per_frame, dim=1), cos_a, sin_a,
+                               torch.cat([k_i, kv], dim=1), torch.cat([v_i, vv], dim=1), mask_a)
+                return (xv, xa, *c[2:])
+            return BlockProgram(enter, step, blocks)
+        return None
 
     def value_pathways(self, model):
         out = {}
@@ -550,6 +600,18 @@ class PackedSlots:
         full = torch.zeros((*s.shape[:2], self.mask.numel(), *s.shape[3:]), dtype=s.dtype, device=s.device)
         full[:, :, self.mask] = s
         return full
+
+    def layer(self, i: int) -> torch.Tensor:
+        """Layer i of the pool [B, S, H, hd]: ``unpack()[i]``, without expanding the other layers."""
+        s = self.slots[i]
+        full = torch.zeros((s.shape[0], self.mask.numel(), *s.shape[2:]), dtype=s.dtype, device=s.device)
+        full[:, self.mask] = s
+        return full
+
+
+def _pool_layer(pool, i: int) -> torch.Tensor:
+    """Layer i of a K or V pool argument: a tensor [layers, ...] or its packed form (PackedSlots)."""
+    return pool.layer(i) if isinstance(pool, PackedSlots) else pool[i]
 
 
 @hookimpl

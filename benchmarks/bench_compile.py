@@ -43,14 +43,21 @@ def _status(key: str) -> int:
 
 
 class Sampler(threading.Thread):
-    def __init__(self, period=0.05):
+    def __init__(self, period=0.05, limit=None):
         super().__init__(daemon=True)
-        self.period, self.peak_anon, self.stop = period, 0, threading.Event()
+        self.period, self.peak_anon, self.stop, self.limit = period, 0, threading.Event(), limit
 
     def run(self):
         while not self.stop.is_set():
             self.peak_anon = max(self.peak_anon, _status("RssAnon"))
+            if self.limit is not None and self.peak_anon > self.limit:     # a shared machine: stop before the OOM
+                print(f"[bench] RssAnon {self.peak_anon / 2 ** 30:.2f} GiB is above --max-anon-gib: stopped",
+                      file=sys.stderr, flush=True)
+                os._exit(EXIT_MEMORY)
             self.stop.wait(self.period)
+
+
+EXIT_MEMORY = 75
 
 
 def child(spec: dict) -> dict:
@@ -59,7 +66,7 @@ def child(spec: dict) -> dict:
     import qwc
     import qwc.compiler as C
 
-    sampler = Sampler()
+    sampler = Sampler(limit=None if spec.get("max_anon_gib") is None else spec["max_anon_gib"] * 2 ** 30)
     sampler.start()
     phases: dict[str, float] = {}
     captured = {}
@@ -76,7 +83,21 @@ def child(spec: dict) -> dict:
     def grab_state(*a, **k):
         st = orig_init(*a, **k)
         captured["pass_seconds"] = st.pass_seconds    # not the state: the compile frees it after lowering
+        captured["block_stats"] = st.block_stats      # per block sweep: block steps run, carries spilled, ...
         return st
+
+    import qwc.pipeline as P
+    orig_verify = P.PassManager._verify
+    t_last = [time.perf_counter()]
+
+    def verify(state, p):       # each pass as it ends (a run killed later still says how far it got)
+        orig_verify(state, p)
+        now = time.perf_counter()
+        print(f"[bench] pass {p.name} done at +{now - t0:.1f} s (pass {state.pass_seconds[-1][1]:.1f} s), RssAnon "
+              f"{_status('RssAnon') / 2 ** 30:.2f} GiB, sampled peak anon {sampler.peak_anon / 2 ** 30:.2f} GiB",
+              file=sys.stderr, flush=True)
+        t_last[0] = now
+    P.PassManager._verify = staticmethod(verify)
 
     orig_init = C.init_state
     C.init_state = timed("init_state", grab_state)
@@ -108,6 +129,7 @@ def child(spec: dict) -> dict:
     sampler.stop.set()
     sampler.join()
     result.update({"phases_s": phases, "passes_s": list(captured.get("pass_seconds", [])),
+                   "block_stats": list(captured.get("block_stats", [])),
                    "peak_rss_bytes": _status("VmHWM"), "peak_anon_bytes": max(sampler.peak_anon, _status("RssAnon")),
                    "peak_gpu_bytes": torch.cuda.max_memory_allocated() if cuda else None,
                    "torch": torch.__version__, "torch_threads": torch.get_num_threads()})
@@ -160,6 +182,8 @@ def main(argv=None) -> int:
     ap.add_argument("--deadline-s", type=float, default=None,
                     help="the whole benchmark: later runs get the time left, and none starts after it")
     ap.add_argument("--out", default="bench-compile")
+    ap.add_argument("--max-anon-gib", type=float, default=None,
+                    help="stop a compile whose anonymous RSS goes above this (exit %d): a shared machine" % 75)
     ap.add_argument("--threads-probe", action="store_true",
                     help="only time GPTQ of one 1024 x 3072 Linear at 1 thread and at torch's default, and exit")
     ap.add_argument("--child", default=None, help=argparse.SUPPRESS)
@@ -219,6 +243,7 @@ def main(argv=None) -> int:
             with tempfile.TemporaryDirectory(dir=a.out) as tmp:
                 spec = {"arch": a.arch, "config": config, "recipe": recipe, "checkpoint": ckpt,
                         "calib_size": a.calib_size, "seed": a.seed, "threads": a.threads, "device": a.device,
+                        "max_anon_gib": a.max_anon_gib,
                         "out": os.path.join(tmp, "art"), "result": os.path.join(tmp, "result.json")}
                 t0 = time.perf_counter()
                 try:
@@ -226,6 +251,8 @@ def main(argv=None) -> int:
                                           timeout=min(a.timeout_s, left()))
                     res = json.load(open(spec["result"])) if proc.returncode == 0 else \
                         {"ok": False, "error": f"child exited {proc.returncode}" + (
+                            f" (RssAnon above --max-anon-gib {a.max_anon_gib})" if proc.returncode == EXIT_MEMORY
+                            else "") + (
                             " (SIGKILL: the kernel's OOM killer?)" if proc.returncode == -9 else "")}
                 except subprocess.TimeoutExpired:
                     res = {"ok": False, "error": f"timed out after {min(a.timeout_s, left() + (time.perf_counter() - t0)):.0f} s"}

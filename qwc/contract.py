@@ -11,6 +11,9 @@ the offending value; it never stops at the first one. What it checks:
 - ``groups`` (with and without ``exchangeable_depth``) admissible, ``value_pathways`` declared for every member of a
   shared_value_pathway group;
 - ``blocks``: BlockDecls that hold every candidate Linear exactly once (qwc.arch.validate_blocks);
+- ``block_program``, where overridden: on each mode's example_inputs, its enter and steps give every candidate Linear
+  the method's inputs bit for bit, step k runs only its declared blocks' Linears, nothing writes into a carry
+  (qwc.contract_blocks);
 - ``policy``: every mode call runs inside the step context of its own mode and stream, and returns finite values;
 - ``trajectory_obs``, ``loss``, ``calibration_set``: what the contract says they return (loss terms keyed by the
   plugin's own stream names as declared in ``loss_weights``, plus "total" = their weighted sum);
@@ -29,6 +32,7 @@ from __future__ import annotations
 from torch import nn
 
 from .arch import BlockDecl, GroupDecl, LinearSpec, ModeSpec, group_violations, validate_blocks
+from .contract_blocks import check_block_programs
 from .contract_calls import (_check_loss, _check_mode_membership, _check_obs, _check_policy, _check_snapshot,
                              _check_step_calls, _Recorder, _run_modes, check_calibration_set)
 from .contract_report import ContractError, ContractReport, Violation, _Check, _close, _overrides
@@ -211,6 +215,7 @@ def check_contract(plugin, model: nn.Module, calibration: list[dict] | None = No
             report.not_checked.append("policy, step contexts and streams() against the sampler (needs "
                                       "trajectory_obs of a calibration trajectory)")
     _check_mode_membership(linears, rec, report, ran_policy)
+    check_block_programs(plugin, model, modes, linears, report)
     if thorough:        # qwc bench's calls, not the compile's: `qwc check` alone runs them
         _check_step_calls(plugin, model, modes, report)
     if calibration:

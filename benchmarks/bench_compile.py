@@ -108,7 +108,8 @@ def child(spec: dict) -> dict:
     plugin = C.registry().arch(spec["arch"])
     for name in ("load", "calibration_set", "build"):   # load builds on the meta device: "build" times random init
         setattr(plugin, name, timed(name, getattr(plugin, name)))
-    kwargs = dict(arch=spec["arch"], config=spec["config"], checkpoint=spec.get("checkpoint"), recipe=spec["recipe"],
+    kwargs = dict(arch=spec["arch"], config=spec["config"], checkpoint=spec.get("checkpoint"),
+                  **({"pipeline": spec["pipeline"]} if spec.get("pipeline") else {"recipe": spec["recipe"]}),
                   out=spec["out"], force=True, progress=False, calib_size=spec["calib_size"], seed=spec["seed"],
                   threads=spec["threads"])
     if spec.get("device") and "device" in inspect.signature(qwc.compile).parameters:
@@ -164,6 +165,19 @@ def synthetic_checkpoint(arch: str, config: str, ckpt_dir: str, seed: int, threa
     return path, time.perf_counter() - t0
 
 
+def _pipeline(recipe: str, gptq_precision: str | None) -> str | None:
+    """The recipe's pipeline with gptq{precision=...} where --gptq-precision is given (None: the recipe itself)."""
+    if gptq_precision is None:
+        return None
+    from qwc.plugins import registry
+    pipe = registry().recipe(recipe).pipeline
+    if "gptq" not in pipe:
+        return None
+    if "gptq{" in pipe:
+        return pipe.replace("gptq{", f"gptq{{precision={gptq_precision},")
+    return pipe.replace("gptq", f"gptq{{precision={gptq_precision}}}")
+
+
 def gib(n):
     return "-" if n is None else f"{n / 1024 ** 3:.2f}"
 
@@ -182,6 +196,8 @@ def main(argv=None) -> int:
     ap.add_argument("--deadline-s", type=float, default=None,
                     help="the whole benchmark: later runs get the time left, and none starts after it")
     ap.add_argument("--out", default="bench-compile")
+    ap.add_argument("--gptq-precision", default=None, choices=("auto", "float64", "float32"),
+                    help="run each recipe's pipeline with gptq{precision=...} (the manifest's recipe is then custom)")
     ap.add_argument("--max-anon-gib", type=float, default=None,
                     help="stop a compile whose anonymous RSS goes above this (exit %d): a shared machine" % 75)
     ap.add_argument("--threads-probe", action="store_true",
@@ -244,6 +260,7 @@ def main(argv=None) -> int:
                 spec = {"arch": a.arch, "config": config, "recipe": recipe, "checkpoint": ckpt,
                         "calib_size": a.calib_size, "seed": a.seed, "threads": a.threads, "device": a.device,
                         "max_anon_gib": a.max_anon_gib,
+                        "pipeline": _pipeline(recipe, a.gptq_precision),
                         "out": os.path.join(tmp, "art"), "result": os.path.join(tmp, "result.json")}
                 t0 = time.perf_counter()
                 try:
@@ -258,6 +275,7 @@ def main(argv=None) -> int:
                     res = {"ok": False, "error": f"timed out after {min(a.timeout_s, left() + (time.perf_counter() - t0)):.0f} s"}
                 res["wall_s"] = time.perf_counter() - t0
             res.update({"arch": a.arch, "config": config, "recipe": recipe, "checkpoint": ckpt,
+                        "pipeline": _pipeline(recipe, a.gptq_precision),
                         "checkpoint_write_s": write_s, "calib_size": a.calib_size})
             rows.append(res)
             print(json.dumps({k: res.get(k) for k in ("config", "recipe", "ok", "total_s", "peak_rss_bytes",

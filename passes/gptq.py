@@ -55,6 +55,8 @@ float64 on the CPU, which keeps every CPU result bit-identical to the per-column
 float32 on a GPU (full width: a 14336-wide Hessian is 0.8 GB in fp32, and fp64 is slow there). float32 on the same
 Hessian moves a fraction of the codes across rounding boundaries: tests/test_device_consistency.py bounds it (at
 least 95% of the packed bytes equal, the proxy loss within 1%); timings in docs/performance.md ("GPTQ").
+``precision=float32`` also accumulates the calibration Hessians in fp32 (``hessian_dtype``: half the bytes of the
+CPU's float64 ones); ``auto`` and ``float64`` keep the device's accumulation dtype.
 
 Device: the Hessian's (the calibration's, so a GPU compile runs GPTQ on the GPU); the lowered tensors are returned
 to the weights' device. Memory: the full Hessians of ``hessian_batch`` Linears are collected per calibration pass (0:
@@ -137,6 +139,13 @@ def work_dtype(precision: str, device) -> torch.dtype:
     if precision == "auto":
         return torch.float64 if torch.device(device).type == "cpu" else torch.float32
     return getattr(torch, precision)
+
+
+def hessian_dtype(precision: str, model) -> torch.dtype | None:
+    """The dtype the calibration accumulates GPTQ's Hessians in: fp32 for ``precision=float32`` (half the memory of
+    float64 on the CPU, where the work copy is fp32 anyway); None otherwise (the device's default: float64 on the
+    CPU, fp32 on a GPU, as before)."""
+    return torch.float32 if precision == "float32" else None
 
 
 def _symmetrize_(h: torch.Tensor, tile: int = 1024) -> None:
@@ -455,7 +464,7 @@ class GPTQ(Pass):
         chunk = self.hessian_batch or max(len(fqns), 1)
         for c0 in range(0, len(fqns), chunk):
             part = fqns[c0:c0 + chunk]
-            stats = state.calibrate(hessian_for=part)
+            stats = state.calibrate(hessian_for=part, hessian_dtype=hessian_dtype(self.precision, state.model))
             for fqn in state.bar(part, desc=f"gptq {c0 + len(part)}/{len(fqns)}"):
                 self._layer(state, fqn, stats, sal)
             for key in [k for k, v in state.cache.items() if v is stats]:   # the Hessians are not needed again

@@ -140,8 +140,9 @@ class Calibrator:
     def __init__(self, model: torch.nn.Module, fqns: list[str], transform: Callable[[str], Transform | None],
                  hessian_for: set[str] | None = None, progress: bool = True,
                  mode_hessian_for: set[str] | None = None, screen: Callable | None = None,
-                 tracker: HessianTracker | None = None):
+                 tracker: HessianTracker | None = None, hessian_dtype: torch.dtype | None = None):
         self.model, self.fqns, self.transform = model, fqns, transform
+        self.hessian_dtype = hessian_dtype    # None: the device's accumulation dtype (float64 on the CPU)
         self.screen = screen      # screen(fqn, raw [T, K], transformed [T, K], mode, where): qwc.extremes
         self.hessian_for = hessian_for or set()
         self.mode_hessian_for = mode_hessian_for or set()
@@ -218,6 +219,7 @@ class Calibrator:
         transforms = {f: self.transform(f) for f in self.fqns}
         dev = model_device(self.model)
         acc = accumulation_dtype(dev)     # float64 on the CPU (as always), fp32 on a GPU
+        hdt = self.hessian_dtype or acc
 
         def hook_for(fqn):
             def hook(mod, inputs):
@@ -260,7 +262,8 @@ class Calibrator:
                 stats.step_tokens[key][ctx.step] = stats.step_tokens[key].get(ctx.step, 0) + x.shape[0]
                 torch.maximum(stats.absmax[key], x.abs().amax(0), out=stats.absmax[key])
                 if fqn in self.hessian_for or fqn in self.mode_hessian_for:
-                    xtx = xa.T @ xa
+                    xh = xa if hdt == acc else x.to(hdt)
+                    xtx = xh.T @ xh
                     if fqn in self.hessian_for:
                         _accumulate(stats.hessian, stats.hessian_tokens, fqn, xtx, x.shape[0], self.tracker)
                     if fqn in self.mode_hessian_for:

@@ -16,10 +16,12 @@ Needed (``estimate_compile``; every term is bytes, listed in the error message a
                  resident at once (all of them, or the largest compile unit's when ``resident="block"``: the arch's
                  ``blocks()`` merged across the groups that span blocks, qwc.arch.compile_units, e.g. Fast-WAM's
                  video and action block i joined by their paired attn.o group)
-  hessians       for a pipeline with GPTQ: K x K float64 per candidate Linear whose Hessian is alive at once (every
-                 one for a whole-model compile; the largest compile unit's for a block-sequential one, which frees a
-                 unit's Hessians before the next), plus the calibration hook's two K x K float64 transients (x^T x
-                 and the running sum's update) of the widest input
+  hessians       for a pipeline with GPTQ: K x K per candidate Linear whose Hessian is alive at once (every one
+                 for a whole-model compile; the largest compile unit's for a block-sequential one, which frees a
+                 unit's Hessians before the next), in the accumulation dtype (float64 on the CPU, fp32 on a GPU or
+                 with gptq{precision=float32}), plus the larger of the calibration hook's two K x K transients (x^T x
+                 and the running sum's update) and GPTQ's three K x K work arrays (the work copy, its Cholesky
+                 factor, H^-1; in GPTQ's work dtype) of the widest input
   lowered        the artifact's packed tensors, held twice (the tensors and their serialised safetensors bytes):
                  2 x (candidate params x (4.5 bits + 4 bytes per bias row) + 2 bytes per bypass param)
   graphs         the emulated model that graphs/<mode>.txt is traced from (compiler.lowered_graphs): the model
@@ -238,7 +240,7 @@ def estimate_compile(arch, meta_model: torch.nn.Module, passes, calibration: lis
     bypass = sum(m.weight.numel() for n, m in meta_model.named_modules()
                  if isinstance(m, torch.nn.Linear) and n not in names)
     rows = sum(s.out_features for s in specs)
-    gptq = any(getattr(p, "name", "") == "gptq" for p in passes)
+    gptq = next((p for p in passes if getattr(p, "name", "") == "gptq"), None)
     widest = max(s.in_features for s in specs)
     k_of = {s.fqn: s.in_features for s in specs}
     alive = (sum(s.in_features ** 2 for s in work) if hessian_units is None
@@ -246,7 +248,7 @@ def estimate_compile(arch, meta_model: torch.nn.Module, passes, calibration: lis
     parts = {
         "model": model_bytes(meta_model, storage_dtype),
         "working": 4 * sum(s.in_features * s.out_features + s.out_features for s in work),
-        "hessians": 8 * (alive + 2 * widest ** 2) if gptq else 0,
+        "hessians": _hessian_bytes(gptq, alive, widest, device) if gptq else 0,
         "lowered": 2 * int(cand * 4.5 / 8 + 4 * rows + 2 * bypass),
         "graphs": model_bytes(meta_model, torch.float32),
         "activations": int(arch.activation_bytes(meta_model, calibration[0]) or 0),
@@ -257,10 +259,19 @@ def estimate_compile(arch, meta_model: torch.nn.Module, passes, calibration: lis
         return MemoryEstimate(str(dev), parts)
     # a GPU compile (qwc.device): the model, the fp32 Hessians and the activations on the device; the model as loaded,
     # the plan's working weights, the lowered tensors, the graphs' model and the calibration set on the host
-    parts["hessians"] //= 2
     host = {"model": parts["model"], "working": parts.pop("working"), "calibration": parts["calibration"],
             "lowered": parts.pop("lowered"), "graphs": parts.pop("graphs")}
     return MemoryEstimate(str(dev), parts, host)
+
+
+def _hessian_bytes(gptq, alive: int, widest: int, device) -> int:
+    """``alive`` K^2 elements of Hessians in their accumulation dtype, plus the larger of the calibration hook's
+    two transients and GPTQ's three work arrays of the ``widest`` input."""
+    cpu = torch.device(device).type == "cpu"
+    precision = getattr(gptq, "precision", "auto")
+    acc = 4 if precision == "float32" or not cpu else 8
+    work = 8 if precision == "float64" or (precision == "auto" and cpu) else 4
+    return acc * alive + max(2 * acc, 3 * work) * widest ** 2
 
 
 def check_fits(est: MemoryEstimate, what: str) -> None:

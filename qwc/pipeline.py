@@ -162,18 +162,21 @@ class CompileState:
             return x
         return f
 
-    def calibrate(self, hessian_for=None):
+    def calibrate(self, hessian_for=None, hessian_dtype=None):
         """Calibration statistics on the current transforms (cached until a pass changes the transforms or the
-        unit is done): of the active unit's Linears from the recorded calls, else of every Linear."""
+        unit is done): of the active unit's Linears from the recorded calls, else of every Linear. The Hessians of
+        ``hessian_for`` accumulate in ``hessian_dtype`` (None: float64 on the CPU, fp32 on a GPU)."""
         from .calib import Calibrator
         unit = None if self.active is None else self.units[self.active].name
-        key = ("calib", unit, self.cache.get("transform_version", 0), tuple(sorted(hessian_for or ())))
+        key = ("calib", unit, self.cache.get("transform_version", 0), tuple(sorted(hessian_for or ())),
+               hessian_dtype)
         if key not in self.cache:
             per_mode = {f for f in hessian_for or () if self.plan.layers[f].mode_copies}
             want = None if unit is None else set(self.units[self.active].fqns)
             fqns = [f for f in self.linears if want is None or f in want]
             cal = Calibrator(self.model, fqns, self.input_transform, set(hessian_for or ()), self.progress,
-                             mode_hessian_for=per_mode, screen=self.activation_screen(), tracker=self.hessians)
+                             mode_hessian_for=per_mode, screen=self.activation_screen(), tracker=self.hessians,
+                             hessian_dtype=hessian_dtype)
             stats = (cal.run(self.arch, self.calibration) if unit is None
                      else cal.run_recorded(self.recording(), self.active, self.block_cursor()))
             missing = [(f, m) for f in fqns for m in self.linears[f].modes if (f, m) not in stats.energy]

@@ -82,8 +82,13 @@ def test_estimate_terms():
                                   hessian_units=units)
     k = {s.fqn: s.in_features for s in specs}
     assert len(units) == 30 and sorted(f for u in units for f in u) == sorted(k)
-    assert seq.parts["hessians"] == 8 * (max(sum(k[f] ** 2 for f in u) for u in units) + 2 * max(k.values()) ** 2)
+    # + GPTQ's three float64 K x K work arrays of the widest input (more than the hook's two transients)
+    assert seq.parts["hessians"] == 8 * (max(sum(k[f] ** 2 for f in u) for u in units) + 3 * max(k.values()) ** 2)
     assert seq.parts["hessians"] < gptq.parts["hessians"] / 10
+    # gptq{precision=float32}: fp32 Hessians and work arrays, half the bytes
+    f32 = memory.estimate_compile(p, m, build_passes(reg, reg.recipe("quantwams-synthetic").pipeline.replace(
+        "gptq", "gptq{precision=float32}")), cal, hessian_units=units)
+    assert 2 * f32.parts["hessians"] == seq.parts["hessians"]
 
 
 def test_compile_estimate_counts_one_unit_of_hessians(tmp_path):
@@ -101,7 +106,7 @@ def test_compile_estimate_counts_one_unit_of_hessians(tmp_path):
     from qwc.memory import unit_fqns
     units = unit_fqns(p, p.build("tiny", device="meta"))
     assert len(units) == 2
-    widest = 2 * max(k.values()) ** 2
+    widest = 3 * max(k.values()) ** 2       # GPTQ's three float64 work arrays of the widest input
     assert hess["seq"] == 8 * (max(sum(k[f] ** 2 for f in u) for u in units) + widest)
     assert hess["whole"] == 8 * (sum(v ** 2 for v in k.values()) + widest) > hess["seq"]
 

@@ -64,7 +64,8 @@ class BlockInputStore:
     """Carries by key, in memory while they fit ``budget`` bytes (their own tensors' storages, each counted once;
     tensors of ``external`` storages are kept by reference and not counted), else their own tensors written to a
     file under a temporary directory (created on the first spill, in ``spill_dir`` or the system's temp dir) and
-    read back memory-mapped. ``close()`` removes the directory; the store is a context manager."""
+    read back memory-mapped. ``close()`` removes the directory; the store is a context manager. ``bytes``: the
+    distinct storages of the entries in memory now."""
 
     def __init__(self, budget: int = DEFAULT_BUDGET, spill_dir: str | Path | None = None,
                  external: set[tuple] | None = None):
@@ -72,7 +73,8 @@ class BlockInputStore:
             raise ValueError(f"block input store budget must be a non-negative number of bytes, got {budget!r}")
         self.budget, self.spill_dir, self.external = budget, spill_dir, external or set()
         self.dir: Path | None = None
-        self._mem: dict = {}          # key -> (spec, leaves, bytes)
+        self._mem: dict = {}          # key -> (spec, leaves, own storage keys)
+        self._refs: dict = {}         # storage key -> [entries in memory holding it, its bytes]
         self._disk: dict = {}         # key -> (spec, leaves with None for the spilled tensors, path)
         self.bytes = 0                # in memory now
         self.peak_bytes = 0
@@ -92,27 +94,30 @@ class BlockInputStore:
     def __len__(self) -> int:
         return len(self._mem) + len(self._disk)
 
-    def _own(self, leaves) -> tuple[list[int], int]:
-        """Indices of the leaves that are this store's own tensors, and the bytes of their distinct storages."""
-        idx, seen, n = [], set(), 0
+    def _own(self, leaves) -> tuple[list[int], dict]:
+        """Indices of the leaves that are this store's own tensors, and their distinct storages -> bytes."""
+        idx, storages = [], {}
         for i, x in enumerate(leaves):
             if isinstance(x, torch.Tensor):
                 k = _storage_key(x)
                 if k in self.external:
                     continue
                 idx.append(i)
-                if k not in seen:
-                    seen.add(k)
-                    n += x.untyped_storage().nbytes()
-        return idx, n
+                storages.setdefault(k, x.untyped_storage().nbytes())
+        return idx, storages
 
     def put(self, key, carry) -> None:
+        """Keep ``carry`` under ``key`` (replacing what was there). A storage that entries in memory share (e.g.
+        one embedded text context of every call of a rollout) is counted once."""
         self.pop(key)
         leaves, spec = tree_flatten(carry)
-        own, n = self._own(leaves)
-        if self.bytes + n <= self.budget:
-            self._mem[key] = (spec, leaves, n)
-            self.bytes += n
+        own, storages = self._own(leaves)
+        new = sum(n for k, n in storages.items() if k not in self._refs)
+        if self.bytes + new <= self.budget:
+            for k, n in storages.items():
+                self._refs.setdefault(k, [0, n])[0] += 1
+            self._mem[key] = (spec, leaves, tuple(storages))
+            self.bytes += new
             self.peak_bytes = max(self.peak_bytes, self.bytes)
             return
         if self.dir is None:
@@ -144,12 +149,18 @@ class BlockInputStore:
 
     def pop(self, key) -> None:
         if key in self._mem:
-            self.bytes -= self._mem.pop(key)[2]
+            for k in self._mem.pop(key)[2]:
+                ref = self._refs[k]
+                ref[0] -= 1
+                if ref[0] == 0:
+                    self.bytes -= ref[1]
+                    del self._refs[k]
         elif key in self._disk:
             self._disk.pop(key)[3].unlink(missing_ok=True)
 
     def close(self) -> None:
         self._mem.clear()
+        self._refs.clear()
         self._disk.clear()
         self.bytes = 0
         if self.dir is not None:

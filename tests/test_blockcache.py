@@ -110,9 +110,13 @@ def test_store_spills_over_its_budget_and_cleans_up(tmp_path):
         a = s.get("a")
         assert a[0] is small and a[1] is ext and a[2] == 3
         s.put("b", (small,))                        # replaced: the file goes, the entry fits in memory now
-        assert list(d.iterdir()) == [] and s.bytes == 32 and len(s) == 2   # counted per entry: an upper bound
+        assert list(d.iterdir()) == [] and s.bytes == 16 and len(s) == 2   # one storage of two entries: once
         s.put("c", (big,))
         assert len(list(d.iterdir())) == 1
+        s.pop("a")
+        assert s.bytes == 16                        # still held by "b"
+        s.pop("b")
+        assert s.bytes == 0
     assert not d.exists()
     with pytest.raises(ValueError, match="budget"):
         BlockInputStore(budget=-1)

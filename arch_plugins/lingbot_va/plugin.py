@@ -16,6 +16,7 @@ holds both halves, as in the released server.
 from __future__ import annotations
 
 import copy
+import weakref
 from dataclasses import dataclass, replace
 from typing import Optional
 
@@ -123,7 +124,15 @@ class Rollout:
         return copy.deepcopy(snap)
 
     def _ctx(self) -> torch.Tensor:
-        return torch.cat([self.context, self.neg_context], dim=0) if self.cfg.use_cfg else self.context
+        """The calls' text context (with the negative one under CFG): one tensor for the whole rollout, so the
+        recorded calls share one copy of it (qwc.replay.SnapshotStore)."""
+        if not self.cfg.use_cfg:
+            return self.context
+        c = self.__dict__.get("_ctx_both")
+        if c is None or c[0] is not self.context or c[1] is not self.neg_context:
+            c = self.__dict__["_ctx_both"] = (self.context, self.neg_context,
+                                              torch.cat([self.context, self.neg_context], dim=0))
+        return c[2]
 
     def _call(self, fn, mode: str, stream: str, step: int, update_cache: int, n_new: int, *args):
         """One network call inside its step context; keeps the returned K/V according to update_cache."""
@@ -279,11 +288,18 @@ class LingBotVAPlugin(ArchPlugin):
         (expanded to the tokens in each step) and the call's K/V pool arguments as recorded (packed: one layer is
         unpacked per step)."""
         cfg, blocks = model.cfg, tuple((f"blocks.{i}",) for i in range(model.cfg.num_layers))
+        texts: dict[int, tuple] = {}        # the recorded calls of a rollout share one context: embedded once
+
+        def embed_text(context):
+            hit = texts.get(id(context))
+            if hit is None or hit[0]() is not context or hit[1] != context._version:
+                hit = texts[id(context)] = (weakref.ref(context), context._version, model.embed_text(context))
+            return hit[2]
         if mode in ("video_denoise", "action_denoise"):
             video = mode == "video_denoise"
 
             def enter(x_in, t, context, frame_offset, cache_k, cache_v, cache_mask):
-                ctx = model.embed_text(context)
+                ctx = embed_text(context)
                 if video:
                     x, emb = model.patchify_embed(x_in), model.condition_embedder
                     grid, per, n = model.video_grid, cfg.tokens_per_frame, cfg.video_tokens
@@ -301,7 +317,7 @@ class LingBotVAPlugin(ArchPlugin):
             return BlockProgram(enter, step, blocks)
         if mode == "commit":
             def enter(latents, actions, context, frame_offset, cache_k, cache_v, cache_mask):
-                ctx = model.embed_text(context)
+                ctx = embed_text(context)
                 t0 = latents.new_zeros(latents.shape[0], cfg.frame_chunk)
                 xv, ev = model.patchify_embed(latents), model.condition_embedder.time(t0)[1]
                 xa, ea = model.action_embedder(actions), model.condition_embedder_action.time(t0)[1]

@@ -282,3 +282,20 @@ def test_proxy_losses_gathered_columns_and_precisions(fmt):
     assert torch.equal(a.dequant, b.dequant)
     with pytest.raises(PipelineError, match="precision='fp16'"):
         gptq_quantize(w, h, fmt, precision="fp16")
+
+
+def test_float32_precision_accumulates_fp32_hessians():
+    """gptq{precision=float32} asks the calibration for fp32 Hessians (half the bytes of the CPU's float64 ones);
+    auto and float64 keep the device's accumulation dtype."""
+    from qwc.passes.gptq import hessian_dtype
+    p = registry().arch("fastwam")
+    model = p.build("tiny", seed=0)
+    model.requires_grad_(False)
+    st = init_state(p, model, "t", [], p.calibration_set(model, 1, 0), 0, False)
+    build_passes(registry(), "assign_formats{w=nvfp4,a=nvfp4}")[0].run(st)
+    f = "mot.mixtures.video.blocks.0.ffn.2"
+    assert hessian_dtype("auto", model) is None and hessian_dtype("float64", model) is None
+    h64 = st.calibrate(hessian_for=[f], hessian_dtype=hessian_dtype("auto", model)).hessian[f]
+    h32 = st.calibrate(hessian_for=[f], hessian_dtype=hessian_dtype("float32", model)).hessian[f]
+    assert h64.dtype == torch.float64 and h32.dtype == torch.float32
+    assert float((h32.double() - h64).norm() / h64.norm()) < 1e-5

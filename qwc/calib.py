@@ -12,10 +12,11 @@ activation is a CalibrationError naming the context and the trajectory.
 
 Block-sequential compilation (qwc.pipeline) collects the statistics of one compile unit at a time: every network
 call of the D_cal sampler is recorded once (``record_calibration``: inputs, step context, trajectory, and how many
-times each unit's Linears run in it), and ``Calibrator.run_recorded`` replays the recorded calls with hooks on the
-unit's Linears only, stopping each call right after the unit's last Linear ran. The replayed Linear inputs are the
-ones the sampler produced, bit for bit, and they are accumulated in the same order, so a unit's statistics equal
-the whole-model collection's.
+times each unit's Linears run in it), and ``Calibrator.run_recorded`` runs the recorded calls with hooks on the
+unit's Linears only: a call of a mode with an arch block program only through the unit's block steps, from the
+call's cached block boundary (qwc.blockcache), any other call replayed from its start and stopped right after the
+unit's last Linear ran. Either way the Linear inputs are the ones the sampler produced, bit for bit, and they are
+accumulated in the same order, so a unit's statistics equal the whole-model collection's.
 """
 from __future__ import annotations
 

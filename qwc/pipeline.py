@@ -15,7 +15,9 @@ per-layer scalars or the finished plan. ``state.block_inputs`` says what the nex
 FP model's activations; the default, and the same statistics as a whole-model calibration) or "quantized" (the
 units done so far run quantized, as the emulator would run them with the plan so far: the error of the earlier
 blocks is part of a later block's calibration inputs). ``state.sequential = False`` runs a sweep as one unit
-holding every Linear (a whole-model calibration: today's memory, the same results as "fp").
+holding every Linear (a whole-model calibration: today's memory, the same results as "fp"). Within a sweep each
+recorded calibration call's input to the next unit not done is cached (``state.block_cursor()``, qwc.blockcache), so
+a unit's calibration runs only its own blocks; ``state.cache_blocks = False`` replays every call from its start.
 """
 from __future__ import annotations
 

@@ -95,8 +95,9 @@ def main(argv=None) -> int:
     print("| --- | --- | --- | --- | --- | --- | --- | --- |")
     for r in rows:
         print(f"| {r['arch']} ({r['config']}) | {r['units']} | {r['calls']} | {r['block_inputs']} | "
-              f"{r['replay_wall_s']:.1f} / {r['replay_cpu_s']:.1f} | {r['cached_wall_s']:.1f} / {r['cached_cpu_s']:.1f}"
-              f" | {r['block_steps_cached']} | {'yes' if r['statistics_identical'] else 'NO'} |")
+              f"{r['replay_wall_s']:.1f} / {r['replay_cpu_s']:.1f} | "
+              f"{r['cached_wall_s']:.1f} / {r['cached_cpu_s']:.1f} | {r['block_steps_cached']} | "
+              f"{'yes' if r['statistics_identical'] else 'NO'} |")
     if a.json:
         with open(a.json, "w") as f:
             json.dump(rows, f, indent=1)

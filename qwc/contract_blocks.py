@@ -68,9 +68,10 @@ def _check_one(plugin, model, m: ModeSpec, prog: BlockProgram, args, declared, l
                 seen.append((fqn, x.clone()))
                 return
             k = where[0]
-            if k == "enter" or fqn not in set().union(*(declared[b] for b in prog.blocks[k])):
-                problems.append(f"{fqn} ran in {'enter' if k == 'enter' else f'step {k}'}, which "
-                                f"{'runs no candidate Linear' if k == 'enter' else f'declares blocks {list(prog.blocks[k])}'}")
+            if k == "enter":
+                problems.append(f"{fqn} ran in enter, which runs no candidate Linear")
+            elif fqn not in set().union(*(declared[b] for b in prog.blocks[k])):
+                problems.append(f"{fqn} ran in step {k}, which declares blocks {list(prog.blocks[k])}")
             n = pos.get(fqn, 0)
             pos[fqn] = n + 1
             ref = by_fqn.get(fqn, [])

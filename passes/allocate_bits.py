@@ -166,6 +166,25 @@ def jaccard(a: torch.Tensor, b: torch.Tensor) -> float:
     return 1.0 if union == 0 else int((a & b).sum()) / union
 
 
+class _Deltas:
+    """fqn -> eps_lo^2 - eps_hi^2 of its main part (benefit_delta), computed on each access: the float64 [N, Km]
+    deltas of every Linear at once would be 8 bytes per candidate weight (5.9 GiB on Fast-WAM mid)."""
+
+    def __init__(self, state: CompileState, lo: str, hi: str):
+        self.state, self.lo, self.hi = state, lo, hi
+
+    def __getitem__(self, fqn: str) -> torch.Tensor:
+        return benefit_delta(self.state, fqn, self.lo, self.hi)[2]
+
+    def shape(self, fqn: str) -> tuple[int, int]:
+        lp = self.state.plan.layers[fqn]
+        return (lp.out_features, lp.in_features - lp.outlier_channels)
+
+    def numel(self, fqn: str) -> int:
+        n, k = self.shape(fqn)
+        return n * k
+
+
 def bootstrap_stability(sal, fqns: list[str], deltas: dict[str, torch.Tensor], budget: float,
                         costs: list[int] | None, capacity: int, resamples: int, seed: int,
                         max_elements: int = 1 << 22) -> dict:
@@ -178,7 +197,7 @@ def bootstrap_stability(sal, fqns: list[str], deltas: dict[str, torch.Tensor], b
     vectors (G_t rows, the Delta-contracted columns and S_t)."""
     n = sal.n_trajectories
     gen = torch.Generator().manual_seed(seed * 7919 + 17)
-    n_elem = sum(d.numel() for d in deltas.values())
+    n_elem = sum(deltas.numel(f) if isinstance(deltas, _Deltas) else deltas[f].numel() for f in fqns)
     frac = min(1.0, max_elements / max(n_elem, 1))
     lay_m, lay_t, col_p, col_s, col_layer, g_rows, e_rows, e_cols, e_delta = [], [], [], [], [], [], [], [], []
     row_off = col_off = 0
@@ -307,12 +326,12 @@ class AllocateBits(Pass):
         if capacity < (1 if costs is None else min(costs)):
             raise PipelineError(f"allocate_bits: budget={self.budget} of {total} {self.cost} units upgrades no Linear "
                                 f"(capacity {capacity})")
-        deltas, factors, d_lo, d_hi, ben = {}, {}, [], [], []
+        # a layer's delta is recomputed where needed (deterministic), never all layers' [N, K] float64 at once
+        deltas, factors, d_lo, d_hi, ben = _Deltas(state, self.lo, self.hi), {}, [], [], []
         for f in state.bar(fqns, desc="benefits"):
             g, s = sal.factors(f)
             factors[f] = (g, s)
             e_lo, e_hi, delta = benefit_delta(state, f, self.lo, self.hi)
-            deltas[f] = delta
             d_lo.append(float(layer_benefit(g, s, e_lo)))
             d_hi.append(float(layer_benefit(g, s, e_hi)))
             ben.append(float(layer_benefit(g, s, delta)))
@@ -369,10 +388,10 @@ class AllocateBits(Pass):
         off, layers_touched, weights_hi, weights_all = 0, 0, 0, 0
         for f, sc in zip(fqns, scores):
             lp, lw = state.plan.layers[f], state.weights[f]
-            m = chosen[off:off + sc.numel()].reshape(deltas[f].shape if self.granularity == "element" else (-1,))
+            m = chosen[off:off + sc.numel()].reshape(deltas.shape(f) if self.granularity == "element" else (-1,))
             off += sc.numel()
             count = int(m.sum()) * (1 if self.granularity == "element" else lp.out_features)
-            total = deltas[f].numel()
+            total = deltas.numel(f)
             weights_hi, weights_all = weights_hi + count, weights_all + total
             lp.evidence["allocation"].update(hi_units=int(m.sum()), hi_weights=count, hi_share=count / total)
             if count == total:           # every weight of the Linear: a plain hi-format weight, activations kept

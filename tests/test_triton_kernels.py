@@ -30,6 +30,7 @@ import torch.nn.functional as F
 
 from qwc.backends.triton import kernels as K
 from qwc.backends.triton.kernels import GemmConfig, QWeight, Rotation, act_quant, qgemm
+from qwc.backends.triton.kernels.act_quant import permuted_smooth
 from qwc.formats import activation, bf16, e2m1, fp8, nvfp4
 from qwc import hadamard
 from qwc.lowering import padded, quantize_weight
@@ -113,7 +114,9 @@ def test_act_quant_bit_identical(T, Kd, k, rot, sm, pm):
     xt = ref_transform(x, smooth, perm, rot)
     main = F.pad(xt[:, :km], (0, padded(km) - km))
     pow2 = (Kd & (Kd - 1)) == 0
-    q = run_act(x, "nvfp4", km, smooth, perm, rot, write_grid=True)
+    # the smoothing vector pre-permuted as TritonLinear passes it (with a rotation the rotation kernel smooths)
+    sp = permuted_smooth(smooth, perm) if (sm and pm) else None
+    q = run_act(x, "nvfp4", km, smooth, perm, rot, write_grid=True, smooth_perm=sp)
     if rot and not pow2:
         torch.testing.assert_close(q.debug.cpu(), main, rtol=1e-6, atol=1e-6)
         main = q.debug.cpu()          # the quantizer must still be exact on the kernel's own rotated input
@@ -131,6 +134,23 @@ def test_act_quant_bit_identical(T, Kd, k, rot, sm, pm):
     # BF16
     qb = run_act(x, "bf16", km, smooth, perm, rot)
     assert torch.equal(qb.data.cpu().view(torch.int16), src.to(torch.bfloat16).view(torch.int16))
+
+
+def test_act_quant_row_and_chunked_kernels_agree():
+    """The one-pass row kernel (the default) and the 2-D chunked kernel (an explicit chunk; rows wider than
+    act_quant.MAX_ROW) write the same bytes: codes, block scales, grid values, per-token scales, outliers, FP8, BF16."""
+    T, Kd, k = 6, 200, 8
+    x = rnd(T, Kd)
+    smooth = (torch.rand(Kd, generator=_gen) + 0.5).to(DEV)
+    perm = torch.randperm(Kd, generator=_gen).to(torch.int32).to(DEV)
+    for fmt in ("nvfp4", "fp8_e4m3", "bf16"):
+        a = act_quant(x, fmt, km=Kd - k, smooth=smooth, perm=perm, write_grid=fmt == "nvfp4")
+        b = act_quant(x, fmt, km=Kd - k, smooth=smooth, perm=perm, write_grid=fmt == "nvfp4", chunk=64)
+        for f in ("data", "scales", "rowscale", "grid", "outliers"):
+            ta, tb = getattr(a, f), getattr(b, f)
+            assert (ta is None) == (tb is None), f
+            if ta is not None:
+                assert torch.equal(ta.cpu().view(torch.uint8), tb.cpu().view(torch.uint8)), (fmt, f)
 
 
 def test_act_quant_edge_rows():
@@ -438,6 +458,11 @@ for fmt in (0, 1, 2):
                 DEBUG=False, AMAX_BLOCK=2048, N_AMAX=2, CHUNK=1024, ROWS=1)
     ptx = _compile_sm90(_act_quant_kernel, act_t, base, 4)
     assert fmt == 2 or "div.rn.f32" in ptx
+from qwc.backends.triton.kernels.act_quant import _act_row_kernel
+row_t = {{k: v for k, v in act_t.items() if k != "mm_ptr"}}
+ptx = _compile_sm90(_act_row_kernel, row_t, dict(FMT=0, HAS_SMOOTH=True, HAS_PERM=True, HAS_OUT=True,
+                    WRITE_PACKED=True, WRITE_GRID=True, DEBUG=False, KB=1024, ROWS=1), 4)
+assert "div.rn.f32" in ptx
 rot_t = dict(x_ptr="*bf16", out_ptr="*fp32", hbt_ptr="*fp32", smooth_ptr="*fp32", inv_sqrt_n="fp32")
 ptx = _compile_sm90(_rotate_rows_kernel, rot_t, dict(HM=12, M_PAD=16, P=256, LOGP=8, HAS_SMOOTH=True), 8)
 assert "div.rn.f32" in ptx

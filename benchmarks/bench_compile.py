@@ -44,14 +44,21 @@ def _status(key: str) -> int:
 
 
 class Sampler(threading.Thread):
-    def __init__(self, period=0.05):
+    def __init__(self, period=0.05, limit=None):
         super().__init__(daemon=True)
-        self.period, self.peak_anon, self.stop = period, 0, threading.Event()
+        self.period, self.peak_anon, self.stop, self.limit = period, 0, threading.Event(), limit
 
     def run(self):
         while not self.stop.is_set():
             self.peak_anon = max(self.peak_anon, _status("RssAnon"))
+            if self.limit is not None and self.peak_anon > self.limit:     # a shared machine: stop before the OOM
+                print(f"[bench] RssAnon {self.peak_anon / 2 ** 30:.2f} GiB is above --max-anon-gib: stopped",
+                      file=sys.stderr, flush=True)
+                os._exit(EXIT_MEMORY)
             self.stop.wait(self.period)
+
+
+EXIT_MEMORY = 75
 
 
 def child(spec: dict) -> dict:
@@ -60,7 +67,7 @@ def child(spec: dict) -> dict:
     import qwc
     import qwc.compiler as C
 
-    sampler = Sampler()
+    sampler = Sampler(limit=None if spec.get("max_anon_gib") is None else spec["max_anon_gib"] * 2 ** 30)
     sampler.start()
     phases: dict[str, float] = {}
     captured = {}
@@ -77,8 +84,22 @@ def child(spec: dict) -> dict:
     def grab_state(*a, **k):
         st = orig_init(*a, **k)
         captured["pass_seconds"] = st.pass_seconds    # not the state: the compile frees it after lowering
+        captured["block_stats"] = st.block_stats      # per block sweep: block steps run, carries spilled, ...
         captured["state"] = weakref.ref(st)           # where the passes are now, for the progress file
         return st
+
+    import qwc.pipeline as P
+    orig_verify = P.PassManager._verify
+    t_last = [time.perf_counter()]
+
+    def verify(state, p):       # each pass as it ends (a run killed later still says how far it got)
+        orig_verify(state, p)
+        now = time.perf_counter()
+        print(f"[bench] pass {p.name} done at +{now - t0:.1f} s (pass {state.pass_seconds[-1][1]:.1f} s), RssAnon "
+              f"{_status('RssAnon') / 2 ** 30:.2f} GiB, sampled peak anon {sampler.peak_anon / 2 ** 30:.2f} GiB",
+              file=sys.stderr, flush=True)
+        t_last[0] = now
+    P.PassManager._verify = staticmethod(verify)
 
     def progress():     # every 2 s: how far the compile got, so a run the deadline kills still reports it
         import torch as _t
@@ -103,7 +124,8 @@ def child(spec: dict) -> dict:
     plugin = C.registry().arch(spec["arch"])
     for name in ("load", "calibration_set", "build"):   # load builds on the meta device: "build" times random init
         setattr(plugin, name, timed(name, getattr(plugin, name)))
-    kwargs = dict(arch=spec["arch"], config=spec["config"], checkpoint=spec.get("checkpoint"), recipe=spec["recipe"],
+    kwargs = dict(arch=spec["arch"], config=spec["config"], checkpoint=spec.get("checkpoint"),
+                  **({"pipeline": spec["pipeline"]} if spec.get("pipeline") else {"recipe": spec["recipe"]}),
                   out=spec["out"], force=True, progress=False, calib_size=spec["calib_size"], seed=spec["seed"],
                   threads=spec["threads"])
     if spec.get("device") and "device" in inspect.signature(qwc.compile).parameters:
@@ -129,6 +151,7 @@ def child(spec: dict) -> dict:
     sampler.stop.set()
     sampler.join()
     result.update({"phases_s": phases, "passes_s": list(captured.get("pass_seconds", [])),
+                   "block_stats": list(captured.get("block_stats", [])),
                    "peak_rss_bytes": _status("VmHWM"), "peak_anon_bytes": max(sampler.peak_anon, _status("RssAnon")),
                    "peak_gpu_bytes": torch.cuda.max_memory_allocated() if cuda else None,
                    "torch": torch.__version__, "torch_threads": torch.get_num_threads()})
@@ -164,6 +187,19 @@ def synthetic_checkpoint(arch: str, config: str, ckpt_dir: str, seed: int, threa
     return path, time.perf_counter() - t0
 
 
+def _pipeline(recipe: str, gptq_precision: str | None) -> str | None:
+    """The recipe's pipeline with gptq{precision=...} where --gptq-precision is given (None: the recipe itself)."""
+    if gptq_precision is None:
+        return None
+    from qwc.plugins import registry
+    pipe = registry().recipe(recipe).pipeline
+    if "gptq" not in pipe:
+        return None
+    if "gptq{" in pipe:
+        return pipe.replace("gptq{", f"gptq{{precision={gptq_precision},")
+    return pipe.replace("gptq", f"gptq{{precision={gptq_precision}}}")
+
+
 def gib(n):
     return "-" if n is None else f"{n / 1024 ** 3:.2f}"
 
@@ -183,6 +219,10 @@ def main(argv=None) -> int:
     ap.add_argument("--deadline-s", type=float, default=None,
                     help="the whole benchmark: later runs get the time left, and none starts after it")
     ap.add_argument("--out", default="bench-compile")
+    ap.add_argument("--gptq-precision", default=None, choices=("auto", "float64", "float32"),
+                    help="run each recipe's pipeline with gptq{precision=...} (the manifest's recipe is then custom)")
+    ap.add_argument("--max-anon-gib", type=float, default=None,
+                    help="stop a compile whose anonymous RSS goes above this (exit %d): a shared machine" % 75)
     ap.add_argument("--threads-probe", action="store_true",
                     help="only time GPTQ of one 1024 x 3072 Linear at 1 thread and at torch's default, and exit")
     ap.add_argument("--child", default=None, help=argparse.SUPPRESS)
@@ -242,6 +282,8 @@ def main(argv=None) -> int:
             with tempfile.TemporaryDirectory(dir=a.out) as tmp:
                 spec = {"arch": a.arch, "config": config, "recipe": recipe, "checkpoint": ckpt,
                         "calib_size": a.calib_size, "seed": a.seed, "threads": a.threads, "device": a.device,
+                        "max_anon_gib": a.max_anon_gib,
+                        "pipeline": _pipeline(recipe, a.gptq_precision),
                         "offload": a.offload, "progress": os.path.join(tmp, "progress.json"),
                         "out": os.path.join(tmp, "art"), "result": os.path.join(tmp, "result.json")}
                 t0 = time.perf_counter()
@@ -250,6 +292,8 @@ def main(argv=None) -> int:
                                           timeout=min(a.timeout_s, left()))
                     res = json.load(open(spec["result"])) if proc.returncode == 0 else \
                         {"ok": False, "error": f"child exited {proc.returncode}" + (
+                            f" (RssAnon above --max-anon-gib {a.max_anon_gib})" if proc.returncode == EXIT_MEMORY
+                            else "") + (
                             " (SIGKILL: the kernel's OOM killer?)" if proc.returncode == -9 else "")}
                 except subprocess.TimeoutExpired:
                     res = {"ok": False, "error": f"timed out after {min(a.timeout_s, left() + (time.perf_counter() - t0)):.0f} s"}
@@ -260,6 +304,7 @@ def main(argv=None) -> int:
                     res.setdefault("peak_rss_bytes", res["partial"]["peak_rss_bytes"])
                 res["wall_s"] = time.perf_counter() - t0
             res.update({"arch": a.arch, "config": config, "recipe": recipe, "checkpoint": ckpt,
+                        "pipeline": _pipeline(recipe, a.gptq_precision),
                         "checkpoint_write_s": write_s, "calib_size": a.calib_size})
             rows.append(res)
             print(json.dumps({k: res.get(k) for k in ("config", "recipe", "ok", "total_s", "peak_rss_bytes",

@@ -17,6 +17,7 @@ import qwc
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "tests"))
 from test_outliers import PLANTED_MAGNITUDE, _planted_outlier_model  # noqa: E402  (the model the test asserts on)
+from qwc.benchmark import calibration_for
 
 PIPELINES = {
     "rtn-w4a4": "assign_formats{w=nvfp4,a=nvfp4}",
@@ -37,7 +38,7 @@ def main(argv=None):
     tmp = Path(tempfile.mkdtemp())
     p, ckpt = _planted_outlier_model(tmp, a.magnitude)
     fp = p.load(str(ckpt), "tiny")
-    held_out = [p.trajectory_obs(p.calibration_set(fp, 1, 1000 + s)[0]) for s in range(a.held_out)]
+    held_out = [p.trajectory_obs(calibration_for(p, fp, 1, 1000 + s)[0]) for s in range(a.held_out)]
     print(f"planted magnitude {a.magnitude:g}x, {a.held_out} held-out trajectories")
     refs = [p.policy(fp, o) for o in held_out]
     print("| pipeline | held-out rel. action-chunk error |\n| --- | --- |")

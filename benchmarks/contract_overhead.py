@@ -19,6 +19,7 @@ import torch
 import qwc
 import qwc.plugins
 from qwc.contract import require_contract
+from qwc.benchmark import calibration_for
 
 EXAMPLE = Path(__file__).resolve().parent.parent / "examples" / "qwc-toywam"
 
@@ -40,7 +41,7 @@ def main() -> None:
         bundled = getattr(plugin, "bundled_checkpoint", lambda c: None)("tiny")
         model = plugin.load(bundled, "tiny") if bundled else plugin.build("tiny", seed=42)
         model.requires_grad_(False)
-        cal = plugin.calibration_set(model, 2, 42)
+        cal = calibration_for(plugin, model, 2, 42)
         times = []
         for _ in range(args.repeats):
             t = time.perf_counter()

@@ -35,9 +35,9 @@ VIDEO_STREAMS = ("imagined", "true", "other episode")
 
 def probe(plugin, model, task: str, protocol_seed: int, trajectories: int, noise_seed: int = 42,
           video_stream: str = "imagined") -> dict:
-    from qwc.bench import lingbot_adapter as L
-    from qwc.bench import wam_adapter as W
-    from qwc.bench.push2d import data_roles
+    from qwc.benchmark_plugins.push2d import lingbot_adapter as L
+    from qwc.benchmark_plugins.push2d import fastwam_adapter as W
+    from qwc.benchmark_plugins.push2d import data_roles
     geo = L.geometry(model)
     data = L.collect_sequences(task, data_roles(protocol_seed, n_val=trajectories).val, 0.0, geo)
     lengths = np.asarray(data["length"])
@@ -72,8 +72,8 @@ def probe(plugin, model, task: str, protocol_seed: int, trajectories: int, noise
 def closed_loop_agreement(plugin, model, protocol_seed: int, episodes: int) -> list:
     """Per chunk call of a push_short closed loop: (t, mean cosine(model's first action, expert action), mean
     agent-puck distance)."""
-    from qwc.bench import lingbot_adapter as L
-    from qwc.bench import push2d as P2
+    from qwc.benchmark_plugins.push2d import lingbot_adapter as L
+    from qwc.benchmark_plugins import push2d as P2
     policy = L.ClosedLoopPolicy(plugin, model)
     rows = []
 

@@ -23,7 +23,7 @@ import torch
 
 import qwc
 from qwc.backends.emulator.linear import EmulatedLinear
-from qwc.bench.wam_adapter import make_policy_fn
+from qwc.benchmark_plugins.push2d.fastwam_adapter import make_policy_fn
 from qwc.evaluate import _held_out_obs, evaluate
 from qwc.plugins import registry
 

@@ -29,8 +29,8 @@ def main(argv=None) -> int:
     ap.add_argument("--threads", type=int, default=1)
     a = ap.parse_args(argv)
     torch.set_num_threads(a.threads)
-    from qwc.bench.push2d import data_roles, get_task, rollout
-    from qwc.bench.wam_adapter import make_policy_fn
+    from qwc.benchmark_plugins.push2d import data_roles, get_task, rollout
+    from qwc.benchmark_plugins.push2d.fastwam_adapter import make_policy_fn
     from qwc.evaluate import load_model
     from qwc.plugins import registry
     path = a.model or registry().arch("fastwam").bundled_checkpoint("tiny")

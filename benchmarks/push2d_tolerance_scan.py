@@ -19,8 +19,8 @@ sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."
 
 import numpy as np  # noqa: E402
 
-import qwc.bench.push2d as P  # noqa: E402
-from qwc.bench.push2d import tasks as T  # noqa: E402
+import qwc.benchmark_plugins.push2d as P  # noqa: E402
+from qwc.benchmark_plugins.push2d import tasks as T  # noqa: E402
 
 
 def run_expert(task, seeds, noise_std=0.0, quant_levels=None, seed=0):

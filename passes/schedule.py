@@ -39,7 +39,7 @@ class Schedule(Pass):
     k: int = 0                # protected steps; 0 = the arch's default for that stream
     protected: str = "fp8_e4m3"
     method: str = "replay"
-    task: str = ""            # closed-loop task for rollouts and the audit ("" = the arch's default)
+    task: str = ""            # closed-loop task for rollouts and the audit ("" = the benchmark's default)
     protocol_seed: int = 42
     rollouts: int = 32        # |D_prof|
     val_episodes: int = 64    # |D_val| used by the audit
@@ -59,12 +59,17 @@ class Schedule(Pass):
 
     # -- helpers ------------------------------------------------------------------------------------------------
     def _env(self, state):
-        missing = [h for h in ("closed_loop", "benchmark_roles") if not callable(getattr(state.arch, h, None))]
+        """The compile benchmark's closed loop (qwc.benchmark: rollouts and data roles of the benchmark plugin)."""
+        bench = state.benchmark
+        missing = [h for h in ("closed_loop", "data_roles") if not callable(getattr(bench, h, None))]
         if missing:
-            raise PipelineError(f"schedule{{method={self.method}}} needs closed-loop rollouts, but arch "
-                                f"{state.arch.name!r} has no rollout environment (hooks {', '.join(missing)}); use "
-                                f"method=synthetic (recipe quantwams-synthetic)")
-        return state.arch.closed_loop
+            config = getattr(state.model, "qwc_config", None)
+            has = f"benchmark {bench.name!r} has no hooks {', '.join(missing)}" if bench is not None else \
+                "no benchmark supports it (qwc plugins lists the benchmarks and their arch configs)"
+            raise PipelineError(f"schedule{{method={self.method}}} needs closed-loop rollouts, but for arch "
+                                f"{state.arch.name!r} config {config!r} {has}; use method=synthetic (recipe "
+                                f"quantwams-synthetic) or --calib with a benchmark that supports it")
+        return lambda model, seeds, task: bench.closed_loop(state.arch, model, seeds, task)
 
     def _rollout_calls(self, state, model, seeds, mode_specs, stream):
         with record_calls(model, mode_specs, {stream}, state.arch) as calls:
@@ -108,7 +113,7 @@ class Schedule(Pass):
         ev = {"targets": len(targets), "S_syn": s_syn, "incumbent": incumbent}
         chosen, how = incumbent, "synthetic"
         if self.method != "synthetic":
-            roles = state.arch.benchmark_roles(self.protocol_seed, n_prof=self.rollouts, n_val=self.val_episodes)
+            roles = state.benchmark.data_roles(self.protocol_seed, n_prof=self.rollouts, n_val=self.val_episodes)
             ev["protocol_seed"] = self.protocol_seed
             if self.method == "observational":
                 q_inc = state.emulated_model(protect=(stream, incumbent, self.protected, targets))

@@ -52,12 +52,15 @@ def _cmd_plugins(a) -> int:
     if a.json:
         print(json.dumps(data, indent=1, sort_keys=True))
         return 0
-    for kind in ("archs", "passes", "backends", "recipes"):
+    for kind in ("archs", "passes", "backends", "recipes", "benchmarks"):
         print(f"{kind}:")
         for e in data[kind]:
             print(f"  {e['name']:<24} {e['package']:<16} {e['module']}")
             if e.get("pipeline"):
                 print(f"  {'':<24} pipeline: {e['pipeline']}")
+            if "supports" in e:
+                pairs = "; ".join(f"{a} ({', '.join(c)})" for a, c in e["supports"].items()) or "none"
+                print(f"  {'':<24} tasks: {', '.join(e['tasks'])}; supports: {pairs}")
     if data["failures"]:
         print("failed to load:")
         for f in data["failures"]:
@@ -155,7 +158,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="recipe name (default: quantwams for an arch config with a closed-loop benchmark, e.g. "
                         "fastwam tiny; quantwams-synthetic for any other; the manifest records the choice)")
     c.add_argument("--pipeline", default=None, help="explicit pass pipeline, overriding the recipe's")
-    c.add_argument("--calib", default=None, help="calibration set (.pt list of trajectories); default: the arch's")
+    c.add_argument("--calib", default=None,
+                   help="calibration set: a file (.pt list of trajectories) or a benchmark name (its D_cal, e.g. "
+                        "push2d); default: the D_cal of the benchmark that supports the arch config (push2d for "
+                        "fastwam tiny), else the arch's own synthetic set")
     c.add_argument("--calib-size", type=int, default=32)
     c.add_argument("--backend", default="emulator")
     c.add_argument("--device", default="auto", help="where the compile runs: auto (CUDA when present), cuda[:N], cpu; "
@@ -178,7 +184,7 @@ def build_parser() -> argparse.ArgumentParser:
     i.add_argument("dir")
     i.add_argument("--json", action="store_true")
     i.set_defaults(fn=_cmd_inspect)
-    pl = sub.add_parser("plugins", help="list registered archs, passes, backends and recipes")
+    pl = sub.add_parser("plugins", help="list registered archs, passes, backends, recipes and benchmarks")
     pl.add_argument("--json", action="store_true")
     pl.set_defaults(fn=_cmd_plugins)
     ar = sub.add_parser("archs", help="describe an architecture config (built on the meta device)")

@@ -9,6 +9,7 @@ import torch
 
 from .arch import compile_units, validate_blocks, validate_groups
 from .artifact import Artifact, claimed_output, read_artifact, sha256_file, weights_bytes, write_artifact
+from .benchmark import calibration_for, compile_benchmark, has_closed_loop, names_benchmark
 from .contract import ContractError, require_contract
 from .device import describe as describe_device
 from .device import resolve_device
@@ -60,13 +61,13 @@ def check_calibration(calibration: list[dict]) -> None:
                 raise CalibrationError(f"calibration trajectory {t.get('id')}: input {k!r} holds NaN or Inf")
 
 
-def check_data_roles(plugin, model, calibration: list[dict], seed: int) -> None:
-    """D_cal must be disjoint from the other data roles of the protocol seed (D_prof, D_val, D_test): a calibration
-    trajectory whose initial-state seed is an evaluation episode would leak it into the compile."""
-    roles_of = getattr(plugin, "benchmark_roles", None)
-    if roles_of is None or model.qwc_config not in getattr(plugin, "benchmark_configs", (model.qwc_config,)):
+def check_data_roles(benchmark, calibration: list[dict], seed: int) -> None:
+    """D_cal must be disjoint from the other data roles of the compile benchmark's protocol seed (D_prof, D_val,
+    D_test): a calibration trajectory whose initial-state seed is an evaluation episode would leak it into the
+    compile. No benchmark: nothing to be disjoint from."""
+    if benchmark is None:
         return
-    roles = roles_of(seed).as_dict()
+    roles = benchmark.data_roles(seed).as_dict()
     for t in calibration:
         s = t.get("seed")
         if not isinstance(s, int) or isinstance(s, bool):
@@ -78,7 +79,7 @@ def check_data_roles(plugin, model, calibration: list[dict], seed: int) -> None:
 
 
 def init_state(arch, model, recipe_name, pipeline, calibration, seed, progress, exchangeable_depth=False,
-               block_inputs="fp", sequential=True):
+               block_inputs="fp", sequential=True, benchmark=None):
     linears = {s.fqn: s for s in arch.candidate_linears(model)}
     groups = arch.groups(model, exchangeable_depth=exchangeable_depth)
     validate_groups(groups, linears, arch.value_pathways(model))
@@ -111,7 +112,7 @@ def init_state(arch, model, recipe_name, pipeline, calibration, seed, progress, 
                                     None if lin.bias is None else lin.bias.detach().to("cpu"))
     return CompileState(arch=arch, model=model, plan=plan, linears=linears, groups=groups, calibration=calibration,
                         seed=seed, progress=progress, weights=weights, units=compile_units(blocks, groups),
-                        block_inputs=block_inputs, sequential=sequential)
+                        block_inputs=block_inputs, sequential=sequential, benchmark=benchmark)
 
 
 def descriptors(plan: QuantPlan) -> dict:
@@ -183,11 +184,14 @@ def _compile(arch, config, checkpoint, recipe, calib, backend, out, seed, force,
     reg = registry()
     plugin = reg.arch(arch)
     backend_obj = reg.backend(backend)
+    # --calib BENCHMARK: that benchmark's D_cal (drawn, not read), rollouts, data roles and bundled checkpoint
+    calib_bench = calib if names_benchmark(reg, calib) else None
+    calib = None if calib_bench else calib
     if pipeline:   # an explicit pipeline is its own recipe: the manifest must not claim a named one
         recipe_name = "custom"
         passes = build_passes(reg, pipeline)
     else:
-        recipe_name = recipe or default_recipe(reg, plugin)
+        recipe_name = recipe or default_recipe(reg, plugin, config, calib_bench if config else None)
         passes = build_passes(reg, reg.recipe(recipe_name).pipeline)   # unknown names/options fail before any work
     if not isinstance(seed, int) or isinstance(seed, bool) or seed < 0:
         raise QwcError(f"seed must be a non-negative integer, got {seed!r}")
@@ -200,18 +204,21 @@ def _compile(arch, config, checkpoint, recipe, calib, backend, out, seed, force,
                                f"file with --calib for a larger set)")
     out = Path(out)
     config = config if checkpoint else (config or getattr(plugin, "default_config", "tiny"))
-    bundled = None if checkpoint else getattr(plugin, "bundled_checkpoint", lambda c: None)(config)
+    # the compile's benchmark (--calib BENCHMARK, else the default one for the pair): its bundled checkpoint, D_cal,
+    # data roles and closed-loop rollouts; resolved again from the checkpoint's config once it is loaded
+    bench = compile_benchmark(reg, plugin.name, config, calib_bench) if config else None
+    bundled = None if checkpoint or bench is None else bench.bundled_checkpoint(plugin.name, config)
     inputs = [p for p in (checkpoint, bundled, calib) if p]
     # validated, locked (a concurrent compile to the same --out fails now) and recovered before any work
     with claimed_output(out, force, inputs):
         return _compile_into(out, force, inputs, plugin, reg, backend_obj, config, checkpoint, bundled, recipe,
                              recipe_name, pipeline, passes, calib, calib_size, seed, progress, threads, dev,
-                             block_inputs, sequential)
+                             block_inputs, sequential, calib_bench)
 
 
 def _compile_into(out, force, inputs, plugin, reg, backend_obj, config, checkpoint, bundled, recipe, recipe_name,
                   pipeline, passes, calib, calib_size, seed, progress, threads, dev, block_inputs,
-                  sequential) -> Artifact:
+                  sequential, calib_bench) -> Artifact:
     if checkpoint:
         model = plugin.load(checkpoint, config)
         ckpt_id = {"path": str(checkpoint), "sha256": _checkpoint_sha(checkpoint)}
@@ -225,13 +232,15 @@ def _compile_into(out, force, inputs, plugin, reg, backend_obj, config, checkpoi
         ckpt_id = {"path": None, "seeded_random_init": seed}
     model = compute_dtype(model, plugin)
     model.requires_grad_(False)
-    if not pipeline and not recipe and default_recipe(reg, plugin, model.qwc_config) != recipe_name:
-        recipe_name = default_recipe(reg, plugin, model.qwc_config)    # this config has no closed-loop benchmark
+    bench = compile_benchmark(reg, plugin.name, model.qwc_config, calib_bench)   # the loaded checkpoint's config
+    if not pipeline and not recipe and default_recipe(reg, plugin, model.qwc_config, bench) != recipe_name:
+        recipe_name = default_recipe(reg, plugin, model.qwc_config, bench)  # this config has no closed-loop benchmark
         passes = build_passes(reg, reg.recipe(recipe_name).pipeline)
-    calibration = _load_calibration(calib) if calib else _drawn_calibration(plugin, model, calib_size, seed)
+    calibration = (_load_calibration(calib) if calib else
+                   _drawn_calibration(plugin, model, calib_size, seed, bench))
     check_calibration(calibration)
     check_calibration_schema(plugin, model, calibration)
-    check_data_roles(plugin, model, calibration, seed)
+    check_data_roles(bench, calibration, seed)
     # every hook of the plugin contract, before any pass runs (on the user's data, if given: its errors name it)
     contract = require_contract(plugin, model, calibration, data_source=str(calib) if calib else None,
                                 defer_numeric=True)
@@ -243,7 +252,7 @@ def _compile_into(out, force, inputs, plugin, reg, backend_obj, config, checkpoi
                              hessian_units=unit_fqns(plugin, model) if sequential else None)
     model = model.to(dev)    # after the CPU-side checks (calibration draw, schema, contract): the passes run there
     state = init_state(plugin, model, recipe_name, [p.spec() for p in passes], calibration, seed, progress,
-                       block_inputs=block_inputs, sequential=sequential)
+                       block_inputs=block_inputs, sequential=sequential, benchmark=bench)
     PassManager(passes).run(state)
     if "activation_screen" in state.cache:   # calibration inputs that flush or overflow under the final plan
         state.cache["activation_screen"].recheck()
@@ -266,8 +275,8 @@ def _compile_into(out, force, inputs, plugin, reg, backend_obj, config, checkpoi
                 "config": config, "recipe": recipe_name,
                 "pipeline": plan.pipeline, "backend": backend_obj.name, "seed": seed, "checkpoint": ckpt_id,
                 "device": describe_device(dev),
-                "calibration": {"source": str(calib) if calib else f"{plugin.name}.calibration_set(n={calib_size}, "
-                                f"seed={seed})", "trajectories": len(calibration),
+                "calibration": {"source": str(calib) if calib else calibration_source(plugin, bench, calib_size, seed),
+                                "benchmark": bench.name if bench is not None else None, "trajectories": len(calibration),
                                 "sha256": calibration_digest(calibration)},
                 "threads": threads, "memory_estimate": estimate.as_json(),
                 "compilation": {"sequential": sequential, "block_inputs": block_inputs, "units": units,
@@ -298,18 +307,26 @@ def lowered_graphs(plugin, plan: QuantPlan, tensors: dict) -> tuple[dict[str, by
     return {f"graphs/{m.name}.txt": graph_text(trace_mode(model, m)).encode() for m in plugin.modes(model)}, on
 
 
-def default_recipe(reg, plugin=None, config: str | None = None) -> str:
-    """The best registered recipe for this arch (and config, where given): quantwams (replay-audited schedules) where
-    it can run closed-loop rollouts (an arch with ``benchmark_configs`` only for those), quantwams-synthetic where it
-    cannot, else rtn-w4a4. The choice is in the manifest."""
-    has_env = plugin is not None and callable(getattr(plugin, "closed_loop", None))
-    if has_env and config is not None and config not in getattr(plugin, "benchmark_configs", (config,)):
-        has_env = False
-    order = ("quantwams", "quantwams-synthetic") if has_env else ("quantwams-synthetic",)
+def default_recipe(reg, plugin=None, config: str | None = None, benchmark=None) -> str:
+    """The best registered recipe for this arch and config (default: the arch's default config): quantwams
+    (replay-audited schedules) where the compile's benchmark (``benchmark``: a Benchmark, or a ``--calib`` value
+    naming one; else the default benchmark of the pair, qwc.benchmark.compile_benchmark) runs closed-loop rollouts,
+    quantwams-synthetic where there is none, else rtn-w4a4. The choice is in the manifest."""
+    if plugin is not None and (benchmark is None or isinstance(benchmark, str)):
+        config = config or getattr(plugin, "default_config", None)
+        benchmark = compile_benchmark(reg, plugin.name, config, benchmark)
+    order = ("quantwams", "quantwams-synthetic") if has_closed_loop(benchmark) else ("quantwams-synthetic",)
     for name in order + (DEFAULT_RECIPE,):
         if name in reg.names("recipe"):
             return name
     return DEFAULT_RECIPE
+
+
+def calibration_source(plugin, benchmark, n: int, seed: int) -> str:
+    """The manifest's name of a drawn calibration set."""
+    if benchmark is None:
+        return f"{plugin.name}.calibration_set(n={n}, seed={seed})"
+    return f"{benchmark.name}.calibration_set({plugin.name}, n={n}, seed={seed})"
 
 
 def _checkpoint_sha(path) -> str:
@@ -336,12 +353,14 @@ def _checkpoint_sha(path) -> str:
     return h.hexdigest()
 
 
-def _drawn_calibration(plugin, model, n: int, seed: int) -> list[dict]:
-    """The arch's own D_cal; a request it cannot serve (e.g. more trajectories than its seed pool) is named."""
+def _drawn_calibration(plugin, model, n: int, seed: int, benchmark=None) -> list[dict]:
+    """The compile benchmark's D_cal, else the arch's own synthetic set; a request it cannot serve (e.g. more
+    trajectories than its seed pool) is named."""
     try:
-        return plugin.calibration_set(model, n, seed)
+        return calibration_for(plugin, model, n, seed, benchmark) if benchmark is not None else \
+            plugin.calibration_set(model, n, seed)
     except ValueError as exc:
-        raise CalibrationError(f"{plugin.name}.calibration_set(n={n}, seed={seed}) cannot be drawn: {exc}") from None
+        raise CalibrationError(f"{calibration_source(plugin, benchmark, n, seed)} cannot be drawn: {exc}") from None
 
 
 def _load_calibration(path) -> list[dict]:

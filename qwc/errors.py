@@ -43,3 +43,8 @@ class ArtifactError(QwcError):
 
 class CapabilityError(QwcError):
     """A plan that a backend cannot run; names the layer and the unsupported feature."""
+
+
+class BenchmarkError(QwcError):
+    """A benchmark that cannot serve a request: an (arch, config) pair it does not support, an unknown task, a
+    missing optional simulator."""

@@ -1,13 +1,17 @@
 """Closed-loop evaluation under the paper's protocol (QuantWAMs section 4.2) and the ``qwc eval`` subcommand.
 
-For every protocol seed ``s`` the final-test initial states are ``data_roles(s).test`` (the first ``episodes`` of the
-role, so every compared method runs on identical states), all episodes run batched in lockstep, the policy's sampling
-noise is fixed per call (``noise_seed`` 42, as Fast-WAM's released loop seeds it), and Fast-WAM's control loop is
-followed: execute ``execute_steps`` actions of each chunk, then replan. Results are the mean and the sample std over
-protocol seeds, with the per-seed values, the final puck-goal distance, steps to success and, when an FP reference
-model is given, the open-loop action-chunk error against it on held-out states (expert demonstrations from the D_val
-seeds of each protocol seed, never a test state), beside the reference's own noise floor (the same error between two
-sampling-noise seeds of the reference).
+The protocol is benchmark-independent; a benchmark plugin (qwc.benchmark, found by name in the registry) supplies
+only environments, data roles and adapters. For every protocol seed ``s`` the final-test initial states are
+``benchmark.data_roles(s).test`` (the first ``episodes`` of the role, so every compared method runs on identical
+states), all episodes run batched in lockstep under the arch's control loop (``benchmark.rollout``: Fast-WAM executes
+``execute_steps`` actions of each chunk, then replans), and the policy's sampling noise is fixed per call
+(``noise_seed`` 42, as Fast-WAM's released loop seeds it). Results are the mean and the sample std over protocol
+seeds, with the per-seed values, steps to success, the benchmark's own figures (push2d: the final puck-goal
+distance) and, where the benchmark has held-out chunks, the open-loop action-chunk error against its scripted expert
+and, when an FP reference model is given, against the reference on held-out states (expert demonstrations from the
+D_val seeds of each protocol seed, never a test state), beside the reference's own noise floor (the same error
+between two sampling-noise seeds of the reference). An (arch, config) pair the benchmark does not support is refused
+before any episode runs, naming the supported pairs.
 """
 from __future__ import annotations
 
@@ -20,15 +24,26 @@ import numpy as np
 import torch
 
 __all__ = ["evaluate", "open_loop_error", "expert_chunk_error", "load_model", "format_table", "register_cli",
-           "BENCHMARKS", "main"]
+           "get_benchmark", "main"]
 
-BENCHMARKS = ("push2d", "metaworld")   # metaworld: the optional extra qwc[metaworld], MT1 tasks
 DEFAULT_SEEDS = (42, 43, 44)
+DEFAULT_BENCHMARK = "push2d"
 
 
-def _sample_std(x) -> float:
+def get_benchmark(benchmark=DEFAULT_BENCHMARK):
+    """A benchmark plugin by name from the registry (a Benchmark object is returned as it is)."""
+    if not isinstance(benchmark, str):
+        return benchmark
+    from .plugins import registry
+    return registry().benchmark(benchmark)
+
+
+def sample_std(x) -> float:
     x = np.asarray(x, np.float64)
     return float(x.std(ddof=1)) if len(x) > 1 else 0.0
+
+
+_sample_std = sample_std
 
 
 def success_summary(per_seed: Sequence[dict]) -> dict:
@@ -92,58 +107,27 @@ def load_model(model_or_artifact, plugin=None, config: Optional[str] = None, bac
                    f"LingBot-VA folder with transformer/config.json)")
 
 
-def _held_out_obs(task: str, protocol_seed: int, trajectories: int):
-    """Observation batch at held-out states: clean expert demos of the D_val seeds, 4 points per trajectory."""
-    from .bench import wam_adapter as W
-    from .bench.demos import collect_demos
-    from .bench.push2d import data_roles
-    seeds = data_roles(protocol_seed, n_val=trajectories).val
-    demos = collect_demos(task, seeds, noise_std=0.0, frame_stride=10 ** 6)
-    tr, ts = [], []
-    for i in range(len(demos)):
-        t = W.calibration_points(int(demos.lengths[i]))
-        tr.append(np.full(len(t), i))
-        ts.append(t)
-    ex = W.chunk_examples(demos, np.concatenate(tr), np.concatenate(ts))
-    obs = {"image": ex["frames"][:, 0], "proprio": ex["proprio"], "task_id": ex["task_id"], "t": ex["t"]}
-    return obs, ex["actions"].astype(np.float64)
-
-
-def _held_out_chunks(plugin, model, task: str, protocol_seed: int, trajectories: int, noise_seed: int):
-    """(model actions, expert actions, states) at held-out states: the plugin's ``push2d_held_out_chunks`` where it
-    has one (LingBot-VA: chunks sampled against the cache of a demo's true history), else the policy at 4 points of
-    each clean expert demo of the D_val seeds."""
-    hook = getattr(plugin, "push2d_held_out_chunks", None)
-    if hook is not None:
-        return hook(model, task, protocol_seed, trajectories, noise_seed)
-    from .bench.wam_adapter import make_policy_fn
-    obs, expert = _held_out_obs(task, protocol_seed, trajectories)
-    return make_policy_fn(plugin, model, seed=noise_seed)(obs), expert, len(expert)
-
-
-def _rollout(plugin, model, task: str, seeds, execute_steps: int, max_steps, progress: bool, noise_seed: int):
-    """push2d episodes under the arch's released control loop: the plugin's ``push2d_rollout`` where it has one
-    (LingBot-VA: persistent cache, commit after every chunk), else execute ``execute_steps`` and replan."""
-    hook = getattr(plugin, "push2d_rollout", None)
-    if hook is not None:
-        return hook(model, task, seeds, seed=noise_seed, execute_steps=execute_steps, max_steps=max_steps,
-                    progress=progress)
-    from .bench.push2d import rollout
-    from .bench.wam_adapter import make_policy_fn
-    return rollout(make_policy_fn(plugin, model, seed=noise_seed), task, seeds, execute_steps=execute_steps,
-                   max_steps=max_steps, progress=progress)
+def _held_out_chunks(bench, plugin, model, task: str, protocol_seed: int, trajectories: int, noise_seed: int):
+    """(model actions, expert actions, states) at held-out states, from the benchmark's ``held_out_chunks``."""
+    hook = getattr(bench, "held_out_chunks", None)
+    if hook is None:
+        from .errors import BenchmarkError
+        raise BenchmarkError(f"benchmark {bench.name!r} has no held-out chunks: the open-loop chunk errors (and "
+                             f"--reference) are not available on it")
+    return hook(plugin, model, task, protocol_seed, trajectories, noise_seed)
 
 
 def expert_chunk_error(plugin, model, task: str, protocol_seed: int = 42, trajectories: int = 16,
-                       noise_seed: int = 42) -> dict:
+                       noise_seed: int = 42, benchmark=DEFAULT_BENCHMARK) -> dict:
     """Relative MSE of the model's action chunks vs the scripted expert's clean chunks on held-out states (clean
     expert demos of the D_val seeds, 4 points each): a closed-loop-free check of how well the policy imitates."""
-    a, expert, states = _held_out_chunks(plugin, model, task, protocol_seed, trajectories, noise_seed)
+    a, expert, states = _held_out_chunks(get_benchmark(benchmark), plugin, model, task, protocol_seed, trajectories,
+                                         noise_seed)
     return {"rel_mse": float(np.mean((a - expert) ** 2) / np.mean(expert ** 2)), "states": int(states)}
 
 
 def open_loop_error(plugin, model, reference, task: str, protocol_seed: int = 42, trajectories: int = 32,
-                    noise_seed: int = 42, ref_plugin=None) -> dict:
+                    noise_seed: int = 42, ref_plugin=None, benchmark=DEFAULT_BENCHMARK) -> dict:
     """Relative MSE of the model's action chunks vs the reference's (same obs, same noise seed) on held-out states,
     and the reference's noise floor (reference with ``noise_seed`` vs ``noise_seed + 1``)."""
     ref_plugin = ref_plugin or plugin
@@ -151,34 +135,50 @@ def open_loop_error(plugin, model, reference, task: str, protocol_seed: int = 42
         from .errors import QwcError
         raise QwcError(f"open-loop error: the reference is a {ref_plugin.name} model, the evaluated one "
                        f"{plugin.name}: chunks are only comparable within one arch")
-    a, _, states = _held_out_chunks(plugin, model, task, protocol_seed, trajectories, noise_seed)
-    r = _held_out_chunks(ref_plugin, reference, task, protocol_seed, trajectories, noise_seed)[0]
-    r2 = _held_out_chunks(ref_plugin, reference, task, protocol_seed, trajectories, noise_seed + 1)[0]
+    bench = get_benchmark(benchmark)
+    a, _, states = _held_out_chunks(bench, plugin, model, task, protocol_seed, trajectories, noise_seed)
+    r = _held_out_chunks(bench, ref_plugin, reference, task, protocol_seed, trajectories, noise_seed)[0]
+    r2 = _held_out_chunks(bench, ref_plugin, reference, task, protocol_seed, trajectories, noise_seed + 1)[0]
     den = float(np.mean(r ** 2))
     return {"rel_mse": float(np.mean((a - r) ** 2) / den), "mse": float(np.mean((a - r) ** 2)),
             "noise_floor_rel_mse": float(np.mean((r2 - r) ** 2) / den), "states": int(states)}
 
 
-def evaluate(model_or_artifact, plugin=None, task: str = "push_short", episodes: int = 256,
+def evaluate(model_or_artifact, plugin=None, task: Optional[str] = None, episodes: Optional[int] = None,
              protocol_seeds: Sequence[int] = DEFAULT_SEEDS, execute_steps: int = 8, progress: bool = True,
              reference=None, noise_seed: int = 42, open_loop_trajectories: int = 32,
-             keep_outcomes: bool = True, max_steps: Optional[int] = None, expert_error: bool = True,
-             backend: str = "emulator", device: Optional[str] = None) -> dict:
-    """Closed-loop push2d evaluation of one task under the paper's protocol; returns a JSON-able dict.
+             keep_outcomes: bool = True, max_steps: Optional[int] = None, expert_error: Optional[bool] = None,
+             backend: str = "emulator", device: Optional[str] = None, benchmark=DEFAULT_BENCHMARK) -> dict:
+    """Closed-loop evaluation of one task of ``benchmark`` (a name or a Benchmark; default push2d) under the paper's
+    protocol; returns a JSON-able dict.
 
     ``model_or_artifact``: an FP or loaded quantized model (with ``plugin``), an Artifact, an artifact directory
-    (loaded with the emulator backend) or an FP checkpoint file. ``reference`` (same kinds, usually the FP model)
+    (loaded with the emulator backend) or an FP checkpoint file. ``task``: default the benchmark's first task;
+    ``episodes``: default the benchmark's ``default_episodes``. ``reference`` (same kinds, usually the FP model)
     enables the open-loop action-chunk error. Keys: success_mean, success_std (sample std over protocol seeds),
-    success_per_seed, per_seed (success, final_dist, steps_to_success, outcomes per seed), final_dist_mean/std,
-    steps_to_success_mean/std (over successful episodes), open_loop (or None) and the protocol settings.
-    ``max_steps`` cuts episodes before the task's horizon (smoke tests only; not the protocol). ``backend`` and
-    ``device`` place what is loaded here (artifacts, checkpoints; the reference too); a given model runs where it is.
+    success_per_seed, per_seed (success, steps_to_success, outcomes and the benchmark's figures per seed),
+    steps_to_success_mean/std (over successful episodes), expert_chunk_rel_mse (``expert_error``: default where the
+    benchmark has held-out chunks), open_loop (or None), the benchmark's summary figures (push2d: final_dist_mean/std)
+    and the protocol settings. ``max_steps`` cuts episodes before the task's horizon (smoke tests only; not the
+    protocol). ``backend`` and ``device`` place what is loaded here (artifacts, checkpoints; the reference too); a
+    given model runs where it is.
     """
-    from .bench.push2d import data_roles, get_task
+    from .benchmark import model_config
+    from .errors import BenchmarkError
     t0 = time.time()
+    bench = get_benchmark(benchmark)
+    episodes = bench.default_episodes if episodes is None else episodes
     check_protocol(episodes, protocol_seeds, execute_steps, max_steps, noise_seed)
-    spec = get_task(task)
+    task = bench.check_task(task or bench.tasks[0])
+    has_chunks = getattr(bench, "held_out_chunks", None) is not None
+    if expert_error and not has_chunks or reference is not None and not has_chunks:
+        _held_out_chunks(bench, None, None, task, 0, 0, 0)      # raises, naming the benchmark
+    expert_error = has_chunks if expert_error is None else expert_error
+    why = bench.available()
+    if why:
+        raise BenchmarkError(f"benchmark {bench.name!r} cannot run here: {why}")
     model, plugin, desc = load_model(model_or_artifact, plugin, backend=backend, device=device)
+    bench.check_supported(plugin.name, model_config(model), f"evaluating on {bench.name}")
     ref = None
     if reference is not None:
         ref, ref_plugin, ref_desc = load_model(reference, plugin, device=device)
@@ -187,38 +187,35 @@ def evaluate(model_or_artifact, plugin=None, task: str = "push_short", episodes:
     seeds = [int(s) for s in protocol_seeds]
     if progress:
         from tqdm import tqdm
-        bar = tqdm(total=len(seeds), desc=f"eval push2d {spec.name}", leave=False)
+        bar = tqdm(total=len(seeds), desc=f"eval {bench.name} {task}", leave=False)
     per_seed = []
     for ps in seeds:
-        test = data_roles(ps, n_test=episodes).test
-        r = _rollout(plugin, model, spec.name, test, execute_steps, max_steps, progress, noise_seed)
-        succ = r["success"]
-        sts = r["steps_to_success"][succ]
+        test = bench.data_roles(ps, n_test=episodes).test
+        r = bench.rollout(plugin, model, task, test, execute_steps=execute_steps, max_steps=max_steps,
+                          noise_seed=noise_seed, progress=progress)
+        succ = np.asarray(r["success"], bool)
+        sts = np.asarray(r["steps_to_success"])[succ]
         entry = {"protocol_seed": ps, "episodes": int(len(test)), "success": float(succ.mean()),
-                 "final_dist": float(np.mean(r["final_dist"])),
-                 "final_dist_median": float(np.median(r["final_dist"])),
                  "steps_to_success": float(sts.mean()) if len(sts) else None,
-                 "stage_mean": float(np.mean(r["stage"])), "policy_calls": int(r["policy_calls"])}
+                 "policy_calls": int(r["policy_calls"]), **bench.seed_metrics(r)}
         if keep_outcomes:
             entry["outcomes"] = "".join("1" if s else "0" for s in succ)
         if expert_error:
-            entry["expert_chunk_rel_mse"] = expert_chunk_error(plugin, model, spec.name, ps, 16, noise_seed)["rel_mse"]
+            entry["expert_chunk_rel_mse"] = expert_chunk_error(plugin, model, task, ps, 16, noise_seed,
+                                                               bench)["rel_mse"]
         if ref is not None:
-            entry["open_loop"] = open_loop_error(plugin, model, ref, spec.name, ps, open_loop_trajectories,
-                                                 noise_seed, ref_plugin)
+            entry["open_loop"] = open_loop_error(plugin, model, ref, task, ps, open_loop_trajectories,
+                                                 noise_seed, ref_plugin, bench)
         per_seed.append(entry)
         if bar is not None:
             bar.update(1)
             bar.set_postfix(success=f"{entry['success']:.3f}")
     if bar is not None:
         bar.close()
-    fd = [e["final_dist"] for e in per_seed]
-    out = {"benchmark": "push2d", "task": spec.name, "episodes_per_seed": int(episodes), "protocol_seeds": seeds,
+    out = {"benchmark": bench.name, "task": task, "episodes_per_seed": int(episodes), "protocol_seeds": seeds,
            "execute_steps": int(execute_steps), "noise_seed": int(noise_seed),
-           "horizon": spec.max_steps if max_steps is None else int(max_steps),
-           "tolerance": spec.tol, "model": desc,
-           **success_summary(per_seed),
-           "final_dist_mean": float(np.mean(fd)), "final_dist_std": _sample_std(fd),
+           **bench.task_info(task, max_steps), "model": desc,
+           **success_summary(per_seed), **bench.summary_metrics(per_seed),
            "expert_chunk_rel_mse": (float(np.mean([e["expert_chunk_rel_mse"] for e in per_seed]))
                                     if expert_error else None),
            "per_seed": per_seed, "open_loop": None, "wall_s": None}
@@ -226,7 +223,7 @@ def evaluate(model_or_artifact, plugin=None, task: str = "push_short", episodes:
         ol = [e["open_loop"] for e in per_seed]
         out["reference"] = ref_desc
         out["open_loop"] = {"rel_mse_mean": float(np.mean([o["rel_mse"] for o in ol])),
-                            "rel_mse_std": _sample_std([o["rel_mse"] for o in ol]),
+                            "rel_mse_std": sample_std([o["rel_mse"] for o in ol]),
                             "noise_floor_rel_mse_mean": float(np.mean([o["noise_floor_rel_mse"] for o in ol])),
                             "states_per_seed": ol[0]["states"], "held_out_role": "val"}
     out["wall_s"] = round(time.time() - t0, 1)
@@ -299,26 +296,29 @@ def check_protocol(episodes, protocol_seeds, execute_steps, max_steps=None, nois
 
 
 def _cmd_eval(a) -> int:
-    from .errors import QwcError
-    if a.benchmark not in BENCHMARKS:
-        raise QwcError(f"unknown benchmark {a.benchmark!r}; known: {list(BENCHMARKS)}")
+    from .benchmark import model_config
+    from .errors import BenchmarkError, QwcError
+    bench = get_benchmark(a.benchmark)          # unknown: an error naming the registered benchmarks
     if a.json:      # checked before the (long) evaluation: never a file qwc did not write, never inside an input
         from .outdir import check_result_file
         check_result_file(a.json, EVAL_FORMAT, inputs=[a.dir, a.reference])
-    default_episodes = 50 if a.benchmark == "metaworld" else 256
-    a.episodes = default_episodes if a.episodes is None else a.episodes
-    check_protocol(a.episodes, _parse_seeds(a.seeds), a.execute_steps, a.max_steps, a.noise_seed)
-    if a.benchmark == "metaworld":
-        return _cmd_eval_metaworld(a)
-    from .bench.push2d import TASKS
-    tasks = sorted(TASKS) if a.task in (None, "all") else [a.task]
-    for t in tasks:
-        if t not in TASKS:
-            raise QwcError(f"unknown push2d task {t!r}; known: {sorted(TASKS)}")
+    a.episodes = bench.default_episodes if a.episodes is None else a.episodes
+    seeds = _parse_seeds(a.seeds)
+    check_protocol(a.episodes, seeds, a.execute_steps, a.max_steps, a.noise_seed)
+    tasks = list(bench.default_tasks or bench.tasks) if a.task is None else (
+        list(bench.tasks) if a.task == "all" else [a.task])
+    tasks = [bench.check_task(t) for t in tasks]
+    if a.reference and getattr(bench, "held_out_chunks", None) is None:
+        raise QwcError(f"qwc eval --benchmark {bench.name}: --reference (the open-loop chunk error) needs held-out "
+                       f"chunks, which this benchmark does not provide")
+    why = bench.available()
+    if why:
+        raise BenchmarkError(f"qwc eval --benchmark {bench.name}: {why}")
     model, plugin, desc = load_model(a.dir, None, a.config, backend=a.backend, device=a.device)
+    bench.check_supported(plugin.name, model_config(model), f"qwc eval --benchmark {bench.name}")
     ref = load_model(a.reference, None, a.config, device=a.device)[0] if a.reference else None
-    results = [evaluate(model, plugin, t, a.episodes, _parse_seeds(a.seeds), a.execute_steps, not a.quiet, ref,
-                        a.noise_seed, max_steps=a.max_steps) for t in tasks]
+    results = [evaluate(model, plugin, t, a.episodes, seeds, a.execute_steps, not a.quiet, ref,
+                        a.noise_seed, max_steps=a.max_steps, benchmark=bench) for t in tasks]
     for r in results:
         r["model"] = {"kind": desc["kind"], "path": str(a.dir), "backend": desc.get("backend"),
                       "device": desc["device"]}
@@ -341,45 +341,22 @@ def _report(a, results) -> int:
     return 0
 
 
-def _cmd_eval_metaworld(a) -> int:
-    """``qwc eval DIR --benchmark metaworld --task reach-v3``: the MT1 closed loop (qwc.bench.metaworld_wam.evaluate)."""
-    from .errors import QwcError
-    from .bench import metaworld_wam as M
-    tasks = list(M.TASKS) if a.task == "all" else [a.task or "reach-v3"]
-    for t in tasks:
-        if t not in M.TASKS:
-            raise QwcError(f"unknown Meta-World task {t!r}; known: {list(M.TASKS)}")
-    if a.reference:
-        raise QwcError("qwc eval --benchmark metaworld: --reference (the open-loop chunk error) is push2d-only")
-    model, plugin, desc = load_model(a.dir, None, a.config or (None if Path(a.dir).is_dir() else M.CONFIG),
-                                     backend=a.backend, device=a.device)
-    if plugin.name != "fastwam":
-        raise QwcError(f"qwc eval --benchmark metaworld: runs Fast-WAM ({M.CONFIG!r} config) models, got {plugin.name}")
-    try:
-        results = [M.evaluate(model, plugin, t, a.episodes, _parse_seeds(a.seeds),
-                              a.execute_steps, a.max_steps or 200, a.noise_seed, not a.quiet) for t in tasks]
-    except ValueError as e:
-        raise QwcError(f"qwc eval --benchmark metaworld: {e}") from None
-    for r in results:
-        r["model"] = {"kind": desc["kind"], "path": str(a.dir)}
-    return _report(a, results)
-
-
 def argparse_suppress():
     import argparse
     return argparse.SUPPRESS
 
 
 def register_cli(subparsers) -> None:
-    """Add ``qwc eval DIR --benchmark push2d [--task T] [--episodes N] [--seeds 42,43,44] [--json PATH]
-    [--reference FP_DIR]`` to a ``qwc`` argparse subparsers object."""
+    """Add ``qwc eval DIR [--benchmark B] [--task T] [--episodes N] [--seeds 42,43,44] [--json PATH]
+    [--reference FP_DIR]`` to a ``qwc`` argparse subparsers object (B: a registered benchmark, default push2d)."""
     e = subparsers.add_parser("eval", help="closed-loop evaluation of an artifact under the paper's protocol")
     e.add_argument("dir", help="artifact directory (loaded with --backend) or an FP checkpoint .pt")
-    e.add_argument("--benchmark", default="push2d", choices=BENCHMARKS)
-    e.add_argument("--task", default=None, help="push2d: push_short, push_long or all (default: all); metaworld: an "
-                                                 "MT1 task such as reach-v3 (the default) or all")
+    e.add_argument("--benchmark", default=DEFAULT_BENCHMARK,
+                   help="a registered benchmark (`qwc plugins` lists them): push2d (default), metaworld, ...")
+    e.add_argument("--task", default=None, help="a task of the benchmark or all (default: the benchmark's default "
+                                                 "tasks; push2d: all, metaworld: reach-v3)")
     e.add_argument("--episodes", type=int, default=None,
-                   help="test episodes per protocol seed (default: 256 on push2d, 50 on metaworld)")
+                   help="test episodes per protocol seed (default: the benchmark's; push2d 256, metaworld 50)")
     e.add_argument("--seeds", default="42,43,44", help="protocol seeds")
     e.add_argument("--execute-steps", type=int, default=8, help="actions executed per chunk before replanning")
     e.add_argument("--noise-seed", type=int, default=42, help="sampling-noise seed of every policy call")

@@ -77,6 +77,7 @@ class CompileState:
     units: list[BlockDecl] = field(default_factory=list)  # compile units in block order (qwc.arch.compile_units)
     block_inputs: str = "fp"          # what a unit is calibrated on: "fp" or "quantized" outputs of earlier units
     sequential: bool = True           # False: a block sweep is one unit of every Linear (whole-model calibration)
+    benchmark: Any = None             # the compile's benchmark plugin (rollouts, data roles), or None (qwc.benchmark)
     active: int | None = None         # the unit a block-scoped pass works on; None: every Linear
     hessians: HessianTracker = field(default_factory=HessianTracker)
 

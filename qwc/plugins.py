@@ -1,6 +1,6 @@
 """Plugin system: pluggy hookspecs, entry-point discovery (group "qwc") and the name registries.
 
-Built-in archs, passes, backends and recipes are registered through the same entry points as third-party ones
+Built-in archs, passes, backends, recipes and benchmarks are registered through the same entry points as third-party ones
 (pyproject.toml). A duplicate name is an error naming both packages; a plugin that fails at import is recorded with
 its package and reported by `qwc plugins`, and the rest still load.
 """
@@ -18,8 +18,9 @@ GROUP = "qwc"
 hookspec = pluggy.HookspecMarker(GROUP)
 hookimpl = pluggy.HookimplMarker(GROUP)
 
-KINDS = ("arch", "pass", "backend", "recipe")
-PLURAL = {"arch": "archs", "pass": "passes", "backend": "backends", "recipe": "recipes"}   # `qwc plugins --json` keys
+KINDS = ("arch", "pass", "backend", "recipe", "benchmark")
+PLURAL = {"arch": "archs", "pass": "passes", "backend": "backends", "recipe": "recipes",
+          "benchmark": "benchmarks"}   # `qwc plugins --json` keys
 
 
 class Hooks:
@@ -39,8 +40,13 @@ class Hooks:
     def qwc_recipes(self) -> list:
         """Return Recipe instances."""
 
+    @hookspec
+    def qwc_benchmarks(self) -> list:
+        """Return Benchmark instances (qwc.benchmark.Benchmark)."""
 
-_HOOK_OF_KIND = {"arch": "qwc_archs", "pass": "qwc_passes", "backend": "qwc_backends", "recipe": "qwc_recipes"}
+
+_HOOK_OF_KIND = {"arch": "qwc_archs", "pass": "qwc_passes", "backend": "qwc_backends", "recipe": "qwc_recipes",
+                 "benchmark": "qwc_benchmarks"}
 
 
 @dataclass
@@ -94,11 +100,22 @@ class Registry:
     def recipe(self, name: str):
         return self.get("recipe", name)
 
+    def benchmark(self, name: str):
+        return self.get("benchmark", name)
+
+    def benchmarks_for(self, arch: str, config: str | None) -> list:
+        """The registered benchmarks that declare (arch, config) supported, in name order."""
+        return [e.obj for _, e in sorted(self.entries["benchmark"].items()) if e.obj.supports_pair(arch, config)]
+
     def as_json(self) -> dict:
         out = {PLURAL[k]: [{"name": e.name, "package": e.package, "module": e.module}
                            for _, e in sorted(self.entries[k].items())] for k in KINDS}
         for row in out["recipes"]:     # a recipe's pipeline is what it runs: show it with the name
             row["pipeline"] = getattr(self.entries["recipe"][row["name"]].obj, "pipeline", None)
+        for row in out["benchmarks"]:  # a benchmark's tasks and the (arch, configs) it supports
+            b = self.entries["benchmark"][row["name"]].obj
+            row["tasks"] = list(getattr(b, "tasks", ()))
+            row["supports"] = {a: list(c) for a, c in sorted(getattr(b, "supports", {}).items())}
         out["failures"] = list(self.failures)
         return out
 

@@ -6,7 +6,7 @@
 Each RUN.pt comes with the RUN.json that scripts/train_fastwam_push2d.py wrote. The runs are stages of one lineage,
 oldest first: each is appended to the bundled metadata's ``lineage`` (command, device, steps, data, DAgger rounds,
 timing, validation, and the test figures the run measured on its own device); the last one becomes
-``qwc/data/fastwam_push2d.pt`` and the top level of ``qwc/data/fastwam_push2d.json``. With ``--evaluate N`` the bundled
+``benchmark_plugins/push2d/data/fastwam_push2d.pt`` and the top level of ``benchmark_plugins/push2d/data/fastwam_push2d.json``. With ``--evaluate N`` the bundled
 model is evaluated here (``qwc.evaluate.evaluate``, N test episodes x protocol seeds 42, 43, 44 per task, open-loop chunk
 error vs the expert) and that becomes the metadata's ``test`` (what the CI smoke test derives its bounds from) and
 ``status`` (against the issue's targets: FP success >= 0.85 on push_short, >= 0.70 on push_long).
@@ -42,7 +42,7 @@ def main(argv=None) -> int:
     ap.add_argument("runs", nargs="+", help="training outputs (.pt with its .json), oldest stage first")
     ap.add_argument("--launcher", action="append", default=[],
                     help="how each run was launched (once per run, or once for all)")
-    ap.add_argument("--dest", default=os.path.join("qwc", "data", "fastwam_push2d.pt"))
+    ap.add_argument("--dest", default=os.path.join("benchmark_plugins", "push2d", "data", "fastwam_push2d.pt"))
     ap.add_argument("--evaluate", type=int, default=0, metavar="N", help="test episodes per protocol seed and task")
     ap.add_argument("--threads", type=int, default=1)
     a = ap.parse_args(argv)

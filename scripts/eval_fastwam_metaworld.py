@@ -29,7 +29,7 @@ sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."
 
 import torch  # noqa: E402
 
-from qwc.bench import metaworld_wam as M  # noqa: E402
+from qwc.benchmark_plugins.metaworld import fastwam_adapter as M  # noqa: E402
 
 
 def main(argv=None):

@@ -15,7 +15,7 @@ cd "$(dirname "$0")/.."
 RUNS=runs/chain
 # the Fast-WAM continues the bundled model; its first DAgger rounds are driven by that model before the first step
 # (a continuation does not inherit its parent's DAgger data) on seeds its parent's rounds did not take
-FW_ARGS=${FW_ARGS:-"--config tiny --init qwc/data/fastwam_push2d.pt --batch 512 --lr 3e-4 --warmup 50 --long-frac 0.8
+FW_ARGS=${FW_ARGS:-"--config tiny --init benchmark_plugins/push2d/data/fastwam_push2d.pt --batch 512 --lr 3e-4 --warmup 50 --long-frac 0.8
   --dagger-before 2 --dagger-rounds 6 --dagger-episodes 384 --dagger-offset 520000 --demos-short 1000
   --demos-long 1000 --evals 8"}
 # the LingBot-VA from scratch in config push2d_p2: the (1, 4, 4) patch of push2d hides the scene (docs/push2d.md);

@@ -12,7 +12,7 @@ steps=${1:-300}
 out=runs/gpu_smoke; mkdir -p $out
 dev=${DEVICE:-cuda}
 for prec in highest high; do
-  python scripts/train_fastwam_push2d.py --device "$dev" --threads 8 --config tiny --init qwc/data/fastwam_push2d.pt \
+  python scripts/train_fastwam_push2d.py --device "$dev" --threads 8 --config tiny --init benchmark_plugins/push2d/data/fastwam_push2d.pt \
     --steps "$steps" --batch 512 --lr 3e-4 --warmup 50 --long-frac 0.8 --demos-short 200 --demos-long 200 --evals 1 \
     --val-episodes 16 --dagger-before 1 --dagger-episodes 64 --dagger-offset 540000 --matmul-precision $prec \
     --no-progress --out $out/fw_$prec.pt > $out/fw_$prec.log 2>&1 || { tail -20 $out/fw_$prec.log; exit 1; }

@@ -15,7 +15,7 @@ import time
 
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
 
-from qwc.bench.libero_adapter import DUMMY_ACTION, IMG_FASTWAM, LiberoEnv  # noqa: E402
+from qwc.benchmark_plugins.libero.env import DUMMY_ACTION, IMG_FASTWAM, LiberoEnv  # noqa: E402
 
 
 def main(argv=None):

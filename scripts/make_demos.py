@@ -3,7 +3,7 @@
 
     python scripts/make_demos.py --task push_long --num 32 --out demos_long.npz
 
-Seeds are the training range (``qwc.bench.push2d.train_seeds``): ``offset .. offset+num-1``,
+Seeds are the training range (``qwc.benchmark_plugins.push2d.train_seeds``): ``offset .. offset+num-1``,
 disjoint from every evaluation role of ``data_roles``. ``--noise`` adds DART noise to the executed
 actions of a fraction ``--noisy-frac`` of the trajectories (the others are clean); labels are
 always the clean expert actions. Same arguments -> byte-identical arrays.
@@ -18,8 +18,8 @@ sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."
 
 import numpy as np  # noqa: E402
 
-from qwc.bench.demos import collect_demos  # noqa: E402
-from qwc.bench.push2d import TASKS, train_seeds  # noqa: E402
+from qwc.benchmark_plugins.push2d.demos import collect_demos  # noqa: E402
+from qwc.benchmark_plugins.push2d import TASKS, train_seeds  # noqa: E402
 
 
 def main(argv=None):
@@ -48,7 +48,7 @@ def main(argv=None):
 
 
 def _concat(parts):
-    from qwc.bench.demos import Demos
+    from qwc.benchmark_plugins.push2d.demos import Demos
     cat = lambda k: np.concatenate([getattr(p, k) for p in parts])  # noqa: E731
     keys = ["seeds", "lengths", "noise_std", "success", "steps_to_success", "final_dist", "proprio",
             "states", "actions", "exec_actions", "frames", "goals"]

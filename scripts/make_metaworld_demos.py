@@ -16,8 +16,8 @@ import time
 
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
 
-from qwc.bench.metaworld_adapter import IMG, TASKS  # noqa: E402
-from qwc.bench.metaworld_demos import collect_demos  # noqa: E402
+from qwc.benchmark_plugins.metaworld.env import IMG, TASKS  # noqa: E402
+from qwc.benchmark_plugins.metaworld.demos import collect_demos  # noqa: E402
 
 
 def main(argv=None):
@@ -50,7 +50,7 @@ def main(argv=None):
 
 def _concat(parts):
     import numpy as np
-    from qwc.bench.metaworld_demos import MetaWorldDemos
+    from qwc.benchmark_plugins.metaworld.demos import MetaWorldDemos
     cat = {k: np.concatenate([getattr(p, k) for p in parts]) for k in
            ("seeds", "lengths", "success", "steps_to_success", "proprio", "states", "actions", "frames")}
     return MetaWorldDemos(task=parts[0].task, frame_stride=parts[0].frame_stride,

@@ -18,7 +18,7 @@ sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."
 
 import numpy as np  # noqa: E402
 
-from qwc.bench.metaworld_adapter import IMG, TASKS, ExpertPolicy, MetaWorldBatch, MetaWorldEnv, rollout  # noqa: E402
+from qwc.benchmark_plugins.metaworld.env import IMG, TASKS, ExpertPolicy, MetaWorldBatch, MetaWorldEnv, rollout  # noqa: E402
 
 
 def render_cost(img, frames, shadows):

@@ -7,7 +7,7 @@
 
 Data: DART-style trajectories of Meta-World's scripted policy (executed action = expert + N(0, std^2), clipped; stds
 cycled over trajectories from ``--noise``), labelled with the clean expert action at every visited state
-(:func:`qwc.bench.metaworld_wam.collect_dart_demos`), from *training* seeds ``seeds_for("train")`` = 1,000,000 + i,
+(:func:`qwc.benchmark_plugins.metaworld.fastwam_adapter.collect_dart_demos`), from *training* seeds ``seeds_for("train")`` = 1,000,000 + i,
 disjoint from the validation seeds (70,000 + i), the calibration seeds (90,000 + i) and the test seeds of protocol
 seeds 42, 43, 44 (420,000 + i, 430,000 + i, 440,000 + i). Frames are rendered once at collection and kept in memory
 (uint8). An example is (frame t, frames t + 8 and t + 16, the next 16 expert labels), uniform over visited states.
@@ -32,8 +32,8 @@ sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
-from qwc.bench import metaworld_wam as M  # noqa: E402
-from qwc.bench.training import TrainLoop, build_for_training  # noqa: E402
+from qwc.benchmark_plugins.metaworld import fastwam_adapter as M  # noqa: E402
+from qwc.benchmark_plugins.training import TrainLoop, build_for_training  # noqa: E402
 
 
 def parse_args(argv=None):

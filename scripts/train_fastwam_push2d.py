@@ -8,7 +8,7 @@
 
 Data: DART-style expert trajectories (the executed action is the expert's plus Gaussian noise) of push_short and
 push_long; by default every visited state is labelled with the chunk the expert would execute open loop from it
-(``--labels expert-chunk``, :func:`qwc.bench.wam_adapter.collect_chunk_examples`), otherwise with the trajectory's own
+(``--labels expert-chunk``, :func:`qwc.benchmark_plugins.push2d.fastwam_adapter.collect_chunk_examples`), otherwise with the trajectory's own
 next expert labels (``--labels trajectory``). Trajectories come from *training* initial-state seeds
 ``train_seeds(n, offset)`` with offset >= 1024, i.e. disjoint from every D_cal draw (``data_roles`` draws D_cal from
 ``train_seeds(1024)``) and from the held-out D_prof / D_val / D_test ranges. Frames are rendered from the stored states:
@@ -38,11 +38,11 @@ sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
-from qwc.bench import wam_adapter as W  # noqa: E402
-from qwc.bench.training import (TrainLoop, add_matmul_precision_arg, build_for_training,  # noqa: E402
+from qwc.benchmark_plugins.push2d import fastwam_adapter as W  # noqa: E402
+from qwc.benchmark_plugins.training import (TrainLoop, add_matmul_precision_arg, build_for_training,  # noqa: E402
                                 cuda_matmul_precision, resolve_device)
-from qwc.bench.demos import collect_demos  # noqa: E402
-from qwc.bench.push2d import data_roles, rollout, train_seeds  # noqa: E402
+from qwc.benchmark_plugins.push2d.demos import collect_demos  # noqa: E402
+from qwc.benchmark_plugins.push2d import data_roles, rollout, train_seeds  # noqa: E402
 
 VAL_PROTOCOL_SEED = 7
 TRAIN_OFFSET = W.TRAIN_SEED_OFFSET   # training demos start above every D_cal draw
@@ -91,7 +91,7 @@ def parse_args(argv=None):
     ap.add_argument("--val-episodes", type=int, default=64, help="validation episodes per task")
     ap.add_argument("--execute-steps", type=int, default=8)
     ap.add_argument("--init", default=None, help="start from this checkpoint (fine-tuning)")
-    ap.add_argument("--out", default=os.path.join("qwc", "data", "fastwam_push2d.pt"))
+    ap.add_argument("--out", default=os.path.join("benchmark_plugins", "push2d", "data", "fastwam_push2d.pt"))
     ap.add_argument("--meta", default=None, help="metadata JSON (default: --out with .json)")
     ap.add_argument("--time-limit", type=float, default=0.0, help="stop training after this many minutes (0: none)")
     ap.add_argument("--budget-minutes", type=float, default=0.0,

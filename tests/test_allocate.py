@@ -11,6 +11,7 @@ from qwc.lowering import decode_layer, quantize_weight
 from qwc.passes.allocate_bits import bootstrap_stability, column_scores, element_scores, select
 from qwc.pipeline import build_passes
 from qwc.plugins import registry
+from qwc.benchmark import calibration_for
 
 N_CAL = 8
 
@@ -19,7 +20,7 @@ def run_pipeline(pipeline, n_cal=N_CAL, seed=0):
     p = registry().arch("fastwam")
     model = p.build("tiny", seed=0)
     model.requires_grad_(False)
-    cal = p.calibration_set(model, n_cal, seed)
+    cal = calibration_for(p, model, n_cal, seed)
     passes = build_passes(registry(), pipeline)
     st = init_state(p, model, "t", [q.spec() for q in passes], cal, seed, False)
     for q in passes:

@@ -18,6 +18,7 @@ from qwc.plan import LayerPlan, QuantPlan
 from qwc.plugins import registry
 
 from helpers import compile_tiny, rel_err, tiny_checkpoint
+from qwc.benchmark import calibration_for
 
 BASELINES = ("gptq-w4a16", "smoothquant-w8a8", "atom-w4a4", "svdquant-w4a4", "atom-matched", "svdquant-matched")
 # relative L2 error of one policy call's action chunk vs the FP model (seeded random tiny Fast-WAM, 2 trajectories)
@@ -35,7 +36,7 @@ def compiled(tmp_path_factory):
 def _fp_and_obs(tmp, arch="fastwam"):
     p = registry().arch(arch)
     fp = p.load(str(tiny_checkpoint(tmp, arch=arch)), "tiny")
-    return p, fp, p.trajectory_obs(p.calibration_set(fp, 1, 11)[0])
+    return p, fp, p.trajectory_obs(calibration_for(p, fp, 1, 11)[0])
 
 
 @pytest.mark.parametrize("recipe", BASELINES)

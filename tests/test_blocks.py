@@ -12,6 +12,7 @@ from qwc.lowering import lower
 from qwc.pipeline import Pass, PassManager, build_passes
 from qwc.plugins import registry
 from qwc.replay import record_calls
+from qwc.benchmark import calibration_for
 
 PIPELINE = "assign_formats{w=nvfp4,a=nvfp4},rotate,smooth,outliers{bootstrap=4}"
 
@@ -33,7 +34,7 @@ def fastwam_tiny():
     p = registry().arch("fastwam")
     model = p.build("tiny", seed=0)
     model.requires_grad_(False)
-    return p, model, p.calibration_set(model, 2, 0)
+    return p, model, calibration_for(p, model, 2, 0)
 
 
 def _compile(p, model, cal, passes=None, **kw):
@@ -126,7 +127,7 @@ def test_emulated_model_shares_the_fp_tensors(fastwam_tiny):
 def test_lingbot_recording_keeps_only_valid_kv_slots():
     p = registry().arch("lingbot_va")
     model = p.build("tiny", seed=0)
-    obs = p.trajectory_obs(p.calibration_set(model, 1, 0)[0])
+    obs = p.trajectory_obs(calibration_for(p, model, 1, 0)[0])
     outs = []
     for arch in (None, p):
         with record_calls(model, p.modes(model), None, arch) as calls:
@@ -174,7 +175,7 @@ def test_a_bf16_checkpoint_compiles_to_the_artifact_of_its_fp32_values(tmp_path)
                            out=tmp_path / k, progress=False, calib_size=2, device="cpu") for k in ("bf16", "fp32")}
     for f in ("weights.safetensors", "plan.json"):
         assert (arts["bf16"].path / f).read_bytes() == (arts["fp32"].path / f).read_bytes(), f
-    obs = p.trajectory_obs(p.calibration_set(model.float(), 1, 11)[0])
+    obs = p.trajectory_obs(calibration_for(p, model.float(), 1, 11)[0])
     got = p.policy(qwc.load(arts["bf16"].path), obs)
     assert got.isfinite().all() and torch.equal(got, p.policy(qwc.load(arts["fp32"].path), obs))
 
@@ -199,7 +200,7 @@ def test_passes_on_bf16_layer_weights_compute_in_full_precision():
     runs in bf16); rotate and smooth compute in float64 and write back in bf16, within bf16 rounding of fp32."""
     p = registry().arch("fastwam")
     model = _bf16_exact(p)
-    cal = p.calibration_set(model, 2, 0)      # outliers' screening needs two
+    cal = calibration_for(p, model, 2, 0)      # outliers' screening needs two
     (a, ta), (b, tb) = _run_bf16_and_fp32(p, model, cal, "assign_formats{w=nvfp4,a=nvfp4},"
                                           "outliers{rho=0.02,grouping=screened},saliency{source=joint},"
                                           "allocate_bits{budget=0.2,granularity=layer},gptq,schedule{method=synthetic}")

@@ -8,6 +8,7 @@ import qwc
 from qwc.cli import main
 
 from helpers import compile_tiny, fastwam, rel_err, tiny_checkpoint
+from qwc.benchmark import calibration_for
 
 # Bound for rtn-w4a4 on the seeded tiny Fast-WAM: relative L2 error of a whole action chunk (10 denoising steps)
 # against the FP model. Measured ~0.7%; NVFP4 W4A4 on a healthy model stays well inside 10%.
@@ -22,7 +23,7 @@ def arts(tmp_path_factory):
 
 def _obs(seed=3):
     p = fastwam()
-    return p.trajectory_obs(p.calibration_set(p.build("tiny"), 1, seed)[0])
+    return p.trajectory_obs(calibration_for(p, p.build("tiny"), 1, seed)[0])
 
 
 def test_fp16_matches_fp_model_to_float32_rounding(arts):

@@ -31,7 +31,7 @@ def test_lingbot_push2d_loss_on_meta():
 
 def test_fastwam_push2d_loss_on_meta():
     import numpy as np
-    from qwc.bench import wam_adapter as W
+    from qwc.benchmark_plugins.push2d import fastwam_adapter as W
     p = registry().arch("fastwam")
     m = p.build("tiny", device="meta")
     b, cfg = 2, m.cfg
@@ -57,6 +57,7 @@ from qwc.errors import QwcError  # noqa: E402
 from qwc.passes.gptq import gptq_quantize  # noqa: E402
 
 from helpers import compile_tiny, rel_err, tiny_checkpoint  # noqa: E402
+from qwc.benchmark import calibration_for
 
 CUDA = torch.cuda.is_available()
 
@@ -96,7 +97,7 @@ def _tiny_state(pipeline="assign_formats{w=nvfp4,a=nvfp4},rotate,smooth,outliers
     model = p.build("tiny", seed=0)
     model.requires_grad_(False)
     passes = build_passes(registry(), pipeline)
-    st = init_state(p, model, "t", [q.spec() for q in passes], p.calibration_set(model, 2, 0), 0, False)
+    st = init_state(p, model, "t", [q.spec() for q in passes], calibration_for(p, model, 2, 0), 0, False)
     for q in passes:
         q.run(st)
         st.facts.update(q.provides)
@@ -170,7 +171,7 @@ def test_cpu_and_cuda_compiles_agree(tmp_path, recipe):
         assert packed and same / total >= 0.90, same / total
     p = registry().arch("fastwam")
     fp = p.load(str(tiny_checkpoint(tmp_path)), "tiny")
-    obs = p.trajectory_obs(p.calibration_set(fp, 1, 11)[0])
+    obs = p.trajectory_obs(calibration_for(p, fp, 1, 11)[0])
     a_cpu = p.policy(qwc.load(cpu.path, device="cpu"), obs)
     a_gpu = p.policy(qwc.load(gpu.path, device="cuda"), {k: v.cuda() for k, v in obs.items()}).cpu()
     assert rel_err(a_gpu, a_cpu) < 0.02
@@ -182,7 +183,7 @@ def test_emulator_on_cuda_matches_the_cpu_emulator(tmp_path):
     art = compile_tiny(tmp_path, "rtn-w4a4", device="cpu")
     p = registry().arch("fastwam")
     fp = p.load(str(tiny_checkpoint(tmp_path)), "tiny")
-    obs = p.trajectory_obs(p.calibration_set(fp, 1, 11)[0])
+    obs = p.trajectory_obs(calibration_for(p, fp, 1, 11)[0])
     q = qwc.load(art.path, device="cuda")
     assert {t.device.type for t in q.state_dict().values()} == {"cuda"}
     got = p.policy(q, {k: v.cuda() for k, v in obs.items()}).cpu()

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 import qwc
-from qwc.bench import push2d as P
+from qwc.benchmark_plugins import push2d as P
 from qwc.evaluate import evaluate, format_table, register_cli
 from qwc.plugins import registry
 

@@ -10,6 +10,7 @@ import qwc
 from qwc.plugins import registry
 
 from helpers import compile_tiny, rel_err, tiny_checkpoint
+from qwc.benchmark import calibration_for
 
 GOLDEN = Path(__file__).parent / "golden"
 # relative L2 error of one policy call's action chunk vs the FP model (seeded random tiny models)
@@ -24,5 +25,5 @@ def test_golden(arch, recipe, tmp_path, golden_plan, golden_graph):
     fp = p.load(str(tiny_checkpoint(tmp_path, arch=arch)), "tiny")
     golden_plan(art, GOLDEN / f"{arch}_tiny" / recipe)     # the fixtures of qwc's pytest plugin (qwc.testing)
     golden_graph(art, GOLDEN / f"{arch}_tiny" / recipe, modes=[m.name for m in p.modes(fp)])
-    obs = p.trajectory_obs(p.calibration_set(fp, 1, 11)[0])
+    obs = p.trajectory_obs(calibration_for(p, fp, 1, 11)[0])
     assert rel_err(p.policy(qwc.load(art.path), obs), p.policy(fp, obs)) <= BOUNDS[(arch, recipe)]

@@ -18,6 +18,7 @@ from qwc.pipeline import build_passes
 from qwc.plugins import registry
 
 from helpers import fastwam, rel_err, tiny_checkpoint
+from qwc.benchmark import calibration_for
 
 PIPELINE = "assign_formats{w=nvfp4,a=nvfp4},rotate,smooth,outliers,saliency,allocate_bits{bootstrap=0},gptq"
 
@@ -27,7 +28,7 @@ def state():
     p = fastwam()
     model = p.build("tiny", seed=0)
     model.requires_grad_(False)
-    cal = p.calibration_set(model, 4, 0)
+    cal = calibration_for(p, model, 4, 0)
     passes = build_passes(registry(), PIPELINE)
     st = init_state(p, model, "t", [q.spec() for q in passes], cal, 0, False)
     for q in passes:
@@ -221,7 +222,7 @@ def test_unsupported_format_is_an_error():
     model = p.build("tiny")
     model.requires_grad_(False)
     passes = build_passes(registry(), "assign_formats{w=bf16,a=bf16},gptq")
-    st = init_state(p, model, "t", [q.spec() for q in passes], p.calibration_set(model, 1, 0), 0, False)
+    st = init_state(p, model, "t", [q.spec() for q in passes], calibration_for(p, model, 1, 0), 0, False)
     passes[0].run(st)
     with pytest.raises(PipelineError, match="no Linear has a quantized weight format"):
         passes[1].run(st)
@@ -240,7 +241,7 @@ def test_cli_compile_gptq_mixed(tmp_path):
     assert sum(lp["w_format"] == "fp8_e4m3" for lp in plan["layers"].values()) == 8
     p = fastwam()
     fp = p.load(str(ckpt), "tiny")
-    obs = p.trajectory_obs(p.calibration_set(fp, 1, 3)[0])
+    obs = p.trajectory_obs(calibration_for(p, fp, 1, 3)[0])
     err = rel_err(p.policy(qwc.load(out), obs), p.policy(fp, obs))
     assert 0 < err < 0.10
 

@@ -4,7 +4,7 @@ import sys
 import numpy as np
 import pytest
 
-from qwc.bench import libero_adapter as lba
+from qwc.benchmark_plugins.libero import env as lba
 
 
 def test_without_the_extra_the_factory_names_it(monkeypatch, tmp_path):

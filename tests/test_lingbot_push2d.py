@@ -12,11 +12,12 @@ import torch
 
 import qwc
 from qwc.errors import CheckpointError
-from qwc.bench import lingbot_adapter as L
-from qwc.bench import push2d as P2
-from qwc.bench import wam_adapter as W
+from qwc.benchmark_plugins.push2d import lingbot_adapter as L
+from qwc.benchmark_plugins import push2d as P2
+from qwc.benchmark_plugins.push2d import fastwam_adapter as W
 from qwc.evaluate import evaluate
 from qwc.plugins import registry
+from qwc.benchmark import calibration_for
 
 BUNDLED = Path(qwc.__file__).resolve().parent / "data" / "lingbot_va_push2d"
 META = Path(str(BUNDLED) + ".json")
@@ -232,7 +233,7 @@ def test_dagger_sequences_with_every_chunk_driven_are_the_models_own_rollout(plu
 def test_dagger_sequences_mix_expert_and_driver_chunks(plugin, model):
     """The driver's chunks are executed on the noisy chunks, the expert's on the others; the driver is committed the
     keyframes and the actions that were executed, expert chunks included."""
-    from qwc.bench.push2d import expert_action
+    from qwc.benchmark_plugins.push2d import expert_action
     geo = L.geometry(model)
 
     class Recorder(L.ModelDriver):
@@ -294,7 +295,7 @@ def test_training_sequences(plugin, model):
             st = P2.step_state(st, a[None].astype(np.float64))
         assert np.allclose(np.concatenate([st.agent, st.pucks.reshape(1, -1)], 1), d["states"][i][-1], atol=1e-5)
     # clean chunks execute the scripted expert's own actions, noisy ones do not
-    from qwc.bench.push2d import expert_action
+    from qwc.benchmark_plugins.push2d import expert_action
     for c in range(len(d["noisy"][1])):
         t = geo.call_time(c)
         st = P2.initial_states([seeds[1]], "push_short")
@@ -359,7 +360,7 @@ def test_training_seeds_never_touch_a_data_role():
 # --- calibration, recording ------------------------------------------------------------------------------------------
 
 def test_calibration_set_is_d_cal(plugin, model):
-    cal = plugin.calibration_set(model, 4, 42)
+    cal = calibration_for(plugin, model, 4, 42)
     roles = P2.data_roles(42, n_cal=4)
     assert [c["seed"] for c in cal] == roles.cal and [c["id"] for c in cal] == [0, 1, 2, 3]
     assert [c["task"] for c in cal] == ["push_short", "push_long"] * 2
@@ -373,7 +374,7 @@ def test_calibration_set_is_d_cal(plugin, model):
     obs = plugin.trajectory_obs(cal[1])
     assert obs["history_latents"].shape[2] == cal[1]["video"].shape[2] - 2
     assert plugin.policy(model, obs).shape == (1, 8, 2)
-    synth = plugin.calibration_set(plugin.build("tiny"), 1, 3)
+    synth = calibration_for(plugin, plugin.build("tiny"), 1, 3)
     assert synth[0]["video"].shape[1] == 48 and "task" not in synth[0]
 
 

@@ -4,7 +4,7 @@ import sys
 import numpy as np
 import pytest
 
-from qwc.bench import metaworld_adapter as mwa
+from qwc.benchmark_plugins.metaworld import env as mwa
 
 
 @pytest.fixture
@@ -20,7 +20,7 @@ def test_without_the_extra_the_factories_name_it(no_metaworld):
                  lambda: mwa.ExpertPolicy("reach-v3")):
         with pytest.raises(ImportError, match=r"qwc\[metaworld\]"):
             make()
-    from qwc.bench.metaworld_demos import collect_demos
+    from qwc.benchmark_plugins.metaworld.demos import collect_demos
     with pytest.raises(ImportError, match=r"qwc\[metaworld\]"):
         collect_demos("reach-v3", [0])
 
@@ -107,7 +107,7 @@ def test_batch_frames_match_single_envs_and_finished_episodes_freeze(mw):
 
 
 def test_demos_roundtrip_and_replay(mw, tmp_path):
-    from qwc.bench.metaworld_demos import MetaWorldDemos, collect_demos
+    from qwc.benchmark_plugins.metaworld.demos import MetaWorldDemos, collect_demos
     demos = collect_demos("reach-v3", [10, 11], frame_stride=10)
     assert demos.success.all() and (demos.lengths == demos.steps_to_success).all()
     assert demos.frames.shape == (int((demos.lengths // 10 + 1).sum()), mwa.IMG, mwa.IMG, 3)

@@ -1,12 +1,12 @@
-"""Meta-World <-> Fast-WAM glue (qwc/bench/metaworld_wam.py); skips without the extra qwc[metaworld]."""
+"""Meta-World <-> Fast-WAM glue (benchmark_plugins/metaworld/fastwam_adapter.py); skips without the extra qwc[metaworld]."""
 import numpy as np
 import pytest
 import torch
 
 pytest.importorskip("metaworld")
 
-from qwc.bench import metaworld_wam as M  # noqa: E402
-from qwc.bench.metaworld_adapter import IMG  # noqa: E402
+from qwc.benchmark_plugins.metaworld import fastwam_adapter as M  # noqa: E402
+from qwc.benchmark_plugins.metaworld.env import IMG  # noqa: E402
 from qwc.plugins import registry  # noqa: E402
 
 TASK = "reach-v3"

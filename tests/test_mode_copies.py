@@ -13,6 +13,7 @@ from qwc.pipeline import LayerWeights
 from qwc.plan import LayerPlan
 
 from helpers import compile_tiny, rel_err
+from qwc.benchmark import calibration_for
 
 
 def _fp_and_obs(tmp_path):
@@ -20,7 +21,7 @@ def _fp_and_obs(tmp_path):
     from qwc.plugins import registry
     p = registry().arch("lingbot_va")
     fp = p.load(str(tiny_checkpoint(tmp_path, arch="lingbot_va")), "tiny")
-    obs = p.trajectory_obs(p.calibration_set(fp, 1, 7)[0])
+    obs = p.trajectory_obs(calibration_for(p, fp, 1, 7)[0])
     return p, fp, obs
 
 

@@ -9,6 +9,7 @@ from qwc.errors import CalibrationError, PipelineError
 from qwc.passes.outliers import bootstrap_stability, crossover, random_effects
 
 from helpers import compile_tiny, fastwam, rel_err, tiny_checkpoint
+from qwc.benchmark import calibration_for
 
 
 def synth(m, n, c, sigma2, tau2, seed=0):
@@ -91,7 +92,7 @@ def test_rotation_only_reproduces_fp(tmp_path):
     art = compile_tiny(tmp_path, "rotate-only")
     p = fastwam()
     fp = p.load(str(tiny_checkpoint(tmp_path)), "tiny")
-    obs = p.trajectory_obs(p.calibration_set(fp, 1, 5)[0])
+    obs = p.trajectory_obs(calibration_for(p, fp, 1, 5)[0])
     assert rel_err(p.policy(qwc.load(art.path), obs), p.policy(fp, obs)) < 1e-5
 
 
@@ -136,7 +137,7 @@ def test_outlier_masks_beat_rtn_on_held_out_trajectories(tmp_path):
     error: docs/activation-axis.md, benchmarks/activation_axis_ablation.py.)"""
     p, ckpt = _planted_outlier_model(tmp_path)
     fp = p.load(str(ckpt), "tiny")
-    held_out = [p.trajectory_obs(p.calibration_set(fp, 1, 1000 + s)[0]) for s in range(8)]
+    held_out = [p.trajectory_obs(calibration_for(p, fp, 1, 1000 + s)[0]) for s in range(8)]
     errs = {}
     for name, pipe in (("rtn", "assign_formats{w=nvfp4,a=nvfp4}"),
                        ("sbc", "assign_formats{w=nvfp4,a=nvfp4},outliers{grouping=screened}")):

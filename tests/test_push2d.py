@@ -6,8 +6,8 @@ import time
 import numpy as np
 import pytest
 
-from qwc.bench import push2d as P
-from qwc.bench.demos import ChunkDataset, Demos, collect_demos
+from qwc.benchmark_plugins import push2d as P
+from qwc.benchmark_plugins.push2d.demos import ChunkDataset, Demos, collect_demos
 
 TASKS = ["push_short", "push_long"]
 

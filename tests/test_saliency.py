@@ -8,6 +8,7 @@ from qwc.compiler import init_state
 from qwc.errors import CalibrationError, PipelineError
 from qwc.pipeline import build_passes
 from qwc.plugins import registry
+from qwc.benchmark import calibration_for
 
 N_CAL = 4
 
@@ -22,7 +23,7 @@ def setup():
     p = Weighted()
     model = p.build("tiny", seed=0)
     model.requires_grad_(False)
-    cal = p.calibration_set(model, N_CAL, 0)
+    cal = calibration_for(p, model, N_CAL, 0)
     fqns = [s.fqn for s in p.candidate_linears(model)]
     before = {k: v.clone() for k, v in model.state_dict().items()}
     stats = gradients.collect(p, model, cal, fqns, seed=0, progress=False)
@@ -146,7 +147,7 @@ def test_loss_weights_must_match_the_loss():
     model = p.build("tiny")
     model.requires_grad_(False)
     with pytest.raises(CalibrationError, match="training-time weights"):
-        gradients.collect(p, model, p.calibration_set(model, 1, 0), [s.fqn for s in p.candidate_linears(model)][:2],
+        gradients.collect(p, model, calibration_for(p, model, 1, 0), [s.fqn for s in p.candidate_linears(model)][:2],
                           progress=False)
 
 

@@ -14,6 +14,7 @@ from qwc.calib import Calibrator
 from qwc.cli import main
 from qwc.errors import CheckpointError, QwcError
 from qwc.plugins import registry
+from qwc.benchmark import calibration_for
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -57,7 +58,7 @@ def test_estimate_terms():
     """The formula, term by term, on the full Fast-WAM (shapes only, meta device)."""
     p = registry().arch("fastwam")
     m = p.build("full", device="meta")
-    cal = p.calibration_set(m, 2, 0)
+    cal = calibration_for(p, m, 2, 0)
     from qwc.pipeline import build_passes
     reg = registry()
     rtn = memory.estimate_compile(p, m, build_passes(reg, reg.recipe("rtn-w4a4").pipeline), cal,

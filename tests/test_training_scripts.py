@@ -1,4 +1,4 @@
-"""The push2d training scripts end to end on the CPU, at a few steps: data, the shared loop of qwc.bench.training
+"""The push2d training scripts end to end on the CPU, at a few steps: data, the shared loop of qwc.benchmark_plugins.training
 (EMA, evaluations, DAgger, the best checkpoint on disk), the released checkpoint layout and the metadata JSON."""
 from __future__ import annotations
 
@@ -9,8 +9,8 @@ from pathlib import Path
 import pytest
 import torch
 
-from qwc.bench import training as T
-from qwc.bench.push2d.roles import TRAIN_SEED_BASE as P2_BASE
+from qwc.benchmark_plugins import training as T
+from qwc.benchmark_plugins.push2d.roles import TRAIN_SEED_BASE as P2_BASE
 from qwc.plugins import registry
 
 SCRIPTS = Path(__file__).resolve().parents[1] / "scripts"

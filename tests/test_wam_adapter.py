@@ -5,9 +5,9 @@ import numpy as np
 import pytest
 import torch
 
-from qwc.bench import push2d as P
-from qwc.bench import wam_adapter as W
-from qwc.bench.demos import ChunkDataset, collect_demos
+from qwc.benchmark_plugins import push2d as P
+from qwc.benchmark_plugins.push2d import fastwam_adapter as W
+from qwc.benchmark_plugins.push2d.demos import ChunkDataset, collect_demos
 from qwc.plugins import registry
 
 

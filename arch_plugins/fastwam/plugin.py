@@ -21,7 +21,7 @@ CONFIGS = {
     "tiny": FastWAMConfig(video_dim=128, action_hidden=64, num_heads=4, head_dim=32, num_layers=2, video_ffn=256,
                           action_ffn=128, text_dim=64, text_len=8, latent_channels=48, latent_frames=3, latent_h=16,
                           latent_w=16, action_size=2, proprio_dim=4, chunk=16),
-    # Meta-World MT1 (qwc/bench/metaworld_wam.py): tiny's shapes, 4-d actions, proprio hand xyz + gripper + goal xyz
+    # the shapes of the Meta-World benchmark's Fast-WAM adapter: tiny's shapes, 4-d actions, proprio hand xyz + gripper + goal xyz
     "metaworld": FastWAMConfig(video_dim=128, action_hidden=64, num_heads=4, head_dim=32, num_layers=2, video_ffn=256,
                                action_ffn=128, text_dim=64, text_len=8, latent_channels=48, latent_frames=3,
                                latent_h=16, latent_w=16, action_size=4, proprio_dim=7, chunk=16),
@@ -213,41 +213,10 @@ class FastWAMPlugin(ArchPlugin):
         lw = self.loss_weights
         return {"video": lv, "action": la, "total": lw["video"] * lv + lw["action"] * la}
 
-    # --- the push2d benchmark (the tiny config's shapes are push2d's: 48 x 16 x 16 latents, 2-D actions) ----------
-    benchmark_configs = ("tiny",)
-
-    def bundled_checkpoint(self, config):
-        """The checkpoint trained on push2d by scripts/train_fastwam_push2d.py, shipped in the package."""
-        from pathlib import Path
-        if config in self.benchmark_configs:
-            import qwc
-            path = Path(qwc.__file__).resolve().parent / "data" / "fastwam_push2d.pt"
-            return str(path) if path.is_file() else None
-        return None
-
-    def _check_benchmark(self, model):
-        if model.qwc_config not in self.benchmark_configs:
-            from qwc.errors import PipelineError
-            raise PipelineError(f"fastwam config {model.qwc_config!r} has no closed-loop benchmark (push2d runs the "
-                                f"{', '.join(self.benchmark_configs)} config)")
-
-    def benchmark_roles(self, protocol_seed, **sizes):
-        from qwc.bench.push2d import data_roles
-        return data_roles(protocol_seed, **sizes)
-
-    def closed_loop(self, model, seeds, task=None):
-        """Run push2d episodes from the given initial-state seeds; returns the per-episode success (bool array)."""
-        self._check_benchmark(model)
-        from qwc.bench.push2d import rollout
-        from qwc.bench.wam_adapter import make_policy_fn
-        return rollout(make_policy_fn(self, model), task or "push_long", list(seeds), progress=False)["success"]
-
     def calibration_set(self, model, n, seed):
-        """D_cal: push2d expert trajectories of the D_cal seeds of protocol seed ``seed`` for the benchmark configs;
-        seeded Gaussian latents for the others (which have no benchmark)."""
-        if model.qwc_config in self.benchmark_configs:
-            from qwc.bench.wam_adapter import calibration_set
-            return calibration_set(self, model, n, protocol_seed=seed)
+        """The arch's own synthetic calibration set: n trajectories of seeded Gaussian latents, actions, context and
+        proprio (2 observation points each). A benchmark's D_cal (qwc compile's default for the pairs a benchmark
+        supports, e.g. push2d's expert demos for config tiny) comes from the benchmark plugin, not from here."""
         cfg = model.cfg
         out = []
         for i in range(n):

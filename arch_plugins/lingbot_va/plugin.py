@@ -45,7 +45,7 @@ CONFIGS = {
                     in_channels=48, out_channels=48, action_dim=30, latent_h=4, latent_w=4, frame_chunk=2,
                     action_per_frame=2, used_action_channels=(0, 1, 2, 3), attn_window=6, video_steps=4,
                     action_steps=6),
-    # push2d (qwc/bench/lingbot_adapter.py): 48 x 16 x 16 latents from the exact space-to-depth "VAE", (1, 4, 4)
+    # push2d (benchmark_plugins/push2d/lingbot_adapter.py): 48 x 16 x 16 latents from the exact space-to-depth "VAE", (1, 4, 4)
     # patches -> 16 tokens per latent frame (for CPU speed; docs/push2d.md); 2 latent frames x 4 actions = 8 actions
     # per chunk (keyframes every 4 steps); 2-D actions in channels 0, 1 of the released 30; cache of attn_window // 2
     # = 3 chunks, trained on sequences of train_chunks = 3 chunks; no CFG (guidance 1, no text dropout); short
@@ -366,7 +366,7 @@ class LingBotVAPlugin(ArchPlugin):
         copies are the conditioning; flow-matching targets noise - x, action loss over the used channels only; the
         context is replaced by the negative one with probability cfg_prob (per sample).
 
-        Optional keys (push2d training, qwc/bench/lingbot_adapter.py):
+        Optional keys (push2d training, benchmark_plugins/push2d/lingbot_adapter.py):
           - ``first_chunk`` [B] bool: chunk 0 of the sequence is the episode's chunk 0, sampled as the rollout does:
             latent frame 0 is the observation (clean, t = 0) and its action slots are the zero condition (t = 0),
             neither scored;
@@ -442,59 +442,9 @@ class LingBotVAPlugin(ArchPlugin):
         lw = self.loss_weights
         return {"video": lv, "action": la, "total": lw["video"] * lv + lw["action"] * la}
 
-    # --- the push2d benchmark (config push2d: 48 x 16 x 16 latents, 2-D actions; qwc/bench/lingbot_adapter.py) ------
-    benchmark_configs = ("push2d", "push2d_p2")
-
-    def bundled_checkpoint(self, config):
-        """The folder trained on push2d by scripts/train_lingbot_push2d.py, shipped in the package (released layout),
-        for the config its config.json names (one bundled folder; the other push2d config has none)."""
-        from pathlib import Path
-        if config in self.benchmark_configs:
-            import qwc
-            path = Path(qwc.__file__).resolve().parent / "data" / "lingbot_va_push2d"
-            tdir = path / "transformer"
-            # the loader's own resolution: a config.json matching no config is an error, not a guess
-            if (tdir / "config.json").is_file() and ckpt.resolve_config(
-                    ckpt.read_config(str(tdir)), self.configs, None, f"bundled LingBot-VA {tdir}") == config:
-                return str(path)
-        return None
-
-    def _check_benchmark(self, model):
-        if getattr(model, "qwc_config", None) not in self.benchmark_configs:
-            from qwc.errors import PipelineError
-            raise PipelineError(f"lingbot_va config {getattr(model, 'qwc_config', None)!r} has no closed-loop "
-                                f"benchmark (push2d runs the {', '.join(self.benchmark_configs)} config)")
-
-    def benchmark_roles(self, protocol_seed, **sizes):
-        from qwc.bench.push2d import data_roles
-        return data_roles(protocol_seed, **sizes)
-
-    def push2d_rollout(self, model, task, seeds, seed=42, execute_steps=None, max_steps=None, progress=False):
-        """push2d episodes under the released loop (persistent cache per episode batch; commit the observed keyframes
-        and executed actions after every chunk); returns ``qwc.bench.push2d.rollout``'s result dict."""
-        self._check_benchmark(model)
-        from qwc.bench import lingbot_adapter
-        return lingbot_adapter.closed_loop(self, model, task, seeds, seed=seed, progress=progress,
-                                           max_steps=max_steps, execute_steps=execute_steps)
-
-    def closed_loop(self, model, seeds, task=None):
-        """Run push2d episodes from the given initial-state seeds; returns the per-episode success (bool array)."""
-        return self.push2d_rollout(model, task or "push_long", list(seeds))["success"]
-
-    def push2d_held_out_chunks(self, model, task, protocol_seed, trajectories, noise_seed=42):
-        """(model actions [M, 2], expert actions [M, 2], chunks): every chunk of clean expert demos of the D_val seeds,
-        sampled against the cache of the demo's true history (teacher-forced), env units."""
-        self._check_benchmark(model)
-        from qwc.bench import lingbot_adapter
-        return lingbot_adapter.held_out_chunks(self, model, task, protocol_seed, trajectories, noise_seed)
-
     def calibration_set(self, model, n, seed):
-        """D_cal: push2d expert episodes of the D_cal seeds of protocol seed ``seed`` for the benchmark configs
-        (observed keyframes + executed actions, qwc.bench.lingbot_adapter.calibration_set); synthetic seeded
-        trajectories for the others (which have no benchmark)."""
-        if getattr(model, "qwc_config", None) in self.benchmark_configs:
-            from qwc.bench import lingbot_adapter
-            return lingbot_adapter.calibration_set(self, model, n, protocol_seed=seed)
+        """The arch's own synthetic calibration set (synthetic_calibration_set). A benchmark's D_cal (push2d's expert
+        episodes for configs push2d / push2d_p2, qwc compile's default there) comes from the benchmark plugin."""
         return self.synthetic_calibration_set(model, n, seed)
 
     def synthetic_calibration_set(self, model, n, seed):

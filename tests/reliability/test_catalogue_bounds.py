@@ -94,7 +94,7 @@ def test_eval_arguments_are_checked_before_any_work(tmp_path, capsys, args, need
 
 
 def test_rollout_refuses_a_step_that_cannot_advance():
-    from qwc.bench.push2d import rollout
+    from qwc.benchmark_plugins.push2d import rollout
     import numpy as np
     with pytest.raises(ValueError, match="execute_steps must be a positive integer, got 0"):
         rollout(lambda o: np.zeros((1, 16, 2)), "push_short", [1], execute_steps=0, progress=False)

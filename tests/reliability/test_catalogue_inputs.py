@@ -12,7 +12,7 @@ from reliability_util import FAST, assert_fails, assert_no_partial, calib_file, 
 
 from qwc import hadamard
 from qwc.arch_plugins.fastwam.plugin import CONFIGS
-from qwc.bench.push2d import data_roles, train_seeds
+from qwc.benchmark_plugins.push2d import data_roles, train_seeds
 from qwc.errors import FormatError, HadamardError
 from qwc.formats import nvfp4
 

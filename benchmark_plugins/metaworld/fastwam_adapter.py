@@ -1,6 +1,6 @@
 """Glue between the Meta-World MT1 benchmark and Fast-WAM (extra ``qwc[metaworld]``): encoding, context, policy, data.
 
-Like :mod:`qwc.bench.wam_adapter` (push2d) this is the exact, never-quantized part of a deployed WAM outside the graph.
+Like :mod:`qwc.benchmark_plugins.push2d.fastwam_adapter` (push2d) this is the exact, never-quantized part of a deployed WAM outside the graph.
 
 * Frames: the adapter's 64x64 uint8 corner frames -> latents ``[B, 48, F, 16, 16]`` by ``wam_adapter.encode_frames``
   (the exact 4x4 space-to-depth), the shapes of the ``metaworld`` Fast-WAM config (tiny's, 4-d actions, 7-d proprio).
@@ -31,7 +31,8 @@ from typing import Callable, Dict, Optional, Sequence
 import numpy as np
 import torch
 
-from .wam_adapter import LATENT_CHANNELS, LATENT_HW, _model_device, encode_frames
+from ..frames import LATENT_CHANNELS, LATENT_HW, encode_frames
+from ..frames import model_device as _model_device
 
 __all__ = ["CONFIG", "PROPRIO_DIM", "ACTION_SCALE", "POS_CENTER", "POS_SCALE", "VIDEO_STRIDE", "CONTEXT_SEED",
            "seeds_for", "task_context", "contexts_for", "proprio_from_state", "normalize_actions",
@@ -135,7 +136,7 @@ def rollout_wam(policy_fn, task: str, seeds: Sequence[int], execute_steps: int =
     new chunk from ``policy_fn`` (called on the live ones only), whose first ``execute_steps`` actions are executed.
     An episode ends at its first success or the horizon (500, or ``max_steps``). Returns success [B],
     steps_to_success [B] (-1 when failed), policy_calls, frames (rendered)."""
-    from .metaworld_adapter import MetaWorldBatch
+    from .env import MetaWorldBatch
     if not isinstance(execute_steps, int) or isinstance(execute_steps, bool) or execute_steps < 1:
         raise ValueError(f"execute_steps must be a positive integer, got {execute_steps!r}")
     own = batch is None
@@ -175,42 +176,12 @@ TASKS = ("reach-v3", "push-v3", "pick-place-v3", "drawer-open-v3", "button-press
 def evaluate(model, plugin, task: str = "reach-v3", episodes: int = 50, protocol_seeds: Sequence[int] = (42, 43, 44),
              execute_steps: int = 8, max_steps: Optional[int] = 200, noise_seed: int = 42,
              progress: bool = True) -> Dict:
-    """Closed-loop MT1 evaluation under the paper's protocol: per protocol seed the ``episodes`` test seeds
-    ``seeds_for("test", episodes, p)`` (disjoint from training, validation and calibration seeds, identical for every
-    method), in lockstep, noise seed fixed per call. Returns the push2d evaluation's keys that apply (success_mean,
-    success_std = sample std over seeds, success_per_seed, per_seed with outcomes, steps_to_success_mean)."""
-    import time
-    from ..evaluate import check_protocol
-    check_protocol(episodes, protocol_seeds, execute_steps, max_steps, noise_seed)
-    if task not in TASKS:
-        raise ValueError(f"unknown Meta-World task {task!r}; qwc's MT1 tasks: {list(TASKS)}")
-    if model.qwc_config != CONFIG and getattr(model, "qwc_artifact", None) is None:
-        raise ValueError(f"Meta-World needs a fastwam {CONFIG!r} model, got config {model.qwc_config!r}")
-    t0 = time.time()
-    bar = None
-    if progress:
-        from tqdm import tqdm
-        bar = tqdm(total=len(protocol_seeds), desc=f"eval metaworld {task}", leave=False)
-    per_seed = []
-    for ps in [int(x) for x in protocol_seeds]:
-        seeds = seeds_for("test", episodes, ps)
-        r = rollout_wam(make_policy_fn(plugin, model, task, seed=noise_seed), task, seeds, execute_steps, max_steps)
-        sts = r["steps_to_success"][r["success"]]
-        per_seed.append({"protocol_seed": ps, "episodes": len(seeds), "seeds": [seeds[0], seeds[-1]],
-                         "success": float(r["success"].mean()),
-                         "steps_to_success": float(sts.mean()) if len(sts) else None,
-                         "outcomes": "".join("1" if s else "0" for s in r["success"]),
-                         "policy_calls": int(r["policy_calls"])})
-        if bar is not None:
-            bar.update(1)
-            bar.set_postfix(success=f"{per_seed[-1]['success']:.3f}")
-    if bar is not None:
-        bar.close()
-    from ..evaluate import success_summary
-    return {"benchmark": "metaworld", "task": task, "episodes_per_seed": int(episodes),
-            "protocol_seeds": [int(x) for x in protocol_seeds], "execute_steps": int(execute_steps),
-            "noise_seed": int(noise_seed), "horizon": max_steps, **success_summary(per_seed),
-            "per_seed": per_seed, "wall_s": round(time.time() - t0, 1)}
+    """Closed-loop MT1 evaluation under the paper's protocol: ``qwc.evaluate.evaluate`` on the Meta-World benchmark
+    plugin (per protocol seed the ``episodes`` test seeds ``seeds_for("test", episodes, p)``, disjoint from training,
+    validation and calibration seeds, identical for every method, in lockstep, noise seed fixed per call)."""
+    from qwc.evaluate import evaluate as protocol
+    return protocol(model, plugin, task, episodes, protocol_seeds, execute_steps, progress, noise_seed=noise_seed,
+                    max_steps=max_steps, benchmark="metaworld")
 
 
 # --------------------------------------------------------------------------------------------------------------------
@@ -226,7 +197,7 @@ def collect_dart_demos(task: str, seeds: Sequence[int], noise_std=0.0, max_steps
     expert actions, the arm holding at the goal) or ``max_steps``. Returns one dict per seed: ``seed``, ``noise``,
     ``frames`` [T + 1, 64, 64, 3], ``states`` [T + 1, 39], ``labels`` [T, 4], ``executed`` [T, 4], ``success_t``
     (steps to first success, -1 if none), ``T``. The noise stream is per seed (``default_rng([seed, noise_tag])``)."""
-    from .metaworld_adapter import ExpertPolicy, MetaWorldEnv
+    from .env import ExpertPolicy, MetaWorldEnv
     seeds = [int(s) for s in seeds]
     n = len(seeds)
     noise = np.broadcast_to(np.asarray(noise_std, np.float64), (n,)).copy()

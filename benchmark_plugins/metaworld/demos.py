@@ -1,8 +1,8 @@
 """Meta-World expert demonstrations, regenerated from seeds and stored compactly (extra ``qwc[metaworld]``).
 
 :func:`collect_demos` runs Meta-World's scripted policy for one task from each seed, all seeds in lockstep
-(:class:`~qwc.bench.metaworld_adapter.MetaWorldBatch`), until success or the horizon. :class:`MetaWorldDemos` is the
-flat record, laid out like push2d's :class:`qwc.bench.demos.Demos`: trajectory ``i`` has ``T_i`` actions, ``T_i + 1``
+(:class:`~qwc.benchmark_plugins.metaworld.env.MetaWorldBatch`), until success or the horizon. :class:`MetaWorldDemos` is the
+flat record, laid out like push2d's :class:`qwc.benchmark_plugins.push2d.demos.Demos`: trajectory ``i`` has ``T_i`` actions, ``T_i + 1``
 observations (proprio, states), and frames only at ``t % frame_stride == 0`` (``T_i // frame_stride + 1`` of them, the
 costly part: a frame takes tens of ms to render on a CPU); everything is concatenated along time with per-trajectory
 offsets and saved to one compressed ``.npz``. The actions stored are the ones executed (the expert's, clipped to the
@@ -15,7 +15,7 @@ from typing import Dict, Optional, Sequence
 
 import numpy as np
 
-from .metaworld_adapter import ACTION_DIM, CAMERA, IMG, PROPRIO_DIM, STATE_DIM, ExpertPolicy, MetaWorldBatch
+from .env import ACTION_DIM, CAMERA, IMG, PROPRIO_DIM, STATE_DIM, ExpertPolicy, MetaWorldBatch
 
 __all__ = ["MetaWorldDemos", "collect_demos", "DEMO_FORMAT_VERSION"]
 

@@ -25,7 +25,7 @@ from typing import Dict, Optional, Sequence, Union
 
 import numpy as np
 
-from .push2d import Push2DEnv, crude_action, expert_action, get_task, _clip_norm
+from . import Push2DEnv, crude_action, expert_action, get_task, _clip_norm
 
 __all__ = ["Demos", "collect_demos", "ChunkDataset", "DEMO_FORMAT_VERSION"]
 

@@ -1,7 +1,7 @@
 """Glue between the push2d benchmark and LingBot-VA: the released closed loop, training sequences, held-out chunks.
 
 The observation encoding, the task "instruction embeddings" and the action normalisation are Fast-WAM's
-(:mod:`qwc.bench.wam_adapter`): the exact 4x4 space-to-depth latents ``[B, 48, F, 16, 16]``, ``contexts_for`` and the
+(:mod:`qwc.benchmark_plugins.push2d.fastwam_adapter`): the exact 4x4 space-to-depth latents ``[B, 48, F, 16, 16]``, ``contexts_for`` and the
 division by ``ACTION_SCALE``. What is LingBot-VA's own is the timeline of its persistent-cache control loop (the
 released ``evaluation/robotwin/eval_polict_client_openpi.py`` + ``wan_va_server.py``):
 
@@ -14,12 +14,12 @@ released ``evaluation/robotwin/eval_polict_client_openpi.py`` + ``wan_va_server.
   times: the last ``F`` frames ``apf`` steps apart, frame 0 = the first observation for chunk 0) and the executed
   actions are committed to the cache (``Rollout.commit``), and the next chunk is sampled against it;
 * so chunk ``c`` is sampled at env step ``T_c = 0`` (``c = 0``) or ``apf (c F - 1)``, and
-  :func:`qwc.bench.push2d.rollout` runs the loop with ``execute_steps = A``, ``n_hist = F``, ``hist_stride = apf``
+  :func:`qwc.benchmark_plugins.push2d.rollout` runs the loop with ``execute_steps = A``, ``n_hist = F``, ``hist_stride = apf``
   (:func:`rollout_kwargs`); :class:`ClosedLoopPolicy` keeps one :class:`Rollout` per episode batch (all episodes in
   lockstep) and checks that it is called at exactly those steps.
 
 Committed actions are the executed ones, i.e. the chunk as the env applied it (norm-clipped to 1, as
-:func:`qwc.bench.push2d.step_state` does), in model units.
+:func:`qwc.benchmark_plugins.push2d.step_state` does), in model units.
 
 Training data (:func:`collect_sequences`, :func:`chunk_table`, :func:`sequence_batch`): DART at the granularity of
 chunks. Each chunk of a training trajectory is either executed exactly as the scripted expert would (clean) or with
@@ -37,8 +37,8 @@ from typing import Dict, List, Optional, Sequence
 import numpy as np
 import torch
 
-from . import wam_adapter as W
-from .push2d import IMG, data_roles, get_task, render, rollout
+from . import fastwam_adapter as W
+from . import IMG, data_roles, get_task, render, rollout
 
 __all__ = ["ChunkGeometry", "geometry", "rollout_kwargs", "ClosedLoopPolicy", "closed_loop", "ModelDriver",
            "collect_sequences",
@@ -97,7 +97,7 @@ def geometry(cfg_or_model) -> ChunkGeometry:
 
 
 def rollout_kwargs(cfg_or_model) -> dict:
-    """The :func:`qwc.bench.push2d.rollout` arguments of LingBot-VA's loop: execute whole chunks, keyframe history."""
+    """The :func:`qwc.benchmark_plugins.push2d.rollout` arguments of LingBot-VA's loop: execute whole chunks, keyframe history."""
     g = geometry(cfg_or_model)
     return {"execute_steps": g.actions, "n_hist": g.frame_chunk, "hist_stride": g.per_frame}
 
@@ -115,7 +115,7 @@ def _clip_executed(model_actions: torch.Tensor) -> torch.Tensor:
 # --------------------------------------------------------------------------------------------------------------------
 
 class ClosedLoopPolicy:
-    """LingBot-VA's released control loop as a stateful :func:`qwc.bench.push2d.rollout` policy.
+    """LingBot-VA's released control loop as a stateful :func:`qwc.benchmark_plugins.push2d.rollout` policy.
 
     A call with every episode at t = 0 starts a fresh :class:`Rollout` (one persistent cache for the batch); every
     later call first commits the previous chunk (the observed keyframes ``obs["frames"]`` and the executed actions),
@@ -226,7 +226,7 @@ def collect_sequences(task, seeds: Sequence[int], noise_std, geo: ChunkGeometry,
     """Trajectories of ``seeds`` under chunk-granular DART: chunk c (the steps from its call time on that it executes)
     is noisy with probability ``noisy_frac`` where the trajectory's ``noise_std`` > 0 (every action = expert action +
     N(0, noise_std^2), norm-clipped), else clean (the expert's own actions). Seeded per trajectory (the noise streams of
-    :func:`qwc.bench.demos.collect_demos`). Returns per trajectory ``states`` [L+1, 2+2K] (agent xy, puck xys at env
+    :func:`qwc.benchmark_plugins.push2d.demos.collect_demos`). Returns per trajectory ``states`` [L+1, 2+2K] (agent xy, puck xys at env
     steps 0..L), ``actions`` [L, 2] (executed, env units), ``noisy`` [n_c] bool (per chunk sampled inside the episode),
     and ``goals`` [N, K, 2], ``length`` [N], ``success`` [N], ``seeds``, ``task``, ``task_id``.
 
@@ -235,7 +235,7 @@ def collect_sequences(task, seeds: Sequence[int], noise_std, geo: ChunkGeometry,
     ``noise_std`` > 0) with probability ``noisy_frac`` whatever the noise std, so the clean chunks that are scored start
     from states the learner led to. The driver is called on the whole batch at every chunk's call time."""
     from .demos import _NOISE_TAG
-    from .push2d import _clip_norm, expert_action, initial_states, step_state
+    from . import _clip_norm, expert_action, initial_states, step_state
     spec = get_task(task)
     seeds = [int(s) for s in seeds]
     n = len(seeds)

@@ -15,10 +15,10 @@ encoder: it is exact, deterministic and never quantized.
 * Actions: the env's normalised displacements divided by :data:`ACTION_SCALE` for the model (roughly unit variance,
   matching the flow-matching noise), multiplied back for the env.
 
-Data helpers: :func:`training_batch` turns push2d chunk examples (:meth:`qwc.bench.demos.ChunkDataset.get_batch` layout)
+Data helpers: :func:`training_batch` turns push2d chunk examples (:meth:`qwc.benchmark_plugins.push2d.demos.ChunkDataset.get_batch` layout)
 into the batch :meth:`FastWAMPlugin.loss` takes; :func:`calibration_set` regenerates the 32 calibration trajectories of
 the paper's D_cal role from seeds (nothing big is bundled); :func:`make_policy_fn` wraps ``plugin.policy`` as a
-:func:`qwc.bench.push2d.rollout` policy.
+:func:`qwc.benchmark_plugins.push2d.rollout` policy.
 """
 from __future__ import annotations
 
@@ -28,7 +28,9 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from .push2d import IMG, TASKS, data_roles, get_task
+from ..frames import LATENT_CHANNELS, LATENT_HW, SPACE_TO_DEPTH, decode_latents, encode_frames  # noqa: F401
+from ..frames import model_device as _model_device
+from . import IMG, TASKS, data_roles, get_task
 
 __all__ = ["LATENT_CHANNELS", "LATENT_HW", "SPACE_TO_DEPTH", "ACTION_SCALE", "CONTEXT_SEED", "VIDEO_STRIDE",
            "encode_frames", "decode_latents", "task_context", "contexts_for", "normalize_proprio",
@@ -36,44 +38,12 @@ __all__ = ["LATENT_CHANNELS", "LATENT_HW", "SPACE_TO_DEPTH", "ACTION_SCALE", "CO
            "training_batch", "chunk_examples", "chunk_example_index", "render_rows", "TRAIN_SEED_OFFSET",
            "collect_chunk_examples", "render_examples", "calibration_set", "CALIB_TASKS", "CALIB_POINTS"]
 
-SPACE_TO_DEPTH = 4
-LATENT_CHANNELS = 3 * SPACE_TO_DEPTH ** 2      # 48
-LATENT_HW = IMG // SPACE_TO_DEPTH             # 16
 ACTION_SCALE = 0.75                            # env action = ACTION_SCALE * model action
 CONTEXT_SEED = 0x7E57                          # seeds the per-task "text" embeddings
 VIDEO_STRIDE = 8                               # chunk 16, 3 latent frames: future frames at t + 8 and t + 16
 TRAIN_SEED_OFFSET = 1024                       # training demos use train_seeds(n, offset >= this): above every D_cal
 CALIB_TASKS = ("push_short", "push_long")
 CALIB_POINTS = 4                               # observation points per calibration trajectory
-
-
-# --------------------------------------------------------------------------------------------------------------------
-# Observation encoding (the "VAE")
-# --------------------------------------------------------------------------------------------------------------------
-
-def encode_frames(frames) -> torch.Tensor:
-    """uint8 frames [B, 64, 64, 3] or [B, F, 64, 64, 3] -> float32 latents [B, 48, F, 16, 16] in [-1, 1]."""
-    x = frames if isinstance(frames, torch.Tensor) else torch.from_numpy(np.ascontiguousarray(frames))
-    if x.dtype != torch.uint8:
-        raise TypeError(f"encode_frames expects uint8 frames, got {x.dtype}")
-    if x.ndim == 4:
-        x = x.unsqueeze(1)
-    if x.ndim != 5 or tuple(x.shape[2:]) != (IMG, IMG, 3):
-        raise ValueError(f"encode_frames expects [B, (F,) {IMG}, {IMG}, 3], got {tuple(x.shape)}")
-    b, f = x.shape[:2]
-    x = x.permute(0, 1, 4, 2, 3).reshape(b * f, 3, IMG, IMG).float() / 127.5 - 1.0
-    x = F.pixel_unshuffle(x, SPACE_TO_DEPTH)                                    # [B*F, 48, 16, 16]
-    return x.reshape(b, f, LATENT_CHANNELS, LATENT_HW, LATENT_HW).permute(0, 2, 1, 3, 4).contiguous()
-
-
-def decode_latents(latents: torch.Tensor) -> np.ndarray:
-    """Inverse of :func:`encode_frames`: [B, 48, F, 16, 16] -> uint8 [B, F, 64, 64, 3] (rounded, clamped)."""
-    z = torch.as_tensor(latents).detach().float().cpu()
-    b, c, f, h, w = z.shape
-    x = z.permute(0, 2, 1, 3, 4).reshape(b * f, c, h, w)
-    x = F.pixel_shuffle(x, SPACE_TO_DEPTH)                                      # [B*F, 3, 64, 64]
-    x = ((x + 1.0) * 127.5).round().clamp(0, 255).to(torch.uint8)
-    return x.reshape(b, f, 3, h * SPACE_TO_DEPTH, w * SPACE_TO_DEPTH).permute(0, 1, 3, 4, 2).numpy()
 
 
 # --------------------------------------------------------------------------------------------------------------------
@@ -131,14 +101,6 @@ def denormalize_actions(a: torch.Tensor) -> torch.Tensor:
 # Policy
 # --------------------------------------------------------------------------------------------------------------------
 
-def _model_device(model) -> torch.device:
-    for p in model.parameters():
-        return p.device
-    for b in model.buffers():
-        return b.device
-    return torch.device("cpu")
-
-
 def policy_obs(obs: Dict[str, np.ndarray], cfg_or_model, device=None) -> Dict[str, torch.Tensor]:
     """push2d observation -> the dict FastWAMPlugin.policy takes (latent [B, 48, 1, 16, 16], context, proprio)."""
     out = {"latent": encode_frames(obs["image"]), "context": contexts_for(obs["task_id"], cfg_or_model),
@@ -149,7 +111,7 @@ def policy_obs(obs: Dict[str, np.ndarray], cfg_or_model, device=None) -> Dict[st
 
 
 def make_policy_fn(plugin, model, seed: int = 42) -> Callable[[Dict[str, np.ndarray]], np.ndarray]:
-    """A :func:`qwc.bench.push2d.rollout` policy: obs -> action chunks [B, H, 2] (float64, env units).
+    """A :func:`qwc.benchmark_plugins.push2d.rollout` policy: obs -> action chunks [B, H, 2] (float64, env units).
 
     Every call runs ``plugin.policy(model, ..., seed=seed)`` (one video prefill + the action denoising loop, each network
     call inside its step context), so the sampling noise is the same at every replan, as in the released loop.
@@ -220,7 +182,7 @@ def chunk_example_index(demos, traj: Sequence[int], t: Sequence[int], horizon: i
 
 def render_rows(demos, rows) -> np.ndarray:
     """Frames [*rows.shape, 64, 64, 3] of the given rows of ``demos.states`` (rendered, not stored)."""
-    from .push2d import render
+    from . import render
     d = demos
     rows = np.asarray(rows, np.int64)
     K = d.goals.shape[1]
@@ -251,14 +213,14 @@ def collect_chunk_examples(task, seeds: Sequence[int], noise_std=0.0, horizon: i
                            execute_steps: int = 8) -> Dict[str, np.ndarray]:
     """DART-style data with *expert-chunk* labels, as flat per-example arrays (one example per visited state).
 
-    The trajectories are run like :func:`qwc.bench.demos.collect_demos` (executed action = clean expert action +
+    The trajectories are run like :func:`qwc.benchmark_plugins.push2d.demos.collect_demos` (executed action = clean expert action +
     N(0, noise_std^2), clipped; the same per-seed noise streams), but every visited state is labelled with the chunk
     the scripted expert would execute *open loop from that exact state* (``horizon`` clean expert steps simulated from a
     copy of the full state), and the future frames are the states of that clean rollout at ``t + video_stride * j``.
     So the label is a deterministic function of the state (a trajectory's own later labels are not: they answer the
     noise injected after t). With ``noise_std = 0`` the labels equal the demo's own next actions.
 
-    With a ``driver`` (a :func:`qwc.bench.push2d.rollout` chunk policy, e.g. :func:`make_policy_fn` of the model being
+    With a ``driver`` (a :func:`qwc.benchmark_plugins.push2d.rollout` chunk policy, e.g. :func:`make_policy_fn` of the model being
     trained) the executed actions are the driver's instead of the expert's, in the released loop's rhythm (a chunk
     every ``execute_steps`` steps, called on the whole batch), plus the same noise: DAgger, the states the *learner*
     visits, labelled by the expert. ``success`` / ``lengths`` then describe the driver's episodes.
@@ -267,7 +229,7 @@ def collect_chunk_examples(task, seeds: Sequence[int], noise_std=0.0, horizon: i
     ``proprio`` [M, 4], ``actions`` [M, horizon, 2], ``traj`` [M], ``t`` [M], ``task_id`` [M], and per trajectory
     ``seeds``, ``success``, ``lengths``."""
     from .demos import _NOISE_TAG
-    from .push2d import _clip_norm, expert_action, initial_states, step_state
+    from . import _clip_norm, expert_action, initial_states, step_state
     spec = get_task(task)
     seeds = [int(x) for x in seeds]
     n = len(seeds)
@@ -324,7 +286,7 @@ def collect_chunk_examples(task, seeds: Sequence[int], noise_std=0.0, horizon: i
 
 def _driver_obs(state, spec) -> Dict[str, np.ndarray]:
     """The observation a rollout policy sees (Push2DEnv.observe's fields, ``frames`` with one frame)."""
-    from .push2d import render
+    from . import render
     img = render(state.agent, state.pucks, state.goals)
     return {"image": img, "frames": img[:, None], "proprio": np.concatenate([state.agent, state.vel], 1).astype(np.float32),
             "task_id": np.full(state.batch_size, spec.task_id, np.int64), "t": state.t.copy(), "active": ~state.done}
@@ -332,7 +294,7 @@ def _driver_obs(state, spec) -> Dict[str, np.ndarray]:
 
 def render_examples(ex: Dict[str, np.ndarray], idx=None) -> Dict[str, np.ndarray]:
     """Chunk examples (``training_batch`` layout) from :func:`collect_chunk_examples` arrays, frames rendered."""
-    from .push2d import render
+    from . import render
     idx = np.arange(len(ex["traj"])) if idx is None else np.asarray(idx)
     st = np.concatenate([ex["state"][idx][:, None], ex["future_states"][idx]], axis=1).astype(np.float64)
     n, f = st.shape[:2]
@@ -373,3 +335,25 @@ def calibration_set(plugin, model, n: int = 32, protocol_seed: int = 42, tasks: 
             b = training_batch(ex, cfg)
             out[i] = {"id": i, "seed": int(seed), **b}
     return out
+
+
+def held_out_obs(task: str, protocol_seed: int, trajectories: int):
+    """Observation batch at held-out states: clean expert demos of the D_val seeds, 4 points per trajectory; with
+    the expert's clean chunks there (float64, env units)."""
+    from .demos import collect_demos
+    seeds = data_roles(protocol_seed, n_val=trajectories).val
+    demos = collect_demos(task, seeds, noise_std=0.0, frame_stride=10 ** 6)
+    tr, ts = [], []
+    for i in range(len(demos)):
+        t = calibration_points(int(demos.lengths[i]))
+        tr.append(np.full(len(t), i))
+        ts.append(t)
+    ex = chunk_examples(demos, np.concatenate(tr), np.concatenate(ts))
+    obs = {"image": ex["frames"][:, 0], "proprio": ex["proprio"], "task_id": ex["task_id"], "t": ex["t"]}
+    return obs, ex["actions"].astype(np.float64)
+
+
+def held_out_chunks(plugin, model, task: str, protocol_seed: int, trajectories: int, noise_seed: int = 42):
+    """(model actions, expert actions, states): the policy at 4 points of each clean expert demo of the D_val seeds."""
+    obs, expert = held_out_obs(task, protocol_seed, trajectories)
+    return make_policy_fn(plugin, model, seed=noise_seed)(obs), expert, len(expert)

@@ -1,0 +1,1 @@
+"""LIBERO (optional extra qwc[libero]): env.py (the simulator adapter), plugin.py (the benchmark plugin)."""

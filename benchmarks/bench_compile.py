@@ -188,6 +188,7 @@ def main(argv=None) -> int:
             json.dump(res, f)
         return 0
     import torch
+    from qwc.benchmark import compile_benchmark, has_closed_loop
     from qwc.plugins import registry
     os.makedirs(a.out, exist_ok=True)
     ckpt_dir = a.ckpt_dir or os.path.join(a.out, "checkpoints")
@@ -201,7 +202,8 @@ def main(argv=None) -> int:
             rows.append({"arch": a.arch, "config": config, "recipe": "*", "ok": False, "error": "not run: deadline"})
             continue
         ckpt, write_s = None, None
-        if not getattr(plugin, "bundled_checkpoint", lambda c: None)(config):
+        bench = compile_benchmark(registry(), a.arch, config)
+        if not (bench is not None and bench.bundled_checkpoint(a.arch, config)):
             try:
                 ckpt, write_s = synthetic_checkpoint(a.arch, config, ckpt_dir, 0, a.threads or 1,
                                                      None if a.deadline_s is None else max(1.0, left()))
@@ -210,7 +212,7 @@ def main(argv=None) -> int:
                              "error": f"synthetic checkpoint not written: {type(exc).__name__}"})
                 continue
         for recipe in a.recipes.split(","):
-            if recipe == "quantwams" and config not in getattr(plugin, "benchmark_configs", ()):
+            if recipe == "quantwams" and not has_closed_loop(bench):
                 continue      # no closed-loop environment to replay schedules in
             if left() <= 1:
                 rows.append({"arch": a.arch, "config": config, "recipe": recipe, "ok": False,

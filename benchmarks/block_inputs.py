@@ -39,8 +39,9 @@ def main(argv=None) -> int:
     with tempfile.TemporaryDirectory() as tmp:
         for arch in a.archs.split(","):
             p = registry().arch(arch)
-            config = next(c for c in getattr(p, "benchmark_configs", ("tiny",)) if p.bundled_checkpoint(c))
-            ckpt = p.bundled_checkpoint(config)
+            push2d = registry().benchmark("push2d")
+            config = next(c for c in push2d.supports[arch] if push2d.bundled_checkpoint(arch, c))
+            ckpt = push2d.bundled_checkpoint(arch, config)
             fp = p.load(ckpt, config)
             for mode in ("fp", "quantized"):
                 t0 = time.time()

@@ -19,7 +19,7 @@ import torch
 import qwc
 import qwc.plugins
 from qwc.contract import require_contract
-from qwc.benchmark import calibration_for
+from qwc.benchmark import calibration_for, compile_benchmark
 
 EXAMPLE = Path(__file__).resolve().parent.parent / "examples" / "qwc-toywam"
 
@@ -38,7 +38,8 @@ def main() -> None:
     print(f"{'arch':<12} {'check s':>8} {'compile s':>10}")
     for name in ("fastwam", "lingbot_va", "toywam"):
         plugin = reg.arch(name)
-        bundled = getattr(plugin, "bundled_checkpoint", lambda c: None)("tiny")
+        bench = compile_benchmark(reg, name, "tiny")
+        bundled = bench.bundled_checkpoint(name, "tiny") if bench is not None else None
         model = plugin.load(bundled, "tiny") if bundled else plugin.build("tiny", seed=42)
         model.requires_grad_(False)
         cal = calibration_for(plugin, model, 2, 42)

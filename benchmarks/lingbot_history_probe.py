@@ -101,7 +101,7 @@ def main(argv=None) -> int:
     torch.set_num_threads(a.threads)
     from qwc.plugins import registry
     plugin = registry().arch("lingbot_va")
-    path = a.model or plugin.bundled_checkpoint("push2d")
+    path = a.model or registry().benchmark("push2d").bundled_checkpoint("lingbot_va", "push2d")
     if not path:
         ap.error("no bundled push2d LingBot-VA; pass a model folder")
     model = plugin.load(path).eval()       # the config its config.json names (push2d or push2d_p2)

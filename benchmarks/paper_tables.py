@@ -61,6 +61,7 @@ def _sha(path: str) -> str:
 def checkpoint_for(arch: str, a) -> tuple[str, str]:
     """(checkpoint path, description): ``--checkpoint ARCH=PATH``, else the bundled trained checkpoint, else a seeded
     random model."""
+    from qwc.benchmark import compile_benchmark
     from qwc.plugins import registry
     p = registry().arch(arch)
     cfg = CONFIGS[arch]
@@ -68,7 +69,8 @@ def checkpoint_for(arch: str, a) -> tuple[str, str]:
     if arch in given:
         return given[arch], (f"trained checkpoint {given[arch]} (config `{cfg}`, sha256 "
                              f"{_sha(given[arch])[:12]}; not the bundled one)")
-    bundled = getattr(p, "bundled_checkpoint", lambda c: None)(cfg)
+    bench = compile_benchmark(registry(), arch, cfg)     # the benchmark that trained the bundled checkpoint
+    bundled = bench.bundled_checkpoint(arch, cfg) if bench is not None else None
     if bundled:
         return bundled, f"bundled trained checkpoint {Path(bundled).name} (config `{cfg}`, sha256 {_sha(bundled)[:12]})"
     path = Path(a.workdir) / f"{arch}_{cfg}_random_seed0{'.pt' if arch == 'fastwam' else ''}"

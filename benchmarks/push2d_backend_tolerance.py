@@ -23,8 +23,8 @@ import torch
 
 import qwc
 from qwc.backends.emulator.linear import EmulatedLinear
-from qwc.benchmark_plugins.push2d.fastwam_adapter import make_policy_fn
-from qwc.evaluate import _held_out_obs, evaluate
+from qwc.benchmark_plugins.push2d.fastwam_adapter import held_out_obs as _held_out_obs, make_policy_fn
+from qwc.evaluate import evaluate
 from qwc.plugins import registry
 
 

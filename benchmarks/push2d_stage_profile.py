@@ -33,7 +33,7 @@ def main(argv=None) -> int:
     from qwc.benchmark_plugins.push2d.fastwam_adapter import make_policy_fn
     from qwc.evaluate import load_model
     from qwc.plugins import registry
-    path = a.model or registry().arch("fastwam").bundled_checkpoint("tiny")
+    path = a.model or registry().benchmark("push2d").bundled_checkpoint("fastwam", "tiny")
     model, plugin, _ = load_model(path)
     model.eval()
     policy = make_policy_fn(plugin, model, seed=42)

@@ -193,7 +193,7 @@ def evaluate_val(plugin, model, episodes):
     seeds = data_roles(VAL_PROTOCOL_SEED, n_val=episodes).val
     res = {}
     for task in TASKS:
-        r = plugin.push2d_rollout(model, task, seeds)
+        r = L.closed_loop(plugin, model, task, seeds)
         res[task] = {"success": float(r["success"].mean()), "final_dist": float(np.mean(r["final_dist"])),
                      "episodes": len(seeds)}
     return res

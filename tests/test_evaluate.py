@@ -10,10 +10,11 @@ import pytest
 
 import qwc
 from qwc.benchmark_plugins import push2d as P
+from qwc.benchmark_plugins.push2d.plugin import FASTWAM_CHECKPOINT
 from qwc.evaluate import evaluate, format_table, register_cli
 from qwc.plugins import registry
 
-BUNDLED = Path(qwc.__file__).resolve().parent / "data" / "fastwam_push2d.pt"
+BUNDLED = FASTWAM_CHECKPOINT
 META = BUNDLED.with_suffix(".json")
 
 

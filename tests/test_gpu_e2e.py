@@ -142,8 +142,8 @@ def test_emulator_on_cuda_matches_cpu(tiny_push2d):
 
 
 def test_eval_triton_matches_emulator_on_gpu(tiny_push2d):
-    from qwc.benchmark_plugins.push2d.fastwam_adapter import make_policy_fn
-    from qwc.evaluate import _held_out_obs, evaluate, load_model
+    from qwc.benchmark_plugins.push2d.fastwam_adapter import held_out_obs as _held_out_obs, make_policy_fn
+    from qwc.evaluate import evaluate, load_model
     plugin = registry().arch(tiny_push2d.plan.arch)
     models = {b: load_model(tiny_push2d, plugin, backend=b, device="cuda")[0] for b in ("emulator", "triton")}
     obs, _ = _held_out_obs("push_short", 42, 8)

@@ -18,9 +18,11 @@ from qwc.benchmark_plugins.push2d import fastwam_adapter as W
 from qwc.evaluate import evaluate
 from qwc.plugins import registry
 from qwc.benchmark import calibration_for
+from qwc.benchmark_plugins.push2d.plugin import LINGBOT_CHECKPOINT
 
-BUNDLED = Path(qwc.__file__).resolve().parent / "data" / "lingbot_va_push2d"
+BUNDLED = LINGBOT_CHECKPOINT
 META = Path(str(BUNDLED) + ".json")
+PUSH2D = registry().benchmark("push2d")
 
 
 @pytest.fixture(scope="module")
@@ -108,7 +110,7 @@ def test_closed_loop_commits_observed_keyframes_and_executed_actions(plugin, mod
     # frame 0 of chunk 0's keyframes is the first observation, its frame 1 the observation 4 steps later
     assert np.array_equal(obs_seen[1]["frames"][:, 0], obs_seen[0]["image"])
     # the loop is deterministic: same seeds, same noise seed -> same episodes
-    r2 = plugin.push2d_rollout(model, "push_short", seeds, max_steps=28)
+    r2 = L.closed_loop(plugin, model, "push_short", seeds, max_steps=28)
     assert np.array_equal(r2["final_dist"], r["final_dist"])
 
 
@@ -176,9 +178,10 @@ def test_closed_loop_refuses_a_broken_timeline(plugin, model):
     with pytest.raises(ValueError, match="keyframes"):
         pol({**obs, "frames": obs["image"][:, None], "active": np.ones(2, bool)})
     with pytest.raises(ValueError, match="executes every action of a chunk"):
-        plugin.push2d_rollout(model, "push_short", [1], execute_steps=5)
-    with pytest.raises(qwc.errors.PipelineError, match="no closed-loop"):
-        plugin.closed_loop(plugin.build("tiny"), [1])
+        PUSH2D.rollout(plugin, model, "push_short", [1], execute_steps=5)
+    with pytest.raises(qwc.errors.BenchmarkError, match="does not support arch 'lingbot_va' config 'tiny'; it "
+                                                         "supports fastwam \\(config tiny\\); lingbot_va"):
+        PUSH2D.closed_loop(plugin, plugin.build("tiny"), [1])
 
 
 def test_cache_over_many_chunks(plugin, model, demo):
@@ -382,7 +385,7 @@ def test_recorded_rollout_shares_unchanged_cache_and_replays(plugin, model):
     from qwc.replay import record_calls, replay
     modes = plugin.modes(model)
     with record_calls(model, modes, {"video", "action"}) as calls:
-        plugin.push2d_rollout(model, "push_short", [3, 4], max_steps=20)
+        PUSH2D.rollout(plugin, model, "push_short", [3, 4], max_steps=20)
     per_chunk = model.cfg.video_steps + 1 + model.cfg.action_steps + 1 + 1
     assert len(calls) == 3 * per_chunk - 1                # 3 chunks sampled, 2 committed
     video = [c for c in calls if c.mode == "video_denoise"]
@@ -399,7 +402,8 @@ def test_recorded_rollout_shares_unchanged_cache_and_replays(plugin, model):
 @pytest.fixture(scope="module")
 def bundled(plugin):
     assert BUNDLED.is_dir(), f"bundled checkpoint {BUNDLED} is missing (scripts/train_lingbot_push2d.py writes it)"
-    assert plugin.bundled_checkpoint("push2d") == str(BUNDLED) and plugin.bundled_checkpoint("tiny") is None
+    assert PUSH2D.bundled_checkpoint("lingbot_va", "push2d") == str(BUNDLED)
+    assert PUSH2D.bundled_checkpoint("lingbot_va", "tiny") is None
     return plugin.load(str(BUNDLED))
 
 
@@ -408,12 +412,12 @@ def test_push2d_p2_config_is_a_benchmark_config_without_a_bundled_folder(plugin,
     # so push2d_p2 gets no bundled checkpoint, and a saved push2d_p2 folder loads back as push2d_p2
     m = plugin.build("push2d_p2", seed=0).eval()
     assert m.cfg.video_tokens == 2 * 64 == 4 * plugin.build("push2d", seed=0).cfg.video_tokens   # 2 latent frames a chunk
-    assert "push2d_p2" in plugin.benchmark_configs and plugin.bundled_checkpoint("push2d_p2") is None
+    assert PUSH2D.supports_pair("lingbot_va", "push2d_p2") and PUSH2D.bundled_checkpoint("lingbot_va", "push2d_p2") is None
     plugin.save(m, tmp_path / "p2")
     assert plugin.load(str(tmp_path / "p2")).qwc_config == "push2d_p2"
     with pytest.raises(CheckpointError, match="patch"):
         plugin.load(str(tmp_path / "p2"), "push2d")
-    r = plugin.push2d_rollout(m, "push_short", [3, 4], max_steps=12)
+    r = PUSH2D.rollout(plugin, m, "push_short", [3, 4], max_steps=12)
     assert r["success"].shape == (2,)
 
 

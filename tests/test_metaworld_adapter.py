@@ -128,7 +128,7 @@ def test_demos_roundtrip_and_replay(mw, tmp_path):
 
 def _reach_checkpoint() -> str:
     from pathlib import Path
-    return str(Path(__file__).resolve().parents[1] / "qwc" / "data" / "fastwam_metaworld_reach.pt")
+    return str(Path(__file__).resolve().parents[1] / "benchmark_plugins" / "metaworld" / "data" / "fastwam_metaworld_reach.pt")
 
 
 def _qwc_eval(argv):

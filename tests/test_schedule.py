@@ -23,7 +23,7 @@ def models(tmp_path_factory):
 
 def _record(p, fp, seeds):
     with record_calls(fp, p.modes(fp), {"action"}) as calls:
-        p.closed_loop(fp, seeds, "push_short")
+        qwc.plugins.registry().benchmark("push2d").closed_loop(p, fp, seeds, "push_short")
     return calls
 
 

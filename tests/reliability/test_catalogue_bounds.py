@@ -119,7 +119,7 @@ def test_onnx_step_unrolling_is_bounded(tmp_path, monkeypatch):
 
 @pytest.mark.parametrize("size, needle", [
     ("100000000", "calib_size 100000000 is above 100000 trajectories"),
-    ("5000", "fastwam.calibration_set(n=5000, seed=42) cannot be drawn: n_cal=5000 exceeds the training pool (1024)"),
+    ("5000", "push2d.calibration_set(fastwam, n=5000, seed=42) cannot be drawn: n_cal=5000 exceeds the training pool (1024)"),
 ])
 def test_calib_size_beyond_what_can_be_drawn(tmp_path, capsys, size, needle):
     """`--calib-size 5000` on push2d was a raw ValueError traceback; 10^8 synthetic trajectories had no bound."""

@@ -132,7 +132,7 @@ def _bad_groups(case):
                    "'video.blocks.1.ffn.2' and 'odd'"),
 ])
 def test_a_group_declaration_that_is_not_coordinate_admissible(monkeypatch, capsys, tmp_path, case, needle):
-    cls = type("BadGroups", (FastWAMPlugin,), {"name": "fastwam-badgroups", "benchmark_configs": (),
+    cls = type("BadGroups", (FastWAMPlugin,), {"name": "fastwam-badgroups",
                                                 "groups": _bad_groups(case)})
     mod = _module("badgroups_mod", qwc_archs=lambda: [cls()])
     monkeypatch.setattr(qwc.plugins, "_REGISTRY", build_registry(extra_plugins=[(mod, "badgroups-pkg")]))

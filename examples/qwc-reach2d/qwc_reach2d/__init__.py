@@ -1,0 +1,1 @@
+"""reach2d: an example qwc benchmark plugin (see plugin.py)."""

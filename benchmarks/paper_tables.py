@@ -144,10 +144,12 @@ def precheck(reg, arch: str, pipeline: str) -> None:
     """Refusals the compiler would only reach after the calibration passes: a schedule method that needs rollouts on
     an arch without a rollout environment (the schedule pass's own check, raised up front)."""
     from types import SimpleNamespace
+    from qwc.benchmark import compile_benchmark
     from qwc.pipeline import build_passes
     for p in build_passes(reg, pipeline):
         if p.name == "schedule" and p.method != "synthetic":
-            p._env(SimpleNamespace(arch=reg.arch(arch)))
+            p._env(SimpleNamespace(arch=reg.arch(arch), model=SimpleNamespace(qwc_config=CONFIGS[arch]),
+                                   benchmark=compile_benchmark(reg, arch, CONFIGS[arch])))
 
 
 def _save(path: Path, res: dict) -> None:

@@ -28,6 +28,7 @@ class Benchmark:
     """Base class of a benchmark plugin (subclass it; a plain object with the same attributes works too)."""
 
     name: str = ""
+    title: str = ""                   # the name in messages (default: name), e.g. "Meta-World"
     tasks: tuple = ()                 # task names
     default_tasks: tuple = ()         # what `qwc eval` runs without --task (default: every task)
     default_episodes: int = 256       # `qwc eval`'s default test episodes per protocol seed
@@ -54,7 +55,7 @@ class Benchmark:
 
     def check_task(self, task: str) -> str:
         if task not in self.tasks:
-            raise BenchmarkError(f"unknown {self.name} task {task!r}; known: {list(self.tasks)}")
+            raise BenchmarkError(f"unknown {self.title or self.name} task {task!r}; known: {list(self.tasks)}")
         return task
 
     def available(self) -> Optional[str]:
@@ -114,7 +115,13 @@ def model_config(model) -> Optional[str]:
 
 
 def has_closed_loop(benchmark) -> bool:
-    return benchmark is not None and callable(getattr(benchmark, "closed_loop", None))
+    """Whether ``benchmark`` runs closed-loop rollouts (overrides ``closed_loop`` or ``rollout`` of the base class)."""
+    if benchmark is None or not callable(getattr(benchmark, "closed_loop", None)):
+        return False
+    if not isinstance(benchmark, Benchmark):
+        return True
+    cls = type(benchmark)
+    return cls.closed_loop is not Benchmark.closed_loop or cls.rollout is not Benchmark.rollout
 
 
 def names_benchmark(reg, calib) -> bool:

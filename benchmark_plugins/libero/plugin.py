@@ -12,6 +12,7 @@ from .env import SUITES
 
 class Libero(Benchmark):
     name = "libero"
+    title = "LIBERO"
     tasks = SUITES
     default_episodes = 50
     compile_default = False

@@ -36,6 +36,7 @@ class MetaWorldRoles:
 
 class MetaWorld(Benchmark):
     name = "metaworld"
+    title = "Meta-World"
     tasks = TASKS
     default_tasks = ("reach-v3",)
     default_episodes = 50

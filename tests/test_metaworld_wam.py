@@ -78,3 +78,23 @@ def test_closed_loop_smoke_random_model(plugin):
     assert r["success"].shape == (2,) and r["success"].dtype == bool
     assert r["steps_to_success"].shape == (2,)
     assert r["policy_calls"] >= 1
+
+
+def test_results_are_those_before_the_move_into_a_benchmark_plugin(plugin, tmp_path):
+    """The Meta-World closed loop and D_cal through the benchmark plugin: the figures measured by the same calls at
+    commit fc98381 (qwc/bench/metaworld_wam.py, before issue 25's move); and `--calib metaworld` draws the same D_cal
+    as the hand-made calibration file of scripts/eval_fastwam_metaworld.py."""
+    from qwc.benchmark_plugins.metaworld.plugin import CHECKPOINT
+    from qwc.compiler import calibration_digest
+    m = plugin.load(str(CHECKPOINT), M.CONFIG)
+    r = M.evaluate(m, plugin, TASK, 4, (42, 43), 8, 40, progress=False)
+    assert [e["outcomes"] for e in r["per_seed"]] == ["0100", "0000"] and r["steps_to_success_mean"] == 40.0
+    cal = M.calibration_set(m, TASK, 2)
+    assert calibration_digest(cal) == "27f49fc52479fd7f17aae3ffd3d3758343416d0029d86754640177b807bfe502"
+    bench = registry().benchmark("metaworld")
+    assert calibration_digest(bench.calibration_set(plugin, m, 2, 42)) == calibration_digest(cal)
+    import qwc
+    art = qwc.compile(arch="fastwam", config=M.CONFIG, calib="metaworld", recipe="rtn-w4a4", calib_size=2,
+                      out=tmp_path / "mw", progress=False)
+    assert art.manifest["calibration"]["sha256"] == calibration_digest(cal)
+    assert art.manifest["checkpoint"]["path"] == "bundled:fastwam_metaworld_reach.pt"

@@ -21,7 +21,7 @@ CONFIGS = {
     "tiny": FastWAMConfig(video_dim=128, action_hidden=64, num_heads=4, head_dim=32, num_layers=2, video_ffn=256,
                           action_ffn=128, text_dim=64, text_len=8, latent_channels=48, latent_frames=3, latent_h=16,
                           latent_w=16, action_size=2, proprio_dim=4, chunk=16),
-    # the shapes of the Meta-World benchmark's Fast-WAM adapter: tiny's shapes, 4-d actions, proprio hand xyz + gripper + goal xyz
+    # the Meta-World benchmark's Fast-WAM shapes: tiny's, 4-d actions, proprio hand xyz + gripper + goal xyz
     "metaworld": FastWAMConfig(video_dim=128, action_hidden=64, num_heads=4, head_dim=32, num_layers=2, video_ffn=256,
                                action_ffn=128, text_dim=64, text_len=8, latent_channels=48, latent_frames=3,
                                latent_h=16, latent_w=16, action_size=4, proprio_dim=7, chunk=16),

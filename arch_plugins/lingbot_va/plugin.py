@@ -45,7 +45,7 @@ CONFIGS = {
                     in_channels=48, out_channels=48, action_dim=30, latent_h=4, latent_w=4, frame_chunk=2,
                     action_per_frame=2, used_action_channels=(0, 1, 2, 3), attn_window=6, video_steps=4,
                     action_steps=6),
-    # push2d (benchmark_plugins/push2d/lingbot_adapter.py): 48 x 16 x 16 latents from the exact space-to-depth "VAE", (1, 4, 4)
+    # push2d (the push2d benchmark's LingBot-VA adapter): 48 x 16 x 16 latents from the space-to-depth "VAE", (1, 4, 4)
     # patches -> 16 tokens per latent frame (for CPU speed; docs/push2d.md); 2 latent frames x 4 actions = 8 actions
     # per chunk (keyframes every 4 steps); 2-D actions in channels 0, 1 of the released 30; cache of attn_window // 2
     # = 3 chunks, trained on sequences of train_chunks = 3 chunks; no CFG (guidance 1, no text dropout); short

@@ -16,13 +16,11 @@ Who uses what:
 """
 from __future__ import annotations
 
-from pathlib import Path
 from typing import Optional, Sequence
 
 from .errors import BenchmarkError
 
 __all__ = ["Benchmark", "BenchmarkError", "model_config", "compile_benchmark", "calibration_for", "has_closed_loop"]
-
 
 class Benchmark:
     """Base class of a benchmark plugin (subclass it; a plain object with the same attributes works too)."""
@@ -124,22 +122,18 @@ def has_closed_loop(benchmark) -> bool:
     return cls.closed_loop is not Benchmark.closed_loop or cls.rollout is not Benchmark.rollout
 
 
-def names_benchmark(reg, calib) -> bool:
-    """Whether ``--calib`` names a registered benchmark (an existing path of that name is a path, not a benchmark)."""
-    return isinstance(calib, str) and calib in reg.names("benchmark") and not Path(calib).exists()
-
-
-def compile_benchmark(reg, arch: str, config: Optional[str], calib=None):
+def compile_benchmark(reg, arch: str, config: Optional[str], name: Optional[str] = None):
     """The benchmark a compile of (arch, config) uses for D_cal, data roles, rollouts and the bundled checkpoint:
-    the one ``calib`` names (``--calib BENCHMARK``; refused if it does not support the pair), else the registered
-    benchmark with ``compile_default`` that supports the pair, else None (the arch's own synthetic calibration set,
-    no closed-loop rollouts). Two default benchmarks for one pair are an error naming both."""
-    if names_benchmark(reg, calib):
-        b = reg.benchmark(calib)
+    the one named ``name`` (``--calib BENCHMARK``, told from a path by qwc.calib_source; refused if it does not
+    support the pair), else the registered benchmark with ``compile_default`` that supports the pair, else None (the
+    arch's own synthetic calibration set, no closed-loop rollouts). Two default benchmarks for one pair are an error
+    naming both."""
+    if name is not None:
+        b = reg.benchmark(name)
         b.check_supported(arch, config, "qwc compile --calib")
         why = b.available()
         if why:
-            raise BenchmarkError(f"qwc compile --calib {calib}: {why}")
+            raise BenchmarkError(f"qwc compile --calib {name}: {why}")
         return b
     if config is None:
         return None

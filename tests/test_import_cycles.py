@@ -2,8 +2,8 @@
 
 The import graph is read from the source with ``ast`` (nothing is imported): every ``import`` / ``from ... import``
 statement anywhere in a module, at module level, inside a function (a deferred import is still a dependency) or under
-``if TYPE_CHECKING``, of the packages qwc/, passes/ (qwc.passes), backends/ (qwc.backends) and arch_plugins/
-(qwc.arch_plugins). ``from P import name`` depends on the module P.name where that is a module, else on P. Any
+``if TYPE_CHECKING``, of the packages qwc/, passes/ (qwc.passes), backends/ (qwc.backends), arch_plugins/
+(qwc.arch_plugins) and benchmark_plugins/ (qwc.benchmark_plugins). ``from P import name`` depends on the module P.name where that is a module, else on P. Any
 strongly connected component of more than one module is a cycle and fails the test, naming its modules and edges."""
 from __future__ import annotations
 
@@ -11,15 +11,10 @@ import ast
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
-PACKAGES = {"qwc": "qwc", "passes": "qwc.passes", "backends": "qwc.backends", "arch_plugins": "qwc.arch_plugins"}
+PACKAGES = {"qwc": "qwc", "passes": "qwc.passes", "backends": "qwc.backends", "arch_plugins": "qwc.arch_plugins",
+            "benchmark_plugins": "qwc.benchmark_plugins"}
 
-# Cycles being removed elsewhere, tolerated exactly as they are (a larger component still fails). Issue 25: the
-# benchmark plugins (helper bench-plugins) move qwc/bench out of the core, which removes both; delete these entries
-# then.
-KNOWN = [
-    frozenset({"qwc.evaluate", "qwc.bench.metaworld_wam"}),                  # issue 25 item 5: evaluate/metaworld_wam
-    frozenset({"qwc.arch_plugins.fastwam.plugin", "qwc.bench.wam_adapter"}),  # issue 25 item 2: archs import no bench
-]
+KNOWN: list = []     # cycles tolerated exactly as they are (none: issue 25 removed the last two with the benchmark move)
 
 
 def modules(root: Path = ROOT) -> dict[str, tuple[Path, bool]]:
@@ -99,7 +94,7 @@ def cycles(graph: dict[str, set[str]]) -> list[frozenset[str]]:
 
 def test_the_detector_finds_a_cycle_and_reads_deferred_and_relative_imports(tmp_path):
     (tmp_path / "qwc" / "sub").mkdir(parents=True)
-    for d in ("passes", "backends", "arch_plugins"):
+    for d in ("passes", "backends", "arch_plugins", "benchmark_plugins"):
         (tmp_path / d).mkdir()
         (tmp_path / d / "__init__.py").write_text("")
     (tmp_path / "qwc" / "__init__.py").write_text("")
@@ -118,7 +113,7 @@ def test_the_detector_finds_a_cycle_and_reads_deferred_and_relative_imports(tmp_
 def test_no_import_cycles():
     graph = import_graph(modules())
     assert {"qwc.compiler", "qwc.passes.gptq", "qwc.backends.emulator.backend",
-            "qwc.arch_plugins.fastwam.plugin"} <= set(graph)
+            "qwc.arch_plugins.fastwam.plugin", "qwc.benchmark_plugins.push2d.plugin"} <= set(graph)
     bad = [c for c in cycles(graph) if c not in KNOWN]
     msg = "; ".join(" <-> ".join(sorted(c)) + " (edges: " + ", ".join(
         f"{v} -> {w}" for v in sorted(c) for w in sorted(graph[v] & c)) + ")" for c in bad)

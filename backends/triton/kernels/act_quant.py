@@ -1,7 +1,9 @@
 """Fused per-token activation quantizer: (online Hadamard) -> / smoothing -> permutation -> main / outlier split ->
 NVFP4 (packed codes + e4m3 block scales + per-token fp32 scale) or FP8 E4M3 per token or BF16, plus the BF16 outlier
-columns. A 2-D grid (token rows x column chunks, so that even 32 tokens fill the GPU); the online Hadamard, when
-planned, is a separate one-program-per-row kernel before it. No host synchronisation (CUDA-graph capturable).
+columns. Two kernels compute the same bytes: the row kernel (the default, v4: one program per token row holding the
+whole row, one coalesced read, the permutation as an in-register gather) and the 2-D kernel (token rows x column
+chunks; rows wider than MAX_ROW, or an explicit chunk). The online Hadamard, when planned, is a separate
+one-program-per-row kernel before either. No host synchronisation (CUDA-graph capturable).
 
 Bit-identity with qwc (``backends/emulator/linear.py`` + ``qwc.formats.activation``):
 
@@ -178,6 +180,95 @@ def _act_quant_kernel(
                      mask=rmask[:, None] & (j[None, :] < K))
 
 
+@triton.jit
+def _quant_store(v, rows, rmask, j, KM, KP, q_ptr, stride_q, sc_ptr, stride_sc, g_ptr, stride_g, rs_ptr, pid_c,
+                 amax_r, FMT: tl.constexpr, WRITE_PACKED: tl.constexpr, WRITE_GRID: tl.constexpr, ROWS: tl.constexpr,
+                 CHUNK: tl.constexpr):
+    """Quantize the transformed values v [ROWS, CHUNK] at columns j (zero at j >= KM) with the rows' amax over the
+    whole main part, and store codes / scales / grid values / the per-token scale (program column 0 only): exactly
+    activation.nvfp4_rows (FMT 0) / fp8.quantize per token (FMT 1); FMT 2 stores bf16(v)."""
+    if FMT == 2:
+        tl.store(q_ptr + rows[:, None] * stride_q + j[None, :], f32_to_bf16_rne(v),
+                 mask=rmask[:, None] & (j[None, :] < KM))
+    elif FMT == 0:
+        pts = tl.maximum(tl.math.div_rn(amax_r, 2688.0), 7.52316384526264e-37)   # 2**-120 = nvfp4.PTS_MIN
+        pts = tl.where(amax_r == 0.0, 1.0, pts)
+        inv_pts = tl.math.div_rn(tl.full((ROWS,), 1.0, tl.float32), pts)
+        if pid_c == 0:
+            tl.store(rs_ptr + rows, pts, mask=rmask)
+        blk = tl.reshape(v, (ROWS, CHUNK // 16, 16))
+        bamax = tl.max(tl.abs(blk), axis=2)                                      # [ROWS, CHUNK/16]
+        sc = tl.math.div_rn(tl.math.div_rn(bamax, 6.0), pts[:, None])
+        sc = tl.minimum(tl.maximum(sc, 0.015625), 448.0)
+        s8v, s8b = e4m3_round(sc)
+        recip = tl.math.div_rn(inv_pts[:, None] + tl.zeros_like(s8v), s8v)
+        d = blk * recip[:, :, None]
+        d = tl.minimum(tl.maximum(d, -6.0), 6.0)
+        val, code = e2m1_round(d)
+        c0 = pid_c * CHUNK
+        if WRITE_PACKED:
+            lo, hi = tl.split(tl.reshape(code, (ROWS, CHUNK // 2, 2)))
+            packed = (lo | (hi << 4)).to(tl.uint8)
+            jp = c0 // 2 + tl.arange(0, CHUNK // 2)
+            tl.store(q_ptr + rows[:, None] * stride_q + jp[None, :], packed,
+                     mask=rmask[:, None] & (jp[None, :] < KP // 2))
+            js = c0 // 16 + tl.arange(0, CHUNK // 16)
+            tl.store(sc_ptr + rows[:, None] * stride_sc + js[None, :], s8b,
+                     mask=rmask[:, None] & (js[None, :] < KP // 16))
+        if WRITE_GRID:
+            g = tl.reshape(val * s8v[:, :, None], (ROWS, CHUNK)).to(tl.float16)   # exact: <= 6 significant bits
+            tl.store(g_ptr + rows[:, None] * stride_g + j[None, :], g, mask=rmask[:, None] & (j[None, :] < KP))
+    else:
+        scale = tl.math.div_rn(amax_r, 448.0)
+        scale = tl.where(scale == 0.0, 1.0, scale)
+        if pid_c == 0:
+            tl.store(rs_ptr + rows, scale, mask=rmask)
+        d = tl.minimum(tl.maximum(tl.math.div_rn(v, scale[:, None]), -448.0), 448.0)
+        _, bits = e4m3_round(d)
+        tl.store(q_ptr + rows[:, None] * stride_q + j[None, :], bits, mask=rmask[:, None] & (j[None, :] < KM))
+
+
+@triton.jit
+def _act_row_kernel(
+    x_ptr, stride_x, smooth_ptr, perm_ptr,
+    q_ptr, stride_q, sc_ptr, stride_sc, g_ptr, stride_g, rs_ptr, xo_ptr, stride_xo, dbg_ptr,
+    T, K, KM, KP,
+    FMT: tl.constexpr, HAS_SMOOTH: tl.constexpr, HAS_PERM: tl.constexpr, HAS_OUT: tl.constexpr,
+    WRITE_PACKED: tl.constexpr, WRITE_GRID: tl.constexpr, DEBUG: tl.constexpr, KB: tl.constexpr,
+    ROWS: tl.constexpr,
+):
+    """One pass per token row (v4): program r holds rows [r * ROWS, (r + 1) * ROWS) WHOLE in registers, in the
+    transformed (permuted) order: xt[j] = x[perm[j]] / smooth_perm[j], where smooth_perm = smooth[perm] is made once
+    per layer (the same divisor values, so the same quotients), read coalesced; x is read once through the
+    permutation (the row's lines stay in L1). The amax of the main part is a reduction over the values held (the main
+    part is exactly the columns perm[:KM]: the same maximum as the 2-D kernel's source-order pass). Then the same
+    quantizer (_quant_store). No second read of the row, no amax pass, no gather of the smoothing vector.
+    (tl.gather would move the permutation into registers, but Triton lowers a row-wide gather to a warp-local shuffle
+    network replicated over the warps: 154 registers and 1029 shuffles at 1024 columns, compile-only sm_90a.)"""
+    rows = tl.program_id(0).to(tl.int64) * ROWS + tl.arange(0, ROWS)
+    rmask = rows < T
+    j = tl.arange(0, KB)
+    jmask = j < K
+    if HAS_PERM:
+        src = tl.load(perm_ptr + j, mask=jmask, other=0)
+    else:
+        src = j
+    m = rmask[:, None] & jmask[None, :]
+    xt = tl.load(x_ptr + rows[:, None] * stride_x + src[None, :], mask=m, other=0.0).to(tl.float32)
+    if HAS_SMOOTH:
+        sm = tl.load(smooth_ptr + j, mask=jmask, other=1.0)           # smooth[perm[j]] (pre-permuted)
+        xt = tl.math.div_rn(xt, sm[None, :])
+    if HAS_OUT:
+        tl.store(xo_ptr + rows[:, None] * stride_xo + (j[None, :] - KM), f32_to_bf16_rne(xt),
+                 mask=m & (j[None, :] >= KM))
+    v = tl.where(j[None, :] < KM, xt, 0.0)           # main part, zero-padded to KP (and to KB)
+    if DEBUG:
+        tl.store(dbg_ptr + rows[:, None] * KP + j[None, :], v, mask=rmask[:, None] & (j[None, :] < KP))
+    amax_r = tl.max(tl.abs(v), axis=1)
+    _quant_store(v, rows, rmask, j, KM, KP, q_ptr, stride_q, sc_ptr, stride_sc, g_ptr, stride_g, rs_ptr, 0,
+                 amax_r, FMT, WRITE_PACKED, WRITE_GRID, ROWS, KB)
+
+
 # ------------------------------------------------------------------------------------------------ host side
 
 
@@ -231,11 +322,13 @@ def act_quant(x2: torch.Tensor, fmt: str, *, km: int, smooth: Optional[torch.Ten
               perm: Optional[torch.Tensor] = None, rotation: Optional[Rotation] = None,
               write_packed: bool = True, write_grid: bool = False, debug: bool = False,
               chunk: Optional[int] = None, num_warps: Optional[int] = None,
-              rows: Optional[int] = None, main_mask: Optional[torch.Tensor] = None) -> QAct:
+              rows: Optional[int] = None, main_mask: Optional[torch.Tensor] = None,
+              smooth_perm: Optional[torch.Tensor] = None) -> QAct:
     """Quantize x2 [T, K] (fp32 / bf16 / fp16, rows contiguous) per token. ``km`` = K - k (outliers: the trailing k
     transformed channels). perm: int32 [K] (src index of each transformed channel); smooth: fp32 [K] (rotated coords).
     main_mask: uint8 [K], main_source_mask(perm, km) (a caller with a fixed perm computes it once; else it is made
-    here, with two small device ops)."""
+    here, with two small device ops). smooth_perm: fp32 [K], permuted_smooth(smooth, perm), the row kernel's divisor in
+    transformed order (likewise made here when not given)."""
     assert x2.dim() == 2 and x2.stride(1) == 1
     T, K = x2.shape
     fc = FMT_CODES[fmt]
@@ -275,6 +368,26 @@ def act_quant(x2: torch.Tensor, fmt: str, *, km: int, smooth: Optional[torch.Ten
         src = x2
     if rows is None:
         rows = 1 if not _INTERP else 16       # the interpreter pays per program: batch rows there
+    KB = triton.next_power_of_2(max(K, KP, 16))
+    if chunk is None and KB <= MAX_ROW:
+        # v4: one program per row, the whole row in registers, one read (see _act_row_kernel)
+        dummy = rowscale if rowscale is not None else data
+        if smooth is not None and perm is not None and smooth_perm is None:
+            smooth_perm = permuted_smooth(smooth, perm)
+        sp = None if smooth is None else (smooth if perm is None else smooth_perm)   # None: applied by the rotation
+        _act_row_kernel[(triton.cdiv(T, rows),)](
+            src, src.stride(0), sp if sp is not None else dummy, perm if perm is not None else dummy,
+            data if data is not None else dummy, data.stride(0) if data is not None else 0,
+            scales if scales is not None else dummy, scales.stride(0) if scales is not None else 0,
+            grid if grid is not None else dummy, grid.stride(0) if grid is not None else 0,
+            rowscale if rowscale is not None else dummy,
+            outl if outl is not None else dummy, outl.stride(0) if outl is not None else 0,
+            dbg if dbg is not None else dummy,
+            T, K, KM, KP,
+            FMT=fc, HAS_SMOOTH=smooth is not None, HAS_PERM=perm is not None, HAS_OUT=k_out > 0,
+            WRITE_PACKED=write_packed, WRITE_GRID=write_grid, DEBUG=debug, KB=KB, ROWS=rows,
+            num_warps=num_warps or row_warps(KB * rows))
+        return QAct(fmt, T, KM, KP, data, scales, rowscale, grid, outl, dbg)
     if perm is not None and main_mask is None:
         main_mask = main_source_mask(perm, KM)
     chunk, amax_block, num_warps = _act_tiles(T, K, KP, rows, chunk, num_warps)
@@ -298,11 +411,24 @@ def act_quant(x2: torch.Tensor, fmt: str, *, km: int, smooth: Optional[torch.Ten
     return QAct(fmt, T, KM, KP, data, scales, rowscale, grid, outl, dbg)
 
 
+def permuted_smooth(smooth: torch.Tensor, perm: torch.Tensor) -> torch.Tensor:
+    """fp32 [K]: smooth[perm] (the row kernel reads its divisors in the transformed order, coalesced)."""
+    return smooth.float().index_select(0, perm.long()).contiguous()
+
+
 def main_source_mask(perm: torch.Tensor, km: int) -> torch.Tensor:
     """uint8 [K]: 1 at the source columns perm[:km] (those that feed the quantized main part), 0 at the outliers'."""
     m = torch.zeros(perm.shape[0], dtype=torch.uint8, device=perm.device)
     m[perm[:km].long()] = 1
     return m
+
+
+MAX_ROW = 16384            # the row kernel holds this many (padded) columns of one row in registers
+
+
+def row_warps(elems: int) -> int:
+    """Warps of a row-kernel program: ~16 elements of each row tensor per thread, 4..16 warps."""
+    return max(4, min(16, elems // 512))
 
 
 TARGET_PROGRAMS = 132      # one program per SM of an H100 at least: more chunks per row would re-read the row more

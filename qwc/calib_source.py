@@ -9,8 +9,8 @@ A path is a calibration set folder or its calibration.json (qwc.calibset, docs/c
 list of trajectory dicts (the older format, read with ``weights_only``). A benchmark's D_cal is drawn for the arch,
 config and protocol seed of the compile.
 
-``BENCHMARKS`` maps a benchmark name to the function that draws its D_cal; the benchmark registry (issue 25) replaces
-it: re-point ``benchmarks()``, nothing else here names a benchmark."""
+``benchmarks()`` maps each registered benchmark plugin's name (qwc.benchmark, the ``qwc`` entry-point group) to the
+function that draws its D_cal; nothing here names a benchmark."""
 from __future__ import annotations
 
 import os
@@ -21,36 +21,34 @@ from typing import Callable
 from .errors import CalibrationError
 
 
-def _arch_dcal(benchmark: str):
-    """A benchmark's D_cal as today's arch plugins draw it: their ``calibration_set`` on the configs they declare for
-    the benchmark (``benchmark_configs``; every such config runs push2d today)."""
+def _benchmark_dcal(name: str):
+    """The D_cal of the registered benchmark ``name`` (qwc.benchmark), for the (arch, config) pairs it supports."""
     def draw(plugin, model, n: int, seed: int) -> list[dict]:
-        configs = tuple(getattr(plugin, "benchmark_configs", ()) or ())
-        if not callable(getattr(plugin, "benchmark_roles", None)) or model.qwc_config not in configs:
-            raise CalibrationError(f"benchmark {benchmark} has no D_cal for {plugin.name}/{model.qwc_config} "
-                                   f"(it supports: {', '.join(supported(benchmark)) or 'no installed arch'})")
+        from .benchmark import model_config
+        from .plugins import registry
+        bench, config = registry().benchmark(name), model_config(model)
+        if not bench.supports_pair(plugin.name, config):
+            raise CalibrationError(f"benchmark {name} has no D_cal for {plugin.name}/{config} "
+                                   f"(it supports: {', '.join(supported(name)) or 'no arch'})")
         try:
-            return plugin.calibration_set(model, n, seed)
+            return bench.calibration_set(plugin, model, n, seed)
         except ValueError as exc:
-            raise CalibrationError(f"benchmark {benchmark}: D_cal(n={n}, seed={seed}) of {plugin.name}/"
-                                   f"{model.qwc_config} cannot be drawn: {exc}") from None
+            raise CalibrationError(f"benchmark {name}: D_cal(n={n}, seed={seed}) of {plugin.name}/{config} cannot "
+                                   f"be drawn: {exc}") from None
     return draw
 
 
 def benchmarks() -> dict[str, Callable]:
-    """name -> draw(plugin, model, n, seed): the benchmarks whose D_cal ``--calib NAME`` takes."""
-    return {"push2d": _arch_dcal("push2d")}
+    """name -> draw(plugin, model, n, seed): the registered benchmarks, whose D_cal ``--calib NAME`` takes."""
+    from .plugins import registry
+    return {name: _benchmark_dcal(name) for name in registry().names("benchmark")}
 
 
 def supported(benchmark: str) -> list[str]:
+    """The "arch/config" pairs the registered benchmark declares."""
     from .plugins import registry
-    reg = registry()
-    out = []
-    for name in reg.names("arch"):
-        p = reg.arch(name)
-        if callable(getattr(p, "benchmark_roles", None)):
-            out += [f"{name}/{c}" for c in getattr(p, "benchmark_configs", ())]
-    return out
+    b = registry().benchmark(benchmark)
+    return [f"{a}/{c}" for a, configs in sorted(b.supports.items()) for c in configs]
 
 
 @dataclass(frozen=True)

@@ -94,7 +94,7 @@ def test_eval_arguments_are_checked_before_any_work(tmp_path, capsys, args, need
 
 
 def test_rollout_refuses_a_step_that_cannot_advance():
-    from qwc.bench.push2d import rollout
+    from qwc.benchmark_plugins.push2d import rollout
     import numpy as np
     with pytest.raises(ValueError, match="execute_steps must be a positive integer, got 0"):
         rollout(lambda o: np.zeros((1, 16, 2)), "push_short", [1], execute_steps=0, progress=False)
@@ -119,7 +119,7 @@ def test_onnx_step_unrolling_is_bounded(tmp_path, monkeypatch):
 
 @pytest.mark.parametrize("size, needle", [
     ("100000000", "calib_size 100000000 is above 100000 trajectories"),
-    ("5000", "fastwam.calibration_set(n=5000, seed=42) cannot be drawn: n_cal=5000 exceeds the training pool (1024)"),
+    ("5000", "push2d.calibration_set(fastwam, n=5000, seed=42) cannot be drawn: n_cal=5000 exceeds the training pool (1024)"),
 ])
 def test_calib_size_beyond_what_can_be_drawn(tmp_path, capsys, size, needle):
     """`--calib-size 5000` on push2d was a raw ValueError traceback; 10^8 synthetic trajectories had no bound."""

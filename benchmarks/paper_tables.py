@@ -41,6 +41,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))   # its sibling modules
 from paper_render import Results, render  # noqa: E402
 from paper_rows import ARCHS, CONFIGS, TASKS, all_recipes, main_recipes  # noqa: E402
 
+from qwc.executor import add_executor_args, executor_from_args  # noqa: E402
+
 
 # --------------------------------------------------------------------------------------------------------------------
 # one unit of work: compile one recipe for one arch and protocol seed, then evaluate it
@@ -88,7 +90,30 @@ def unit_key(arch, recipe, pipeline, seed, ckpt_sha, a) -> str:
     return hashlib.sha256(blob.encode()).hexdigest()[:16]
 
 
+def unit_cache(arch: str, recipe: str, seed: int, a) -> tuple[Path, str, str, str, str]:
+    """(result file, checkpoint, its description, its sha256, the seeded pipeline) of a unit."""
+    from qwc.plugins import registry
+    ckpt, ckpt_desc = checkpoint_for(arch, a)
+    sha = _sha(ckpt)
+    pipe = with_protocol_seed(registry().recipe(recipe).pipeline, seed)
+    key = unit_key(arch, recipe, pipe, seed, sha, a)
+    return Path(a.results) / f"{arch}__{recipe}__s{seed}__{key}.json", ckpt, ckpt_desc, sha, pipe
+
+
+def cached_unit(arch: str, recipe: str, seed: int, a) -> dict | None:
+    """The committed result of a unit where one exists for the current settings (resumption), else None."""
+    cache = unit_cache(arch, recipe, seed, a)[0]
+    if cache.exists():
+        res = json.loads(cache.read_text())
+        # the key holds no code version: a refusal stays cached until the compiler is asked again (--retry-refused)
+        if not (a.retry_refused and res.get("status") == "not compilable"):
+            return res
+    return None
+
+
 def run_unit(arch: str, recipe: str, seed: int, a) -> dict:
+    """Compile one recipe for one arch and protocol seed, evaluate it on every task (the compile is shared by the
+    evaluations), store the result; a cached result is returned as it is. Raises on anything but a refusal."""
     import torch
     torch.set_num_threads(1)
     import qwc
@@ -96,16 +121,10 @@ def run_unit(arch: str, recipe: str, seed: int, a) -> dict:
     from qwc.plugins import registry
     reg = registry()
     workdir = Path(a.workdir)
-    ckpt, ckpt_desc = checkpoint_for(arch, a)
-    sha = _sha(ckpt)
-    pipe = with_protocol_seed(reg.recipe(recipe).pipeline, seed)
-    key = unit_key(arch, recipe, pipe, seed, sha, a)
-    cache = Path(a.results) / f"{arch}__{recipe}__s{seed}__{key}.json"
-    if cache.exists():
-        res = json.loads(cache.read_text())
-        # the key holds no code version: a refusal stays cached until the compiler is asked again (--retry-refused)
-        if not (a.retry_refused and res.get("status") == "not compilable"):
-            return res
+    cached = cached_unit(arch, recipe, seed, a)
+    if cached is not None:
+        return cached
+    cache, ckpt, ckpt_desc, sha, pipe = unit_cache(arch, recipe, seed, a)
     res = {"arch": arch, "recipe": recipe, "seed": seed, "pipeline": pipe, "checkpoint": ckpt_desc,
            "checkpoint_sha256": sha, "torch": torch.__version__, "cpu": platform.processor() or platform.machine()}
     t0 = time.time()
@@ -226,11 +245,17 @@ def main(argv=None) -> int:
     ap.add_argument("--checkpoint", action="append", default=[], metavar="ARCH=PATH",
                     help="evaluate this checkpoint of ARCH instead of the bundled one (repeatable)")
     ap.add_argument("--recipes", default="all", help="comma-separated subset (default: every table row)")
-    ap.add_argument("--jobs", type=int, default=1, help="parallel worker processes (one thread each)")
+    add_executor_args(ap, "compile + evaluate units")
+    ap.add_argument("--jobs", type=int, default=None, metavar="N",
+                    help="the same as --executor local --workers N (kept for the commands already written down)")
     ap.add_argument("--retry-refused", action="store_true",
                     help="compile again the units cached as 'not compilable' (after a compiler change)")
     ap.add_argument("--tables-only", action="store_true", help="render the document from the --results files, run nothing")
     a = ap.parse_args(argv)
+    if a.jobs is not None:
+        if a.executor != "local" or (a.workers is not None and a.workers != a.jobs):
+            ap.error("--jobs N is --executor local --workers N: give one or the other")
+        a.workers = a.jobs
     for x in a.checkpoint:
         if "=" not in x or x.split("=", 1)[0] not in ARCHS:
             ap.error(f"--checkpoint {x!r}: expected ARCH=PATH with ARCH one of {', '.join(ARCHS)}")
@@ -250,19 +275,9 @@ def main(argv=None) -> int:
     units = [(arch, r, s) for arch in archs for r in (recipes if arch == "fastwam" else recipes_lb) for s in seeds]
     main = set(main_recipes())
     units.sort(key=lambda u: u[1] not in main)      # the main tables of both archs first, then the ablations
-    rows = []
+    failed = []
     if not a.tables_only:
-        if a.jobs > 1:
-            import multiprocessing as mp
-            with mp.get_context("spawn").Pool(a.jobs) as pool:
-                futs = [pool.apply_async(_safe_unit, (u, a)) for u in units]
-                for u, f in zip(units, futs):
-                    rows.append(f.get())
-                    _progress(rows[-1], len(rows), len(units), t0)
-        else:
-            for u in units:
-                rows.append(_safe_unit(u, a))
-                _progress(rows[-1], len(rows), len(units), t0)
+        failed = run_units(units, a)
     # render from every cached unit of the current settings
     rows = load_cached(a, archs, recipes, recipes_lb, seeds)
     meta = {"command": "OMP_NUM_THREADS=1 python benchmarks/paper_tables.py " + " ".join(
@@ -270,7 +285,7 @@ def main(argv=None) -> int:
                                                             ("lingbot_episodes", a.lingbot_episodes),
                                                             ("lingbot_recipes", a.lingbot_recipes),
                                                             ("seeds", a.seeds), ("out", a.out)))
-            + "".join(f" --checkpoint {x}" for x in a.checkpoint) + (f" --jobs {a.jobs}" if a.jobs > 1 else ""),
+            + "".join(f" --checkpoint {x}" for x in a.checkpoint) + _executor_flags(a),
             "date": datetime.date.today().isoformat(), "commit": _commit(),
             "machine": f"{platform.machine()} CPU, torch threads 1, torch "
                        + " / ".join(sorted({r.get("torch", "unrecorded") for r in rows})),
@@ -282,7 +297,35 @@ def main(argv=None) -> int:
     Path(a.out).parent.mkdir(parents=True, exist_ok=True)
     Path(a.out).write_text(text)
     print(f"wrote {a.out} ({len(rows)} units, {time.time() - t0:.0f} s)")
+    if failed:
+        print(f"{len(failed)} unit(s) failed (not stored; a rerun runs them again):", file=sys.stderr)
+        for o in failed:
+            print(f"--- {o.label} ({o.attempts} attempts):\n{o.error}", file=sys.stderr)
+        return 1
     return 0
+
+
+def run_units(units, a) -> list:
+    """Run the units that have no stored result through the executor (one task per unit: compile once, evaluate
+    every task); returns the failed ones' outcomes (each retried once first)."""
+    todo = [u for u in units if cached_unit(*u, a) is None]    # resumption: stored results are not run again
+    if len(todo) < len(units):
+        print(f"{len(units) - len(todo)} of {len(units)} units have stored results under {a.results}; "
+              f"running {len(todo)}", flush=True)
+    if not todo:
+        return []
+    here = str(Path(__file__).resolve().parent)
+    with executor_from_args(a, pythonpath=[here, str(ROOT)]) as ex:
+        gpus = a.gpus_per_task if a.gpus_per_task is not None else (1 if ex.gpus() else 0)
+        outs = ex.map(run_unit, [(*u, a) for u in todo], labels=[f"{u[0]} {u[1]} seed {u[2]}" for u in todo],
+                      num_cpus=1, num_gpus=gpus, what="units", note=lambda o: _tag(o.value))
+    return [o for o in outs if not o.ok]
+
+
+def _executor_flags(a) -> str:
+    if a.executor == "ray":
+        return " --executor ray" + (f" --ray-address {a.ray_address}" if a.ray_address else "")
+    return f" --jobs {a.workers}" if (a.workers or 1) > 1 else ""
 
 
 def schedule_audits(rows) -> list:
@@ -298,20 +341,10 @@ def schedule_audits(rows) -> list:
     return out
 
 
-def _safe_unit(u, a):
-    try:
-        return run_unit(*u, a)
-    except Exception:
-        arch, recipe, seed = u
-        return {"arch": arch, "recipe": recipe, "seed": seed, "status": "error", "error": traceback.format_exc()}
-
-
-def _progress(r, i, n, t0):
-    tag = r["status"] if r["status"] != "ok" else (
-        " ".join(f"{t}={100 * v['success_mean']:.1f}" for t, v in r.get("tasks", {}).items())
-        or f"ol={r.get('open_loop', {}).get('rel_mse', float('nan')):.4f}")
-    print(f"[{i}/{n} {time.time() - t0:.0f}s] {r['arch']} {r['recipe']} seed {r['seed']}: {tag}"
-          + (f" ({r.get('error', '')[:160]})" if r["status"] != "ok" else ""), flush=True)
+def _tag(r: dict) -> str:
+    if r["status"] != "ok":
+        return f"{r['status']} ({r.get('error', '')[:160]})"
+    return " ".join(f"{t}={100 * v['success_mean']:.1f}" for t, v in r.get("tasks", {}).items())
 
 
 def load_cached(a, archs, recipes, recipes_lb, seeds):

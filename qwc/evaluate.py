@@ -163,7 +163,7 @@ def evaluate(model_or_artifact, plugin=None, task: str = "push_short", episodes:
              protocol_seeds: Sequence[int] = DEFAULT_SEEDS, execute_steps: int = 8, progress: bool = True,
              reference=None, noise_seed: int = 42, open_loop_trajectories: int = 32,
              keep_outcomes: bool = True, max_steps: Optional[int] = None, expert_error: bool = True,
-             backend: str = "emulator", device: Optional[str] = None) -> dict:
+             backend: str = "emulator", device: Optional[str] = None, rollout=None) -> dict:
     """Closed-loop push2d evaluation of one task under the paper's protocol; returns a JSON-able dict.
 
     ``model_or_artifact``: an FP or loaded quantized model (with ``plugin``), an Artifact, an artifact directory
@@ -173,6 +173,8 @@ def evaluate(model_or_artifact, plugin=None, task: str = "push_short", episodes:
     steps_to_success_mean/std (over successful episodes), open_loop (or None) and the protocol settings.
     ``max_steps`` cuts episodes before the task's horizon (smoke tests only; not the protocol). ``backend`` and
     ``device`` place what is loaded here (artifacts, checkpoints; the reference too); a given model runs where it is.
+    ``rollout``: runs the episodes instead of :func:`_rollout`, with its arguments (``qwc eval --episode-batch``:
+    qwc.eval_shards.ShardedRollouts, the batches gathered from an executor).
     """
     from .bench.push2d import data_roles, get_task
     t0 = time.time()
@@ -191,7 +193,7 @@ def evaluate(model_or_artifact, plugin=None, task: str = "push_short", episodes:
     per_seed = []
     for ps in seeds:
         test = data_roles(ps, n_test=episodes).test
-        r = _rollout(plugin, model, spec.name, test, execute_steps, max_steps, progress, noise_seed)
+        r = (rollout or _rollout)(plugin, model, spec.name, test, execute_steps, max_steps, progress, noise_seed)
         succ = r["success"]
         sts = r["steps_to_success"][succ]
         entry = {"protocol_seed": ps, "episodes": int(len(test)), "success": float(succ.mean()),
@@ -309,6 +311,9 @@ def _cmd_eval(a) -> int:
     a.episodes = default_episodes if a.episodes is None else a.episodes
     check_protocol(a.episodes, _parse_seeds(a.seeds), a.execute_steps, a.max_steps, a.noise_seed)
     if a.benchmark == "metaworld":
+        if _fans_out(a):
+            raise QwcError("qwc eval --benchmark metaworld: --executor / --workers / --episode-batch shard push2d "
+                           "episodes only")
         return _cmd_eval_metaworld(a)
     from .bench.push2d import TASKS
     tasks = sorted(TASKS) if a.task in (None, "all") else [a.task]
@@ -317,14 +322,36 @@ def _cmd_eval(a) -> int:
             raise QwcError(f"unknown push2d task {t!r}; known: {sorted(TASKS)}")
     model, plugin, desc = load_model(a.dir, None, a.config, backend=a.backend, device=a.device)
     ref = load_model(a.reference, None, a.config, device=a.device)[0] if a.reference else None
+    sharded = _sharded_rollouts(a, tasks) if _fans_out(a) else None
     results = [evaluate(model, plugin, t, a.episodes, _parse_seeds(a.seeds), a.execute_steps, not a.quiet, ref,
-                        a.noise_seed, max_steps=a.max_steps) for t in tasks]
+                        a.noise_seed, max_steps=a.max_steps, rollout=sharded) for t in tasks]
     for r in results:
         r["model"] = {"kind": desc["kind"], "path": str(a.dir), "backend": desc.get("backend"),
                       "device": desc["device"]}
         if a.reference:
             r["reference"] = {"path": str(a.reference)}
     return _report(a, results)
+
+
+def _fans_out(a) -> bool:
+    """Whether the episodes go through an executor (--executor ray, --workers or --episode-batch given)."""
+    return (getattr(a, "executor", "local") != "local" or getattr(a, "episode_batch", None) is not None
+            or getattr(a, "workers", None) is not None)
+
+
+def _sharded_rollouts(a, tasks):
+    """Every test episode of every (task, protocol seed) in batches of --episode-batch (default: all of a seed's on
+    the local executor, 32 on Ray), one executor task each, gathered before the evaluation reads them."""
+    from .bench.push2d import data_roles
+    from .eval_shards import ShardedRollouts
+    from .executor import executor_from_args
+    batch = a.episode_batch or (a.episodes if a.executor == "local" else 32)
+    batches = {(t, ps): data_roles(ps, n_test=a.episodes).test for t in tasks for ps in _parse_seeds(a.seeds)}
+    source = {"path": str(a.dir), "config": a.config, "backend": a.backend, "device": a.device}
+    with executor_from_args(a) as ex:
+        gpus = a.gpus_per_task if a.gpus_per_task is not None else (1 if a.device == "cuda" else 0)
+        return ShardedRollouts(ex, load_model, _rollout, source, batches, batch, a.execute_steps, a.max_steps,
+                               a.noise_seed, num_gpus=gpus, progress=not a.quiet)
 
 
 EVAL_FORMAT = "qwc-eval"     # the "format" of a `qwc eval --json` file: the only kind of file --json overwrites
@@ -391,6 +418,11 @@ def register_cli(subparsers) -> None:
     e.add_argument("--backend", default="emulator", help="backend that loads an artifact DIR (emulator, triton)")
     e.add_argument("--max-steps", type=int, default=None, help=argparse_suppress())
     e.add_argument("--quiet", action="store_true", help="no progress bars")
+    e.add_argument("--episode-batch", type=int, default=None, metavar="N",
+                   help="push2d: run each protocol seed's episodes in batches of N, one executor task per batch "
+                        "(the same results as one batch; default: one batch locally, 32 on Ray)")
+    from .executor import add_executor_args
+    add_executor_args(e, "episode batches")
     e.set_defaults(fn=_cmd_eval)
 
 

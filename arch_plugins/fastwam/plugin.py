@@ -5,6 +5,7 @@ import pickle
 
 import torch
 
+from qwc import batch_rows
 from qwc import device as noise
 from qwc.arch import ArchPlugin, BlockDecl, CalibField, GroupDecl, LinearSpec, ModeSpec, model_placement
 from qwc.checkpoint import assign_into, verify_zip_crcs
@@ -183,7 +184,8 @@ class FastWAMPlugin(ArchPlugin):
             kv, actx = model.video_prefill(obs["latent"], obs["context"], obs["proprio"])
         b = obs["latent"].shape[0]
         g = torch.Generator().manual_seed(seed)  # the released loop seeds its noise with 42 on a CPU generator
-        x = torch.randn(b, cfg.chunk, cfg.action_size, generator=g).to(kv.device)
+        # rows of the full episode batch's draw where this batch is a shard of it (qwc.batch_rows)
+        x = batch_rows.randn(b, cfg.chunk, cfg.action_size, generator=g).to(kv.device)
         sig = flow_sigmas(cfg.action_steps, cfg.shift)
         for i in range(cfg.action_steps):
             with step_context("action_denoise", "action", i):

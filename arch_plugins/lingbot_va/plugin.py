@@ -21,6 +21,7 @@ from typing import Optional
 
 import torch
 
+from qwc import batch_rows
 from qwc import device as noise
 from qwc.arch import ArchPlugin, BlockDecl, CalibField, GroupDecl, LinearSpec, ModeSpec, StepCall
 from qwc.arch_plugins.fastwam.plugin import flow_sigmas
@@ -147,8 +148,9 @@ class Rollout:
         use_cfg = cfg.use_cfg
         g = torch.Generator().manual_seed(0)
         g.set_state(self.rng_state)
-        latents = torch.randn(b, cfg.in_channels, cfg.frame_chunk, cfg.latent_h, cfg.latent_w, generator=g).to(dev)
-        actions = torch.randn(b, cfg.action_tokens, cfg.action_dim, generator=g).to(dev)
+        # rows of the full episode batch's draw where this batch is a shard of it (qwc.batch_rows)
+        latents = batch_rows.randn(b, cfg.in_channels, cfg.frame_chunk, cfg.latent_h, cfg.latent_w, generator=g).to(dev)
+        actions = batch_rows.randn(b, cfg.action_tokens, cfg.action_dim, generator=g).to(dev)
         self.rng_state = g.get_state()
         first = self.chunk == 0
         amask = torch.zeros(cfg.action_dim, device=dev)

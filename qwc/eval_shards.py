@@ -27,10 +27,14 @@ PER_EPISODE = ("success", "final_dist", "final_dists", "steps_to_success", "step
 _MODELS: dict = {}          # per worker process: (path, mtime, config, backend, device) -> (model, plugin)
 
 
+MIN_BATCH = 4      # below it, CPU GEMMs take other kernels (qwc.batch_rows): shards would not match one batch
+
+
 def shards(n: int, batch: int) -> list:
-    """[(lo, hi)] batches of ``batch`` episodes covering range(n), the last one shorter."""
-    if not isinstance(batch, int) or isinstance(batch, bool) or batch < 1:
-        raise QwcError(f"--episode-batch must be a positive number of episodes, got {batch!r}")
+    """[(lo, hi)] batches of ``batch`` episodes covering range(n), the last one shorter (and padded when run)."""
+    if not isinstance(batch, int) or isinstance(batch, bool) or batch < MIN_BATCH:
+        raise QwcError(f"--episode-batch must be {MIN_BATCH} or more episodes, got {batch!r}: smaller batches run other "
+                       f"matrix kernels, and their results would not be those of the unsharded evaluation")
     return [(lo, min(lo + batch, n)) for lo in range(0, n, batch)]
 
 
@@ -52,12 +56,15 @@ def _model(load: Callable, source: dict):
 
 
 def run_shard(load: Callable, rollout: Callable, source: dict, task: str, seeds: Sequence[int], lo: int, hi: int,
-              execute_steps: int, max_steps: Optional[int], noise_seed: int) -> dict:
-    """Episodes [lo, hi) of the batch ``seeds`` (its initial-state seeds) with rows [lo, hi) of its noise."""
+              batch: int, execute_steps: int, max_steps: Optional[int], noise_seed: int) -> dict:
+    """Episodes [lo, hi) of the batch ``seeds`` (its initial-state seeds) with rows [lo, hi) of its noise, padded to
+    ``batch`` episodes (or the whole batch where it is smaller) with copies of the last one (dropped)."""
     model, plugin = _model(load, source)
-    with batch_rows.rows(lo, hi, len(seeds)):
-        r = rollout(plugin, model, task, list(seeds[lo:hi]), execute_steps, max_steps, False, noise_seed)
-    out = {k: np.asarray(r[k]) for k in PER_EPISODE if k in r}
+    pad = max(0, min(batch, len(seeds)) - (hi - lo))
+    run = list(seeds[lo:hi]) + [seeds[hi - 1]] * pad
+    with batch_rows.rows(lo, hi, len(seeds), pad):
+        r = rollout(plugin, model, task, run, execute_steps, max_steps, False, noise_seed)
+    out = {k: np.asarray(r[k])[:hi - lo] for k in PER_EPISODE if k in r}
     out["policy_calls"] = int(r["policy_calls"])
     return out
 
@@ -82,7 +89,7 @@ class ShardedRollouts:
         for (task, ps), seeds in batches.items():
             seeds = [int(s) for s in seeds]
             for lo, hi in shards(len(seeds), batch):
-                items.append((load, rollout, source, task, seeds, lo, hi, execute_steps, max_steps, noise_seed))
+                items.append((load, rollout, source, task, seeds, lo, hi, batch, execute_steps, max_steps, noise_seed))
                 labels.append(f"{task} seed {ps} episodes {lo}-{hi - 1}")
                 where.append((task, tuple(seeds)))
 

@@ -273,10 +273,10 @@ class RayExecutor(Executor):
                  pythonpath: Sequence[str] = (), object_store_mb: int = 256):
         ray = import_ray()
         self.ray, self.retries, self._owns, self._remote = ray, retries, False, {}
-        if ray.is_initialized():
-            return
         if address:
             check_reachable(address)
+        if ray.is_initialized():
+            return
         env = dict(THREAD_ENV)
         paths = [str(p) for p in pythonpath]
         if paths:

@@ -68,8 +68,9 @@ def checkpoint_for(arch: str, a) -> tuple[str, str]:
     cfg = CONFIGS[arch]
     given = dict(x.split("=", 1) for x in a.checkpoint)
     if arch in given:
-        return given[arch], (f"trained checkpoint {given[arch]} (config `{cfg}`, sha256 "
-                             f"{_sha(given[arch])[:12]}; not the bundled one)")
+        path = str(Path(getattr(a, "cwd", "."), given[arch]))     # as given, from the driver's directory
+        return path, (f"trained checkpoint {given[arch]} (config `{cfg}`, sha256 "
+                      f"{_sha(path)[:12]}; not the bundled one)")
     bundled = getattr(p, "bundled_checkpoint", lambda c: None)(cfg)
     if bundled:
         return bundled, f"bundled trained checkpoint {Path(bundled).name} (config `{cfg}`, sha256 {_sha(bundled)[:12]})"
@@ -252,6 +253,8 @@ def main(argv=None) -> int:
                     help="compile again the units cached as 'not compilable' (after a compiler change)")
     ap.add_argument("--tables-only", action="store_true", help="render the document from the --results files, run nothing")
     a = ap.parse_args(argv)
+    # workers (Ray's above all) do not run in this directory: every path they get is absolute
+    a.results, a.workdir, a.cwd = str(Path(a.results).resolve()), str(Path(a.workdir).resolve()), os.getcwd()
     if a.jobs is not None:
         if a.executor != "local" or (a.workers is not None and a.workers != a.jobs):
             ap.error("--jobs N is --executor local --workers N: give one or the other")
@@ -277,7 +280,12 @@ def main(argv=None) -> int:
     units.sort(key=lambda u: u[1] not in main)      # the main tables of both archs first, then the ablations
     failed = []
     if not a.tables_only:
-        failed = run_units(units, a)
+        from qwc.errors import QwcError
+        try:
+            failed = run_units(units, a)
+        except QwcError as exc:         # an executor that cannot start (no Ray, an unreachable --ray-address)
+            print(f"paper_tables: error: {exc}", file=sys.stderr)
+            return 2
     # render from every cached unit of the current settings
     rows = load_cached(a, archs, recipes, recipes_lb, seeds)
     meta = {"command": "OMP_NUM_THREADS=1 python benchmarks/paper_tables.py " + " ".join(

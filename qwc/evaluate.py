@@ -320,9 +320,9 @@ def _cmd_eval(a) -> int:
     for t in tasks:
         if t not in TASKS:
             raise QwcError(f"unknown push2d task {t!r}; known: {sorted(TASKS)}")
+    sharded = _sharded_rollouts(a, tasks) if _fans_out(a) else None      # first: a bad --ray-address fails at once
     model, plugin, desc = load_model(a.dir, None, a.config, backend=a.backend, device=a.device)
     ref = load_model(a.reference, None, a.config, device=a.device)[0] if a.reference else None
-    sharded = _sharded_rollouts(a, tasks) if _fans_out(a) else None
     results = [evaluate(model, plugin, t, a.episodes, _parse_seeds(a.seeds), a.execute_steps, not a.quiet, ref,
                         a.noise_seed, max_steps=a.max_steps, rollout=sharded) for t in tasks]
     for r in results:
@@ -347,7 +347,7 @@ def _sharded_rollouts(a, tasks):
     from .executor import executor_from_args
     batch = a.episode_batch or (a.episodes if a.executor == "local" else 32)
     batches = {(t, ps): data_roles(ps, n_test=a.episodes).test for t in tasks for ps in _parse_seeds(a.seeds)}
-    source = {"path": str(a.dir), "config": a.config, "backend": a.backend, "device": a.device}
+    source = {"path": str(Path(a.dir).resolve()), "config": a.config, "backend": a.backend, "device": a.device}
     with executor_from_args(a) as ex:
         gpus = a.gpus_per_task if a.gpus_per_task is not None else (1 if a.device == "cuda" else 0)
         return ShardedRollouts(ex, load_model, _rollout, source, batches, batch, a.execute_steps, a.max_steps,

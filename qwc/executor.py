@@ -293,6 +293,9 @@ class RayExecutor(Executor):
             from .threads import usable_cpus
             kw["num_cpus"] = num_cpus or len(usable_cpus())
             kw["object_store_memory"] = object_store_mb * 2 ** 20
+            # Ray runs its workers at nice 15 by default: on a machine other processes load, that starves them
+            # (tiny Fast-WAM units ran 2x slower than the local executor's); the local executor's workers run at 0
+            kw["_system_config"] = {"worker_niceness": 0}
         try:
             ray.init(**kw)
         except (ConnectionError, TimeoutError, RuntimeError) as exc:

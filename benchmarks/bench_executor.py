@@ -7,7 +7,9 @@ Each run is a fresh ``benchmarks/paper_tables.py`` process (so Ray's start-up an
 a user meets them) on a fresh results folder, with ``--executor local --workers N`` and ``--executor ray --workers N``
 (an embedded Ray instance of N CPUs) alternating round by round, so that a change in what else loads the machine hits
 both. Every run's per-unit JSON is compared with the first local run's (timing fields aside): a mismatch is an error.
-Prints wall seconds, units per hour and Ray's overhead over local (median of the rounds), and the load average.
+Prints wall seconds, units per hour and Ray's overhead over local (median of the rounds), the sum of the units' own
+wall_s (what the units took inside their workers: the rest of a run is start-up, imports and scheduling) and the load
+average.
 """
 from __future__ import annotations
 
@@ -26,12 +28,14 @@ ROOT = Path(__file__).resolve().parents[1]
 TIMING = ("wall_s", "compile_s")
 
 
-def _units(folder: Path) -> dict:
-    out = {}
+def _units(folder: Path) -> tuple[dict, float]:
+    """(per-unit results without their timing fields, the sum of the units' own wall_s)."""
+    out, secs = {}, 0.0
     for f in sorted(folder.glob("*.json")):
         r = json.loads(f.read_text())
         out[f.name] = {k: v for k, v in r.items() if k not in TIMING}
-    return out
+        secs += r.get("wall_s", 0.0)
+    return out, secs
 
 
 def main(argv=None) -> int:
@@ -64,13 +68,14 @@ def main(argv=None) -> int:
                 if p.returncode != 0:
                     print(p.stdout[-3000:], p.stderr[-3000:], file=sys.stderr)
                     raise SystemExit(f"bench_executor: {ex} run {rnd} failed (exit {p.returncode})")
-                units = _units(res)
+                units, unit_s = _units(res)
                 if ref is None:
                     ref = units
                 elif units != ref:
                     raise SystemExit(f"bench_executor: the {ex} run of round {rnd} stored other per-unit results than "
                                      f"the first run")
                 runs.append({"executor": ex, "round": rnd, "wall_s": round(wall, 1), "units": len(units),
+                             "unit_wall_s_sum": round(unit_s, 1),
                              "units_per_hour": round(len(units) / wall * 3600, 1),
                              "load_before": round(load0, 2), "load_after": round(os.getloadavg()[0], 2)})
                 print(json.dumps(runs[-1]), flush=True)

@@ -49,14 +49,24 @@ class Outcome:
 
 
 def run_one_thread(fn: Callable, args: tuple) -> tuple:
-    """A unit's body on its worker: one torch thread, then ``(value, seconds)``."""
-    for k, v in THREAD_ENV.items():
-        os.environ[k] = v
+    """A unit's body on its worker: one torch thread (and OMP/MKL_NUM_THREADS=1), then ``(value, seconds)``. The
+    caller's thread count and environment are restored afterwards (the local executor runs units in its process)."""
     import torch
+    env = {k: os.environ.get(k) for k in THREAD_ENV}
+    before = torch.get_num_threads()
+    os.environ.update(THREAD_ENV)
     torch.set_num_threads(1)
-    t0 = time.perf_counter()
-    value = fn(*args)
-    return value, time.perf_counter() - t0
+    try:
+        t0 = time.perf_counter()
+        value = fn(*args)
+        return value, time.perf_counter() - t0
+    finally:
+        torch.set_num_threads(before)
+        for k, v in env.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
 
 
 @dataclass

@@ -21,7 +21,7 @@ def _cmd_compile(a) -> int:
                         all_kinds=ALL_KINDS, inputs=[a.checkpoint, a.calib, out])
     art = compile(arch=a.arch, config=a.config, checkpoint=a.checkpoint, recipe=a.recipe, calib=a.calib,
                   backend=a.backend, out=a.out, seed=a.seed, force=a.force, progress=not a.quiet,
-                  calib_size=a.calib_size, pipeline=a.pipeline, threads=a.threads, device=a.device,
+                  calib_size=a.calib_size, pipeline=a.pipeline, threads=a.threads, device=a.device, offload=a.offload,
                   block_inputs=a.block_inputs, sequential=not a.whole_model)
     d = art.plan.descriptors
     print(f"wrote {art.path}: {art.manifest['arch']}/{art.manifest['config']} recipe {art.manifest['recipe']} "
@@ -31,6 +31,23 @@ def _cmd_compile(a) -> int:
         from .onnx import export_onnx
         paths = export_onnx(art.path)
         print(f"wrote {len(paths)} ONNX files to {paths[0].parent}")
+    return 0
+
+
+def _cmd_calib(a) -> int:
+    from . import calib_cli
+    if a.calib_cmd == "schema":
+        s = calib_cli.schema(a.arch, a.config)
+        print(json.dumps(s, indent=1) if a.json else calib_cli.schema_text(s))
+    elif a.calib_cmd == "check":
+        cs = calib_cli.check(a.path, a.arch, a.config)
+        print(f"ok: {cs.folder}: {len(cs)} episodes in {len(cs.header['files'])} files, valid for "
+              f"{cs.header['arch']}/{cs.header['config']}")
+    else:
+        cs = calib_cli.export(a.out, a.arch, a.config, benchmark=a.benchmark, torch_file=a.torch, n=a.n, seed=a.seed,
+                              episodes_per_file=a.episodes_per_file)
+        print(f"wrote {cs.folder}: {len(cs)} episodes in {len(cs.header['files'])} files "
+              f"({cs.header['meta']['source']})")
     return 0
 
 
@@ -155,11 +172,16 @@ def build_parser() -> argparse.ArgumentParser:
                    help="recipe name (default: quantwams for an arch config with a closed-loop benchmark, e.g. "
                         "fastwam tiny; quantwams-synthetic for any other; the manifest records the choice)")
     c.add_argument("--pipeline", default=None, help="explicit pass pipeline, overriding the recipe's")
-    c.add_argument("--calib", default=None, help="calibration set (.pt list of trajectories); default: the arch's")
+    c.add_argument("--calib", default=None,
+                   help="calibration data: a calibration set folder (docs/calibration.md), a benchmark name (its "
+                        "D_cal, --calib-size trajectories), or a .pt list of trajectories; default: the arch's")
     c.add_argument("--calib-size", type=int, default=32)
     c.add_argument("--backend", default="emulator")
     c.add_argument("--device", default="auto", help="where the compile runs: auto (CUDA when present), cuda[:N], cpu; "
                    "the CPU keeps float64 statistics, a GPU runs bf16 forwards and fp32 statistics")
+    c.add_argument("--offload", choices=["auto", "none", "blocks"], default="auto",
+                   help="GPU compiles: 'blocks' keeps the model on the host (pinned) and onloads one block at a time "
+                        "(at most 2 resident + 1 prefetched); auto: blocks on CUDA, none on the CPU (qwc/offload.py)")
     c.add_argument("--threads", type=int, default=None,
                    help="torch threads for the compile (default: idle physical cores, 1 to 4; see qwc/threads.py)")
     c.add_argument("--block-inputs", choices=["fp", "quantized"], default="fp",
@@ -174,6 +196,27 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--emit", choices=["onnx"], action="append", default=[],
                    help="also export the artifact (onnx: one graph per mode next to DIR, in DIR-onnx)")
     c.set_defaults(fn=_cmd_compile)
+    cb = sub.add_parser("calib", help="calibration sets on disk: an arch's schema, check a set, export one",
+                        description="Calibration sets in qwc's on-disk format (docs/calibration.md).")
+    cbs = cb.add_subparsers(dest="calib_cmd", required=True)
+    cs = cbs.add_parser("schema", help="the fields, dtypes and shapes an arch config's calibration episodes hold")
+    cs.add_argument("--arch", required=True)
+    cs.add_argument("--config", default=None)
+    cs.add_argument("--json", action="store_true")
+    cc = cbs.add_parser("check", help="validate a calibration set against an arch config (what compile checks)")
+    cc.add_argument("path")
+    cc.add_argument("--arch", default=None, help="default: the arch its calibration.json names")
+    cc.add_argument("--config", default=None, help="default: the config its calibration.json names")
+    ce = cbs.add_parser("export", help="write a benchmark's D_cal (or a .pt list of trajectories) as a set")
+    ce.add_argument("--benchmark", default=None, help="e.g. push2d: its D_cal from expert demonstrations")
+    ce.add_argument("--torch", default=None, help="a .pt list of trajectory dicts (the older --calib format)")
+    ce.add_argument("--arch", required=True)
+    ce.add_argument("--config", default=None)
+    ce.add_argument("--n", type=int, default=32, help="trajectories of the benchmark's D_cal")
+    ce.add_argument("--seed", type=int, default=42, help="protocol seed of the D_cal")
+    ce.add_argument("--episodes-per-file", type=int, default=1, help="1: a file per episode; more: shards")
+    ce.add_argument("--out", required=True)
+    cb.set_defaults(fn=_cmd_calib)
     i = sub.add_parser("inspect", help="summarise an artifact")
     i.add_argument("dir")
     i.add_argument("--json", action="store_true")

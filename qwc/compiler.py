@@ -9,6 +9,7 @@ import torch
 
 from .arch import compile_units, validate_blocks, validate_groups
 from .artifact import Artifact, claimed_output, read_artifact, sha256_file, weights_bytes, write_artifact
+from .calib_source import resolve as resolve_calib
 from .contract import ContractError, require_contract
 from .device import describe as describe_device
 from .device import resolve_device
@@ -17,6 +18,7 @@ from .extremes import check_weights
 from .graph import graph_text, trace_mode
 from .lowering import lower
 from .memory import check_compile, check_random_init, unit_fqns
+from .offload import BlockOffloader, resolve_offload
 from .pipeline import BLOCK_INPUTS, CompileState, LayerWeights, PassManager, build_passes
 from .plan import GroupPlan, LayerPlan, QuantPlan, StreamSchedule
 from .plugins import registry
@@ -162,24 +164,28 @@ def compile(arch: str = "fastwam", config: str | None = None, checkpoint: str | 
             recipe: str | None = None, calib: str | None = None, backend: str = "emulator",
             out: str | Path = "qwc-out", seed: int = 42, force: bool = False, progress: bool = True,
             calib_size: int = DEFAULT_CALIB_SIZE, pipeline: str | None = None, threads: int | None = None,
-            device: str = "auto", block_inputs: str = "fp", sequential: bool = True) -> Artifact:
+            device: str = "auto", block_inputs: str = "fp", sequential: bool = True,
+            offload: str = "auto") -> Artifact:
     """Compile a WAM to an artifact directory and return it (the same object `qwc compile` writes). ``threads``:
     torch's intra-op threads for the compile (default qwc.threads.default_threads()), recorded in the manifest.
     ``device``: auto / cuda / cuda:N / cpu, where the model's forwards, statistics, gradients and GPTQ run
-    (qwc.device), recorded in the manifest.
+    (qwc.device), recorded in the manifest. ``offload``: auto / none / blocks; ``blocks`` keeps the model on the
+    host and onloads one declared block at a time to the GPU (qwc.offload); auto: blocks on a CUDA compile, none on
+    the CPU; recorded in the manifest.
 
     Block-sequential (qwc.pipeline): ``block_inputs`` "fp" calibrates each block on the FP model's activations,
     "quantized" on those of the earlier blocks quantized so far; ``sequential=False`` calibrates the whole model at
     once (every Linear's statistics alive together; the same results as "fp")."""
     dev = resolve_device(device)     # a CUDA request without CUDA fails before any work
+    offload = resolve_offload(offload, dev)
     n = default_threads() if threads is None else check_threads(threads)
     with torch_threads(n):
         return _compile(arch, config, checkpoint, recipe, calib, backend, out, seed, force, progress, calib_size,
-                        pipeline, n, dev, block_inputs, sequential)
+                        pipeline, n, dev, block_inputs, sequential, offload)
 
 
 def _compile(arch, config, checkpoint, recipe, calib, backend, out, seed, force, progress, calib_size, pipeline,
-             threads, dev, block_inputs, sequential) -> Artifact:
+             threads, dev, block_inputs, sequential, offload="none") -> Artifact:
     reg = registry()
     plugin = reg.arch(arch)
     backend_obj = reg.backend(backend)
@@ -193,25 +199,27 @@ def _compile(arch, config, checkpoint, recipe, calib, backend, out, seed, force,
         raise QwcError(f"seed must be a non-negative integer, got {seed!r}")
     if block_inputs not in BLOCK_INPUTS:
         raise QwcError(f"block_inputs must be one of {', '.join(BLOCK_INPUTS)}, got {block_inputs!r}")
-    if not calib and (not isinstance(calib_size, int) or isinstance(calib_size, bool) or calib_size < 1):
+    source = resolve_calib(calib) if calib else None     # a path or a benchmark's D_cal (qwc.calib_source)
+    drawn = source is None or source.kind == "benchmark"
+    if drawn and (not isinstance(calib_size, int) or isinstance(calib_size, bool) or calib_size < 1):
         raise CalibrationError(f"calib_size must be a positive number of trajectories, got {calib_size!r}")
-    if not calib and calib_size > MAX_CALIB_SIZE:
+    if drawn and calib_size > MAX_CALIB_SIZE:
         raise CalibrationError(f"calib_size {calib_size} is above {MAX_CALIB_SIZE} trajectories (pass a calibration "
                                f"file with --calib for a larger set)")
     out = Path(out)
     config = config if checkpoint else (config or getattr(plugin, "default_config", "tiny"))
     bundled = None if checkpoint else getattr(plugin, "bundled_checkpoint", lambda c: None)(config)
-    inputs = [p for p in (checkpoint, bundled, calib) if p]
+    inputs = [p for p in (checkpoint, bundled, source and source.path) if p]
     # validated, locked (a concurrent compile to the same --out fails now) and recovered before any work
     with claimed_output(out, force, inputs):
         return _compile_into(out, force, inputs, plugin, reg, backend_obj, config, checkpoint, bundled, recipe,
-                             recipe_name, pipeline, passes, calib, calib_size, seed, progress, threads, dev,
-                             block_inputs, sequential)
+                             recipe_name, pipeline, passes, source, calib_size, seed, progress, threads, dev,
+                             block_inputs, sequential, offload)
 
 
 def _compile_into(out, force, inputs, plugin, reg, backend_obj, config, checkpoint, bundled, recipe, recipe_name,
-                  pipeline, passes, calib, calib_size, seed, progress, threads, dev, block_inputs,
-                  sequential) -> Artifact:
+                  pipeline, passes, source, calib_size, seed, progress, threads, dev, block_inputs,
+                  sequential, offload="none") -> Artifact:
     if checkpoint:
         model = plugin.load(checkpoint, config)
         ckpt_id = {"path": str(checkpoint), "sha256": _checkpoint_sha(checkpoint)}
@@ -228,23 +236,36 @@ def _compile_into(out, force, inputs, plugin, reg, backend_obj, config, checkpoi
     if not pipeline and not recipe and default_recipe(reg, plugin, model.qwc_config) != recipe_name:
         recipe_name = default_recipe(reg, plugin, model.qwc_config)    # this config has no closed-loop benchmark
         passes = build_passes(reg, reg.recipe(recipe_name).pipeline)
-    calibration = _load_calibration(calib) if calib else _drawn_calibration(plugin, model, calib_size, seed)
+    calibration = (source.load(plugin, model, calib_size, seed) if source    # validated on load (qwc.calibset)
+                   else _drawn_calibration(plugin, model, calib_size, seed))
     check_calibration(calibration)
     check_calibration_schema(plugin, model, calibration)
     check_data_roles(plugin, model, calibration, seed)
     # every hook of the plugin contract, before any pass runs (on the user's data, if given: its errors name it)
-    contract = require_contract(plugin, model, calibration, data_source=str(calib) if calib else None,
-                                defer_numeric=True)
+    user_data = str(source.path) if source and source.path else None
+    contract = require_contract(plugin, model, calibration, data_source=user_data, defer_numeric=True)
     for p in passes:        # options that depend on the arch (e.g. a saliency source named by a loss term)
         if callable(getattr(p, "check_arch", None)):
             p.check_arch(plugin)
     estimate = check_compile(plugin, model, passes, calibration, dev,
                              f"compiling {plugin.name}/{model.qwc_config} with {recipe_name}",
-                             hessian_units=unit_fqns(plugin, model) if sequential else None)
-    model = model.to(dev)    # after the CPU-side checks (calibration draw, schema, contract): the passes run there
+                             hessian_units=unit_fqns(plugin, model) if sequential else None, offload=offload)
+    # after the CPU-side checks (calibration draw, schema, contract): the passes run on ``dev``, the whole model
+    # there, or (offload "blocks") the blocks' weights on the host, onloaded block by block (qwc.offload)
+    off = BlockOffloader(model, plugin.blocks(model), dev).install() if offload == "blocks" else None
+    if off is None:
+        model = model.to(dev)
     state = init_state(plugin, model, recipe_name, [p.spec() for p in passes], calibration, seed, progress,
                        block_inputs=block_inputs, sequential=sequential)
-    PassManager(passes).run(state)
+    state.offload = off
+    offload_record = {"mode": offload}
+    try:
+        PassManager(passes).run(state)
+    finally:
+        if off is not None:     # hooks stripped, device copies dropped; the masters are the model's weights
+            offload_record = off.describe()
+            off.remove()
+    state.offload = off = None
     if "activation_screen" in state.cache:   # calibration inputs that flush or overflow under the final plan
         state.cache["activation_screen"].recheck()
     state.plan.descriptors = {**state.plan.descriptors, **descriptors(state.plan)}
@@ -266,10 +287,12 @@ def _compile_into(out, force, inputs, plugin, reg, backend_obj, config, checkpoi
                 "config": config, "recipe": recipe_name,
                 "pipeline": plan.pipeline, "backend": backend_obj.name, "seed": seed, "checkpoint": ckpt_id,
                 "device": describe_device(dev),
-                "calibration": {"source": str(calib) if calib else f"{plugin.name}.calibration_set(n={calib_size}, "
-                                f"seed={seed})", "trajectories": len(calibration),
+                "calibration": {"source": source.describe(calib_size, seed) if source else
+                                f"{plugin.name}.calibration_set(n={calib_size}, seed={seed})",
+                                "trajectories": len(calibration),
                                 "sha256": calibration_digest(calibration)},
                 "threads": threads, "memory_estimate": estimate.as_json(),
+                "offload": offload_record,
                 "compilation": {"sequential": sequential, "block_inputs": block_inputs, "units": units,
                                 "graphs_traced_on": traced_on}}
     path = write_artifact(out, files, manifest, force=force, inputs=inputs)
@@ -342,18 +365,6 @@ def _drawn_calibration(plugin, model, n: int, seed: int) -> list[dict]:
         return plugin.calibration_set(model, n, seed)
     except ValueError as exc:
         raise CalibrationError(f"{plugin.name}.calibration_set(n={n}, seed={seed}) cannot be drawn: {exc}") from None
-
-
-def _load_calibration(path) -> list[dict]:
-    from .checkpoint import verify_zip_crcs
-    verify_zip_crcs(path, f"calibration set {path}", CalibrationError)
-    try:
-        data = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as exc:
-        raise CalibrationError(f"calibration set {path} cannot be read: {exc}") from None
-    if not isinstance(data, list) or not all(isinstance(t, dict) for t in data):
-        raise CalibrationError(f"calibration set {path}: expected a list of trajectory dicts")
-    return data
 
 
 def load(path, backend: str = "emulator", strict: bool | None = None, **kwargs):

@@ -34,30 +34,11 @@ from tqdm.auto import tqdm
 from .arch import ArchPlugin, BlockDecl, GroupDecl, LinearSpec
 from .calib import HessianTracker
 from .errors import CalibrationError, PipelineError, QwcError
+from .layer_weights import LayerWeights  # noqa: F401  (re-exported: qwc.pipeline.LayerWeights)
 from .plan import QuantPlan
 
 INITIAL_FACTS = frozenset({"model", "calibration"})
 BLOCK_INPUTS = ("fp", "quantized")
-
-
-@dataclass
-class LayerWeights:
-    """The transformed weight of one candidate Linear, in the coordinates its quantizer sees.
-
-    ``weight`` [N, K] equals W R diag(s) P: rotated (R), smoothed (s, per input channel) and permuted (P) exactly as
-    the activations will be online, so x W^T = (x R / s)[:, perm] weight^T.
-    """
-    weight: torch.Tensor
-    bias: torch.Tensor | None
-    smooth: torch.Tensor | None = None   # [K], in rotated coordinates, before the permutation
-    perm: torch.Tensor | None = None     # [K] int64; the outlier channels are the trailing ones
-    lowered: dict[str, torch.Tensor] | None = None  # weight tensors already quantized by a pass (e.g. GPTQ)
-    lora_up: torch.Tensor | None = None  # [N, r] low-rank branch L1 (pass low_rank); ``weight`` is then W - L1 L2
-    lora_down: torch.Tensor | None = None  # [r, K] low-rank branch L2, in the same (transformed) input coordinates
-    hi_mask: torch.Tensor | None = None  # bool [N, Km] (element) or [Km] (column): main-part weights at w_hi_format
-    # per-mode copies (LayerPlan.mode_copies): mode -> its own weight / perm / lowered; ``weight`` / ``perm`` above
-    # then mirror the primary copy (the mode called most per policy step), which calibration statistics use
-    copies: dict[str, "LayerWeights"] | None = None
 
 
 @dataclass
@@ -79,6 +60,7 @@ class CompileState:
     sequential: bool = True           # False: a block sweep is one unit of every Linear (whole-model calibration)
     active: int | None = None         # the unit a block-scoped pass works on; None: every Linear
     hessians: HessianTracker = field(default_factory=HessianTracker)
+    offload: Any = None               # a GPU compile's qwc.offload.BlockOffloader; None: the model is where it runs
 
     def layer_names(self) -> list[str]:
         """The candidate Linears a pass works on now (plan order): the active unit's, else all."""
@@ -177,7 +159,10 @@ class CompileState:
             plan.schedules[stream].protected_format = fmt
             for f in fqns:
                 plan.layers[f].a_format_protected = fmt
-        return quantize_model(structural_copy(self.model), plan, lower(self)).eval()
+        model = quantize_model(structural_copy(self.model), plan, lower(self)).eval()
+        if self.offload is not None:    # the emulated Linears are on the host with the masters: onloaded per block
+            self.offload.attach(model)
+        return model
 
     def transforms_changed(self) -> None:
         self.cache["transform_version"] = self.cache.get("transform_version", 0) + 1
@@ -457,4 +442,6 @@ def _swap_quantized(state: CompileState, fqns) -> list:
         parent = state.model.get_submodule(parent_name) if parent_name else state.model
         out.append((parent, child, getattr(parent, child)))
     quantize_layers(state.model, state.plan, tensors, fqns)
+    if state.offload is not None:       # the swapped-in modules are on the host with the masters: hook them
+        state.offload.attach(state.model)
     return out

@@ -148,7 +148,8 @@ def evaluate(model_or_artifact, plugin=None, task: Optional[str] = None, episode
              protocol_seeds: Sequence[int] = DEFAULT_SEEDS, execute_steps: int = 8, progress: bool = True,
              reference=None, noise_seed: int = 42, open_loop_trajectories: int = 32,
              keep_outcomes: bool = True, max_steps: Optional[int] = None, expert_error: Optional[bool] = None,
-             backend: str = "emulator", device: Optional[str] = None, benchmark=DEFAULT_BENCHMARK) -> dict:
+             backend: str = "emulator", device: Optional[str] = None, benchmark=DEFAULT_BENCHMARK,
+             rollout=None) -> dict:
     """Closed-loop evaluation of one task of ``benchmark`` (a name or a Benchmark; default push2d) under the paper's
     protocol; returns a JSON-able dict.
 
@@ -162,6 +163,8 @@ def evaluate(model_or_artifact, plugin=None, task: Optional[str] = None, episode
     and the protocol settings. ``max_steps`` cuts episodes before the task's horizon (smoke tests only; not the
     protocol). ``backend`` and ``device`` place what is loaded here (artifacts, checkpoints; the reference too); a
     given model runs where it is.
+    ``rollout``: runs the episodes instead of the benchmark's ``rollout``, with its arguments (``qwc eval
+    --episode-batch``: qwc.eval_shards.ShardedRollouts, the batches gathered from an executor).
     """
     from .benchmark import model_config
     from .errors import BenchmarkError
@@ -191,8 +194,8 @@ def evaluate(model_or_artifact, plugin=None, task: Optional[str] = None, episode
     per_seed = []
     for ps in seeds:
         test = bench.data_roles(ps, n_test=episodes).test
-        r = bench.rollout(plugin, model, task, test, execute_steps=execute_steps, max_steps=max_steps,
-                          noise_seed=noise_seed, progress=progress)
+        r = (rollout or bench.rollout)(plugin, model, task, test, execute_steps=execute_steps, max_steps=max_steps,
+                                     noise_seed=noise_seed, progress=progress)
         succ = np.asarray(r["success"], bool)
         sts = np.asarray(r["steps_to_success"])[succ]
         entry = {"protocol_seed": ps, "episodes": int(len(test)), "success": float(succ.mean()),
@@ -314,17 +317,51 @@ def _cmd_eval(a) -> int:
     why = bench.available()
     if why:
         raise BenchmarkError(f"qwc eval --benchmark {bench.name}: {why}")
+    if _fans_out(a) and bench.name != "push2d":
+        raise QwcError(f"qwc eval --benchmark {bench.name}: --executor / --workers / --episode-batch shard push2d "
+                       f"episodes only")
+    sharded = _sharded_rollouts(a, bench, tasks, seeds) if _fans_out(a) else None   # a bad --ray-address fails now
     model, plugin, desc = load_model(a.dir, None, a.config, backend=a.backend, device=a.device)
     bench.check_supported(plugin.name, model_config(model), f"qwc eval --benchmark {bench.name}")
     ref = load_model(a.reference, None, a.config, device=a.device)[0] if a.reference else None
     results = [evaluate(model, plugin, t, a.episodes, seeds, a.execute_steps, not a.quiet, ref,
-                        a.noise_seed, max_steps=a.max_steps, benchmark=bench) for t in tasks]
+                        a.noise_seed, max_steps=a.max_steps, benchmark=bench, rollout=sharded)
+               for t in tasks]
     for r in results:
         r["model"] = {"kind": desc["kind"], "path": str(a.dir), "backend": desc.get("backend"),
                       "device": desc["device"]}
         if a.reference:
             r["reference"] = {"path": str(a.reference)}
     return _report(a, results)
+
+
+def _fans_out(a) -> bool:
+    """Whether the episodes go through an executor (--executor ray, --workers or --episode-batch given)."""
+    return (getattr(a, "executor", "local") != "local" or getattr(a, "episode_batch", None) is not None
+            or getattr(a, "workers", None) is not None)
+
+
+def _sharded_rollouts(a, bench, tasks, seeds):
+    """Every test episode of every (task, protocol seed) in batches of --episode-batch (default: all of a seed's on
+    the local executor, 32 on Ray), one executor task each, gathered before the evaluation reads them."""
+    import functools
+    from .eval_shards import ShardedRollouts
+    from .executor import executor_from_args
+    batch = a.episode_batch or (a.episodes if a.executor == "local" else 32)
+    batches = {(t, ps): bench.data_roles(ps, n_test=a.episodes).test for t in tasks for ps in seeds}
+    source = {"path": str(Path(a.dir).resolve()), "config": a.config, "backend": a.backend, "device": a.device}
+    run = functools.partial(benchmark_rollout, bench.name)     # sent to the workers by reference
+    with executor_from_args(a) as ex:
+        gpus = a.gpus_per_task if a.gpus_per_task is not None else (1 if a.device == "cuda" else 0)
+        return ShardedRollouts(ex, load_model, run, source, batches, batch, a.execute_steps, a.max_steps,
+                               a.noise_seed, num_gpus=gpus, progress=not a.quiet)
+
+
+def benchmark_rollout(name, plugin, model, task, seeds, execute_steps, max_steps, progress, noise_seed) -> dict:
+    """One batch of episodes of benchmark ``name`` (found in the registry: on a worker too), positional as
+    qwc.eval_shards.run_shard calls it."""
+    return get_benchmark(name).rollout(plugin, model, task, seeds, execute_steps=execute_steps, max_steps=max_steps,
+                                       noise_seed=noise_seed, progress=progress)
 
 
 EVAL_FORMAT = "qwc-eval"     # the "format" of a `qwc eval --json` file: the only kind of file --json overwrites
@@ -368,6 +405,11 @@ def register_cli(subparsers) -> None:
     e.add_argument("--backend", default="emulator", help="backend that loads an artifact DIR (emulator, triton)")
     e.add_argument("--max-steps", type=int, default=None, help=argparse_suppress())
     e.add_argument("--quiet", action="store_true", help="no progress bars")
+    e.add_argument("--episode-batch", type=int, default=None, metavar="N",
+                   help="push2d: run each protocol seed's episodes in batches of N, one executor task per batch "
+                        "(the same results as one batch; default: one batch locally, 32 on Ray)")
+    from .executor import add_executor_args
+    add_executor_args(e, "episode batches")
     e.set_defaults(fn=_cmd_eval)
 
 

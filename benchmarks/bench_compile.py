@@ -31,6 +31,7 @@ import sys
 import tempfile
 import threading
 import time
+import weakref
 
 ROOT = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..")
 sys.path.insert(0, ROOT)
@@ -45,9 +46,9 @@ def _status(key: str) -> int:
 
 
 class Sampler(threading.Thread):
-    def __init__(self, period=0.05):
+    def __init__(self, period=0.05, limit=None):
         super().__init__(daemon=True)
-        self.period, self.stop = period, threading.Event()
+        self.period, self.stop, self.limit = period, threading.Event(), limit
         self.peak_anon = self.peak_file = self.peak_rss = 0
 
     def sample(self):
@@ -58,7 +59,14 @@ class Sampler(threading.Thread):
     def run(self):
         while not self.stop.is_set():
             self.sample()
+            if self.limit is not None and self.peak_anon > self.limit:     # a shared machine: stop before the OOM
+                print(f"[bench] RssAnon {self.peak_anon / 2 ** 30:.2f} GiB is above --max-anon-gib: stopped",
+                      file=sys.stderr, flush=True)
+                os._exit(EXIT_MEMORY)
             self.stop.wait(self.period)
+
+
+EXIT_MEMORY = 75
 
 
 def child(spec: dict) -> dict:
@@ -67,7 +75,7 @@ def child(spec: dict) -> dict:
     import qwc
     import qwc.compiler as C
 
-    sampler = Sampler()
+    sampler = Sampler(limit=None if spec.get("max_anon_gib") is None else spec["max_anon_gib"] * 2 ** 30)
     sampler.start()
     phases: dict[str, float] = {}
     captured = {}
@@ -84,7 +92,36 @@ def child(spec: dict) -> dict:
     def grab_state(*a, **k):
         st = orig_init(*a, **k)
         captured["pass_seconds"] = st.pass_seconds    # not the state: the compile frees it after lowering
+        captured["block_stats"] = st.block_stats      # per block sweep: block steps run, carries spilled, ...
+        captured["state"] = weakref.ref(st)           # where the passes are now, for the progress file
         return st
+
+    import qwc.pipeline as P
+    orig_verify = P.PassManager._verify
+    t_last = [time.perf_counter()]
+
+    def verify(state, p):       # each pass as it ends (a run killed later still says how far it got)
+        orig_verify(state, p)
+        now = time.perf_counter()
+        print(f"[bench] pass {p.name} done at +{now - t0:.1f} s (pass {state.pass_seconds[-1][1]:.1f} s), RssAnon "
+              f"{_status('RssAnon') / 2 ** 30:.2f} GiB, sampled peak anon {sampler.peak_anon / 2 ** 30:.2f} GiB",
+              file=sys.stderr, flush=True)
+        t_last[0] = now
+    P.PassManager._verify = staticmethod(verify)
+
+    def progress():     # every 2 s: how far the compile got, so a run the deadline kills still reports it
+        import torch as _t
+        while not sampler.stop.wait(2.0):
+            st = captured.get("state", lambda: None)()
+            rec = {"elapsed_s": time.perf_counter() - t0, "phases_s": dict(phases),
+                   "passes_s": list(captured.get("pass_seconds", [])),
+                   "unit": None if st is None or st.active is None else st.active,
+                   "units": None if st is None else len(st.units),
+                   "peak_rss_bytes": _status("VmHWM"),
+                   "peak_gpu_bytes": _t.cuda.max_memory_allocated() if cuda else None}
+            with open(spec["progress"] + ".tmp", "w") as f:
+                json.dump(rec, f)
+            os.replace(spec["progress"] + ".tmp", spec["progress"])
 
     orig_init = C.init_state
     C.init_state = timed("init_state", grab_state)
@@ -95,19 +132,25 @@ def child(spec: dict) -> dict:
     plugin = C.registry().arch(spec["arch"])
     for name in ("load", "calibration_set", "build"):   # load builds on the meta device: "build" times random init
         setattr(plugin, name, timed(name, getattr(plugin, name)))
-    kwargs = dict(arch=spec["arch"], config=spec["config"], checkpoint=spec.get("checkpoint"), recipe=spec["recipe"],
+    kwargs = dict(arch=spec["arch"], config=spec["config"], checkpoint=spec.get("checkpoint"),
+                  **({"pipeline": spec["pipeline"]} if spec.get("pipeline") else {"recipe": spec["recipe"]}),
                   out=spec["out"], force=True, progress=False, calib_size=spec["calib_size"], seed=spec["seed"],
                   threads=spec["threads"])
     if spec.get("device") and "device" in inspect.signature(qwc.compile).parameters:
         kwargs["device"] = spec["device"]
+    if spec.get("offload") and "offload" in inspect.signature(qwc.compile).parameters:
+        kwargs["offload"] = spec["offload"]
     cuda = torch.cuda.is_available()
     if cuda:
         torch.cuda.reset_peak_memory_stats()
     t0 = time.perf_counter()
+    if spec.get("progress"):
+        threading.Thread(target=progress, daemon=True).start()
     result = {"ok": True}
     try:
         art = qwc.compile(**kwargs)
-        result["manifest"] = {k: art.manifest.get(k) for k in ("threads", "memory_estimate", "recipe", "config")}
+        result["manifest"] = {k: art.manifest.get(k) for k in ("threads", "memory_estimate", "recipe", "config",
+                                                               "offload", "device")}
     except Exception as exc:      # reported, not raised: the other runs go on
         result = {"ok": False, "error": f"{type(exc).__name__}: {str(exc).splitlines()[0][:400] if str(exc) else ''}"}
     result["total_s"] = time.perf_counter() - t0
@@ -117,6 +160,7 @@ def child(spec: dict) -> dict:
     sampler.join()
     sampler.sample()
     result.update({"phases_s": phases, "passes_s": list(captured.get("pass_seconds", [])),
+                   "block_stats": list(captured.get("block_stats", [])),
                    "peak_rss_bytes": _status("VmHWM"), "peak_anon_bytes": sampler.peak_anon,
                    "peak_file_bytes": sampler.peak_file, "peak_sampled_rss_bytes": sampler.peak_rss,
                    "peak_gpu_bytes": torch.cuda.max_memory_allocated() if cuda else None,
@@ -147,9 +191,23 @@ def synthetic_checkpoint(arch: str, config: str, ckpt_dir: str, seed: int, threa
         return path, None
     t0 = time.perf_counter()
     subprocess.run([sys.executable, os.path.join(ROOT, "scripts", "make_synthetic_checkpoint.py"), "--arch", arch,
-                    "--config", config, "--out", path, "--seed", str(seed), "--threads", str(threads)], check=True,
+                    "--config", config, "--out", path, "--seed", str(seed), "--threads", str(threads),
+                    "--workers", str(max(1, min(8, (os.cpu_count() or 1) - 1)))], check=True,
                    timeout=timeout)
     return path, time.perf_counter() - t0
+
+
+def _pipeline(recipe: str, gptq_precision: str | None) -> str | None:
+    """The recipe's pipeline with gptq{precision=...} where --gptq-precision is given (None: the recipe itself)."""
+    if gptq_precision is None:
+        return None
+    from qwc.plugins import registry
+    pipe = registry().recipe(recipe).pipeline
+    if "gptq" not in pipe:
+        return None
+    if "gptq{" in pipe:
+        return pipe.replace("gptq{", f"gptq{{precision={gptq_precision},")
+    return pipe.replace("gptq", f"gptq{{precision={gptq_precision}}}")
 
 
 def gib(n):
@@ -164,12 +222,17 @@ def main(argv=None) -> int:
     ap.add_argument("--calib-size", type=int, default=2)
     ap.add_argument("--threads", type=int, default=None, help="qwc compile --threads (default: qwc's own)")
     ap.add_argument("--device", default=None, help="qwc compile --device, where qwc.compile has it")
+    ap.add_argument("--offload", default=None, help="qwc compile --offload (auto, none, blocks), where it has it")
     ap.add_argument("--seed", type=int, default=42)
     ap.add_argument("--ckpt-dir", default=None, help="where synthetic checkpoints are written / reused")
     ap.add_argument("--timeout-s", type=int, default=3600, help="per compile")
     ap.add_argument("--deadline-s", type=float, default=None,
                     help="the whole benchmark: later runs get the time left, and none starts after it")
     ap.add_argument("--out", default="bench-compile")
+    ap.add_argument("--gptq-precision", default=None, choices=("auto", "float64", "float32"),
+                    help="run each recipe's pipeline with gptq{precision=...} (the manifest's recipe is then custom)")
+    ap.add_argument("--max-anon-gib", type=float, default=None,
+                    help="stop a compile whose anonymous RSS goes above this (exit %d): a shared machine" % 75)
     ap.add_argument("--threads-probe", action="store_true",
                     help="only time GPTQ of one 1024 x 3072 Linear at 1 thread and at torch's default, and exit")
     ap.add_argument("--child", default=None, help=argparse.SUPPRESS)
@@ -198,6 +261,7 @@ def main(argv=None) -> int:
             json.dump(res, f)
         return 0
     import torch
+    from qwc.benchmark import compile_benchmark, has_closed_loop
     from qwc.plugins import registry
     os.makedirs(a.out, exist_ok=True)
     ckpt_dir = a.ckpt_dir or os.path.join(a.out, "checkpoints")
@@ -211,7 +275,8 @@ def main(argv=None) -> int:
             rows.append({"arch": a.arch, "config": config, "recipe": "*", "ok": False, "error": "not run: deadline"})
             continue
         ckpt, write_s = None, None
-        if not getattr(plugin, "bundled_checkpoint", lambda c: None)(config):
+        bench = compile_benchmark(registry(), a.arch, config)
+        if not (bench is not None and bench.bundled_checkpoint(a.arch, config)):
             try:
                 ckpt, write_s = synthetic_checkpoint(a.arch, config, ckpt_dir, 0, a.threads or 1,
                                                      None if a.deadline_s is None else max(1.0, left()))
@@ -220,7 +285,7 @@ def main(argv=None) -> int:
                              "error": f"synthetic checkpoint not written: {type(exc).__name__}"})
                 continue
         for recipe in a.recipes.split(","):
-            if recipe == "quantwams" and config not in getattr(plugin, "benchmark_configs", ()):
+            if recipe == "quantwams" and not has_closed_loop(bench):
                 continue      # no closed-loop environment to replay schedules in
             if left() <= 1:
                 rows.append({"arch": a.arch, "config": config, "recipe": recipe, "ok": False,
@@ -229,6 +294,9 @@ def main(argv=None) -> int:
             with tempfile.TemporaryDirectory(dir=a.out) as tmp:
                 spec = {"arch": a.arch, "config": config, "recipe": recipe, "checkpoint": ckpt,
                         "calib_size": a.calib_size, "seed": a.seed, "threads": a.threads, "device": a.device,
+                        "max_anon_gib": a.max_anon_gib,
+                        "pipeline": _pipeline(recipe, a.gptq_precision),
+                        "offload": a.offload, "progress": os.path.join(tmp, "progress.json"),
                         "out": os.path.join(tmp, "art"), "result": os.path.join(tmp, "result.json")}
                 t0 = time.perf_counter()
                 try:
@@ -236,15 +304,23 @@ def main(argv=None) -> int:
                                           timeout=min(a.timeout_s, left()))
                     res = json.load(open(spec["result"])) if proc.returncode == 0 else \
                         {"ok": False, "error": f"child exited {proc.returncode}" + (
+                            f" (RssAnon above --max-anon-gib {a.max_anon_gib})" if proc.returncode == EXIT_MEMORY
+                            else "") + (
                             " (SIGKILL: the kernel's OOM killer?)" if proc.returncode == -9 else "")}
                 except subprocess.TimeoutExpired:
                     res = {"ok": False, "error": f"timed out after {min(a.timeout_s, left() + (time.perf_counter() - t0)):.0f} s"}
+                if not res.get("ok") and os.path.exists(spec["progress"]):     # how far it got before it ended
+                    res["partial"] = json.load(open(spec["progress"]))
+                    res.setdefault("passes_s", res["partial"]["passes_s"])
+                    res.setdefault("peak_gpu_bytes", res["partial"]["peak_gpu_bytes"])
+                    res.setdefault("peak_rss_bytes", res["partial"]["peak_rss_bytes"])
                 res["wall_s"] = time.perf_counter() - t0
             res.update({"arch": a.arch, "config": config, "recipe": recipe, "checkpoint": ckpt,
+                        "pipeline": _pipeline(recipe, a.gptq_precision),
                         "checkpoint_write_s": write_s, "calib_size": a.calib_size})
             rows.append(res)
             print(json.dumps({k: res.get(k) for k in ("config", "recipe", "ok", "total_s", "peak_rss_bytes",
-                                                      "error")}), flush=True)
+                                                      "peak_gpu_bytes", "error", "partial")}), flush=True)
     machine = {"cpus": os.cpu_count(), "loadavg": os.getloadavg(), "torch": torch.__version__,
                "cuda": torch.cuda.get_device_name(0) if torch.cuda.is_available() else None}
     with open(os.path.join(a.out, "bench_compile.json"), "w") as f:

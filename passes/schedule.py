@@ -40,7 +40,7 @@ class Schedule(Pass):
     k: int = 0                # protected steps; 0 = the arch's default for that stream
     protected: str = "fp8_e4m3"
     method: str = "replay"
-    task: str = ""            # closed-loop task for rollouts and the audit ("" = the arch's default)
+    task: str = ""            # closed-loop task for rollouts and the audit ("" = the benchmark's default)
     protocol_seed: int = 42
     rollouts: int = 32        # |D_prof|
     val_episodes: int = 64    # |D_val| used by the audit
@@ -65,15 +65,21 @@ class Schedule(Pass):
 
     # -- helpers ------------------------------------------------------------------------------------------------
     def _env(self, state):
-        missing = [h for h in ("closed_loop", "benchmark_roles") if not callable(getattr(state.arch, h, None))]
+        """The compile benchmark's closed loop (qwc.benchmark: rollouts and data roles of the benchmark plugin)."""
+        bench = state.benchmark
+        missing = [h for h in ("closed_loop", "data_roles") if not callable(getattr(bench, h, None))]
         if missing:
-            raise PipelineError(f"schedule{{method={self.method}}} needs closed-loop rollouts, but arch "
-                                f"{state.arch.name!r} has no rollout environment (hooks {', '.join(missing)}); use "
-                                f"method=synthetic (recipe quantwams-synthetic)")
-        return state.arch.closed_loop
+            config = getattr(state.model, "qwc_config", None)
+            has = f"benchmark {bench.name!r} has no hooks {', '.join(missing)}" if bench is not None else \
+                "no benchmark supports it (qwc plugins lists the benchmarks and their arch configs)"
+            raise PipelineError(f"schedule{{method={self.method}}} needs closed-loop rollouts, but for arch "
+                                f"{state.arch.name!r} config {config!r} {has}; use method=synthetic (recipe "
+                                f"quantwams-synthetic) or --calib with a benchmark that supports it")
+        return lambda model, seeds, task: bench.closed_loop(state.arch, model, seeds, task)
 
     def _rollout_calls(self, state, model, seeds, mode_specs, stream):
-        with record_calls(model, mode_specs, {stream}, state.arch) as calls:
+        """The rollout's calls of ``stream``, each with the model's own output kept (replay's ``outputs_of``)."""
+        with record_calls(model, mode_specs, {stream}, state.arch, keep_outputs=True) as calls:
             self._env(state)(model, seeds, self.task or None)
         return calls
 
@@ -114,19 +120,19 @@ class Schedule(Pass):
         ev = {"targets": len(targets), "S_syn": s_syn, "incumbent": incumbent}
         chosen, how = incumbent, "synthetic"
         if self.method != "synthetic":
-            roles = state.arch.benchmark_roles(self.protocol_seed, n_prof=self.rollouts, n_val=self.val_episodes)
+            roles = state.benchmark.data_roles(self.protocol_seed, n_prof=self.rollouts, n_val=self.val_episodes)
             ev["protocol_seed"] = self.protocol_seed
             if self.method == "observational":
                 q_inc = state.emulated_model(protect=(stream, incumbent, self.protected, targets))
                 obs_calls = self._rollout_calls(state, q_inc, roles.prof, modes, stream)
-                s_obs = replay(obs_calls, q_inc, fp, stream, sched.steps)
+                s_obs = replay(obs_calls, q_inc, fp, stream, sched.steps, outputs_of="q")
                 chosen, how = topk_steps(s_obs, k), "observational"
                 ev["S_obs"] = s_obs
             else:
                 fp_calls = self._rollout_calls(state, fp, roles.prof, modes, stream)
-                s_rep = replay(fp_calls, q0, fp, stream, sched.steps)
+                s_rep = replay(fp_calls, q0, fp, stream, sched.steps, outputs_of="fp")
                 q0_calls = self._rollout_calls(state, q0, roles.prof, modes, stream)
-                s_rep_q0 = replay(q0_calls, q0, fp, stream, sched.steps)
+                s_rep_q0 = replay(q0_calls, q0, fp, stream, sched.steps, outputs_of="q")
                 t_replay = topk_steps(s_rep, k)
                 ev.update({"S_replay": s_rep, "S_replay_lowbit_states": s_rep_q0,
                            "delta_prof": [abs(a - b) for a, b in zip(s_rep, s_rep_q0)], "T_replay": t_replay,

@@ -78,9 +78,35 @@ class BlockDecl:
     Blocks are declared in execution order (a block's inputs are computed by the blocks before it). The compiler
     calibrates, transforms and rounds one compile unit at a time: a block, or the blocks a declared group spans
     (e.g. Fast-WAM's paired attn.o of the two experts' block i), merged (see ``compile_units``).
+
+    ``module``: the fqn of the submodule that holds the block (what a GPU compile onloads as one, qwc.offload);
+    None (the default): the longest common module prefix of ``fqns`` (e.g. ``blocks.3`` for ``blocks.3.attn1.to_q``
+    and ``blocks.3.ffn.net.2``). ``qwc check`` verifies that it exists, holds every Linear of the block and overlaps
+    no other block's module.
     """
     name: str
     fqns: tuple[str, ...]
+    module: str | None = None
+
+
+@dataclass(frozen=True)
+class BlockProgram:
+    """How one execution mode's method runs its blocks: what block-boundary caching of calibration inputs replays
+    (qwc.blockcache). ``ArchPlugin.block_program`` returns one per mode, or None.
+
+    ``enter(*args) -> carry``: the method's work before its first block, on the call's arguments as
+    ``pack_call_args`` stores them (packed leaves as they are: the program reads its own packed forms); no candidate
+    Linear runs in it. ``step(k, carry) -> carry``: block step k (0 .. len(blocks) - 1), a pure function of the
+    carry (it writes into none of its tensors). ``blocks[k]``: the names of the declared blocks (``ArchPlugin.blocks``)
+    whose candidate Linears step k runs. Together they give every candidate Linear, in order and bit for bit, the
+    inputs the method gives it (``qwc check`` and every compile verify it on ``example_inputs``); the method's work
+    after its last block (heads) is not part of it. The carry should hold only what later steps read, compactly (the
+    compiler keeps one per recorded calibration call): its tensors are the leaves of tuples, lists and dicts; other
+    objects (e.g. a packed argument) are kept as they are.
+    """
+    enter: Callable[..., Any]
+    step: Callable[[int, Any], Any]
+    blocks: tuple[tuple[str, ...], ...]
 
 
 def validate_blocks(blocks: list[BlockDecl], linears: dict[str, "LinearSpec"]) -> None:
@@ -295,6 +321,12 @@ class ArchPlugin:
             blocks.setdefault((s.stream, s.depth), []).append(s.fqn)
         return [BlockDecl(f"{stream}.{'other' if depth is None else depth}", tuple(fqns))
                 for (stream, depth), fqns in blocks.items()]
+
+    def block_program(self, model: nn.Module, mode: str) -> "BlockProgram | None":
+        """How ``mode``'s method runs its blocks (see BlockProgram): block-sequential calibration then runs, per
+        recorded call and compile unit, only the unit's block steps on the cached inputs of its first block instead
+        of the call from its start. Default None: the calls of ``mode`` are replayed from their start."""
+        return None
 
     def pack_call_args(self, mode: str, args: tuple, store) -> tuple:
         """A compact form of one recorded network call's inputs (calibration and schedule recordings keep one per

@@ -12,10 +12,11 @@ activation is a CalibrationError naming the context and the trajectory.
 
 Block-sequential compilation (qwc.pipeline) collects the statistics of one compile unit at a time: every network
 call of the D_cal sampler is recorded once (``record_calibration``: inputs, step context, trajectory, and how many
-times each unit's Linears run in it), and ``Calibrator.run_recorded`` replays the recorded calls with hooks on the
-unit's Linears only, stopping each call right after the unit's last Linear ran. The replayed Linear inputs are the
-ones the sampler produced, bit for bit, and they are accumulated in the same order, so a unit's statistics equal
-the whole-model collection's.
+times each unit's Linears run in it), and ``Calibrator.run_recorded`` runs the recorded calls with hooks on the
+unit's Linears only: a call of a mode with an arch block program only through the unit's block steps, from the
+call's cached block boundary (qwc.blockcache), any other call replayed from its start and stopped right after the
+unit's last Linear ran. Either way the Linear inputs are the ones the sampler produced, bit for bit, and they are
+accumulated in the same order, so a unit's statistics equal the whole-model collection's.
 """
 from __future__ import annotations
 
@@ -140,8 +141,9 @@ class Calibrator:
     def __init__(self, model: torch.nn.Module, fqns: list[str], transform: Callable[[str], Transform | None],
                  hessian_for: set[str] | None = None, progress: bool = True,
                  mode_hessian_for: set[str] | None = None, screen: Callable | None = None,
-                 tracker: HessianTracker | None = None):
+                 tracker: HessianTracker | None = None, hessian_dtype: torch.dtype | None = None):
         self.model, self.fqns, self.transform = model, fqns, transform
+        self.hessian_dtype = hessian_dtype    # None: the device's accumulation dtype (float64 on the CPU)
         self.screen = screen      # screen(fqn, raw [T, K], transformed [T, K], mode, where): qwc.extremes
         self.hessian_for = hessian_for or set()
         self.mode_hessian_for = mode_hessian_for or set()
@@ -159,16 +161,19 @@ class Calibrator:
                 h.remove()
         return self._finish(stats, ids)
 
-    def run_recorded(self, rec: Recording, unit: int) -> CalibStats:
-        """The statistics of ``fqns`` (the Linears of unit ``unit``) from replays of the recorded calls that run
-        them, each stopped after its last execution of one of them."""
+    def run_recorded(self, rec: Recording, unit: int, cursor=None) -> CalibStats:
+        """The statistics of ``fqns`` (the Linears of unit ``unit``) from the recorded calls that run them: with a
+        ``cursor`` (qwc.blockcache.BlockCursor), a call of a mode with a block program runs only its block steps
+        from its cached block boundary through the unit's last step; any other call is replayed from its start and
+        stopped after its last execution of one of the unit's Linears."""
         ids = rec.trajectories
         stats, handles = self._hooks(ids)
         left = [0]
+        stopping = [True]
 
         def stop(mod, inputs, output):
             left[0] -= 1
-            if left[0] == 0:
+            if left[0] == 0 and stopping[0]:
                 raise _UnitDone
         handles += [self.model.get_submodule(f).register_forward_hook(stop) for f in self.fqns]
         try:
@@ -179,7 +184,17 @@ class Calibrator:
                         continue
                     with runtime.trajectory_context(c.trajectory), \
                             runtime.step_context(c.mode, c.stream, c.step):
+                        stopping[0] = cursor is None or not cursor.programmed(i)
                         try:
+                            if not stopping[0]:
+                                cursor.run(i, unit)
+                                if left[0] == 0:
+                                    continue
+                                raise CalibrationError(
+                                    f"recorded call #{i} ({c.mode}, step {c.step}, trajectory {c.trajectory}) ran "
+                                    f"the unit's Linears {rec.runs[i][unit] - left[0]} times in its block program's "
+                                    f"steps, {rec.runs[i][unit]} times when recorded: the arch's block_program "
+                                    f"does not run the blocks its mode runs")
                             getattr(self.model, c.method)(*c.snapshot())
                         except _UnitDone:
                             continue
@@ -205,6 +220,7 @@ class Calibrator:
         transforms = {f: self.transform(f) for f in self.fqns}
         dev = model_device(self.model)
         acc = accumulation_dtype(dev)     # float64 on the CPU (as always), fp32 on a GPU
+        hdt = self.hessian_dtype or acc
 
         def hook_for(fqn):
             def hook(mod, inputs):
@@ -247,7 +263,8 @@ class Calibrator:
                 stats.step_tokens[key][ctx.step] = stats.step_tokens[key].get(ctx.step, 0) + x.shape[0]
                 torch.maximum(stats.absmax[key], x.abs().amax(0), out=stats.absmax[key])
                 if fqn in self.hessian_for or fqn in self.mode_hessian_for:
-                    xtx = xa.T @ xa
+                    xh = xa if hdt == acc else x.to(hdt)
+                    xtx = xh.T @ xh
                     if fqn in self.hessian_for:
                         _accumulate(stats.hessian, stats.hessian_tokens, fqn, xtx, x.shape[0], self.tracker)
                     if fqn in self.mode_hessian_for:

@@ -8,7 +8,8 @@ Available on the CPU = the smallest of
     for this process's cgroup and each of its ancestors;
 on CUDA the free memory torch.cuda.mem_get_info reports for the device (the host part of a CUDA compile is checked
 against the CPU's availability: qwc.device keeps the plan's tensors on the host, so there working, lowering, graphs,
-the calibration set and the model as loaded; on the device the model, fp32 Hessians and activations).
+the calibration set and the model as loaded; on the device the model, fp32 Hessians and activations; with block
+offloading, qwc.offload, the device's model part is the tensors outside the blocks plus resident + prefetch blocks).
 
 Needed (``estimate_compile``; every term is bytes, listed in the error message and in ``MemoryEstimate.parts``):
   model          the model as the compile holds it: the Linear weights in their storage dtype (the checkpoint's,
@@ -19,10 +20,12 @@ Needed (``estimate_compile``; every term is bytes, listed in the error message a
                  float64 / fp32 and store the result back in it) of the candidate Linears resident at once (all of
                  them: they stay until lowering; or the largest compile unit's when ``resident="block"``,
                  qwc.arch.compile_units); 0 otherwise (the passes read the model's own tensors)
-  hessians       for a pipeline with GPTQ: K x K float64 per candidate Linear whose Hessian is alive at once (every
-                 one for a whole-model compile; the largest compile unit's for a block-sequential one, which frees a
-                 unit's Hessians before the next), plus the calibration hook's two K x K float64 transients (x^T x
-                 and the running sum's update) of the widest input
+  hessians       for a pipeline with GPTQ: K x K per candidate Linear whose Hessian is alive at once (every one
+                 for a whole-model compile; the largest compile unit's for a block-sequential one, which frees a
+                 unit's Hessians before the next), in the accumulation dtype (float64 on the CPU, fp32 on a GPU or
+                 with gptq{precision=float32}), plus the larger of the calibration hook's two K x K transients (x^T x
+                 and the running sum's update) and GPTQ's three K x K work arrays (the work copy, its Cholesky
+                 factor, H^-1; in GPTQ's work dtype) of the widest input
   compute        the fp32 copy of one Linear weight held in a 16-bit storage dtype (the largest Linear's), made for
                  each call (qwc.compute)
   emulated       for a pass that runs the emulated model of the plan (the schedule: ``Pass.emulated_models()`` of them
@@ -242,12 +245,13 @@ def unit_fqns(arch, model: torch.nn.Module) -> list[tuple[str, ...]]:
 
 def estimate_compile(arch, meta_model: torch.nn.Module, passes, calibration: list[dict], device="cpu",
                      storage_dtype: torch.dtype | None = None, resident: str = "all",
-                     hessian_units: list[tuple[str, ...]] | None = None) -> MemoryEstimate:
+                     hessian_units: list[tuple[str, ...]] | None = None, offload: str = "none") -> MemoryEstimate:
     """The bytes a compile of ``meta_model`` (built on the meta device) with ``passes`` needs on ``device``; see the
     module docstring for the formula. ``resident``: "all" (every candidate Linear's working copy at once) or "block"
     (the largest compile unit's). ``hessian_units``: the fqns of each compile unit of a block-sequential compile
     (``unit_fqns``; its Hessians are alive one unit at a time); None: every candidate's Hessian at once
-    (``--whole-model``)."""
+    (``--whole-model``). ``offload`` "blocks" (a GPU compile, qwc.offload): the device holds the tensors outside the
+    blocks and at most resident + prefetch blocks (counted as the largest), the host the whole model."""
     if resident not in ("all", "block"):
         raise ValueError(f"resident must be 'all' or 'block', got {resident!r}")
     specs = arch.candidate_linears(meta_model)
@@ -258,12 +262,12 @@ def estimate_compile(arch, meta_model: torch.nn.Module, passes, calibration: lis
                    key=lambda ss: sum(s.in_features * s.out_features for s in ss))
     names = {s.fqn for s in specs}
     linears = [m for m in meta_model.modules() if isinstance(m, torch.nn.Linear)]
-    gptq = any(getattr(p, "name", "") == "gptq" for p in passes)
     emulated = max([int(p.emulated_models()) for p in passes if callable(getattr(p, "emulated_models", None))] or [0])
     cand = sum(s.in_features * s.out_features for s in specs)
     bypass = sum(m.weight.numel() for n, m in meta_model.named_modules()
                  if isinstance(m, torch.nn.Linear) and n not in names)
     transforms = any(not getattr(p, "keeps_weights", False) for p in passes)
+    gptq = next((p for p in passes if getattr(p, "name", "") == "gptq"), None)
     widest = max(s.in_features for s in specs)
     largest = max(s.in_features * s.out_features for s in specs)
     k_of = {s.fqn: s.in_features for s in specs}
@@ -276,7 +280,7 @@ def estimate_compile(arch, meta_model: torch.nn.Module, passes, calibration: lis
     parts = {
         "model": model_bytes(meta_model, storage_dtype, linears_only=storage_dtype is not None),
         "working": size * sum(s.in_features * s.out_features for s in work) if transforms else 0,
-        "hessians": 8 * (alive + 2 * widest ** 2) if gptq else 0,
+        "hessians": _hessian_bytes(gptq, alive, widest, device) if gptq else 0,
         "compute": 4 * max(m.weight.numel() for m in linears) if size < 4 else 0,
         "emulated": emulated * 4 * cand + int(cand * 4.5 / 8) + 4 * bypass if emulated else 0,
         "activations": int(arch.activation_bytes(meta_model, calibration[0]) or 0),
@@ -289,9 +293,13 @@ def estimate_compile(arch, meta_model: torch.nn.Module, passes, calibration: lis
         return MemoryEstimate(str(dev), parts)
     # a GPU compile (qwc.device): the model, the fp32 Hessians and the activations on the device; the model as loaded,
     # the plan's working weights, the lowering, the graphs and the calibration set on the host
-    parts["hessians"] //= 2
     host = {"model": parts["model"], "working": parts.pop("working"), "calibration": parts["calibration"],
             "lowering": parts.pop("lowering"), "graphs": parts.pop("graphs")}
+    if offload == "blocks":
+        from .offload import DEFAULT_PREFETCH, DEFAULT_RESIDENT, check_block_modules, partition_bytes
+        stay, per_block = partition_bytes(meta_model, check_block_modules(meta_model, arch.blocks(meta_model)),
+                                          storage_dtype)
+        parts["model"] = stay + (DEFAULT_RESIDENT + DEFAULT_PREFETCH) * max(per_block, default=0)
     return MemoryEstimate(str(dev), parts, host)
 
 
@@ -305,6 +313,16 @@ def _meta_buildable(arch, model: torch.nn.Module) -> bool:
     except (NotImplementedError, RuntimeError, TypeError):
         return False
     return True
+
+
+def _hessian_bytes(gptq, alive: int, widest: int, device) -> int:
+    """``alive`` K^2 elements of Hessians in their accumulation dtype, plus the larger of the calibration hook's
+    two transients and GPTQ's three work arrays of the ``widest`` input."""
+    cpu = torch.device(device).type == "cpu"
+    precision = getattr(gptq, "precision", "auto")
+    acc = 4 if precision == "float32" or not cpu else 8
+    work = 8 if precision == "float64" or (precision == "auto" and cpu) else 4
+    return acc * alive + max(2 * acc, 3 * work) * widest ** 2
 
 
 def check_fits(est: MemoryEstimate, what: str) -> None:
@@ -360,10 +378,12 @@ def block_transient_bytes(batch: int, q_tokens: int, k_tokens: int, dim: int, at
 
 
 def check_compile(arch, model: torch.nn.Module, passes, calibration: list[dict], device="cpu", what="the compile",
-                  resident: str = "all", hessian_units: list[tuple[str, ...]] | None = None) -> MemoryEstimate:
+                  resident: str = "all", hessian_units: list[tuple[str, ...]] | None = None,
+                  offload: str = "none") -> MemoryEstimate:
     """Estimate a compile of ``model`` (any device, meta included: only shapes and dtypes are read) and refuse it
     with MemoryBudgetError when it does not fit ``device``; returns the estimate (recorded in the manifest)."""
-    est = estimate_compile(arch, model, passes, calibration, device, resident=resident, hessian_units=hessian_units)
+    est = estimate_compile(arch, model, passes, calibration, device, resident=resident, hessian_units=hessian_units,
+                           offload=offload)
     check_fits(est, what)
     return est
 

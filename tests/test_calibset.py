@@ -14,6 +14,7 @@ import pytest
 import torch
 
 from qwc import calib_cli, calibset, calibset_write
+from qwc.benchmark import calibration_for
 from qwc.calib_source import resolve
 from qwc.cli import main
 from qwc.compiler import calibration_digest
@@ -220,7 +221,7 @@ def test_calib_spec_is_a_path_or_a_benchmark_name(tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
     assert resolve("push2d").kind == "benchmark"
     with pytest.raises(CalibrationError, match=r"--calib nope: no such file or folder, and no benchmark of that name "
-                                               r"\(benchmarks: push2d\)"):
+                                               r"\(benchmarks: libero, metaworld, push2d\)"):
         resolve("nope")
     with pytest.raises(CalibrationError, match=r"--calib ./push2d: no such file or folder$"):
         resolve("./push2d")
@@ -238,7 +239,8 @@ def test_calib_benchmark_refuses_a_config_it_does_not_support(tmp_path, capsys, 
     out = tmp_path / "art"
     rc, err = _run(capsys, "compile", "--arch", "lingbot_va", "--config", "tiny", "--calib", "push2d", "--out", out,
                    *FAST)
-    assert rc == 2 and "benchmark push2d has no D_cal for lingbot_va/tiny (it supports: fastwam/tiny" in err, err
+    assert rc == 2 and ("benchmark 'push2d' does not support arch 'lingbot_va' config 'tiny'; it supports fastwam "
+                        "(config tiny)") in err, err
     assert not out.exists()
 
 
@@ -250,7 +252,7 @@ def test_the_push2d_converter_writes_the_benchmarks_dcal(tmp_path, capsys, fastw
                    "--episodes-per-file", "2", "--out", cal)
     assert rc == 0, err
     plugin, model = fastwam
-    dcal = plugin.calibration_set(model, 2, 42)
+    dcal = calibration_for(plugin, model, 2, 42)
     back = calibset.read(cal, plugin, model)
     assert [t["seed"] for t in back] == [t["seed"] for t in dcal]
     for a, b in zip(back, dcal):

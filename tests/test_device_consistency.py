@@ -31,7 +31,7 @@ def test_lingbot_push2d_loss_on_meta():
 
 def test_fastwam_push2d_loss_on_meta():
     import numpy as np
-    from qwc.bench import wam_adapter as W
+    from qwc.benchmark_plugins.push2d import fastwam_adapter as W
     p = registry().arch("fastwam")
     m = p.build("tiny", device="meta")
     b, cfg = 2, m.cfg
@@ -57,6 +57,7 @@ from qwc.errors import QwcError  # noqa: E402
 from qwc.passes.gptq import gptq_quantize  # noqa: E402
 
 from helpers import compile_tiny, rel_err, tiny_checkpoint  # noqa: E402
+from qwc.benchmark import calibration_for
 
 CUDA = torch.cuda.is_available()
 
@@ -96,7 +97,7 @@ def _tiny_state(pipeline="assign_formats{w=nvfp4,a=nvfp4},rotate,smooth,outliers
     model = p.build("tiny", seed=0)
     model.requires_grad_(False)
     passes = build_passes(registry(), pipeline)
-    st = init_state(p, model, "t", [q.spec() for q in passes], p.calibration_set(model, 2, 0), 0, False)
+    st = init_state(p, model, "t", [q.spec() for q in passes], calibration_for(p, model, 2, 0), 0, False)
     for q in passes:
         q.run(st)
         st.facts.update(q.provides)
@@ -170,7 +171,7 @@ def test_cpu_and_cuda_compiles_agree(tmp_path, recipe):
         assert packed and same / total >= 0.90, same / total
     p = registry().arch("fastwam")
     fp = p.load(str(tiny_checkpoint(tmp_path)), "tiny")
-    obs = p.trajectory_obs(p.calibration_set(fp, 1, 11)[0])
+    obs = p.trajectory_obs(calibration_for(p, fp, 1, 11)[0])
     a_cpu = p.policy(qwc.load(cpu.path, device="cpu"), obs)
     a_gpu = p.policy(qwc.load(gpu.path, device="cuda"), {k: v.cuda() for k, v in obs.items()}).cpu()
     assert rel_err(a_gpu, a_cpu) < 0.02
@@ -182,7 +183,7 @@ def test_emulator_on_cuda_matches_the_cpu_emulator(tmp_path):
     art = compile_tiny(tmp_path, "rtn-w4a4", device="cpu")
     p = registry().arch("fastwam")
     fp = p.load(str(tiny_checkpoint(tmp_path)), "tiny")
-    obs = p.trajectory_obs(p.calibration_set(fp, 1, 11)[0])
+    obs = p.trajectory_obs(calibration_for(p, fp, 1, 11)[0])
     q = qwc.load(art.path, device="cuda")
     assert {t.device.type for t in q.state_dict().values()} == {"cuda"}
     got = p.policy(q, {k: v.cuda() for k, v in obs.items()}).cpu()
@@ -216,3 +217,49 @@ def test_schedule_replays_calls_recorded_under_bf16_autocast(tmp_path, monkeypat
     art = qwc.compile(arch="fastwam", recipe="sched-synthetic", out=tmp_path / "a", calib_size=2, progress=False,
                       device="cpu")
     assert set(art.plan.schedules) == {"video", "action"}, art.plan.schedules
+
+
+@pytest.mark.skipif(not CUDA, reason="needs a CUDA device")
+@pytest.mark.parametrize("recipe", ["rtn-w4a4", "gptq-mixed"])
+def test_offloaded_cuda_compile_matches_the_resident_one(tmp_path, recipe):
+    """Block offloading (qwc.offload) runs the same ops on the same device as a compile with the whole model on the
+    GPU: the plan and the packed weights are the same bytes. The manifest records the choice."""
+    res = compile_tiny(tmp_path, recipe, name=f"{recipe}-resident", device="cuda", offload="none")
+    off = compile_tiny(tmp_path, recipe, name=f"{recipe}-offloaded", device="cuda", offload="blocks")
+    assert res.manifest["offload"] == {"mode": "none"} and off.manifest["offload"]["mode"] == "blocks"
+    assert off.manifest["offload"]["stats"]["block_loads"] > 0
+    for name in ("plan.json", "weights.safetensors"):
+        assert (res.path / name).read_bytes() == (off.path / name).read_bytes(), name
+
+
+@pytest.mark.skipif(not CUDA, reason="needs a CUDA device")
+def test_offloaded_forward_peak_is_below_the_model(tmp_path):
+    """A policy call (every mode, every step) of the seeded ``mid`` Fast-WAM (full widths, 4 blocks per stream) under
+    block offloading: the GPU's peak allocation stays below the model's size and within the non-block tensors plus
+    3 of the largest block (2 resident + 1 prefetched) plus 512 MiB of activations, and the output equals the
+    model's own on the GPU."""
+    from qwc.offload import BlockOffloader
+    p = registry().arch("fastwam")
+    m = p.build("mid", seed=0)
+    m.requires_grad_(False)
+    size = sum(t.numel() * t.element_size() for t in list(m.parameters()) + list(m.buffers()))
+    obs = p.trajectory_obs(p.calibration_set(m, 1, 0)[0])
+    dev = torch.device("cuda")
+    torch.cuda.synchronize()
+    before = torch.cuda.memory_allocated(dev)     # what earlier tests left (e.g. cached rotation matrices)
+    off = BlockOffloader(m, p.blocks(m), dev).install()
+    try:
+        torch.cuda.reset_peak_memory_stats(dev)
+        base = torch.cuda.memory_allocated(dev) - before
+        got = p.policy(m, {k: v.to(dev) for k, v in obs.items()})
+        torch.cuda.synchronize()
+        peak = torch.cuda.max_memory_allocated(dev) - before
+        rec = off.describe()
+    finally:
+        off.remove()
+    bound = rec["device_resident_bytes"] + 3 * rec["largest_block_bytes"] + 512 * 2 ** 20
+    assert base <= rec["device_resident_bytes"] + 2 ** 20, (base, rec)
+    assert peak < size and peak <= bound, (peak, bound, size)
+    assert off.stats.peak_blocks <= 3 and off.stats.prefetch_used > 0
+    m.to(dev)
+    assert torch.equal(got, p.policy(m, {k: v.to(dev) for k, v in obs.items()}))

@@ -5,8 +5,9 @@ import pickle
 
 import torch
 
+from qwc import batch_rows
 from qwc import device as noise
-from qwc.arch import ArchPlugin, BlockDecl, CalibField, GroupDecl, LinearSpec, ModeSpec, model_placement
+from qwc.arch import ArchPlugin, BlockDecl, BlockProgram, CalibField, GroupDecl, LinearSpec, ModeSpec, model_placement
 from qwc.checkpoint import assign_into, verify_zip_crcs
 from qwc.errors import CheckpointError
 from qwc.plugins import hookimpl
@@ -21,7 +22,7 @@ CONFIGS = {
     "tiny": FastWAMConfig(video_dim=128, action_hidden=64, num_heads=4, head_dim=32, num_layers=2, video_ffn=256,
                           action_ffn=128, text_dim=64, text_len=8, latent_channels=48, latent_frames=3, latent_h=16,
                           latent_w=16, action_size=2, proprio_dim=4, chunk=16),
-    # Meta-World MT1 (qwc/bench/metaworld_wam.py): tiny's shapes, 4-d actions, proprio hand xyz + gripper + goal xyz
+    # the Meta-World benchmark's Fast-WAM shapes: tiny's, 4-d actions, proprio hand xyz + gripper + goal xyz
     "metaworld": FastWAMConfig(video_dim=128, action_hidden=64, num_heads=4, head_dim=32, num_layers=2, video_ffn=256,
                                action_ffn=128, text_dim=64, text_len=8, latent_channels=48, latent_frames=3,
                                latent_h=16, latent_w=16, action_size=4, proprio_dim=7, chunk=16),
@@ -133,6 +134,27 @@ class FastWAMPlugin(ArchPlugin):
         return [BlockDecl(f"{s}.blocks.{i}", tuple(f"mot.mixtures.{s}.blocks.{i}.{r}" for r in BLOCK_ROLES))
                 for s in ("video", "action") for i in range(model.cfg.num_layers)]
 
+    def block_program(self, model, mode):
+        """video_prefill: step i is video block i, its carry (x, e, cos, sin, vctx); action_denoise: step i is action
+        block i, its carry (x, e, cos, sin, the call's video K/V, action context): the methods' own parts
+        (FastWAM.video_prefill_enter / video_block, action_denoise_enter / action_block)."""
+        n = model.cfg.num_layers
+        if mode == "video_prefill":
+            def enter(latent, context, proprio):
+                return model.video_prefill_enter(latent, context, proprio)[:5]
+
+            def step(i, c):
+                return (model.video_block(i, *c)[0], *c[1:])
+            return BlockProgram(enter, step, tuple((f"video.blocks.{i}",) for i in range(n)))
+        if mode == "action_denoise":
+            def enter(x_t, t, video_kv, action_ctx):
+                return (*model.action_denoise_enter(x_t, t), video_kv, action_ctx)
+
+            def step(i, c):
+                return (model.action_block(i, *c), *c[1:])
+            return BlockProgram(enter, step, tuple((f"action.blocks.{i}",) for i in range(n)))
+        return None
+
     def value_pathways(self, model):
         # both experts' self_attn.o read the joint attention output of block i in the same head-concatenated basis
         return {f"mot.mixtures.{s}.blocks.{i}.self_attn.o": f"attention_output.{i}"
@@ -183,7 +205,8 @@ class FastWAMPlugin(ArchPlugin):
             kv, actx = model.video_prefill(obs["latent"], obs["context"], obs["proprio"])
         b = obs["latent"].shape[0]
         g = torch.Generator().manual_seed(seed)  # the released loop seeds its noise with 42 on a CPU generator
-        x = torch.randn(b, cfg.chunk, cfg.action_size, generator=g).to(kv.device)
+        # rows of the full episode batch's draw where this batch is a shard of it (qwc.batch_rows)
+        x = batch_rows.randn(b, cfg.chunk, cfg.action_size, generator=g).to(kv.device)
         sig = flow_sigmas(cfg.action_steps, cfg.shift)
         for i in range(cfg.action_steps):
             with step_context("action_denoise", "action", i):
@@ -213,41 +236,10 @@ class FastWAMPlugin(ArchPlugin):
         lw = self.loss_weights
         return {"video": lv, "action": la, "total": lw["video"] * lv + lw["action"] * la}
 
-    # --- the push2d benchmark (the tiny config's shapes are push2d's: 48 x 16 x 16 latents, 2-D actions) ----------
-    benchmark_configs = ("tiny",)
-
-    def bundled_checkpoint(self, config):
-        """The checkpoint trained on push2d by scripts/train_fastwam_push2d.py, shipped in the package."""
-        from pathlib import Path
-        if config in self.benchmark_configs:
-            import qwc
-            path = Path(qwc.__file__).resolve().parent / "data" / "fastwam_push2d.pt"
-            return str(path) if path.is_file() else None
-        return None
-
-    def _check_benchmark(self, model):
-        if model.qwc_config not in self.benchmark_configs:
-            from qwc.errors import PipelineError
-            raise PipelineError(f"fastwam config {model.qwc_config!r} has no closed-loop benchmark (push2d runs the "
-                                f"{', '.join(self.benchmark_configs)} config)")
-
-    def benchmark_roles(self, protocol_seed, **sizes):
-        from qwc.bench.push2d import data_roles
-        return data_roles(protocol_seed, **sizes)
-
-    def closed_loop(self, model, seeds, task=None):
-        """Run push2d episodes from the given initial-state seeds; returns the per-episode success (bool array)."""
-        self._check_benchmark(model)
-        from qwc.bench.push2d import rollout
-        from qwc.bench.wam_adapter import make_policy_fn
-        return rollout(make_policy_fn(self, model), task or "push_long", list(seeds), progress=False)["success"]
-
     def calibration_set(self, model, n, seed):
-        """D_cal: push2d expert trajectories of the D_cal seeds of protocol seed ``seed`` for the benchmark configs;
-        seeded Gaussian latents for the others (which have no benchmark)."""
-        if model.qwc_config in self.benchmark_configs:
-            from qwc.bench.wam_adapter import calibration_set
-            return calibration_set(self, model, n, protocol_seed=seed)
+        """The arch's own synthetic calibration set: n trajectories of seeded Gaussian latents, actions, context and
+        proprio (2 observation points each). A benchmark's D_cal (qwc compile's default for the pairs a benchmark
+        supports, e.g. push2d's expert demos for config tiny) comes from the benchmark plugin, not from here."""
         cfg = model.cfg
         out = []
         for i in range(n):

@@ -16,13 +16,15 @@ holds both halves, as in the released server.
 from __future__ import annotations
 
 import copy
+import weakref
 from dataclasses import dataclass, replace
 from typing import Optional
 
 import torch
 
+from qwc import batch_rows
 from qwc import device as noise
-from qwc.arch import ArchPlugin, BlockDecl, CalibField, GroupDecl, LinearSpec, ModeSpec, StepCall
+from qwc.arch import ArchPlugin, BlockDecl, BlockProgram, CalibField, GroupDecl, LinearSpec, ModeSpec, StepCall
 from qwc.arch_plugins.fastwam.plugin import flow_sigmas
 from qwc.plugins import hookimpl
 from qwc.runtime import step_context
@@ -45,7 +47,7 @@ CONFIGS = {
                     in_channels=48, out_channels=48, action_dim=30, latent_h=4, latent_w=4, frame_chunk=2,
                     action_per_frame=2, used_action_channels=(0, 1, 2, 3), attn_window=6, video_steps=4,
                     action_steps=6),
-    # push2d (qwc/bench/lingbot_adapter.py): 48 x 16 x 16 latents from the exact space-to-depth "VAE", (1, 4, 4)
+    # push2d (the push2d benchmark's LingBot-VA adapter): 48 x 16 x 16 latents from the space-to-depth "VAE", (1, 4, 4)
     # patches -> 16 tokens per latent frame (for CPU speed; docs/push2d.md); 2 latent frames x 4 actions = 8 actions
     # per chunk (keyframes every 4 steps); 2-D actions in channels 0, 1 of the released 30; cache of attn_window // 2
     # = 3 chunks, trained on sequences of train_chunks = 3 chunks; no CFG (guidance 1, no text dropout); short
@@ -123,7 +125,15 @@ class Rollout:
         return copy.deepcopy(snap)
 
     def _ctx(self) -> torch.Tensor:
-        return torch.cat([self.context, self.neg_context], dim=0) if self.cfg.use_cfg else self.context
+        """The calls' text context (with the negative one under CFG): one tensor for the whole rollout, so the
+        recorded calls share one copy of it (qwc.replay.SnapshotStore)."""
+        if not self.cfg.use_cfg:
+            return self.context
+        c = self.__dict__.get("_ctx_both")
+        if c is None or c[0] is not self.context or c[1] is not self.neg_context:
+            c = self.__dict__["_ctx_both"] = (self.context, self.neg_context,
+                                              torch.cat([self.context, self.neg_context], dim=0))
+        return c[2]
 
     def _call(self, fn, mode: str, stream: str, step: int, update_cache: int, n_new: int, *args):
         """One network call inside its step context; keeps the returned K/V according to update_cache."""
@@ -147,8 +157,9 @@ class Rollout:
         use_cfg = cfg.use_cfg
         g = torch.Generator().manual_seed(0)
         g.set_state(self.rng_state)
-        latents = torch.randn(b, cfg.in_channels, cfg.frame_chunk, cfg.latent_h, cfg.latent_w, generator=g).to(dev)
-        actions = torch.randn(b, cfg.action_tokens, cfg.action_dim, generator=g).to(dev)
+        # rows of the full episode batch's draw where this batch is a shard of it (qwc.batch_rows)
+        latents = batch_rows.randn(b, cfg.in_channels, cfg.frame_chunk, cfg.latent_h, cfg.latent_w, generator=g).to(dev)
+        actions = batch_rows.randn(b, cfg.action_tokens, cfg.action_dim, generator=g).to(dev)
         self.rng_state = g.get_state()
         first = self.chunk == 0
         amask = torch.zeros(cfg.action_dim, device=dev)
@@ -272,6 +283,63 @@ class LingBotVAPlugin(ArchPlugin):
         pv = store.shared((v, mask), lambda: PackedSlots(v[:, :, mask], mask.clone()))
         return (*head, pk, pv, mask)
 
+    def block_program(self, model, mode):
+        """Step i runs backbone block i: once in video_denoise and action_denoise, and in commit for the video pass
+        then for the action pass (which attends to the cache and the K/V block i just produced for the video
+        tokens: the same values as the method's two stacked passes). The carry keeps the per-frame time projection
+        (expanded to the tokens in each step) and the call's K/V pool arguments as recorded (packed: one layer is
+        unpacked per step)."""
+        cfg, blocks = model.cfg, tuple((f"blocks.{i}",) for i in range(model.cfg.num_layers))
+        texts: dict[int, tuple] = {}        # the recorded calls of a rollout share one context: embedded once
+
+        def embed_text(context):
+            hit = texts.get(id(context))
+            if hit is None or hit[0]() is not context or hit[1] != context._version:
+                hit = texts[id(context)] = (weakref.ref(context), context._version, model.embed_text(context))
+            return hit[2]
+        if mode in ("video_denoise", "action_denoise"):
+            video = mode == "video_denoise"
+
+            def enter(x_in, t, context, frame_offset, cache_k, cache_v, cache_mask):
+                ctx = embed_text(context)
+                if video:
+                    x, emb = model.patchify_embed(x_in), model.condition_embedder
+                    grid, per, n = model.video_grid, cfg.tokens_per_frame, cfg.video_tokens
+                else:
+                    x, emb = model.action_embedder(x_in), model.condition_embedder_action
+                    grid, per, n = model.action_grid, cfg.action_per_frame, cfg.action_tokens
+                cos, sin = model._rope(grid, frame_offset)
+                return (x, ctx, emb.time(t)[1], per, cos, sin, cache_k, cache_v, model._key_mask(cache_mask, n))
+
+            def step(i, c):
+                x, ctx, e, per, cos, sin, ck, cv, mask = c
+                x, _, _ = model.blocks[i](x, ctx, e.repeat_interleave(per, dim=1), cos, sin, _pool_layer(ck, i),
+                                          _pool_layer(cv, i), mask)
+                return (x, *c[1:])
+            return BlockProgram(enter, step, blocks)
+        if mode == "commit":
+            def enter(latents, actions, context, frame_offset, cache_k, cache_v, cache_mask):
+                ctx = embed_text(context)
+                t0 = latents.new_zeros(latents.shape[0], cfg.frame_chunk)
+                xv, ev = model.patchify_embed(latents), model.condition_embedder.time(t0)[1]
+                xa, ea = model.action_embedder(actions), model.condition_embedder_action.time(t0)[1]
+                cos_v, sin_v = model._rope(model.video_grid, frame_offset)
+                cos_a, sin_a = model._rope(model.action_grid, frame_offset)
+                mask_v = model._key_mask(cache_mask, cfg.video_tokens)
+                mask_a = model._key_mask(mask_v[0], cfg.action_tokens)
+                return (xv, xa, ctx, ev, ea, cos_v, sin_v, cos_a, sin_a, cache_k, cache_v, mask_v, mask_a)
+
+            def step(i, c):
+                xv, xa, ctx, ev, ea, cos_v, sin_v, cos_a, sin_a, ck, cv, mask_v, mask_a = c
+                blk, k_i, v_i = model.blocks[i], _pool_layer(ck, i), _pool_layer(cv, i)
+                xv, kv, vv = blk(xv, ctx, ev.repeat_interleave(cfg.tokens_per_frame, dim=1), cos_v, sin_v, k_i, v_i,
+                                 mask_v)
+                xa, _, _ = blk(xa, ctx, ea.repeat_interleave(cfg.action_per_frame, dim=1), cos_a, sin_a,
+                               torch.cat([k_i, kv], dim=1), torch.cat([v_i, vv], dim=1), mask_a)
+                return (xv, xa, *c[2:])
+            return BlockProgram(enter, step, blocks)
+        return None
+
     def value_pathways(self, model):
         out = {}
         for i in range(model.cfg.num_layers):
@@ -366,7 +434,7 @@ class LingBotVAPlugin(ArchPlugin):
         copies are the conditioning; flow-matching targets noise - x, action loss over the used channels only; the
         context is replaced by the negative one with probability cfg_prob (per sample).
 
-        Optional keys (push2d training, qwc/bench/lingbot_adapter.py):
+        Optional keys (push2d training, benchmark_plugins/push2d/lingbot_adapter.py):
           - ``first_chunk`` [B] bool: chunk 0 of the sequence is the episode's chunk 0, sampled as the rollout does:
             latent frame 0 is the observation (clean, t = 0) and its action slots are the zero condition (t = 0),
             neither scored;
@@ -442,59 +510,9 @@ class LingBotVAPlugin(ArchPlugin):
         lw = self.loss_weights
         return {"video": lv, "action": la, "total": lw["video"] * lv + lw["action"] * la}
 
-    # --- the push2d benchmark (config push2d: 48 x 16 x 16 latents, 2-D actions; qwc/bench/lingbot_adapter.py) ------
-    benchmark_configs = ("push2d", "push2d_p2")
-
-    def bundled_checkpoint(self, config):
-        """The folder trained on push2d by scripts/train_lingbot_push2d.py, shipped in the package (released layout),
-        for the config its config.json names (one bundled folder; the other push2d config has none)."""
-        from pathlib import Path
-        if config in self.benchmark_configs:
-            import qwc
-            path = Path(qwc.__file__).resolve().parent / "data" / "lingbot_va_push2d"
-            tdir = path / "transformer"
-            # the loader's own resolution: a config.json matching no config is an error, not a guess
-            if (tdir / "config.json").is_file() and ckpt.resolve_config(
-                    ckpt.read_config(str(tdir)), self.configs, None, f"bundled LingBot-VA {tdir}") == config:
-                return str(path)
-        return None
-
-    def _check_benchmark(self, model):
-        if getattr(model, "qwc_config", None) not in self.benchmark_configs:
-            from qwc.errors import PipelineError
-            raise PipelineError(f"lingbot_va config {getattr(model, 'qwc_config', None)!r} has no closed-loop "
-                                f"benchmark (push2d runs the {', '.join(self.benchmark_configs)} config)")
-
-    def benchmark_roles(self, protocol_seed, **sizes):
-        from qwc.bench.push2d import data_roles
-        return data_roles(protocol_seed, **sizes)
-
-    def push2d_rollout(self, model, task, seeds, seed=42, execute_steps=None, max_steps=None, progress=False):
-        """push2d episodes under the released loop (persistent cache per episode batch; commit the observed keyframes
-        and executed actions after every chunk); returns ``qwc.bench.push2d.rollout``'s result dict."""
-        self._check_benchmark(model)
-        from qwc.bench import lingbot_adapter
-        return lingbot_adapter.closed_loop(self, model, task, seeds, seed=seed, progress=progress,
-                                           max_steps=max_steps, execute_steps=execute_steps)
-
-    def closed_loop(self, model, seeds, task=None):
-        """Run push2d episodes from the given initial-state seeds; returns the per-episode success (bool array)."""
-        return self.push2d_rollout(model, task or "push_long", list(seeds))["success"]
-
-    def push2d_held_out_chunks(self, model, task, protocol_seed, trajectories, noise_seed=42):
-        """(model actions [M, 2], expert actions [M, 2], chunks): every chunk of clean expert demos of the D_val seeds,
-        sampled against the cache of the demo's true history (teacher-forced), env units."""
-        self._check_benchmark(model)
-        from qwc.bench import lingbot_adapter
-        return lingbot_adapter.held_out_chunks(self, model, task, protocol_seed, trajectories, noise_seed)
-
     def calibration_set(self, model, n, seed):
-        """D_cal: push2d expert episodes of the D_cal seeds of protocol seed ``seed`` for the benchmark configs
-        (observed keyframes + executed actions, qwc.bench.lingbot_adapter.calibration_set); synthetic seeded
-        trajectories for the others (which have no benchmark)."""
-        if getattr(model, "qwc_config", None) in self.benchmark_configs:
-            from qwc.bench import lingbot_adapter
-            return lingbot_adapter.calibration_set(self, model, n, protocol_seed=seed)
+        """The arch's own synthetic calibration set (synthetic_calibration_set). A benchmark's D_cal (push2d's expert
+        episodes for configs push2d / push2d_p2, qwc compile's default there) comes from the benchmark plugin."""
         return self.synthetic_calibration_set(model, n, seed)
 
     def synthetic_calibration_set(self, model, n, seed):
@@ -550,6 +568,18 @@ class PackedSlots:
         full = torch.zeros((*s.shape[:2], self.mask.numel(), *s.shape[3:]), dtype=s.dtype, device=s.device)
         full[:, :, self.mask] = s
         return full
+
+    def layer(self, i: int) -> torch.Tensor:
+        """Layer i of the pool [B, S, H, hd]: ``unpack()[i]``, without expanding the other layers."""
+        s = self.slots[i]
+        full = torch.zeros((s.shape[0], self.mask.numel(), *s.shape[2:]), dtype=s.dtype, device=s.device)
+        full[:, self.mask] = s
+        return full
+
+
+def _pool_layer(pool, i: int) -> torch.Tensor:
+    """Layer i of a K or V pool argument: a tensor [layers, ...] or its packed form (PackedSlots)."""
+    return pool.layer(i) if isinstance(pool, PackedSlots) else pool[i]
 
 
 @hookimpl

@@ -33,6 +33,7 @@ def topk_steps(profile: list[float], k: int) -> list[int]:
 @dataclass(frozen=True)
 class Schedule(Pass):
     name = "schedule"
+    keeps_weights = True
     requires = ("formats",)
     provides = ("schedule",)
     stream: str = "default"   # a stream name, or "default": every stream the arch protects by default
@@ -43,6 +44,11 @@ class Schedule(Pass):
     protocol_seed: int = 42
     rollouts: int = 32        # |D_prof|
     val_episodes: int = 64    # |D_val| used by the audit
+
+    def emulated_models(self) -> int:
+        # synthetic: q0; observational: q0 and q_inc; replay: q0 and an audit model, the next built while the last
+        # is alive
+        return {"synthetic": 1, "observational": 2}.get(self.method, 3)
 
     def __post_init__(self):
         if self.method not in METHODS:

@@ -14,6 +14,16 @@ from .contract_report import ContractReport, _Check, _overrides
 from .replay import SnapshotStore
 
 
+def _same(a: torch.Tensor, b: torch.Tensor) -> bool:
+    """Equal shape, dtype and values, a NaN matching a NaN: weights that overflow make both runs NaN at the same
+    places, and that is the numeric check's to report (deferred in a compile), not a program that differs."""
+    if a.shape != b.shape or a.dtype != b.dtype:
+        return False
+    if not a.is_floating_point():
+        return torch.equal(a, b)
+    return bool(((a == b) | (a.isnan() & b.isnan())).all())
+
+
 def _tensor_versions(x) -> list[tuple[torch.Tensor, int]]:
     from .contract_calls import _tensors_deep
     return [(t, t._version) for t in _tensors_deep(x)]
@@ -77,7 +87,7 @@ def _check_one(plugin, model, m: ModeSpec, prog: BlockProgram, args, declared, l
             ref = by_fqn.get(fqn, [])
             if n >= len(ref):
                 problems.append(f"{fqn} ran {n + 1} times in the program, {len(ref)} times in the method")
-            elif not (ref[n].shape == x.shape and ref[n].dtype == x.dtype and torch.equal(ref[n], x)):
+            elif not _same(ref[n], x):
                 problems.append(f"{fqn}: input #{n} in the program differs from the method's")
         return hook
     handles = [model.get_submodule(f).register_forward_pre_hook(hook_for(f)) for f in linears]

@@ -44,10 +44,11 @@ def test_replay_is_deterministic_and_never_mutates_the_recording(models):
 def test_replay_takes_the_recorded_models_branch_from_its_kept_outputs(models):
     p, fp, q0, _ = models
     seeds = [10_000_003, 10_000_004]
+    bench = qwc.plugins.registry().benchmark("push2d")      # the schedule pass's rollouts: the compile's benchmark
     with record_calls(fp, p.modes(fp), {"action"}, keep_outputs=True) as fp_calls:
-        p.closed_loop(fp, seeds, "push_short")
+        bench.closed_loop(p, fp, seeds, "push_short")
     with record_calls(q0, p.modes(q0), {"action"}, keep_outputs=True) as q0_calls:
-        p.closed_loop(q0, seeds, "push_short")
+        bench.closed_loop(p, q0, seeds, "push_short")
     assert all(isinstance(c.output, torch.Tensor) for c in fp_calls + q0_calls)
     # the kept output is the recorded model's own forward on the recorded inputs: bit for bit the rerun's
     assert replay(fp_calls, q0, fp, "action", 10, outputs_of="fp") == replay(fp_calls, q0, fp, "action", 10)

@@ -35,6 +35,9 @@ class Benchmark:
     # the compile's default for its pairs when --calib names no benchmark (D_cal, rollouts, bundled checkpoint); a
     # benchmark whose simulator is an optional extra or slow to roll out says False: `--calib NAME` opts in
     compile_default: bool = True
+    # episodes are independent rows of one lockstep batch whose policy noise is drawn through qwc.batch_rows, so a
+    # batch cut into shards (`qwc eval --episode-batch`, `--executor ray`) gives the unsharded results
+    shardable_episodes: bool = False
     supports: dict = {}               # arch name -> tuple of config names
 
     # --- what is supported -----------------------------------------------------------------------------------------

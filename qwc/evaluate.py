@@ -317,9 +317,9 @@ def _cmd_eval(a) -> int:
     why = bench.available()
     if why:
         raise BenchmarkError(f"qwc eval --benchmark {bench.name}: {why}")
-    if _fans_out(a) and bench.name != "push2d":
-        raise QwcError(f"qwc eval --benchmark {bench.name}: --executor / --workers / --episode-batch shard push2d "
-                       f"episodes only")
+    if _fans_out(a) and not bench.shardable_episodes:
+        raise QwcError(f"qwc eval --benchmark {bench.name}: --executor / --workers / --episode-batch shard the "
+                       f"episodes of a benchmark that declares shardable_episodes; {bench.name} does not")
     sharded = _sharded_rollouts(a, bench, tasks, seeds) if _fans_out(a) else None   # a bad --ray-address fails now
     model, plugin, desc = load_model(a.dir, None, a.config, backend=a.backend, device=a.device)
     bench.check_supported(plugin.name, model_config(model), f"qwc eval --benchmark {bench.name}")

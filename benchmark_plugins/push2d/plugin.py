@@ -88,6 +88,7 @@ class Push2D(Benchmark):
     default_tasks = tuple(sorted(TASKS))
     default_episodes = 256
     closed_loop_task = "push_long"
+    shardable_episodes = True     # lockstep batches, noise through qwc.batch_rows (tests/test_executor.py)
     supports = {arch: configs for arch, (_, configs) in ADAPTERS.items()}
 
     def _adapter(self, plugin, model):

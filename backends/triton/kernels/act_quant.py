@@ -1,7 +1,8 @@
 """Fused per-token activation quantizer: (online Hadamard) -> / smoothing -> permutation -> main / outlier split ->
 NVFP4 (packed codes + e4m3 block scales + per-token fp32 scale) or FP8 E4M3 per token or BF16, plus the BF16 outlier
 columns. Two kernels compute the same bytes: the row kernel (the default, v4: one program per token row holding the
-whole row, one coalesced read, the permutation as an in-register gather) and the 2-D kernel (token rows x column
+whole row, x read once through the permutation (a global gather) and the smoothing pre-permuted once per layer,
+``permuted_smooth``, so its read is coalesced) and the 2-D kernel (token rows x column
 chunks; rows wider than MAX_ROW, or an explicit chunk). The online Hadamard, when planned, is a separate
 one-program-per-row kernel before either. No host synchronisation (CUDA-graph capturable).
 

@@ -135,43 +135,8 @@ def _act_quant_kernel(
             v = _xt(x_ptr, row_off, rmask, smooth_ptr, perm_ptr, j, j < KM, HAS_SMOOTH, HAS_PERM)
             if DEBUG:
                 tl.store(dbg_ptr + rows[:, None] * KP + j[None, :], v, mask=rmask[:, None] & (j[None, :] < KP))
-            if FMT == 0:
-                pts = tl.maximum(tl.math.div_rn(amax_r, 2688.0), 7.52316384526264e-37)   # 2**-120 = nvfp4.PTS_MIN
-                pts = tl.where(amax_r == 0.0, 1.0, pts)
-                inv_pts = tl.math.div_rn(tl.full((ROWS,), 1.0, tl.float32), pts)
-                if pid_c == 0:
-                    tl.store(rs_ptr + rows, pts, mask=rmask)
-                blk = tl.reshape(v, (ROWS, CHUNK // 16, 16))
-                bamax = tl.max(tl.abs(blk), axis=2)                                      # [ROWS, CHUNK/16]
-                sc = tl.math.div_rn(tl.math.div_rn(bamax, 6.0), pts[:, None])
-                sc = tl.minimum(tl.maximum(sc, 0.015625), 448.0)
-                s8v, s8b = e4m3_round(sc)
-                recip = tl.math.div_rn(inv_pts[:, None] + tl.zeros_like(s8v), s8v)
-                d = blk * recip[:, :, None]
-                d = tl.minimum(tl.maximum(d, -6.0), 6.0)
-                val, code = e2m1_round(d)
-                if WRITE_PACKED:
-                    lo, hi = tl.split(tl.reshape(code, (ROWS, CHUNK // 2, 2)))
-                    packed = (lo | (hi << 4)).to(tl.uint8)
-                    jp = c0 // 2 + tl.arange(0, CHUNK // 2)
-                    tl.store(q_ptr + rows[:, None] * stride_q + jp[None, :], packed,
-                             mask=rmask[:, None] & (jp[None, :] < KP // 2))
-                    js = c0 // 16 + tl.arange(0, CHUNK // 16)
-                    tl.store(sc_ptr + rows[:, None] * stride_sc + js[None, :], s8b,
-                             mask=rmask[:, None] & (js[None, :] < KP // 16))
-                if WRITE_GRID:
-                    g = tl.reshape(val * s8v[:, :, None], (ROWS, CHUNK)).to(tl.float16)   # exact: <= 6 significant bits
-                    tl.store(g_ptr + rows[:, None] * stride_g + j[None, :], g,
-                             mask=rmask[:, None] & (j[None, :] < KP))
-            else:
-                scale = tl.math.div_rn(amax_r, 448.0)
-                scale = tl.where(scale == 0.0, 1.0, scale)
-                if pid_c == 0:
-                    tl.store(rs_ptr + rows, scale, mask=rmask)
-                d = tl.minimum(tl.maximum(tl.math.div_rn(v, scale[:, None]), -448.0), 448.0)
-                _, bits = e4m3_round(d)
-                tl.store(q_ptr + rows[:, None] * stride_q + j[None, :], bits,
-                         mask=rmask[:, None] & (j[None, :] < KM))
+            _quant_store(v, rows, rmask, j, KM, KP, q_ptr, stride_q, sc_ptr, stride_sc, g_ptr, stride_g, rs_ptr,
+                         pid_c, amax_r, FMT, WRITE_PACKED, WRITE_GRID, ROWS, CHUNK)
     elif HAS_OUT:
         # ---- the BF16 outlier channels [KM, K)
         for c0 in range(KM, K, CHUNK):

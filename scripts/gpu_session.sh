@@ -29,6 +29,8 @@ REPO=$PWD
 out=$(mkdir -p "${1:?usage: scripts/gpu_session.sh OUTDIR [BUDGET_S]}" && cd "$1" && pwd)
 budget=${2:-520}
 export PYTHONUNBUFFERED=1
+# a fatal signal (an abort from C++, a segfault) prints every Python thread's stack into the step's log
+export PYTHONFAULTHANDLER=1
 unset TRITON_INTERPRET
 start=$(date +%s)
 site=$(mktemp -d)
@@ -71,8 +73,11 @@ print("device", torch.cuda.get_device_name(), "sm", torch.cuda.get_device_capabi
 gpu_tests() {
   # one line per test (-v) so a time limit still shows which tests ran and failed; the device and end-to-end
   # tests first (short), the kernel sweep last
-  python -m pytest -p no:cacheprovider -rfE -v --durations=15 tests/test_device_consistency.py tests/test_gpu_e2e.py \
-    tests/test_stepbench.py tests/test_triton_backend.py tests/test_triton_kernels.py
+  # the card's 16 cores compile Triton kernels in parallel (xdist workers share the one GPU); a per-test limit
+  # (pytest-timeout) dumps a stuck test's stack and moves on, so a slow test can no longer hide the others' tracebacks
+  python -m pytest -p no:cacheprovider -rfE -v --tb=short --durations=15 -n "${GPU_TEST_WORKERS:-6}" \
+    --timeout "${GPU_TEST_TIMEOUT:-150}" tests/test_triton_kernels.py tests/test_triton_backend.py \
+    tests/test_device_consistency.py tests/test_gpu_e2e.py tests/test_stepbench.py
 }
 
 compile_cuda() {
@@ -90,7 +95,7 @@ blocks() {
 }
 
 compile_mid() {
-  python benchmarks/bench_compile.py --configs mid --recipes rtn-w4a4,quantwams-synthetic --calib-size 8 \
+  python benchmarks/bench_compile.py --configs mid --recipes "${MID_RECIPES:-rtn-w4a4,quantwams-synthetic}" --calib-size 8 \
     --device cuda --ckpt-dir "$work/ckpt" --deadline-s $(( budget - ( $(date +%s) - start ) - 25 )) \
     --timeout-s 200 --out "$logs/compile-mid"
 }
@@ -110,7 +115,7 @@ export REPO site work logs start budget
 export -f install gpu_tests compile_cuda blocks compile_mid compile_full
 step install 90 install
 if ! grep -q "^device" "$logs/install.log"; then log "install / import failed: nothing else runs"; failed=1; else
-  want gpu-tests && step gpu-tests 200 gpu_tests
+  want gpu-tests && step gpu-tests "${GPU_TESTS_LIMIT:-200}" gpu_tests
   want compile-cuda && step compile-cuda 100 compile_cuda
   want blocks && step blocks 130 blocks
   want compile-mid && step compile-mid 240 compile_mid

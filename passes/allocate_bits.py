@@ -194,75 +194,98 @@ def bootstrap_stability(sal, fqns: list[str], deltas: dict[str, torch.Tensor], b
     (G = c @ G_t / n, Sigma = c @ S_t / c @ tokens), so the per-trajectory pieces are contracted with Delta once and
     every resample costs a few matrix-vector products plus one top-k over the element scores. Per layer the layer
     level keeps [n, n] scalars and the token counts [n] scalars; only the column and element levels keep per-trajectory
-    vectors (G_t rows, the Delta-contracted columns and S_t)."""
-    n = sal.n_trajectories
-    gen = torch.Generator().manual_seed(seed * 7919 + 17)
+    vectors (G_t rows, the Delta-contracted columns and S_t). The per-layer pieces are ``BootstrapPieces``: the pass
+    adds each layer's while it has the layer's Delta at hand (one Delta computation per layer)."""
     n_elem = sum(deltas.numel(f) if isinstance(deltas, _Deltas) else deltas[f].numel() for f in fqns)
-    frac = min(1.0, max_elements / max(n_elem, 1))
-    lay_m, lay_t, col_p, col_s, col_layer, g_rows, e_rows, e_cols, e_delta = [], [], [], [], [], [], [], [], []
-    row_off = col_off = 0
-    for li, f in enumerate(fqns):
-        d = deltas[f]
-        g_t, s_t, tok = sal.traj_factors(f)
+    pieces = BootstrapPieces(sal, n_elem, seed, max_elements)
+    for f in fqns:
+        pieces.add(f, deltas[f])
+    return pieces.stability(fqns, budget, costs, capacity, resamples)
+
+
+class BootstrapPieces:
+    """The per-layer pieces of ``bootstrap_stability``, added one layer at a time in the order of ``fqns`` (the
+    element subsample draws from one generator in that order), then ``stability``. ``n_elem``: the main-part weight
+    count of all the layers that will be added."""
+
+    def __init__(self, sal, n_elem: int, seed: int, max_elements: int = 1 << 22):
+        self.sal = sal
+        self.gen = torch.Generator().manual_seed(seed * 7919 + 17)
+        self.n_elem = n_elem
+        self.frac = min(1.0, max_elements / max(n_elem, 1))
+        self.lay_m, self.lay_t, self.col_p, self.col_s, self.col_layer = [], [], [], [], []
+        self.g_rows, self.e_rows, self.e_cols, self.e_delta = [], [], [], []
+        self.row_off = self.col_off = 0
+
+    def add(self, f: str, d: torch.Tensor) -> None:
+        li = len(self.lay_m)
+        g_t, s_t, tok = self.sal.traj_factors(f)
         s_t = s_t[:, :d.shape[1]]
         p = g_t @ d                                                   # [n, Km]
-        lay_m.append(0.5 * p @ s_t.T)                                 # [n, n]: 1/2 G_t^T Delta S_u
-        lay_t.append(tok)
-        col_p.append(p)
-        col_s.append(s_t)
-        col_layer.append(torch.full((d.shape[1],), li, dtype=torch.long))   # token counts: per layer, not column
-        g_rows.append(g_t)
-        if frac < 1.0:
-            flat = torch.randperm(d.numel(), generator=gen)[:max(1, math.ceil(frac * d.numel()))].sort().values
+        self.lay_m.append(0.5 * p @ s_t.T)                            # [n, n]: 1/2 G_t^T Delta S_u
+        self.lay_t.append(tok)
+        self.col_p.append(p)
+        self.col_s.append(s_t)
+        self.col_layer.append(torch.full((d.shape[1],), li, dtype=torch.long))  # token counts: per layer, not column
+        self.g_rows.append(g_t)
+        if self.frac < 1.0:
+            flat = torch.randperm(d.numel(), generator=self.gen)[:max(1, math.ceil(self.frac * d.numel()))].sort().values
         else:
             flat = torch.arange(d.numel())
-        e_rows.append(flat // d.shape[1] + row_off)
-        e_cols.append(flat % d.shape[1] + col_off)
-        e_delta.append(d.reshape(-1)[flat])
-        row_off += d.shape[0]
-        col_off += d.shape[1]
-    lay_m, lay_t = torch.stack(lay_m), torch.stack(lay_t)             # [L, n, n], [L, n]
-    col_p, col_s, g_rows = (torch.cat(x, dim=1) for x in (col_p, col_s, g_rows))
-    col_layer = torch.cat(col_layer)
-    e_rows, e_cols, e_delta = torch.cat(e_rows), torch.cat(e_cols), torch.cat(e_delta).float()  # fp32: ranking only
-    n_sampled, n_cols = e_delta.numel(), col_off
-    k_elem, k_col = math.floor(budget * n_sampled), math.floor(budget * n_cols)
+        self.e_rows.append(flat // d.shape[1] + self.row_off)
+        self.e_cols.append(flat % d.shape[1] + self.col_off)
+        self.e_delta.append(d.reshape(-1)[flat])
+        self.row_off += d.shape[0]
+        self.col_off += d.shape[1]
 
-    def topk_mask(v, k):
-        m = torch.zeros(v.numel(), dtype=torch.bool)
-        if k > 0:
-            m[torch.topk(v, k, sorted=False).indices] = True
-        return m
+    def stability(self, fqns: list[str], budget: float, costs: list[int] | None, capacity: int,
+                  resamples: int) -> dict:
+        if len(fqns) != len(self.lay_m):
+            raise PipelineError(f"allocate_bits: bootstrap pieces of {len(self.lay_m)} Linears for {len(fqns)}")
+        n, gen = self.sal.n_trajectories, self.gen
+        lay_m, lay_t = torch.stack(self.lay_m), torch.stack(self.lay_t)   # [L, n, n], [L, n]
+        col_p, col_s, g_rows = (torch.cat(x, dim=1) for x in (self.col_p, self.col_s, self.g_rows))
+        col_layer = torch.cat(self.col_layer)
+        e_rows, e_cols = torch.cat(self.e_rows), torch.cat(self.e_cols)
+        e_delta = torch.cat(self.e_delta).float()                         # fp32: ranking only
+        n_sampled, n_cols = e_delta.numel(), self.col_off
+        k_elem, k_col = math.floor(budget * n_sampled), math.floor(budget * n_cols)
 
-    def selections(c):
-        a = c / n
-        tok_c = lay_t @ c                                             # [L]: integer sums, exact in float64
-        lay = torch.einsum("t,ltu,u->l", a, lay_m, c) / tok_c
-        sig = (c @ col_s) / tok_c[col_layer]
-        col = 0.5 * (a @ col_p) * sig
-        elem = (0.5 * (a @ g_rows)).float()[e_rows] * sig.float()[e_cols] * e_delta
-        return {"layer": select(lay, costs, capacity)[0], "column": topk_mask(col, k_col),
-                "element": topk_mask(elem, k_elem)}
+        def topk_mask(v, k):
+            m = torch.zeros(v.numel(), dtype=torch.bool)
+            if k > 0:
+                m[torch.topk(v, k, sorted=False).indices] = True
+            return m
 
-    full = selections(torch.ones(n, dtype=torch.float64))
-    jac = {g: [] for g in GRANULARITIES}
-    freq = torch.zeros(len(fqns), dtype=torch.float64)
-    for _ in range(resamples):
-        c = torch.bincount(torch.randint(n, (n,), generator=gen), minlength=n).double()
-        sel = selections(c)
-        for g in GRANULARITIES:
-            jac[g].append(jaccard(sel[g], full[g]))
-        freq += sel["layer"].double()
-    t = {g: torch.tensor(v, dtype=torch.float64) for g, v in jac.items()}
-    return {
-        "resamples": resamples, "trajectories": n,
-        "jaccard_mean": {g: float(v.mean()) if v.numel() else 1.0 for g, v in t.items()},
-        "jaccard_std": {g: float(v.std(unbiased=False)) if v.numel() else 0.0 for g, v in t.items()},
-        "units": {"element": n_sampled, "column": n_cols, "layer": len(fqns)},
-        "selected_units": {"element": k_elem, "column": k_col, "layer": int(full["layer"].sum())},
-        "element_subsample": n_sampled < n_elem,
-        "selection_frequency": {f: float(freq[i] / max(resamples, 1)) for i, f in enumerate(fqns)},
-    }
+        def selections(c):
+            a = c / n
+            tok_c = lay_t @ c                                             # [L]: integer sums, exact in float64
+            lay = torch.einsum("t,ltu,u->l", a, lay_m, c) / tok_c
+            sig = (c @ col_s) / tok_c[col_layer]
+            col = 0.5 * (a @ col_p) * sig
+            elem = (0.5 * (a @ g_rows)).float()[e_rows] * sig.float()[e_cols] * e_delta
+            return {"layer": select(lay, costs, capacity)[0], "column": topk_mask(col, k_col),
+                    "element": topk_mask(elem, k_elem)}
+
+        full = selections(torch.ones(n, dtype=torch.float64))
+        jac = {g: [] for g in GRANULARITIES}
+        freq = torch.zeros(len(fqns), dtype=torch.float64)
+        for _ in range(resamples):
+            c = torch.bincount(torch.randint(n, (n,), generator=gen), minlength=n).double()
+            sel = selections(c)
+            for g in GRANULARITIES:
+                jac[g].append(jaccard(sel[g], full[g]))
+            freq += sel["layer"].double()
+        t = {g: torch.tensor(v, dtype=torch.float64) for g, v in jac.items()}
+        return {
+            "resamples": resamples, "trajectories": n,
+            "jaccard_mean": {g: float(v.mean()) if v.numel() else 1.0 for g, v in t.items()},
+            "jaccard_std": {g: float(v.std(unbiased=False)) if v.numel() else 0.0 for g, v in t.items()},
+            "units": {"element": n_sampled, "column": n_cols, "layer": len(fqns)},
+            "selected_units": {"element": k_elem, "column": k_col, "layer": int(full["layer"].sum())},
+            "element_subsample": n_sampled < self.n_elem,
+            "selection_frequency": {f: float(freq[i] / max(resamples, 1)) for i, f in enumerate(fqns)},
+        }
 
 
 # --- the pass -----------------------------------------------------------------------------------------------------
@@ -328,6 +351,8 @@ class AllocateBits(Pass):
                                 f"(capacity {capacity})")
         # a layer's delta is recomputed where needed (deterministic), never all layers' [N, K] float64 at once
         deltas, factors, d_lo, d_hi, ben = _Deltas(state, self.lo, self.hi), {}, [], [], []
+        pieces = BootstrapPieces(sal, sum(deltas.numel(f) for f in fqns), state.seed,
+                                 self.max_elements) if self.bootstrap else None
         for f in state.bar(fqns, desc="benefits"):
             g, s = sal.factors(f)
             factors[f] = (g, s)
@@ -335,6 +360,10 @@ class AllocateBits(Pass):
             d_lo.append(float(layer_benefit(g, s, e_lo)))
             d_hi.append(float(layer_benefit(g, s, e_hi)))
             ben.append(float(layer_benefit(g, s, delta)))
+            del e_lo, e_hi
+            if pieces is not None:       # the bootstrap's pieces of this layer, from the same Delta
+                pieces.add(f, delta)
+            del delta
         benefit = torch.tensor(ben, dtype=torch.float64)
         if self.granularity == "layer":
             mask, solver = select(benefit, costs, capacity)
@@ -342,8 +371,7 @@ class AllocateBits(Pass):
             mask, solver = torch.zeros(len(fqns), dtype=torch.bool), f"top-k {self.granularity}s"
         order = sorted(range(len(fqns)), key=lambda i: (-ben[i], i))
         rank = {fqns[i]: r + 1 for r, i in enumerate(order)}
-        stab = bootstrap_stability(sal, fqns, deltas, self.budget, costs, capacity, self.bootstrap, state.seed,
-                                   self.max_elements) if self.bootstrap else None
+        stab = pieces.stability(fqns, self.budget, costs, capacity, self.bootstrap) if pieces is not None else None
         summary = {"lo": self.lo, "hi": self.hi, "source": sal.source, "cost": self.cost, "budget": self.budget,
                    "upgrade": "wa" if self.upgrades_activations else "w",
                    "capacity": capacity, "candidates": len(fqns), "selected": int(mask.sum()), "solver": solver,

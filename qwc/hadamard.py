@@ -345,17 +345,46 @@ def _base_normalized_cpu(m: int, dtype: torch.dtype) -> torch.Tensor:
     return torch.from_numpy(_base_matrix(m).astype(np.float64)).to(dtype)
 
 
+FWHT_CHUNK = 1 << 17   # elements of one row chunk of _fwht_ (1 MiB in fp64): its butterfly stages stay in cache
+
+
 def _fwht_(x: torch.Tensor) -> torch.Tensor:
-    """Unnormalized Sylvester-ordered Walsh-Hadamard transform over the last dim (a power of two): x @ S_p."""
+    """Unnormalized Sylvester-ordered Walsh-Hadamard transform over the last dim (a power of two): x @ S_p.
+
+    Stage h maps each pair (a, b) of h-blocks to (a + b, a - b). The stages run chunk by chunk of rows (FWHT_CHUNK
+    elements) between two scratch buffers, each sum and difference written straight into its half (no stack copy):
+    the same additions in the same order as stacking whole-tensor stages, so the same bits, in a fraction of the
+    memory traffic (a quarter of the CPU time of the rotate pass's fp64 weights). Under autograd: the whole-tensor
+    stages."""
     p = x.shape[-1]
+    if p == 1:
+        return x
     lead = x.shape[:-1]
-    h = 1
-    while h < p:
-        y = x.reshape(*lead, p // (2 * h), 2, h)
-        a, b = y[..., 0, :], y[..., 1, :]
-        x = torch.stack((a + b, a - b), dim=-2).reshape(*lead, p)
-        h *= 2
-    return x
+    if x.requires_grad and torch.is_grad_enabled():   # out= has no autograd: whole-tensor stages
+        h = 1
+        while h < p:
+            y = x.reshape(*lead, p // (2 * h), 2, h)
+            a, b = y[..., 0, :], y[..., 1, :]
+            x = torch.stack((a + b, a - b), dim=-2).reshape(*lead, p)
+            h *= 2
+        return x
+    flat = x.reshape(-1, p)
+    rows = flat.shape[0]
+    out = torch.empty((rows, p), dtype=x.dtype, device=x.device)
+    chunk = max(1, min(rows, FWHT_CHUNK // p))
+    bufs = (torch.empty((chunk, p), dtype=x.dtype, device=x.device),
+            torch.empty((chunk, p), dtype=x.dtype, device=x.device))
+    for r0 in range(0, rows, chunk):
+        c = min(chunk, rows - r0)
+        cur, nxt, h = flat[r0:r0 + c], 0, 1
+        while h < p:
+            dst = out[r0:r0 + c] if h * 2 == p else bufs[nxt][:c]   # the last stage writes the output rows
+            y = cur.reshape(c, p // (2 * h), 2, h)
+            o = dst.view(c, p // (2 * h), 2, h)
+            torch.add(y[:, :, 0], y[:, :, 1], out=o[:, :, 0])
+            torch.sub(y[:, :, 0], y[:, :, 1], out=o[:, :, 1])
+            cur, nxt, h = dst, 1 - nxt, h * 2
+    return out.reshape(*lead, p)
 
 
 def apply_hadamard(x: torch.Tensor, n: Optional[int] = None, block_diagonal: bool = False,

@@ -31,6 +31,7 @@ from . import runtime
 from .device import accumulation_dtype, forward_precision, model_device, to_device
 from .errors import CalibrationError
 from .replay import RecordedCall, current_recorded_call, record_calls
+from .finite import all_finite
 
 Transform = Callable[[torch.Tensor], torch.Tensor]
 
@@ -237,7 +238,7 @@ class Calibrator:
                     raise CalibrationError(f"Linear {fqn} ran outside a step context during calibration")
                 tid = runtime.current_trajectory()
                 x = inputs[0].detach().reshape(-1, inputs[0].shape[-1]).float()
-                if not torch.isfinite(x).all():
+                if not all_finite(x):
                     raise CalibrationError(f"NaN or Inf in the input of {fqn} (mode {ctx.mode}, step {ctx.step}) on "
                                            f"calibration trajectory {tid}")
                 raw = x

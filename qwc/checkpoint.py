@@ -5,6 +5,7 @@ import torch
 from torch import nn
 
 from .errors import CheckpointError
+from .finite import all_finite
 
 FLOAT_DTYPES = (torch.float32, torch.bfloat16, torch.float16)
 
@@ -36,7 +37,7 @@ def load_into(module: nn.Module, state: dict[str, torch.Tensor], where: str) -> 
     expected = module.state_dict()
     check_state_dict(expected, state, where)
     for k, v in state.items():
-        if not torch.isfinite(v.float()).all():
+        if not all_finite(v):
             raise CheckpointError(f"{where}: tensor {k} holds NaN or Inf")
     module.load_state_dict({k: v.to(expected[k].dtype) for k, v in state.items()}, strict=True)
 
@@ -49,7 +50,7 @@ def assign_into(module: nn.Module, state: dict[str, torch.Tensor], where: str, d
     expected = module.state_dict()
     check_state_dict(expected, state, where)
     for k, v in state.items():
-        if not torch.isfinite(v).all():
+        if not all_finite(v):
             raise CheckpointError(f"{where}: tensor {k} holds NaN or Inf")
     if dtype is not None:
         state = {k: v.to(dtype) if v.is_floating_point() else v for k, v in state.items()}

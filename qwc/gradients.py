@@ -47,6 +47,7 @@ from tqdm.auto import tqdm
 from . import runtime
 from .device import accumulation_dtype, forward_precision, model_device, to_device
 from .errors import CalibrationError
+from .finite import all_finite
 
 SOURCES = ("joint", "fusion", "activation")   # and one source per loss term, named as the plugin names it
 CHECKPOINT_MIN_PARAMS = 50_000_000
@@ -169,7 +170,7 @@ def collect(arch, model: torch.nn.Module, calibration: list[dict], fqns: list[st
             if row["phase"] != "forward":           # a checkpointed block recomputed in the backward
                 return output + zero if gradients else None
             x = inputs[0].detach().reshape(-1, inputs[0].shape[-1]).float()
-            if not torch.isfinite(x).all():
+            if not all_finite(x):
                 raise CalibrationError(f"NaN or Inf in the training-forward input of {fqn} on calibration trajectory "
                                        f"{row['tid']}")
             t = transforms[fqn]

@@ -7,13 +7,14 @@ from typing import Optional
 import torch
 
 from qwc.errors import FormatError
+from qwc.finite import all_finite
 
 
 def check_finite(x: torch.Tensor, name: Optional[str] = None, what: str = "bf16") -> None:
     """FormatError naming the shape (and tensor name) if x holds NaN or Inf."""
     if not isinstance(x, torch.Tensor):
         raise FormatError(f"{what}: expected a torch.Tensor{f' for {name!r}' if name else ''}, got {type(x).__name__}")
-    if x.is_floating_point() and not bool(torch.isfinite(x).all()):
+    if x.is_floating_point() and not all_finite(x):
         raise FormatError(f"{what}: NaN or Inf in input of shape {tuple(x.shape)}{f' (tensor {name!r})' if name else ''}")
 
 

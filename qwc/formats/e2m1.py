@@ -17,6 +17,7 @@ from __future__ import annotations
 import torch
 
 from qwc.errors import FormatError
+from qwc.finite import all_finite
 
 E2M1_MAX = 6.0
 
@@ -82,7 +83,7 @@ def encode(x: torch.Tensor, name: str | None = None) -> torch.Tensor:
     """
     _check_float(x, name, "e2m1.encode")
     x = x.float()
-    if not bool(torch.isfinite(x).all()):
+    if not all_finite(x):
         raise FormatError(f"e2m1.encode: NaN or Inf in input{_nm(name)} of shape {tuple(x.shape)}")
     r = _round_magnitude(x.abs())
     code = _code_lut(x.device)[(r * 2.0).to(torch.int64)]

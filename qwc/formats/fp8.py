@@ -26,6 +26,7 @@ from typing import Optional, Sequence, Union
 import torch
 
 from qwc.errors import FormatError
+from qwc.finite import all_finite
 
 E4M3_MAX = 448.0
 ZERO_SLICE_SCALE = 1.0
@@ -43,7 +44,7 @@ def _prepare(x: torch.Tensor, name: Optional[str], what: str) -> torch.Tensor:
     if not x.is_floating_point() or x.dtype in (torch.float8_e4m3fn, torch.float8_e5m2):
         raise FormatError(f"fp8.{what}: expected fp32/bf16/fp16 input{_nm(name)}, got dtype {x.dtype} shape {tuple(x.shape)}")
     xf = x.float()
-    if not bool(torch.isfinite(xf).all()):
+    if not all_finite(xf):
         raise FormatError(f"fp8.{what}: NaN or Inf in input of shape {tuple(x.shape)}{_nm(name)}")
     return xf
 

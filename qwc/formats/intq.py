@@ -18,6 +18,7 @@ from typing import Optional
 import torch
 
 from qwc.errors import FormatError
+from qwc.finite import all_finite
 
 
 def _nm(name: Optional[str]) -> str:
@@ -45,7 +46,7 @@ def quantize_dequantize(x: torch.Tensor, bits: int, group_size: Optional[int] = 
     if not (0.0 < float(clip_ratio) <= 1.0):
         raise FormatError(f"intq: clip_ratio must be in (0, 1]{_nm(name)}, got {clip_ratio!r}")
     xf = x.float()
-    if not bool(torch.isfinite(xf).all()):
+    if not all_finite(xf):
         raise FormatError(f"intq: NaN or Inf in input of shape {tuple(x.shape)}{_nm(name)}")
     if group_size is not None:
         if xf.dim() == 0:

@@ -38,6 +38,7 @@ import torch
 
 from qwc.errors import FormatError
 from qwc.formats import e2m1
+from qwc.finite import all_finite
 
 BLOCK = 16
 E4M3_MAX = 448.0
@@ -67,7 +68,7 @@ def _prepare(x: torch.Tensor, name: Optional[str], what: str, check_finite: bool
             f"nvfp4.{what}: last dim K={x.shape[-1]} of shape {tuple(x.shape)}{_nm(name)} is not divisible by the block size 16"
         )
     xf = x.float().contiguous()
-    if check_finite and not bool(torch.isfinite(xf).all()):
+    if check_finite and not all_finite(xf):
         raise non_finite(what, x, name)
     return xf
 

@@ -1,7 +1,7 @@
 """gptq: second-order weight rounding (GPTQ, Frantar et al. 2022) on the NVFP4, FP8 E4M3, INT4 group-128 and INT8
 grids of qwc.
 
-``gptq{damp=0.01,block=128,order=act|natural|column,max_damp=10,hessian_batch=0,clip=1.0,precision=auto}``
+``gptq{damp=0.01,block=128,order=act|natural|column,max_damp=10,hessian_batch=0,clip=1.0,precision=auto,factor=auto}``
 
 For every candidate Linear with ``w_format`` nvfp4 or fp8_e4m3, on the layer's TRANSFORMED weight
 (``LayerWeights.weight`` = W R diag(s) P) and the Hessian Sigma_L = E[x^T x] of the transformed calibration inputs
@@ -58,6 +58,16 @@ least 95% of the packed bytes equal, the proxy loss within 1%); timings in docs/
 ``precision=float32`` also accumulates the calibration Hessians in fp32 (``hessian_dtype``: half the bytes of the
 CPU's float64 ones); ``auto`` and ``float64`` keep the device's accumulation dtype.
 
+``factor``: how U (H^-1 = U^T U) is computed. ``inverse``: the Cholesky factor L of H, H^-1 = cholesky_inverse(L),
+then the upper Cholesky factorisation of H^-1 (4/3 K^3 flops). ``direct``: with J the order reversal, J H J = L' L'^T
+gives H^-1 = (J L'^-1 J)^T (J L'^-1 J) and J L'^-1 J is upper triangular with a positive diagonal, so U = J L'^-1 J:
+one Cholesky factorisation and one triangular inverse (by halves, with GEMMs: ``_tril_inverse_``), 2/3 K^3 flops, no
+explicit H^-1 (as accurate or more: on a 4096-wide fp32 Hessian the relative error of U against the float64 reference
+is 2.5e-7 direct, 2.9e-7 inverse). The same U up to float rounding, so the rounding of some codes can differ.
+``auto`` (default): ``direct`` for float32 work on the CPU (the 14336-wide Hessians of Fast-WAM mid: 85 -> ~50 s of
+one core each), ``inverse`` elsewhere, which keeps the CPU's float64 results (the default compile) and the GPU's
+float32 results bit-identical to before. The evidence records ``factor`` where it is ``direct``.
+
 Device: the Hessian's (the calibration's, so a GPU compile runs GPTQ on the GPU); the lowered tensors are returned
 to the weights' device. Memory: the full Hessians of ``hessian_batch`` Linears are collected per calibration pass (0:
 all at once, one pass; each K^2 in the calibration's accumulation dtype) and dropped from the compile-state cache once
@@ -87,6 +97,8 @@ GPTQ_FORMATS = ("nvfp4", "fp8_e4m3", "int4_g128", "int8")
 GROUP = {"nvfp4": nvfp4.BLOCK, "int4_g128": INT_GROUP}   # grids with dynamic per-group scales
 ORDERS = ("act", "natural", "column")
 PRECISIONS = ("auto", "float64", "float32")
+FACTORS = ("auto", "inverse", "direct")
+TRIL_BASE = 256           # _tril_inverse_: blocks up to this size are inverted by one triangular solve
 CANCELLATION = 0.05   # GPTQ's loss from its own errors when it is above this share of ||Err||^2 (else one more matmul)
 NOT_QUANTIZED = ("fp32", "bf16")
 MAX_ESCALATIONS = 12      # tenfold damping retries per layer at most (max_damp / damp <= 1e12)
@@ -104,6 +116,7 @@ class GPTQResult:
     escalations: int
     dead_columns: int
     dtype: torch.dtype = torch.float64         # the work precision
+    factor: str = "inverse"                    # how U was computed (see the module docstring)
     proxy: dict[str, float] | None = None  # losses=True: tr(E H E^T) of "rtn", "gptq" and tr(W H W^T) "weight"
 
 
@@ -139,6 +152,31 @@ def _finite(t: torch.Tensor) -> bool:
         return True
     lo, hi = torch.aminmax(t)
     return math.isfinite(float(lo)) and math.isfinite(float(hi))
+
+
+def _tril_inverse_(lo: torch.Tensor) -> torch.Tensor:
+    """lo <- lo^-1 in place for a lower-triangular lo [K, K] (its strict upper part zero): by halves, inv([[A, 0],
+    [B, C]]) = [[A^-1, 0], [-C^-1 B A^-1, C^-1]], two GEMMs per level (2/3 K^3 flops); blocks up to TRIL_BASE by one
+    triangular solve."""
+    k = lo.shape[0]
+    if k <= TRIL_BASE:
+        lo.copy_(torch.linalg.solve_triangular(lo, torch.eye(k, dtype=lo.dtype, device=lo.device), upper=False))
+        return lo
+    h = k // 2
+    a, b, c = lo[:h, :h], lo[h:, :h], lo[h:, h:]
+    _tril_inverse_(a)
+    _tril_inverse_(c)
+    b.copy_(c @ (b @ a)).neg_()
+    return lo
+
+
+def factor_choice(factor: str, dt: torch.dtype, device) -> str:
+    """``inverse`` or ``direct`` for the option value ``factor`` (see the module docstring)."""
+    if factor not in FACTORS:
+        raise PipelineError(f"gptq: factor={factor!r} (known: {', '.join(FACTORS)})")
+    if factor == "auto":
+        return "direct" if dt == torch.float32 and torch.device(device).type == "cpu" else "inverse"
+    return factor
 
 
 def _gather(h: torch.Tensor, g: torch.Tensor, dt: torch.dtype, rows: int = 512) -> torch.Tensor:
@@ -181,7 +219,7 @@ def _symmetrize_(h: torch.Tensor, tile: int = 1024) -> None:
 def gptq_quantize(w: torch.Tensor, h: torch.Tensor, fmt: str, damp: float = 0.01, block: int = 128,
                   order: str = "act", scores: torch.Tensor | None = None, max_damp: float = 10.0,
                   name: str = "?", clip: float = 1.0, precision: str = "auto",
-                  columns: torch.Tensor | None = None, losses: bool = False) -> GPTQResult:
+                  columns: torch.Tensor | None = None, losses: bool = False, factor: str = "auto") -> GPTQResult:
     """GPTQ of a main weight part w [N, Km] against the Hessian h in ``fmt`` (nvfp4, fp8_e4m3, int4_g128 or int8);
     ``clip`` scales the int4_g128 group absmax. h is [Km, Km], or larger with ``columns`` [Km] the indices of w's
     columns in it (an outlier permutation: h is gathered once, never copied whole). The work runs on h's device in
@@ -191,6 +229,7 @@ def gptq_quantize(w: torch.Tensor, h: torch.Tensor, fmt: str, damp: float = 0.01
     n, km = w.shape
     dev = h.device
     dt = work_dtype(precision, dev)
+    how = factor_choice(factor, dt, dev)
     if columns is not None:
         columns = columns.to(dev)
         if columns.shape != (km,) or h.dim() != 2 or h.shape[0] != h.shape[1] or h.shape[0] < km:
@@ -229,7 +268,7 @@ def gptq_quantize(w: torch.Tensor, h: torch.Tensor, fmt: str, damp: float = 0.01
     for escalations in range(MAX_ESCALATIONS + 1):   # bounded: damp grows tenfold per retry, never past max_damp
         hp.diagonal().copy_(base + d * mean_diag)
         try:
-            deq, lowered, err_sq = _run(w, hp, fmt, block, perm, pd, name, cl, dt)
+            deq, lowered, err_sq = _run(w, hp, fmt, block, perm, pd, name, cl, dt, how)
             break
         except _Retry as exc:
             reason = str(exc)
@@ -257,7 +296,7 @@ def gptq_quantize(w: torch.Tensor, h: torch.Tensor, fmt: str, damp: float = 0.01
             proxy = {"rtn": r, "gptq": own, "weight": weight}
         else:                                       # the damping dominates: the difference would cancel, so apply H
             proxy = dict(zip(("rtn", "gptq", "weight"), _proxy_losses(hp, pd, w, (rtn, deq), dt)))
-    return GPTQResult(lowered, deq, d, escalations, int(dead.sum()), dt, proxy)
+    return GPTQResult(lowered, deq, d, escalations, int(dead.sum()), dt, how, proxy)
 
 
 def _proxy_losses(hp, pd, w, quantized, dt, max_elements: int = 1 << 22) -> list[float]:
@@ -276,9 +315,17 @@ def _proxy_losses(hp, pd, w, quantized, dt, max_elements: int = 1 << 22) -> list
     return out
 
 
-def _run(w, hp, fmt, block, perm, pd, name, clip, dt):
-    n, km = w.shape
-    dev = hp.device
+def _upper_factor(hp: torch.Tensor, how: str) -> torch.Tensor:
+    """U, upper triangular with H^-1 = U^T U (hp = H, damped, in processing order); raises _Retry when it fails."""
+    if how == "direct":
+        lr, info = torch.linalg.cholesky_ex(hp.flip(0, 1))       # J H J = L' L'^T
+        if int(info) != 0:
+            raise _Retry(f"Cholesky of H failed at column {hp.shape[0] - int(info)}")
+        u = _tril_inverse_(lr).flip(0, 1)                        # U = J L'^-1 J
+        del lr
+        if not _finite(u):
+            raise _Retry("the inverse of the Cholesky factor of H is not finite")
+        return u
     lchol, info = torch.linalg.cholesky_ex(hp)
     if int(info) != 0:
         raise _Retry(f"Cholesky of H failed at column {int(info)}")
@@ -288,6 +335,13 @@ def _run(w, hp, fmt, block, perm, pd, name, clip, dt):
     del hinv
     if int(info) != 0 or not _finite(u):
         raise _Retry("Cholesky of H^-1 failed")
+    return u
+
+
+def _run(w, hp, fmt, block, perm, pd, name, clip, dt, how="inverse"):
+    n, km = w.shape
+    dev = hp.device
+    u = _upper_factor(hp, how)
     wf = w.float()
     W = wf.index_select(1, pd).T.to(dt).contiguous()   # [Km, N]: processed column p is the contiguous row p
     Q = torch.empty(km, n, dtype=torch.float32, device=dev)
@@ -431,6 +485,7 @@ class GPTQ(Pass):
     hessian_batch: int = 0
     clip: float = 1.0
     precision: str = "auto"
+    factor: str = "auto"
 
     def __post_init__(self):
         if not 0.0 < self.clip <= 1.0:
@@ -451,6 +506,8 @@ class GPTQ(Pass):
             raise PipelineError(f"gptq: precision={self.precision!r} (known: {', '.join(PRECISIONS)})")
         if self.order not in ORDERS:
             raise PipelineError(f"gptq: order={self.order!r} (known: {', '.join(ORDERS)})")
+        if self.factor not in FACTORS:
+            raise PipelineError(f"gptq: factor={self.factor!r} (known: {', '.join(FACTORS)})")
 
     def targets(self, state: CompileState) -> list[str]:
         """The active unit's Linears to round (the checks cover every Linear of the plan)."""
@@ -504,7 +561,8 @@ class GPTQ(Pass):
                 delta = quant_error_sq(state, fqn, lp.w_format)
             scores = column_scores(g, s, delta)
         res = gptq_quantize(w, stats.hessian[fqn], lp.w_format, self.damp, self.block, self.order, scores,
-                            self.max_damp, fqn, self.clip, self.precision, _main_columns(lp, lw.perm, km), True)
+                            self.max_damp, fqn, self.clip, self.precision, _main_columns(lp, lw.perm, km), True,
+                            self.factor)
         dec = decode_main(res.lowered, lp.w_format, km)
         if not torch.equal(dec, res.dequant):
             raise PipelineError(f"gptq: {fqn}: the lowered tensors do not decode to GPTQ's weights")
@@ -522,6 +580,8 @@ class GPTQ(Pass):
         }
         if lp.w_format == "int4_g128":
             lp.evidence["gptq"]["clip"] = clip
+        if res.factor != "inverse":
+            lp.evidence["gptq"]["factor"] = res.factor
         if not all(map(lambda v: not isinstance(v, float) or v == v and abs(v) != float("inf"),
                        lp.evidence["gptq"].values())):
             raise PipelineError(f"gptq: {fqn}: non-finite evidence {lp.evidence['gptq']}")
@@ -543,7 +603,8 @@ class GPTQ(Pass):
                 raise PipelineError(f"gptq: no calibration Hessian for {fqn} in mode {mode!r} (its copy's inputs)")
             w = cw.weight.float()[:, :km]
             res = gptq_quantize(w, stats.hessian_by_mode[key], lp.w_format, self.damp, self.block, self.order, None,
-                                self.max_damp, f"{fqn}[{mode}]", self.clip, self.precision, cw.perm[:km], True)
+                                self.max_damp, f"{fqn}[{mode}]", self.clip, self.precision, cw.perm[:km], True,
+                                self.factor)
             if not torch.equal(decode_main(res.lowered, lp.w_format, km), res.dequant):
                 raise PipelineError(f"gptq: {fqn}[{mode}]: the lowered tensors do not decode to GPTQ's weights")
             before, after = res.proxy["rtn"], res.proxy["gptq"]

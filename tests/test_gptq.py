@@ -300,3 +300,33 @@ def test_float32_precision_accumulates_fp32_hessians():
     h32 = st.calibrate(hessian_for=[f], hessian_dtype=hessian_dtype("float32", model)).hessian[f]
     assert h64.dtype == torch.float64 and h32.dtype == torch.float32
     assert float((h32.double() - h64).norm() / h64.norm()) < 1e-5
+
+
+def test_direct_factor_is_the_upper_factor_of_the_inverse():
+    """factor=direct (U = J L'^-1 J from the Cholesky factor of the reversed H, the triangular inverse by halves)
+    gives the upper-triangular U with U^T U = H^-1 of factor=inverse up to fp32 rounding, and GPTQ's codes and losses
+    stay within the float32 bounds; auto picks direct for float32 on the CPU only, inverse for float64."""
+    from qwc.passes.gptq import TRIL_BASE, _upper_factor, factor_choice
+    g = torch.Generator().manual_seed(5)
+    k = 2 * TRIL_BASE + 37                                          # odd halves and two levels of recursion
+    x = torch.randn(3 * k, k, generator=g)
+    x[:, :7] *= 10.0
+    h = x.T @ x / x.shape[0]
+    h.diagonal().add_(0.01 * float(h.diagonal().mean()))
+    ud, ui = _upper_factor(h.clone(), "direct"), _upper_factor(h.clone(), "inverse")
+    assert torch.equal(ud, ud.triu()) and bool((ud.diagonal() > 0).all())
+    ref = _upper_factor(h.double(), "inverse")
+    assert float((ud.double() - ref).norm() / ref.norm()) < 1e-5
+    assert float((ud.double() - ref).norm()) <= 2 * float((ui.double() - ref).norm()) + 1e-6
+    w = torch.randn(48, k, generator=g) * 0.02
+    rd = gptq_quantize(w, h, "nvfp4", precision="float32", losses=True, factor="direct")
+    ri = gptq_quantize(w, h, "nvfp4", precision="float32", losses=True, factor="inverse")
+    assert (rd.factor, ri.factor) == ("direct", "inverse")
+    same = (rd.lowered["weight_packed"] == ri.lowered["weight_packed"]).float().mean()
+    assert float(same) >= 0.95
+    assert rd.proxy["gptq"] == pytest.approx(ri.proxy["gptq"], rel=1e-2)
+    assert factor_choice("auto", torch.float32, "cpu") == "direct"
+    assert factor_choice("auto", torch.float64, "cpu") == "inverse"
+    assert gptq_quantize(w, h.double(), "nvfp4").factor == "inverse"
+    with pytest.raises(PipelineError, match="factor='lu'"):
+        gptq_quantize(w, h, "nvfp4", factor="lu")

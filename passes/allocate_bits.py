@@ -88,7 +88,8 @@ def quant_error_sq(state: CompileState, fqn: str, fmt: str) -> torch.Tensor:
     """(eps^fmt)^2 over the main columns [N, K - k] (float64) of ``fqn``'s transformed weight."""
     lp, lw = state.plan.layers[fqn], state.weights[fqn]
     w = lw.weight.float()[:, :lp.in_features - lp.outlier_channels]
-    return (rtn_dequant(w, fmt, fqn).double() - w.double()).pow(2)
+    e = rtn_dequant(w, fmt, fqn).double()      # in place from here: the same float64 ops as (q - w)^2, one array
+    return e.sub_(w).pow_(2)
 
 
 # The reductions below do not use BLAS matrix-vector products: their rounding depends on how the library splits the

@@ -46,7 +46,7 @@ class Smooth(Pass):
                                     f"executes yet")
             lw = state.weights[fqn]
             xmax = stats.absmax_over_modes(fqn).double()
-            wmax = lw.weight.double().abs().amax(0)
+            wmax = lw.weight.abs().amax(0).double()       # |.| and max are exact in the storage dtype
             s = xmax.pow(self.alpha) / wmax.clamp_min(1e-12).pow(1 - self.alpha)
             s = torch.where((xmax > 0) & (wmax > 0), s, torch.ones_like(s)).clamp(S_MIN, S_MAX)
             lw.weight = (lw.weight.double() * s).to(lw.weight.dtype)     # back in storage dtype

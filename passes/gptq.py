@@ -1,7 +1,7 @@
 """gptq: second-order weight rounding (GPTQ, Frantar et al. 2022) on the NVFP4, FP8 E4M3, INT4 group-128 and INT8
 grids of qwc.
 
-``gptq{damp=0.01,block=128,order=act|natural|column,max_damp=10,hessian_batch=0,clip=1.0,precision=auto,factor=auto}``
+``gptq{damp=0.01,block=128,order=act|natural|column,max_damp=10,hessian_batch=0,clip=1.0,precision=auto}``
 
 For every candidate Linear with ``w_format`` nvfp4 or fp8_e4m3, on the layer's TRANSFORMED weight
 (``LayerWeights.weight`` = W R diag(s) P) and the Hessian Sigma_L = E[x^T x] of the transformed calibration inputs
@@ -58,14 +58,15 @@ least 95% of the packed bytes equal, the proxy loss within 1%); timings in docs/
 ``precision=float32`` also accumulates the calibration Hessians in fp32 (``hessian_dtype``: half the bytes of the
 CPU's float64 ones); ``auto`` and ``float64`` keep the device's accumulation dtype.
 
-``factor``: how U (H^-1 = U^T U) is computed. ``inverse``: the Cholesky factor L of H, H^-1 = cholesky_inverse(L),
+How U (H^-1 = U^T U) is computed (``gptq_quantize(factor=...)``; the pass uses ``auto``, not an option of the pass, so
+that pipelines and plans read as before). ``inverse``: the Cholesky factor L of H, H^-1 = cholesky_inverse(L),
 then the upper Cholesky factorisation of H^-1 (4/3 K^3 flops). ``direct``: with J the order reversal, J H J = L' L'^T
 gives H^-1 = (J L'^-1 J)^T (J L'^-1 J) and J L'^-1 J is upper triangular with a positive diagonal, so U = J L'^-1 J:
 one Cholesky factorisation and one triangular inverse (by halves, with GEMMs: ``_tril_inverse_``), 2/3 K^3 flops, no
 explicit H^-1 (as accurate or more: on a 4096-wide fp32 Hessian the relative error of U against the float64 reference
 is 2.5e-7 direct, 2.9e-7 inverse). The same U up to float rounding, so the rounding of some codes can differ.
-``auto`` (default): ``direct`` for float32 work on the CPU (the 14336-wide Hessians of Fast-WAM mid: 85 -> ~50 s of
-one core each), ``inverse`` elsewhere, which keeps the CPU's float64 results (the default compile) and the GPU's
+``auto`` (default): ``direct`` for float32 work on the CPU (U of a 7168-wide fp32 Hessian: 8.9 -> 5.3 s of one core
+on the 2-core development machine, docs/performance.md), ``inverse`` elsewhere, which keeps the CPU's float64 results (the default compile) and the GPU's
 float32 results bit-identical to before. The evidence records ``factor`` where it is ``direct``.
 
 Device: the Hessian's (the calibration's, so a GPU compile runs GPTQ on the GPU); the lowered tensors are returned
@@ -485,7 +486,6 @@ class GPTQ(Pass):
     hessian_batch: int = 0
     clip: float = 1.0
     precision: str = "auto"
-    factor: str = "auto"
 
     def __post_init__(self):
         if not 0.0 < self.clip <= 1.0:
@@ -506,8 +506,6 @@ class GPTQ(Pass):
             raise PipelineError(f"gptq: precision={self.precision!r} (known: {', '.join(PRECISIONS)})")
         if self.order not in ORDERS:
             raise PipelineError(f"gptq: order={self.order!r} (known: {', '.join(ORDERS)})")
-        if self.factor not in FACTORS:
-            raise PipelineError(f"gptq: factor={self.factor!r} (known: {', '.join(FACTORS)})")
 
     def targets(self, state: CompileState) -> list[str]:
         """The active unit's Linears to round (the checks cover every Linear of the plan)."""
@@ -561,8 +559,7 @@ class GPTQ(Pass):
                 delta = quant_error_sq(state, fqn, lp.w_format)
             scores = column_scores(g, s, delta)
         res = gptq_quantize(w, stats.hessian[fqn], lp.w_format, self.damp, self.block, self.order, scores,
-                            self.max_damp, fqn, self.clip, self.precision, _main_columns(lp, lw.perm, km), True,
-                            self.factor)
+                            self.max_damp, fqn, self.clip, self.precision, _main_columns(lp, lw.perm, km), True)
         dec = decode_main(res.lowered, lp.w_format, km)
         if not torch.equal(dec, res.dequant):
             raise PipelineError(f"gptq: {fqn}: the lowered tensors do not decode to GPTQ's weights")
@@ -603,8 +600,7 @@ class GPTQ(Pass):
                 raise PipelineError(f"gptq: no calibration Hessian for {fqn} in mode {mode!r} (its copy's inputs)")
             w = cw.weight.float()[:, :km]
             res = gptq_quantize(w, stats.hessian_by_mode[key], lp.w_format, self.damp, self.block, self.order, None,
-                                self.max_damp, f"{fqn}[{mode}]", self.clip, self.precision, cw.perm[:km], True,
-                                self.factor)
+                                self.max_damp, f"{fqn}[{mode}]", self.clip, self.precision, cw.perm[:km], True)
             if not torch.equal(decode_main(res.lowered, lp.w_format, km), res.dequant):
                 raise PipelineError(f"gptq: {fqn}[{mode}]: the lowered tensors do not decode to GPTQ's weights")
             before, after = res.proxy["rtn"], res.proxy["gptq"]

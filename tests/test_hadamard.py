@@ -151,3 +151,31 @@ def test_dtype():
     assert hd.hadamard(12, dtype=torch.float32).dtype == torch.float32
     with pytest.raises(HadamardError):
         hd.hadamard(12, dtype=torch.int32)
+
+
+def test_fwht_chunked_stages_are_bitwise_the_stacked_stages():
+    """_fwht_ runs its butterfly stages chunk by chunk of rows into scratch buffers: the same sums and differences in
+    the same order as whole-tensor stages stacked pairwise, so the same bits (fp32 and fp64, chunk boundaries inside
+    the rows, a non-contiguous input), and under autograd it still has a gradient."""
+    from qwc import hadamard as hmod
+
+    def stacked(x):
+        p, lead, h = x.shape[-1], x.shape[:-1], 1
+        while h < p:
+            y = x.reshape(*lead, p // (2 * h), 2, h)
+            a, b = y[..., 0, :], y[..., 1, :]
+            x = torch.stack((a + b, a - b), dim=-2).reshape(*lead, p)
+            h *= 2
+        return x
+
+    g = torch.Generator().manual_seed(0)
+    for shape in [(3, 1, 12, 256), (7, 2, 28, 512), (300, 64), (2, 3, 16384), (16,), (5, 2)]:
+        for dt in (torch.float64, torch.float32):
+            x = (torch.randn(*shape, generator=g) * 3).to(dt)
+            assert torch.equal(hmod._fwht_(x), stacked(x)), (shape, dt)
+    x = torch.randn(64, 33, dtype=torch.float64, generator=g)[:, :32]
+    assert torch.equal(hmod._fwht_(x), stacked(x))
+    x = torch.randn(4, 64, dtype=torch.float64, generator=g, requires_grad=True)
+    y = hmod._fwht_(x)
+    y.sum().backward()
+    assert torch.equal(y.detach(), stacked(x.detach())) and x.grad is not None

@@ -47,7 +47,7 @@ class Schedule(Pass):
 
     def emulated_models(self) -> int:
         # synthetic: q0; observational: q0 and q_inc; replay: q0 and an audit model, the next built while the last
-        # is alive
+        # is alive (all of one Emulation: the stored tensors and the decoded cache once)
         return {"synthetic": 1, "observational": 2}.get(self.method, 3)
 
     def __post_init__(self):
@@ -110,7 +110,10 @@ class Schedule(Pass):
         if not targets:
             raise PipelineError(f"schedule: no NVFP4-activation (or int4_g128-activation) Linear runs in the "
                                 f"{stream} stream")
-        q0 = state.emulated_model()     # shares every tensor but the quantized Linears' with the FP model
+        # the planned Linears lowered once (qwc.emulation): q0 and every trial schedule share their stored tensors and
+        # decoded layers; each model shares every other tensor with the FP model
+        emu = state.emulation()
+        q0 = emu.model()
         fp = state.model
         # synthetic profile: open-loop FP sampler states on D_cal (the calls recorded once for calibration)
         methods = {m.method for m in modes}
@@ -123,7 +126,7 @@ class Schedule(Pass):
             roles = state.benchmark.data_roles(self.protocol_seed, n_prof=self.rollouts, n_val=self.val_episodes)
             ev["protocol_seed"] = self.protocol_seed
             if self.method == "observational":
-                q_inc = state.emulated_model(protect=(stream, incumbent, self.protected, targets))
+                q_inc = emu.model(protect=(stream, incumbent, self.protected, targets))
                 obs_calls = self._rollout_calls(state, q_inc, roles.prof, modes, stream)
                 s_obs = replay(obs_calls, q_inc, fp, stream, sched.steps, outputs_of="q")
                 chosen, how = topk_steps(s_obs, k), "observational"
@@ -143,7 +146,7 @@ class Schedule(Pass):
                 else:
                     succ = {}
                     for name, steps in (("incumbent", incumbent), ("replay", t_replay)):
-                        qm = state.emulated_model(protect=(stream, steps, self.protected, targets))
+                        qm = emu.model(protect=(stream, steps, self.protected, targets))
                         succ[name] = float(self._env(state)(qm, roles.val, self.task or None).mean())
                     accept = succ["replay"] > succ["incumbent"]
                     chosen, how = (t_replay, "replay") if accept else (incumbent, "synthetic (replay rejected)")

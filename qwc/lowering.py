@@ -229,6 +229,13 @@ def lower(state) -> dict[str, torch.Tensor]:
     return tensors
 
 
+def copy_tensors(fqn: str, mode: str, tensors: dict) -> dict:
+    """``mode``'s weight copy of ``fqn`` as the stored tensors of a layer of its own (keys ``fqn.suffix``; bias and
+    smoothing vector the layer's shared ones)."""
+    keys = {s: copy_key(fqn, mode, s) for s in QUANT_SUFFIXES}
+    return {f"{fqn}.{s}": tensors[k] for s, k in keys.items() if k in tensors}
+
+
 def decode_layer(lp: LayerPlan, tensors: dict[str, torch.Tensor]) -> dict[str, torch.Tensor | None]:
     """Dequantize one layer's stored tensors: {'main' [N, Km or padded Km] fp32, 'outlier' [N, k] fp32 or None,
     'bias', 'smooth', 'perm', 'lora_up' [N, r] / 'lora_down' [r, K] fp32 or None}; with per-mode copies only
@@ -238,8 +245,7 @@ def decode_layer(lp: LayerPlan, tensors: dict[str, torch.Tensor]) -> dict[str, t
         one = dataclasses.replace(lp, mode_copies=[])
         copies = {}
         for mode in lp.mode_copies:
-            keys = {s: copy_key(lp.fqn, mode, s) for s in QUANT_SUFFIXES}
-            sub = {f"{lp.fqn}.{s}": tensors[k] for s, k in keys.items() if k in tensors}
+            sub = copy_tensors(lp.fqn, mode, tensors)
             try:
                 copies[mode] = decode_layer(one, sub)
             except ArtifactError as exc:

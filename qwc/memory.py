@@ -28,9 +28,12 @@ Needed (``estimate_compile``; every term is bytes, listed in the error message a
                  factor, H^-1; in GPTQ's work dtype) of the widest input
   compute        the fp32 copy of one Linear weight held in a 16-bit storage dtype (the largest Linear's), made for
                  each call (qwc.compute)
-  emulated       for a pass that runs the emulated model of the plan (the schedule: ``Pass.emulated_models()`` of them
-                 at once): each one's decoded fp32 candidate weights (4 K N), plus the lowered tensors it is built
-                 from (4.5 bits per candidate weight, the bypass weights in fp32)
+  emulated       for a pass that runs emulated models of the plan (the schedule, ``Pass.emulated_models()`` > 0; all
+                 of one qwc.emulation.Emulation): the candidates' stored tensors once (4.5 bits per weight; on the
+                 host with block offloading, onloaded per block), the decoded fp32 layers its cache keeps (up to
+                 qwc.emulation.DEFAULT_DECODED_CACHE_BYTES), one layer decoded at a time (2 x 4 K N of the largest:
+                 the weight and the decoding's intermediate) and the lowering that makes the stored tensors, one
+                 Linear at a time (LOWERING_BYTES_PER_WEIGHT x the largest)
   activations    the arch plugin's ``activation_bytes(model, trajectory)`` for the first calibration trajectory (the
                  state a policy call keeps across its network calls, e.g. K/V, plus the largest block's transients
                  with the calibration hooks' copies, qwc.memory.block_transient_bytes); 0 for a plugin that does not
@@ -264,8 +267,6 @@ def estimate_compile(arch, meta_model: torch.nn.Module, passes, calibration: lis
     linears = [m for m in meta_model.modules() if isinstance(m, torch.nn.Linear)]
     emulated = max([int(p.emulated_models()) for p in passes if callable(getattr(p, "emulated_models", None))] or [0])
     cand = sum(s.in_features * s.out_features for s in specs)
-    bypass = sum(m.weight.numel() for n, m in meta_model.named_modules()
-                 if isinstance(m, torch.nn.Linear) and n not in names)
     transforms = any(not getattr(p, "keeps_weights", False) for p in passes)
     gptq = next((p for p in passes if getattr(p, "name", "") == "gptq"), None)
     widest = max(s.in_features for s in specs)
@@ -282,7 +283,7 @@ def estimate_compile(arch, meta_model: torch.nn.Module, passes, calibration: lis
         "working": size * sum(s.in_features * s.out_features for s in work) if transforms else 0,
         "hessians": _hessian_bytes(gptq, alive, widest, device) if gptq else 0,
         "compute": 4 * max(m.weight.numel() for m in linears) if size < 4 else 0,
-        "emulated": emulated * 4 * cand + int(cand * 4.5 / 8) + 4 * bypass if emulated else 0,
+        "emulated": sum(_emulated_bytes(cand, largest)) if emulated else 0,
         "activations": int(arch.activation_bytes(meta_model, calibration[0]) or 0),
         "calibration": calibration_bytes(calibration),
         "lowering": max(LOWERING_BYTES_PER_WEIGHT * largest, 4 * bypass_max),
@@ -295,12 +296,25 @@ def estimate_compile(arch, meta_model: torch.nn.Module, passes, calibration: lis
     # the plan's working weights, the lowering, the graphs and the calibration set on the host
     host = {"model": parts["model"], "working": parts.pop("working"), "calibration": parts["calibration"],
             "lowering": parts.pop("lowering"), "graphs": parts.pop("graphs")}
+    if offload == "blocks" and parts["emulated"]:    # the stored tensors are host masters, onloaded per block
+        host["emulated"], parts["emulated"] = _emulated_bytes(cand, largest)
     if offload == "blocks":
         from .offload import DEFAULT_PREFETCH, DEFAULT_RESIDENT, check_block_modules, partition_bytes
         stay, per_block = partition_bytes(meta_model, check_block_modules(meta_model, arch.blocks(meta_model)),
                                           storage_dtype)
         parts["model"] = stay + (DEFAULT_RESIDENT + DEFAULT_PREFETCH) * max(per_block, default=0)
     return MemoryEstimate(str(dev), parts, host)
+
+
+def _emulated_bytes(cand: int, largest: int) -> tuple[int, int]:
+    """The emulated models of one qwc.emulation.Emulation: (where the plan's tensors are: the candidates' stored
+    tensors once, 4.5 bits per weight, plus lowering one Linear at a time to make them, LOWERING_BYTES_PER_WEIGHT of
+    the largest; where the forwards run: the decoded fp32 layers its cache keeps, up to
+    DEFAULT_DECODED_CACHE_BYTES, and one layer decoded at a time, its fp32 weight and the decoding's intermediate of
+    the same size, of the largest)."""
+    from .emulation import DEFAULT_DECODED_CACHE_BYTES
+    return (int(cand * 4.5 / 8) + LOWERING_BYTES_PER_WEIGHT * largest,
+            min(DEFAULT_DECODED_CACHE_BYTES, 4 * cand) + 2 * 4 * largest)
 
 
 def _meta_buildable(arch, model: torch.nn.Module) -> bool:

@@ -36,6 +36,7 @@ from tqdm.auto import tqdm
 from .arch import ArchPlugin, BlockDecl, GroupDecl, LinearSpec
 from .blockcache import DEFAULT_BUDGET
 from .calib import HessianTracker
+from .emulation import DEFAULT_DECODED_CACHE_BYTES
 from .errors import CalibrationError, PipelineError, QwcError
 from .layer_weights import LayerWeights  # noqa: F401  (re-exported: qwc.pipeline.LayerWeights)
 from .plan import QuantPlan
@@ -69,6 +70,7 @@ class CompileState:
     spill_dir: str | None = None      # where cached block inputs beyond that go (None: the system's temp dir)
     block_stats: list[dict] = field(default_factory=list)   # per sweep: block steps run, carries spilled, ...
     offload: Any = None               # a GPU compile's qwc.offload.BlockOffloader; None: the model is where it runs
+    emulated_cache_bytes: int = DEFAULT_DECODED_CACHE_BYTES   # decoded layers an Emulation keeps per device
 
     def layer_names(self) -> list[str]:
         """The candidate Linears a pass works on now (plan order): the active unit's, else all."""
@@ -183,22 +185,15 @@ class CompileState:
         return self.cache.setdefault("activation_screen", ActivationScreen(self))
 
     def emulated_model(self, protect=None):
-        """The emulator's model of the plan and weights so far; ``protect`` = (stream, steps, format, fqns) applies a
-        trial schedule on a copy of the plan (the state's own plan is untouched)."""
-        from qwc.backends.emulator.backend import quantize_model
-        from .lowering import lower
-        plan = self.plan
-        if protect is not None:
-            stream, steps, fmt, fqns = protect
-            plan = copy.deepcopy(plan)
-            plan.schedules[stream].protected_steps = list(steps)
-            plan.schedules[stream].protected_format = fmt
-            for f in fqns:
-                plan.layers[f].a_format_protected = fmt
-        model = quantize_model(structural_copy(self.model), plan, lower(self)).eval()
-        if self.offload is not None:    # the emulated Linears are on the host with the masters: onloaded per block
-            self.offload.attach(model)
-        return model
+        """The emulator's model of the plan and weights so far (qwc.emulation: the planned Linears hold their stored
+        tensors); ``protect`` = (stream, steps, format, fqns) applies a trial schedule on a copy of the plan (the
+        state's own plan is untouched). A pass that builds several should build them from one ``emulation()``."""
+        return self.emulation().model(protect)
+
+    def emulation(self):
+        """The plan's Linears lowered once, for the emulated models of a pass (qwc.emulation.Emulation)."""
+        from .emulation import Emulation
+        return Emulation(self, self.emulated_cache_bytes)
 
     def transforms_changed(self) -> None:
         self.cache["transform_version"] = self.cache.get("transform_version", 0) + 1
@@ -236,8 +231,8 @@ class Pass:
     keeps_weights: ClassVar[bool] = False
 
     def emulated_models(self) -> int:
-        """How many emulated models of the whole plan (CompileState.emulated_model: every candidate Linear's decoded
-        fp32 weight) the pass holds at once, for the memory estimate (qwc.memory)."""
+        """How many emulated models of the whole plan (CompileState.emulated_model) the pass holds at once, for the
+        memory estimate (qwc.memory: the models of one Emulation share its stored tensors and decoded cache)."""
         return 0
 
     def run(self, state: CompileState) -> None:

@@ -1,5 +1,6 @@
 """Block-sequential compilation: declared blocks and compile units, one unit's statistics alive at a time, results
 equal to a whole-model calibration, FP vs quantized block inputs, no weight copies, packed LingBot-VA recordings."""
+import itertools
 from dataclasses import dataclass
 
 import pytest
@@ -12,6 +13,7 @@ from qwc.lowering import lower
 from qwc.pipeline import Pass, PassManager, build_passes
 from qwc.plugins import registry
 from qwc.replay import record_calls
+from qwc import runtime
 from qwc.benchmark import calibration_for
 
 PIPELINE = "assign_formats{w=nvfp4,a=nvfp4},rotate,smooth,outliers{bootstrap=4}"
@@ -121,7 +123,33 @@ def test_emulated_model_shares_the_fp_tensors(fastwam_tiny):
     shared = [k for k, v in q.state_dict().items() if k in fp_ptr and v.data_ptr() == fp_ptr[k]]
     assert "mot.mixtures.video.patch_embedding.weight" in shared and shared
     assert all(type(model.get_submodule(f)) is torch.nn.Linear for f in st.plan.layers)
-    assert all(type(q.get_submodule(f)).__name__ == "EmulatedLinear" for f in st.plan.layers)
+    assert all(type(q.get_submodule(f)).__name__ == "PackedEmulatedLinear" for f in st.plan.layers)
+
+
+@pytest.mark.parametrize("budget", [0, 2 ** 40])
+def test_packed_emulated_model_matches_the_decoded_one(fastwam_tiny, budget):
+    """The schedule's emulated model holds the stored tensors only (qwc.emulation) and decodes per forward (budget 0)
+    or once (a cache holding every layer): the same outputs, bit for bit, as the EmulatedLinears of lower(state)."""
+    from qwc.backends.emulator.backend import quantize_model
+    from qwc.emulation import Emulation
+    from qwc.pipeline import structural_copy
+    p, model, cal = fastwam_tiny
+    st = init_state(p, model, "t", [], cal, 0, False)
+    PassManager(build_passes(registry(), "assign_formats,rotate,smooth,outliers{rho=0.05}")).run(st)
+    ref = quantize_model(structural_copy(model), st.plan, lower(st)).eval()
+    emu = Emulation(st, budget)
+    packed = emu.model()
+    stored = sum(b.numel() * b.element_size() for f in st.plan.layers for b in packed.get_submodule(f).buffers())
+    decoded = sum(b.numel() * b.element_size() for f in st.plan.layers for b in ref.get_submodule(f).buffers())
+    assert stored < decoded / 4       # packed NVFP4 codes and scales, not fp32 weights
+    for call in itertools.islice(p.control_step_calls(model, batch=1, seed=0), 4):
+        with torch.no_grad(), runtime.step_context(call.mode, call.stream, call.step):
+            a, b = getattr(ref, call.method)(*call.args), getattr(packed, call.method)(*call.args)
+        for x, y in zip(torch.utils._pytree.tree_leaves(a), torch.utils._pytree.tree_leaves(b)):
+            assert torch.equal(x, y)
+    held = sum(emu.cache.used.values())
+    assert (held == 0) if budget == 0 else (held > 0 and emu.cache.hits > 0)
+    assert emu.cache.decodes >= len(st.plan.layers)
 
 
 def test_lingbot_recording_keeps_only_valid_kv_slots():

@@ -6,12 +6,12 @@ from torch import nn
 
 from qwc.backend import Backend, Capabilities
 from qwc.errors import ArtifactError, CapabilityError
-from qwc.lowering import decode_layer
+from qwc.lowering import copy_tensors, decode_layer
 from qwc.plan import QuantPlan
 from qwc.plugins import registry
 from qwc.tensor_check import check_structure, check_tensors
 
-from .linear import EmulatedLinear, ModeCopies
+from .linear import DecodedCache, EmulatedLinear, ModeCopies, PackedEmulatedLinear
 
 FORMATS = ("fp32", "bf16", "nvfp4", "fp8_e4m3", "int4_g128", "int8")
 
@@ -21,22 +21,59 @@ def quantize_model(model: nn.Module, plan: QuantPlan, tensors: dict) -> nn.Modul
     return quantize_layers(model, plan, tensors, list(plan.layers))
 
 
+def _planned_linear(model: nn.Module, plan: QuantPlan, lp) -> tuple[nn.Module, str, nn.Linear]:
+    """(parent module, attribute name, the Linear) of plan layer ``lp`` in ``model``, checked against the plan."""
+    fqn = lp.fqn
+    try:
+        old = model.get_submodule(fqn)
+    except AttributeError:
+        raise ArtifactError(f"plan layer {fqn} does not exist in the {plan.arch} model") from None
+    if not isinstance(old, nn.Linear) or (old.in_features, old.out_features) != (lp.in_features, lp.out_features):
+        raise ArtifactError(f"plan layer {fqn} ({lp.in_features}->{lp.out_features}) does not match the model's "
+                            f"{type(old).__name__}")
+    parent_name, _, child = fqn.rpartition(".")
+    return (model.get_submodule(parent_name) if parent_name else model), child, old
+
+
 def quantize_layers(model: nn.Module, plan: QuantPlan, tensors: dict, fqns, decode=decode_layer) -> nn.Module:
     """Replace the planned Linears ``fqns`` of ``model`` by their EmulatedLinears (in place); returns the model."""
     for fqn in fqns:
         lp = plan.layers[fqn]
-        try:
-            old = model.get_submodule(fqn)
-        except AttributeError:
-            raise ArtifactError(f"plan layer {fqn} does not exist in the {plan.arch} model") from None
-        if not isinstance(old, nn.Linear) or (old.in_features, old.out_features) != (lp.in_features, lp.out_features):
-            raise ArtifactError(f"plan layer {fqn} ({lp.in_features}->{lp.out_features}) does not match the model's "
-                                f"{type(old).__name__}")
-        parent_name, _, child = fqn.rpartition(".")
-        parent = model.get_submodule(parent_name) if parent_name else model
+        parent, child, old = _planned_linear(model, plan, lp)
         dec = decode(lp, tensors)
         new = ModeCopies(lp, plan, dec["copies"]) if lp.mode_copies else EmulatedLinear(lp, plan, dec)
         setattr(parent, child, new.to(old.weight.device))     # the model's device (the compile's may be a GPU)
+    return model
+
+
+def quantize_layers_packed(model: nn.Module, plan: QuantPlan, layers: dict, fqns, cache: DecodedCache,
+                           prefill: bool = True) -> nn.Module:
+    """``quantize_layers`` with PackedEmulatedLinears: each module holds its layer's stored tensors (``layers``: fqn
+    -> that layer's lowered tensors, qwc.lowering.lower_layer; shared, not copied where they are on the model's
+    device) and decodes them per forward unless ``cache`` keeps the decoded layer (``prefill``: each layer decoded,
+    and so checked, here, kept where the budget allows; off where the forwards run on another device, e.g. with
+    block offloading). The numerics are the EmulatedLinears'."""
+    def build(lp, stored, key, dev):
+        try:        # shapes only, nothing decoded
+            dec = decode_layer(lp, {k: torch.empty(t.shape, dtype=t.dtype, device="meta") for k, t in stored.items()})
+        except (NotImplementedError, RuntimeError):     # a layout whose decoding reads values (the w_hi mask's count)
+            dec = decode_layer(lp, stored)
+        mod = PackedEmulatedLinear(lp, plan, {k: t.to(dev) for k, t in stored.items()}, cache, key,
+                                   dec["main"].shape[1])
+        if prefill:     # decoded (and checked) now, kept where the cache's budget allows
+            mod.tensors()
+        return mod
+
+    for fqn in fqns:
+        lp = plan.layers[fqn]
+        parent, child, old = _planned_linear(model, plan, lp)
+        dev = old.weight.device
+        if lp.mode_copies:
+            subs = {m: copy_tensors(fqn, m, layers[fqn]) for m in lp.mode_copies}
+            new = ModeCopies(lp, plan, subs, make=lambda m, lp1, sub: build(lp1, sub, (fqn, m), dev))
+        else:
+            new = build(lp, layers[fqn], (fqn, None), dev)
+        setattr(parent, child, new)
     return model
 
 

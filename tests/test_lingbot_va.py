@@ -192,6 +192,38 @@ def test_policy_matches_rollout_and_calibration(tiny, traj):
     assert torch.equal(c1[0]["video"], traj["video"])
 
 
+def test_text_path_is_computed_once_per_rollout_where_nothing_can_tell(tiny, traj, monkeypatch):
+    """The embedded text and each block's cross-attention text K/V are kept across the calls of a rollout
+    (model._TextMemo): the same actions, bit for bit, as recomputing them in every call (any module hook, e.g. a
+    calibration statistic, turns the memo off); a weight written in place, autograd or a deep copy start afresh."""
+    from qwc.arch_plugins.lingbot_va import model as lm
+    obs = P.trajectory_obs(traj)
+    n = {"kv": 0}
+    kv = lm.WanTransformerBlock.text_kv
+
+    def counted(self, ctx):
+        n["kv"] += 1
+        return kv(self, ctx)
+    monkeypatch.setattr(lm.WanTransformerBlock, "text_kv", counted)
+    m = copy.deepcopy(tiny)
+    a = P.policy(m, obs, seed=5)
+    memo_calls, n["kv"] = n["kv"], 0
+    hooks = [mod.register_forward_hook(lambda *x: None) for mod in m.modules()]
+    b = P.policy(m, obs, seed=5)
+    for h in hooks:
+        h.remove()
+    assert torch.equal(a, b) and memo_calls == m.cfg.num_layers < n["kv"]     # once per block and rollout
+    with torch.no_grad():
+        m.blocks[0].attn2.to_k.weight.mul_(1.5)       # a new version of a weight: recomputed, and it matters
+    n["kv"] = 0
+    c = P.policy(m, obs, seed=5)
+    assert n["kv"] == m.cfg.num_layers and not torch.equal(a, c)
+    ref = copy.deepcopy(m)
+    for mod in ref.modules():
+        mod.register_forward_hook(lambda *x: None)
+    assert torch.equal(P.policy(ref, obs, seed=5), c)
+
+
 def test_snapshot_restore_bit_identical_and_non_mutating(tiny, traj):
     cfg = tiny.cfg
     r = P.start_rollout(tiny, _obs(tiny, traj), seed=11)

@@ -26,6 +26,7 @@ clear predicted entries) between calls:
 from __future__ import annotations
 
 import math
+import weakref
 from dataclasses import dataclass
 
 import torch
@@ -34,6 +35,7 @@ from torch import nn
 
 from qwc import runtime
 from qwc.arch_plugins.fastwam.model import RMSNorm, apply_rope, attend, rope_tables, sinusoidal
+from qwc.compute import _Fp32Call
 
 
 @dataclass(frozen=True)
@@ -202,6 +204,77 @@ class FeedForward(nn.Module):
         return x
 
 
+# --- the text path's memo ------------------------------------------------------------------------------------------
+# Every call of a rollout embeds the same text context and projects it to each block's cross-attention K / V: at the
+# full widths that is most of an action step's work (2 x 512 text tokens through 4096 -> 3072 -> 3072 and two
+# 3072 x 3072 projections per block, against 32 action tokens). ``_TextMemo`` keeps the last result per module and
+# returns it for the same input tensor (same object, same version) under the same weights (same tensors, same
+# versions) and autocast state, only where nothing can tell: no autograd, no module hooks anywhere in the path or
+# global ones (calibration statistics, call counts, block offloading see every call as before), plain torch modules
+# (an emulated quantized Linear's numerics may depend on the step), real tensors (fx tracing, meta builds and
+# torch.compile run the path as written). The result is the same tensor the call would compute (the same ops on the
+# same values), so every output is unchanged. The entry goes when its input tensor does.
+
+_PURE = (nn.Linear, nn.GELU, RMSNorm)
+
+
+def _plain(mod: nn.Module) -> bool:
+    for m in mod.modules():
+        if type(m) not in _PURE and not isinstance(m, PixArtAlphaTextProjection):
+            return False
+        if m._forward_hooks or m._forward_pre_hooks:
+            return False
+        fwd = m.__dict__.get("forward")
+        if fwd is not None and not isinstance(fwd, _Fp32Call):
+            return False
+    return True
+
+
+class _TextMemo:
+    def __init__(self):
+        self.entry = None      # (weakref to the input, its version, the weights and versions, autocast key, result)
+
+    def __deepcopy__(self, memo):      # a copied model starts empty (a shallow copy shares it: the key decides)
+        return _TextMemo()
+
+    def __getstate__(self):
+        return {}
+
+    def __setstate__(self, state):
+        self.entry = None
+
+    @staticmethod
+    def usable(x, mods) -> bool:
+        from torch.nn.modules import module as _m
+        return (type(x) is torch.Tensor and x.device.type != "meta" and not torch.is_grad_enabled()
+                and not torch.compiler.is_compiling() and not (_m._global_forward_hooks
+                                                                or _m._global_forward_pre_hooks)
+                and all(_plain(m) for m in mods))
+
+    @staticmethod
+    def _key(x, mods):
+        weights = tuple((t, t._version) for m in mods for t in m.parameters())
+        dev = x.device.type
+        ac = (torch.is_autocast_enabled(dev), torch.get_autocast_dtype(dev) if torch.is_autocast_enabled(dev) else None)
+        return weights, ac
+
+    def __call__(self, x, mods, fn):
+        if not self.usable(x, mods):
+            return fn(x)
+        weights, ac = self._key(x, mods)
+        e = self.entry
+        if (e is not None and e[0]() is x and e[1] == x._version and e[3] == ac and len(e[2]) == len(weights)
+                and all(a is b and va == vb for (a, va), (b, vb) in zip(e[2], weights))):
+            return e[4]
+        out = fn(x)
+        self.entry = (weakref.ref(x, self._drop), x._version, weights, ac, out)
+        return out
+
+    def _drop(self, ref) -> None:
+        if self.entry is not None and self.entry[0] is ref:
+            self.entry = None
+
+
 class WanTransformerBlock(nn.Module):
     def __init__(self, dim: int, ffn_dim: int, heads: int, eps: float):
         super().__init__()
@@ -234,12 +307,23 @@ class WanTransformerBlock(nn.Module):
         c = self.attn2
         h = self.norm2(x.float()).type_as(x)
         cq = c.norm_q(c.to_q(h)).unflatten(-1, (self.heads, -1))
-        ck = c.norm_k(c.to_k(ctx)).unflatten(-1, (self.heads, -1))
-        cv = c.to_v(ctx).unflatten(-1, (self.heads, -1))
+        ck, cv = self._text_memo(ctx, (c.to_k, c.norm_k, c.to_v), self.text_kv)
         x = x + c.project_out(attend(cq, ck, cv))
         h = (self.norm3(x.float()) * (1 + c_scale) + c_shift).type_as(x)
         x = (x.float() + self.ffn(h).float() * c_gate).type_as(x)
         return x, k, v
+
+    def text_kv(self, ctx):
+        """attn2's K (after norm_k) and V [B, Lt, H, hd] of the embedded text ``ctx``."""
+        c = self.attn2
+        return c.norm_k(c.to_k(ctx)).unflatten(-1, (self.heads, -1)), c.to_v(ctx).unflatten(-1, (self.heads, -1))
+
+    @property
+    def _text_memo(self) -> "_TextMemo":
+        memo = self.__dict__.get("_qwc_text_memo")
+        if memo is None:
+            memo = self.__dict__["_qwc_text_memo"] = _TextMemo()
+        return memo
 
 
 # --- the transformer -----------------------------------------------------------------------------------------------
@@ -344,8 +428,13 @@ class WanTransformer3DModel(nn.Module):
         return self.patch_embedding_mlp(self.patchify(latents))
 
     def embed_text(self, context):
-        # the released forward embeds the text with the video condition embedder in both modes
-        return self.condition_embedder.text_embedder(context)
+        # the released forward embeds the text with the video condition embedder in both modes; the same context in
+        # the calls of a rollout is embedded once where nothing can tell (_TextMemo)
+        emb = self.condition_embedder.text_embedder
+        memo = self.__dict__.get("_qwc_text_memo")
+        if memo is None:
+            memo = self.__dict__["_qwc_text_memo"] = _TextMemo()
+        return memo(context, (emb,), emb)
 
     # --- execution modes -----------------------------------------------------------------------------------------
     def video_denoise(self, latents, t, context, frame_offset, cache_k, cache_v, cache_mask):

@@ -232,8 +232,9 @@ class LingBotVAPlugin(ArchPlugin):
         return ckpt.load(path, config=config, plugin=self, dtype=dtype, device=device)
 
     def activation_bytes(self, model, trajectory):
-        """The K/V slot pool of the rollout (batch doubled under CFG, the model's dtype) plus one block's transients
-        (qwc.memory.block_transient_bytes) on the largest call against a full pool, fp32."""
+        """The K/V slot pool of the rollout (batch doubled under CFG, the model's dtype), the embedded text and every
+        block's text K/V the model keeps across the calls of a rollout (model._TextMemo, fp32), plus one block's
+        transients (qwc.memory.block_transient_bytes) on the largest call against a full pool, fp32."""
         from qwc.memory import block_transient_bytes, tensor_bytes
         cfg = model.cfg
         b = int(trajectory["video"].shape[0]) * (2 if cfg.use_cfg else 1)
@@ -241,7 +242,8 @@ class LingBotVAPlugin(ArchPlugin):
         cache = KVCache.empty(cfg, b, device="meta", dtype=dtype)
         q = max(cfg.video_tokens, cfg.action_tokens, cfg.chunk_tokens)
         dim = cfg.num_heads * cfg.head_dim
-        return tensor_bytes((cache.k, cache.v)) + block_transient_bytes(
+        text = 4 * b * cfg.text_len * dim * (1 + 2 * cfg.num_layers)
+        return tensor_bytes((cache.k, cache.v)) + text + block_transient_bytes(
             b, q, max(cfg.cache_capacity + q, cfg.text_len), dim, dim, cfg.ffn_dim, cfg.num_heads)
 
     # --- structure -----------------------------------------------------------------------------------------------

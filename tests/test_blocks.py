@@ -182,6 +182,30 @@ def test_lingbot_recording_keeps_only_valid_kv_slots():
         assert all(torch.equal(x, y) for x, y in zip(a, b))
 
 
+def test_lingbot_recording_under_autocast_keeps_the_slots_in_its_dtype():
+    """A recording made under bf16 autocast (a GPU compile's forwards; here the CPU's autocast) keeps the valid K/V
+    slots in bf16 (half the bytes) and unpacks them into the pool's dtype, the values rounded to bf16."""
+    from qwc.arch_plugins.lingbot_va.plugin import PackedSlots
+    p = registry().arch("lingbot_va")
+    model = p.build("tiny", seed=0)
+    obs = p.trajectory_obs(calibration_for(p, model, 1, 0)[0])
+    pools = []
+    orig = p.pack_call_args
+
+    def spy(mode, args, store):
+        pools.append(args[-3].clone())     # the live pool is written in place later
+        return orig(mode, args, store)
+    with record_calls(model, p.modes(model), None, type("A", (), {"pack_call_args": staticmethod(spy)})()) as calls, \
+            torch.no_grad(), torch.autocast("cpu", dtype=torch.bfloat16):
+        p.policy(model, obs)
+    packed = [c.args[-3] for c in calls]
+    assert all(isinstance(k, PackedSlots) and k.slots.dtype == torch.bfloat16 for k in packed)
+    k, pool = next((k, pool) for k, pool in zip(packed, pools) if k.mask.any())
+    full = k.unpack()
+    assert full.dtype == pool.dtype == torch.float32
+    assert torch.equal(full[:, :, k.mask], pool[:, :, k.mask].to(torch.bfloat16).float())
+
+
 # --- weights in a bf16 storage dtype --------------------------------------------------------------------------
 
 def _bf16_exact(p):

@@ -277,12 +277,17 @@ class LingBotVAPlugin(ArchPlugin):
                 for i in range(model.cfg.num_layers)]
 
     def pack_call_args(self, mode, args, store):
-        """A recorded call keeps only the valid slots of the K/V pool, in the pool's own (storage) dtype, instead of
-        the whole pool: attention masks the invalid slots, so the call replays to the same outputs with zeros there.
-        Calls that read an unchanged pool share one packed copy."""
+        """A recorded call keeps only the valid slots of the K/V pool instead of the whole pool: attention masks the
+        invalid slots, so the call replays to the same outputs with zeros there. The slots are kept in the compile's
+        activation dtype: the pool's own on the CPU (fp32: the same inputs exactly), the autocast dtype where the
+        recording runs under autocast (bf16 on a GPU compile: half the bytes, the slot values rounded to bf16, which
+        the bf16 attention of those forwards reads anyway); unpacked in the pool's dtype. Calls that read an
+        unchanged pool share one packed copy."""
         *head, k, v, mask = args
-        pk = store.shared((k, mask), lambda: PackedSlots(k[:, :, mask], mask.clone()))
-        pv = store.shared((v, mask), lambda: PackedSlots(v[:, :, mask], mask.clone()))
+        dev = k.device.type      # under autocast (a GPU compile's bf16 forwards) the slots are kept in its dtype
+        dtype = torch.get_autocast_dtype(dev) if torch.is_autocast_enabled(dev) else k.dtype
+        pk = store.shared((k, mask), lambda: PackedSlots(k[:, :, mask].to(dtype), mask.clone(), k.dtype))
+        pv = store.shared((v, mask), lambda: PackedSlots(v[:, :, mask].to(dtype), mask.clone(), v.dtype))
         return (*head, pk, pv, mask)
 
     def block_program(self, model, mode):
@@ -560,22 +565,26 @@ class LingBotVAPlugin(ArchPlugin):
 
 @dataclass(frozen=True)
 class PackedSlots:
-    """The valid slots [layers, B, n_valid, H, hd] of a K or V slot pool and the pool's validity mask [S]."""
+    """The valid slots [layers, B, n_valid, H, hd] of a K or V slot pool (in the recording's activation dtype), the
+    pool's validity mask [S] and the pool's dtype (None: the slots')."""
     slots: torch.Tensor
     mask: torch.Tensor
+    dtype: torch.dtype | None = None
 
     def unpack(self) -> torch.Tensor:
         """The pool [layers, B, S, H, hd] with these slots at their places and zeros in the invalid ones."""
         s = self.slots
-        full = torch.zeros((*s.shape[:2], self.mask.numel(), *s.shape[3:]), dtype=s.dtype, device=s.device)
-        full[:, :, self.mask] = s
+        full = torch.zeros((*s.shape[:2], self.mask.numel(), *s.shape[3:]), dtype=self.dtype or s.dtype,
+                           device=s.device)
+        full[:, :, self.mask] = s.to(full.dtype)
         return full
 
     def layer(self, i: int) -> torch.Tensor:
         """Layer i of the pool [B, S, H, hd]: ``unpack()[i]``, without expanding the other layers."""
         s = self.slots[i]
-        full = torch.zeros((s.shape[0], self.mask.numel(), *s.shape[2:]), dtype=s.dtype, device=s.device)
-        full[:, self.mask] = s
+        full = torch.zeros((s.shape[0], self.mask.numel(), *s.shape[2:]), dtype=self.dtype or s.dtype,
+                           device=s.device)
+        full[:, self.mask] = s.to(full.dtype)
         return full
 
 

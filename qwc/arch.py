@@ -286,6 +286,13 @@ class ArchPlugin:
         (qwc.memory's estimate then counts no activations)."""
         return None
 
+    def recording_bytes(self, model: nn.Module, trajectory: dict, dtype: torch.dtype) -> int | None:
+        """Bytes the recorded calls of one policy call on ``trajectory`` keep (qwc.replay.record_calls: each call's
+        inputs as ``pack_call_args`` stores them, a tensor unchanged between calls once), the calls recorded with
+        forwards in ``dtype`` (bf16 under a GPU compile's autocast); shapes only. The calibration recording keeps
+        them for every trajectory through the passes. None: not declared (the estimate counts none)."""
+        return None
+
     def load(self, path: str, config: str | None = None) -> nn.Module:
         """Load a checkpoint in the released layout with strict key, shape and dtype checks."""
         raise NotImplementedError

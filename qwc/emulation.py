@@ -14,6 +14,8 @@ from __future__ import annotations
 
 import copy
 
+import torch
+
 from .lowering import lower_layer
 
 # decoded layers kept per device for the emulated models of one Emulation (qwc.memory counts it): a compile whose
@@ -32,7 +34,6 @@ class Emulation:
         """The emulator's model of the plan and weights as lowered; ``protect`` = (stream, steps, format, fqns)
         applies a trial schedule on a copy of the plan (the state's own plan is untouched)."""
         from qwc.backends.emulator.backend import quantize_layers_packed
-        from .pipeline import structural_copy
         state, plan = self.state, self.state.plan
         if protect is not None:
             stream, steps, fmt, fqns = protect
@@ -47,3 +48,20 @@ class Emulation:
         if state.offload is not None:
             state.offload.attach(model)
         return model
+
+
+def structural_copy(model: torch.nn.Module) -> torch.nn.Module:
+    """A copy of the module tree that shares every parameter and buffer tensor with ``model``: swapping a Linear
+    of the copy (setattr on its parent) leaves ``model`` untouched, and no weight is copied."""
+    memo: dict[int, torch.nn.Module] = {}
+
+    def cp(m):
+        if id(m) in memo:
+            return memo[id(m)]
+        new = copy.copy(m)
+        new.__dict__ = {k: (copy.copy(v) if isinstance(v, dict) else v) for k, v in m.__dict__.items()}
+        memo[id(m)] = new
+        for name, child in m._modules.items():
+            new._modules[name] = None if child is None else cp(child)
+        return new
+    return cp(model)

@@ -34,6 +34,9 @@ Needed (``estimate_compile``; every term is bytes, listed in the error message a
                  qwc.emulation.DEFAULT_DECODED_CACHE_BYTES), one layer decoded at a time (2 x 4 K N of the largest:
                  the weight and the decoding's intermediate) and the lowering that makes the stored tensors, one
                  Linear at a time (LOWERING_BYTES_PER_WEIGHT x the largest)
+  recording      the calibration recording a pipeline with a block-scoped pass or the schedule replays: the arch
+                 plugin's ``recording_bytes(model, trajectory, dtype)`` summed over the calibration trajectories (the
+                 recorded calls' inputs as packed, bf16 K/V slots on a GPU); 0 for a plugin that does not declare it
   activations    the arch plugin's ``activation_bytes(model, trajectory)`` for the first calibration trajectory (the
                  state a policy call keeps across its network calls, e.g. K/V, plus the largest block's transients
                  with the calibration hooks' copies, qwc.memory.block_transient_bytes); 0 for a plugin that does not
@@ -47,7 +50,7 @@ Needed (``estimate_compile``; every term is bytes, listed in the error message a
   graphs         the graphs of each mode are traced on the meta device (compiler.lowered_graphs): one Linear decoded
                  at a time (4 K N of the widest); an arch that cannot be built on the meta device: the fp32 model
 Needed = the largest of three phases: passes (model + working + hessians + compute + emulated + activations +
-calibration), lowering (model + working + lowering + calibration) and graphs (graphs + calibration): the compile
+recording + calibration), lowering (model + working + lowering + calibration) and graphs (graphs + calibration): the compile
 frees the model and the working weights before it traces the graphs. The spool (the artifact's tensors, about 4.5
 bits per candidate weight) is on disk, not in memory. The estimate is a lower bound of the peak of the code as it is (python, torch and
 allocator overheads are not in it); benchmarks/bench_compile.py prints it next to the measured peak RSS.
@@ -203,7 +206,7 @@ class MemoryEstimate:
 
 # the compile frees the model and the working weights after lowering (qwc.compiler), before it traces the graphs on
 # the meta device: the peak is the largest of the three phases
-PASSES_PHASE = ("model", "working", "hessians", "compute", "emulated", "activations", "calibration")
+PASSES_PHASE = ("model", "working", "hessians", "compute", "emulated", "activations", "recording", "calibration")
 LOWERING_PHASE = ("model", "working", "lowering", "calibration")
 GRAPHS_PHASE = ("graphs", "calibration")
 PHASES = (("passes", PASSES_PHASE), ("lowering", LOWERING_PHASE), ("graphs", GRAPHS_PHASE))
@@ -285,6 +288,7 @@ def estimate_compile(arch, meta_model: torch.nn.Module, passes, calibration: lis
         "compute": 4 * max(m.weight.numel() for m in linears) if size < 4 else 0,
         "emulated": sum(_emulated_bytes(cand, largest)) if emulated else 0,
         "activations": int(arch.activation_bytes(meta_model, calibration[0]) or 0),
+        "recording": _recording_bytes(arch, meta_model, passes, calibration, device),
         "calibration": calibration_bytes(calibration),
         "lowering": max(LOWERING_BYTES_PER_WEIGHT * largest, 4 * bypass_max),
         "graphs": 4 * largest if _meta_buildable(arch, meta_model) else model_bytes(meta_model, torch.float32),
@@ -304,6 +308,19 @@ def estimate_compile(arch, meta_model: torch.nn.Module, passes, calibration: lis
                                           storage_dtype)
         parts["model"] = stay + (DEFAULT_RESIDENT + DEFAULT_PREFETCH) * max(per_block, default=0)
     return MemoryEstimate(str(dev), parts, host)
+
+
+def _recording_bytes(arch, model, passes, calibration, device) -> int:
+    """The calibration recording (CompileState.recording: every trajectory's policy calls, qwc.calib), held through
+    the passes by a pipeline that replays it: a block-scoped pass (a block-sequential calibration) or one that runs
+    the emulated model (the schedule's synthetic profile); the arch's ``recording_bytes`` per trajectory, with the
+    forwards in bf16 on a GPU (autocast), fp32 on the CPU."""
+    hook = getattr(arch, "recording_bytes", None)
+    if hook is None or not any(getattr(p, "scope", "") == "block" or (
+            callable(getattr(p, "emulated_models", None)) and p.emulated_models()) for p in passes):
+        return 0
+    dtype = torch.bfloat16 if torch.device(device).type == "cuda" else torch.float32
+    return sum(int(hook(model, t, dtype) or 0) for t in calibration)
 
 
 def _emulated_bytes(cand: int, largest: int) -> tuple[int, int]:

@@ -21,7 +21,6 @@ a unit's calibration runs only its own blocks; ``state.cache_blocks = False`` re
 """
 from __future__ import annotations
 
-import copy
 import dataclasses
 import math
 import re
@@ -36,7 +35,7 @@ from tqdm.auto import tqdm
 from .arch import ArchPlugin, BlockDecl, GroupDecl, LinearSpec
 from .blockcache import DEFAULT_BUDGET
 from .calib import HessianTracker
-from .emulation import DEFAULT_DECODED_CACHE_BYTES
+from .emulation import DEFAULT_DECODED_CACHE_BYTES, structural_copy  # noqa: F401  (re-exported)
 from .errors import CalibrationError, PipelineError, QwcError
 from .layer_weights import LayerWeights  # noqa: F401  (re-exported: qwc.pipeline.LayerWeights)
 from .plan import QuantPlan
@@ -200,23 +199,6 @@ class CompileState:
 
     def bar(self, iterable, **kw):
         return tqdm(iterable, disable=not self.progress, leave=False, **kw)
-
-
-def structural_copy(model: torch.nn.Module) -> torch.nn.Module:
-    """A copy of the module tree that shares every parameter and buffer tensor with ``model``: swapping a Linear
-    of the copy (setattr on its parent) leaves ``model`` untouched, and no weight is copied."""
-    memo: dict[int, torch.nn.Module] = {}
-
-    def cp(m):
-        if id(m) in memo:
-            return memo[id(m)]
-        new = copy.copy(m)
-        new.__dict__ = {k: (copy.copy(v) if isinstance(v, dict) else v) for k, v in m.__dict__.items()}
-        memo[id(m)] = new
-        for name, child in m._modules.items():
-            new._modules[name] = None if child is None else cp(child)
-        return new
-    return cp(model)
 
 
 class Pass:

@@ -102,6 +102,19 @@ class FastWAMPlugin(ArchPlugin):
                                        cfg.action_ffn, cfg.num_heads)
         return kv + context + max(video, action)
 
+    def recording_bytes(self, model, trajectory, dtype):
+        """The policy's recorded calls: the observation (prefill's inputs), the video K/V of every layer and the
+        action context (fp32, read unchanged by every action call: one copy), each action call's noisy chunk and
+        timestep."""
+        from qwc.memory import tensor_bytes
+        cfg = model.cfg
+        obs = self.trajectory_obs(trajectory)
+        b = int(obs["latent"].shape[0])
+        kv = 4 * cfg.num_layers * 2 * b * cfg.tokens_per_frame * cfg.attn_dim
+        actx = 4 * b * (cfg.text_len + 1) * cfg.action_hidden
+        calls = cfg.action_steps * 4 * b * (cfg.chunk * cfg.action_size + 1)
+        return tensor_bytes(v for v in obs.values() if isinstance(v, torch.Tensor)) + kv + actx + calls
+
     # --- structure -----------------------------------------------------------------------------------------------
     def modes(self, model):
         return [ModeSpec("video_prefill", "video_prefill", "video", 1),

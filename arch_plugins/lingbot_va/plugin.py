@@ -246,6 +246,26 @@ class LingBotVAPlugin(ArchPlugin):
         return tensor_bytes((cache.k, cache.v)) + text + block_transient_bytes(
             b, q, max(cfg.cache_capacity + q, cfg.text_len), dim, dim, cfg.ffn_dim, cfg.num_heads)
 
+    def recording_bytes(self, model, trajectory, dtype):
+        """The policy's recorded calls (pack_call_args): per chunk the valid K/V slots of each pool version its calls
+        read (the video loop's, the action loop's with the chunk's predicted video K/V, the commit's), in ``dtype``;
+        the text context with the negative one (fp32, one copy); each call's noisy input, timesteps, frame offset
+        and pool mask."""
+        cfg = model.cfg
+        b = int(trajectory["video"].shape[0]) * (2 if cfg.use_cfg else 1)
+        chunks = int(trajectory["video"].shape[2]) // cfg.frame_chunk
+        cap, ct, vt = cfg.cache_capacity, cfg.chunk_tokens, cfg.video_tokens
+        slots = sum(min(cap, c * ct) + min(cap, c * ct + vt) + (min(cap, c * ct) if c < chunks - 1 else 0)
+                    for c in range(chunks))
+        per_slot = 2 * cfg.num_layers * b * cfg.num_heads * cfg.head_dim * torch.empty((), dtype=dtype).element_size()
+        context = 4 * b * cfg.text_len * cfg.text_dim
+        video_in = 4 * b * (cfg.in_channels * cfg.frame_chunk * cfg.latent_h * cfg.latent_w + cfg.frame_chunk)
+        action_in = 4 * b * (cfg.action_tokens * cfg.action_dim + cfg.frame_chunk)
+        per_call = 4 + cap          # frame offset, pool mask
+        calls = chunks * ((cfg.video_steps + 1) * (video_in + per_call) + (cfg.action_steps + 1) * (action_in + per_call))
+        commits = (chunks - 1) * (video_in + action_in + per_call)
+        return slots * per_slot + context + calls + commits
+
     # --- structure -----------------------------------------------------------------------------------------------
     def modes(self, model):
         cfg = model.cfg

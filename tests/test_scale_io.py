@@ -220,3 +220,48 @@ def test_fastwam_loader_maps_and_refuses_a_flipped_byte(tmp_path):
     bad.write_bytes(bytes(data))
     with pytest.raises(CheckpointError, match="CRC|corrupt"):
         registry().arch("fastwam").load(str(bad), "tiny")
+
+
+@pytest.mark.parametrize("arch", ["fastwam", "lingbot_va"])
+def test_recording_bytes_match_the_recorded_calls(arch):
+    """ArchPlugin.recording_bytes (the estimate's recording term) against the bytes a recording of the policy on
+    the calibration trajectories really keeps (each stored tensor once, packed K/V slots included)."""
+    from qwc.replay import _leaves, record_calls
+    p = registry().arch(arch)
+    m = p.build("tiny", seed=0)
+    cal = calibration_for(p, m, 2, 0)
+    with torch.no_grad(), record_calls(m, p.modes(m), None, p) as calls:
+        for t in cal:
+            p.policy(m, p.trajectory_obs(t))
+    seen, kept = set(), 0
+    for c in calls:
+        for a in _leaves(c.args):
+            for t in ([a.slots, a.mask] if hasattr(a, "slots") else [a]):
+                if isinstance(t, torch.Tensor) and id(t) not in seen:
+                    seen.add(id(t))
+                    kept += t.numel() * t.element_size()
+    declared = sum(p.recording_bytes(m, t, torch.float32) for t in cal)
+    assert kept <= declared <= 1.01 * kept, (kept, declared)
+
+
+def test_estimate_counts_one_emulation_of_stored_tensors():
+    """The schedule's emulated models (qwc.emulation) hold the candidates' stored tensors once, a bounded cache of
+    decoded layers and one layer decoding at a time: not 4 bytes per weight and model; with block offloading the
+    stored tensors are on the host."""
+    from qwc.emulation import DEFAULT_DECODED_CACHE_BYTES
+    from qwc.pipeline import build_passes
+    p, reg = registry().arch("fastwam"), registry()
+    m = p.build("full", device="meta")
+    cal = calibration_for(p, m, 2, 0)
+    passes = build_passes(reg, reg.recipe("quantwams-synthetic").pipeline)
+    specs = p.candidate_linears(m)
+    cand = sum(s.in_features * s.out_features for s in specs)
+    largest = max(s.in_features * s.out_features for s in specs)
+    cpu = memory.estimate_compile(p, m, passes, cal, storage_dtype=torch.bfloat16)
+    stored = int(cand * 4.5 / 8) + memory.LOWERING_BYTES_PER_WEIGHT * largest
+    decoded = DEFAULT_DECODED_CACHE_BYTES + 8 * largest
+    assert cpu.parts["emulated"] == stored + decoded < 4 * cand / 3     # was 3 x 4 x cand (25.5 GiB)
+    gpu = memory.estimate_compile(p, m, passes, cal, "cuda", storage_dtype=torch.bfloat16, offload="blocks")
+    assert gpu.parts["emulated"] == decoded and gpu.host_parts["emulated"] == stored
+    rtn = memory.estimate_compile(p, m, build_passes(reg, reg.recipe("rtn-w4a4").pipeline), cal)
+    assert rtn.parts["emulated"] == 0 and rtn.parts["recording"] == 0 < cpu.parts["recording"]

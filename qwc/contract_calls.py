@@ -49,6 +49,9 @@ class _Recorder:
                 self.ran.setdefault(fqn, set()).add(self.stack[-1].name)
             else:
                 self.outside.add(fqn)
+        # it records a set (which modes a Linear ran in): one run per mode is all it needs to see, so an arch may
+        # skip recomputing a result it keeps per mode (e.g. LingBot-VA's text K/V) under this hook
+        hook.qwc_once_per_mode = True
         return hook
 
     def __enter__(self):

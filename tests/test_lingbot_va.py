@@ -194,8 +194,9 @@ def test_policy_matches_rollout_and_calibration(tiny, traj):
 
 def test_text_path_is_computed_once_per_rollout_where_nothing_can_tell(tiny, traj, monkeypatch):
     """The embedded text and each block's cross-attention text K/V are kept across the calls of a rollout
-    (model._TextMemo): the same actions, bit for bit, as recomputing them in every call (any module hook, e.g. a
-    calibration statistic, turns the memo off); a weight written in place, autograd or a deep copy start afresh."""
+    of one mode (model._TextMemo): the same actions, bit for bit, as recomputing them in every call (any module hook,
+    e.g. a calibration statistic, turns the memo off, but the contract's once-per-mode record); a weight written in
+    place starts afresh."""
     from qwc.arch_plugins.lingbot_va import model as lm
     obs = P.trajectory_obs(traj)
     n = {"kv": 0}
@@ -212,12 +213,15 @@ def test_text_path_is_computed_once_per_rollout_where_nothing_can_tell(tiny, tra
     b = P.policy(m, obs, seed=5)
     for h in hooks:
         h.remove()
-    assert torch.equal(a, b) and memo_calls == m.cfg.num_layers < n["kv"]     # once per block and rollout
+    # once per block and run of calls of one mode: (video, action) x 2 chunks + the commit between
+    runs = 5
+    assert obs["history_latents"].shape[2] == m.cfg.frame_chunk
+    assert torch.equal(a, b) and memo_calls == runs * m.cfg.num_layers < n["kv"]
     with torch.no_grad():
         m.blocks[0].attn2.to_k.weight.mul_(1.5)       # a new version of a weight: recomputed, and it matters
     n["kv"] = 0
     c = P.policy(m, obs, seed=5)
-    assert n["kv"] == m.cfg.num_layers and not torch.equal(a, c)
+    assert n["kv"] == runs * m.cfg.num_layers and not torch.equal(a, c)
     ref = copy.deepcopy(m)
     for mod in ref.modules():
         mod.register_forward_hook(lambda *x: None)

@@ -209,20 +209,25 @@ class FeedForward(nn.Module):
 # full widths that is most of an action step's work (2 x 512 text tokens through 4096 -> 3072 -> 3072 and two
 # 3072 x 3072 projections per block, against 32 action tokens). ``_TextMemo`` keeps the last result per module and
 # returns it for the same input tensor (same object, same version) under the same weights (same tensors, same
-# versions) and autocast state, only where nothing can tell: no autograd, no module hooks anywhere in the path or
-# global ones (calibration statistics, call counts, block offloading see every call as before), plain torch modules
+# versions), autocast state and execution mode, only where nothing can tell: no autograd, no module hooks anywhere in
+# the path (but those marked ONCE_PER_MODE) or global ones (calibration statistics, call counts, block offloading see
+# every call as before), plain torch modules
 # (an emulated quantized Linear's numerics may depend on the step), real tensors (fx tracing, meta builds and
 # torch.compile run the path as written). The result is the same tensor the call would compute (the same ops on the
 # same values), so every output is unchanged. The entry goes when its input tensor does.
 
 _PURE = (nn.Linear, nn.GELU, RMSNorm)
+# a hook with this attribute set only needs to see each module run once per execution mode (the contract's record of
+# which Linear ran in which mode, qwc.contract_calls): the memo keys on the mode, so it sees that run
+ONCE_PER_MODE = "qwc_once_per_mode"
 
 
 def _plain(mod: nn.Module) -> bool:
     for m in mod.modules():
         if type(m) not in _PURE and not isinstance(m, PixArtAlphaTextProjection):
             return False
-        if m._forward_hooks or m._forward_pre_hooks:
+        if any(not getattr(h, ONCE_PER_MODE, False) for h in (*m._forward_hooks.values(),
+                                                                *m._forward_pre_hooks.values())):
             return False
         fwd = m.__dict__.get("forward")
         if fwd is not None and not isinstance(fwd, _Fp32Call):
@@ -256,7 +261,8 @@ class _TextMemo:
         weights = tuple((t, t._version) for m in mods for t in m.parameters())
         dev = x.device.type
         ac = (torch.is_autocast_enabled(dev), torch.get_autocast_dtype(dev) if torch.is_autocast_enabled(dev) else None)
-        return weights, ac
+        ctx = runtime.current()
+        return weights, (ac, None if ctx is None else ctx.mode)
 
     def __call__(self, x, mods, fn):
         if not self.usable(x, mods):

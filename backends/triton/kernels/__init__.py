@@ -24,6 +24,7 @@ import triton  # noqa: E402
 from .act_quant import QAct, Rotation, act_quant  # noqa: E402,F401
 from .gemm_fp8 import _fp8_gemm_kernel  # noqa: E402
 from .gemm_nvfp4 import _qgemm_kernel  # noqa: E402
+from .gemm_swap import _qgemm_swap_kernel  # noqa: E402
 from .native_blackwell import _nvfp4_dot_scaled_kernel, native_supported  # noqa: E402
 
 W_CODES = {"nvfp4": 0, "fp8_e4m3": 1, "bf16": 2}
@@ -114,10 +115,13 @@ class GemmConfig:
     use_grid: bool = False     # nvfp4 activations: read the fp16 grid values instead of decoding the packed codes
     swap: Optional[bool] = None  # weight rows as the MMA M dimension (default: when BT < 64, i.e. few tokens)
     fast: Optional[bool] = None  # inline-PTX nibble decoder (default: on the GPU; the interpreter cannot run PTX)
+    kernel: str = "portable"   # "portable": gemm_nvfp4._qgemm_kernel; "swap": gemm_swap._qgemm_swap_kernel (v5:
+    #                            NVFP4 x NVFP4 fp16 grid only, weight rows = MMA M, decoded weight = register A)
+    tma: Optional[bool] = None   # kernel "swap": activation tile by TMA descriptor (default: when Triton has it)
 
     def key(self):
         return (self.BN, self.BT, self.BK, self.split_k, self.num_warps, self.num_stages, self.use_grid,
-                self.swap, self.fast)
+                self.swap, self.fast, self.kernel, self.tma)
 
 
 @dataclass
@@ -256,6 +260,11 @@ def qgemm(act: QAct, w: QWeight, out_dtype=torch.float32, config: Optional[GemmC
     common = dict(num_warps=cfg.num_warps, num_stages=cfg.num_stages)
     ok = OUT_KINDS[y.dtype]
     use_native = native if native is not None else (w.fmt == act.fmt == "nvfp4" and native_supported(dev))
+    if cfg.kernel == "swap":
+        _launch_swap(act, w, y, cfg, grid, split, k_per_split, sc, KW, KA, KQ, k_out, even_k, common)
+        return y
+    if cfg.kernel != "portable":
+        raise ValueError(f"qgemm: unknown GemmConfig.kernel {cfg.kernel!r} (portable | swap)")
     if use_native:
         _nvfp4_dot_scaled_kernel[grid](
             w.data, w.data.stride(0), w.scales, w.scales.stride(0), w.colscale,
@@ -303,3 +312,43 @@ def qgemm(act: QAct, w: QWeight, out_dtype=torch.float32, config: Optional[GemmC
         FAST=(not INTERPRET) if cfg.fast is None else (cfg.fast and not INTERPRET),
         SWAP=(cfg.BT < 64) if cfg.swap is None else cfg.swap, **common)
     return y
+
+
+def _tensor_descriptor_cls():
+    """triton.tools.tensor_descriptor.TensorDescriptor (Triton >= 3.4: a host-built TMA descriptor, passed by value,
+    so CUDA-graph capture needs no device allocator), or None."""
+    try:
+        from triton.tools.tensor_descriptor import TensorDescriptor
+    except ImportError:
+        return None
+    return TensorDescriptor
+
+
+def _launch_swap(act: QAct, w: QWeight, y, cfg: GemmConfig, grid, split, k_per_split, sc, KW, KA, KQ, k_out, even_k,
+                 common):
+    """gemm_swap._qgemm_swap_kernel: NVFP4 weight x the NVFP4 activation's fp16 grid values (act.grid)."""
+    if not (w.fmt == act.fmt == "nvfp4"):
+        raise ValueError(f"qgemm: GemmConfig.kernel 'swap' needs NVFP4 weight and activation, got {w.fmt} x {act.fmt}")
+    if act.grid is None:
+        raise ValueError("qgemm: GemmConfig.kernel 'swap' reads the activation's fp16 grid: act_quant(..., "
+                         "write_grid=True)")
+    if cfg.BN % 64 or cfg.BT % 8 or cfg.BK % 32:
+        raise ValueError(f"qgemm: kernel 'swap' needs BN % 64 == 0, BT % 8 == 0, BK % 32 == 0, got {cfg}")
+    g = act.grid
+    TD = _tensor_descriptor_cls()
+    tma = (TD is not None) if cfg.tma is None else cfg.tma
+    if tma and TD is None:
+        raise ValueError("qgemm: GemmConfig.tma=True but this Triton has no triton.tools.tensor_descriptor")
+    desc = TD(g, list(g.shape), list(g.stride()), [cfg.BT, cfg.BK]) if tma else None
+    dummy = w.colscale
+    outl = act.outliers
+    _qgemm_swap_kernel[grid](
+        w.data, w.data.stride(0), w.scales, w.scales.stride(0), w.colscale,
+        desc, g, g.stride(0), act.rowscale,
+        outl if k_out else dummy, outl.stride(0) if k_out else 0,
+        w.outlier if k_out else dummy, w.outlier.stride(0) if k_out else 0,
+        w.bias if w.bias is not None else dummy, y, y.stride(0), sc.ws, sc.cnt,
+        act.T, w.N, KW, KA, KQ, k_out, k_per_split,
+        HAS_OUT=k_out > 0, HAS_BIAS=w.bias is not None, OUT_KIND=OUT_KINDS[y.dtype], SPLIT_K=split, EVEN_K=even_k,
+        BN=cfg.BN, BT=cfg.BT, BK=cfg.BK, KO_BLOCK=32, DOT_F32=INTERPRET,
+        FAST=(not INTERPRET) if cfg.fast is None else (cfg.fast and not INTERPRET), TMA=tma, **common)

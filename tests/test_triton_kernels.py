@@ -274,6 +274,55 @@ def test_gemm_matches_emulator(wf, af, T, N, Kd, k, cfg):
         check_gemm(y, ref_gemm(x, wf, af, main, parts, k))
 
 
+SWAP_CASES = [
+    # T, N, K, k, config: the v5 swap kernel (NVFP4 weight x the activation's fp16 grid), TMA and cp.async operand
+    (5, 64, 96, 0, GemmConfig(64, 16, 32, split_k=1, kernel="swap", tma=True)),
+    (9, 130, 232, 8, GemmConfig(64, 16, 64, split_k=2, kernel="swap", tma=True)),    # N, T masked; K tail tile
+    (9, 130, 232, 8, GemmConfig(128, 16, 64, split_k=3, kernel="swap", tma=False)),
+    (20, 64, 200, 8, GemmConfig(64, 32, 32, split_k=2, kernel="swap")),               # tma: Triton's default
+]
+
+
+@pytest.mark.parametrize("T,N,Kd,k,cfg", SWAP_CASES)
+def test_swap_gemm_matches_emulator(T, N, Kd, k, cfg):
+    qw, main, parts = make_weight("nvfp4", N, Kd, k)
+    for out_dtype in (torch.float32, torch.bfloat16):
+        x = rnd(T, Kd)
+        q = act_quant(x, "nvfp4", km=Kd - k, write_grid=True, write_packed=False)
+        y = qgemm(q, qw, out_dtype=out_dtype, config=cfg, out=poisoned(T, N, out_dtype))
+        check_gemm(y, ref_gemm(x, "nvfp4", "nvfp4", main, parts, k))
+
+
+def test_swap_gemm_rejects_other_operands():
+    qw, _, _ = make_weight("nvfp4", 64, 96, 0)
+    cfg = GemmConfig(64, 16, 32, kernel="swap")
+    with pytest.raises(ValueError, match="fp16 grid"):
+        qgemm(act_quant(rnd(4, 96), "nvfp4", km=96), qw, config=cfg)
+    with pytest.raises(ValueError, match="NVFP4 weight and activation"):
+        qgemm(act_quant(rnd(4, 96), "fp8_e4m3", km=96), qw, config=cfg)
+    with pytest.raises(ValueError, match="unknown GemmConfig.kernel"):
+        qgemm(act_quant(rnd(4, 96), "nvfp4", km=96), qw, config=GemmConfig(64, 16, 32, kernel="nope"))
+
+
+def test_bench_gemm_smoke(tmp_path):
+    """benchmarks/bench_gemm.py --smoke: every method / kernel path on tiny shapes, errors vs the emulator in range."""
+    import importlib.util
+    import json
+    path = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "benchmarks", "bench_gemm.py")
+    spec = importlib.util.spec_from_file_location("bench_gemm", path)
+    bg = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bg)
+    if CUDA:
+        pytest.skip("the smoke mode is the CPU-interpreter run")
+    res = bg.main(["--smoke", "--out", str(tmp_path)])
+    data = json.load(open(tmp_path / "gemm.json"))
+    assert len(data["results"]) == len(res) == 2
+    for r in res:
+        rows = [v for k, v in r["rows"].items() if k.startswith("swap")]
+        assert rows and all(v["ok"] and v["rel_err"] < 1e-5 for v in rows), r
+    assert (tmp_path / "gemm.md").read_text().count("| swap") >= 4
+
+
 def test_splitk_deterministic_and_counters_reset():
     qw, main, parts = make_weight("nvfp4", 40, 256, 16)
     x = rnd(7, 256)

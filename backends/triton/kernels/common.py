@@ -148,9 +148,11 @@ def mma16(w, a_t, acc, DOT_F32: tl.constexpr):
 def _finish(acc, offs_n, offs_t, N, T, y_ptr, stride_yt, colscale_ptr, rowscale_ptr,
             xo_ptr, stride_xot, wo_ptr, stride_won, KOUT, bias_ptr,
             HAS_ROWSCALE: tl.constexpr, HAS_OUT: tl.constexpr, HAS_BIAS: tl.constexpr,
-            KO_BLOCK: tl.constexpr, OUT_KIND: tl.constexpr, DOT_F32: tl.constexpr):
+            KO_BLOCK: tl.constexpr, OUT_KIND: tl.constexpr, DOT_F32: tl.constexpr, LEAN: tl.constexpr = False):
     """acc [BN, BT] fp32 (transposed: weight rows x tokens) -> y[t, n] = acc * colscale[n] * rowscale[t]
-    + (bf16 outliers x_o[t, :] . w_o[n, :]) + bias[n], stored in the output dtype (OUT_KIND 0 fp32, 1 bf16, 2 fp16)."""
+    + (bf16 outliers x_o[t, :] . w_o[n, :]) + bias[n], stored in the output dtype (OUT_KIND 0 fp32, 1 bf16, 2 fp16).
+    LEAN: the outlier products accumulate straight onto the scaled accumulator (one [BN, BT] fp32 tile live instead of
+    two: the register peak of the whole kernel); the same exact products, only the fp32 summation order differs."""
     n_mask = offs_n < N
     t_mask = offs_t < T
     cs = tl.load(colscale_ptr + offs_n, mask=n_mask, other=0.0)
@@ -159,7 +161,15 @@ def _finish(acc, offs_n, offs_t, N, T, y_ptr, stride_yt, colscale_ptr, rowscale_
         acc = acc * (cs[:, None] * rs[None, :])
     else:
         acc = acc * cs[:, None]
-    if HAS_OUT:
+    if HAS_OUT and LEAN:
+        for k0 in range(0, KOUT, KO_BLOCK):
+            ok = k0 + tl.arange(0, KO_BLOCK)
+            wo = tl.load(wo_ptr + offs_n[:, None] * stride_won + ok[None, :],
+                         mask=n_mask[:, None] & (ok[None, :] < KOUT), other=0.0)
+            xo = tl.load(xo_ptr + offs_t[:, None] * stride_xot + ok[None, :],
+                         mask=t_mask[:, None] & (ok[None, :] < KOUT), other=0.0)
+            acc = mma16(wo, tl.trans(xo), acc, DOT_F32)
+    elif HAS_OUT:
         out = tl.zeros_like(acc)
         for k0 in range(0, KOUT, KO_BLOCK):
             ok = k0 + tl.arange(0, KO_BLOCK)
@@ -188,15 +198,17 @@ def splitk_epilogue(acc, pid_n, pid_t, pid_k, num_t_tiles, offs_n, offs_t, N, T,
                     bias_ptr, ws_ptr, cnt_ptr,
                     HAS_ROWSCALE: tl.constexpr, HAS_OUT: tl.constexpr, HAS_BIAS: tl.constexpr,
                     KO_BLOCK: tl.constexpr, OUT_KIND: tl.constexpr, SPLIT_K: tl.constexpr,
-                    DOT_F32: tl.constexpr):
+                    DOT_F32: tl.constexpr, LEAN: tl.constexpr = False):
     """SPLIT_K == 1: finish directly. Otherwise every split stores its fp32 partial into ws[split, t, n]; the LAST
     split to arrive at the tile's counter (acq_rel atomic after a CTA barrier) sums the partials in the fixed order
     0..SPLIT_K-1 (deterministic: bitwise the same result whichever split arrives last), finishes, and resets the counter
-    to 0 so the next launch / CUDA-graph replay starts clean. No host synchronisation."""
+    to 0 so the next launch / CUDA-graph replay starts clean. No host synchronisation.
+    LEAN (the swap kernel): the reducer reads its own partial back too (the value it stored: bitwise the same sum in the
+    same order) so that its accumulator is dead after the store, and _finish runs LEAN: one [BN, BT] fp32 tile live."""
     if SPLIT_K == 1:
         _finish(acc, offs_n, offs_t, N, T, y_ptr, stride_yt, colscale_ptr, rowscale_ptr,
                 xo_ptr, stride_xot, wo_ptr, stride_won, KOUT, bias_ptr,
-                HAS_ROWSCALE, HAS_OUT, HAS_BIAS, KO_BLOCK, OUT_KIND, DOT_F32)
+                HAS_ROWSCALE, HAS_OUT, HAS_BIAS, KO_BLOCK, OUT_KIND, DOT_F32, LEAN)
     else:
         mask = (offs_n[:, None] < N) & (offs_t[None, :] < T)
         wptrs = ws_ptr + offs_t[None, :] * N + offs_n[:, None]
@@ -209,11 +221,11 @@ def splitk_epilogue(acc, pid_n, pid_t, pid_k, num_t_tiles, offs_n, offs_t, N, T,
             # value it stored), so the reduction reads SPLIT_K - 1 partials, not SPLIT_K
             tot = tl.zeros_like(acc)
             for s in tl.static_range(SPLIT_K):
-                if pid_k == s:
+                if pid_k == s and not LEAN:
                     tot += acc
                 else:
                     tot += tl.load(wptrs + s * T * N, mask=mask, other=0.0, cache_modifier=".cg")
             _finish(tot, offs_n, offs_t, N, T, y_ptr, stride_yt, colscale_ptr, rowscale_ptr,
                     xo_ptr, stride_xot, wo_ptr, stride_won, KOUT, bias_ptr,
-                    HAS_ROWSCALE, HAS_OUT, HAS_BIAS, KO_BLOCK, OUT_KIND, DOT_F32)
+                    HAS_ROWSCALE, HAS_OUT, HAS_BIAS, KO_BLOCK, OUT_KIND, DOT_F32, LEAN)
             tl.atomic_xchg(cnt_ptr + tile, 0, sem="relaxed", scope="gpu")

@@ -180,11 +180,12 @@ def swap_candidates(T, N, KQ, sms, smoke):
                 GemmConfig(BN=64, BT=BT, BK=32, split_k=1, num_warps=4, num_stages=1, use_grid=True,
                            kernel="swap", tma=True)]
     base = [  # (BN, BK, warps, stages, tma)
-        (128, 128, 8, 3, True), (64, 128, 4, 4, True), (128, 64, 4, 4, True), (256, 64, 8, 3, True),
+        (128, 128, 8, 3, True), (64, 128, 4, 4, True), (256, 64, 8, 3, True), (128, 64, 4, 4, True),
         (128, 128, 8, 3, False), (64, 256, 4, 3, True), (128, 128, 4, 3, True), (256, 128, 8, 2, True),
     ]
-    if BT >= 128:   # the accumulator is BN x BT fp32: keep it <= 128 registers per thread
-        base = [b for b in base if b[0] * BT // (32 * b[2]) <= 128] + [(64, 128, 4, 3, True)]
+    # the accumulator is BN x BT fp32: <= 128 registers per thread; every thread's block-scale load >= 4 bytes
+    # (BN * BK / 16 bytes over the program's threads), the least a cp.async moves (else it is awaited every K step)
+    base = [b for b in base if b[0] * BT // (32 * b[2]) <= 128 and b[0] * b[1] // 16 >= 4 * 32 * b[2]]
     out = []
     for BN, BK, warps, stages, tma in base:
         split = K.auto_split(N, T, KQ, BN, BT, BK, sms)
@@ -295,7 +296,7 @@ def main(argv=None):
     ap.add_argument("--budget-s", type=float, default=150.0)
     ap.add_argument("--layers", type=int, default=8)
     ap.add_argument("--reps", type=int, default=20)
-    ap.add_argument("--max-cands", type=int, default=8, help="swap-kernel candidates per shape (after the heuristic)")
+    ap.add_argument("--max-cands", type=int, default=5, help="swap-kernel candidates per shape (after the heuristic)")
     ap.add_argument("--shapes", default=",".join(SHAPES))
     ap.add_argument("--smoke", action="store_true", help="tiny shapes (CPU interpreter without CUDA)")
     args = ap.parse_args(argv)

@@ -537,3 +537,34 @@ assert "e4m3" in ptx and "wgmma.mma_async" in ptx
 print("ok")
 """
     assert "ok" in _compile_in_subprocess(code)
+
+
+def test_swap_kernel_compiles_for_sm90():
+    """The v5 swap kernel's structure on sm_90a (compile-only, TTGIR of the main K loop): every wgmma takes the decoded
+    weight from REGISTERS (A in the dot-operand layout; no shared-memory store of the decoded tile), keeps one wgmma
+    in flight (warp_group_dot_wait pendings >= 1), and loads the activation by TMA; no awaited global load in the
+    loop."""
+    pytest.importorskip("triton.backends.nvidia.compiler")
+    code = f"""
+import re, sys
+sys.path.insert(0, {os.path.dirname(os.path.abspath(__file__))!r})
+from test_triton_kernels import _compile_sm90, _main_loop_sync_loads
+import test_triton_kernels as tk
+from qwc.backends.triton.kernels.gemm_swap import _qgemm_swap_kernel
+t = dict(w_ptr="*u8", wsc_ptr="*u8", colscale_ptr="*fp32", a_ptr="*fp16", rowscale_ptr="*fp32", xo_ptr="*bf16",
+         wo_ptr="*bf16", bias_ptr="*fp32", ws_ptr="*fp32", cnt_ptr="*i32", y_ptr="*bf16",
+         a_desc="tensordesc<fp16[128, 128]>")
+c = dict(HAS_OUT=True, HAS_BIAS=True, OUT_KIND=1, SPLIT_K=2, EVEN_K=False, BN=64, BT=128, BK=128, KO_BLOCK=32,
+         DOT_F32=False, FAST=True, TMA=True)
+ttgir = _compile_sm90(_qgemm_swap_kernel, t, c, 4, asm="ttgir")
+loop = ttgir.split("scf.for", 1)[1].split("scf.yield", 1)[0]
+dots = re.findall(r"ttng.warp_group_dot [^:]*: ([^*]*) \\*", loop)
+assert dots and all("dot_op<{{opIdx = 0" in d for d in dots), dots
+assert "ttg.local_store" not in loop and "ttg.local_alloc" not in loop
+waits = [int(p) for p in re.findall(r"warp_group_dot_wait.*?pendings = (\\d+)", loop)]
+assert waits and min(waits) >= 1, waits
+assert "tma" in loop, "activation tile not loaded by TMA"
+assert tk._NO_HINTS or _main_loop_sync_loads(ttgir) == 0, _main_loop_sync_loads(ttgir)
+print("ok")
+"""
+    assert "ok" in _compile_in_subprocess(code)

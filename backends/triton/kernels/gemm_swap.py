@@ -18,8 +18,11 @@ Structure (Marlin / Machete style, swap AB: the weight rows are the wgmma M dime
   [BN, BK/2] tile (the scale broadcast over 8 bytes), and only then joined into [BN, BK]: one reshape of the decoded
   tile per K step instead of two (the portable kernel joins the nibbles, then reshapes again for the scale);
 * BN up to 256 rows (2 warpgroups at 8 warps): every N tile re-reads the whole fp16 activation from L2, so the
-  activation traffic is (N / BN) x T x K x 2 bytes (at 98 tokens, N = K = 3072: 37.7 MB with BN 64 against a
-  5.3 MB weight), and wider tiles divide it; split-K (the shared deterministic epilogue) fills the SMs.
+  activation traffic is (N / BN) x T x K x 2 bytes (at 98 tokens, N = K = 3072: 28.9 MB with BN 64 against a
+  5.3 MB weight), and wider tiles divide it; split-K (the shared deterministic epilogue) fills the SMs;
+* the epilogue runs LEAN (common.splitk_epilogue): the outlier products accumulate onto the scaled accumulator and
+  the split-K reducer reads its own partial back, so one [BN, BT] fp32 tile is live there (with the portable
+  kernel's epilogue the 64 x 128 x 128 / 4-warp tile needs 255 registers + 24 bytes of spills, LEAN 234, none).
 """
 from __future__ import annotations
 

@@ -144,8 +144,10 @@ def child(spec: dict) -> dict:
     if cuda:
         torch.cuda.reset_peak_memory_stats()
     t0 = time.perf_counter()
+    reporter = None
     if spec.get("progress"):
-        threading.Thread(target=progress, daemon=True).start()
+        reporter = threading.Thread(target=progress, daemon=True)
+        reporter.start()
     result = {"ok": True}
     try:
         art = qwc.compile(**kwargs)
@@ -158,6 +160,11 @@ def child(spec: dict) -> dict:
     result["cpu_s"] = ru.ru_utime + ru.ru_stime      # on a loaded machine the CPU time says more than the wall time
     sampler.stop.set()
     sampler.join()
+    if reporter is not None:
+        # joined, not left to die at exit: a daemon thread the interpreter stops inside a torch call (it pthread_exits
+        # threads that want the GIL back while finalizing) unwinds through noexcept C++ frames and aborts the process
+        # ("terminate called without an active exception", the mid compiles of runs r5 and r1)
+        reporter.join()
     sampler.sample()
     result.update({"phases_s": phases, "passes_s": list(captured.get("pass_seconds", [])),
                    "block_stats": list(captured.get("block_stats", [])),

@@ -1,6 +1,7 @@
 """Every tensor the training losses create follows the batch's device. Run on the ``meta`` device, which (like CUDA)
 refuses to mix with CPU tensors, so CI catches a tensor created on the CPU by default without a GPU (the push2d
 LingBot-VA's first GPU run died on exactly that: RoPE frequencies built on the CPU)."""
+import math
 import torch
 
 from qwc.plugins import registry
@@ -141,7 +142,12 @@ def test_fp32_accumulation_is_within_its_bound_of_float64(monkeypatch):
         ratios.append(r32.proxy["gptq"] / r64.proxy["gptq"])
         assert r64.dtype == torch.float64 and r32.dtype == torch.float32
     assert min(agree) >= 0.95, agree
-    assert max(abs(r - 1) for r in ratios) < 0.01, ratios
+    # GPTQ is greedy: one rounding decision flipped by an fp32 ulp changes every later column's update, so a layer's
+    # proxy loss is a different, equally valid greedy path, not an accumulation error; fp32 must not be worse on
+    # average (geometric mean within 0.5%), and no layer by more than 2.5% (the GPU host's 16-thread BLAS measured
+    # 1.1% on one tiny layer on 2026-12-22, this CPU at most 0.8%)
+    assert abs(math.exp(sum(math.log(r) for r in ratios) / len(ratios)) - 1) < 0.005, ratios
+    assert max(abs(r - 1) for r in ratios) < 0.025, ratios
 
 
 @pytest.mark.skipif(not CUDA, reason="needs a CUDA device")
@@ -179,7 +185,17 @@ def test_cpu_and_cuda_compiles_agree(tmp_path, recipe):
 
 @pytest.mark.skipif(not CUDA, reason="needs a CUDA device")
 def test_emulator_on_cuda_matches_the_cpu_emulator(tmp_path):
-    """The emulator (the specification) runs on CUDA: the same artifact, fp32 matmuls without TF32, within 1e-4."""
+    """The emulator (the specification) runs on CUDA: the same artifact, fp32 matmuls AND convolutions without TF32
+    (cuDNN's TF32 default rounds the patch embedding's inputs to 10 bits), within 1e-4."""
+    old = torch.backends.cuda.matmul.allow_tf32, torch.backends.cudnn.allow_tf32
+    torch.backends.cuda.matmul.allow_tf32 = torch.backends.cudnn.allow_tf32 = False
+    try:
+        _emulator_on_cuda_vs_cpu(tmp_path)
+    finally:
+        torch.backends.cuda.matmul.allow_tf32, torch.backends.cudnn.allow_tf32 = old
+
+
+def _emulator_on_cuda_vs_cpu(tmp_path):
     art = compile_tiny(tmp_path, "rtn-w4a4", device="cpu")
     p = registry().arch("fastwam")
     fp = p.load(str(tiny_checkpoint(tmp_path)), "tiny")
@@ -227,7 +243,9 @@ def test_offloaded_cuda_compile_matches_the_resident_one(tmp_path, recipe):
     res = compile_tiny(tmp_path, recipe, name=f"{recipe}-resident", device="cuda", offload="none")
     off = compile_tiny(tmp_path, recipe, name=f"{recipe}-offloaded", device="cuda", offload="blocks")
     assert res.manifest["offload"] == {"mode": "none"} and off.manifest["offload"]["mode"] == "blocks"
-    assert off.manifest["offload"]["stats"]["block_loads"] > 0
+    # rtn-w4a4 runs no forward (no calibration, no schedule): nothing is onloaded; a calibrating recipe onloads blocks
+    loads = off.manifest["offload"]["stats"]["block_loads"]
+    assert (loads == 0) if recipe == "rtn-w4a4" else (loads > 0), loads
     for name in ("plan.json", "weights.safetensors"):
         assert (res.path / name).read_bytes() == (off.path / name).read_bytes(), name
 

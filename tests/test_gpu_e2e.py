@@ -78,6 +78,22 @@ def wide_artifact(request, tmp_path_factory):
         del plugin.configs[name]
 
 
+def _unowned_blocks(snapshot, tensors, top=8):
+    """The allocator's live blocks that hold no storage of ``tensors``: (bytes, the innermost frames of their
+    allocation), largest first."""
+    owned = [(t.untyped_storage().data_ptr(), t.untyped_storage().nbytes()) for t in tensors]
+    out = []
+    for seg in snapshot["segments"]:
+        addr = seg["address"]
+        for blk in seg["blocks"]:
+            if blk["state"] == "active_allocated" and not any(a <= addr < a + max(n, 1) for a, n in owned):
+                frames = [f"{f['filename'].rsplit('/', 1)[-1]}:{f['line']} {f['name']}" for f in blk.get("frames", [])
+                          if f["filename"].endswith(".py")][:6]
+                out.append((blk["size"], frames))
+            addr += blk["size"]
+    return sorted(out, key=lambda b: -b[0])[:top]
+
+
 def test_wide_triton_holds_only_stored_tensors_and_matches_emulator(wide_artifact):
     from qwc.backends.triton import TritonLinear
     art = wide_artifact
@@ -86,14 +102,20 @@ def test_wide_triton_holds_only_stored_tensors_and_matches_emulator(wide_artifac
     torch.cuda.empty_cache()
     base = torch.cuda.memory_allocated()
     torch.cuda.reset_peak_memory_stats()
-    tri = qwc.load(art, backend="triton", device="cuda")
-    torch.cuda.synchronize()
+    torch.cuda.memory._record_memory_history(max_entries=200000)      # where an unexplained allocation was made
+    try:
+        tri = qwc.load(art, backend="triton", device="cuda")
+        torch.cuda.synchronize()
+        snapshot = torch.cuda.memory._snapshot()
+    finally:
+        torch.cuda.memory._record_memory_history(enabled=None)
     held = torch.cuda.memory_allocated() - base
     load_peak = torch.cuda.max_memory_allocated() - base
     tensors = {t.data_ptr(): t for t in list(tri.parameters()) + list(tri.buffers())}
     assert all(t.device.type == "cuda" for t in tensors.values())
     nbytes = sum(t.untyped_storage().nbytes() for t in tensors.values())
-    assert held <= nbytes + 512 * len(tensors), (held, nbytes)        # nothing resident beside the model's tensors
+    # nothing resident beside the model's tensors; else name the allocations no tensor of the model owns
+    assert held <= nbytes + 512 * len(tensors), (held, nbytes, _unowned_blocks(snapshot, tensors.values()))
     assert load_peak <= held + 64 * 2 ** 20, (load_peak, held)        # and the load never held a dense copy
     planned = art.plan.layers
     assert all(isinstance(tri.get_submodule(f), TritonLinear) for f in planned)

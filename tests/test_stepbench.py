@@ -80,10 +80,12 @@ def test_triton_load_allocates_no_fp_weight(tiny_artifact, monkeypatch):
     inits = []
     real = nn.Linear.reset_parameters
     monkeypatch.setattr(nn.Linear, "reset_parameters", lambda self: inits.append(self.weight.device.type) or real(self))
-    model = TritonBackend().load(tiny_artifact, device="cpu")
+    from qwc.backends.triton import kernels
+    dev = "cpu" if kernels.INTERPRET else "cuda"        # the interpreter runs on the CPU, the kernels on CUDA only
+    model = TritonBackend().load(tiny_artifact, device=dev)
     assert inits and set(inits) == {"meta"}
     tensors = list(model.parameters()) + list(model.buffers())
-    assert all(t.device.type == "cpu" for t in tensors)
+    assert all(t.device.type == dev for t in tensors)
     planned = tiny_artifact.plan.layers
     assert sum(isinstance(model.get_submodule(f), TritonLinear) for f in planned) == len(planned)
     for f, lp in planned.items():

@@ -12,6 +12,8 @@
 #   4. blocks: benchmarks/bench_blocks.py (the four blocks, bf16 / fp8 / w4a4 / w8a8, short tuning)
 #   5. compile-mid: benchmarks/bench_compile.py on the mid Fast-WAM (full widths, 4 blocks) from a synthetic bf16
 #      checkpoint, rtn-w4a4 then quantwams-synthetic, until the budget ends
+#   gemm / act (only when named in STEPS; they run first): benchmarks/bench_gemm.py and bench_act.py, the GEMM and
+#      activation-quantizer candidates at the blocks' shapes
 #   6. compile-full (only when named in STEPS, e.g. STEPS=install,compile-full: it needs the whole budget): the
 #      full Fast-WAM synthetic checkpoint (scripts/make_synthetic_checkpoint.py), then bench_compile.py --configs
 #      full --recipes quantwams-synthetic --calib-size 32 --device cuda (block offloading, qwc/offload.py) with a
@@ -94,6 +96,16 @@ blocks() {
     --methods bf16,fp8_mm_only,w4a4,w8a8
 }
 
+gemm() {
+  # the GEMM candidates against cuBLAS BF16 and _scaled_mm FP8 at the blocks' shapes (benchmarks/bench_gemm.py)
+  python benchmarks/bench_gemm.py --out "$logs/gemm" --budget-s "${GEMM_BUDGET_S:-150}"
+}
+
+act() {
+  # the activation quantizer's designs at the blocks' shapes, bytes checked against the emulator (bench_act.py)
+  python benchmarks/bench_act.py --out "$logs/act" --budget-s "${ACT_BUDGET_S:-90}"
+}
+
 compile_mid() {
   python benchmarks/bench_compile.py --configs mid --recipes "${MID_RECIPES:-rtn-w4a4,quantwams-synthetic}" --calib-size 8 \
     --device cuda --ckpt-dir "$work/ckpt" --deadline-s $(( budget - ( $(date +%s) - start ) - 25 )) \
@@ -112,9 +124,11 @@ compile_full() {
 STEPS=${STEPS:-install,gpu-tests,compile-cuda,blocks,compile-mid}
 want() { [[ ",$STEPS," == *",$1,"* ]]; }
 export REPO site work logs start budget
-export -f install gpu_tests compile_cuda blocks compile_mid compile_full
+export -f install gpu_tests compile_cuda blocks gemm act compile_mid compile_full
 step install 90 install
 if ! grep -q "^device" "$logs/install.log"; then log "install / import failed: nothing else runs"; failed=1; else
+  want gemm && step gemm $(( ${GEMM_BUDGET_S:-150} + 40 )) gemm
+  want act && step act $(( ${ACT_BUDGET_S:-90} + 40 )) act
   want gpu-tests && step gpu-tests "${GPU_TESTS_LIMIT:-200}" gpu_tests
   want compile-cuda && step compile-cuda 100 compile_cuda
   want blocks && step blocks 130 blocks

@@ -334,6 +334,24 @@ def main(argv=None):
                 results.append(dict(block=name, role=role, T=T, N=N, K=Kd, skipped="budget"))
                 continue
             results.append(run_shape(ctx, name, role, T, N, Kd, args, c, log))
+    log("\n## Summary (us; x floor / x bf16 of the fastest in-bound swap config)")
+    log("| shape | bf16 | fp8 _scaled_mm | heuristic (portable) | best swap | x floor | x bf16 | best swap config |")
+    log("|---|---|---|---|---|---|---|---|")
+    for r in results:
+        rows = r.get("rows", {})
+
+        def us(k):
+            v = rows.get(k, {})
+            return f"{v['t'] * 1e6:.2f}" if "t" in v else "-"
+        heur = next((k for k in rows if k.startswith("heuristic")), None)
+        sw = [(v["t"], k) for k, v in rows.items() if k.startswith("swap") and v.get("ok")]
+        best = min(sw)[1] if sw else None
+        bv = rows.get(best, {})
+        cells = [f"{r['block']} {r['role']} ({r['T']}x{r['N']}x{r['K']})", us("bf16"), us("fp8_scaled_mm"),
+                 us(heur) if heur else "-", us(best) if best else "-",
+                 f"{bv['x_floor']:.2f}" if best else "-",
+                 f"{bv['x_bf16']:.2f}" if best and bv.get("x_bf16") else "-", best.split(" ", 1)[1] if best else "-"]
+        log("| " + " | ".join(cells) + " |")
     bad = [(r["block"], r["role"], k) for r in results for k, v in r.get("rows", {}).items()
            if "rel_err" in v and not v["ok"]]
     log(f"\ntotal {time.time() - t_start:.1f} s; configs above the {GEMM_RTOL:.0e} error bound: {bad or 'none'}")

@@ -445,6 +445,26 @@ def test_gpu_config_variants(T):
     assert torch.equal(outs[(("fast", False),)], outs[(("fast", True),)])
 
 
+@needs_cuda
+@pytest.mark.parametrize("T,N,Kd", [s for s in BLOCK_SHAPES if s[0] <= 128])
+def test_gpu_swap_kernel_block_shapes(T, N, Kd):
+    """The v5 swap kernel at the real shapes, TMA and cp.async activation loads, 64- to 256-row weight tiles, split-K
+    filling one wave: the emulator's function within the fp32 bound."""
+    k = 32
+    qw, main, parts = make_weight("nvfp4", N, Kd, k)
+    x = rnd(T, Kd).to(torch.bfloat16)
+    ref = ref_gemm(x, "nvfp4", "nvfp4", main, parts, k)
+    q = act_quant(x, "nvfp4", km=Kd - k, write_grid=True, write_packed=False)
+    BT = max(16, 1 << (T - 1).bit_length())
+    kq = padded(Kd - k)
+    for BN, BK, warps, stages, tma in ((64, 128, 4, 4, True), (128, 128, 8, 3, False), (256, 64, 8, 3, True)):
+        cfg = GemmConfig(BN, BT, BK, split_k=K.auto_split(N, T, kq, BN, BT, BK, K.device_sms(torch.device(DEV))),
+                         num_warps=warps, num_stages=stages, kernel="swap", tma=tma)
+        for dt in (torch.float32, torch.bfloat16):
+            y = qgemm(q, qw, out_dtype=dt, config=cfg, out=poisoned(T, N, dt))
+            check_gemm(y, ref)
+
+
 # ----------------------------------------------------------------------------- compile-only (no GPU needed)
 
 def _compile_sm90(kern, types, consts, num_warps, asm="ptx"):

@@ -242,9 +242,10 @@ def run_shape(ctx, name, role, T, N, Kd, args, c, log):
                                   enumerate(swap_candidates(T, N, kp, K.device_sms(dev), ctx.smoke))]
     cands = cands[:args.max_cands + 1]
     for label, cfg in cands:
-        key = f"{label} {cfg.kernel} BN{cfg.BN} BT{cfg.BT} BK{cfg.BK} s{cfg.split_k} w{cfg.num_warps} " \
-              f"st{cfg.num_stages}" + (f" tma{int(bool(cfg.tma))}" if cfg.kernel == "swap" else
-                                       f" swap{int(cfg.BT < 64 if cfg.swap is None else cfg.swap)} grid{int(cfg.use_grid)}")
+        sw = cfg.BT < 64 if cfg.swap is None else cfg.swap
+        key = (f"{label} {cfg.kernel} BN{cfg.BN} BT{cfg.BT} BK{cfg.BK} s{cfg.split_k} w{cfg.num_warps} "
+               f"st{cfg.num_stages}" + (f" tma{int(bool(cfg.tma))}" if cfg.kernel == "swap" else
+                                        f" swap{int(sw)} grid{int(cfg.use_grid)}"))
         if ctx.left() < 0:
             res["rows"][key] = dict(skipped="budget")
             continue
@@ -350,7 +351,8 @@ def main(argv=None):
         cells = [f"{r['block']} {r['role']} ({r['T']}x{r['N']}x{r['K']})", us("bf16"), us("fp8_scaled_mm"),
                  us(heur) if heur else "-", us(best) if best else "-",
                  f"{bv['x_floor']:.2f}" if best else "-",
-                 f"{bv['x_bf16']:.2f}" if best and bv.get("x_bf16") else "-", best.split(" ", 1)[1] if best else "-"]
+                 f"{bv['x_bf16']:.2f}" if best and bv.get("x_bf16") else "-",
+                 best.split(" ", 1)[1] if best else "-"]
         log("| " + " | ".join(cells) + " |")
     bad = [(r["block"], r["role"], k) for r in results for k, v in r.get("rows", {}).items()
            if "rel_err" in v and not v["ok"]]

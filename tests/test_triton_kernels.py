@@ -280,6 +280,7 @@ SWAP_CASES = [
     (9, 130, 232, 8, GemmConfig(64, 16, 64, split_k=2, kernel="swap", tma=True)),    # N, T masked; K tail tile
     (9, 130, 232, 8, GemmConfig(128, 16, 64, split_k=3, kernel="swap", tma=False)),
     (20, 64, 200, 8, GemmConfig(64, 32, 32, split_k=2, kernel="swap")),               # tma: Triton's default
+    (40, 64, 96, 0, GemmConfig(64, 16, 32, split_k=1, kernel="swap", tma=True)),      # 3 token tiles
 ]
 
 

@@ -303,6 +303,12 @@ def candidates(T, N, KQ, w_fmt, a_fmt):
         c = GemmConfig(**d)
         if c.key() not in [o.key() for o in out]:
             out.append(c)
+    if not fp8n and T <= 128 and a_fmt == "nvfp4" and w_fmt == "nvfp4":
+        # the v5 swap kernel (gemm_swap.py; benchmarks/bench_gemm.py sweeps more of it): TMA activation tile, weight
+        # rows = MMA M, 128-row tiles at 8 warps and 64-row tiles at 4
+        BTs = max(16, 1 << (T - 1).bit_length())
+        add(kernel="swap", tma=True, swap=True, use_grid=True, BT=BTs, BN=128, BK=128, num_warps=8, num_stages=3)
+        add(kernel="swap", tma=True, swap=True, use_grid=True, BT=BTs, BN=64, BK=128, num_warps=4, num_stages=4)
     if not fp8n:
         # packed NVFP4 activations (0.5625 bytes / element) instead of the fp16 grid (2): the grid is 4x the weight
         # tile's bytes per K step of a 128-row tile (run r2: no candidate list reached this variant)

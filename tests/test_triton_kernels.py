@@ -153,6 +153,35 @@ def test_act_quant_row_and_chunked_kernels_agree():
                 assert torch.equal(ta.cpu().view(torch.uint8), tb.cpu().view(torch.uint8)), (fmt, f)
 
 
+@pytest.mark.parametrize("T,Kd,k,rot,chunk", [
+    (5, 200, 8, False, 64),      # NC = 4: the source-order amax pass; outliers inside the last main chunk
+    (4, 136, 6, False, 32),      # ragged: K - k = 130, main padded to 144; a chunk with outlier columns only
+    (3, 256, 16, True, 64),      # online Hadamard before the split kernel (the rotation kernel smooths)
+    (3, 96, 0, False, None),     # split_tiles' default (NC = 1: the amax of the values held)
+])
+def test_act_quant_split_kernel_bit_identical(T, Kd, k, rot, chunk):
+    """The v5 split kernel (grid T x NC column chunks) writes the emulator's bytes: NVFP4 codes / block scales / grid /
+    per-token scales, FP8, BF16, outliers; with smoothing, permutation, outliers, ragged K and the online Hadamard."""
+    x = rnd(T, Kd)
+    smooth = (torch.rand(Kd, generator=_gen) + 0.5).to(DEV)
+    perm = torch.randperm(Kd, generator=_gen).to(torch.int32).to(DEV)
+    km = Kd - k
+    xt = ref_transform(x, smooth, perm, rot)
+    main = F.pad(xt[:, :km], (0, padded(km) - km))
+    kw = dict(kernel="split", chunk=chunk)
+    q = run_act(x, "nvfp4", km, smooth, perm, rot, write_grid=True, **kw)
+    assert torch.equal(q.debug.cpu(), main), "transformed quantizer input differs from the emulator's"
+    check_nvfp4_act(q, main)
+    if k:
+        assert torch.equal(q.outliers.cpu().view(torch.int16), xt[:, km:].to(torch.bfloat16).view(torch.int16))
+    q8 = run_act(x, "fp8_e4m3", km, smooth, perm, rot, **kw)
+    r8 = fp8.quantize(xt[:, :km], axis=-1)
+    assert torch.equal(q8.data.cpu(), r8.data.view(torch.uint8))
+    assert torch.equal(q8.rowscale.cpu(), r8.scale.reshape(-1))
+    qb = run_act(x, "bf16", km, smooth, perm, rot, **kw)
+    assert torch.equal(qb.data.cpu().view(torch.int16), xt[:, :km].to(torch.bfloat16).view(torch.int16))
+
+
 def test_act_quant_edge_rows():
     """All-zero rows (pts 1.0, scale byte 0x08), tiny rows (pts clamped at 2**-120), -0, exact E2M1 ties, saturation."""
     Kd = 64
@@ -462,6 +491,13 @@ from qwc.backends.triton.kernels.act_quant import _act_row_kernel
 row_t = {{k: v for k, v in act_t.items() if k != "mm_ptr"}}
 ptx = _compile_sm90(_act_row_kernel, row_t, dict(FMT=0, HAS_SMOOTH=True, HAS_PERM=True, HAS_OUT=True,
                     WRITE_PACKED=True, WRITE_GRID=True, DEBUG=False, KB=1024, ROWS=1), 4)
+assert "div.rn.f32" in ptx
+from qwc.backends.triton.kernels.act_quant import _act_split_kernel, split_tiles
+sp_t = dict(row_t, sp_ptr="*fp32", mm_ptr="*u8")
+ch, nc, nw, ab = split_tiles(98, 3072, 3040)
+assert nc > 1
+ptx = _compile_sm90(_act_split_kernel, sp_t, dict(FMT=0, HAS_SMOOTH=True, HAS_PERM=True, HAS_OUT=True,
+                    WRITE_PACKED=True, WRITE_GRID=True, DEBUG=False, CH=ch, NC=nc, AMAX_BLOCK=ab, N_AMAX=3072 // ab), nw)
 assert "div.rn.f32" in ptx
 rot_t = dict(x_ptr="*bf16", out_ptr="*fp32", hbt_ptr="*fp32", smooth_ptr="*fp32", inv_sqrt_n="fp32")
 ptx = _compile_sm90(_rotate_rows_kernel, rot_t, dict(HM=12, M_PAD=16, P=256, LOGP=8, HAS_SMOOTH=True), 8)

@@ -235,6 +235,71 @@ def _act_row_kernel(
                  amax_r, FMT, WRITE_PACKED, WRITE_GRID, ROWS, KB)
 
 
+@triton.jit
+def _act_split_kernel(
+    x_ptr, stride_x, smooth_ptr, sp_ptr, perm_ptr, mm_ptr,
+    q_ptr, stride_q, sc_ptr, stride_sc, g_ptr, stride_g, rs_ptr, xo_ptr, stride_xo, dbg_ptr,
+    T, K, KM, KP,
+    FMT: tl.constexpr, HAS_SMOOTH: tl.constexpr, HAS_PERM: tl.constexpr, HAS_OUT: tl.constexpr,
+    WRITE_PACKED: tl.constexpr, WRITE_GRID: tl.constexpr, DEBUG: tl.constexpr, CH: tl.constexpr,
+    NC: tl.constexpr, AMAX_BLOCK: tl.constexpr, N_AMAX: tl.constexpr,
+):
+    """v5: one token row split over NC column-chunk programs, grid (T, NC). Program (r, c) owns the TRANSFORMED
+    columns [c * CH, (c + 1) * CH) of row r over the whole width K (main AND outlier columns: the chunk that holds
+    column KM - 1 also writes the outliers next to it, so no extra program column and no loop): perm chunk
+    (coalesced) -> x[perm] gathered (only CH elements) / smooth[perm] (pre-permuted, coalesced) -> quantized by
+    _quant_store (the row kernel's quantizer, the same operations in the same order). The row's amax over the main
+    part: with NC == 1 the reduction of the values held (as the row kernel); with NC > 1 every program computes it
+    from the row read in SOURCE order (coalesced 16-byte loads, independent of the gather, so both are in flight
+    together): max over the main source columns (main_mask) of |x[src] / smooth[src]|, the same divisions of the
+    same operands, hence the same maximum. The row amax costs NC x K extra element operations per row, the price
+    of using NC x more SMs / warps (the row kernel ran one 8-warp program per SM at 98 tokens)."""
+    row = tl.program_id(0).to(tl.int64)
+    pid_c = tl.program_id(1)
+    rows = row + tl.arange(0, 1)
+    rmask = rows < T
+    j = pid_c * CH + tl.arange(0, CH)
+    jmask = j < K
+    if HAS_PERM:
+        src = tl.load(perm_ptr + j, mask=jmask, other=0)
+    else:
+        src = j
+    m = rmask[:, None] & jmask[None, :]
+    xt = tl.load(x_ptr + rows[:, None] * stride_x + src[None, :], mask=m, other=0.0).to(tl.float32)
+    if HAS_SMOOTH:
+        sm = tl.load(sp_ptr + j, mask=jmask, other=1.0)               # smooth[perm[j]] (pre-permuted)
+        xt = tl.math.div_rn(xt, sm[None, :])
+    if HAS_OUT:
+        tl.store(xo_ptr + rows[:, None] * stride_xo + (j[None, :] - KM), f32_to_bf16_rne(xt),
+                 mask=m & (j[None, :] >= KM))
+    v = tl.where(j[None, :] < KM, xt, 0.0)           # main part, zero-padded to KP
+    if DEBUG:
+        tl.store(dbg_ptr + rows[:, None] * KP + j[None, :], v, mask=rmask[:, None] & (j[None, :] < KP))
+    if FMT != 2:
+        if NC == 1:
+            amax_r = tl.max(tl.abs(v), axis=1)
+        else:
+            amax = tl.zeros((1, AMAX_BLOCK), dtype=tl.float32)
+            xrow = x_ptr + rows[:, None] * stride_x
+            for ai in tl.static_range(N_AMAX):
+                s_ = ai * AMAX_BLOCK + tl.arange(0, AMAX_BLOCK)
+                if HAS_PERM:
+                    inm = tl.load(mm_ptr + s_, mask=s_ < K, other=0) != 0
+                else:
+                    inm = s_ < KM
+                va = tl.load(xrow + s_[None, :], mask=rmask[:, None] & inm[None, :], other=0.0).to(tl.float32)
+                if HAS_SMOOTH:
+                    sa = tl.load(smooth_ptr + s_, mask=inm, other=1.0)
+                    va = tl.math.div_rn(va, sa[None, :])
+                amax = tl.maximum(amax, tl.abs(va))
+            amax_r = tl.max(amax, axis=1)
+    else:
+        amax_r = tl.zeros((1,), dtype=tl.float32)
+    if pid_c * CH < KP:
+        _quant_store(v, rows, rmask, j, KM, KP, q_ptr, stride_q, sc_ptr, stride_sc, g_ptr, stride_g, rs_ptr, pid_c,
+                     amax_r, FMT, WRITE_PACKED, WRITE_GRID, 1, CH)
+
+
 # ------------------------------------------------------------------------------------------------ host side
 
 
@@ -289,12 +354,14 @@ def act_quant(x2: torch.Tensor, fmt: str, *, km: int, smooth: Optional[torch.Ten
               write_packed: bool = True, write_grid: bool = False, debug: bool = False,
               chunk: Optional[int] = None, num_warps: Optional[int] = None,
               rows: Optional[int] = None, main_mask: Optional[torch.Tensor] = None,
-              smooth_perm: Optional[torch.Tensor] = None) -> QAct:
+              smooth_perm: Optional[torch.Tensor] = None, kernel: Optional[str] = None) -> QAct:
     """Quantize x2 [T, K] (fp32 / bf16 / fp16, rows contiguous) per token. ``km`` = K - k (outliers: the trailing k
     transformed channels). perm: int32 [K] (src index of each transformed channel); smooth: fp32 [K] (rotated coords).
     main_mask: uint8 [K], main_source_mask(perm, km) (a caller with a fixed perm computes it once; else it is made
     here, with two small device ops). smooth_perm: fp32 [K], permuted_smooth(smooth, perm), the row kernel's divisor in
-    transformed order (likewise made here when not given)."""
+    transformed order (likewise made here when not given). kernel: "row" (v4), "split" (v5, _act_split_kernel; chunk
+    then sets its column chunk) or None = DEFAULT_KERNEL; an explicit chunk without kernel="split" runs the 2-D
+    kernel."""
     assert x2.dim() == 2 and x2.stride(1) == 1
     T, K = x2.shape
     fc = FMT_CODES[fmt]
@@ -335,6 +402,31 @@ def act_quant(x2: torch.Tensor, fmt: str, *, km: int, smooth: Optional[torch.Ten
     if rows is None:
         rows = 1 if not _INTERP else 16       # the interpreter pays per program: batch rows there
     KB = triton.next_power_of_2(max(K, KP, 16))
+    kernel = kernel or DEFAULT_KERNEL
+    if kernel not in ("row", "split"):
+        raise ValueError(f"act_quant: unknown kernel {kernel!r} (row | split)")
+    if kernel == "split" and (chunk is None or chunk <= MAX_ROW):
+        ch, nc, nw, ab = split_tiles(T, K, KP, chunk)
+        dummy = rowscale if rowscale is not None else data
+        if perm is not None and smooth is not None and smooth_perm is None:
+            smooth_perm = permuted_smooth(smooth, perm)
+        if perm is not None and main_mask is None and nc > 1:
+            main_mask = main_source_mask(perm, KM)
+        sp = None if smooth is None else (smooth if perm is None else smooth_perm)
+        _act_split_kernel[(T, nc)](
+            src, src.stride(0), smooth if smooth is not None else dummy, sp if sp is not None else dummy,
+            perm if perm is not None else dummy, main_mask if main_mask is not None else dummy,
+            data if data is not None else dummy, data.stride(0) if data is not None else 0,
+            scales if scales is not None else dummy, scales.stride(0) if scales is not None else 0,
+            grid if grid is not None else dummy, grid.stride(0) if grid is not None else 0,
+            rowscale if rowscale is not None else dummy,
+            outl if outl is not None else dummy, outl.stride(0) if outl is not None else 0,
+            dbg if dbg is not None else dummy,
+            T, K, KM, KP,
+            FMT=fc, HAS_SMOOTH=smooth is not None, HAS_PERM=perm is not None, HAS_OUT=k_out > 0,
+            WRITE_PACKED=write_packed, WRITE_GRID=write_grid, DEBUG=debug, CH=ch, NC=nc, AMAX_BLOCK=ab,
+            N_AMAX=triton.cdiv(K, ab), num_warps=num_warps or nw)
+        return QAct(fmt, T, KM, KP, data, scales, rowscale, grid, outl, dbg)
     if chunk is None and KB <= MAX_ROW:
         # v4: one program per row, the whole row in registers, one read (see _act_row_kernel)
         dummy = rowscale if rowscale is not None else data
@@ -395,6 +487,32 @@ MAX_ROW = 16384            # the row kernel holds this many (padded) columns of 
 def row_warps(elems: int) -> int:
     """Warps of a row-kernel program: ~16 elements of each row tensor per thread, 4..16 warps."""
     return max(4, min(16, elems // 512))
+
+
+DEFAULT_KERNEL = "row"     # "split" once benchmarks/bench_act.py has shown it faster on the GPU
+SPLIT_TARGET = 264         # the split kernel aims at >= 2 programs per SM of an H100 (132 SMs) ...
+SPLIT_MAX_NC = 4           # ... with at most this many chunks per row (each re-reads the row for the amax)
+SPLIT_MIN_CH = 256
+
+
+def split_tiles(T: int, K: int, KP: int, chunk: Optional[int] = None):
+    """(CH, NC, num_warps, AMAX_BLOCK) of _act_split_kernel: NC = ceil(SPLIT_TARGET / T) chunks per row (1 .. 
+    SPLIT_MAX_NC), CH the power of two that covers the row's K (and KP) columns in NC chunks (an explicit chunk
+    overrides it), ~8 elements of the chunk per thread (4 .. 16 warps); the amax pass loads AMAX_BLOCK columns at
+    a time."""
+    W = max(K, KP)
+    if chunk is None:
+        want = max(1, min(SPLIT_MAX_NC, -(-SPLIT_TARGET // max(T, 1))))
+        chunk = max(SPLIT_MIN_CH, triton.next_power_of_2(-(-W // want)))
+        chunk = min(chunk, triton.next_power_of_2(max(W, 16)))
+    if chunk < 16 or chunk & (chunk - 1):
+        raise ValueError(f"act_quant: split chunk {chunk} must be a power of two >= 16")
+    nc = -(-W // chunk)
+    nw = max(4, min(16, chunk // 256))
+    ab = min(triton.next_power_of_2(max(K, 16)), 2048 if not _INTERP else 512)
+    while ab > 256 and K % ab and K > ab:     # no padded amax loads where a smaller power of two divides K (3072)
+        ab //= 2
+    return chunk, nc, nw, ab
 
 
 TARGET_PROGRAMS = 132      # one program per SM of an H100 at least: more chunks per row would re-read the row more

@@ -9,6 +9,7 @@ the replays, per call. Variants:
   row             act_quant(kernel="row"): one program per token row (v4, the current default)
   split           act_quant(kernel="split"): grid (T, NC) column chunks, split_tiles' default chunk
   split_ch<C>     the split kernel with column chunk C (neighbours of the default)
+  row_w<W>        the row kernel with W warps (its default: row_warps, ~16 elements per thread)
   row_noperm      diagnostic: the row kernel without the permutation (coalesced reads; its own reference): the
                   difference to "row" is the price of the element-wise gather x[perm[j]]
 
@@ -33,7 +34,7 @@ import torch.nn.functional as F  # noqa: E402
 
 from qwc.backends.triton import kernels as K  # noqa: E402
 from qwc.backends.triton.kernels import act_quant  # noqa: E402
-from qwc.backends.triton.kernels.act_quant import main_source_mask, permuted_smooth, split_tiles  # noqa: E402
+from qwc.backends.triton.kernels.act_quant import main_source_mask, permuted_smooth, row_warps, split_tiles  # noqa: E402
 from qwc.formats import activation, e2m1, fp8 as fp8fmt, nvfp4  # noqa: E402
 from qwc.lowering import padded  # noqa: E402
 
@@ -126,6 +127,11 @@ def variants(T, Kd, KP):
     for c in (ch // 2, ch * 2):
         if 256 <= c <= triton_next_pow2(max(Kd, KP)) and c != ch:
             out.append((f"split_ch{c}", dict(kernel="split", chunk=c), True))
+    kb = triton_next_pow2(max(Kd, KP, 16))
+    nw = row_warps(kb)
+    for w in (nw // 2, nw * 2):
+        if 4 <= w <= 16:
+            out.append((f"row_w{w}", dict(kernel="row", num_warps=w), True))
     out.append(("row_noperm", dict(kernel="row"), False))
     return out
 
@@ -184,7 +190,8 @@ def main(argv=None):
                     ch, nc, nw, ab = split_tiles(T, Kd, padded(km) if fmt == "nvfp4" else km, kw.get("chunk"))
                     rec.update(chunk=ch, programs=T * nc, num_warps=nw, launches=1)
                 else:
-                    rec.update(programs=T, launches=1)
+                    rec.update(programs=T, launches=1, num_warps=kw.get("num_warps") or row_warps(
+                        triton_next_pow2(max(Kd, padded(km), 16))))
                 try:
                     q = call(xs[0])
                     if refs[use_perm] is None:
@@ -208,11 +215,12 @@ def main(argv=None):
         json.dump(res, f, indent=1)
     md = [f"# bench_act on {device_name} (torch {res['torch']}, Triton {res['triton']}); median us per call, "
           f"CUDA graph of {layers} calls" if not args.smoke else "# bench_act --smoke (interpreter: no timings)", "",
-          "| T | K | fmt | grid | variant | chunk | programs | bytes = emulator | us |", "|---|---|---|---|---|---|---|---|---|"]
+          "| T | K | fmt | grid | variant | chunk | programs | warps | bytes = emulator | us |",
+          "|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         us = f"{r['us']:.2f}" if "us" in r and not args.smoke else ("-" if "us" in r else r.get("error", "")[:60])
         md.append(f"| {r['T']} | {r['K']} | {r['fmt']} | {r['grid']} | {r['variant']} | {r.get('chunk', '')} | "
-                  f"{r['programs']} | {r.get('bytes_equal', '')} | {us} |")
+                  f"{r['programs']} | {r.get('num_warps', '')} | {r.get('bytes_equal', '')} | {us} |")
     if skipped:
         md.append(f"\nnot run (budget {args.budget_s} s): {skipped}")
     with open(os.path.join(args.out, "bench_act.md"), "w") as f:

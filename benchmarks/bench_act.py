@@ -8,7 +8,10 @@ whose bytes differ is reported as such and not timed. Times: one CUDA graph of L
 the replays, per call. Variants:
   row             act_quant(kernel="row"): one program per token row (v4, the current default)
   split           act_quant(kernel="split"): grid (T, NC) column chunks, split_tiles' default chunk
+  split2          kernel="split2": the row amax from a first launch (_row_amax_kernel), then the split kernel
+                  without its per-program amax pass (two launches)
   split_ch<C>     the split kernel with column chunk C (neighbours of the default)
+  split_w<W>      the split kernel's default chunk with W warps
   row_w<W>        the row kernel with W warps (its default: row_warps, ~16 elements per thread)
   row_noperm      diagnostic: the row kernel without the permutation (coalesced reads; its own reference): the
                   difference to "row" is the price of the element-wise gather x[perm[j]]
@@ -44,6 +47,7 @@ GPU_SHAPES = [(98, 3072), (98, 14336), (32, 1024), (32, 4096), (32, 3072), (128,
               (294, 14336), (98, 1024), (98, 4096), (128, 1024), (128, 4096), (294, 1024), (294, 4096),
               (32, 14336)]
 K_OUT = 32
+BUDGET_SLACK_S = 10.0      # a shape started before --budget-s may run its variants this much longer, no more
 
 
 def ref_quant(x, fmt, km, smooth, perm):
@@ -124,9 +128,15 @@ def variants(T, Kd, KP):
     """(name, act_quant kwargs, uses the permutation)."""
     ch, nc, _, _ = split_tiles(T, Kd, KP)
     out = [("row", dict(kernel="row"), True), ("split", dict(kernel="split"), True)]
+    if nc > 1:
+        out.append(("split2", dict(kernel="split2"), True))
     for c in (ch // 2, ch * 2):
         if 256 <= c <= triton_next_pow2(max(Kd, KP)) and c != ch:
             out.append((f"split_ch{c}", dict(kernel="split", chunk=c), True))
+    _, _, nw_s, _ = split_tiles(T, Kd, KP)
+    for w in (nw_s // 2, nw_s * 2):
+        if 4 <= w <= 16:
+            out.append((f"split_w{w}", dict(kernel="split", num_warps=w), True))
     kb = triton_next_pow2(max(Kd, KP, 16))
     nw = row_warps(kb)
     for w in (nw // 2, nw * 2):
@@ -180,15 +190,19 @@ def main(argv=None):
                 grid = True
             refs = {True: ref_quant(xs[0], fmt, km, smooth, perm), False: None}
             for name, kw, use_perm in variants(T, Kd, padded(km) if fmt == "nvfp4" else km):
+                if time.time() - t0 > args.budget_s + BUDGET_SLACK_S:
+                    skipped.append((T, Kd, fmt, name))
+                    continue
                 p, s_, m_ = (perm, sp, mm) if use_perm else (None, None, None)
 
                 def call(x, kw=kw, p=p, s_=s_, m_=m_):
                     return act_quant(x, fmt, km=km, smooth=smooth, perm=p, write_packed=not grid or dev.type == "cpu",
                                      write_grid=grid, main_mask=m_, smooth_perm=s_, **kw)
                 rec = dict(T=T, K=Kd, k_out=k, fmt=fmt, grid=grid, variant=name)
-                if name == "split" or name.startswith("split_"):
+                if name.startswith("split"):
                     ch, nc, nw, ab = split_tiles(T, Kd, padded(km) if fmt == "nvfp4" else km, kw.get("chunk"))
-                    rec.update(chunk=ch, programs=T * nc, num_warps=nw, launches=1)
+                    rec.update(chunk=ch, programs=T * nc, num_warps=kw.get("num_warps") or nw,
+                               launches=2 if (name == "split2" and nc > 1) else 1)
                 else:
                     rec.update(programs=T, launches=1, num_warps=kw.get("num_warps") or row_warps(
                         triton_next_pow2(max(Kd, padded(km), 16))))
@@ -215,12 +229,12 @@ def main(argv=None):
         json.dump(res, f, indent=1)
     md = [f"# bench_act on {device_name} (torch {res['torch']}, Triton {res['triton']}); median us per call, "
           f"CUDA graph of {layers} calls" if not args.smoke else "# bench_act --smoke (interpreter: no timings)", "",
-          "| T | K | fmt | grid | variant | chunk | programs | warps | bytes = emulator | us |",
-          "|---|---|---|---|---|---|---|---|---|---|"]
+          "| T | K | fmt | grid | variant | chunk | programs | warps | launches | bytes = emulator | us |",
+          "|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         us = f"{r['us']:.2f}" if "us" in r and not args.smoke else ("-" if "us" in r else r.get("error", "")[:60])
         md.append(f"| {r['T']} | {r['K']} | {r['fmt']} | {r['grid']} | {r['variant']} | {r.get('chunk', '')} | "
-                  f"{r['programs']} | {r.get('num_warps', '')} | {r.get('bytes_equal', '')} | {us} |")
+                  f"{r['programs']} | {r.get('num_warps', '')} | {r['launches']} | {r.get('bytes_equal', '')} | {us} |")
     if skipped:
         md.append(f"\nnot run (budget {args.budget_s} s): {skipped}")
     with open(os.path.join(args.out, "bench_act.md"), "w") as f:

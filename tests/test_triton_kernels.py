@@ -159,16 +159,18 @@ def test_act_quant_row_and_chunked_kernels_agree():
     (3, 256, 16, True, 64),      # online Hadamard before the split kernel (the rotation kernel smooths)
     (3, 96, 0, False, None),     # split_tiles' default (NC = 1: the amax of the values held)
 ])
-def test_act_quant_split_kernel_bit_identical(T, Kd, k, rot, chunk):
+@pytest.mark.parametrize("kern", ["split", "split2"])
+def test_act_quant_split_kernel_bit_identical(T, Kd, k, rot, chunk, kern):
     """The v5 split kernel (grid T x NC column chunks) writes the emulator's bytes: NVFP4 codes / block scales / grid /
-    per-token scales, FP8, BF16, outliers; with smoothing, permutation, outliers, ragged K and the online Hadamard."""
+    per-token scales, FP8, BF16, outliers; with smoothing, permutation, outliers, ragged K and the online Hadamard.
+    split2: the row amax from _row_amax_kernel (a first launch) instead of each program's own pass."""
     x = rnd(T, Kd)
     smooth = (torch.rand(Kd, generator=_gen) + 0.5).to(DEV)
     perm = torch.randperm(Kd, generator=_gen).to(torch.int32).to(DEV)
     km = Kd - k
     xt = ref_transform(x, smooth, perm, rot)
     main = F.pad(xt[:, :km], (0, padded(km) - km))
-    kw = dict(kernel="split", chunk=chunk)
+    kw = dict(kernel=kern, chunk=chunk)
     q = run_act(x, "nvfp4", km, smooth, perm, rot, write_grid=True, **kw)
     assert torch.equal(q.debug.cpu(), main), "transformed quantizer input differs from the emulator's"
     check_nvfp4_act(q, main)
@@ -493,11 +495,17 @@ ptx = _compile_sm90(_act_row_kernel, row_t, dict(FMT=0, HAS_SMOOTH=True, HAS_PER
                     WRITE_PACKED=True, WRITE_GRID=True, DEBUG=False, KB=1024, ROWS=1), 4)
 assert "div.rn.f32" in ptx
 from qwc.backends.triton.kernels.act_quant import _act_split_kernel, split_tiles
-sp_t = dict(row_t, sp_ptr="*fp32", mm_ptr="*u8")
+sp_t = dict(row_t, sp_ptr="*fp32", mm_ptr="*u8", amax_ptr="*fp32")
 ch, nc, nw, ab = split_tiles(98, 3072, 3040)
 assert nc > 1
 ptx = _compile_sm90(_act_split_kernel, sp_t, dict(FMT=0, HAS_SMOOTH=True, HAS_PERM=True, HAS_OUT=True,
                     WRITE_PACKED=True, WRITE_GRID=True, DEBUG=False, CH=ch, NC=nc, AMAX_BLOCK=ab, N_AMAX=3072 // ab), nw)
+assert "div.rn.f32" in ptx
+ptx = _compile_sm90(_act_split_kernel, sp_t, dict(FMT=1, HAS_SMOOTH=True, HAS_PERM=True, HAS_OUT=True,
+                    WRITE_PACKED=True, WRITE_GRID=False, DEBUG=False, CH=ch, NC=nc, AMAX_BLOCK=ab, N_AMAX=3072 // ab,
+                    AMAX_IN=True), nw)
+from qwc.backends.triton.kernels.act_quant import _row_amax_kernel
+ptx = _compile_sm90(_row_amax_kernel, sp_t, dict(HAS_SMOOTH=True, HAS_PERM=True, AMAX_BLOCK=ab, N_AMAX=3072 // ab), 4)
 assert "div.rn.f32" in ptx
 rot_t = dict(x_ptr="*bf16", out_ptr="*fp32", hbt_ptr="*fp32", smooth_ptr="*fp32", inv_sqrt_n="fp32")
 ptx = _compile_sm90(_rotate_rows_kernel, rot_t, dict(HM=12, M_PAD=16, P=256, LOGP=8, HAS_SMOOTH=True), 8)

@@ -236,13 +236,45 @@ def _act_row_kernel(
 
 
 @triton.jit
+def _row_amax(x_ptr, stride_x, smooth_ptr, mm_ptr, rows, rmask, K, KM, HAS_SMOOTH: tl.constexpr,
+              HAS_PERM: tl.constexpr, AMAX_BLOCK: tl.constexpr, N_AMAX: tl.constexpr):
+    """[1]: max over the main SOURCE columns (main_mask, or < KM without a permutation) of |x[src] / smooth[src]| of
+    row `rows`, read in source order (coalesced): the same divisions of the same operands as the quantizer's
+    transformed values, so the same maximum (a max does not depend on the order)."""
+    amax = tl.zeros((1, AMAX_BLOCK), dtype=tl.float32)
+    xrow = x_ptr + rows[:, None] * stride_x
+    for ai in tl.static_range(N_AMAX):
+        s_ = ai * AMAX_BLOCK + tl.arange(0, AMAX_BLOCK)
+        if HAS_PERM:
+            inm = tl.load(mm_ptr + s_, mask=s_ < K, other=0) != 0
+        else:
+            inm = s_ < KM
+        va = tl.load(xrow + s_[None, :], mask=rmask[:, None] & inm[None, :], other=0.0).to(tl.float32)
+        if HAS_SMOOTH:
+            sa = tl.load(smooth_ptr + s_, mask=inm, other=1.0)
+            va = tl.math.div_rn(va, sa[None, :])
+        amax = tl.maximum(amax, tl.abs(va))
+    return tl.max(amax, axis=1)
+
+
+@triton.jit
+def _row_amax_kernel(x_ptr, stride_x, smooth_ptr, mm_ptr, amax_ptr, T, K, KM, HAS_SMOOTH: tl.constexpr,
+                     HAS_PERM: tl.constexpr, AMAX_BLOCK: tl.constexpr, N_AMAX: tl.constexpr):
+    """kernel="split2", launch 1 of 2: amax[r] of every row (one program per row, coalesced source-order reads)."""
+    rows = tl.program_id(0).to(tl.int64) + tl.arange(0, 1)
+    rmask = rows < T
+    a = _row_amax(x_ptr, stride_x, smooth_ptr, mm_ptr, rows, rmask, K, KM, HAS_SMOOTH, HAS_PERM, AMAX_BLOCK, N_AMAX)
+    tl.store(amax_ptr + rows, a, mask=rmask)
+
+
+@triton.jit
 def _act_split_kernel(
-    x_ptr, stride_x, smooth_ptr, sp_ptr, perm_ptr, mm_ptr,
+    x_ptr, stride_x, smooth_ptr, sp_ptr, perm_ptr, mm_ptr, amax_ptr,
     q_ptr, stride_q, sc_ptr, stride_sc, g_ptr, stride_g, rs_ptr, xo_ptr, stride_xo, dbg_ptr,
     T, K, KM, KP,
     FMT: tl.constexpr, HAS_SMOOTH: tl.constexpr, HAS_PERM: tl.constexpr, HAS_OUT: tl.constexpr,
     WRITE_PACKED: tl.constexpr, WRITE_GRID: tl.constexpr, DEBUG: tl.constexpr, CH: tl.constexpr,
-    NC: tl.constexpr, AMAX_BLOCK: tl.constexpr, N_AMAX: tl.constexpr,
+    NC: tl.constexpr, AMAX_BLOCK: tl.constexpr, N_AMAX: tl.constexpr, AMAX_IN: tl.constexpr = False,
 ):
     """v5: one token row split over NC column-chunk programs, grid (T, NC). Program (r, c) owns the TRANSFORMED
     columns [c * CH, (c + 1) * CH) of row r over the whole width K (main AND outlier columns: the chunk that holds
@@ -253,7 +285,9 @@ def _act_split_kernel(
     from the row read in SOURCE order (coalesced 16-byte loads, independent of the gather, so both are in flight
     together): max over the main source columns (main_mask) of |x[src] / smooth[src]|, the same divisions of the
     same operands, hence the same maximum. The row amax costs NC x K extra element operations per row, the price
-    of using NC x more SMs / warps (the row kernel ran one 8-warp program per SM at 98 tokens)."""
+    of using NC x more SMs / warps (the row kernel ran one 8-warp program per SM at 98 tokens). AMAX_IN
+    (kernel="split2"): the row amax is read from amax_ptr, written by _row_amax_kernel launched just before (two
+    launches, no redundant pass)."""
     row = tl.program_id(0).to(tl.int64)
     pid_c = tl.program_id(1)
     rows = row + tl.arange(0, 1)
@@ -279,20 +313,11 @@ def _act_split_kernel(
         if NC == 1:
             amax_r = tl.max(tl.abs(v), axis=1)
         else:
-            amax = tl.zeros((1, AMAX_BLOCK), dtype=tl.float32)
-            xrow = x_ptr + rows[:, None] * stride_x
-            for ai in tl.static_range(N_AMAX):
-                s_ = ai * AMAX_BLOCK + tl.arange(0, AMAX_BLOCK)
-                if HAS_PERM:
-                    inm = tl.load(mm_ptr + s_, mask=s_ < K, other=0) != 0
-                else:
-                    inm = s_ < KM
-                va = tl.load(xrow + s_[None, :], mask=rmask[:, None] & inm[None, :], other=0.0).to(tl.float32)
-                if HAS_SMOOTH:
-                    sa = tl.load(smooth_ptr + s_, mask=inm, other=1.0)
-                    va = tl.math.div_rn(va, sa[None, :])
-                amax = tl.maximum(amax, tl.abs(va))
-            amax_r = tl.max(amax, axis=1)
+            if AMAX_IN:
+                amax_r = tl.load(amax_ptr + rows, mask=rmask, other=0.0)      # _row_amax_kernel's result
+            else:
+                amax_r = _row_amax(x_ptr, stride_x, smooth_ptr, mm_ptr, rows, rmask, K, KM, HAS_SMOOTH, HAS_PERM,
+                                   AMAX_BLOCK, N_AMAX)
     else:
         amax_r = tl.zeros((1,), dtype=tl.float32)
     if pid_c * CH < KP:
@@ -403,9 +428,9 @@ def act_quant(x2: torch.Tensor, fmt: str, *, km: int, smooth: Optional[torch.Ten
         rows = 1 if not _INTERP else 16       # the interpreter pays per program: batch rows there
     KB = triton.next_power_of_2(max(K, KP, 16))
     kernel = kernel or DEFAULT_KERNEL
-    if kernel not in ("row", "split"):
-        raise ValueError(f"act_quant: unknown kernel {kernel!r} (row | split)")
-    if kernel == "split" and (chunk is None or chunk <= MAX_ROW):
+    if kernel not in ("row", "split", "split2"):
+        raise ValueError(f"act_quant: unknown kernel {kernel!r} (row | split | split2)")
+    if kernel in ("split", "split2") and (chunk is None or chunk <= MAX_ROW):
         ch, nc, nw, ab = split_tiles(T, K, KP, chunk)
         dummy = rowscale if rowscale is not None else data
         if perm is not None and smooth is not None and smooth_perm is None:
@@ -413,9 +438,17 @@ def act_quant(x2: torch.Tensor, fmt: str, *, km: int, smooth: Optional[torch.Ten
         if perm is not None and main_mask is None and nc > 1:
             main_mask = main_source_mask(perm, KM)
         sp = None if smooth is None else (smooth if perm is None else smooth_perm)
+        amax_in = kernel == "split2" and nc > 1 and fc != 2
+        amax = torch.empty(T, dtype=torch.float32, device=dev) if amax_in else None
+        if amax_in:
+            _row_amax_kernel[(T,)](src, src.stride(0), smooth if smooth is not None else dummy,
+                                   main_mask if main_mask is not None else dummy, amax, T, K, KM,
+                                   HAS_SMOOTH=smooth is not None, HAS_PERM=perm is not None, AMAX_BLOCK=ab,
+                                   N_AMAX=triton.cdiv(K, ab), num_warps=4 if K <= 4096 else 8)
         _act_split_kernel[(T, nc)](
             src, src.stride(0), smooth if smooth is not None else dummy, sp if sp is not None else dummy,
             perm if perm is not None else dummy, main_mask if main_mask is not None else dummy,
+            amax if amax is not None else dummy,
             data if data is not None else dummy, data.stride(0) if data is not None else 0,
             scales if scales is not None else dummy, scales.stride(0) if scales is not None else 0,
             grid if grid is not None else dummy, grid.stride(0) if grid is not None else 0,
@@ -425,7 +458,7 @@ def act_quant(x2: torch.Tensor, fmt: str, *, km: int, smooth: Optional[torch.Ten
             T, K, KM, KP,
             FMT=fc, HAS_SMOOTH=smooth is not None, HAS_PERM=perm is not None, HAS_OUT=k_out > 0,
             WRITE_PACKED=write_packed, WRITE_GRID=write_grid, DEBUG=debug, CH=ch, NC=nc, AMAX_BLOCK=ab,
-            N_AMAX=triton.cdiv(K, ab), num_warps=num_warps or nw)
+            N_AMAX=triton.cdiv(K, ab), AMAX_IN=amax_in, num_warps=num_warps or nw)
         return QAct(fmt, T, KM, KP, data, scales, rowscale, grid, outl, dbg)
     if chunk is None and KB <= MAX_ROW:
         # v4: one program per row, the whole row in registers, one read (see _act_row_kernel)
@@ -498,7 +531,7 @@ SPLIT_MIN_CH = 256
 def split_tiles(T: int, K: int, KP: int, chunk: Optional[int] = None):
     """(CH, NC, num_warps, AMAX_BLOCK) of _act_split_kernel: NC = ceil(SPLIT_TARGET / T) chunks per row (1 .. 
     SPLIT_MAX_NC), CH the power of two that covers the row's K (and KP) columns in NC chunks (an explicit chunk
-    overrides it), ~8 elements of the chunk per thread (4 .. 16 warps); the amax pass loads AMAX_BLOCK columns at
+    overrides it), ~4 elements of the chunk per thread (4 .. 16 warps); the amax pass loads AMAX_BLOCK columns at
     a time."""
     W = max(K, KP)
     if chunk is None:
@@ -508,7 +541,7 @@ def split_tiles(T: int, K: int, KP: int, chunk: Optional[int] = None):
     if chunk < 16 or chunk & (chunk - 1):
         raise ValueError(f"act_quant: split chunk {chunk} must be a power of two >= 16")
     nc = -(-W // chunk)
-    nw = max(4, min(16, chunk // 256))
+    nw = max(4, min(16, chunk // 128))
     ab = min(triton.next_power_of_2(max(K, 16)), 2048 if not _INTERP else 512)
     while ab > 256 and K % ab and K > ab:     # no padded amax loads where a smaller power of two divides K (3072)
         ab //= 2

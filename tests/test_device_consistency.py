@@ -185,8 +185,11 @@ def test_cpu_and_cuda_compiles_agree(tmp_path, recipe):
 
 @pytest.mark.skipif(not CUDA, reason="needs a CUDA device")
 def test_emulator_on_cuda_matches_the_cpu_emulator(tmp_path):
-    """The emulator (the specification) runs on CUDA: the same artifact, fp32 matmuls AND convolutions without TF32
-    (cuDNN's TF32 default rounds the patch embedding's inputs to 10 bits), within 1e-4."""
+    """The emulator (the specification) runs on CUDA: the same artifact, fp32 matmuls AND convolutions without TF32,
+    one policy call (10 chained denoising steps) within 1e-3, the model-level bound of test_triton_backend.py. Not
+    tighter: the GPU's fp32 sums run in another order, and an activation rounding that flips at an NVFP4 step
+    boundary carries through the chained steps (benchmarks/push2d_backend_tolerance.py: a 1e-7 relative change per
+    quantized Linear moves a call's chunks by 4.4%); the H100 measured 2.2e-4 (2026-12-22, with and without TF32)."""
     old = torch.backends.cuda.matmul.allow_tf32, torch.backends.cudnn.allow_tf32
     torch.backends.cuda.matmul.allow_tf32 = torch.backends.cudnn.allow_tf32 = False
     try:
@@ -203,7 +206,7 @@ def _emulator_on_cuda_vs_cpu(tmp_path):
     q = qwc.load(art.path, device="cuda")
     assert {t.device.type for t in q.state_dict().values()} == {"cuda"}
     got = p.policy(q, {k: v.cuda() for k, v in obs.items()}).cpu()
-    assert rel_err(got, p.policy(qwc.load(art.path), obs)) < 1e-4
+    assert rel_err(got, p.policy(qwc.load(art.path), obs)) < 1e-3
 
 
 def test_statistics_under_bf16_autocast_accumulate_in_their_own_dtype(monkeypatch):

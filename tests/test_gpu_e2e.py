@@ -78,15 +78,28 @@ def wide_artifact(request, tmp_path_factory):
         del plugin.configs[name]
 
 
-def _unowned_blocks(snapshot, tensors, top=8):
-    """The allocator's live blocks that hold no storage of ``tensors``: (bytes, the innermost frames of their
-    allocation), largest first."""
+def _live_blocks(snapshot) -> set:
+    """(address, size) of the allocator's live blocks."""
+    out = set()
+    for seg in snapshot["segments"]:
+        addr = seg["address"]
+        for blk in seg["blocks"]:
+            if blk["state"] == "active_allocated":
+                out.add((addr, blk["size"]))
+            addr += blk["size"]
+    return out
+
+
+def _unowned_blocks(snapshot, tensors, exclude=frozenset(), top=8):
+    """The allocator's live blocks (not in ``exclude``) that hold no storage of ``tensors``: (bytes, the innermost
+    frames of their allocation), largest first."""
     owned = [(t.untyped_storage().data_ptr(), t.untyped_storage().nbytes()) for t in tensors]
     out = []
     for seg in snapshot["segments"]:
         addr = seg["address"]
         for blk in seg["blocks"]:
-            if blk["state"] == "active_allocated" and not any(a <= addr < a + max(n, 1) for a, n in owned):
+            if (blk["state"] == "active_allocated" and (addr, blk["size"]) not in exclude
+                    and not any(addr <= a < addr + blk["size"] for a, n in owned)):
                 frames = [f"{f['filename'].rsplit('/', 1)[-1]}:{f['line']} {f['name']}" for f in blk.get("frames", [])
                           if f["filename"].endswith(".py")][:6]
                 out.append((blk["size"], frames))
@@ -102,6 +115,7 @@ def test_wide_triton_holds_only_stored_tensors_and_matches_emulator(wide_artifac
     torch.cuda.empty_cache()
     base = torch.cuda.memory_allocated()
     torch.cuda.reset_peak_memory_stats()
+    before = _live_blocks(torch.cuda.memory._snapshot())
     torch.cuda.memory._record_memory_history(max_entries=200000)      # where an unexplained allocation was made
     try:
         tri = qwc.load(art, backend="triton", device="cuda")
@@ -113,9 +127,17 @@ def test_wide_triton_holds_only_stored_tensors_and_matches_emulator(wide_artifac
     load_peak = torch.cuda.max_memory_allocated() - base
     tensors = {t.data_ptr(): t for t in list(tri.parameters()) + list(tri.buffers())}
     assert all(t.device.type == "cuda" for t in tensors.values())
-    nbytes = sum(t.untyped_storage().nbytes() for t in tensors.values())
-    # nothing resident beside the model's tensors; else name the allocations no tensor of the model owns
-    assert held <= nbytes + 512 * len(tensors), (held, nbytes, _unowned_blocks(snapshot, tensors.values()))
+    sizes = [t.untyped_storage().nbytes() for t in tensors.values()]
+    nbytes = sum(sizes)
+    # nothing the load allocated is owned by anything but the model's tensors (the allocations no model tensor owns
+    # are named with their stack frames) ...
+    unowned = _unowned_blocks(snapshot, tensors.values(), exclude=before)
+    assert sum(b for b, _ in unowned) <= 64 * 1024, (held, nbytes, unowned)
+    # ... and those tensors' blocks exceed their bytes only by the caching allocator's rounding: 512 bytes, and for a
+    # tensor of 1 MiB or more the unsplit tail of its segment (a remainder of at most 1 MiB stays in the block: the
+    # allocator splits off only larger ones), which run s13-r2 measured as 2.9 MB over 130 tensors
+    slack = sum(2 ** 20 if n >= 2 ** 20 else 512 for n in sizes)
+    assert held <= nbytes + slack, (held, nbytes, slack)
     assert load_peak <= held + 64 * 2 ** 20, (load_peak, held)        # and the load never held a dense copy
     planned = art.plan.layers
     assert all(isinstance(tri.get_submodule(f), TritonLinear) for f in planned)

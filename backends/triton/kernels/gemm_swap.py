@@ -15,8 +15,8 @@ Structure (Marlin / Machete style, swap AB: the weight rows are the wgmma M dime
   or pointer loads that the software pipeliner turns into cp.async (TMA=False);
 * the decode works on byte pairs: the packed byte tile [BN, BK/2] gives the low- and high-nibble values (inline PTX,
   cvt.rn.f16x2.e4m3x2, or the portable integer decode in the interpreter), each multiplied by its block scale on the
-  [BN, BK/2] tile (the scale broadcast over 8 bytes), and only then joined into [BN, BK]: one reshape of the decoded
-  tile per K step instead of two (the portable kernel joins the nibbles, then reshapes again for the scale);
+  [BN, BK/2] tile (the scale broadcast over 8 bytes), and only then joined into [BN, BK] (the SASS decode is the same
+  as the portable kernel's: docs/kernel-notes.md, v5 GEMM);
 * BN up to 256 rows (2 warpgroups at 8 warps): every N tile re-reads the whole fp16 activation from L2, so the
   activation traffic is (N / BN) x T x K x 2 bytes (at 98 tokens, N = K = 3072: 28.9 MB with BN 64 against a
   5.3 MB weight), and wider tiles divide it; split-K (the shared deterministic epilogue) fills the SMs;

@@ -178,19 +178,22 @@ def swap_candidates(T, N, KQ, sms, smoke):
         return [GemmConfig(BN=64, BT=BT, BK=64, split_k=2, num_warps=4, num_stages=1, use_grid=True,
                            kernel="swap", tma=False),
                 GemmConfig(BN=64, BT=BT, BK=32, split_k=1, num_warps=4, num_stages=1, use_grid=True,
-                           kernel="swap", tma=True)]
-    base = [  # (BN, BK, warps, stages, tma)
-        (128, 128, 8, 3, True), (64, 128, 4, 4, True), (256, 64, 8, 3, True), (128, 64, 4, 4, True),
-        (128, 128, 8, 3, False), (64, 256, 4, 3, True), (128, 128, 4, 3, True), (256, 128, 8, 2, True),
+                           kernel="swap", tma=True),
+                GemmConfig(BN=64, BT=BT, BK=128, split_k=1, num_warps=4, num_stages=1, use_grid=True,
+                           kernel="swap", tma=True, swz=True)]
+    base = [  # (BN, BK, warps, stages, tma, swz): the swizzled weight copy first (16-byte shared loads of the codes)
+        (128, 128, 8, 3, True, True), (64, 128, 4, 4, True, True), (256, 128, 8, 2, True, True),
+        (128, 128, 8, 3, True, False), (64, 128, 4, 4, True, False), (256, 64, 8, 3, True, False),
+        (128, 128, 8, 3, False, True), (64, 256, 4, 3, True, True), (128, 64, 4, 4, True, False),
     ]
     # the accumulator is BN x BT fp32: <= 128 registers per thread; every thread's block-scale load >= 4 bytes
     # (BN * BK / 16 bytes over the program's threads), the least a cp.async moves (else it is awaited every K step)
     base = [b for b in base if b[0] * BT // (32 * b[2]) <= 128 and b[0] * b[1] // 16 >= 4 * 32 * b[2]]
     out = []
-    for BN, BK, warps, stages, tma in base:
+    for BN, BK, warps, stages, tma, swz in base:
         split = K.auto_split(N, T, KQ, BN, BT, BK, sms)
         c = GemmConfig(BN=BN, BT=BT, BK=BK, split_k=split, num_warps=warps, num_stages=stages, use_grid=True,
-                       kernel="swap", tma=tma)
+                       kernel="swap", tma=tma, swz=swz)
         if c.key() not in [o.key() for o in out]:
             out.append(c)
     return out
@@ -244,7 +247,7 @@ def run_shape(ctx, name, role, T, N, Kd, args, c, log):
     for label, cfg in cands:
         sw = cfg.BT < 64 if cfg.swap is None else cfg.swap
         key = (f"{label} {cfg.kernel} BN{cfg.BN} BT{cfg.BT} BK{cfg.BK} s{cfg.split_k} w{cfg.num_warps} "
-               f"st{cfg.num_stages}" + (f" tma{int(bool(cfg.tma))}" if cfg.kernel == "swap" else
+               f"st{cfg.num_stages}" + (f" tma{int(bool(cfg.tma))} swz{int(cfg.swz)}" if cfg.kernel == "swap" else
                                         f" swap{int(sw)} grid{int(cfg.use_grid)}"))
         if ctx.left() < 0:
             res["rows"][key] = dict(skipped="budget")

@@ -312,6 +312,9 @@ SWAP_CASES = [
     (9, 130, 232, 8, GemmConfig(128, 16, 64, split_k=3, kernel="swap", tma=False)),
     (20, 64, 200, 8, GemmConfig(64, 32, 32, split_k=2, kernel="swap")),               # tma: Triton's default
     (40, 64, 96, 0, GemmConfig(64, 16, 32, split_k=1, kernel="swap", tma=True)),      # 3 token tiles
+    # the swizzled weight copy: K 200 - 8 -> 192 (96 bytes a row, padded to 128), a tail tile; and BK 256
+    (9, 130, 200, 8, GemmConfig(64, 16, 128, split_k=1, kernel="swap", tma=True, swz=True)),
+    (6, 64, 600, 16, GemmConfig(64, 16, 256, split_k=2, kernel="swap", tma=False, swz=True)),
 ]
 
 
@@ -323,6 +326,19 @@ def test_swap_gemm_matches_emulator(T, N, Kd, k, cfg):
         q = act_quant(x, "nvfp4", km=Kd - k, write_grid=True, write_packed=False)
         y = qgemm(q, qw, out_dtype=out_dtype, config=cfg, out=poisoned(T, N, out_dtype))
         check_gemm(y, ref_gemm(x, "nvfp4", "nvfp4", main, parts, k))
+
+
+def test_swizzle_packed_layout():
+    """Byte 16q + j of every 64-byte group holds original byte 4j + q; zero padding to 128 bytes a row."""
+    d = torch.randint(0, 256, (3, 100), dtype=torch.uint8, generator=_gen)
+    s = K.swizzle_packed(d)
+    assert s.shape == (3, 128)
+    pad = torch.zeros(3, 128, dtype=torch.uint8)
+    pad[:, :100] = d
+    for g in range(2):
+        for q in range(4):
+            for j in range(16):
+                assert torch.equal(s[:, 64 * g + 16 * q + j], pad[:, 64 * g + 4 * j + q])
 
 
 def test_swap_gemm_rejects_other_operands():
@@ -352,7 +368,7 @@ def test_bench_gemm_smoke(tmp_path):
     for r in res:
         rows = [v for k, v in r["rows"].items() if k.startswith("swap")]
         assert rows and all(v["ok"] and v["rel_err"] < 1e-5 for v in rows), r
-    assert (tmp_path / "gemm.md").read_text().count("| swap") >= 4
+    assert (tmp_path / "gemm.md").read_text().count("| swap") >= 6 and "swz1" in (tmp_path / "gemm.md").read_text()
 
 
 def test_splitk_deterministic_and_counters_reset():
@@ -620,7 +636,7 @@ t = dict(w_ptr="*u8", wsc_ptr="*u8", colscale_ptr="*fp32", a_ptr="*fp16", rowsca
          wo_ptr="*bf16", bias_ptr="*fp32", ws_ptr="*fp32", cnt_ptr="*i32", y_ptr="*bf16",
          a_desc="tensordesc<fp16[128, 128]>")
 c = dict(HAS_OUT=True, HAS_BIAS=True, OUT_KIND=1, SPLIT_K=2, EVEN_K=False, BN=64, BT=128, BK=128, KO_BLOCK=32,
-         DOT_F32=False, FAST=True, TMA=True)
+         DOT_F32=False, FAST=True, TMA=True, SWZ=False)
 ttgir = _compile_sm90(_qgemm_swap_kernel, t, c, 4, asm="ttgir")
 loop = ttgir.split("scf.for", 1)[1].split("scf.yield", 1)[0]
 dots = re.findall(r"ttng.warp_group_dot [^:]*: ([^*]*) \\*", loop)
@@ -630,6 +646,10 @@ waits = [int(p) for p in re.findall(r"warp_group_dot_wait.*?pendings = (\\d+)", 
 assert waits and min(waits) >= 1, waits
 assert "tma" in loop, "activation tile not loaded by TMA"
 assert tk._NO_HINTS or _main_loop_sync_loads(ttgir) == 0, _main_loop_sync_loads(ttgir)
+# the swizzled weight copy: the packed codes come out of shared memory in 16-byte loads, not one byte at a time
+ptx = _compile_sm90(_qgemm_swap_kernel, t, dict(c, SWZ=True, EVEN_K=True), 4)
+assert "wgmma.mma_async" in ptx and "cvt.rn.f16x2.e4m3x2" in ptx
+assert tk._NO_HINTS or "ld.shared.b8" not in ptx and "ld.shared.u8" not in ptx
 print("ok")
 """
     assert "ok" in _compile_in_subprocess(code)

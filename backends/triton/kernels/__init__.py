@@ -67,6 +67,7 @@ class QWeight:
     colscale: torch.Tensor
     outlier: Optional[torch.Tensor] = None
     bias: Optional[torch.Tensor] = None
+    swz: Optional[torch.Tensor] = None   # nvfp4: swizzle_packed(data), made on the first GemmConfig(swz=True) call
 
     @property
     def k_out(self) -> int:
@@ -75,7 +76,7 @@ class QWeight:
     def nbytes(self) -> int:
         """Device bytes held, row padding of the aligned scales included."""
         return sum(t.untyped_storage().nbytes() for t in (self.data, self.scales, self.colscale, self.outlier,
-                                                           self.bias) if t is not None)
+                                                           self.bias, self.swz) if t is not None)
 
     @staticmethod
     def from_artifact(fmt: str, parts: dict, km: int, device) -> "QWeight":
@@ -118,10 +119,11 @@ class GemmConfig:
     kernel: str = "portable"   # "portable": gemm_nvfp4._qgemm_kernel; "swap": gemm_swap._qgemm_swap_kernel (v5:
     #                            NVFP4 x NVFP4 fp16 grid only, weight rows = MMA M, decoded weight = register A)
     tma: Optional[bool] = None   # kernel "swap": activation tile by TMA descriptor (default: when Triton has it)
+    swz: bool = False            # kernel "swap": read the swizzled copy of the packed weight (QWeight.swz; BK 128/256)
 
     def key(self):
         return (self.BN, self.BT, self.BK, self.split_k, self.num_warps, self.num_stages, self.use_grid,
-                self.swap, self.fast, self.kernel, self.tma)
+                self.swap, self.fast, self.kernel, self.tma, self.swz)
 
 
 @dataclass
@@ -324,6 +326,22 @@ def _tensor_descriptor_cls():
     return TensorDescriptor
 
 
+SWZ_ALIGN = 128   # bytes: the swizzled rows are zero-padded to this (a 256-deep K step reads 128 bytes per row)
+
+
+def swizzle_packed(data: torch.Tensor) -> torch.Tensor:
+    """Packed NVFP4 codes [N, KP/2] -> the swap kernel's copy [N, ceil(KP/2 / 128) * 128]: within every 64-byte group
+    of a row, byte 16q + j holds byte 4j + q of the original (q < 4, j < 16), zero past the row. In the wgmma A
+    fragment layout a thread holds bytes 4 apart (lane % 4 + 4j): after the swizzle its 16 bytes are contiguous, one
+    16-byte shared-memory load instead of 16 byte loads (gemm_swap, SWZ; the kernel undoes it with a reshape).
+    The same values: only the byte order changes."""
+    N, B = data.shape
+    Bp = -(-B // SWZ_ALIGN) * SWZ_ALIGN
+    buf = torch.zeros(N, Bp, dtype=torch.uint8, device=data.device)
+    buf[:, :B] = data
+    return buf.view(N, Bp // 64, 16, 4).transpose(2, 3).contiguous().view(N, Bp)
+
+
 def _launch_swap(act: QAct, w: QWeight, y, cfg: GemmConfig, grid, split, k_per_split, sc, KW, KA, KQ, k_out, even_k,
                  common):
     """gemm_swap._qgemm_swap_kernel: NVFP4 weight x the NVFP4 activation's fp16 grid values (act.grid)."""
@@ -340,10 +358,21 @@ def _launch_swap(act: QAct, w: QWeight, y, cfg: GemmConfig, grid, split, k_per_s
     if tma and TD is None:
         raise ValueError("qgemm: GemmConfig.tma=True but this Triton has no triton.tools.tensor_descriptor")
     desc = TD(g, list(g.shape), list(g.stride()), [cfg.BT, cfg.BK]) if tma else None
+    if cfg.swz:
+        if cfg.BK not in (128, 256):
+            raise ValueError(f"qgemm: GemmConfig.swz needs BK 128 or 256, got {cfg.BK}")
+        if w.swz is None:
+            if w.data.device.type == "cuda" and torch.cuda.is_current_stream_capturing():
+                raise RuntimeError("qwc triton: the swizzled weight copy is made on the first swz call; run it "
+                                   "eagerly once before CUDA-graph capture")
+            w.swz = swizzle_packed(w.data)
+        wd = w.swz
+    else:
+        wd = w.data
     dummy = w.colscale
     outl = act.outliers
     _qgemm_swap_kernel[grid](
-        w.data, w.data.stride(0), w.scales, w.scales.stride(0), w.colscale,
+        wd, wd.stride(0), w.scales, w.scales.stride(0), w.colscale,
         desc, g, g.stride(0), act.rowscale,
         outl if k_out else dummy, outl.stride(0) if k_out else 0,
         w.outlier if k_out else dummy, w.outlier.stride(0) if k_out else 0,
@@ -351,4 +380,4 @@ def _launch_swap(act: QAct, w: QWeight, y, cfg: GemmConfig, grid, split, k_per_s
         act.T, w.N, KW, KA, KQ, k_out, k_per_split,
         HAS_OUT=k_out > 0, HAS_BIAS=w.bias is not None, OUT_KIND=OUT_KINDS[y.dtype], SPLIT_K=split, EVEN_K=even_k,
         BN=cfg.BN, BT=cfg.BT, BK=cfg.BK, KO_BLOCK=32, DOT_F32=INTERPRET,
-        FAST=(not INTERPRET) if cfg.fast is None else (cfg.fast and not INTERPRET), TMA=tma, **common)
+        FAST=(not INTERPRET) if cfg.fast is None else (cfg.fast and not INTERPRET), TMA=tma, SWZ=cfg.swz, **common)

@@ -49,10 +49,21 @@ def _decode_pairs(p, s, BN: tl.constexpr, BK: tl.constexpr, FAST: tl.constexpr):
 def _swap_step(w_ptr, stride_wn, wsc_ptr, stride_wsn, offs_n, n_mask, k0, KW,
                a_desc, a_ptr, stride_at, offs_t, t_mask, t0, KA, acc,
                BN: tl.constexpr, BT: tl.constexpr, BK: tl.constexpr, MASK_K: tl.constexpr, TMA: tl.constexpr,
-               FAST: tl.constexpr, DOT_F32: tl.constexpr):
+               FAST: tl.constexpr, DOT_F32: tl.constexpr, SWZ: tl.constexpr):
     pk = k0 // 2 + tl.arange(0, BK // 2)
     sk = k0 // 16 + tl.arange(0, BK // 16)
-    if MASK_K:
+    if SWZ:
+        # swizzled weight copy (kernels.swizzle_packed): within every 64-byte group of a row, physical byte 16q + j
+        # holds logical byte 4j + q, so that a thread's bytes of the wgmma A fragment are contiguous; the padded copy
+        # is zero past K, so only the rows are masked
+        p = tl.load(w_ptr + offs_n[:, None] * stride_wn + pk[None, :], mask=n_mask[:, None], other=0)
+        p = tl.reshape(tl.permute(tl.reshape(p, (BN, BK // 128, 4, 16)), (0, 1, 3, 2)), (BN, BK // 2))
+        if MASK_K:
+            s = tl.load(wsc_ptr + offs_n[:, None] * stride_wsn + sk[None, :],
+                        mask=n_mask[:, None] & (sk[None, :] < KW // 16), other=0)
+        else:
+            s = tl.load(wsc_ptr + offs_n[:, None] * stride_wsn + sk[None, :], mask=n_mask[:, None], other=0)
+    elif MASK_K:
         p = tl.load(w_ptr + offs_n[:, None] * stride_wn + pk[None, :],
                     mask=n_mask[:, None] & (pk[None, :] < KW // 2), other=0)
         s = tl.load(wsc_ptr + offs_n[:, None] * stride_wsn + sk[None, :],
@@ -85,7 +96,7 @@ def _qgemm_swap_kernel(
     HAS_OUT: tl.constexpr, HAS_BIAS: tl.constexpr, OUT_KIND: tl.constexpr,
     SPLIT_K: tl.constexpr, EVEN_K: tl.constexpr,
     BN: tl.constexpr, BT: tl.constexpr, BK: tl.constexpr, KO_BLOCK: tl.constexpr, DOT_F32: tl.constexpr,
-    FAST: tl.constexpr, TMA: tl.constexpr,
+    FAST: tl.constexpr, TMA: tl.constexpr, SWZ: tl.constexpr = False,
 ):
     pid_n = tl.program_id(0)
     pid_t = tl.program_id(1)
@@ -105,12 +116,13 @@ def _qgemm_swap_kernel(
         k_full = tl.maximum(tl.minimum(k_end, (tl.minimum(KW, KA) // BK) * BK), k_start)
     for k0 in range(k_start, k_full, BK):
         acc = _swap_step(w_ptr, stride_wn, wsc_ptr, stride_wsn, offs_n, n_mask, k0, KW,
-                         a_desc, a_ptr, stride_at, offs_t, t_mask, t0, KA, acc, BN, BT, BK, False, TMA, FAST, DOT_F32)
+                         a_desc, a_ptr, stride_at, offs_t, t_mask, t0, KA, acc, BN, BT, BK, False, TMA, FAST, DOT_F32,
+                         SWZ)
     if not EVEN_K:
         for k0 in range(k_full, k_end, BK):
             acc = _swap_step(w_ptr, stride_wn, wsc_ptr, stride_wsn, offs_n, n_mask, k0, KW,
                              a_desc, a_ptr, stride_at, offs_t, t_mask, t0, KA, acc, BN, BT, BK, True, TMA, FAST,
-                             DOT_F32)
+                             DOT_F32, SWZ)
     splitk_epilogue(acc, pid_n, pid_t, pid_k, num_t_tiles, offs_n, offs_t, N, T,
                     y_ptr, stride_yt, colscale_ptr, rowscale_ptr, xo_ptr, stride_xot, wo_ptr, stride_won, KOUT,
                     bias_ptr, ws_ptr, cnt_ptr, True, HAS_OUT, HAS_BIAS, KO_BLOCK, OUT_KIND, SPLIT_K, DOT_F32, True)

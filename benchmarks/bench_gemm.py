@@ -182,13 +182,14 @@ def swap_candidates(T, N, KQ, sms, smoke):
                 GemmConfig(BN=64, BT=BT, BK=128, split_k=1, num_warps=4, num_stages=1, use_grid=True,
                            kernel="swap", tma=True, swz=True)]
     base = [  # (BN, BK, warps, stages, tma, swz): the swizzled weight copy first (16-byte shared loads of the codes)
-        (128, 128, 8, 3, True, True), (64, 128, 4, 4, True, True), (256, 128, 8, 2, True, True),
-        (128, 128, 8, 3, True, False), (64, 128, 4, 4, True, False), (256, 64, 8, 3, True, False),
-        (128, 128, 8, 3, False, True), (64, 256, 4, 3, True, True), (128, 64, 4, 4, True, False),
+        (128, 128, 8, 3, True, True), (64, 128, 4, 4, True, True), (64, 256, 4, 3, True, True),
+        (256, 128, 8, 2, True, True), (128, 128, 8, 3, True, False), (64, 128, 4, 4, True, False),
+        (128, 128, 8, 3, False, True), (256, 64, 8, 3, True, False), (128, 64, 4, 4, True, False),
     ]
-    # the accumulator is BN x BT fp32: <= 128 registers per thread; every thread's block-scale load >= 4 bytes
-    # (BN * BK / 16 bytes over the program's threads), the least a cp.async moves (else it is awaited every K step)
-    base = [b for b in base if b[0] * BT // (32 * b[2]) <= 128 and b[0] * b[1] // 16 >= 4 * 32 * b[2]]
+    # the accumulator is BN x BT fp32: <= 64 registers per thread (compile-only: 128 spills at BT 128); every
+    # thread's block-scale load >= 4 bytes (BN * BK / 16 bytes over the program's threads), the least a cp.async
+    # moves (else it is awaited every K step)
+    base = [b for b in base if b[0] * BT // (32 * b[2]) <= 64 and b[0] * b[1] // 16 >= 4 * 32 * b[2]]
     out = []
     for BN, BK, warps, stages, tma, swz in base:
         split = K.auto_split(N, T, KQ, BN, BT, BK, sms)

@@ -496,8 +496,8 @@ def test_gpu_config_variants(T):
 @needs_cuda
 @pytest.mark.parametrize("T,N,Kd", [s for s in BLOCK_SHAPES if s[0] <= 128])
 def test_gpu_swap_kernel_block_shapes(T, N, Kd):
-    """The v5 swap kernel at the real shapes, TMA and cp.async activation loads, 64- to 256-row weight tiles, split-K
-    filling one wave: the emulator's function within the fp32 bound."""
+    """The v5 swap kernel at the real shapes, TMA and cp.async activation loads, 64- to 256-row weight tiles, the
+    natural and the swizzled weight copy, split-K filling one wave: the emulator's function within the fp32 bound."""
     k = 32
     qw, main, parts = make_weight("nvfp4", N, Kd, k)
     x = rnd(T, Kd).to(torch.bfloat16)
@@ -505,9 +505,10 @@ def test_gpu_swap_kernel_block_shapes(T, N, Kd):
     q = act_quant(x, "nvfp4", km=Kd - k, write_grid=True, write_packed=False)
     BT = max(16, 1 << (T - 1).bit_length())
     kq = padded(Kd - k)
-    for BN, BK, warps, stages, tma in ((64, 128, 4, 4, True), (128, 128, 8, 3, False), (256, 64, 8, 3, True)):
+    for BN, BK, warps, stages, tma, swz in ((64, 128, 4, 4, True, False), (128, 128, 8, 3, False, True),
+                                            (256, 64, 8, 3, True, False), (64, 256, 4, 3, True, True)):
         cfg = GemmConfig(BN, BT, BK, split_k=K.auto_split(N, T, kq, BN, BT, BK, K.device_sms(torch.device(DEV))),
-                         num_warps=warps, num_stages=stages, kernel="swap", tma=tma)
+                         num_warps=warps, num_stages=stages, kernel="swap", tma=tma, swz=swz)
         for dt in (torch.float32, torch.bfloat16):
             y = qgemm(q, qw, out_dtype=dt, config=cfg, out=poisoned(T, N, dt))
             check_gemm(y, ref)

@@ -17,6 +17,9 @@ Structure (Marlin / Machete style, swap AB: the weight rows are the wgmma M dime
   cvt.rn.f16x2.e4m3x2, or the portable integer decode in the interpreter), each multiplied by its block scale on the
   [BN, BK/2] tile (the scale broadcast over 8 bytes), and only then joined into [BN, BK] (the SASS decode is the same
   as the portable kernel's: docs/kernel-notes.md, v5 GEMM);
+* SWZ: the packed weight read from its swizzled copy (kernels.swizzle_packed), in which a thread's A-fragment bytes
+  are contiguous: 16-byte shared-memory loads instead of one byte per load (compile-only SASS: 328 instructions per
+  64 x 128 x 128 K step against 409 without it);
 * BN up to 256 rows (2 warpgroups at 8 warps): every N tile re-reads the whole fp16 activation from L2, so the
   activation traffic is (N / BN) x T x K x 2 bytes (at 98 tokens, N = K = 3072: 28.9 MB with BN 64 against a
   5.3 MB weight), and wider tiles divide it; split-K (the shared deterministic epilogue) fills the SMs;

@@ -37,7 +37,8 @@ import torch.nn.functional as F  # noqa: E402
 
 from qwc.backends.triton import kernels as K  # noqa: E402
 from qwc.backends.triton.kernels import act_quant  # noqa: E402
-from qwc.backends.triton.kernels.act_quant import main_source_mask, permuted_smooth, row_warps, split_tiles  # noqa: E402
+from qwc.backends.triton.kernels.act_quant import (main_source_mask, measured_default, permuted_smooth,  # noqa: E402
+                                                   row_warps, split_tiles)
 from qwc.formats import activation, e2m1, fp8 as fp8fmt, nvfp4  # noqa: E402
 from qwc.lowering import padded  # noqa: E402
 
@@ -127,7 +128,7 @@ def graph_time(fns, reps):
 def variants(T, Kd, KP):
     """(name, act_quant kwargs, uses the permutation)."""
     ch, nc, _, _ = split_tiles(T, Kd, KP)
-    out = [("row", dict(kernel="row"), True), ("split", dict(kernel="split"), True)]
+    out = [("default", dict(), True), ("row", dict(kernel="row"), True), ("split", dict(kernel="split"), True)]
     if nc > 1:
         out.append(("split2", dict(kernel="split2"), True))
     for c in (ch // 2, ch * 2):
@@ -199,6 +200,9 @@ def main(argv=None):
                     return act_quant(x, fmt, km=km, smooth=smooth, perm=p, write_packed=not grid or dev.type == "cpu",
                                      write_grid=grid, main_mask=m_, smooth_perm=s_, **kw)
                 rec = dict(T=T, K=Kd, k_out=k, fmt=fmt, grid=grid, variant=name)
+                if name == "default" and dev.type == "cuda":    # what TritonLinear runs: act_quant.measured_default
+                    kname, kw_w = measured_default(T, triton_next_pow2(max(Kd, padded(km) if fmt == "nvfp4" else km, 16)))
+                    rec["variant"] = f"default ({kname}" + (f", {kw_w} warps)" if kw_w else ")")
                 if name.startswith("split"):
                     ch, nc, nw, ab = split_tiles(T, Kd, padded(km) if fmt == "nvfp4" else km, kw.get("chunk"))
                     rec.update(chunk=ch, programs=T * nc, num_warps=kw.get("num_warps") or nw,

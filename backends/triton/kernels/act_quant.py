@@ -427,6 +427,8 @@ def act_quant(x2: torch.Tensor, fmt: str, *, km: int, smooth: Optional[torch.Ten
     if rows is None:
         rows = 1 if not _INTERP else 16       # the interpreter pays per program: batch rows there
     KB = triton.next_power_of_2(max(K, KP, 16))
+    if kernel is None and num_warps is None and chunk is None and not _INTERP:
+        kernel, num_warps = measured_default(T, KB)
     kernel = kernel or DEFAULT_KERNEL
     if kernel not in ("row", "split", "split2"):
         raise ValueError(f"act_quant: unknown kernel {kernel!r} (row | split | split2)")
@@ -522,7 +524,20 @@ def row_warps(elems: int) -> int:
     return max(4, min(16, elems // 512))
 
 
-DEFAULT_KERNEL = "row"     # "split" once benchmarks/bench_act.py has shown it faster on the GPU
+DEFAULT_KERNEL = "row"     # what the interpreter and an explicit chunk / width run
+
+
+def measured_default(T: int, KB: int) -> tuple[str, Optional[int]]:
+    """(kernel, warps) on a GPU: the per-shape winners of benchmarks/bench_act.py on an H100 (run s13-r2,
+    docs/kernel-notes.md "v5 measured"; NVFP4 us, the default before -> this): up to 1024 columns the row kernel at 8
+    warps (32 x 1024 3.84 -> 3.45, 98 x 1024 3.96 -> 3.53); up to 4096 columns 16 warps, as the split kernel for up to
+    64 tokens (32 x 3072 8.40 -> 5.59) and the row kernel above (98 x 3072 8.57 -> 7.01, 128 x 3072 8.71 -> 7.14,
+    294 x 3072 17.60 -> 14.58); wider rows the row kernel's own width (16 warps; no variant was faster)."""
+    if KB <= 1024:
+        return "row", 8
+    if KB <= 4096:
+        return ("split" if T <= 64 else "row"), 16
+    return "row", None
 SPLIT_TARGET = 264         # the split kernel aims at >= 2 programs per SM of an H100 (132 SMs) ...
 SPLIT_MAX_NC = 4           # ... with at most this many chunks per row (each re-reads the row for the amax)
 SPLIT_MIN_CH = 256

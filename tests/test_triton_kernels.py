@@ -305,6 +305,72 @@ def test_gemm_matches_emulator(wf, af, T, N, Kd, k, cfg):
         check_gemm(y, ref_gemm(x, wf, af, main, parts, k))
 
 
+SWAP_CASES = [
+    # T, N, K, k, config: the v5 swap kernel (NVFP4 weight x the activation's fp16 grid), TMA and cp.async operand
+    (5, 64, 96, 0, GemmConfig(64, 16, 32, split_k=1, kernel="swap", tma=True)),
+    (9, 130, 232, 8, GemmConfig(64, 16, 64, split_k=2, kernel="swap", tma=True)),    # N, T masked; K tail tile
+    (9, 130, 232, 8, GemmConfig(128, 16, 64, split_k=3, kernel="swap", tma=False)),
+    (20, 64, 200, 8, GemmConfig(64, 32, 32, split_k=2, kernel="swap")),               # tma: Triton's default
+    (40, 64, 96, 0, GemmConfig(64, 16, 32, split_k=1, kernel="swap", tma=True)),      # 3 token tiles
+    # the swizzled weight copy: K 200 - 8 -> 192 (96 bytes a row, padded to 128), a tail tile; and BK 256
+    (9, 130, 200, 8, GemmConfig(64, 16, 128, split_k=1, kernel="swap", tma=True, swz=True)),
+    (6, 64, 600, 16, GemmConfig(64, 16, 256, split_k=2, kernel="swap", tma=False, swz=True)),
+]
+
+
+@pytest.mark.parametrize("T,N,Kd,k,cfg", SWAP_CASES)
+def test_swap_gemm_matches_emulator(T, N, Kd, k, cfg):
+    qw, main, parts = make_weight("nvfp4", N, Kd, k)
+    for out_dtype in (torch.float32, torch.bfloat16):
+        x = rnd(T, Kd)
+        q = act_quant(x, "nvfp4", km=Kd - k, write_grid=True, write_packed=False)
+        y = qgemm(q, qw, out_dtype=out_dtype, config=cfg, out=poisoned(T, N, out_dtype))
+        check_gemm(y, ref_gemm(x, "nvfp4", "nvfp4", main, parts, k))
+
+
+def test_swizzle_packed_layout():
+    """Byte 16q + j of every 64-byte group holds original byte 4j + q; zero padding to 128 bytes a row."""
+    d = torch.randint(0, 256, (3, 100), dtype=torch.uint8, generator=_gen)
+    s = K.swizzle_packed(d)
+    assert s.shape == (3, 128)
+    pad = torch.zeros(3, 128, dtype=torch.uint8)
+    pad[:, :100] = d
+    for g in range(2):
+        for q in range(4):
+            for j in range(16):
+                assert torch.equal(s[:, 64 * g + 16 * q + j], pad[:, 64 * g + 4 * j + q])
+
+
+def test_swap_gemm_rejects_other_operands():
+    qw, _, _ = make_weight("nvfp4", 64, 96, 0)
+    cfg = GemmConfig(64, 16, 32, kernel="swap")
+    with pytest.raises(ValueError, match="fp16 grid"):
+        qgemm(act_quant(rnd(4, 96), "nvfp4", km=96), qw, config=cfg)
+    with pytest.raises(ValueError, match="NVFP4 weight and activation"):
+        qgemm(act_quant(rnd(4, 96), "fp8_e4m3", km=96), qw, config=cfg)
+    with pytest.raises(ValueError, match="unknown GemmConfig.kernel"):
+        qgemm(act_quant(rnd(4, 96), "nvfp4", km=96), qw, config=GemmConfig(64, 16, 32, kernel="nope"))
+
+
+def test_bench_gemm_smoke(tmp_path):
+    """benchmarks/bench_gemm.py --smoke: every method / kernel path on tiny shapes, errors vs the emulator in range."""
+    import importlib.util
+    import json
+    path = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "benchmarks", "bench_gemm.py")
+    spec = importlib.util.spec_from_file_location("bench_gemm", path)
+    bg = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bg)
+    if CUDA:
+        pytest.skip("the smoke mode is the CPU-interpreter run")
+    res = bg.main(["--smoke", "--out", str(tmp_path)])
+    data = json.load(open(tmp_path / "gemm.json"))
+    assert len(data["results"]) == len(res) == 2
+    for r in res:
+        rows = [v for k, v in r["rows"].items() if k.startswith("swap")]
+        assert rows and all(v["ok"] and v["rel_err"] < 1e-5 for v in rows), r
+    assert (tmp_path / "gemm.md").read_text().count("| swap") >= 6 and "swz1" in (tmp_path / "gemm.md").read_text()
+
+
 def test_splitk_deterministic_and_counters_reset():
     qw, main, parts = make_weight("nvfp4", 40, 256, 16)
     x = rnd(7, 256)
@@ -427,6 +493,27 @@ def test_gpu_config_variants(T):
     assert torch.equal(outs[(("fast", False),)], outs[(("fast", True),)])
 
 
+@needs_cuda
+@pytest.mark.parametrize("T,N,Kd", [s for s in BLOCK_SHAPES if s[0] <= 128])
+def test_gpu_swap_kernel_block_shapes(T, N, Kd):
+    """The v5 swap kernel at the real shapes, TMA and cp.async activation loads, 64- to 256-row weight tiles, the
+    natural and the swizzled weight copy, split-K filling one wave: the emulator's function within the fp32 bound."""
+    k = 32
+    qw, main, parts = make_weight("nvfp4", N, Kd, k)
+    x = rnd(T, Kd).to(torch.bfloat16)
+    ref = ref_gemm(x, "nvfp4", "nvfp4", main, parts, k)
+    q = act_quant(x, "nvfp4", km=Kd - k, write_grid=True, write_packed=False)
+    BT = max(16, 1 << (T - 1).bit_length())
+    kq = padded(Kd - k)
+    for BN, BK, warps, stages, tma, swz in ((64, 128, 4, 4, True, False), (128, 128, 8, 3, False, True),
+                                            (256, 64, 8, 3, True, False), (64, 256, 4, 3, True, True)):
+        cfg = GemmConfig(BN, BT, BK, split_k=K.auto_split(N, T, kq, BN, BT, BK, K.device_sms(torch.device(DEV))),
+                         num_warps=warps, num_stages=stages, kernel="swap", tma=tma, swz=swz)
+        for dt in (torch.float32, torch.bfloat16):
+            y = qgemm(q, qw, out_dtype=dt, config=cfg, out=poisoned(T, N, dt))
+            check_gemm(y, ref)
+
+
 # ----------------------------------------------------------------------------- compile-only (no GPU needed)
 
 def _compile_sm90(kern, types, consts, num_warps, asm="ptx"):
@@ -529,6 +616,41 @@ c = dict(HAS_OUT=True, HAS_BIAS=False, OUT_KIND=1, SPLIT_K=1, EVEN_K=True, BN=12
          DOT_F32=False, IMPRECISE=32)
 ptx = _compile_sm90(_fp8_gemm_kernel, dict(g_t, a_ptr="*u8"), c, 4)
 assert "e4m3" in ptx and "wgmma.mma_async" in ptx
+print("ok")
+"""
+    assert "ok" in _compile_in_subprocess(code)
+
+
+def test_swap_kernel_compiles_for_sm90():
+    """The v5 swap kernel's structure on sm_90a (compile-only, TTGIR of the main K loop): every wgmma takes the decoded
+    weight from REGISTERS (A in the dot-operand layout; no shared-memory store of the decoded tile), keeps one wgmma
+    in flight (warp_group_dot_wait pendings >= 1), and loads the activation by TMA; no awaited global load in the
+    loop."""
+    pytest.importorskip("triton.backends.nvidia.compiler")
+    code = f"""
+import re, sys
+sys.path.insert(0, {os.path.dirname(os.path.abspath(__file__))!r})
+from test_triton_kernels import _compile_sm90, _main_loop_sync_loads
+import test_triton_kernels as tk
+from qwc.backends.triton.kernels.gemm_swap import _qgemm_swap_kernel
+t = dict(w_ptr="*u8", wsc_ptr="*u8", colscale_ptr="*fp32", a_ptr="*fp16", rowscale_ptr="*fp32", xo_ptr="*bf16",
+         wo_ptr="*bf16", bias_ptr="*fp32", ws_ptr="*fp32", cnt_ptr="*i32", y_ptr="*bf16",
+         a_desc="tensordesc<fp16[128, 128]>")
+c = dict(HAS_OUT=True, HAS_BIAS=True, OUT_KIND=1, SPLIT_K=2, EVEN_K=False, BN=64, BT=128, BK=128, KO_BLOCK=32,
+         DOT_F32=False, FAST=True, TMA=True, SWZ=False)
+ttgir = _compile_sm90(_qgemm_swap_kernel, t, c, 4, asm="ttgir")
+loop = ttgir.split("scf.for", 1)[1].split("scf.yield", 1)[0]
+dots = re.findall(r"ttng.warp_group_dot [^:]*: ([^*]*) \\*", loop)
+assert dots and all("dot_op<{{opIdx = 0" in d for d in dots), dots
+assert "ttg.local_store" not in loop and "ttg.local_alloc" not in loop
+waits = [int(p) for p in re.findall(r"warp_group_dot_wait.*?pendings = (\\d+)", loop)]
+assert waits and min(waits) >= 1, waits
+assert "tma" in loop, "activation tile not loaded by TMA"
+assert tk._NO_HINTS or _main_loop_sync_loads(ttgir) == 0, _main_loop_sync_loads(ttgir)
+# the swizzled weight copy: the packed codes come out of shared memory in 16-byte loads, not one byte at a time
+ptx = _compile_sm90(_qgemm_swap_kernel, t, dict(c, SWZ=True, EVEN_K=True), 4)
+assert "wgmma.mma_async" in ptx and "cvt.rn.f16x2.e4m3x2" in ptx
+assert tk._NO_HINTS or "ld.shared.b8" not in ptx and "ld.shared.u8" not in ptx
 print("ok")
 """
     assert "ok" in _compile_in_subprocess(code)

@@ -78,7 +78,7 @@ gpu_tests() {
   # the card's 16 cores compile Triton kernels in parallel (xdist workers share the one GPU); a per-test limit
   # (pytest-timeout) dumps a stuck test's stack and moves on, so a slow test can no longer hide the others' tracebacks
   python -m pytest -p no:cacheprovider -rfE -v --tb=short --durations=15 -n "${GPU_TEST_WORKERS:-6}" \
-    --timeout "${GPU_TEST_TIMEOUT:-150}" tests/test_triton_kernels.py tests/test_triton_backend.py \
+    --timeout "${GPU_TEST_TIMEOUT:-150}" ${GPU_TESTS_K:+-k "$GPU_TESTS_K"} tests/test_triton_kernels.py tests/test_triton_backend.py \
     tests/test_device_consistency.py tests/test_gpu_e2e.py tests/test_stepbench.py
 }
 

@@ -153,6 +153,37 @@ def test_act_quant_row_and_chunked_kernels_agree():
                 assert torch.equal(ta.cpu().view(torch.uint8), tb.cpu().view(torch.uint8)), (fmt, f)
 
 
+@pytest.mark.parametrize("T,Kd,k,rot,chunk", [
+    (5, 200, 8, False, 64),      # NC = 4: the source-order amax pass; outliers inside the last main chunk
+    (4, 136, 6, False, 32),      # ragged: K - k = 130, main padded to 144; a chunk with outlier columns only
+    (3, 256, 16, True, 64),      # online Hadamard before the split kernel (the rotation kernel smooths)
+    (3, 96, 0, False, None),     # split_tiles' default (NC = 1: the amax of the values held)
+])
+@pytest.mark.parametrize("kern", ["split", "split2"])
+def test_act_quant_split_kernel_bit_identical(T, Kd, k, rot, chunk, kern):
+    """The v5 split kernel (grid T x NC column chunks) writes the emulator's bytes: NVFP4 codes / block scales / grid /
+    per-token scales, FP8, BF16, outliers; with smoothing, permutation, outliers, ragged K and the online Hadamard.
+    split2: the row amax from _row_amax_kernel (a first launch) instead of each program's own pass."""
+    x = rnd(T, Kd)
+    smooth = (torch.rand(Kd, generator=_gen) + 0.5).to(DEV)
+    perm = torch.randperm(Kd, generator=_gen).to(torch.int32).to(DEV)
+    km = Kd - k
+    xt = ref_transform(x, smooth, perm, rot)
+    main = F.pad(xt[:, :km], (0, padded(km) - km))
+    kw = dict(kernel=kern, chunk=chunk)
+    q = run_act(x, "nvfp4", km, smooth, perm, rot, write_grid=True, **kw)
+    assert torch.equal(q.debug.cpu(), main), "transformed quantizer input differs from the emulator's"
+    check_nvfp4_act(q, main)
+    if k:
+        assert torch.equal(q.outliers.cpu().view(torch.int16), xt[:, km:].to(torch.bfloat16).view(torch.int16))
+    q8 = run_act(x, "fp8_e4m3", km, smooth, perm, rot, **kw)
+    r8 = fp8.quantize(xt[:, :km], axis=-1)
+    assert torch.equal(q8.data.cpu(), r8.data.view(torch.uint8))
+    assert torch.equal(q8.rowscale.cpu(), r8.scale.reshape(-1))
+    qb = run_act(x, "bf16", km, smooth, perm, rot, **kw)
+    assert torch.equal(qb.data.cpu().view(torch.int16), xt[:, :km].to(torch.bfloat16).view(torch.int16))
+
+
 def test_act_quant_edge_rows():
     """All-zero rows (pts 1.0, scale byte 0x08), tiny rows (pts clamped at 2**-120), -0, exact E2M1 ties, saturation."""
     Kd = 64
@@ -272,6 +303,72 @@ def test_gemm_matches_emulator(wf, af, T, N, Kd, k, cfg):
         q = act_quant(x, af, km=Kd - k, write_grid=bool(cfg and cfg.use_grid), write_packed=not (cfg and cfg.use_grid))
         y = qgemm(q, qw, out_dtype=out_dtype, config=cfg, out=poisoned(T, N, out_dtype))
         check_gemm(y, ref_gemm(x, wf, af, main, parts, k))
+
+
+SWAP_CASES = [
+    # T, N, K, k, config: the v5 swap kernel (NVFP4 weight x the activation's fp16 grid), TMA and cp.async operand
+    (5, 64, 96, 0, GemmConfig(64, 16, 32, split_k=1, kernel="swap", tma=True)),
+    (9, 130, 232, 8, GemmConfig(64, 16, 64, split_k=2, kernel="swap", tma=True)),    # N, T masked; K tail tile
+    (9, 130, 232, 8, GemmConfig(128, 16, 64, split_k=3, kernel="swap", tma=False)),
+    (20, 64, 200, 8, GemmConfig(64, 32, 32, split_k=2, kernel="swap")),               # tma: Triton's default
+    (40, 64, 96, 0, GemmConfig(64, 16, 32, split_k=1, kernel="swap", tma=True)),      # 3 token tiles
+    # the swizzled weight copy: K 200 - 8 -> 192 (96 bytes a row, padded to 128), a tail tile; and BK 256
+    (9, 130, 200, 8, GemmConfig(64, 16, 128, split_k=1, kernel="swap", tma=True, swz=True)),
+    (6, 64, 600, 16, GemmConfig(64, 16, 256, split_k=2, kernel="swap", tma=False, swz=True)),
+]
+
+
+@pytest.mark.parametrize("T,N,Kd,k,cfg", SWAP_CASES)
+def test_swap_gemm_matches_emulator(T, N, Kd, k, cfg):
+    qw, main, parts = make_weight("nvfp4", N, Kd, k)
+    for out_dtype in (torch.float32, torch.bfloat16):
+        x = rnd(T, Kd)
+        q = act_quant(x, "nvfp4", km=Kd - k, write_grid=True, write_packed=False)
+        y = qgemm(q, qw, out_dtype=out_dtype, config=cfg, out=poisoned(T, N, out_dtype))
+        check_gemm(y, ref_gemm(x, "nvfp4", "nvfp4", main, parts, k))
+
+
+def test_swizzle_packed_layout():
+    """Byte 16q + j of every 64-byte group holds original byte 4j + q; zero padding to 128 bytes a row."""
+    d = torch.randint(0, 256, (3, 100), dtype=torch.uint8, generator=_gen)
+    s = K.swizzle_packed(d)
+    assert s.shape == (3, 128)
+    pad = torch.zeros(3, 128, dtype=torch.uint8)
+    pad[:, :100] = d
+    for g in range(2):
+        for q in range(4):
+            for j in range(16):
+                assert torch.equal(s[:, 64 * g + 16 * q + j], pad[:, 64 * g + 4 * j + q])
+
+
+def test_swap_gemm_rejects_other_operands():
+    qw, _, _ = make_weight("nvfp4", 64, 96, 0)
+    cfg = GemmConfig(64, 16, 32, kernel="swap")
+    with pytest.raises(ValueError, match="fp16 grid"):
+        qgemm(act_quant(rnd(4, 96), "nvfp4", km=96), qw, config=cfg)
+    with pytest.raises(ValueError, match="NVFP4 weight and activation"):
+        qgemm(act_quant(rnd(4, 96), "fp8_e4m3", km=96), qw, config=cfg)
+    with pytest.raises(ValueError, match="unknown GemmConfig.kernel"):
+        qgemm(act_quant(rnd(4, 96), "nvfp4", km=96), qw, config=GemmConfig(64, 16, 32, kernel="nope"))
+
+
+def test_bench_gemm_smoke(tmp_path):
+    """benchmarks/bench_gemm.py --smoke: every method / kernel path on tiny shapes, errors vs the emulator in range."""
+    import importlib.util
+    import json
+    path = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "benchmarks", "bench_gemm.py")
+    spec = importlib.util.spec_from_file_location("bench_gemm", path)
+    bg = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bg)
+    if CUDA:
+        pytest.skip("the smoke mode is the CPU-interpreter run")
+    res = bg.main(["--smoke", "--out", str(tmp_path)])
+    data = json.load(open(tmp_path / "gemm.json"))
+    assert len(data["results"]) == len(res) == 2
+    for r in res:
+        rows = [v for k, v in r["rows"].items() if k.startswith("swap")]
+        assert rows and all(v["ok"] and v["rel_err"] < 1e-5 for v in rows), r
+    assert (tmp_path / "gemm.md").read_text().count("| swap") >= 6 and "swz1" in (tmp_path / "gemm.md").read_text()
 
 
 def test_splitk_deterministic_and_counters_reset():
@@ -396,6 +493,27 @@ def test_gpu_config_variants(T):
     assert torch.equal(outs[(("fast", False),)], outs[(("fast", True),)])
 
 
+@needs_cuda
+@pytest.mark.parametrize("T,N,Kd", [s for s in BLOCK_SHAPES if s[0] <= 128])
+def test_gpu_swap_kernel_block_shapes(T, N, Kd):
+    """The v5 swap kernel at the real shapes, TMA and cp.async activation loads, 64- to 256-row weight tiles, the
+    natural and the swizzled weight copy, split-K filling one wave: the emulator's function within the fp32 bound."""
+    k = 32
+    qw, main, parts = make_weight("nvfp4", N, Kd, k)
+    x = rnd(T, Kd).to(torch.bfloat16)
+    ref = ref_gemm(x, "nvfp4", "nvfp4", main, parts, k)
+    q = act_quant(x, "nvfp4", km=Kd - k, write_grid=True, write_packed=False)
+    BT = max(16, 1 << (T - 1).bit_length())
+    kq = padded(Kd - k)
+    for BN, BK, warps, stages, tma, swz in ((64, 128, 4, 4, True, False), (128, 128, 8, 3, False, True),
+                                            (256, 64, 8, 3, True, False), (64, 256, 4, 3, True, True)):
+        cfg = GemmConfig(BN, BT, BK, split_k=K.auto_split(N, T, kq, BN, BT, BK, K.device_sms(torch.device(DEV))),
+                         num_warps=warps, num_stages=stages, kernel="swap", tma=tma, swz=swz)
+        for dt in (torch.float32, torch.bfloat16):
+            y = qgemm(q, qw, out_dtype=dt, config=cfg, out=poisoned(T, N, dt))
+            check_gemm(y, ref)
+
+
 # ----------------------------------------------------------------------------- compile-only (no GPU needed)
 
 def _compile_sm90(kern, types, consts, num_warps, asm="ptx"):
@@ -463,6 +581,19 @@ row_t = {{k: v for k, v in act_t.items() if k != "mm_ptr"}}
 ptx = _compile_sm90(_act_row_kernel, row_t, dict(FMT=0, HAS_SMOOTH=True, HAS_PERM=True, HAS_OUT=True,
                     WRITE_PACKED=True, WRITE_GRID=True, DEBUG=False, KB=1024, ROWS=1), 4)
 assert "div.rn.f32" in ptx
+from qwc.backends.triton.kernels.act_quant import _act_split_kernel, split_tiles
+sp_t = dict(row_t, sp_ptr="*fp32", mm_ptr="*u8", amax_ptr="*fp32")
+ch, nc, nw, ab = split_tiles(98, 3072, 3040)
+assert nc > 1
+ptx = _compile_sm90(_act_split_kernel, sp_t, dict(FMT=0, HAS_SMOOTH=True, HAS_PERM=True, HAS_OUT=True,
+                    WRITE_PACKED=True, WRITE_GRID=True, DEBUG=False, CH=ch, NC=nc, AMAX_BLOCK=ab, N_AMAX=3072 // ab), nw)
+assert "div.rn.f32" in ptx
+ptx = _compile_sm90(_act_split_kernel, sp_t, dict(FMT=1, HAS_SMOOTH=True, HAS_PERM=True, HAS_OUT=True,
+                    WRITE_PACKED=True, WRITE_GRID=False, DEBUG=False, CH=ch, NC=nc, AMAX_BLOCK=ab, N_AMAX=3072 // ab,
+                    AMAX_IN=True), nw)
+from qwc.backends.triton.kernels.act_quant import _row_amax_kernel
+ptx = _compile_sm90(_row_amax_kernel, sp_t, dict(HAS_SMOOTH=True, HAS_PERM=True, AMAX_BLOCK=ab, N_AMAX=3072 // ab), 4)
+assert "div.rn.f32" in ptx
 rot_t = dict(x_ptr="*bf16", out_ptr="*fp32", hbt_ptr="*fp32", smooth_ptr="*fp32", inv_sqrt_n="fp32")
 ptx = _compile_sm90(_rotate_rows_kernel, rot_t, dict(HM=12, M_PAD=16, P=256, LOGP=8, HAS_SMOOTH=True), 8)
 assert "div.rn.f32" in ptx
@@ -485,6 +616,41 @@ c = dict(HAS_OUT=True, HAS_BIAS=False, OUT_KIND=1, SPLIT_K=1, EVEN_K=True, BN=12
          DOT_F32=False, IMPRECISE=32)
 ptx = _compile_sm90(_fp8_gemm_kernel, dict(g_t, a_ptr="*u8"), c, 4)
 assert "e4m3" in ptx and "wgmma.mma_async" in ptx
+print("ok")
+"""
+    assert "ok" in _compile_in_subprocess(code)
+
+
+def test_swap_kernel_compiles_for_sm90():
+    """The v5 swap kernel's structure on sm_90a (compile-only, TTGIR of the main K loop): every wgmma takes the decoded
+    weight from REGISTERS (A in the dot-operand layout; no shared-memory store of the decoded tile), keeps one wgmma
+    in flight (warp_group_dot_wait pendings >= 1), and loads the activation by TMA; no awaited global load in the
+    loop."""
+    pytest.importorskip("triton.backends.nvidia.compiler")
+    code = f"""
+import re, sys
+sys.path.insert(0, {os.path.dirname(os.path.abspath(__file__))!r})
+from test_triton_kernels import _compile_sm90, _main_loop_sync_loads
+import test_triton_kernels as tk
+from qwc.backends.triton.kernels.gemm_swap import _qgemm_swap_kernel
+t = dict(w_ptr="*u8", wsc_ptr="*u8", colscale_ptr="*fp32", a_ptr="*fp16", rowscale_ptr="*fp32", xo_ptr="*bf16",
+         wo_ptr="*bf16", bias_ptr="*fp32", ws_ptr="*fp32", cnt_ptr="*i32", y_ptr="*bf16",
+         a_desc="tensordesc<fp16[128, 128]>")
+c = dict(HAS_OUT=True, HAS_BIAS=True, OUT_KIND=1, SPLIT_K=2, EVEN_K=False, BN=64, BT=128, BK=128, KO_BLOCK=32,
+         DOT_F32=False, FAST=True, TMA=True, SWZ=False)
+ttgir = _compile_sm90(_qgemm_swap_kernel, t, c, 4, asm="ttgir")
+loop = ttgir.split("scf.for", 1)[1].split("scf.yield", 1)[0]
+dots = re.findall(r"ttng.warp_group_dot [^:]*: ([^*]*) \\*", loop)
+assert dots and all("dot_op<{{opIdx = 0" in d for d in dots), dots
+assert "ttg.local_store" not in loop and "ttg.local_alloc" not in loop
+waits = [int(p) for p in re.findall(r"warp_group_dot_wait.*?pendings = (\\d+)", loop)]
+assert waits and min(waits) >= 1, waits
+assert "tma" in loop, "activation tile not loaded by TMA"
+assert tk._NO_HINTS or _main_loop_sync_loads(ttgir) == 0, _main_loop_sync_loads(ttgir)
+# the swizzled weight copy: the packed codes come out of shared memory in 16-byte loads, not one byte at a time
+ptx = _compile_sm90(_qgemm_swap_kernel, t, dict(c, SWZ=True, EVEN_K=True), 4)
+assert "wgmma.mma_async" in ptx and "cvt.rn.f16x2.e4m3x2" in ptx
+assert tk._NO_HINTS or "ld.shared.b8" not in ptx and "ld.shared.u8" not in ptx
 print("ok")
 """
     assert "ok" in _compile_in_subprocess(code)

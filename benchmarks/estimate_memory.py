@@ -23,11 +23,11 @@ DTYPES = {"bf16": torch.bfloat16, "fp16": torch.float16, "fp32": None}
 
 
 def estimate(arch: str, config: str, recipe: str, device: str = "cpu", calib_size: int = 32, seed: int = 0,
-             storage: str = "bf16", offload: str = "auto", whole_model: bool = False):
+             storage: str = "bf16", offload: str = "auto", whole_model: bool = False, pipeline: str | None = None):
     reg = registry()
     plugin = reg.arch(arch)
     model = plugin.build(config, device="meta")
-    passes = build_passes(reg, reg.recipe(recipe).pipeline)
+    passes = build_passes(reg, pipeline or reg.recipe(recipe).pipeline)
     calibration = calibration_for(plugin, model, calib_size, seed)
     dev = torch.device(device)
     return estimate_compile(plugin, model, passes, calibration, dev, storage_dtype=DTYPES[storage],
@@ -45,10 +45,14 @@ def main(argv=None) -> int:
     ap.add_argument("--calib-size", type=int, default=32)
     ap.add_argument("--storage", default="bf16", choices=sorted(DTYPES), help="the checkpoint's Linear weights")
     ap.add_argument("--whole-model", action="store_true")
+    ap.add_argument("--gptq-precision", default=None, help="float32: the recipe with gptq{precision=float32}")
     ap.add_argument("--json", action="store_true")
     a = ap.parse_args(argv)
+    pipeline = None
+    if a.gptq_precision:
+        pipeline = registry().recipe(a.recipe).pipeline.replace("gptq", f"gptq{{precision={a.gptq_precision}}}")
     est = estimate(a.arch, a.config, a.recipe, a.device, a.calib_size, storage=a.storage, offload=a.offload,
-                   whole_model=a.whole_model)
+                   whole_model=a.whole_model, pipeline=pipeline)
     if a.json:
         print(json.dumps(est.as_json(), indent=1))
         return 0

@@ -70,7 +70,10 @@ def wide_artifact(request, tmp_path_factory):
         return
     plugin = registry().arch(arch)
     name = f"full_widths_{WIDE_LAYERS}_blocks"     # a test-only config: the full model's shapes, fewer blocks
-    plugin.configs[name] = replace(plugin.configs["full"], num_layers=WIDE_LAYERS)
+    # and, for LingBot-VA, the tiny config's step counts (a step count is no shape: the compile's contract runs a
+    # whole policy call, 2 chunks x 72 calls at the full config's 20 + 50 steps, most of the compile's time)
+    steps = {"video_steps": 4, "action_steps": 6} if arch == "lingbot_va" else {}
+    plugin.configs[name] = replace(plugin.configs["full"], num_layers=WIDE_LAYERS, **steps)
     try:
         out = tmp_path_factory.mktemp("wide") / arch
         yield qwc.compile(arch=arch, config=name, recipe="rtn-w4a4", out=out, progress=False, calib_size=2)

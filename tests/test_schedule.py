@@ -94,3 +94,27 @@ def test_schedule_option_errors(models):
                       ("assign_formats{w=fp8_e4m3,a=fp8_e4m3},schedule{method=synthetic}", "no NVFP4-activation")]:
         with pytest.raises(PipelineError, match=msg):
             compile_tiny(tmp, "fp16", name="bad", calib_size=2, pipeline=pipe)
+
+
+def test_lingbot_profiles_are_the_same_with_the_packed_emulation():
+    """The schedule's emulated model (qwc.emulation: stored tensors, decoded per forward or once into a cache) scores
+    the tiny LingBot-VA's recorded calls exactly as the fully decoded emulated model (EmulatedLinears of
+    lower(state)) does, in every stream: the same synthetic profiles, so the same schedule decisions."""
+    from qwc.backends.emulator.backend import quantize_model
+    from qwc.benchmark import calibration_for
+    from qwc.compiler import init_state
+    from qwc.emulation import Emulation, structural_copy
+    from qwc.lowering import lower
+    from qwc.pipeline import PassManager, build_passes
+    reg = qwc.plugins.registry()
+    p = reg.arch("lingbot_va")
+    model = p.build("tiny", seed=0)
+    st = init_state(p, model, "t", [], calibration_for(p, model, 2, 0), 0, False)
+    PassManager(build_passes(reg, "assign_formats{w=nvfp4,a=nvfp4}")).run(st)
+    ref = quantize_model(structural_copy(model), st.plan, lower(st)).eval()
+    rec = st.recording().calls
+    for stream, sched in st.plan.schedules.items():
+        calls = [c for c in rec if c.stream == stream]
+        want = replay(calls, ref, model, stream, sched.steps)
+        for budget in (0, 2 ** 40):
+            assert replay(calls, Emulation(st, budget).model(), model, stream, sched.steps) == want

@@ -373,6 +373,9 @@ def tune_role(qls, reps, deadline):
         best = (safe, float("nan"))
     for ql in qls:
         ql.cfg = best[0]
+        if best[0].swz and ql.w.swz is not None and not ql.w.swizzled:
+            # what a CUDA TritonLinear keeps: the swizzled codes INSTEAD of the stored ones (one copy, measured so)
+            ql.w.data, ql.w.swizzled = ql.w.swz, True
         ql.quant()
     return best[0], best[1], table
 

@@ -46,12 +46,15 @@ def exact_fp32():
     torch.backends.cuda.matmul.allow_tf32, torch.backends.cudnn.allow_tf32 = old
 
 
-def stored_bytes(lp) -> int:
-    """What a quantized Linear may hold: its main weight in its format (NVFP4: 4-bit codes + one e4m3 scale per 16),
-    the BF16 outlier columns, and fp32 vectors (bias, per-channel scale, smoothing, permutation)."""
+def stored_bytes(lp, swizzled=False) -> int:
+    """What a quantized Linear may hold: its main weight in its format (NVFP4: 4-bit codes + one e4m3 scale per 16;
+    codes kept in the swap kernel's swizzled order have their rows padded to kernels.SWZ_ALIGN bytes), the BF16
+    outlier columns, and fp32 vectors (bias, per-channel scale, smoothing, permutation)."""
+    from qwc.backends.triton import kernels as K
     from qwc.lowering import padded
     n, km = lp.out_features, lp.in_features - lp.outlier_channels
-    main = {"nvfp4": n * padded(km) // 2 + n * padded(km) // 16, "fp8_e4m3": n * km, "bf16": 2 * n * km,
+    codes = K.swz_rows(padded(km)) if swizzled else padded(km) // 2
+    main = {"nvfp4": n * codes + n * padded(km) // 16, "fp8_e4m3": n * km, "bf16": 2 * n * km,
             "fp32": 4 * n * km}[lp.w_format]
     return main + 2 * n * lp.outlier_channels + 4 * (2 * n + 2 * lp.in_features)
 
@@ -143,7 +146,7 @@ def test_wide_triton_holds_only_stored_tensors_and_matches_emulator(wide_artifac
     assert all(isinstance(tri.get_submodule(f), TritonLinear) for f in planned)
     qbytes = sum(b.numel() * b.element_size() for f in planned
                  for n, b in tri.get_submodule(f).named_buffers() if n != "hadamard_bt")
-    expected = sum(stored_bytes(lp) for lp in planned.values())
+    expected = sum(stored_bytes(lp, tri.get_submodule(f).swizzled) for f, lp in planned.items())
     assert qbytes <= expected, (qbytes, expected)       # packed codes + scales + outlier columns + vectors, no more
     bf16 = sum(2 * lp.in_features * lp.out_features for lp in planned.values())
     print(f"{art.plan.arch}/{art.plan.config}: GPU holds {held / 2**20:.1f} MiB, quantized Linears {qbytes / 2**20:.1f} "

@@ -154,3 +154,30 @@ def test_load_artifact_matches_emulator(tiny_artifact):
     errs = [rel(o, r) for o, r in zip(flat_o, flat_r) if r.float().norm() > 0]
     print("model-level relative errors", errs)
     assert max(errs) < 1e-3, errs
+
+
+def test_swizzled_codes_replace_the_stored_ones_and_match_the_emulator():
+    """A Linear whose activations are always NVFP4 keeps its packed codes in the swap kernel's swizzled order instead
+    of the stored one (CUDA does it at load; here explicitly, in the interpreter): the same bytes reordered, no second
+    copy, the emulator's result through GemmConfig(kernel="swap", swz=True), a clear refusal of any other kernel, and
+    the stored layout back when the module leaves the GPU."""
+    lp, tensors = make_layer("blk.k", K_in=512, N=64, k=16, prot=None, rot=False)
+    plan = make_plan([lp])
+    emu = EmulatedLinear(lp, plan, decode_layer(lp, tensors))
+    tri = TritonLinear(lp, plan, parts_of(lp, tensors), "cpu" if not CUDA else DEV)
+    stored = parts_of(lp, tensors)["weight_packed"]
+    if not tri.swizzled:
+        tri.swizzle_codes()
+    assert tri.swizzled and tri.weight_packed.shape == (64, K.swz_rows(padded(496)))      # 248 -> 256 bytes a row
+    assert torch.equal(K.unswizzle_packed(tri.weight_packed.cpu(), stored.shape[1]), stored)
+    assert not torch.equal(tri.weight_packed.cpu()[:, :stored.shape[1]], stored)
+    x = torch.randn(20, 512, generator=_gen)
+    tri.gemm_config = K.swap_config(20, 64, padded(496))
+    y = tri(x.to(tri.weight_packed.device))
+    assert tri.qweight().swz is None or tri.qweight().swz.data_ptr() == tri.weight_packed.data_ptr()   # one copy
+    assert rel(y, emu(x)) <= RTOL
+    tri.gemm_config = K.GemmConfig(BN=64, BT=32, BK=128)
+    with pytest.raises(ValueError, match="swizzled codes"):
+        tri(x.to(tri.weight_packed.device))
+    back = tri.to("cpu")
+    assert not back.swizzled and torch.equal(back.weight_packed, stored)

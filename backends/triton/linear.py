@@ -12,6 +12,8 @@ unprotected steps). Run each shape once eagerly before capture (split-K workspac
 """
 from __future__ import annotations
 
+import dataclasses
+
 from typing import Optional
 
 import torch
@@ -115,6 +117,23 @@ class TritonLinear(nn.Module):
         self._plan = plan
         self.gemm_config: Optional[GemmConfig] = None   # override the tile heuristic (benchmarks)
         self._qw = None
+        self.swizzled = False
+        if (fmt == "nvfp4" and self._fixed == "nvfp4" and dev.type == "cuda" and not K_.INTERPRET
+                and not K_.native_supported(dev) and K_.swz_eligible(padded(self.k_main))):
+            self.swizzle_codes()
+
+    def swizzle_codes(self) -> None:
+        """Keep the packed codes in the swap kernel's swizzled byte order instead of the stored one (the same bytes
+        reordered, no second copy): what a CUDA load does for a Linear whose activations are always NVFP4, which
+        then runs only GemmConfig(kernel="swap", swz=True) (default_config's choice on Hopper)."""
+        if self.w_format != "nvfp4" or self.swizzled:
+            return
+        if not K_.swz_eligible(padded(self.k_main)):
+            raise CapabilityError(f"{self.lp.fqn}: packed rows of {padded(self.k_main) // 2} bytes are not a multiple "
+                                  f"of {K_.SWZ_ALIGN}: no swizzled layout")
+        self.weight_packed = K_.swizzle_packed(self.weight_packed)
+        self.swizzled = True
+        self._qw = None
 
     # ------------------------------------------------------------------ plumbing
     def _apply(self, fn, recurse=True):
@@ -129,6 +148,9 @@ class TritonLinear(nn.Module):
             if k == "weight_scale_bits":
                 nb = K_.aligned_rows(nb)          # a device copy is dense again: re-align its rows
             self._buffers[k] = nb
+        if self.swizzled and self.weight_packed.device.type != "cuda":     # off the GPU: the stored layout again
+            self._buffers["weight_packed"] = K_.unswizzle_packed(self.weight_packed, padded(self.k_main) // 2)
+            self.swizzled = False
         self._qw = None
         return self
 
@@ -137,7 +159,7 @@ class TritonLinear(nn.Module):
             N, km = self.out_features, self.k_main
             if self.w_format == "nvfp4":
                 self._qw = QWeight("nvfp4", N, km, padded(km), self.weight_packed, self.weight_scale_bits,
-                                   self.colscale, self.weight_outlier, self.bias)
+                                   self.colscale, self.weight_outlier, self.bias, swizzled=self.swizzled)
             elif self.w_format == "fp8_e4m3":
                 self._qw = QWeight("fp8_e4m3", N, km, km, self.weight_fp8_bits, None, self.colscale,
                                    self.weight_outlier, self.bias)
@@ -233,6 +255,8 @@ class TritonLinear(nn.Module):
         T = x2.shape[0]
         KQ = qw.KP if (qw.fmt == "nvfp4" or fmt == "nvfp4") else qw.KM
         cfg = self.gemm_config or default_config(T, qw.N, KQ, qw.fmt, fmt, x2.device)
+        if cfg.swz and not self.swizzled:     # a step-dependent Linear keeps the stored codes: no second copy
+            cfg = dataclasses.replace(cfg, swz=False)
         q = self.quantize_input(x2, fmt, cfg)
         out_dtype = x.dtype if x.dtype in K_.OUT_KINDS else torch.float32
         y = qgemm(q, qw, out_dtype=out_dtype, config=cfg)

@@ -68,6 +68,7 @@ class QWeight:
     outlier: Optional[torch.Tensor] = None
     bias: Optional[torch.Tensor] = None
     swz: Optional[torch.Tensor] = None   # nvfp4: swizzle_packed(data), made on the first GemmConfig(swz=True) call
+    swizzled: bool = False   # nvfp4: data itself holds swizzle_packed codes (TritonLinear on CUDA keeps one copy)
 
     @property
     def k_out(self) -> int:
@@ -75,8 +76,11 @@ class QWeight:
 
     def nbytes(self) -> int:
         """Device bytes held, row padding of the aligned scales included."""
-        return sum(t.untyped_storage().nbytes() for t in (self.data, self.scales, self.colscale, self.outlier,
-                                                           self.bias, self.swz) if t is not None)
+        seen = {}      # a swizzled weight's data IS its swz copy: count each storage once
+        for t in (self.data, self.scales, self.colscale, self.outlier, self.bias, self.swz):
+            if t is not None:
+                seen[t.untyped_storage().data_ptr()] = t.untyped_storage().nbytes()
+        return sum(seen.values())
 
     @staticmethod
     def from_artifact(fmt: str, parts: dict, km: int, device) -> "QWeight":
@@ -204,6 +208,8 @@ def default_config(T: int, N: int, KQ: int, w_fmt: str, a_fmt: str, device=None)
         return GemmConfig(BN=64, BT=BT, BK=128, split_k=1, num_warps=4, num_stages=1)
     sms = device_sms(device)
     native = w_fmt == a_fmt == "nvfp4" and device is not None and native_supported(device)
+    if w_fmt == a_fmt == "nvfp4" and not native and swz_eligible(KQ):
+        return swap_config(T, N, KQ, sms)
     fp8_native = w_fmt == "fp8_e4m3" and a_fmt == "fp8_e4m3"
     wide = triton.cdiv(N, 64) >= sms
     if T <= 128:
@@ -231,6 +237,23 @@ def default_config(T: int, N: int, KQ: int, w_fmt: str, a_fmt: str, device=None)
                       use_grid=(a_fmt == "nvfp4" and not native), swap=swap)
 
 
+def swap_config(T: int, N: int, KQ: int, sms: int = 132) -> GemmConfig:
+    """The swap kernel with swizzled codes (kernel v5) at the tiles that won benchmarks/bench_gemm.py on an H100
+    (run s13-r3, docs/kernel-notes.md "v5 GEMM measured"; us against the v4 heuristic's): 64-row weight tiles, a
+    128-deep K step, 4 warps and 4 stages (98 tokens q 16.1 vs 23.9; 32 tokens q 7.4 vs 8.4, o 7.9 vs 9.9, ffn.0 8.0
+    vs 8.6, ffn.2 9.1 vs 11.1; 128 tokens q 16.6 vs 20.9), 128-row tiles with 8 warps for wide outputs and deep K
+    (98 tokens ffn.0 29.7 vs 49.3, ffn.2 37.7 vs 57.1); all tokens in one tile up to 128 (more: 128-token tiles,
+    not measured by that sweep); split-K fills one wave (auto_split)."""
+    BT = min(128, max(16, triton.next_power_of_2(T)))
+    if T > 64 and (triton.cdiv(N, 64) >= sms or KQ >= 8192):
+        BN, warps, stages = 128, 8, 3
+    else:
+        BN, warps, stages = 64, 4, 4
+    split = auto_split(N, T, KQ, BN, BT, 128, sms)
+    return GemmConfig(BN=BN, BT=BT, BK=128, split_k=split, num_warps=warps, num_stages=stages, use_grid=True,
+                      swap=True, kernel="swap", tma=None, swz=True)
+
+
 def qgemm(act: QAct, w: QWeight, out_dtype=torch.float32, config: Optional[GemmConfig] = None,
           out: Optional[torch.Tensor] = None, native: Optional[bool] = None) -> torch.Tensor:
     """y [T, N] = dequant(act) @ dequant(w).T (+ outliers + bias), computed by the kernel the formats and device call
@@ -249,6 +272,9 @@ def qgemm(act: QAct, w: QWeight, out_dtype=torch.float32, config: Optional[GemmC
     KA = act.KP if act.fmt == "nvfp4" else act.KM
     KQ = max(KW, KA)
     cfg = config or default_config(T, N, KQ, w.fmt, act.fmt, dev)
+    if w.swizzled and not (cfg.kernel == "swap" and cfg.swz):
+        raise ValueError(f"qgemm: this weight holds only its swizzled codes (a CUDA TritonLinear keeps one copy): it "
+                         f"runs GemmConfig(kernel='swap', swz=True) only, not {cfg}")
     BK = cfg.BK
     split = max(1, min(cfg.split_k, triton.cdiv(KQ, BK)))
     k_per_split = triton.cdiv(triton.cdiv(KQ, split), BK) * BK
@@ -329,6 +355,25 @@ def _tensor_descriptor_cls():
 SWZ_ALIGN = 128   # bytes: the swizzled rows are zero-padded to this (a 256-deep K step reads 128 bytes per row)
 
 
+def swz_rows(KP: int) -> int:
+    """Bytes of a swizzled row: the packed row (KP / 2 bytes) zero-padded to a multiple of SWZ_ALIGN."""
+    return -(-(KP // 2) // SWZ_ALIGN) * SWZ_ALIGN
+
+
+def swz_eligible(KP: int) -> bool:
+    """The swizzled row pads the packed one by at most 1/16 (K 3040: 1520 -> 1536 bytes, 1%; the tiny configs' 32-
+    and 64-byte rows would grow 2-4x and keep the stored layout): the layout a CUDA TritonLinear keeps instead of
+    the stored one (the same codes, reordered, one copy)."""
+    B = KP // 2
+    return B > 0 and swz_rows(KP) - B <= B // 16
+
+
+def unswizzle_packed(buf: torch.Tensor, nbytes: int) -> torch.Tensor:
+    """The inverse of swizzle_packed: the stored packed codes [N, nbytes]."""
+    N, Bp = buf.shape
+    return buf.view(N, Bp // 64, 4, 16).transpose(2, 3).contiguous().view(N, Bp)[:, :nbytes].contiguous()
+
+
 def swizzle_packed(data: torch.Tensor) -> torch.Tensor:
     """Packed NVFP4 codes [N, KP/2] -> the swap kernel's copy [N, ceil(KP/2 / 128) * 128]: within every 64-byte group
     of a row, byte 16q + j holds byte 4j + q of the original (q < 4, j < 16), zero past the row. In the wgmma A
@@ -361,7 +406,9 @@ def _launch_swap(act: QAct, w: QWeight, y, cfg: GemmConfig, grid, split, k_per_s
     if cfg.swz:
         if cfg.BK not in (128, 256):
             raise ValueError(f"qgemm: GemmConfig.swz needs BK 128 or 256, got {cfg.BK}")
-        if w.swz is None:
+        if w.swizzled:
+            w.swz = w.data
+        elif w.swz is None:
             if w.data.device.type == "cuda" and torch.cuda.is_current_stream_capturing():
                 raise RuntimeError("qwc triton: the swizzled weight copy is made on the first swz call; run it "
                                    "eagerly once before CUDA-graph capture")

@@ -307,6 +307,9 @@ def candidates(T, N, KQ, w_fmt, a_fmt):
         # the v5 swap kernel (gemm_swap.py; benchmarks/bench_gemm.py sweeps more of it): TMA activation tile, weight
         # rows = MMA M, 128-row tiles at 8 warps and 64-row tiles at 4
         BTs = max(16, 1 << (T - 1).bit_length())
+        # with the swizzled codes (what a CUDA TritonLinear keeps; default_config's choice on a GPU)
+        add(kernel="swap", tma=None, swap=True, use_grid=True, BT=BTs, BN=64, BK=128, num_warps=4, num_stages=4,
+            swz=True)
         add(kernel="swap", tma=True, swap=True, use_grid=True, BT=BTs, BN=128, BK=128, num_warps=8, num_stages=3)
         add(kernel="swap", tma=True, swap=True, use_grid=True, BT=BTs, BN=64, BK=128, num_warps=4, num_stages=4)
     if not fp8n:
@@ -421,7 +424,9 @@ def check_layer(ql: QLayer):
         res["scales_bitwise"] = bool(torch.equal(q.scales.cpu(), s8.view(torch.uint8)))
         res["pts_bitwise"] = bool(torch.equal(q.rowscale.cpu(), pts.reshape(-1)))
         a_deq = activation.fake_quant(main, "nvfp4")
-        W = nvfp4.dequantize(ql.w.data, ql.w.scales.view(torch.float8_e4m3fn), ql.w.colscale[0]).float()
+        from qwc.backends.triton.kernels import unswizzle_packed
+        packed = unswizzle_packed(ql.w.data, ql.w.KP // 2) if ql.w.swizzled else ql.w.data   # the stored layout
+        W = nvfp4.dequantize(packed, ql.w.scales.view(torch.float8_e4m3fn), ql.w.colscale[0]).float()
     else:
         r8 = fp8fmt.quantize(main_src, axis=-1)
         res["codes_bitwise"] = bool(torch.equal(q.data.cpu(), r8.data.view(torch.uint8)))

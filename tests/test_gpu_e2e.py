@@ -46,12 +46,15 @@ def exact_fp32():
     torch.backends.cuda.matmul.allow_tf32, torch.backends.cudnn.allow_tf32 = old
 
 
-def stored_bytes(lp) -> int:
-    """What a quantized Linear may hold: its main weight in its format (NVFP4: 4-bit codes + one e4m3 scale per 16),
-    the BF16 outlier columns, and fp32 vectors (bias, per-channel scale, smoothing, permutation)."""
+def stored_bytes(lp, swizzled=False) -> int:
+    """What a quantized Linear may hold: its main weight in its format (NVFP4: 4-bit codes + one e4m3 scale per 16;
+    codes kept in the swap kernel's swizzled order have their rows padded to kernels.SWZ_ALIGN bytes), the BF16
+    outlier columns, and fp32 vectors (bias, per-channel scale, smoothing, permutation)."""
+    from qwc.backends.triton import kernels as K
     from qwc.lowering import padded
     n, km = lp.out_features, lp.in_features - lp.outlier_channels
-    main = {"nvfp4": n * padded(km) // 2 + n * padded(km) // 16, "fp8_e4m3": n * km, "bf16": 2 * n * km,
+    codes = K.swz_rows(padded(km)) if swizzled else padded(km) // 2
+    main = {"nvfp4": n * codes + n * padded(km) // 16, "fp8_e4m3": n * km, "bf16": 2 * n * km,
             "fp32": 4 * n * km}[lp.w_format]
     return main + 2 * n * lp.outlier_channels + 4 * (2 * n + 2 * lp.in_features)
 
@@ -70,12 +73,44 @@ def wide_artifact(request, tmp_path_factory):
         return
     plugin = registry().arch(arch)
     name = f"full_widths_{WIDE_LAYERS}_blocks"     # a test-only config: the full model's shapes, fewer blocks
-    plugin.configs[name] = replace(plugin.configs["full"], num_layers=WIDE_LAYERS)
+    # and, for LingBot-VA, the tiny config's step counts (a step count is no shape: the compile's contract runs a
+    # whole policy call, 2 chunks x 72 calls at the full config's 20 + 50 steps, most of the compile's time)
+    steps = {"video_steps": 4, "action_steps": 6} if arch == "lingbot_va" else {}
+    plugin.configs[name] = replace(plugin.configs["full"], num_layers=WIDE_LAYERS, **steps)
     try:
         out = tmp_path_factory.mktemp("wide") / arch
         yield qwc.compile(arch=arch, config=name, recipe="rtn-w4a4", out=out, progress=False, calib_size=2)
     finally:
         del plugin.configs[name]
+
+
+def _live_blocks(snapshot) -> set:
+    """(address, size) of the allocator's live blocks."""
+    out = set()
+    for seg in snapshot["segments"]:
+        addr = seg["address"]
+        for blk in seg["blocks"]:
+            if blk["state"] == "active_allocated":
+                out.add((addr, blk["size"]))
+            addr += blk["size"]
+    return out
+
+
+def _unowned_blocks(snapshot, tensors, exclude=frozenset(), top=8):
+    """The allocator's live blocks (not in ``exclude``) that hold no storage of ``tensors``: (bytes, the innermost
+    frames of their allocation), largest first."""
+    owned = [(t.untyped_storage().data_ptr(), t.untyped_storage().nbytes()) for t in tensors]
+    out = []
+    for seg in snapshot["segments"]:
+        addr = seg["address"]
+        for blk in seg["blocks"]:
+            if (blk["state"] == "active_allocated" and (addr, blk["size"]) not in exclude
+                    and not any(addr <= a < addr + blk["size"] for a, n in owned)):
+                frames = [f"{f['filename'].rsplit('/', 1)[-1]}:{f['line']} {f['name']}" for f in blk.get("frames", [])
+                          if f["filename"].endswith(".py")][:6]
+                out.append((blk["size"], frames))
+            addr += blk["size"]
+    return sorted(out, key=lambda b: -b[0])[:top]
 
 
 def test_wide_triton_holds_only_stored_tensors_and_matches_emulator(wide_artifact):
@@ -86,20 +121,35 @@ def test_wide_triton_holds_only_stored_tensors_and_matches_emulator(wide_artifac
     torch.cuda.empty_cache()
     base = torch.cuda.memory_allocated()
     torch.cuda.reset_peak_memory_stats()
-    tri = qwc.load(art, backend="triton", device="cuda")
-    torch.cuda.synchronize()
+    before = _live_blocks(torch.cuda.memory._snapshot())
+    torch.cuda.memory._record_memory_history(max_entries=200000)      # where an unexplained allocation was made
+    try:
+        tri = qwc.load(art, backend="triton", device="cuda")
+        torch.cuda.synchronize()
+        snapshot = torch.cuda.memory._snapshot()
+    finally:
+        torch.cuda.memory._record_memory_history(enabled=None)
     held = torch.cuda.memory_allocated() - base
     load_peak = torch.cuda.max_memory_allocated() - base
     tensors = {t.data_ptr(): t for t in list(tri.parameters()) + list(tri.buffers())}
     assert all(t.device.type == "cuda" for t in tensors.values())
-    nbytes = sum(t.untyped_storage().nbytes() for t in tensors.values())
-    assert held <= nbytes + 512 * len(tensors), (held, nbytes)        # nothing resident beside the model's tensors
+    sizes = [t.untyped_storage().nbytes() for t in tensors.values()]
+    nbytes = sum(sizes)
+    # nothing the load allocated is owned by anything but the model's tensors (the allocations no model tensor owns
+    # are named with their stack frames) ...
+    unowned = _unowned_blocks(snapshot, tensors.values(), exclude=before)
+    assert sum(b for b, _ in unowned) <= 64 * 1024, (held, nbytes, unowned)
+    # ... and those tensors' blocks exceed their bytes only by the caching allocator's rounding: 512 bytes, and for a
+    # tensor of 1 MiB or more the unsplit tail of its segment (a remainder of at most 1 MiB stays in the block: the
+    # allocator splits off only larger ones), which run s13-r2 measured as 2.9 MB over 130 tensors
+    slack = sum(2 ** 20 if n >= 2 ** 20 else 512 for n in sizes)
+    assert held <= nbytes + slack, (held, nbytes, slack)
     assert load_peak <= held + 64 * 2 ** 20, (load_peak, held)        # and the load never held a dense copy
     planned = art.plan.layers
     assert all(isinstance(tri.get_submodule(f), TritonLinear) for f in planned)
     qbytes = sum(b.numel() * b.element_size() for f in planned
                  for n, b in tri.get_submodule(f).named_buffers() if n != "hadamard_bt")
-    expected = sum(stored_bytes(lp) for lp in planned.values())
+    expected = sum(stored_bytes(lp, tri.get_submodule(f).swizzled) for f, lp in planned.items())
     assert qbytes <= expected, (qbytes, expected)       # packed codes + scales + outlier columns + vectors, no more
     bf16 = sum(2 * lp.in_features * lp.out_features for lp in planned.values())
     print(f"{art.plan.arch}/{art.plan.config}: GPU holds {held / 2**20:.1f} MiB, quantized Linears {qbytes / 2**20:.1f} "

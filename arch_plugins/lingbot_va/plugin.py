@@ -232,8 +232,9 @@ class LingBotVAPlugin(ArchPlugin):
         return ckpt.load(path, config=config, plugin=self, dtype=dtype, device=device)
 
     def activation_bytes(self, model, trajectory):
-        """The K/V slot pool of the rollout (batch doubled under CFG, the model's dtype) plus one block's transients
-        (qwc.memory.block_transient_bytes) on the largest call against a full pool, fp32."""
+        """The K/V slot pool of the rollout (batch doubled under CFG, the model's dtype), the embedded text and every
+        block's text K/V the model keeps across the calls of a rollout (model._TextMemo, fp32), plus one block's
+        transients (qwc.memory.block_transient_bytes) on the largest call against a full pool, fp32."""
         from qwc.memory import block_transient_bytes, tensor_bytes
         cfg = model.cfg
         b = int(trajectory["video"].shape[0]) * (2 if cfg.use_cfg else 1)
@@ -241,8 +242,29 @@ class LingBotVAPlugin(ArchPlugin):
         cache = KVCache.empty(cfg, b, device="meta", dtype=dtype)
         q = max(cfg.video_tokens, cfg.action_tokens, cfg.chunk_tokens)
         dim = cfg.num_heads * cfg.head_dim
-        return tensor_bytes((cache.k, cache.v)) + block_transient_bytes(
+        text = 4 * b * cfg.text_len * dim * (1 + 2 * cfg.num_layers)
+        return tensor_bytes((cache.k, cache.v)) + text + block_transient_bytes(
             b, q, max(cfg.cache_capacity + q, cfg.text_len), dim, dim, cfg.ffn_dim, cfg.num_heads)
+
+    def recording_bytes(self, model, trajectory, dtype):
+        """The policy's recorded calls (pack_call_args): per chunk the valid K/V slots of each pool version its calls
+        read (the video loop's, the action loop's with the chunk's predicted video K/V, the commit's), in ``dtype``;
+        the text context with the negative one (fp32, one copy); each call's noisy input, timesteps, frame offset
+        and pool mask."""
+        cfg = model.cfg
+        b = int(trajectory["video"].shape[0]) * (2 if cfg.use_cfg else 1)
+        chunks = int(trajectory["video"].shape[2]) // cfg.frame_chunk
+        cap, ct, vt = cfg.cache_capacity, cfg.chunk_tokens, cfg.video_tokens
+        slots = sum(min(cap, c * ct) + min(cap, c * ct + vt) + (min(cap, c * ct) if c < chunks - 1 else 0)
+                    for c in range(chunks))
+        per_slot = 2 * cfg.num_layers * b * cfg.num_heads * cfg.head_dim * torch.empty((), dtype=dtype).element_size()
+        context = 4 * b * cfg.text_len * cfg.text_dim
+        video_in = 4 * b * (cfg.in_channels * cfg.frame_chunk * cfg.latent_h * cfg.latent_w + cfg.frame_chunk)
+        action_in = 4 * b * (cfg.action_tokens * cfg.action_dim + cfg.frame_chunk)
+        per_call = 4 + cap          # frame offset, pool mask
+        calls = chunks * ((cfg.video_steps + 1) * (video_in + per_call) + (cfg.action_steps + 1) * (action_in + per_call))
+        commits = (chunks - 1) * (video_in + action_in + per_call)
+        return slots * per_slot + context + calls + commits
 
     # --- structure -----------------------------------------------------------------------------------------------
     def modes(self, model):
@@ -275,12 +297,17 @@ class LingBotVAPlugin(ArchPlugin):
                 for i in range(model.cfg.num_layers)]
 
     def pack_call_args(self, mode, args, store):
-        """A recorded call keeps only the valid slots of the K/V pool, in the pool's own (storage) dtype, instead of
-        the whole pool: attention masks the invalid slots, so the call replays to the same outputs with zeros there.
-        Calls that read an unchanged pool share one packed copy."""
+        """A recorded call keeps only the valid slots of the K/V pool instead of the whole pool: attention masks the
+        invalid slots, so the call replays to the same outputs with zeros there. The slots are kept in the compile's
+        activation dtype: the pool's own on the CPU (fp32: the same inputs exactly), the autocast dtype where the
+        recording runs under autocast (bf16 on a GPU compile: half the bytes, the slot values rounded to bf16, which
+        the bf16 attention of those forwards reads anyway); unpacked in the pool's dtype. Calls that read an
+        unchanged pool share one packed copy."""
         *head, k, v, mask = args
-        pk = store.shared((k, mask), lambda: PackedSlots(k[:, :, mask], mask.clone()))
-        pv = store.shared((v, mask), lambda: PackedSlots(v[:, :, mask], mask.clone()))
+        dev = k.device.type      # under autocast (a GPU compile's bf16 forwards) the slots are kept in its dtype
+        dtype = torch.get_autocast_dtype(dev) if torch.is_autocast_enabled(dev) else k.dtype
+        pk = store.shared((k, mask), lambda: PackedSlots(k[:, :, mask].to(dtype), mask.clone(), k.dtype))
+        pv = store.shared((v, mask), lambda: PackedSlots(v[:, :, mask].to(dtype), mask.clone(), v.dtype))
         return (*head, pk, pv, mask)
 
     def block_program(self, model, mode):
@@ -558,22 +585,26 @@ class LingBotVAPlugin(ArchPlugin):
 
 @dataclass(frozen=True)
 class PackedSlots:
-    """The valid slots [layers, B, n_valid, H, hd] of a K or V slot pool and the pool's validity mask [S]."""
+    """The valid slots [layers, B, n_valid, H, hd] of a K or V slot pool (in the recording's activation dtype), the
+    pool's validity mask [S] and the pool's dtype (None: the slots')."""
     slots: torch.Tensor
     mask: torch.Tensor
+    dtype: torch.dtype | None = None
 
     def unpack(self) -> torch.Tensor:
         """The pool [layers, B, S, H, hd] with these slots at their places and zeros in the invalid ones."""
         s = self.slots
-        full = torch.zeros((*s.shape[:2], self.mask.numel(), *s.shape[3:]), dtype=s.dtype, device=s.device)
-        full[:, :, self.mask] = s
+        full = torch.zeros((*s.shape[:2], self.mask.numel(), *s.shape[3:]), dtype=self.dtype or s.dtype,
+                           device=s.device)
+        full[:, :, self.mask] = s.to(full.dtype)
         return full
 
     def layer(self, i: int) -> torch.Tensor:
         """Layer i of the pool [B, S, H, hd]: ``unpack()[i]``, without expanding the other layers."""
         s = self.slots[i]
-        full = torch.zeros((s.shape[0], self.mask.numel(), *s.shape[2:]), dtype=s.dtype, device=s.device)
-        full[:, self.mask] = s
+        full = torch.zeros((s.shape[0], self.mask.numel(), *s.shape[2:]), dtype=self.dtype or s.dtype,
+                           device=s.device)
+        full[:, self.mask] = s.to(full.dtype)
         return full
 
 

@@ -235,6 +235,96 @@ def _act_row_kernel(
                  amax_r, FMT, WRITE_PACKED, WRITE_GRID, ROWS, KB)
 
 
+@triton.jit
+def _row_amax(x_ptr, stride_x, smooth_ptr, mm_ptr, rows, rmask, K, KM, HAS_SMOOTH: tl.constexpr,
+              HAS_PERM: tl.constexpr, AMAX_BLOCK: tl.constexpr, N_AMAX: tl.constexpr):
+    """[1]: max over the main SOURCE columns (main_mask, or < KM without a permutation) of |x[src] / smooth[src]| of
+    row `rows`, read in source order (coalesced): the same divisions of the same operands as the quantizer's
+    transformed values, so the same maximum (a max does not depend on the order)."""
+    amax = tl.zeros((1, AMAX_BLOCK), dtype=tl.float32)
+    xrow = x_ptr + rows[:, None] * stride_x
+    for ai in tl.static_range(N_AMAX):
+        s_ = ai * AMAX_BLOCK + tl.arange(0, AMAX_BLOCK)
+        if HAS_PERM:
+            inm = tl.load(mm_ptr + s_, mask=s_ < K, other=0) != 0
+        else:
+            inm = s_ < KM
+        va = tl.load(xrow + s_[None, :], mask=rmask[:, None] & inm[None, :], other=0.0).to(tl.float32)
+        if HAS_SMOOTH:
+            sa = tl.load(smooth_ptr + s_, mask=inm, other=1.0)
+            va = tl.math.div_rn(va, sa[None, :])
+        amax = tl.maximum(amax, tl.abs(va))
+    return tl.max(amax, axis=1)
+
+
+@triton.jit
+def _row_amax_kernel(x_ptr, stride_x, smooth_ptr, mm_ptr, amax_ptr, T, K, KM, HAS_SMOOTH: tl.constexpr,
+                     HAS_PERM: tl.constexpr, AMAX_BLOCK: tl.constexpr, N_AMAX: tl.constexpr):
+    """kernel="split2", launch 1 of 2: amax[r] of every row (one program per row, coalesced source-order reads)."""
+    rows = tl.program_id(0).to(tl.int64) + tl.arange(0, 1)
+    rmask = rows < T
+    a = _row_amax(x_ptr, stride_x, smooth_ptr, mm_ptr, rows, rmask, K, KM, HAS_SMOOTH, HAS_PERM, AMAX_BLOCK, N_AMAX)
+    tl.store(amax_ptr + rows, a, mask=rmask)
+
+
+@triton.jit
+def _act_split_kernel(
+    x_ptr, stride_x, smooth_ptr, sp_ptr, perm_ptr, mm_ptr, amax_ptr,
+    q_ptr, stride_q, sc_ptr, stride_sc, g_ptr, stride_g, rs_ptr, xo_ptr, stride_xo, dbg_ptr,
+    T, K, KM, KP,
+    FMT: tl.constexpr, HAS_SMOOTH: tl.constexpr, HAS_PERM: tl.constexpr, HAS_OUT: tl.constexpr,
+    WRITE_PACKED: tl.constexpr, WRITE_GRID: tl.constexpr, DEBUG: tl.constexpr, CH: tl.constexpr,
+    NC: tl.constexpr, AMAX_BLOCK: tl.constexpr, N_AMAX: tl.constexpr, AMAX_IN: tl.constexpr = False,
+):
+    """v5: one token row split over NC column-chunk programs, grid (T, NC). Program (r, c) owns the TRANSFORMED
+    columns [c * CH, (c + 1) * CH) of row r over the whole width K (main AND outlier columns: the chunk that holds
+    column KM - 1 also writes the outliers next to it, so no extra program column and no loop): perm chunk
+    (coalesced) -> x[perm] gathered (only CH elements) / smooth[perm] (pre-permuted, coalesced) -> quantized by
+    _quant_store (the row kernel's quantizer, the same operations in the same order). The row's amax over the main
+    part: with NC == 1 the reduction of the values held (as the row kernel); with NC > 1 every program computes it
+    from the row read in SOURCE order (coalesced 16-byte loads, independent of the gather, so both are in flight
+    together): max over the main source columns (main_mask) of |x[src] / smooth[src]|, the same divisions of the
+    same operands, hence the same maximum. The row amax costs NC x K extra element operations per row, the price
+    of using NC x more SMs / warps (the row kernel ran one 8-warp program per SM at 98 tokens). AMAX_IN
+    (kernel="split2"): the row amax is read from amax_ptr, written by _row_amax_kernel launched just before (two
+    launches, no redundant pass)."""
+    row = tl.program_id(0).to(tl.int64)
+    pid_c = tl.program_id(1)
+    rows = row + tl.arange(0, 1)
+    rmask = rows < T
+    j = pid_c * CH + tl.arange(0, CH)
+    jmask = j < K
+    if HAS_PERM:
+        src = tl.load(perm_ptr + j, mask=jmask, other=0)
+    else:
+        src = j
+    m = rmask[:, None] & jmask[None, :]
+    xt = tl.load(x_ptr + rows[:, None] * stride_x + src[None, :], mask=m, other=0.0).to(tl.float32)
+    if HAS_SMOOTH:
+        sm = tl.load(sp_ptr + j, mask=jmask, other=1.0)               # smooth[perm[j]] (pre-permuted)
+        xt = tl.math.div_rn(xt, sm[None, :])
+    if HAS_OUT:
+        tl.store(xo_ptr + rows[:, None] * stride_xo + (j[None, :] - KM), f32_to_bf16_rne(xt),
+                 mask=m & (j[None, :] >= KM))
+    v = tl.where(j[None, :] < KM, xt, 0.0)           # main part, zero-padded to KP
+    if DEBUG:
+        tl.store(dbg_ptr + rows[:, None] * KP + j[None, :], v, mask=rmask[:, None] & (j[None, :] < KP))
+    if FMT != 2:
+        if NC == 1:
+            amax_r = tl.max(tl.abs(v), axis=1)
+        else:
+            if AMAX_IN:
+                amax_r = tl.load(amax_ptr + rows, mask=rmask, other=0.0)      # _row_amax_kernel's result
+            else:
+                amax_r = _row_amax(x_ptr, stride_x, smooth_ptr, mm_ptr, rows, rmask, K, KM, HAS_SMOOTH, HAS_PERM,
+                                   AMAX_BLOCK, N_AMAX)
+    else:
+        amax_r = tl.zeros((1,), dtype=tl.float32)
+    if pid_c * CH < KP:
+        _quant_store(v, rows, rmask, j, KM, KP, q_ptr, stride_q, sc_ptr, stride_sc, g_ptr, stride_g, rs_ptr, pid_c,
+                     amax_r, FMT, WRITE_PACKED, WRITE_GRID, 1, CH)
+
+
 # ------------------------------------------------------------------------------------------------ host side
 
 
@@ -289,12 +379,14 @@ def act_quant(x2: torch.Tensor, fmt: str, *, km: int, smooth: Optional[torch.Ten
               write_packed: bool = True, write_grid: bool = False, debug: bool = False,
               chunk: Optional[int] = None, num_warps: Optional[int] = None,
               rows: Optional[int] = None, main_mask: Optional[torch.Tensor] = None,
-              smooth_perm: Optional[torch.Tensor] = None) -> QAct:
+              smooth_perm: Optional[torch.Tensor] = None, kernel: Optional[str] = None) -> QAct:
     """Quantize x2 [T, K] (fp32 / bf16 / fp16, rows contiguous) per token. ``km`` = K - k (outliers: the trailing k
     transformed channels). perm: int32 [K] (src index of each transformed channel); smooth: fp32 [K] (rotated coords).
     main_mask: uint8 [K], main_source_mask(perm, km) (a caller with a fixed perm computes it once; else it is made
     here, with two small device ops). smooth_perm: fp32 [K], permuted_smooth(smooth, perm), the row kernel's divisor in
-    transformed order (likewise made here when not given)."""
+    transformed order (likewise made here when not given). kernel: "row" (v4), "split" (v5, _act_split_kernel; chunk
+    then sets its column chunk) or None = DEFAULT_KERNEL; an explicit chunk without kernel="split" runs the 2-D
+    kernel."""
     assert x2.dim() == 2 and x2.stride(1) == 1
     T, K = x2.shape
     fc = FMT_CODES[fmt]
@@ -335,6 +427,41 @@ def act_quant(x2: torch.Tensor, fmt: str, *, km: int, smooth: Optional[torch.Ten
     if rows is None:
         rows = 1 if not _INTERP else 16       # the interpreter pays per program: batch rows there
     KB = triton.next_power_of_2(max(K, KP, 16))
+    if kernel is None and num_warps is None and chunk is None and not _INTERP:
+        kernel, num_warps = measured_default(T, KB)
+    kernel = kernel or DEFAULT_KERNEL
+    if kernel not in ("row", "split", "split2"):
+        raise ValueError(f"act_quant: unknown kernel {kernel!r} (row | split | split2)")
+    if kernel in ("split", "split2") and (chunk is None or chunk <= MAX_ROW):
+        ch, nc, nw, ab = split_tiles(T, K, KP, chunk)
+        dummy = rowscale if rowscale is not None else data
+        if perm is not None and smooth is not None and smooth_perm is None:
+            smooth_perm = permuted_smooth(smooth, perm)
+        if perm is not None and main_mask is None and nc > 1:
+            main_mask = main_source_mask(perm, KM)
+        sp = None if smooth is None else (smooth if perm is None else smooth_perm)
+        amax_in = kernel == "split2" and nc > 1 and fc != 2
+        amax = torch.empty(T, dtype=torch.float32, device=dev) if amax_in else None
+        if amax_in:
+            _row_amax_kernel[(T,)](src, src.stride(0), smooth if smooth is not None else dummy,
+                                   main_mask if main_mask is not None else dummy, amax, T, K, KM,
+                                   HAS_SMOOTH=smooth is not None, HAS_PERM=perm is not None, AMAX_BLOCK=ab,
+                                   N_AMAX=triton.cdiv(K, ab), num_warps=4 if K <= 4096 else 8)
+        _act_split_kernel[(T, nc)](
+            src, src.stride(0), smooth if smooth is not None else dummy, sp if sp is not None else dummy,
+            perm if perm is not None else dummy, main_mask if main_mask is not None else dummy,
+            amax if amax is not None else dummy,
+            data if data is not None else dummy, data.stride(0) if data is not None else 0,
+            scales if scales is not None else dummy, scales.stride(0) if scales is not None else 0,
+            grid if grid is not None else dummy, grid.stride(0) if grid is not None else 0,
+            rowscale if rowscale is not None else dummy,
+            outl if outl is not None else dummy, outl.stride(0) if outl is not None else 0,
+            dbg if dbg is not None else dummy,
+            T, K, KM, KP,
+            FMT=fc, HAS_SMOOTH=smooth is not None, HAS_PERM=perm is not None, HAS_OUT=k_out > 0,
+            WRITE_PACKED=write_packed, WRITE_GRID=write_grid, DEBUG=debug, CH=ch, NC=nc, AMAX_BLOCK=ab,
+            N_AMAX=triton.cdiv(K, ab), AMAX_IN=amax_in, num_warps=num_warps or nw)
+        return QAct(fmt, T, KM, KP, data, scales, rowscale, grid, outl, dbg)
     if chunk is None and KB <= MAX_ROW:
         # v4: one program per row, the whole row in registers, one read (see _act_row_kernel)
         dummy = rowscale if rowscale is not None else data
@@ -395,6 +522,45 @@ MAX_ROW = 16384            # the row kernel holds this many (padded) columns of 
 def row_warps(elems: int) -> int:
     """Warps of a row-kernel program: ~16 elements of each row tensor per thread, 4..16 warps."""
     return max(4, min(16, elems // 512))
+
+
+DEFAULT_KERNEL = "row"     # what the interpreter and an explicit chunk / width run
+
+
+def measured_default(T: int, KB: int) -> tuple[str, Optional[int]]:
+    """(kernel, warps) on a GPU: the per-shape winners of benchmarks/bench_act.py on an H100 (run s13-r2,
+    docs/kernel-notes.md "v5 measured"; NVFP4 us, the default before -> this): up to 1024 columns the row kernel at 8
+    warps (32 x 1024 3.84 -> 3.45, 98 x 1024 3.96 -> 3.53); up to 4096 columns 16 warps, as the split kernel for up to
+    64 tokens (32 x 3072 8.40 -> 5.59) and the row kernel above (98 x 3072 8.57 -> 7.01, 128 x 3072 8.71 -> 7.14,
+    294 x 3072 17.60 -> 14.58); wider rows the row kernel's own width (16 warps; no variant was faster)."""
+    if KB <= 1024:
+        return "row", 8
+    if KB <= 4096:
+        return ("split" if T <= 64 else "row"), 16
+    return "row", None
+SPLIT_TARGET = 264         # the split kernel aims at >= 2 programs per SM of an H100 (132 SMs) ...
+SPLIT_MAX_NC = 4           # ... with at most this many chunks per row (each re-reads the row for the amax)
+SPLIT_MIN_CH = 256
+
+
+def split_tiles(T: int, K: int, KP: int, chunk: Optional[int] = None):
+    """(CH, NC, num_warps, AMAX_BLOCK) of _act_split_kernel: NC = ceil(SPLIT_TARGET / T) chunks per row (1 .. 
+    SPLIT_MAX_NC), CH the power of two that covers the row's K (and KP) columns in NC chunks (an explicit chunk
+    overrides it), ~4 elements of the chunk per thread (4 .. 16 warps); the amax pass loads AMAX_BLOCK columns at
+    a time."""
+    W = max(K, KP)
+    if chunk is None:
+        want = max(1, min(SPLIT_MAX_NC, -(-SPLIT_TARGET // max(T, 1))))
+        chunk = max(SPLIT_MIN_CH, triton.next_power_of_2(-(-W // want)))
+        chunk = min(chunk, triton.next_power_of_2(max(W, 16)))
+    if chunk < 16 or chunk & (chunk - 1):
+        raise ValueError(f"act_quant: split chunk {chunk} must be a power of two >= 16")
+    nc = -(-W // chunk)
+    nw = max(4, min(16, chunk // 128))
+    ab = min(triton.next_power_of_2(max(K, 16)), 2048 if not _INTERP else 512)
+    while ab > 256 and K % ab and K > ab:     # no padded amax loads where a smaller power of two divides K (3072)
+        ab //= 2
+    return chunk, nc, nw, ab
 
 
 TARGET_PROGRAMS = 132      # one program per SM of an H100 at least: more chunks per row would re-read the row more

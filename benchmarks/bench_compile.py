@@ -103,11 +103,33 @@ def child(spec: dict) -> dict:
     def verify(state, p):       # each pass as it ends (a run killed later still says how far it got)
         orig_verify(state, p)
         now = time.perf_counter()
-        print(f"[bench] pass {p.name} done at +{now - t0:.1f} s (pass {state.pass_seconds[-1][1]:.1f} s), RssAnon "
+        print(f"[bench] pass {p.name} done at +{now - t0:.1f} s (pass {state.pass_seconds[-1][1]:.1f} s, "
+              f"{cpu_by_pass.get(p.name, 0.0):.1f} s CPU), RssAnon "
               f"{_status('RssAnon') / 2 ** 30:.2f} GiB, sampled peak anon {sampler.peak_anon / 2 ** 30:.2f} GiB",
               file=sys.stderr, flush=True)
         t_last[0] = now
     P.PassManager._verify = staticmethod(verify)
+
+    cpu_by_pass: dict[str, float] = {}      # process CPU seconds inside each pass's run (summed over a sweep's units)
+    orig_pm_init = P.PassManager.__init__
+
+    def pm_init(self, passes):
+        orig_pm_init(self, passes)
+        for cls in {type(p) for p in passes}:
+            if getattr(cls.run, "_bench_cpu", False):
+                continue
+
+            def make(fn):
+                def run(self_, state):
+                    c = time.process_time()
+                    try:
+                        return fn(self_, state)
+                    finally:
+                        cpu_by_pass[self_.name] = cpu_by_pass.get(self_.name, 0.0) + time.process_time() - c
+                run._bench_cpu = True
+                return run
+            cls.run = make(cls.run)
+    P.PassManager.__init__ = pm_init
 
     def progress():     # every 2 s: how far the compile got, so a run the deadline kills still reports it
         import torch as _t
@@ -167,6 +189,7 @@ def child(spec: dict) -> dict:
         reporter.join()
     sampler.sample()
     result.update({"phases_s": phases, "passes_s": list(captured.get("pass_seconds", [])),
+                   "passes_cpu_s": dict(cpu_by_pass),
                    "block_stats": list(captured.get("block_stats", [])),
                    "peak_rss_bytes": _status("VmHWM"), "peak_anon_bytes": sampler.peak_anon,
                    "peak_file_bytes": sampler.peak_file, "peak_sampled_rss_bytes": sampler.peak_rss,

@@ -16,6 +16,12 @@ give every Linear the method's inputs, which the contract checks, and the statis
 Calls of modes without a program are replayed from their start (qwc.calib). The carries live in a BlockInputStore:
 in memory up to a byte budget, the rest spilled to files in a temporary directory that the store removes when the
 sweep ends (or the compile fails).
+
+A recording kept on the host (a GPU compile's: qwc.replay's placement, ``RecordedCall.device`` set) is brought to
+the device one call at a time: the cursor's RecordingOnloader copies the recorded tensors a call's carry reads to the
+call's device when the call runs (a copy a consecutive call reads again is reused, as the recording shares it) and
+drops the copies of the calls before; a carry is stored with the recorded host tensors in place of their device
+copies (kept by reference, as on the CPU). Packed leaves bring what their program reads themselves.
 """
 from __future__ import annotations
 
@@ -58,6 +64,58 @@ def recorded_storages(calls) -> set[tuple]:
     for c in calls:
         walk(c.args)
     return out
+
+
+class RecordingOnloader:
+    """Device copies of the recorded tensors (storages in ``recorded``) of the call being run, for a recording kept
+    off the device its calls ran on. ``begin(call)`` drops the copies the call does not read; ``onload(tree, dev)``
+    puts every recorded tensor leaf of ``tree`` on ``dev`` (one copy per recorded tensor while it is kept);
+    ``offload(tree)`` puts the recorded tensors back in place of their copies. ``copies`` / ``copied_bytes``: the
+    copies made; ``peak_bytes``: the most bytes of copies alive at once."""
+
+    def __init__(self, recorded: set[tuple]):
+        self.recorded = recorded
+        self._dev: dict[int, tuple[torch.Tensor, torch.Tensor]] = {}   # id(recorded) -> (recorded, device copy)
+        self._host: dict[int, torch.Tensor] = {}                       # id(device copy) -> recorded
+        self.bytes = self.peak_bytes = self.copies = self.copied_bytes = 0
+
+    def begin(self, call) -> None:
+        want = {id(t) for t in tree_flatten(call.args)[0] if isinstance(t, torch.Tensor)}
+        for k in [k for k in self._dev if k not in want]:
+            _, copy = self._dev.pop(k)
+            del self._host[id(copy)]
+            self.bytes -= copy.numel() * copy.element_size()
+
+    def _copy(self, t: torch.Tensor, dev) -> torch.Tensor:
+        hit = self._dev.get(id(t))
+        if hit is not None and hit[0] is t:
+            return hit[1]
+        c = t.to(dev, non_blocking=t.is_pinned(), copy=True)
+        self._dev[id(t)], self._host[id(c)] = (t, c), t
+        n = c.numel() * c.element_size()
+        self.bytes += n
+        self.copies += 1
+        self.copied_bytes += n
+        self.peak_bytes = max(self.peak_bytes, self.bytes)
+        return c
+
+    def onload(self, tree, device):
+        if device is None:
+            return tree
+        leaves, spec = tree_flatten(tree)
+        return tree_unflatten([self._copy(x, device) if isinstance(x, torch.Tensor) and _storage_key(x) in self.recorded
+                               else x for x in leaves], spec)
+
+    def offload(self, tree):
+        if not self._host:
+            return tree
+        leaves, spec = tree_flatten(tree)
+        return tree_unflatten([self._host.get(id(x), x) if isinstance(x, torch.Tensor) else x for x in leaves], spec)
+
+    def close(self) -> None:
+        self._dev.clear()
+        self._host.clear()
+        self.bytes = 0
 
 
 class BlockInputStore:
@@ -195,6 +253,7 @@ class BlockCursor:
                 raise PluginError(f"{arch.name}.block_program({mode!r}) names blocks {unknown[:3]} that blocks() "
                                   f"does not declare")
             self.programs[method] = (prog, [frozenset(unit_of_block[b] for b in bs) for bs in prog.blocks])
+        self.onloader = RecordingOnloader(store.external)
         self.done: set[int] = set()
         self.boundary: dict[int, int] = {}      # call index -> the step its stored carry enters (absent: not entered)
         self.ahead: dict[int, int] = {}         # call index -> the step of its stored lookahead carry
@@ -233,22 +292,24 @@ class BlockCursor:
             raise RuntimeError(f"block cursor: call {i} is past step {span[0]} of unit {unit}, which is not done")
         carry = self._run(prog, carry, b, span[1] + 1)
         if self.lookahead and i not in self.ahead and span[1] + 1 < len(steps):
-            self.store.put(("ahead", i), carry)
+            self.store.put(("ahead", i), self.onloader.offload(carry))
             self.ahead[i] = span[1] + 1
 
     def _advance(self, i: int, prog: BlockProgram, steps) -> tuple[int, object]:
         """Call ``i``'s carry at the first step of a unit not done: from its stored boundary, or its lookahead
         carry where that is further but not past the target, or ``enter`` on the recorded arguments."""
         target = self._target(steps)
+        call = self.calls[i]
+        self.onloader.begin(call)       # a recording kept on the host: this call's tensors on its device
         b = self.boundary.get(i)
         if b is None:
-            carry, b = prog.enter(*self.calls[i].args), 0
+            carry, b = prog.enter(*self.onloader.onload(call.args, call.device)), 0
             self.enters += 1
         else:
-            carry = self.store.get(("carry", i))
+            carry = self.onloader.onload(self.store.get(("carry", i)), call.device)
         a = self.ahead.get(i)
         if a is not None and b < a <= target:
-            carry, b = self.store.get(("ahead", i)), a
+            carry, b = self.onloader.onload(self.store.get(("ahead", i)), call.device), a
         if a is not None and a <= target:
             self.store.pop(("ahead", i))
             del self.ahead[i]
@@ -257,6 +318,6 @@ class BlockCursor:
             self.store.pop(("carry", i))
             self.boundary[i] = target
         elif self.boundary.get(i) != target:
-            self.store.put(("carry", i), carry)
+            self.store.put(("carry", i), self.onloader.offload(carry))
             self.boundary[i] = target
         return target, carry

@@ -96,9 +96,10 @@ class Recording:
 
 
 def record_calibration(arch, model: torch.nn.Module, calibration: list[dict], unit_of: dict[str, int],
-                       progress: bool = True) -> Recording:
+                       progress: bool = True, placement: str | None = None) -> Recording:
     """Run the sampler over every calibration trajectory once, recording each network call (qwc.replay, packed by
-    the arch) and counting the executions of every unit's candidate Linears inside it."""
+    the arch) and counting the executions of every unit's candidate Linears inside it. ``placement``: the device the
+    recorded inputs are kept on ("cpu": a GPU compile's host; None: where the calls ran)."""
     runs: list[dict[int, int]] = []
 
     def count(fqn, unit):
@@ -113,7 +114,7 @@ def record_calibration(arch, model: torch.nn.Module, calibration: list[dict], un
         return hook
     handles = [model.get_submodule(f).register_forward_hook(count(f, u)) for f, u in unit_of.items()]
     try:
-        with record_calls(model, arch.modes(model), None, arch) as calls:
+        with record_calls(model, arch.modes(model), None, arch, placement=placement) as calls:
             _run_policy(arch, model, calibration, progress, "record")
     finally:
         for h in handles:

@@ -70,6 +70,9 @@ class CompileState:
     block_stats: list[dict] = field(default_factory=list)   # per sweep: block steps run, carries spilled, ...
     offload: Any = None               # a GPU compile's qwc.offload.BlockOffloader; None: the model is where it runs
     emulated_cache_bytes: int = DEFAULT_DECODED_CACHE_BYTES   # decoded layers an Emulation keeps per device
+    # where the calibration recording is kept: True on the host (pinned CPU memory on CUDA; its calls are brought to
+    # the device one at a time), False where the calls ran; None: on the host when the compile device is not the CPU
+    recording_on_host: bool | None = None
 
     def layer_names(self) -> list[str]:
         """The candidate Linears a pass works on now (plan order): the active unit's, else all."""
@@ -89,9 +92,13 @@ class CompileState:
         """The D_cal sampler's network calls, recorded once per compile (qwc.calib.record_calibration)."""
         if "calib_recording" not in self.cache:
             from .calib import record_calibration
+            from .device import model_device
             unit_of = {f: i for i, u in enumerate(self.units) for f in u.fqns}
+            host = self.recording_on_host
+            if host is None:
+                host = model_device(self.model).type != "cpu"
             self.cache["calib_recording"] = record_calibration(self.arch, self.model, self.calibration, unit_of,
-                                                               self.progress)
+                                                               self.progress, placement="cpu" if host else None)
         return self.cache["calib_recording"]
 
     def block_cursor(self):
@@ -114,10 +121,14 @@ class CompileState:
         self.cache.pop("sweep_done", None)
         if cur is not None:
             cur.store.close()
+            cur.onloader.close()
             self.block_stats.append({"units": len(self.units), "calls": len(cur.calls), "enters": cur.enters,
                                      "steps_run": cur.steps_run, "carries_spilled": cur.store.spilled,
                                      "spilled_bytes": cur.store.spilled_bytes,
-                                     "peak_memory_bytes": cur.store.peak_bytes})
+                                     "peak_memory_bytes": cur.store.peak_bytes,
+                                     "recording_copies": cur.onloader.copies,
+                                     "recording_copied_bytes": cur.onloader.copied_bytes,
+                                     "recording_peak_bytes": cur.onloader.peak_bytes})
 
     def input_transform(self, fqn: str, permute: bool = False):
         """The online transform of ``fqn``'s input the plan defines so far: x -> (x R) / s [-> [:, perm]]."""

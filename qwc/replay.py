@@ -7,6 +7,13 @@ slots of its K/V pool); the snapshot replay runs expands them back to the exact 
 ``replay`` then scores each recorded state under a quantized model and the FP model on identical inputs, with the
 snapshot restored (copied) before each branch, so a replayed branch never mutates the recording.
 
+A recording may be kept on the host (``record_calls(placement="cpu")``, what a GPU compile's calibration recording
+does: pinned CPU memory): each call's tensors are copied there (a copy, never a rounding) and the call remembers the
+device it ran on (``RecordedCall.device``); ``snapshot()`` then brings one call's inputs back to that device, and a
+packed leaf brings what it is read for (e.g. LingBot-VA's ``PackedSlots`` one layer at a time). The recording's
+consumers get device tensors exactly when they run a call: a snapshot per replayed branch (qwc.calib, ``replay``),
+block programs through qwc.blockcache's onloader.
+
 A recording made with ``keep_outputs=True`` also keeps each call's output (a copy): that is the recorded model's own
 output on the recorded inputs, so ``replay(..., outputs_of="q" | "fp")`` takes it for the branch of the model that
 was recorded instead of running that model again on a copy of the same inputs (the same forward, the same result).
@@ -35,16 +42,44 @@ class RecordedCall:
     args: tuple                      # deep copies of the call's inputs (packed leaves possible): an immutable snapshot
     trajectory: int | None = None    # the calibration trajectory id, when recorded during calibration
     output: object = None            # a copy of the call's output (record_calls(keep_outputs=True)), else None
+    device: str | None = None        # where the call ran, when its tensors are kept elsewhere (placement); else None
 
     def snapshot(self) -> tuple:
-        """A private copy of the call's exact inputs (packed leaves expanded)."""
+        """A private copy of the call's exact inputs (packed leaves expanded), on the device the call ran on."""
         memo: dict = {}
-        return tuple(a.unpack() if callable(getattr(a, "unpack", None)) else copy.deepcopy(a, memo)
-                     for a in self.args)
+        if self.device is None:
+            return tuple(a.unpack() if _packed(a) else copy.deepcopy(a, memo) for a in self.args)
+        dev = torch.device(self.device)
+        return tuple(a.unpack() if _packed(a) else _to_device(a, dev, memo) for a in self.args)
 
     def batch(self) -> int:
         a = self.args[0]
         return a.shape[0] if isinstance(a, torch.Tensor) else 1
+
+
+def _packed(x) -> bool:
+    return callable(getattr(x, "unpack", None))
+
+
+def _to_device(x, dev: torch.device, memo: dict):
+    """A private copy of ``x`` with every tensor on ``dev`` (one copy per tensor object, as deepcopy's memo)."""
+    if isinstance(x, torch.Tensor):
+        if id(x) not in memo:
+            memo[id(x)] = x.to(dev, non_blocking=x.is_pinned(), copy=True)
+        return memo[id(x)]
+    if isinstance(x, (tuple, list)):
+        return type(x)(_to_device(y, dev, memo) for y in x)
+    if isinstance(x, dict):
+        return {k: _to_device(v, dev, memo) for k, v in x.items()}
+    return copy.deepcopy(x, memo)
+
+
+def _device_of(args) -> str | None:
+    t = next((a for a in _leaves(args) if isinstance(a, torch.Tensor)), None)
+    if t is None:
+        t = next((v for a in _leaves(args) if dataclasses.is_dataclass(a) for v in vars(a).values()
+                  if isinstance(v, torch.Tensor)), None)
+    return None if t is None else str(t.device)
 
 
 class SnapshotStore:
@@ -55,11 +90,44 @@ class SnapshotStore:
     the same input again only if it is the same live object (a weak reference, so a freed tensor's reused id never
     matches) at the same ``_version`` (bumped by every in-place write), so a snapshot stays the exact input of its
     call; replay copies it again before each branch, so the shared copy is never mutated.
+
+    ``placement`` (a device, e.g. "cpu"; None: where each input is): every copy, and every packed leaf's tensors
+    (a dataclass's tensor fields), is made on that device, in pinned memory when it is the CPU and the input is on
+    CUDA (copied, not converted: the same dtype and values). ``placed_bytes``: the bytes copied there.
     """
 
-    def __init__(self):
+    def __init__(self, placement: str | torch.device | None = None):
         self._copies: dict[tuple[int, int], tuple[weakref.ref, torch.Tensor]] = {}
         self._shared: dict[tuple, tuple[list, object]] = {}
+        self.placement = None if placement is None else torch.device(placement)
+        self._placed: dict[int, object] = {}      # id -> a packed leaf already on the placement (kept alive here)
+        self.placed_bytes = 0
+
+    def _place(self, t: torch.Tensor) -> torch.Tensor:
+        pin = self.placement.type == "cpu" and t.device.type == "cuda"
+        out = torch.empty_like(t, device=self.placement, pin_memory=pin)
+        out.copy_(t.detach())
+        self.placed_bytes += out.numel() * out.element_size()
+        return out
+
+    def _place_packed(self, obj):
+        """``obj`` (a packed leaf) with its tensor fields on the placement; one copy per packed object."""
+        if id(obj) in self._placed and self._placed[id(obj)] is obj:
+            return obj
+        if not dataclasses.is_dataclass(obj):
+            raise QwcError(f"recording placement {self.placement}: the packed call argument "
+                           f"{type(obj).__name__} is not a dataclass, so its tensors cannot be placed")
+        new = dataclasses.replace(obj, **{f.name: self._place(getattr(obj, f.name)) for f in dataclasses.fields(obj)
+                                           if isinstance(getattr(obj, f.name), torch.Tensor)})
+        self._placed[id(new)] = new
+        return new
+
+    def _place_value(self, val):
+        if self.placement is None:
+            return val
+        if isinstance(val, torch.Tensor):
+            return self._place(val)
+        return self._place_packed(val) if _packed(val) else val
 
     def shared(self, tensors: tuple, make):
         """``make()`` once per (live tensors, versions) key: a packed form of unchanged inputs is shared by calls."""
@@ -67,17 +135,19 @@ class SnapshotStore:
         hit = self._shared.get(key)
         if hit is not None and all(r() is t for r, t in zip(hit[0], tensors)):
             return hit[1]
-        val = make()
+        val = self._place_value(make())
         self._shared[key] = ([weakref.ref(t) for t in tensors], val)
         return val
 
     def copy(self, args):
         tensors = [a for a in _leaves(args) if isinstance(a, torch.Tensor)]
-        memo = {id(a): a for a in _leaves(args) if callable(getattr(a, "unpack", None))}   # packed: private already
+        memo = {id(a): self._place_value(a) for a in _leaves(args) if _packed(a)}   # packed: private already
         for t in tensors:
             hit = self._copies.get((id(t), t._version))
             if hit is not None and hit[0]() is t:
                 memo[id(t)] = hit[1]
+            elif self.placement is not None and id(t) not in memo:
+                memo[id(t)] = self._place(t)
         out = copy.deepcopy(args, memo)
         for t in tensors:
             if id(t) in memo and (id(t), t._version) not in self._copies:
@@ -117,12 +187,15 @@ def _detached_copy(x):
 
 
 @contextlib.contextmanager
-def record_calls(model, modes, streams: set[str] | None = None, arch=None, keep_outputs: bool = False):
+def record_calls(model, modes, streams: set[str] | None = None, arch=None, keep_outputs: bool = False,
+                 placement: str | torch.device | None = None):
     """Record every call of the given ModeSpecs' methods on ``model`` (optionally only for some streams); ``arch``'s
     ``pack_call_args`` stores the inputs compactly, and the calibration trajectory id is kept with each call.
-    ``keep_outputs``: each RecordedCall also keeps a copy of the call's output (``replay``'s ``outputs_of``)."""
+    ``keep_outputs``: each RecordedCall also keeps a copy of the call's output (``replay``'s ``outputs_of``).
+    ``placement``: the device the recorded inputs are kept on (SnapshotStore; None: where they are); each call then
+    records the device it ran on, where ``snapshot()`` brings its inputs back."""
     calls: list[RecordedCall] = []
-    store = SnapshotStore()
+    store = SnapshotStore(placement)
     pack = getattr(arch, "pack_call_args", None)
     originals = {}
     for m in modes:
@@ -134,7 +207,8 @@ def record_calls(model, modes, streams: set[str] | None = None, arch=None, keep_
             if streams is None or ctx.stream in streams:
                 kept = pack(ctx.mode, args, store) if pack is not None else args
                 calls.append(RecordedCall(ctx.mode, ctx.stream, ctx.step, _m.method, store.copy(kept),
-                                          runtime.current_trajectory()))
+                                          runtime.current_trajectory(),
+                                          device=None if placement is None else _device_of(args)))
                 token = _recording.set(len(calls) - 1)
                 try:
                     out = _fn(*args)

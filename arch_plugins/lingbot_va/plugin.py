@@ -301,13 +301,14 @@ class LingBotVAPlugin(ArchPlugin):
         invalid slots, so the call replays to the same outputs with zeros there. The slots are kept in the compile's
         activation dtype: the pool's own on the CPU (fp32: the same inputs exactly), the autocast dtype where the
         recording runs under autocast (bf16 on a GPU compile: half the bytes, the slot values rounded to bf16, which
-        the bf16 attention of those forwards reads anyway); unpacked in the pool's dtype. Calls that read an
-        unchanged pool share one packed copy."""
+        the bf16 attention of those forwards reads anyway); unpacked in the pool's dtype, on the pool's device (also when
+        the recording is kept on the host, qwc.replay's placement). Calls that read an unchanged pool share one
+        packed copy."""
         *head, k, v, mask = args
         dev = k.device.type      # under autocast (a GPU compile's bf16 forwards) the slots are kept in its dtype
         dtype = torch.get_autocast_dtype(dev) if torch.is_autocast_enabled(dev) else k.dtype
-        pk = store.shared((k, mask), lambda: PackedSlots(k[:, :, mask].to(dtype), mask.clone(), k.dtype))
-        pv = store.shared((v, mask), lambda: PackedSlots(v[:, :, mask].to(dtype), mask.clone(), v.dtype))
+        pk = store.shared((k, mask), lambda: PackedSlots(k[:, :, mask].to(dtype), mask.clone(), k.dtype, k.device))
+        pv = store.shared((v, mask), lambda: PackedSlots(v[:, :, mask].to(dtype), mask.clone(), v.dtype, v.device))
         return (*head, pk, pv, mask)
 
     def block_program(self, model, mode):
@@ -586,25 +587,31 @@ class LingBotVAPlugin(ArchPlugin):
 @dataclass(frozen=True)
 class PackedSlots:
     """The valid slots [layers, B, n_valid, H, hd] of a K or V slot pool (in the recording's activation dtype), the
-    pool's validity mask [S] and the pool's dtype (None: the slots')."""
+    pool's validity mask [S], the pool's dtype (None: the slots') and the device the pool was on (None: the slots'):
+    a recording kept on the host (qwc.replay's placement) unpacks there, one layer at a time for a block program."""
     slots: torch.Tensor
     mask: torch.Tensor
     dtype: torch.dtype | None = None
+    device: torch.device | None = None
+
+    def _on(self, t: torch.Tensor) -> torch.Tensor:
+        dev = t.device if self.device is None else torch.device(self.device)
+        return t if t.device == dev else t.to(dev, non_blocking=t.is_pinned())
 
     def unpack(self) -> torch.Tensor:
         """The pool [layers, B, S, H, hd] with these slots at their places and zeros in the invalid ones."""
-        s = self.slots
-        full = torch.zeros((*s.shape[:2], self.mask.numel(), *s.shape[3:]), dtype=self.dtype or s.dtype,
+        s, mask = self._on(self.slots), self._on(self.mask)
+        full = torch.zeros((*s.shape[:2], mask.numel(), *s.shape[3:]), dtype=self.dtype or s.dtype,
                            device=s.device)
-        full[:, :, self.mask] = s.to(full.dtype)
+        full[:, :, mask] = s.to(full.dtype)
         return full
 
     def layer(self, i: int) -> torch.Tensor:
-        """Layer i of the pool [B, S, H, hd]: ``unpack()[i]``, without expanding the other layers."""
-        s = self.slots[i]
-        full = torch.zeros((s.shape[0], self.mask.numel(), *s.shape[2:]), dtype=self.dtype or s.dtype,
+        """Layer i of the pool [B, S, H, hd]: ``unpack()[i]``, without expanding (or bringing) the other layers."""
+        s, mask = self._on(self.slots[i]), self._on(self.mask)
+        full = torch.zeros((s.shape[0], mask.numel(), *s.shape[2:]), dtype=self.dtype or s.dtype,
                            device=s.device)
-        full[:, self.mask] = s.to(full.dtype)
+        full[:, mask] = s.to(full.dtype)
         return full
 
 

@@ -1,0 +1,123 @@
+"""The calibration recording kept on the host (a GPU compile's: qwc.replay's placement, qwc.blockcache's onloader),
+forced here on the CPU ("cpu" placement while the calls run on "cpu"): every recorded tensor is a copy, the calls
+are brought back one at a time (the onloader's copies alive at once are one call's), and the statistics, the plan
+and the packed weights equal the recording kept where the calls ran, bit for bit (Fast-WAM and LingBot-VA tiny,
+the block-cached sweep and the snapshot replays of the schedule's synthetic profile)."""
+from dataclasses import dataclass
+
+import pytest
+import torch
+
+from qwc.blockcache import _storage_key, recorded_storages
+from qwc.compiler import init_state
+from qwc.lowering import lower
+from qwc.pipeline import Pass, PassManager, build_passes
+from qwc.plugins import registry
+from qwc.replay import SnapshotStore, _leaves, record_calls
+
+PIPELINE = "assign_formats{w=nvfp4,a=nvfp4},rotate,smooth"
+
+
+@dataclass(frozen=True)
+class Grab(Pass):
+    name = "grab"
+    requires = ("formats",)
+    scope = "block"
+
+    def run(self, state):
+        state.cache.setdefault("grabbed", []).append(state.calibrate(hessian_for=state.layer_names()))
+
+
+def _equal(a, b):
+    if isinstance(a, torch.Tensor):
+        return a.dtype == b.dtype and torch.equal(a, b)
+    if isinstance(a, dict):
+        return a.keys() == b.keys() and all(_equal(a[k], b[k]) for k in a)
+    if isinstance(a, (list, tuple)):
+        return len(a) == len(b) and all(_equal(x, y) for x, y in zip(a, b))
+    return a == b
+
+
+def _run(p, model, cal, on_host, pipeline=PIPELINE, grab=True):
+    passes = build_passes(registry(), pipeline) + ([Grab()] if grab else [])
+    st = init_state(p, model, "t", [q.spec() for q in passes], cal, 0, False)
+    st.recording_on_host = on_host
+    rec = st.recording()
+    PassManager(passes).run(st)
+    return st, rec
+
+
+def _call_bytes(c) -> int:
+    """Bytes of the plain tensors of one recorded call's arguments (what the onloader brings for it)."""
+    seen = {}
+    for t in _leaves(c.args):
+        if isinstance(t, torch.Tensor):
+            seen[id(t)] = t.numel() * t.element_size()
+    return sum(seen.values())
+
+
+@pytest.fixture(scope="module", params=["fastwam", "lingbot_va"])
+def tiny(request):
+    p = registry().arch(request.param)
+    model = p.build("tiny", seed=0)
+    model.requires_grad_(False)
+    return p, model, p.calibration_set(model, 1, 0)
+
+
+def test_host_recording_equals_the_device_recording(tiny):
+    p, model, cal = tiny
+    dev, rec_dev = _run(p, model, cal, on_host=False)
+    host, rec_host = _run(p, model, cal, on_host=True)
+    assert all(c.device is None for c in rec_dev.calls) and all(c.device == "cpu" for c in rec_host.calls)
+    # every recorded tensor of the host recording is its own copy: no storage shared with the device recording's
+    # (which references no live model tensor either) and the same values
+    shared = recorded_storages(rec_host.calls) & recorded_storages(rec_dev.calls)
+    assert shared <= {("cpu", 0)}     # (empty tensors: LingBot-VA's first chunk has no valid slot)
+    for a, b in zip(rec_dev.calls, rec_host.calls):
+        assert _equal(a.snapshot(), b.snapshot())
+    for x, y in zip(dev.cache["grabbed"], host.cache["grabbed"]):
+        assert _equal(x.__dict__, y.__dict__)
+    assert dev.plan.to_json() == host.plan.to_json()
+    la, lb = lower(dev), lower(host)
+    assert sorted(la) == sorted(lb) and all(torch.equal(la[k], lb[k]) for k in la)
+    # the onloader: no copies for the device recording; for the host one copies of the recorded tensors, at most
+    # one call's alive at once (a call's plain tensor arguments; packed leaves bring one layer themselves)
+    (sd,), (sh,) = dev.block_stats, host.block_stats
+    assert sd["recording_copies"] == 0 and sd["recording_peak_bytes"] == 0
+    assert sh["recording_copies"] > 0
+    assert 0 < sh["recording_peak_bytes"] <= max(_call_bytes(c) for c in rec_host.calls)
+    # the stored carries keep the host tensors by reference: no more carry bytes than with the device recording
+    assert sh["peak_memory_bytes"] == sd["peak_memory_bytes"] and sh["carries_spilled"] == sd["carries_spilled"] == 0
+
+
+def test_host_recording_schedule_replays_identical():
+    """sched-synthetic's profile replays the recorded calls as snapshots (one call brought back per branch)."""
+    p = registry().arch("lingbot_va")
+    model = p.build("tiny", seed=0)
+    model.requires_grad_(False)
+    cal = p.calibration_set(model, 1, 0)
+    pipe = "assign_formats{w=nvfp4,a=nvfp4},schedule{method=synthetic}"
+    dev, _ = _run(p, model, cal, on_host=False, pipeline=pipe, grab=False)
+    host, _ = _run(p, model, cal, on_host=True, pipeline=pipe, grab=False)
+    assert dev.plan.to_json() == host.plan.to_json()
+
+
+def test_snapshot_store_placement_copies_once():
+    """A placed store copies each (tensor, version) once onto the placement and a shared packed leaf once; the
+    call's snapshot is a private copy on the call's device."""
+    p = registry().arch("lingbot_va")
+    model = p.build("tiny", seed=0)
+    model.requires_grad_(False)
+    obs = p.trajectory_obs(p.calibration_set(model, 1, 0)[0])
+    with torch.no_grad(), record_calls(model, p.modes(model), None, p, placement="cpu") as calls:
+        p.policy(model, obs)
+    ctx = {_storage_key(c.args[2]) for c in calls}
+    assert len(ctx) == 1              # the rollout's one text context: one host copy for every call
+    snap = calls[0].snapshot()
+    assert _storage_key(snap[2]) not in ctx and torch.equal(snap[2], calls[0].args[2])
+    store = SnapshotStore("cpu")
+    t = torch.arange(6.0)
+    a, b = store.copy((t,)), store.copy((t,))
+    assert a[0] is b[0] and a[0] is not t and store.placed_bytes == 24
+    t.add_(1)                          # a new version: a new copy
+    assert torch.equal(store.copy((t,))[0], t) and store.placed_bytes == 48

@@ -36,7 +36,9 @@ Needed (``estimate_compile``; every term is bytes, listed in the error message a
                  Linear at a time (LOWERING_BYTES_PER_WEIGHT x the largest)
   recording      the calibration recording a pipeline with a block-scoped pass or the schedule replays: the arch
                  plugin's ``recording_bytes(model, trajectory, dtype)`` summed over the calibration trajectories (the
-                 recorded calls' inputs as packed, bf16 K/V slots on a GPU); 0 for a plugin that does not declare it
+                 recorded calls' inputs as packed, bf16 K/V slots on a GPU); 0 for a plugin that does not declare it.
+                 A GPU compile keeps it on the host (pinned, qwc.replay's placement) and brings one call at a time to
+                 the device: there it counts the largest trajectory's recording (a bound on one call's tensors)
   activations    the arch plugin's ``activation_bytes(model, trajectory)`` for the first calibration trajectory (the
                  state a policy call keeps across its network calls, e.g. K/V, plus the largest block's transients
                  with the calibration hooks' copies, qwc.memory.block_transient_bytes); 0 for a plugin that does not
@@ -281,6 +283,7 @@ def estimate_compile(arch, meta_model: torch.nn.Module, passes, calibration: lis
     size = torch.empty((), dtype=stored).element_size()
     bypass_max = max([m.weight.numel() for n, m in meta_model.named_modules()
                       if isinstance(m, torch.nn.Linear) and n not in names] or [0])
+    recording = _recording_bytes(arch, meta_model, passes, calibration, device)     # per trajectory
     parts = {
         "model": model_bytes(meta_model, storage_dtype, linears_only=storage_dtype is not None),
         "working": size * sum(s.in_features * s.out_features for s in work) if transforms else 0,
@@ -288,7 +291,7 @@ def estimate_compile(arch, meta_model: torch.nn.Module, passes, calibration: lis
         "compute": 4 * max(m.weight.numel() for m in linears) if size < 4 else 0,
         "emulated": sum(_emulated_bytes(cand, largest)) if emulated else 0,
         "activations": int(arch.activation_bytes(meta_model, calibration[0]) or 0),
-        "recording": _recording_bytes(arch, meta_model, passes, calibration, device),
+        "recording": sum(recording),
         "calibration": calibration_bytes(calibration),
         "lowering": max(LOWERING_BYTES_PER_WEIGHT * largest, 4 * bypass_max),
         "graphs": 4 * largest if _meta_buildable(arch, meta_model) else model_bytes(meta_model, torch.float32),
@@ -300,6 +303,8 @@ def estimate_compile(arch, meta_model: torch.nn.Module, passes, calibration: lis
     # the plan's working weights, the lowering, the graphs and the calibration set on the host
     host = {"model": parts["model"], "working": parts.pop("working"), "calibration": parts["calibration"],
             "lowering": parts.pop("lowering"), "graphs": parts.pop("graphs")}
+    if parts["recording"]:   # on the host (CompileState.recording_on_host), one call at a time on the device
+        host["recording"], parts["recording"] = parts["recording"], max(recording)
     if offload == "blocks" and parts["emulated"]:    # the stored tensors are host masters, onloaded per block
         host["emulated"], parts["emulated"] = _emulated_bytes(cand, largest)
     if offload == "blocks":
@@ -310,17 +315,17 @@ def estimate_compile(arch, meta_model: torch.nn.Module, passes, calibration: lis
     return MemoryEstimate(str(dev), parts, host)
 
 
-def _recording_bytes(arch, model, passes, calibration, device) -> int:
+def _recording_bytes(arch, model, passes, calibration, device) -> list[int]:
     """The calibration recording (CompileState.recording: every trajectory's policy calls, qwc.calib), held through
     the passes by a pipeline that replays it: a block-scoped pass (a block-sequential calibration) or one that runs
     the emulated model (the schedule's synthetic profile); the arch's ``recording_bytes`` per trajectory, with the
-    forwards in bf16 on a GPU (autocast), fp32 on the CPU."""
+    forwards in bf16 on a GPU (autocast), fp32 on the CPU: one figure per trajectory ([0]: none held)."""
     hook = getattr(arch, "recording_bytes", None)
     if hook is None or not any(getattr(p, "scope", "") == "block" or (
             callable(getattr(p, "emulated_models", None)) and p.emulated_models()) for p in passes):
-        return 0
+        return [0]
     dtype = torch.bfloat16 if torch.device(device).type == "cuda" else torch.float32
-    return sum(int(hook(model, t, dtype) or 0) for t in calibration)
+    return [int(hook(model, t, dtype) or 0) for t in calibration] or [0]
 
 
 def _emulated_bytes(cand: int, largest: int) -> tuple[int, int]:

@@ -24,6 +24,7 @@ import contextlib
 import contextvars
 import copy
 import dataclasses
+import math
 import weakref
 from dataclasses import dataclass
 
@@ -82,6 +83,33 @@ def _device_of(args) -> str | None:
     return None if t is None else str(t.device)
 
 
+class HostArena:
+    """Host buffers for the copies of a recording kept on the host: chunks of ``chunk_bytes`` (a power of two; a
+    larger tensor gets a chunk of its own), each copy a contiguous view into the first chunk with room. Pinned
+    chunks (``pin``) because torch's pinned allocator rounds every allocation up to a power of two: one per copy
+    would cost up to twice the recording's bytes, the chunks cost their tails only. ``bytes``: the chunks'."""
+
+    ALIGN = 64
+
+    def __init__(self, pin: bool, chunk_bytes: int = 1 << 30):
+        self.pin, self.chunk_bytes = pin, int(chunk_bytes)
+        self._chunks: list[list] = []       # [buffer (uint8), bytes used]
+        self.bytes = 0
+
+    def empty(self, shape, dtype: torch.dtype) -> torch.Tensor:
+        n = math.prod(shape) * torch.empty((), dtype=dtype).element_size()
+        need = -(-max(n, 1) // self.ALIGN) * self.ALIGN
+        chunk = next((c for c in self._chunks if c[0].numel() - c[1] >= need), None)
+        if chunk is None:
+            size = max(self.chunk_bytes, need)
+            chunk = [torch.empty(size, dtype=torch.uint8, pin_memory=self.pin), 0]
+            self._chunks.append(chunk)
+            self.bytes += size
+        off = chunk[1]
+        chunk[1] += need
+        return chunk[0][off:off + n].view(dtype).view(shape)
+
+
 class SnapshotStore:
     """Deep copies of call inputs, one copy per (tensor, version) while that tensor lives.
 
@@ -102,10 +130,16 @@ class SnapshotStore:
         self.placement = None if placement is None else torch.device(placement)
         self._placed: dict[int, object] = {}      # id -> a packed leaf already on the placement (kept alive here)
         self.placed_bytes = 0
+        self.arena: HostArena | None = None       # the pinned host chunks of the copies from CUDA
 
     def _place(self, t: torch.Tensor) -> torch.Tensor:
-        pin = self.placement.type == "cpu" and t.device.type == "cuda"
-        out = torch.empty_like(t, device=self.placement, pin_memory=pin)
+        if self.placement.type == "cpu" and t.device.type == "cuda" and t.is_contiguous():
+            if self.arena is None:
+                self.arena = HostArena(pin=True)
+            out = self.arena.empty(t.shape, t.dtype)
+        else:       # (a strided CUDA tensor keeps its strides: empty_like, pinned on its own)
+            out = torch.empty_like(t, device=self.placement,
+                                   pin_memory=self.placement.type == "cpu" and t.device.type == "cuda")
         out.copy_(t.detach())
         self.placed_bytes += out.numel() * out.element_size()
         return out

@@ -121,3 +121,39 @@ def test_snapshot_store_placement_copies_once():
     assert a[0] is b[0] and a[0] is not t and store.placed_bytes == 24
     t.add_(1)                          # a new version: a new copy
     assert torch.equal(store.copy((t,))[0], t) and store.placed_bytes == 48
+
+
+def test_estimate_keeps_the_recording_on_the_host_on_cuda():
+    """A GPU compile's estimate counts the recording on the host and one trajectory's (a bound on one call) on the
+    device; a CPU compile's, all of it where it runs."""
+    from qwc import memory
+    from qwc.pipeline import build_passes
+    reg = registry()
+    p = reg.arch("lingbot_va")
+    m = p.build("full", device="meta")
+    cal = p.calibration_set(m, 3, 0)
+    passes = build_passes(reg, reg.recipe("quantwams-synthetic").pipeline)
+    per = [p.recording_bytes(m, t, torch.bfloat16) for t in cal]
+    gpu = memory.estimate_compile(p, m, passes, cal, "cuda", storage_dtype=torch.bfloat16, offload="blocks")
+    assert gpu.host_parts["recording"] == sum(per) and gpu.parts["recording"] == max(per) < sum(per)
+    cpu = memory.estimate_compile(p, m, passes, cal, storage_dtype=torch.bfloat16)
+    assert cpu.parts["recording"] == sum(p.recording_bytes(m, t, torch.float32) for t in cal)
+    assert "recording" not in cpu.host_parts
+    assert gpu.host_total >= sum(gpu.host_parts[k] for k in memory.PASSES_PHASE if k in gpu.host_parts)
+
+
+def test_host_arena_views():
+    """HostArena (the pinned chunks of a GPU compile's host recording; unpinned here): contiguous aligned views
+    that never overlap, a tensor larger than a chunk in a chunk of its own, first fit in the chunks with room."""
+    from qwc.replay import HostArena
+    a = HostArena(pin=False, chunk_bytes=1024)
+    x = a.empty((10, 3), torch.float32)        # 120 -> 128 bytes
+    y = a.empty((5,), torch.bfloat16)
+    big = a.empty((300,), torch.float32)       # 1200 bytes: its own chunk
+    z = a.empty((0,), torch.float32)
+    w = a.empty((150,), torch.float32)         # 600 bytes: fits the first chunk's rest (768)
+    assert a.bytes == 1024 + 1216 and len(a._chunks) == 2
+    for t in (x, y, big, w):
+        assert t.is_contiguous() and t.data_ptr() % HostArena.ALIGN == 0
+    x.fill_(1.0), y.fill_(2.0), big.fill_(3.0), w.fill_(4.0)
+    assert bool((x == 1).all() and (y == 2).all() and (big == 3).all() and (w == 4).all()) and z.numel() == 0

@@ -183,9 +183,10 @@ class SnapshotStore:
             elif self.placement is not None and id(t) not in memo:
                 memo[id(t)] = self._place(t)
         out = copy.deepcopy(args, memo)
-        for t in tensors:
-            if id(t) in memo and (id(t), t._version) not in self._copies:
-                self._copies[(id(t), t._version)] = (weakref.ref(t), memo[id(t)])
+        for t in tensors:       # an entry of a freed tensor whose id and version this one reuses is replaced
+            key = (id(t), t._version)
+            if id(t) in memo and (key not in self._copies or self._copies[key][0]() is not t):
+                self._copies[key] = (weakref.ref(t), memo[id(t)])
         return out
 
 

@@ -157,3 +157,32 @@ def test_host_arena_views():
         assert t.is_contiguous() and t.data_ptr() % HostArena.ALIGN == 0
     x.fill_(1.0), y.fill_(2.0), big.fill_(3.0), w.fill_(4.0)
     assert bool((x == 1).all() and (y == 2).all() and (big == 3).all() and (w == 4).all()) and z.numel() == 0
+
+
+def test_snapshot_store_replaces_a_freed_tensors_entry():
+    """A stale entry (a freed tensor whose id and version a live input reuses) is replaced by the live input's copy,
+    so the next calls share it: before, every later call of the input made its own copy (what the push2d Fast-WAM
+    recording below showed inside pytest: 11 copies of the video K/V for 2 trajectories)."""
+    import weakref
+    store = SnapshotStore()
+    t = torch.arange(4.0)
+    dead = torch.zeros(1)
+    ref = weakref.ref(dead)
+    del dead
+    assert ref() is None
+    store._copies[(id(t), t._version)] = (ref, torch.zeros(4))
+    a, b, c = store.copy((t,)), store.copy((t,)), store.copy((t,))
+    assert torch.equal(a[0], t) and a[0] is not t and b[0] is a[0] and c[0] is a[0]
+
+
+def test_recording_keeps_one_video_kv_per_trajectory():
+    """Fast-WAM on its push2d D_cal: the recorded action calls of a trajectory share one copy of its video K/V."""
+    from qwc.benchmark import calibration_for
+    p = registry().arch("fastwam")
+    m = p.build("tiny", seed=0)
+    cal = calibration_for(p, m, 2, 0)
+    with torch.no_grad(), record_calls(m, p.modes(m), None, p) as calls:
+        for t in cal:
+            p.policy(m, p.trajectory_obs(t))
+    kvs = {c.args[2].untyped_storage().data_ptr() for c in calls if c.mode == "action_denoise"}
+    assert len(kvs) == len(cal) == 2

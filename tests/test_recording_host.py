@@ -186,3 +186,24 @@ def test_recording_keeps_one_video_kv_per_trajectory():
             p.policy(m, p.trajectory_obs(t))
     kvs = {c.args[2].untyped_storage().data_ptr() for c in calls if c.mode == "action_denoise"}
     assert len(kvs) == len(cal) == 2
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
+@pytest.mark.parametrize("arch", ["fastwam", "lingbot_va"])
+def test_cuda_host_recording_gives_the_same_artifact(tmp_path, monkeypatch, arch):
+    """On a GPU: a compile with the recording in pinned host chunks (the default) and one with it on the GPU give the
+    same plan.json and weights.safetensors (a GPU's kernels are deterministic for these shapes: the two compiles
+    differ only in where the recorded tensors wait between their calls)."""
+    import qwc.compiler as compiler
+    from helpers import compile_tiny
+    host = compile_tiny(tmp_path, "quantwams-synthetic", name="host", arch=arch, device="cuda")
+    orig = compiler.init_state
+
+    def on_device(*a, **k):
+        st = orig(*a, **k)
+        st.recording_on_host = False
+        return st
+    monkeypatch.setattr(compiler, "init_state", on_device)
+    dev = compile_tiny(tmp_path, "quantwams-synthetic", name="dev", arch=arch, device="cuda")
+    for f in ("plan.json", "weights.safetensors"):
+        assert (host.path / f).read_bytes() == (dev.path / f).read_bytes(), f

@@ -301,9 +301,9 @@ class LingBotVAPlugin(ArchPlugin):
         invalid slots, so the call replays to the same outputs with zeros there. The slots are kept in the compile's
         activation dtype: the pool's own on the CPU (fp32: the same inputs exactly), the autocast dtype where the
         recording runs under autocast (bf16 on a GPU compile: half the bytes, the slot values rounded to bf16, which
-        the bf16 attention of those forwards reads anyway); unpacked in the pool's dtype, on the pool's device (also when
-        the recording is kept on the host, qwc.replay's placement). Calls that read an unchanged pool share one
-        packed copy."""
+        the bf16 attention of those forwards reads anyway); unpacked in the pool's dtype, on the pool's device
+        (also when the recording is kept on the host, qwc.replay's placement). Calls that read an unchanged pool
+        share one packed copy."""
         *head, k, v, mask = args
         dev = k.device.type      # under autocast (a GPU compile's bf16 forwards) the slots are kept in its dtype
         dtype = torch.get_autocast_dtype(dev) if torch.is_autocast_enabled(dev) else k.dtype

@@ -58,6 +58,17 @@ least 95% of the packed bytes equal, the proxy loss within 1%); timings in docs/
 ``precision=float32`` also accumulates the calibration Hessians in fp32 (``hessian_dtype``: half the bytes of the
 CPU's float64 ones); ``auto`` and ``float64`` keep the device's accumulation dtype.
 
+How U (H^-1 = U^T U) is computed (``gptq_quantize(factor=...)``; the pass uses ``auto``, not an option of the pass, so
+that pipelines and plans read as before). ``inverse``: the Cholesky factor L of H, H^-1 = cholesky_inverse(L),
+then the upper Cholesky factorisation of H^-1 (4/3 K^3 flops). ``direct``: with J the order reversal, J H J = L' L'^T
+gives H^-1 = (J L'^-1 J)^T (J L'^-1 J) and J L'^-1 J is upper triangular with a positive diagonal, so U = J L'^-1 J:
+one Cholesky factorisation and one triangular inverse (by halves, with GEMMs: ``_tril_inverse_``), 2/3 K^3 flops, no
+explicit H^-1 (as accurate or more: on a 4096-wide fp32 Hessian the relative error of U against the float64 reference
+is 2.5e-7 direct, 2.9e-7 inverse). The same U up to float rounding, so the rounding of some codes can differ.
+``auto`` (default): ``direct`` for float32 work on the CPU (U of a 7168-wide fp32 Hessian: 8.9 -> 5.3 s of one core
+on the 2-core development machine, docs/performance.md), ``inverse`` elsewhere, which keeps the CPU's float64 results (the default compile) and the GPU's
+float32 results bit-identical to before. The evidence records ``factor`` where it is ``direct``.
+
 Device: the Hessian's (the calibration's, so a GPU compile runs GPTQ on the GPU); the lowered tensors are returned
 to the weights' device. Memory: the full Hessians of ``hessian_batch`` Linears are collected per calibration pass (0:
 all at once, one pass; each K^2 in the calibration's accumulation dtype) and dropped from the compile-state cache once
@@ -87,6 +98,8 @@ GPTQ_FORMATS = ("nvfp4", "fp8_e4m3", "int4_g128", "int8")
 GROUP = {"nvfp4": nvfp4.BLOCK, "int4_g128": INT_GROUP}   # grids with dynamic per-group scales
 ORDERS = ("act", "natural", "column")
 PRECISIONS = ("auto", "float64", "float32")
+FACTORS = ("auto", "inverse", "direct")
+TRIL_BASE = 256           # _tril_inverse_: blocks up to this size are inverted by one triangular solve
 CANCELLATION = 0.05   # GPTQ's loss from its own errors when it is above this share of ||Err||^2 (else one more matmul)
 NOT_QUANTIZED = ("fp32", "bf16")
 MAX_ESCALATIONS = 12      # tenfold damping retries per layer at most (max_damp / damp <= 1e12)
@@ -104,6 +117,7 @@ class GPTQResult:
     escalations: int
     dead_columns: int
     dtype: torch.dtype = torch.float64         # the work precision
+    factor: str = "inverse"                    # how U was computed (see the module docstring)
     proxy: dict[str, float] | None = None  # losses=True: tr(E H E^T) of "rtn", "gptq" and tr(W H W^T) "weight"
 
 
@@ -130,6 +144,49 @@ def _nvfp4_block_scale(cols: torch.Tensor, pts: torch.Tensor) -> torch.Tensor:
     max_abs = cols.abs().amax(dim=1)
     s8 = torch.clamp((max_abs / nvfp4.E2M1_MAX) / pts, min=nvfp4.E4M3_TINY, max=nvfp4.E4M3_MAX)
     return s8.to(torch.float8_e4m3fn)
+
+
+def _finite(t: torch.Tensor) -> bool:
+    """Every element of t is finite: its min and max are (aminmax propagates NaN); one read of t, no bool copy (on a
+    14336 x 14336 fp32 Hessian ~20x faster than isfinite(t).all())."""
+    if t.numel() == 0:
+        return True
+    lo, hi = torch.aminmax(t)
+    return math.isfinite(float(lo)) and math.isfinite(float(hi))
+
+
+def _tril_inverse_(lo: torch.Tensor) -> torch.Tensor:
+    """lo <- lo^-1 in place for a lower-triangular lo [K, K] (its strict upper part zero): by halves, inv([[A, 0],
+    [B, C]]) = [[A^-1, 0], [-C^-1 B A^-1, C^-1]], two GEMMs per level (2/3 K^3 flops); blocks up to TRIL_BASE by one
+    triangular solve."""
+    k = lo.shape[0]
+    if k <= TRIL_BASE:
+        lo.copy_(torch.linalg.solve_triangular(lo, torch.eye(k, dtype=lo.dtype, device=lo.device), upper=False))
+        return lo
+    h = k // 2
+    a, b, c = lo[:h, :h], lo[h:, :h], lo[h:, h:]
+    _tril_inverse_(a)
+    _tril_inverse_(c)
+    b.copy_(c @ (b @ a)).neg_()
+    return lo
+
+
+def factor_choice(factor: str, dt: torch.dtype, device) -> str:
+    """``inverse`` or ``direct`` for the option value ``factor`` (see the module docstring)."""
+    if factor not in FACTORS:
+        raise PipelineError(f"gptq: factor={factor!r} (known: {', '.join(FACTORS)})")
+    if factor == "auto":
+        return "direct" if dt == torch.float32 and torch.device(device).type == "cpu" else "inverse"
+    return factor
+
+
+def _gather(h: torch.Tensor, g: torch.Tensor, dt: torch.dtype, rows: int = 512) -> torch.Tensor:
+    """h[g][:, g] in dtype dt, gathered in row chunks into one K x K (no h-dtype intermediate of the whole size)."""
+    k = g.numel()
+    out = torch.empty(k, k, dtype=dt, device=h.device)
+    for r0 in range(0, k, rows):
+        out[r0:r0 + rows] = h.index_select(0, g[r0:r0 + rows]).index_select(1, g)
+    return out
 
 
 def work_dtype(precision: str, device) -> torch.dtype:
@@ -163,7 +220,7 @@ def _symmetrize_(h: torch.Tensor, tile: int = 1024) -> None:
 def gptq_quantize(w: torch.Tensor, h: torch.Tensor, fmt: str, damp: float = 0.01, block: int = 128,
                   order: str = "act", scores: torch.Tensor | None = None, max_damp: float = 10.0,
                   name: str = "?", clip: float = 1.0, precision: str = "auto",
-                  columns: torch.Tensor | None = None, losses: bool = False) -> GPTQResult:
+                  columns: torch.Tensor | None = None, losses: bool = False, factor: str = "auto") -> GPTQResult:
     """GPTQ of a main weight part w [N, Km] against the Hessian h in ``fmt`` (nvfp4, fp8_e4m3, int4_g128 or int8);
     ``clip`` scales the int4_g128 group absmax. h is [Km, Km], or larger with ``columns`` [Km] the indices of w's
     columns in it (an outlier permutation: h is gathered once, never copied whole). The work runs on h's device in
@@ -173,6 +230,7 @@ def gptq_quantize(w: torch.Tensor, h: torch.Tensor, fmt: str, damp: float = 0.01
     n, km = w.shape
     dev = h.device
     dt = work_dtype(precision, dev)
+    how = factor_choice(factor, dt, dev)
     if columns is not None:
         columns = columns.to(dev)
         if columns.shape != (km,) or h.dim() != 2 or h.shape[0] != h.shape[1] or h.shape[0] < km:
@@ -181,7 +239,7 @@ def gptq_quantize(w: torch.Tensor, h: torch.Tensor, fmt: str, damp: float = 0.01
     elif h.shape != (km, km):
         raise PipelineError(f"gptq: {name}: Hessian {tuple(h.shape)} does not match the main weight {tuple(w.shape)}")
     w = w.to(dev)
-    if not bool(torch.isfinite(w).all()):
+    if not _finite(w):
         raise PipelineError(f"gptq: {name}: non-finite weight or Hessian")
     diag = (h.diagonal() if columns is None else h.diagonal()[columns]).to(dt)   # == diag of (h + h^T) / 2
     dead = diag <= 0
@@ -196,9 +254,9 @@ def gptq_quantize(w: torch.Tensor, h: torch.Tensor, fmt: str, damp: float = 0.01
     mean_diag = float(key.mean())
     pd = perm.to(dev)
     g = pd if columns is None else columns[pd]
-    hp = h[g[:, None], g[None, :]].to(dt)          # the one K x K work copy, in processing order
+    hp = _gather(h, g, dt)                         # the one K x K work copy, in processing order
     del g
-    if not bool(torch.isfinite(hp).all()):
+    if not _finite(hp):
         raise PipelineError(f"gptq: {name}: non-finite weight or Hessian")
     _symmetrize_(hp)
     dead_p = dead[pd]
@@ -211,7 +269,7 @@ def gptq_quantize(w: torch.Tensor, h: torch.Tensor, fmt: str, damp: float = 0.01
     for escalations in range(MAX_ESCALATIONS + 1):   # bounded: damp grows tenfold per retry, never past max_damp
         hp.diagonal().copy_(base + d * mean_diag)
         try:
-            deq, lowered, err_sq = _run(w, hp, fmt, block, perm, pd, name, cl, dt)
+            deq, lowered, err_sq = _run(w, hp, fmt, block, perm, pd, name, cl, dt, how)
             break
         except _Retry as exc:
             reason = str(exc)
@@ -239,7 +297,7 @@ def gptq_quantize(w: torch.Tensor, h: torch.Tensor, fmt: str, damp: float = 0.01
             proxy = {"rtn": r, "gptq": own, "weight": weight}
         else:                                       # the damping dominates: the difference would cancel, so apply H
             proxy = dict(zip(("rtn", "gptq", "weight"), _proxy_losses(hp, pd, w, (rtn, deq), dt)))
-    return GPTQResult(lowered, deq, d, escalations, int(dead.sum()), dt, proxy)
+    return GPTQResult(lowered, deq, d, escalations, int(dead.sum()), dt, how, proxy)
 
 
 def _proxy_losses(hp, pd, w, quantized, dt, max_elements: int = 1 << 22) -> list[float]:
@@ -258,9 +316,17 @@ def _proxy_losses(hp, pd, w, quantized, dt, max_elements: int = 1 << 22) -> list
     return out
 
 
-def _run(w, hp, fmt, block, perm, pd, name, clip, dt):
-    n, km = w.shape
-    dev = hp.device
+def _upper_factor(hp: torch.Tensor, how: str) -> torch.Tensor:
+    """U, upper triangular with H^-1 = U^T U (hp = H, damped, in processing order); raises _Retry when it fails."""
+    if how == "direct":
+        lr, info = torch.linalg.cholesky_ex(hp.flip(0, 1))       # J H J = L' L'^T
+        if int(info) != 0:
+            raise _Retry(f"Cholesky of H failed at column {hp.shape[0] - int(info)}")
+        u = _tril_inverse_(lr).flip(0, 1)                        # U = J L'^-1 J
+        del lr
+        if not _finite(u):
+            raise _Retry("the inverse of the Cholesky factor of H is not finite")
+        return u
     lchol, info = torch.linalg.cholesky_ex(hp)
     if int(info) != 0:
         raise _Retry(f"Cholesky of H failed at column {int(info)}")
@@ -268,8 +334,15 @@ def _run(w, hp, fmt, block, perm, pd, name, clip, dt):
     del lchol
     u, info = torch.linalg.cholesky_ex(hinv, upper=True)
     del hinv
-    if int(info) != 0 or not bool(torch.isfinite(u).all()):
+    if int(info) != 0 or not _finite(u):
         raise _Retry("Cholesky of H^-1 failed")
+    return u
+
+
+def _run(w, hp, fmt, block, perm, pd, name, clip, dt, how="inverse"):
+    n, km = w.shape
+    dev = hp.device
+    u = _upper_factor(hp, how)
     wf = w.float()
     W = wf.index_select(1, pd).T.to(dt).contiguous()   # [Km, N]: processed column p is the contiguous row p
     Q = torch.empty(km, n, dtype=torch.float32, device=dev)
@@ -309,7 +382,7 @@ def _run(w, hp, fmt, block, perm, pd, name, clip, dt):
     err_sq = torch.zeros((), dtype=torch.float64, device=dev)
     for i1, i2 in bounds:
         W1 = W[i1:i2]                                       # a view: the block's rows, updated in place
-        if not bool(torch.isfinite(W1).all()):
+        if not _finite(W1):
             raise _Retry(f"non-finite updated weights in the columns {plist[i1:i2][:4]}...")
         E1 = torch.empty_like(W1)
         G1 = torch.empty(i2 - i1, n, dtype=torch.float32, device=dev) if fmt == "nvfp4" else None
@@ -353,7 +426,7 @@ def _run(w, hp, fmt, block, perm, pd, name, clip, dt):
                 raise _Retry(str(exc)) from None
         if i2 < km:
             W[i2:].addmm_(u[i1:i2, i2:].T, E1, alpha=-1)     # the lazy update of all later columns
-    if not bool(torch.isfinite(Q).all()):
+    if not _finite(Q):
         raise _Retry("non-finite quantized weights")
     inv = torch.argsort(pd)
 
@@ -504,6 +577,8 @@ class GPTQ(Pass):
         }
         if lp.w_format == "int4_g128":
             lp.evidence["gptq"]["clip"] = clip
+        if res.factor != "inverse":
+            lp.evidence["gptq"]["factor"] = res.factor
         if not all(map(lambda v: not isinstance(v, float) or v == v and abs(v) != float("inf"),
                        lp.evidence["gptq"].values())):
             raise PipelineError(f"gptq: {fqn}: non-finite evidence {lp.evidence['gptq']}")

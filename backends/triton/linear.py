@@ -129,8 +129,8 @@ class TritonLinear(nn.Module):
         if self.w_format != "nvfp4" or self.swizzled:
             return
         if not K_.swz_eligible(padded(self.k_main)):
-            raise CapabilityError(f"{self.lp.fqn}: packed rows of {padded(self.k_main) // 2} bytes are not a multiple "
-                                  f"of {K_.SWZ_ALIGN}: no swizzled layout")
+            raise CapabilityError(f"{self.lp.fqn}: packed rows of {padded(self.k_main) // 2} bytes would grow by more "
+                                  f"than 1/16 padded to a multiple of {K_.SWZ_ALIGN} bytes: no swizzled layout")
         self.weight_packed = K_.swizzle_packed(self.weight_packed)
         self.swizzled = True
         self._qw = None

@@ -25,12 +25,13 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import statistics
 import sys
 import time
 
 ROOT = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..")
 sys.path.insert(0, ROOT)
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))   # graph_timing, beside this script
+import graph_timing  # noqa: E402
 
 import torch  # noqa: E402
 import torch.nn.functional as F  # noqa: E402
@@ -94,35 +95,7 @@ def check(q, ref):
 
 def graph_time(fns, reps):
     """Median seconds per call of fns (one CUDA graph of all of them, replayed reps times)."""
-    if not torch.cuda.is_available():
-        t = time.perf_counter()
-        for f in fns:
-            f()
-        return (time.perf_counter() - t) / len(fns)
-    s = torch.cuda.Stream()
-    s.wait_stream(torch.cuda.current_stream())
-    with torch.cuda.stream(s):
-        for f in fns:
-            f()
-    torch.cuda.current_stream().wait_stream(s)
-    torch.cuda.synchronize()
-    g = torch.cuda.CUDAGraph()
-    with torch.cuda.graph(g):
-        for f in fns:
-            f()
-    for _ in range(3):
-        g.replay()
-    torch.cuda.synchronize()
-    ts = []
-    for _ in range(reps):
-        a, e = torch.cuda.Event(enable_timing=True), torch.cuda.Event(enable_timing=True)
-        a.record()
-        g.replay()
-        e.record()
-        e.synchronize()
-        ts.append(a.elapsed_time(e) * 1e-3)
-    del g
-    return statistics.median(ts) / len(fns)
+    return graph_timing.graph_time(fns, reps, len(fns), cpu=not torch.cuda.is_available())[0]
 
 
 def variants(T, Kd, KP):

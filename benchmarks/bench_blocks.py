@@ -47,6 +47,8 @@ import torch.nn.functional as F
 
 ROOT = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..")
 sys.path.insert(0, ROOT)   # a checkout runs as is (qwc/__init__.py finds qwc.backends at the repository root)
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))   # graph_timing, beside this script
+import graph_timing  # noqa: E402
 
 from qwc.backends.triton import kernels as K  # noqa: E402
 from qwc.backends.triton.kernels import GemmConfig, QWeight, Rotation, act_quant, qgemm  # noqa: E402
@@ -250,39 +252,8 @@ def build_torch_layers(b, L, method, g):
 # ------------------------------------------------------------------------------------------------ timing
 
 def graph_time(fns, reps, per=1):
-    """Capture fns (zero-arg callables) in one CUDA graph; median replay time / per."""
-    for f in fns:
-        f()
-    if SMOKE:
-        t = time.perf_counter()
-        for f in fns:
-            f()
-        return (time.perf_counter() - t) / per, 0.0
-    torch.cuda.synchronize()
-    g = torch.cuda.CUDAGraph()
-    s = torch.cuda.Stream()
-    s.wait_stream(torch.cuda.current_stream())
-    with torch.cuda.stream(s):
-        for f in fns:          # warm-up on the capture stream too
-            f()
-    torch.cuda.current_stream().wait_stream(s)
-    torch.cuda.synchronize()
-    with torch.cuda.graph(g):
-        for f in fns:
-            f()
-    for _ in range(3):
-        g.replay()
-    torch.cuda.synchronize()
-    ts = []
-    for _ in range(reps):
-        a, e = torch.cuda.Event(enable_timing=True), torch.cuda.Event(enable_timing=True)
-        a.record()
-        g.replay()
-        e.record()
-        e.synchronize()
-        ts.append(a.elapsed_time(e) * 1e-3)
-    del g
-    return statistics.median(ts) / per, statistics.pstdev(ts) / per
+    """Capture fns (zero-arg callables) in one CUDA graph; (median, sd) of the replay time / per."""
+    return graph_timing.graph_time(fns, reps, per, cpu=SMOKE)
 
 
 def candidates(T, N, KQ, w_fmt, a_fmt):

@@ -195,6 +195,29 @@ def _quant_store(v, rows, rmask, j, KM, KP, q_ptr, stride_q, sc_ptr, stride_sc, 
 
 
 @triton.jit
+def _transformed_main(x_ptr, stride_x, perm_ptr, sp_ptr, xo_ptr, stride_xo, dbg_ptr, rows, rmask, j, jmask, KM, KP,
+                      HAS_PERM: tl.constexpr, HAS_SMOOTH: tl.constexpr, HAS_OUT: tl.constexpr, DEBUG: tl.constexpr):
+    """Transformed columns j of the rows (the row and split kernels): x[perm[j]] divided by the pre-permuted smoothing
+    smooth[perm[j]], the outlier columns (j >= KM) stored as BF16, the main part returned zero-padded past KM."""
+    if HAS_PERM:
+        src = tl.load(perm_ptr + j, mask=jmask, other=0)
+    else:
+        src = j
+    m = rmask[:, None] & jmask[None, :]
+    xt = tl.load(x_ptr + rows[:, None] * stride_x + src[None, :], mask=m, other=0.0).to(tl.float32)
+    if HAS_SMOOTH:
+        sm = tl.load(sp_ptr + j, mask=jmask, other=1.0)
+        xt = tl.math.div_rn(xt, sm[None, :])
+    if HAS_OUT:
+        tl.store(xo_ptr + rows[:, None] * stride_xo + (j[None, :] - KM), f32_to_bf16_rne(xt),
+                 mask=m & (j[None, :] >= KM))
+    v = tl.where(j[None, :] < KM, xt, 0.0)
+    if DEBUG:
+        tl.store(dbg_ptr + rows[:, None] * KP + j[None, :], v, mask=rmask[:, None] & (j[None, :] < KP))
+    return v
+
+
+@triton.jit
 def _act_row_kernel(
     x_ptr, stride_x, smooth_ptr, perm_ptr,
     q_ptr, stride_q, sc_ptr, stride_sc, g_ptr, stride_g, rs_ptr, xo_ptr, stride_xo, dbg_ptr,
@@ -215,21 +238,8 @@ def _act_row_kernel(
     rmask = rows < T
     j = tl.arange(0, KB)
     jmask = j < K
-    if HAS_PERM:
-        src = tl.load(perm_ptr + j, mask=jmask, other=0)
-    else:
-        src = j
-    m = rmask[:, None] & jmask[None, :]
-    xt = tl.load(x_ptr + rows[:, None] * stride_x + src[None, :], mask=m, other=0.0).to(tl.float32)
-    if HAS_SMOOTH:
-        sm = tl.load(smooth_ptr + j, mask=jmask, other=1.0)           # smooth[perm[j]] (pre-permuted)
-        xt = tl.math.div_rn(xt, sm[None, :])
-    if HAS_OUT:
-        tl.store(xo_ptr + rows[:, None] * stride_xo + (j[None, :] - KM), f32_to_bf16_rne(xt),
-                 mask=m & (j[None, :] >= KM))
-    v = tl.where(j[None, :] < KM, xt, 0.0)           # main part, zero-padded to KP (and to KB)
-    if DEBUG:
-        tl.store(dbg_ptr + rows[:, None] * KP + j[None, :], v, mask=rmask[:, None] & (j[None, :] < KP))
+    v = _transformed_main(x_ptr, stride_x, perm_ptr, smooth_ptr, xo_ptr, stride_xo, dbg_ptr, rows, rmask, j, jmask,
+                          KM, KP, HAS_PERM, HAS_SMOOTH, HAS_OUT, DEBUG)
     amax_r = tl.max(tl.abs(v), axis=1)
     _quant_store(v, rows, rmask, j, KM, KP, q_ptr, stride_q, sc_ptr, stride_sc, g_ptr, stride_g, rs_ptr, 0,
                  amax_r, FMT, WRITE_PACKED, WRITE_GRID, ROWS, KB)
@@ -294,21 +304,8 @@ def _act_split_kernel(
     rmask = rows < T
     j = pid_c * CH + tl.arange(0, CH)
     jmask = j < K
-    if HAS_PERM:
-        src = tl.load(perm_ptr + j, mask=jmask, other=0)
-    else:
-        src = j
-    m = rmask[:, None] & jmask[None, :]
-    xt = tl.load(x_ptr + rows[:, None] * stride_x + src[None, :], mask=m, other=0.0).to(tl.float32)
-    if HAS_SMOOTH:
-        sm = tl.load(sp_ptr + j, mask=jmask, other=1.0)               # smooth[perm[j]] (pre-permuted)
-        xt = tl.math.div_rn(xt, sm[None, :])
-    if HAS_OUT:
-        tl.store(xo_ptr + rows[:, None] * stride_xo + (j[None, :] - KM), f32_to_bf16_rne(xt),
-                 mask=m & (j[None, :] >= KM))
-    v = tl.where(j[None, :] < KM, xt, 0.0)           # main part, zero-padded to KP
-    if DEBUG:
-        tl.store(dbg_ptr + rows[:, None] * KP + j[None, :], v, mask=rmask[:, None] & (j[None, :] < KP))
+    v = _transformed_main(x_ptr, stride_x, perm_ptr, sp_ptr, xo_ptr, stride_xo, dbg_ptr, rows, rmask, j, jmask,
+                          KM, KP, HAS_PERM, HAS_SMOOTH, HAS_OUT, DEBUG)
     if FMT != 2:
         if NC == 1:
             amax_r = tl.max(tl.abs(v), axis=1)
